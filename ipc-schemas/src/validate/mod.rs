@@ -1,0 +1,367 @@
+//! Frame validation: one function per frame kind, header against payload.
+//!
+//! A receiver calls `validate_<kind>(header, payload, &limits, &expect)` before touching a
+//! payload. It checks, in order: schema version, source and `model_id` (VLA frames), integer
+//! codes, dims (non-zero, within [`Limits`]), section offsets and lengths against the payload
+//! (in bounds, aligned, no trailing bytes), and finiteness of every float the frame carries.
+//! The first failure is returned as a [`FrameError`] whose [`FrameError::kind`] names the
+//! reason for counters and logs; nothing here panics or allocates.
+
+use crate::codes::*;
+use crate::records::*;
+use crate::vla::*;
+use crate::{UnknownCode, SCHEMA_VERSION};
+
+/// Upper bounds on dims; frames above them are rejected before any size arithmetic.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Limits {
+    pub max_layer: u32,
+    pub max_tokens: u32,
+    pub max_dim: u32,
+    pub max_heads: u32,
+    pub max_head_dim: u32,
+    pub max_vis: u32,
+    pub max_act: u32,
+    pub max_chunk: u32,
+    pub max_trace: u32,
+    pub max_grid: u32,
+    pub max_payload_bytes: u64,
+}
+
+impl Default for Limits {
+    /// Room for OpenVLA (D 4096, 32 heads × 128) and π0 (D 2048, chunks of 50) with margin.
+    fn default() -> Self {
+        Limits {
+            max_layer: 512,
+            max_tokens: 8192,
+            max_dim: 16384,
+            max_heads: 128,
+            max_head_dim: 512,
+            max_vis: 4096,
+            max_act: 1024,
+            max_chunk: 1024,
+            max_trace: 1024,
+            max_grid: 4096,
+            max_payload_bytes: 256 << 20,
+        }
+    }
+}
+
+/// What the receiver expects of a frame's identity.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Expect {
+    /// The service's source; `None` for robot-wide services.
+    pub source: Option<Source>,
+    /// The loaded model's id; `None` accepts any (e.g. `vigil inspect`).
+    pub model_id: Option<u64>,
+}
+
+/// Why a frame was rejected.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum FrameError {
+    #[error("schema version {got}, expected {expected}")]
+    SchemaVersion { expected: u32, got: u32 },
+    #[error("source code {got}, expected {expected}")]
+    WrongSource { expected: u32, got: u32 },
+    #[error("model_id {got:#018x}, expected {expected:#018x}")]
+    ModelMismatch { expected: u64, got: u64 },
+    #[error(transparent)]
+    UnknownCode(#[from] UnknownCode),
+    #[error("{field} is zero")]
+    ZeroDim { field: &'static str },
+    #[error("{field} = {value} exceeds the limit {limit}")]
+    AboveLimit {
+        field: &'static str,
+        value: u64,
+        limit: u64,
+    },
+    #[error("{field} = {value} is invalid: {why}")]
+    Invalid {
+        field: &'static str,
+        value: u64,
+        why: &'static str,
+    },
+    #[error("payload is {got} bytes, the header implies {expected}")]
+    PayloadLength { expected: u64, got: u64 },
+    #[error("section {section} at offset {offset} is not aligned to {align}")]
+    Misaligned {
+        section: &'static str,
+        offset: u64,
+        align: u64,
+    },
+    #[error("non-finite value in {section} at element {index}")]
+    NonFinite { section: &'static str, index: usize },
+}
+
+impl FrameError {
+    /// Stable snake-case name of the reason, for counters and logs.
+    pub const fn kind(&self) -> &'static str {
+        match self {
+            FrameError::SchemaVersion { .. } => "schema_version",
+            FrameError::WrongSource { .. } => "wrong_source",
+            FrameError::ModelMismatch { .. } => "model_mismatch",
+            FrameError::UnknownCode(_) => "unknown_code",
+            FrameError::ZeroDim { .. } => "zero_dim",
+            FrameError::AboveLimit { .. } => "above_limit",
+            FrameError::Invalid { .. } => "invalid_field",
+            FrameError::PayloadLength { .. } => "payload_length",
+            FrameError::Misaligned { .. } => "misaligned",
+            FrameError::NonFinite { .. } => "non_finite",
+        }
+    }
+
+    /// The `Reason` bit a step judged on this frame carries.
+    pub const fn reason(&self) -> u32 {
+        match self {
+            FrameError::ModelMismatch { .. } => Reason::MODEL_MISMATCH,
+            _ => Reason::REJECTED_INPUT,
+        }
+    }
+}
+
+pub(crate) type R = Result<(), FrameError>;
+
+pub(crate) fn identity(c: &Common, expect: &Expect, vla: bool) -> R {
+    if c.schema_version != SCHEMA_VERSION {
+        return Err(FrameError::SchemaVersion {
+            expected: SCHEMA_VERSION,
+            got: c.schema_version,
+        });
+    }
+    Source::try_from(c.source)?;
+    if let Some(s) = expect.source {
+        if vla && c.source != s as u32 {
+            return Err(FrameError::WrongSource {
+                expected: s as u32,
+                got: c.source,
+            });
+        }
+    }
+    if vla {
+        if let Some(m) = expect.model_id {
+            if c.model_id != m {
+                return Err(FrameError::ModelMismatch {
+                    expected: m,
+                    got: c.model_id,
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+pub(crate) fn dim(field: &'static str, value: u32, limit: u32) -> Result<u64, FrameError> {
+    if value == 0 {
+        return Err(FrameError::ZeroDim { field });
+    }
+    if value > limit {
+        return Err(FrameError::AboveLimit {
+            field,
+            value: value.into(),
+            limit: limit.into(),
+        });
+    }
+    Ok(value.into())
+}
+
+pub(crate) fn at_most(field: &'static str, value: u32, limit: u32) -> R {
+    if value > limit {
+        return Err(FrameError::AboveLimit {
+            field,
+            value: value.into(),
+            limit: limit.into(),
+        });
+    }
+    Ok(())
+}
+
+pub(crate) fn flag(field: &'static str, value: u32) -> Result<bool, FrameError> {
+    match value {
+        0 => Ok(false),
+        1 => Ok(true),
+        v => Err(FrameError::Invalid {
+            field,
+            value: v.into(),
+            why: "must be 0 or 1",
+        }),
+    }
+}
+
+pub(crate) fn finite(section: &'static str, values: &[f32]) -> R {
+    match values.iter().position(|v| !v.is_finite()) {
+        Some(index) => Err(FrameError::NonFinite { section, index }),
+        None => Ok(()),
+    }
+}
+
+/// Finiteness of raw little-endian tensor bytes: an all-ones exponent is Inf or NaN.
+pub(crate) fn finite_bytes(section: &'static str, dtype: Dtype, bytes: &[u8]) -> R {
+    let index = match dtype {
+        Dtype::F32 => bytes.chunks_exact(4).position(|b| {
+            u32::from_le_bytes([b[0], b[1], b[2], b[3]]) & 0x7f80_0000 == 0x7f80_0000
+        }),
+        Dtype::F16 => bytes
+            .chunks_exact(2)
+            .position(|b| u16::from_le_bytes([b[0], b[1]]) & 0x7c00 == 0x7c00),
+        Dtype::Bf16 => bytes
+            .chunks_exact(2)
+            .position(|b| u16::from_le_bytes([b[0], b[1]]) & 0x7f80 == 0x7f80),
+    };
+    match index {
+        Some(index) => Err(FrameError::NonFinite { section, index }),
+        None => Ok(()),
+    }
+}
+
+/// Checks that the payload is exactly `expected` bytes.
+pub(crate) fn exact_len(payload: &[u8], expected: u64) -> R {
+    if payload.len() as u64 != expected {
+        return Err(FrameError::PayloadLength {
+            expected,
+            got: payload.len() as u64,
+        });
+    }
+    Ok(())
+}
+
+/// A section of a multi-part payload, checked by [`Sections`].
+pub(crate) struct Section {
+    pub(crate) name: &'static str,
+    pub(crate) offset: u64,
+    pub(crate) len: u64,
+    pub(crate) expected_len: u64,
+    pub(crate) align: u64,
+}
+
+/// Checks sections for expected length, alignment and bounds, and that together with no
+/// overlap they cover the payload exactly; returns the byte slice of each.
+pub(crate) fn sections<const N: usize>(
+    payload: &[u8],
+    secs: [Section; N],
+) -> Result<[&[u8]; N], FrameError> {
+    let mut end_max = 0u64;
+    let mut total = 0u64;
+    for s in &secs {
+        if s.len != s.expected_len {
+            return Err(FrameError::Invalid {
+                field: s.name,
+                value: s.len,
+                why: "section length does not match the dims",
+            });
+        }
+        if s.offset % s.align != 0 {
+            return Err(FrameError::Misaligned {
+                section: s.name,
+                offset: s.offset,
+                align: s.align,
+            });
+        }
+        let end = s.offset.checked_add(s.len).ok_or(FrameError::Invalid {
+            field: s.name,
+            value: s.offset,
+            why: "offset overflows",
+        })?;
+        end_max = end_max.max(end);
+        total += s.len;
+    }
+    exact_len(payload, end_max)?;
+    if total != end_max {
+        return Err(FrameError::Invalid {
+            field: "sections",
+            value: total,
+            why: "sections overlap or leave gaps",
+        });
+    }
+    for (i, a) in secs.iter().enumerate() {
+        for b in secs.iter().skip(i + 1) {
+            if a.len > 0 && b.len > 0 && a.offset < b.offset + b.len && b.offset < a.offset + a.len
+            {
+                return Err(FrameError::Invalid {
+                    field: b.name,
+                    value: b.offset,
+                    why: "sections overlap",
+                });
+            }
+        }
+    }
+    Ok(secs.map(|s| &payload[s.offset as usize..(s.offset + s.len) as usize]))
+}
+
+pub(crate) fn range(field: &'static str, r: &TokenRange, bound: u32) -> R {
+    if r.start > r.end {
+        return Err(FrameError::Invalid {
+            field,
+            value: r.start.into(),
+            why: "start after end",
+        });
+    }
+    at_most(field, r.end, bound)
+}
+
+pub(crate) fn pose(section: &'static str, p: &Pose) -> R {
+    finite(section, &p.position)?;
+    finite(section, &p.quat_xyzw)?;
+    let n2: f32 = p.quat_xyzw.iter().map(|q| q * q).sum();
+    if (n2 - 1.0).abs() > 1e-3 {
+        return Err(FrameError::Invalid {
+            field: section,
+            value: (n2 * 1e6) as u64,
+            why: "quaternion is not unit (value is |q|² × 1e6)",
+        });
+    }
+    Ok(())
+}
+
+pub(crate) fn payload_limit(payload: &[u8], limits: &Limits) -> R {
+    if payload.len() as u64 > limits.max_payload_bytes {
+        return Err(FrameError::AboveLimit {
+            field: "payload",
+            value: payload.len() as u64,
+            limit: limits.max_payload_bytes,
+        });
+    }
+    Ok(())
+}
+
+mod records;
+mod vla;
+
+pub use records::*;
+pub use vla::*;
+
+/// Validates a frame given as raw header bytes (copied out, so any alignment is fine): for
+/// tools such as `vigil inspect` that handle every signal alike.
+pub fn validate_raw(
+    signal: crate::Signal,
+    header: &[u8],
+    payload: &[u8],
+    limits: &Limits,
+    expect: &Expect,
+) -> R {
+    use crate::Signal as S;
+    fn read<H: bytemuck::Pod>(header: &[u8]) -> Result<H, FrameError> {
+        bytemuck::try_pod_read_unaligned(header).map_err(|_| FrameError::Invalid {
+            field: "header",
+            value: header.len() as u64,
+            why: "header size does not match the signal",
+        })
+    }
+    match signal {
+        S::Hidden => validate_hidden(&read(header)?, payload, limits, expect).map(drop),
+        S::KVis => validate_k_vis(&read(header)?, payload, limits, expect).map(drop),
+        S::QAct => validate_q_act(&read(header)?, payload, limits, expect).map(drop),
+        S::Action => validate_action(&read(header)?, payload, limits, expect).map(drop),
+        S::Context => validate_context(&read(header)?, payload, limits, expect).map(drop),
+        S::RobotState => validate_robot_state(&read(header)?, payload, expect),
+        S::Episode => validate_episode(&read(header)?, payload, expect),
+        S::Operator => validate_operator(&read(header)?, payload, expect),
+        S::Monitor => validate_monitor(&read(header)?, payload, expect),
+        S::AttentionMap => validate_attention_map(&read(header)?, payload, limits, expect),
+        S::Command => validate_command(&read(header)?, payload, limits, expect),
+        S::Decision => validate_decision(&read(header)?, payload, expect),
+        S::Rerun => validate_rerun(&read(header)?, payload, expect),
+        S::Stats => validate_stats(&read(header)?, payload, limits, expect),
+        S::Truth => validate_truth(&read(header)?, payload, expect),
+        S::Trace => validate_trace(&read(header)?, payload, limits, expect),
+    }
+}

@@ -1,0 +1,325 @@
+//! `vigil ipc send|echo|nodes`: publish example frames, print received frames with their
+//! validation verdict, list iceoryx2 nodes. Output is JSON lines: `{"event": "ready"}` once
+//! the ports exist, one `{"event": "frame", ...}` per frame, and a closing
+//! `{"event": "summary", ...}`.
+
+use core::time::Duration;
+use std::collections::BTreeMap;
+
+use clap::{Args, Subcommand};
+use iceoryx2::node::NodeView;
+use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
+use ipc_schemas::validate::validate_raw;
+use ipc_schemas::{Expect, Limits, Scope};
+use serde_json::json;
+use vigil::examples::{self, Corruption};
+use vigil::ipc::{create_node, IpcEnv, Wakeups};
+use vigil::logging::Level;
+use vigil::tap::{self, FrameRecord};
+
+use super::{emit, targets, LiveArgs};
+use crate::Failure;
+
+#[derive(Subcommand, Debug)]
+pub enum IpcCommand {
+    /// Publish example frames of the given signals (valid, or broken on purpose).
+    Send(SendArgs),
+    /// Subscribe to the given signals and print every frame with its validation verdict.
+    Echo(EchoArgs),
+    /// List the iceoryx2 nodes and whether each is alive or dead.
+    Nodes(NodesArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct SignalArgs {
+    /// A signal, `name` or `name:layer` (repeatable).
+    #[arg(long = "signal")]
+    pub signals: Vec<String>,
+    /// Every signal of the contract.
+    #[arg(long, conflicts_with = "signals")]
+    pub all: bool,
+    /// Layer of layered signals named without one.
+    #[arg(long, default_value_t = examples::EXAMPLE_LAYER)]
+    pub layer: u32,
+}
+
+#[derive(Args, Debug)]
+pub struct SendArgs {
+    #[command(flatten)]
+    pub live: LiveArgs,
+    #[command(flatten)]
+    pub which: SignalArgs,
+    /// Rounds of frames (one frame per signal per round).
+    #[arg(long, default_value_t = 1)]
+    pub count: u64,
+    /// Pause between rounds, milliseconds.
+    #[arg(long, default_value_t = 0)]
+    pub interval_ms: u64,
+    /// Seed of the example frames (round i uses seed + i).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Break every frame this way (VLA signals only).
+    #[arg(long, value_enum)]
+    pub corrupt: Option<Corruption>,
+    /// Pause before the first round, milliseconds (lets subscribers connect).
+    #[arg(long, default_value_t = 0)]
+    pub delay_ms: u64,
+    /// Keep the publishers alive after sending, until SIGINT/SIGTERM.
+    #[arg(long)]
+    pub hold: bool,
+    /// Static payload capacity of each publisher, bytes.
+    #[arg(long, default_value_t = 1 << 16)]
+    pub max_payload: usize,
+}
+
+#[derive(Args, Debug)]
+pub struct EchoArgs {
+    #[command(flatten)]
+    pub live: LiveArgs,
+    #[command(flatten)]
+    pub which: SignalArgs,
+    /// Exit after this many frames.
+    #[arg(long)]
+    pub count: Option<u64>,
+    /// Exit after this many seconds without reaching --count (0: wait forever).
+    #[arg(long, default_value_t = 0.0)]
+    pub timeout_s: f64,
+    /// Expected model_id of VLA frames, hex; any when omitted.
+    #[arg(long, value_parser = parse_hex_u64)]
+    pub model_id: Option<u64>,
+    /// Omit payload bytes from the output (print only their length).
+    #[arg(long)]
+    pub no_payload: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct NodesArgs {
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn parse_hex_u64(s: &str) -> Result<u64, String> {
+    u64::from_str_radix(s.trim_start_matches("0x"), 16).map_err(|e| format!("bad hex {s:?}: {e}"))
+}
+
+pub fn run(command: IpcCommand) -> Result<(), Failure> {
+    match command {
+        IpcCommand::Send(a) => send(&a),
+        IpcCommand::Echo(a) => echo(&a),
+        IpcCommand::Nodes(a) => nodes(&a),
+    }
+}
+
+fn node(name: &str) -> Result<Node<ipc::Service>, Failure> {
+    let handle = create_node(name, &IpcEnv::from_env())?;
+    if handle.cleaned_dead_nodes > 0 || handle.failed_cleanups > 0 {
+        vigil::log!(
+            Level::Info,
+            name,
+            "removed stale resources of {} dead node(s); {} could not be removed",
+            handle.cleaned_dead_nodes,
+            handle.failed_cleanups
+        );
+    }
+    Ok(handle.node)
+}
+
+fn send(a: &SendArgs) -> Result<(), Failure> {
+    let targets = targets(&a.which.signals, a.which.all, a.which.layer)?;
+    if let Some(c) = a.corrupt {
+        let vla_only = targets.iter().all(|t| {
+            examples::corrupt(&examples::example(t.signal, a.live.source, 0), c).is_some()
+        });
+        if !vla_only {
+            return Err(Failure::usage(anyhow::anyhow!(
+                "--corrupt applies to hidden, k_vis, q_act and action only"
+            )));
+        }
+    }
+    let node = node("vigil-send")?;
+    let mut publishers = Vec::with_capacity(targets.len());
+    for t in &targets {
+        let service = t.service(&a.live)?;
+        publishers.push(tap::open_publisher(
+            &node,
+            t.signal,
+            &service,
+            a.max_payload,
+        )?);
+    }
+    emit(&json!({"event": "ready", "publishers": publishers.len()}));
+    if a.delay_ms > 0 && node.wait(Duration::from_millis(a.delay_ms)).is_err() {
+        return Ok(());
+    }
+    let mut sent = 0u64;
+    'rounds: for round in 0..a.count {
+        for (t, p) in targets.iter().zip(&publishers) {
+            let mut frame = examples::example(t.signal, a.live.source, a.seed + round);
+            if let Some(c) = a.corrupt {
+                frame = examples::corrupt(&frame, c).unwrap_or(frame);
+            }
+            let reached = p.send_raw(&frame.header, &frame.payload)?;
+            sent += 1;
+            let mut record = serde_json::to_value(FrameRecord::new(
+                t.signal,
+                p.service(),
+                &frame.header,
+                &frame.payload,
+            ))?;
+            record["event"] = json!("frame");
+            record["subscribers"] = json!(reached);
+            emit(&record);
+        }
+        if round + 1 < a.count
+            && a.interval_ms > 0
+            && node.wait(Duration::from_millis(a.interval_ms)).is_err()
+        {
+            break 'rounds;
+        }
+    }
+    if a.hold {
+        while node.wait(Duration::from_millis(50)).is_ok() {}
+    }
+    emit(&json!({"event": "summary", "sent": sent}));
+    Ok(())
+}
+
+fn echo(a: &EchoArgs) -> Result<(), Failure> {
+    let targets = targets(&a.which.signals, a.which.all, a.which.layer)?;
+    let node = node("vigil-echo")?;
+    let mut subscribers = Vec::with_capacity(targets.len());
+    for t in &targets {
+        subscribers.push(tap::open_subscriber(&node, t.signal, &t.service(&a.live)?)?);
+    }
+    let waitset = WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<ipc::Service>()
+        .map_err(|e| anyhow::anyhow!("cannot create a WaitSet: {e:?}"))?;
+    let mut guards = Vec::with_capacity(subscribers.len());
+    for s in &subscribers {
+        guards.push(
+            waitset
+                .attach_notification(s.listener())
+                .map_err(|e| anyhow::anyhow!("cannot attach {}: {e:?}", s.service()))?,
+        );
+    }
+    emit(&json!({"event": "ready", "subscribers": subscribers.len()}));
+
+    let limits = Limits::default();
+    let started = std::time::Instant::now();
+    let timeout = (a.timeout_s > 0.0).then(|| Duration::from_secs_f64(a.timeout_s));
+    let mut received = 0u64;
+    let mut wakes = 0u64;
+    let mut rejected: BTreeMap<String, u64> = BTreeMap::new();
+    let mut events = Wakeups::default();
+    let mut failure: Option<Failure> = None;
+    let done = |received: u64| a.count.is_some_and(|c| received >= c);
+
+    while !done(received) {
+        let remaining = match timeout {
+            Some(t) => match t.checked_sub(started.elapsed()) {
+                Some(r) => r,
+                None => break,
+            },
+            None => Duration::MAX,
+        };
+        let mut woke = false;
+        let result = waitset.wait_and_process_once_with_timeout(
+            |id| {
+                for (s, g) in subscribers.iter().zip(&guards) {
+                    if !id.has_event_from(g) {
+                        continue;
+                    }
+                    woke = true;
+                    let w = s.drain_events();
+                    if w.dead > 0 {
+                        emit(&json!({"event": "publisher_dead", "service": s.service(), "count": w.dead}));
+                    }
+                    events.add(w);
+                    let expect = Expect {
+                        source: (s.signal().scope() == Scope::PerSource).then_some(a.live.source),
+                        model_id: a.model_id,
+                    };
+                    let drained = s.drain(&mut |header, payload| {
+                        let verdict = validate_raw(s.signal(), header, payload, &limits, &expect);
+                        if let Err(e) = &verdict {
+                            *rejected.entry(e.kind().to_string()).or_default() += 1;
+                            vigil::log!(Level::Warn, "vigil-echo", "rejected a frame on {}: {e}", s.service());
+                        }
+                        let shown: &[u8] = if a.no_payload { &[] } else { payload };
+                        let mut rec = FrameRecord::new(s.signal(), s.service(), header, shown).with_verdict(verdict);
+                        rec.payload_len = payload.len();
+                        rec.wake = Some(wakes);
+                        if let Ok(mut v) = serde_json::to_value(rec) {
+                            v["event"] = json!("frame");
+                            emit(&v);
+                        }
+                        received += 1;
+                    });
+                    if let Err(e) = drained {
+                        failure = Some(Failure::from(e));
+                        return CallbackProgression::Stop;
+                    }
+                }
+                CallbackProgression::Continue
+            },
+            remaining,
+        );
+        if woke {
+            wakes += 1;
+        }
+        if let Some(f) = failure.take() {
+            return Err(f);
+        }
+        match result {
+            Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => break,
+            Ok(_) => {}
+            Err(e) => return Err(anyhow::anyhow!("WaitSet failed: {e:?}").into()),
+        }
+    }
+    emit(&json!({
+        "event": "summary",
+        "received": received,
+        "wakeups": wakes,
+        "sent_events": events.sent,
+        "dead_publishers": events.dead,
+        "rejected": rejected,
+    }));
+    if a.count.is_some_and(|c| received < c) {
+        return Err(
+            anyhow::anyhow!("received {received} of {} frames", a.count.unwrap_or(0)).into(),
+        );
+    }
+    Ok(())
+}
+
+fn nodes(a: &NodesArgs) -> Result<(), Failure> {
+    let config = IpcEnv::from_env().config()?;
+    let mut rows = Vec::new();
+    Node::<ipc::Service>::list(&config, |state| {
+        let (kind, id, details) = match &state {
+            NodeState::Alive(v) => ("alive", format!("{:?}", v.id()), v.details().clone()),
+            NodeState::Dead(v) => ("dead", format!("{:?}", v.id()), v.details().clone()),
+            NodeState::Inaccessible(id) => ("inaccessible", format!("{id:?}"), None),
+            NodeState::Undefined(id) => ("undefined", format!("{id:?}"), None),
+        };
+        let name = details.as_ref().map(|d| d.name().to_string());
+        rows.push(json!({"state": kind, "id": id, "name": name}));
+        CallbackProgression::Continue
+    })
+    .map_err(|e| anyhow::anyhow!("cannot list nodes: {e:?}"))?;
+    if a.json {
+        emit(&json!(rows));
+    } else {
+        for r in &rows {
+            println!(
+                "{:<13} {}",
+                r["state"].as_str().unwrap_or(""),
+                r["name"].as_str().unwrap_or("-")
+            );
+        }
+    }
+    Ok(())
+}

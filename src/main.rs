@@ -1,0 +1,84 @@
+//! The `vigil` binary: one subcommand per process or tool. Exit codes: 0 success, 2 bad usage
+//! or bad input, 1 any other failure.
+
+mod cmd;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+use vigil::logging::{self, Level};
+
+/// vigil: a zero-copy shared-memory safety monitor for Vision-Language-Action robot policies.
+///
+/// iceoryx2 files go where VIGIL_IOX2_ROOT (directory) and VIGIL_IOX2_PREFIX (file-name
+/// prefix) say, starting from the iceoryx2 config file VIGIL_IOX2_CONFIG when set.
+#[derive(Parser, Debug)]
+#[command(name = "vigil", version, about, long_about = None)]
+struct Cli {
+    /// Most verbose log level printed to stderr.
+    #[arg(long, global = true, value_enum, default_value = "info")]
+    log_level: Level,
+
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Print the shared-memory contract: layouts, codes and services.
+    Schema(cmd::schema::Args),
+    /// Low-level IPC tools: publish, receive and list frames and nodes.
+    #[command(subcommand)]
+    Ipc(cmd::ipc::IpcCommand),
+    /// Run vigil end to end as separate processes and print a summary (for now: a
+    /// publisher/subscriber round trip of every signal).
+    Demo(cmd::demo::Args),
+}
+
+/// A failure with the exit code it maps to.
+#[derive(Debug)]
+pub struct Failure {
+    pub code: u8,
+    pub error: anyhow::Error,
+}
+
+impl Failure {
+    /// Bad usage or bad input: exit code 2.
+    pub fn usage(error: impl Into<anyhow::Error>) -> Self {
+        Failure {
+            code: 2,
+            error: error.into(),
+        }
+    }
+}
+
+impl<E: Into<anyhow::Error>> From<E> for Failure {
+    fn from(error: E) -> Self {
+        Failure {
+            code: 1,
+            error: error.into(),
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    logging::set_level(cli.log_level);
+    iceoryx2::prelude::set_log_level(match cli.log_level {
+        Level::Debug => iceoryx2::prelude::LogLevel::Info,
+        Level::Info | Level::Warn => iceoryx2::prelude::LogLevel::Warn,
+        Level::Error => iceoryx2::prelude::LogLevel::Error,
+    });
+    let result = match cli.command {
+        Command::Schema(args) => cmd::schema::run(&args),
+        Command::Ipc(c) => cmd::ipc::run(c),
+        Command::Demo(args) => cmd::demo::run(&args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(f) => {
+            vigil::log!(Level::Error, "vigil", "{:#}", f.error);
+            ExitCode::from(f.code)
+        }
+    }
+}

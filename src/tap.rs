@@ -1,0 +1,220 @@
+//! Signal-agnostic taps: publish or receive any signal as raw bytes, for tools and tests.
+//!
+//! The monitors use the typed ports of [`crate::ipc`] directly. Tools that handle every
+//! signal alike (`vigil ipc send`/`echo`, later `vigil inspect` and `vigil record`) go through
+//! [`AnyPublisher`] and [`AnySubscriber`], which erase the header type; [`FrameRecord`] is the
+//! JSON-lines form of a frame they print, with the validation verdict.
+
+use iceoryx2::prelude::*;
+use ipc_schemas::*;
+use serde::{Deserialize, Serialize};
+
+use crate::ipc::{IpcError, ReceiveError, SendError, SignalPublisher, SignalSubscriber, Wakeups};
+
+/// A frame as printed by the tools: one JSON object per line.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FrameRecord {
+    pub signal: String,
+    pub service: String,
+    pub header_hex: String,
+    pub payload_len: usize,
+    pub payload_hex: String,
+    /// Validation verdict, when the tool validated.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub valid: Option<bool>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error_kind: Option<String>,
+    /// Index of the listener wake-up during which the frame was received.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wake: Option<u64>,
+}
+
+impl FrameRecord {
+    pub fn new(signal: Signal, service: &str, header: &[u8], payload: &[u8]) -> Self {
+        FrameRecord {
+            signal: signal.as_str().to_string(),
+            service: service.to_string(),
+            header_hex: hex::encode(header),
+            payload_len: payload.len(),
+            payload_hex: hex::encode(payload),
+            valid: None,
+            error: None,
+            error_kind: None,
+            wake: None,
+        }
+    }
+
+    /// Records the verdict of validating the frame.
+    pub fn with_verdict(mut self, verdict: Result<(), FrameError>) -> Self {
+        self.valid = Some(verdict.is_ok());
+        if let Err(e) = verdict {
+            self.error = Some(e.to_string());
+            self.error_kind = Some(e.kind().to_string());
+        }
+        self
+    }
+}
+
+/// A publisher of some signal, header type erased.
+pub trait AnyPublisher {
+    fn signal(&self) -> Signal;
+    fn service(&self) -> &str;
+    /// Sends raw header bytes (exactly the header's size) and payload.
+    fn send_raw(&self, header: &[u8], payload: &[u8]) -> Result<usize, TapError>;
+}
+
+/// A subscriber of some signal, header type erased.
+pub trait AnySubscriber {
+    fn signal(&self) -> Signal;
+    fn service(&self) -> &str;
+    fn listener(&self) -> &iceoryx2::port::listener::Listener<ipc::Service>;
+    fn drain_events(&self) -> Wakeups;
+    /// Calls `f(header bytes, payload)` for every pending sample, in place; returns the count.
+    fn drain(&self, f: &mut dyn FnMut(&[u8], &[u8])) -> Result<usize, ReceiveError>;
+}
+
+/// Errors of the erased ports.
+#[derive(Debug, thiserror::Error)]
+pub enum TapError {
+    #[error("{signal} header must be {expected} bytes, got {got}")]
+    HeaderSize {
+        signal: &'static str,
+        expected: usize,
+        got: usize,
+    },
+    #[error(transparent)]
+    Send(#[from] SendError),
+}
+
+impl<H: SignalHeader> AnyPublisher for SignalPublisher<H> {
+    fn signal(&self) -> Signal {
+        H::SIGNAL
+    }
+    fn service(&self) -> &str {
+        self.name()
+    }
+    fn send_raw(&self, header: &[u8], payload: &[u8]) -> Result<usize, TapError> {
+        let h: H = bytemuck::try_pod_read_unaligned(header).map_err(|_| TapError::HeaderSize {
+            signal: H::SIGNAL.as_str(),
+            expected: core::mem::size_of::<H>(),
+            got: header.len(),
+        })?;
+        Ok(self.send(&h, payload)?)
+    }
+}
+
+impl<H: SignalHeader> AnySubscriber for SignalSubscriber<H> {
+    fn signal(&self) -> Signal {
+        H::SIGNAL
+    }
+    fn service(&self) -> &str {
+        self.name()
+    }
+    fn listener(&self) -> &iceoryx2::port::listener::Listener<ipc::Service> {
+        SignalSubscriber::listener(self)
+    }
+    fn drain_events(&self) -> Wakeups {
+        SignalSubscriber::drain_events(self)
+    }
+    fn drain(&self, f: &mut dyn FnMut(&[u8], &[u8])) -> Result<usize, ReceiveError> {
+        let mut n = 0;
+        while let Some(sample) = self.receive()? {
+            f(bytemuck::bytes_of(sample.user_header()), sample.payload());
+            n += 1;
+        }
+        Ok(n)
+    }
+}
+
+/// Calls `$body` with `$H` bound to the header type of `$signal`.
+macro_rules! with_header {
+    ($signal:expr, $H:ident => $body:expr) => {
+        match $signal {
+            Signal::Hidden => {
+                type $H = HiddenHeader;
+                $body
+            }
+            Signal::KVis => {
+                type $H = KVisHeader;
+                $body
+            }
+            Signal::QAct => {
+                type $H = QActHeader;
+                $body
+            }
+            Signal::Action => {
+                type $H = ActionHeader;
+                $body
+            }
+            Signal::Context => {
+                type $H = ContextHeader;
+                $body
+            }
+            Signal::RobotState => {
+                type $H = RobotStateHeader;
+                $body
+            }
+            Signal::Episode => {
+                type $H = EpisodeHeader;
+                $body
+            }
+            Signal::Operator => {
+                type $H = OperatorHeader;
+                $body
+            }
+            Signal::Monitor => {
+                type $H = MonitorHeader;
+                $body
+            }
+            Signal::AttentionMap => {
+                type $H = AttentionMapHeader;
+                $body
+            }
+            Signal::Command => {
+                type $H = CommandHeader;
+                $body
+            }
+            Signal::Decision => {
+                type $H = DecisionHeader;
+                $body
+            }
+            Signal::Rerun => {
+                type $H = RerunHeader;
+                $body
+            }
+            Signal::Stats => {
+                type $H = StatsHeader;
+                $body
+            }
+            Signal::Truth => {
+                type $H = TruthHeader;
+                $body
+            }
+            Signal::Trace => {
+                type $H = TraceHeader;
+                $body
+            }
+        }
+    };
+}
+
+/// Opens a publisher of `signal` on `service` with a static slice of `max_payload` bytes.
+pub fn open_publisher(
+    node: &Node<ipc::Service>,
+    signal: Signal,
+    service: &str,
+    max_payload: usize,
+) -> Result<Box<dyn AnyPublisher>, IpcError> {
+    with_header!(signal, H => Ok(Box::new(SignalPublisher::<H>::open(node, service, max_payload)?)))
+}
+
+/// Opens a subscriber of `signal` on `service`.
+pub fn open_subscriber(
+    node: &Node<ipc::Service>,
+    signal: Signal,
+    service: &str,
+) -> Result<Box<dyn AnySubscriber>, IpcError> {
+    with_header!(signal, H => Ok(Box::new(SignalSubscriber::<H>::open(node, service)?)))
+}
