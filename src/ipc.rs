@@ -120,6 +120,9 @@ impl IpcEnv {
                 Path::new(dir.as_bytes()).map_err(|e| setting("root", root, format!("{e:?}")))?;
             config.global.set_root_path(&path);
         }
+        // vigil removes dead nodes itself right after creating its node, so it can report
+        // what it removed (iceoryx2's own clean-up at creation is silent).
+        config.global.node.cleanup_dead_nodes_on_creation = false;
         Ok(config)
     }
 }
@@ -353,6 +356,18 @@ impl<H: SignalHeader> SignalSubscriber<H> {
             .listener
             .timed_wait(|a| w.count(a.id, a.count), timeout);
         w
+    }
+
+    /// Connects to publishers that appeared since the last call. `receive` does this too; call it
+    /// on a notifier-created event so a short-lived publisher's samples are not missed.
+    pub fn update_connections(&self) -> Result<(), ReceiveError> {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        self.subscriber
+            .update_connections()
+            .map_err(|e| ReceiveError {
+                name: self.name.clone(),
+                reason: format!("{e:?}"),
+            })
     }
 
     /// The next received sample, if any. The sample borrows shared memory in place.

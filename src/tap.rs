@@ -71,6 +71,7 @@ pub trait AnySubscriber {
     fn service(&self) -> &str;
     fn listener(&self) -> &iceoryx2::port::listener::Listener<ipc::Service>;
     fn drain_events(&self) -> Wakeups;
+    fn update_connections(&self) -> Result<(), ReceiveError>;
     /// Calls `f(header bytes, payload)` for every pending sample, in place; returns the count.
     fn drain(&self, f: &mut dyn FnMut(&[u8], &[u8])) -> Result<usize, ReceiveError>;
 }
@@ -117,6 +118,9 @@ impl<H: SignalHeader> AnySubscriber for SignalSubscriber<H> {
     }
     fn drain_events(&self) -> Wakeups {
         SignalSubscriber::drain_events(self)
+    }
+    fn update_connections(&self) -> Result<(), ReceiveError> {
+        SignalSubscriber::update_connections(self)
     }
     fn drain(&self, f: &mut dyn FnMut(&[u8], &[u8])) -> Result<usize, ReceiveError> {
         let mut n = 0;

@@ -53,15 +53,24 @@ pub struct SendArgs {
     /// Rounds of frames (one frame per signal per round).
     #[arg(long, default_value_t = 1)]
     pub count: u64,
-    /// Pause between rounds, milliseconds.
+    /// Pause between rounds (and between the batches of --corrupt), milliseconds.
     #[arg(long, default_value_t = 0)]
     pub interval_ms: u64,
     /// Seed of the example frames (round i uses seed + i).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Break every frame this way (VLA signals only).
+    /// Break frames this way (VLA signals only; repeatable: each round sends every signal once
+    /// per corruption, in order).
     #[arg(long, value_enum)]
-    pub corrupt: Option<Corruption>,
+    pub corrupt: Vec<Corruption>,
+    /// With --corrupt: end each round with one valid frame per signal.
+    #[arg(long)]
+    pub then_valid: bool,
+    /// Keep the publishers alive this long after the last send, milliseconds. A subscriber
+    /// that had not yet connected when a publisher left never sees its samples (iceoryx2
+    /// connects lazily), so short-lived senders linger.
+    #[arg(long, default_value_t = 200)]
+    pub linger_ms: u64,
     /// Pause before the first round, milliseconds (lets subscribers connect).
     #[arg(long, default_value_t = 0)]
     pub delay_ms: u64,
@@ -128,7 +137,7 @@ fn node(name: &str) -> Result<Node<ipc::Service>, Failure> {
 
 fn send(a: &SendArgs) -> Result<(), Failure> {
     let targets = targets(&a.which.signals, a.which.all, a.which.layer)?;
-    if let Some(c) = a.corrupt {
+    if let Some(&c) = a.corrupt.first() {
         let vla_only = targets.iter().all(|t| {
             examples::corrupt(&examples::example(t.signal, a.live.source, 0), c).is_some()
         });
@@ -155,22 +164,35 @@ fn send(a: &SendArgs) -> Result<(), Failure> {
     }
     let mut sent = 0u64;
     'rounds: for round in 0..a.count {
-        for (t, p) in targets.iter().zip(&publishers) {
-            let mut frame = examples::example(t.signal, a.live.source, a.seed + round);
-            if let Some(c) = a.corrupt {
-                frame = examples::corrupt(&frame, c).unwrap_or(frame);
+        let mut variants: Vec<Option<Corruption>> = a.corrupt.iter().copied().map(Some).collect();
+        if variants.is_empty() || a.then_valid {
+            variants.push(None);
+        }
+        for (i, variant) in variants.iter().enumerate() {
+            // Pace batches too: a subscriber buffers only a few samples per service.
+            if i > 0
+                && a.interval_ms > 0
+                && node.wait(Duration::from_millis(a.interval_ms)).is_err()
+            {
+                break 'rounds;
             }
-            let reached = p.send_raw(&frame.header, &frame.payload)?;
-            sent += 1;
-            let mut record = serde_json::to_value(FrameRecord::new(
-                t.signal,
-                p.service(),
-                &frame.header,
-                &frame.payload,
-            ))?;
-            record["event"] = json!("frame");
-            record["subscribers"] = json!(reached);
-            emit(&record);
+            for (t, p) in targets.iter().zip(&publishers) {
+                let mut frame = examples::example(t.signal, a.live.source, a.seed + round);
+                if let Some(c) = variant {
+                    frame = examples::corrupt(&frame, *c).unwrap_or(frame);
+                }
+                let reached = p.send_raw(&frame.header, &frame.payload)?;
+                sent += 1;
+                let mut record = serde_json::to_value(FrameRecord::new(
+                    t.signal,
+                    p.service(),
+                    &frame.header,
+                    &frame.payload,
+                ))?;
+                record["event"] = json!("frame");
+                record["subscribers"] = json!(reached);
+                emit(&record);
+            }
         }
         if round + 1 < a.count
             && a.interval_ms > 0
@@ -181,6 +203,8 @@ fn send(a: &SendArgs) -> Result<(), Failure> {
     }
     if a.hold {
         while node.wait(Duration::from_millis(50)).is_ok() {}
+    } else if a.linger_ms > 0 {
+        let _ = node.wait(Duration::from_millis(a.linger_ms));
     }
     emit(&json!({"event": "summary", "sent": sent}));
     Ok(())
@@ -212,6 +236,7 @@ fn echo(a: &EchoArgs) -> Result<(), Failure> {
     let timeout = (a.timeout_s > 0.0).then(|| Duration::from_secs_f64(a.timeout_s));
     let mut received = 0u64;
     let mut wakes = 0u64;
+    let mut data_wakes = 0u64;
     let mut rejected: BTreeMap<String, u64> = BTreeMap::new();
     let mut events = Wakeups::default();
     let mut failure: Option<Failure> = None;
@@ -226,6 +251,7 @@ fn echo(a: &EchoArgs) -> Result<(), Failure> {
             None => Duration::MAX,
         };
         let mut woke = false;
+        let received_before = received;
         let result = waitset.wait_and_process_once_with_timeout(
             |id| {
                 for (s, g) in subscribers.iter().zip(&guards) {
@@ -238,6 +264,12 @@ fn echo(a: &EchoArgs) -> Result<(), Failure> {
                         emit(&json!({"event": "publisher_dead", "service": s.service(), "count": w.dead}));
                     }
                     events.add(w);
+                    if w.other > 0 {
+                        if let Err(e) = s.update_connections() {
+                            failure = Some(Failure::from(e));
+                            return CallbackProgression::Stop;
+                        }
+                    }
                     let expect = Expect {
                         source: (s.signal().scope() == Scope::PerSource).then_some(a.live.source),
                         model_id: a.model_id,
@@ -251,7 +283,7 @@ fn echo(a: &EchoArgs) -> Result<(), Failure> {
                         let shown: &[u8] = if a.no_payload { &[] } else { payload };
                         let mut rec = FrameRecord::new(s.signal(), s.service(), header, shown).with_verdict(verdict);
                         rec.payload_len = payload.len();
-                        rec.wake = Some(wakes);
+                        rec.wake = Some(data_wakes);
                         if let Ok(mut v) = serde_json::to_value(rec) {
                             v["event"] = json!("frame");
                             emit(&v);
@@ -270,6 +302,9 @@ fn echo(a: &EchoArgs) -> Result<(), Failure> {
         if woke {
             wakes += 1;
         }
+        if received > received_before {
+            data_wakes += 1;
+        }
         if let Some(f) = failure.take() {
             return Err(f);
         }
@@ -283,6 +318,7 @@ fn echo(a: &EchoArgs) -> Result<(), Failure> {
         "event": "summary",
         "received": received,
         "wakeups": wakes,
+        "data_wakeups": data_wakes,
         "sent_events": events.sent,
         "dead_publishers": events.dead,
         "rejected": rejected,

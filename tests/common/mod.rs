@@ -1,0 +1,196 @@
+//! Test harness: isolated iceoryx2 environments and `vigil` child processes whose JSON-lines
+//! output is read on a thread, so a test can wait for an event without blocking forever.
+
+#![allow(dead_code)]
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::mpsc::{channel, Receiver, RecvTimeoutError};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+/// Guard against hangs only; nothing is asserted about how long anything takes.
+pub const HANG_GUARD: Duration = Duration::from_secs(60);
+
+/// An iceoryx2 root and file prefix of its own, plus a service-name prefix of its own.
+pub struct Env {
+    pub root: String,
+    pub iox_prefix: String,
+    pub prefix: String,
+}
+
+impl Env {
+    pub fn new(test: &str) -> Env {
+        static N: AtomicU32 = AtomicU32::new(0);
+        let id = format!(
+            "{}_{}_{}",
+            test,
+            std::process::id(),
+            N.fetch_add(1, Ordering::SeqCst)
+        );
+        let root = format!("/tmp/vigil-test-{id}");
+        Env {
+            root,
+            iox_prefix: format!(
+                "vt{}_",
+                id.replace(|c: char| !c.is_ascii_alphanumeric(), "")
+            ),
+            prefix: format!("t{}", id.replace(|c: char| !c.is_ascii_alphanumeric(), "")),
+        }
+    }
+
+    /// A `vigil` command in this environment.
+    pub fn vigil(&self, args: &[&str]) -> Command {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_vigil"));
+        c.args(args)
+            .env("VIGIL_IOX2_ROOT", &self.root)
+            .env("VIGIL_IOX2_PREFIX", &self.iox_prefix)
+            .stdin(Stdio::null());
+        c
+    }
+
+    /// Spawns `vigil` with `--prefix` set to this environment's service prefix appended.
+    pub fn spawn(&self, args: &[&str]) -> Proc {
+        let mut all: Vec<&str> = args.to_vec();
+        all.extend(["--prefix", &self.prefix]);
+        Proc::spawn(self.vigil(&all))
+    }
+
+    /// Shared-memory files this environment left in /dev/shm.
+    pub fn shm_files(&self) -> Vec<String> {
+        std::fs::read_dir("/dev/shm")
+            .map(|d| {
+                d.filter_map(|e| e.ok())
+                    .map(|e| e.file_name().to_string_lossy().into_owned())
+                    .filter(|n| n.starts_with(&self.iox_prefix))
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+}
+
+impl Drop for Env {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.root);
+        for f in self.shm_files() {
+            let _ = std::fs::remove_file(format!("/dev/shm/{f}"));
+        }
+    }
+}
+
+/// A running `vigil` process.
+pub struct Proc {
+    pub child: Child,
+    lines: Receiver<Value>,
+    stderr: Receiver<String>,
+    pub seen: Vec<Value>,
+}
+
+impl Proc {
+    pub fn spawn(mut cmd: Command) -> Proc {
+        let mut child = cmd
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawn vigil");
+        let (tx, lines) = channel();
+        let stdout = child.stdout.take().expect("stdout");
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                if let Ok(v) = serde_json::from_str::<Value>(&line) {
+                    if tx.send(v).is_err() {
+                        break;
+                    }
+                }
+            }
+        });
+        let (etx, stderr) = channel();
+        let err = child.stderr.take().expect("stderr");
+        std::thread::spawn(move || {
+            for line in BufReader::new(err).lines().map_while(Result::ok) {
+                let _ = etx.send(line);
+            }
+        });
+        Proc {
+            child,
+            lines,
+            stderr,
+            seen: Vec::new(),
+        }
+    }
+
+    /// Waits for the next line whose `event` is `event`, keeping every line seen.
+    pub fn wait_event(&mut self, event: &str) -> Value {
+        let deadline = Instant::now() + HANG_GUARD;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match self.lines.recv_timeout(left) {
+                Ok(v) => {
+                    self.seen.push(v.clone());
+                    if v["event"] == event {
+                        return v;
+                    }
+                }
+                Err(RecvTimeoutError::Timeout) => {
+                    panic!("no {event:?} event; stderr: {}", self.stderr_text())
+                }
+                Err(RecvTimeoutError::Disconnected) => panic!(
+                    "process ended before a {event:?} event; seen {:?}; stderr: {}",
+                    self.seen,
+                    self.stderr_text()
+                ),
+            }
+        }
+    }
+
+    /// The frames seen so far.
+    pub fn frames(&self) -> Vec<Value> {
+        self.seen
+            .iter()
+            .filter(|v| v["event"] == "frame")
+            .cloned()
+            .collect()
+    }
+
+    pub fn stderr_text(&self) -> String {
+        self.stderr.try_iter().collect::<Vec<_>>().join("\n")
+    }
+
+    /// Waits for exit (within the hang guard) and drains remaining output.
+    pub fn wait(&mut self) -> ExitStatus {
+        let deadline = Instant::now() + HANG_GUARD;
+        loop {
+            if let Some(status) = self.child.try_wait().expect("try_wait") {
+                while let Ok(v) = self.lines.recv_timeout(Duration::from_millis(200)) {
+                    self.seen.push(v);
+                }
+                return status;
+            }
+            if Instant::now() > deadline {
+                let _ = self.child.kill();
+                panic!("process did not exit; stderr: {}", self.stderr_text());
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    pub fn signal(&self, sig: &str) {
+        let ok = Command::new("kill")
+            .args([&format!("-{sig}"), &self.child.id().to_string()])
+            .status()
+            .expect("kill")
+            .success();
+        assert!(ok, "kill -{sig} failed");
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
