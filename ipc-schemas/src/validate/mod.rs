@@ -233,8 +233,8 @@ pub(crate) struct Section {
     pub(crate) align: u64,
 }
 
-/// Checks sections for expected length, alignment and bounds, and that together with no
-/// overlap they cover the payload exactly; returns the byte slice of each.
+/// Checks sections for expected length, alignment, bounds and overlap, and that together they
+/// cover the payload exactly; returns the byte slice of each (in bounds once checked).
 pub(crate) fn sections<const N: usize>(
     payload: &[u8],
     secs: [Section; N],
@@ -264,14 +264,6 @@ pub(crate) fn sections<const N: usize>(
         end_max = end_max.max(end);
         total += s.len;
     }
-    exact_len(payload, end_max)?;
-    if total != end_max {
-        return Err(FrameError::Invalid {
-            field: "sections",
-            value: total,
-            why: "sections overlap or leave gaps",
-        });
-    }
     for (i, a) in secs.iter().enumerate() {
         for b in secs.iter().skip(i + 1) {
             if a.len > 0 && b.len > 0 && a.offset < b.offset + b.len && b.offset < a.offset + a.len
@@ -283,6 +275,14 @@ pub(crate) fn sections<const N: usize>(
                 });
             }
         }
+    }
+    exact_len(payload, end_max)?;
+    if total != end_max {
+        return Err(FrameError::Invalid {
+            field: "sections",
+            value: total,
+            why: "sections leave gaps",
+        });
     }
     Ok(secs.map(|s| &payload[s.offset as usize..(s.offset + s.len) as usize]))
 }

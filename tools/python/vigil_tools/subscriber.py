@@ -87,7 +87,7 @@ class Subscriber:
         if frames:
             return frames
         for activation in self.listener.timed_wait(iox2.Duration.from_secs_f64(max(0.0, timeout_s))):
-            if activation.id.as_value() == ipc.EVENT_NOTIFIER_DEAD:
+            if activation.id.as_value == ipc.EVENT_NOTIFIER_DEAD:
                 self.dead_publishers += activation.count
         return self.drain()
 

@@ -1,0 +1,130 @@
+//! The steady-state IPC path, counted with a counting global allocator: waking, receiving in
+//! place and validating allocate nothing; publishing allocates exactly once per sample, inside
+//! iceoryx2 0.10 (`loan_slice` creates a reference-counted sample state on the heap). vigil's
+//! own code on that path adds nothing; the test pins both figures so a regression shows.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+
+use ipc_schemas::validate::validate_hidden;
+use ipc_schemas::*;
+use vigil::ipc::{create_node, IpcEnv, SignalPublisher, SignalSubscriber};
+
+struct Counting;
+
+static COUNTING: AtomicBool = AtomicBool::new(false);
+static ALLOCS: AtomicU64 = AtomicU64::new(0);
+
+fn allocs() -> u64 {
+    ALLOCS.load(Ordering::SeqCst)
+}
+
+// SAFETY: forwards every call unchanged to the system allocator; it only counts.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if COUNTING.load(Ordering::Relaxed) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+        }
+        // SAFETY: same contract as ours, passed through.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: same contract as ours, passed through.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        if COUNTING.load(Ordering::Relaxed) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+        }
+        // SAFETY: same contract as ours, passed through.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn send_receive_and_validate_do_not_allocate_in_steady_state() {
+    let id = std::process::id();
+    let env = IpcEnv {
+        config_file: None,
+        prefix: Some(format!("vna{id}_")),
+        root: Some(format!("/tmp/vigil-test-noalloc-{id}")),
+    };
+    let node = create_node("noalloc", &env).expect("node").node;
+    let name = service_name("t", "r", Some(Source::Base), Signal::Hidden, Some(8)).expect("name");
+    let dim = 4096u32;
+    let publisher =
+        SignalPublisher::<HiddenHeader>::open(&node, &name, dim as usize * 4).expect("publisher");
+    let subscriber = SignalSubscriber::<HiddenHeader>::open(&node, &name).expect("subscriber");
+    let model = hash::model_id("openvla-7b", 8, "mean");
+    let limits = Limits::default();
+    let expect = Expect {
+        source: Some(Source::Base),
+        model_id: Some(model),
+    };
+    let mut header = HiddenHeader {
+        common: Common::new(Source::Base, 1, 0, 0),
+        layer: 8,
+        dtype: Dtype::F32.into(),
+        n_tokens: 1,
+        dim,
+        pooled: 1,
+        pooled_range: TokenRange { start: 1, end: 257 },
+        ..Default::default()
+    };
+    header.common.model_id = model;
+
+    let mut step = |i: u64| -> (u64, u64) {
+        header.common.step = i;
+        let a0 = allocs();
+        publisher
+            .send_with(&header, dim as usize * 4, |p| {
+                for (j, b) in p.chunks_exact_mut(4).enumerate() {
+                    b.copy_from_slice(&((i as f32) + j as f32 * 1e-3).to_le_bytes());
+                }
+            })
+            .expect("send");
+        let a1 = allocs();
+        let w = subscriber.drain_events();
+        assert!(w.sent >= 1);
+        let sample = subscriber.receive().expect("receive").expect("a sample");
+        assert_eq!(sample.user_header().common.step, i);
+        validate_hidden(sample.user_header(), sample.payload(), &limits, &expect).expect("valid");
+        drop(sample);
+        (a1 - a0, allocs() - a1)
+    };
+    let (mut warm_send, mut warm_receive) = (0, 0);
+    for i in 0..20 {
+        let (s, r) = step(i);
+        warm_send += s;
+        warm_receive += r;
+    }
+    COUNTING.store(true, Ordering::SeqCst);
+    let steps = 2000u64;
+    let (mut send_allocs, mut receive_allocs) = (0, 0);
+    for i in 20..20 + steps {
+        let (s, r) = step(i);
+        send_allocs += s;
+        receive_allocs += r;
+    }
+    COUNTING.store(false, Ordering::SeqCst);
+    assert_eq!(
+        (warm_send, warm_receive),
+        (0, 0),
+        "counting was off during warm-up"
+    );
+    assert_eq!(
+        receive_allocs, 0,
+        "{receive_allocs} allocations receiving {steps} frames"
+    );
+    assert_eq!(
+        send_allocs, steps,
+        "expected one iceoryx2 allocation per loaned sample"
+    );
+    drop(subscriber);
+    drop(publisher);
+    drop(node);
+    let _ = std::fs::remove_dir_all(format!("/tmp/vigil-test-noalloc-{id}"));
+}

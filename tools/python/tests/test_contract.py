@@ -1,0 +1,70 @@
+"""The Python mirror agrees with the Rust contract: layouts, type names, hashes, names."""
+
+import ctypes
+import json
+
+import pytest
+
+import vigil_ipc as ipc
+from conftest import REPO, run_vigil
+
+
+def rust_layouts():
+    return json.loads(run_vigil("schema", "--format", "json"))
+
+
+def test_every_struct_has_the_rust_layout_and_type_name():
+    layouts = rust_layouts()
+    assert len(layouts) >= 25
+    for name, rust in layouts.items():
+        cls = getattr(ipc, name)
+        assert cls.type_name() == rust["type_name"], name
+        # ctypes computes C layouts on its own: agreement here means #[repr(C)] and the mirror
+        # describe the same bytes.
+        assert ctypes.sizeof(cls) == rust["size"], name
+        assert ctypes.alignment(cls) == rust["align"], name
+        names = [f[0] for f in cls._fields_]
+        assert names == [f["name"] for f in rust["fields"]], name
+        for f in rust["fields"]:
+            descr = getattr(cls, f["name"])
+            assert (descr.offset, descr.size) == (f["offset"], f["size"]), f"{name}.{f['name']}"
+
+
+def test_every_signal_names_a_mirrored_header():
+    layouts = rust_layouts()
+    for spec in ipc.SIGNALS.values():
+        assert spec.header.__name__ in layouts
+    assert ipc.SIGNALS["stats"].qos.max_publishers == 8
+    assert {s for s, spec in ipc.SIGNALS.items() if spec.qos.history_size} == {"context", "episode"}
+
+
+def golden():
+    return json.loads((REPO / "ipc-schemas" / "golden" / "hashes.json").read_text())
+
+
+def test_hashes_match_the_golden_vectors():
+    g = golden()
+    for c in g["model_id"]:
+        assert ipc.model_id(c["checkpoint"], c["layer"], c["pooling"]) == int(c["digest"], 16)
+    for c in g["chunk_digest"]:
+        payload = bytes.fromhex(c["payload_hex"])
+        d = ipc.chunk_digest(c["episode"], c["step"], c["attempt"], c["source"], payload)
+        assert d == int(c["digest"], 16)
+    for c in g["text_hash"]:
+        assert ipc.text_hash(c["text"]) == int(c["digest"], 16)
+
+
+def test_service_names_follow_the_contract():
+    assert ipc.service_name("vigil", "robot0", "base", "hidden", 8) == "vigil/robot0/base/hidden/8"
+    assert ipc.service_name("vigil", "r", None, "command") == "vigil/r/shared/command"
+    assert ipc.service_name("vigil", "r", ipc.Source.STRONG, "monitor") == "vigil/r/strong/monitor"
+    for bad in [("vigil", "r", "base", "hidden", None), ("vigil", "r", "base", "action", 3),
+                ("vigil", "r", "base", "episode", None), ("vi/gil", "r", "base", "action", None),
+                ("vigil", "r", "none", "action", None), ("vigil", "r", "base", "nope", None)]:
+        with pytest.raises(ValueError):
+            ipc.service_name(*bad)
+
+
+def test_codes_are_integer_enums_matching_rust():
+    assert ipc.Dtype.BF16 == 3 and ipc.Source.BASE == 1 and ipc.RopeStyle.INTERLEAVED == 2
+    assert ipc.Reason.MISSING_INPUT | ipc.Reason.SAFE_ALARM == (1 << 0) | (1 << 7)
