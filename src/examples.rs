@@ -52,6 +52,18 @@ pub enum Corruption {
 }
 
 impl Corruption {
+    /// Every corruption.
+    pub const ALL: [Corruption; 8] = [
+        Corruption::ShortPayload,
+        Corruption::ZeroDim,
+        Corruption::OversizedDim,
+        Corruption::UnknownCode,
+        Corruption::WrongVersion,
+        Corruption::WrongModel,
+        Corruption::Nan,
+        Corruption::Inf,
+    ];
+
     /// The `FrameError::kind` validation reports for this corruption.
     pub fn expected_kind(self) -> &'static str {
         match self {

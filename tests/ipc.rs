@@ -105,16 +105,7 @@ fn a_blocked_subscriber_wakes_on_each_send() {
 fn malformed_frames_are_rejected_with_their_reason_and_the_receiver_keeps_running() {
     let env = Env::new("malformed");
     let signals = ["hidden", "k_vis", "q_act", "action"];
-    let corruptions = [
-        Corruption::ShortPayload,
-        Corruption::ZeroDim,
-        Corruption::OversizedDim,
-        Corruption::UnknownCode,
-        Corruption::WrongVersion,
-        Corruption::WrongModel,
-        Corruption::Nan,
-        Corruption::Inf,
-    ];
+    let corruptions = Corruption::ALL;
     let per_signal: Vec<String> = signals
         .iter()
         .flat_map(|s| ["--signal".to_string(), s.to_string()])

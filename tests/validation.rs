@@ -44,16 +44,7 @@ fn every_example_frame_is_valid_for_both_sources() {
 
 #[test]
 fn each_corruption_of_each_vla_frame_is_caught_with_its_reason() {
-    let all = [
-        Corruption::ShortPayload,
-        Corruption::ZeroDim,
-        Corruption::OversizedDim,
-        Corruption::UnknownCode,
-        Corruption::WrongVersion,
-        Corruption::WrongModel,
-        Corruption::Nan,
-        Corruption::Inf,
-    ];
+    let all = Corruption::ALL;
     for s in [Signal::Hidden, Signal::KVis, Signal::QAct, Signal::Action] {
         for c in all {
             let bad = corrupt(&example(s, Source::Base, 1), c).expect("a VLA signal");

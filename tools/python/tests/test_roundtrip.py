@@ -35,7 +35,9 @@ def collect(subs, n, deadline_s=60.0):
     return got
 
 
-def test_rust_to_python_every_signal_exact(env, vigil):
+def rust_examples_in_python(env, vigil):
+    """Every signal's example frame, published by a Rust process and received in Python;
+    returns (received frames, what Rust printed it sent)."""
     subs = subscribe_all(env)
     # The sender holds its ports until the test has collected: iceoryx2 subscribers connect
     # lazily, and a publisher that left before they did takes its samples with it.
@@ -43,7 +45,13 @@ def test_rust_to_python_every_signal_exact(env, vigil):
     got = collect(subs, N_SIGNALS)
     send.p.terminate()
     assert send.wait() == 0
-    sent = {f["signal"]: f for f in send.frames()}
+    for sub in subs.values():
+        sub.close()
+    return got, {f["signal"]: f for f in send.frames()}
+
+
+def test_rust_to_python_every_signal_exact(env, vigil):
+    got, sent = rust_examples_in_python(env, vigil)
     assert set(got) == set(ipc.SIGNALS)
     for s, frame in got.items():
         assert bytes(frame.header).hex() == sent[s]["header_hex"], s
@@ -55,14 +63,8 @@ def test_rust_to_python_every_signal_exact(env, vigil):
 
 def test_python_to_rust_every_signal_exact(env, vigil):
     # Take Rust's example frames (received in Python), then publish them again from Python.
-    subs = subscribe_all(env)
-    send = vigil("ipc", "send", "--all", "--hold")
-    frames = collect(subs, N_SIGNALS)
-    send.p.terminate()
-    assert send.wait() == 0
+    frames, _ = rust_examples_in_python(env, vigil)
     assert len(frames) == N_SIGNALS
-    for sub in subs.values():
-        sub.close()
     echo = vigil("ipc", "echo", "--all", "--model-id", f"{EXAMPLE_MODEL:x}", "--count",
                  str(N_SIGNALS))
     echo.wait_event("ready")
