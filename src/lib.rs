@@ -8,6 +8,7 @@
 pub mod clock;
 pub mod examples;
 pub mod ipc;
+pub mod kernels;
 pub mod logging;
 pub mod tap;
 

@@ -1,0 +1,210 @@
+//! Targeted action-to-vision attention (DESIGN §3.2): only the sub-matrix of emitting action
+//! queries × visual keys is built.
+//!
+//! For each selected query head h (with GQA/MQA it reads KV head h / (n_heads / n_kv_heads)):
+//! S = scale · Q_h K_kvᵀ  (n_act × n_vis, a strided GEMM over the rotated tensors in place),
+//! A = row-softmax of S over the visual keys, and M += A / (n_selected · n_act), so M is the
+//! mean over heads (or the one selected head) and emitting queries, summing to 1. When the VLA
+//! gives the log-sum-exp ℓ over its full key set, the true weights exp(s − ℓ) are also summed
+//! over the visual keys: their mean over (query, head) is the vision share of the attention.
+//! M is laid out like K's rows: camera blocks, each a row-major patch grid.
+
+/// Which heads to average.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Heads {
+    Mean,
+    One(usize),
+}
+
+/// Shape of one step's attention inputs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Shape {
+    pub n_act: usize,
+    pub n_heads: usize,
+    pub n_kv_heads: usize,
+    pub head_dim: usize,
+    pub n_vis: usize,
+}
+
+/// Why attention could not be computed.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum AttentionError {
+    #[error("n_heads {n_heads} is not a positive multiple of n_kv_heads {n_kv_heads}")]
+    Groups { n_heads: usize, n_kv_heads: usize },
+    #[error("{what} holds {got} values, the shape needs {want}")]
+    Size {
+        what: &'static str,
+        got: usize,
+        want: usize,
+    },
+    #[error("head {head} does not exist ({n_heads} heads)")]
+    Head { head: usize, n_heads: usize },
+    #[error("scratch holds {got} scores, the shape needs {want}")]
+    Scratch { got: usize, want: usize },
+}
+
+/// Preallocated scores for the largest shape a sidecar serves.
+#[derive(Clone, Debug)]
+pub struct Scratch {
+    scores: Vec<f32>,
+}
+
+impl Scratch {
+    pub fn new(max_act: usize, max_vis: usize) -> Self {
+        Scratch {
+            scores: vec![0.0; max_act * max_vis],
+        }
+    }
+}
+
+fn size(what: &'static str, got: usize, want: usize) -> Result<(), AttentionError> {
+    if got == want {
+        Ok(())
+    } else {
+        Err(AttentionError::Size { what, got, want })
+    }
+}
+
+/// A row-major matrix view whose rows are `row` elements apart.
+#[derive(Clone, Copy)]
+struct Strided<'a> {
+    data: &'a [f32],
+    row: usize,
+}
+
+/// C (m × n, row-major, contiguous) = alpha · A Bᵀ for A (m × k) and B (n × k).
+fn gemm_abt(
+    m: usize,
+    n: usize,
+    k: usize,
+    alpha: f32,
+    a: Strided<'_>,
+    b: Strided<'_>,
+    c: &mut [f32],
+) {
+    assert!(m > 0 && n > 0 && k > 0);
+    assert!((m - 1) * a.row + k <= a.data.len(), "A out of bounds");
+    assert!((n - 1) * b.row + k <= b.data.len(), "B out of bounds");
+    assert!(c.len() >= m * n, "C out of bounds");
+    // SAFETY: the asserts above bound every element sgemm reads — A[i, l] at i·a.row + l and
+    // B[j, l] at j·b.row + l for i < m, j < n, l < k — and writes — C[i, j] at i·n + j — inside
+    // the three slices; `c` is borrowed exclusively and does not alias `a` or `b`.
+    unsafe {
+        matrixmultiply::sgemm(
+            m,
+            k,
+            n,
+            alpha,
+            a.data.as_ptr(),
+            a.row as isize,
+            1,
+            b.data.as_ptr(),
+            1,
+            b.row as isize,
+            0.0,
+            c.as_mut_ptr(),
+            n as isize,
+            1,
+        );
+    }
+}
+
+/// One step's attention inputs: rotated Q [n_act, n_heads, head_dim], rotated
+/// K [n_vis, n_kv_heads, head_dim], and optionally the log-sum-exp ℓ [n_act, n_heads].
+#[derive(Clone, Copy, Debug)]
+pub struct Inputs<'a> {
+    pub shape: Shape,
+    pub q: &'a [f32],
+    pub k: &'a [f32],
+    pub scale: f32,
+    pub heads: Heads,
+    pub lse: Option<&'a [f32]>,
+}
+
+/// Computes M (`map`, n_vis values); returns the vision share when the log-sum-exp is given.
+pub fn targeted_attention(
+    inputs: &Inputs<'_>,
+    scratch: &mut Scratch,
+    map: &mut [f32],
+) -> Result<Option<f32>, AttentionError> {
+    let Inputs {
+        shape,
+        q,
+        k,
+        scale,
+        heads,
+        lse,
+    } = *inputs;
+    let Shape {
+        n_act,
+        n_heads,
+        n_kv_heads,
+        head_dim: d,
+        n_vis,
+    } = shape;
+    if n_kv_heads == 0 || n_heads == 0 || n_heads % n_kv_heads != 0 {
+        return Err(AttentionError::Groups {
+            n_heads,
+            n_kv_heads,
+        });
+    }
+    size("q", q.len(), n_act * n_heads * d)?;
+    size("k", k.len(), n_vis * n_kv_heads * d)?;
+    size("map", map.len(), n_vis)?;
+    if let Some(l) = lse {
+        size("lse", l.len(), n_act * n_heads)?;
+    }
+    if n_act == 0 || n_vis == 0 || d == 0 {
+        return Err(AttentionError::Size {
+            what: "shape",
+            got: 0,
+            want: 1,
+        });
+    }
+    let need = n_act * n_vis;
+    if scratch.scores.len() < need {
+        return Err(AttentionError::Scratch {
+            got: scratch.scores.len(),
+            want: need,
+        });
+    }
+    let selected = match heads {
+        Heads::Mean => 0..n_heads,
+        Heads::One(h) if h < n_heads => h..h + 1,
+        Heads::One(head) => return Err(AttentionError::Head { head, n_heads }),
+    };
+    let group = n_heads / n_kv_heads;
+    let weight = 1.0 / (selected.len() * n_act) as f32;
+    let scores = &mut scratch.scores[..need];
+    map.fill(0.0);
+    let mut share = 0f64;
+    for h in selected.clone() {
+        let kv = h / group;
+        let a = Strided {
+            data: &q[h * d..],
+            row: n_heads * d,
+        };
+        let b = Strided {
+            data: &k[kv * d..],
+            row: n_kv_heads * d,
+        };
+        gemm_abt(n_act, n_vis, d, scale, a, b, scores);
+        for (a, row) in scores.chunks_exact_mut(n_vis).enumerate() {
+            if let Some(l) = lse {
+                let l = l[a * n_heads + h];
+                share += row.iter().map(|&s| f64::from((s - l).exp())).sum::<f64>();
+            }
+            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mut sum = 0f32;
+            for s in row.iter_mut() {
+                *s = (*s - max).exp();
+                sum += *s;
+            }
+            let w = weight / sum;
+            map.iter_mut()
+                .zip(row.iter())
+                .for_each(|(m, &p)| *m += p * w);
+        }
+    }
+    Ok(lse.map(|_| (share / (selected.len() * n_act) as f64) as f32))
+}

@@ -1,0 +1,129 @@
+//! Rotary position embedding (RoPE) for heads laid out [rows, heads, head_dim].
+//!
+//! For pair i ∈ [0, d/2) at position p the angle is θ = p · base^(−2i/d), and a pair (a, b)
+//! becomes (a cos θ − b sin θ, b cos θ + a sin θ). The half-split style (Llama/Gemma
+//! `rotate_half`) pairs (x_i, x_{i+d/2}); the interleaved style (GPT-J) pairs (x_{2i}, x_{2i+1}).
+//! Cos and sin are tabulated at start-up for positions up to a bound (computed in f64, stored in
+//! f32), so rotating is multiply-adds only. Keys are rotated when `k_vis` arrives, off the
+//! critical path; only the queries wait for the decode.
+
+use ipc_schemas::RopeStyle;
+
+/// Why a rotation could not run.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum RopeError {
+    #[error("head_dim {0} must be even and non-zero")]
+    HeadDim(usize),
+    #[error("RoPE base must be finite and > 1")]
+    Base,
+    #[error("position {pos} is outside the table's 0..{max}")]
+    Position { pos: i32, max: usize },
+    #[error("{got} values are not {rows} rows × {heads} heads × {head_dim}")]
+    Shape {
+        got: usize,
+        rows: usize,
+        heads: usize,
+        head_dim: usize,
+    },
+}
+
+/// Cos/sin tables for one (head_dim, base), for positions 0..max_positions.
+#[derive(Clone, Debug)]
+pub struct RopeTable {
+    head_dim: usize,
+    base: f32,
+    max_positions: usize,
+    cos: Vec<f32>,
+    sin: Vec<f32>,
+}
+
+impl RopeTable {
+    /// Builds the tables (start-up cost: max_positions × head_dim/2 sin/cos pairs).
+    pub fn new(head_dim: usize, base: f32, max_positions: usize) -> Result<Self, RopeError> {
+        if head_dim == 0 || !head_dim.is_multiple_of(2) {
+            return Err(RopeError::HeadDim(head_dim));
+        }
+        if !(base.is_finite() && base > 1.0) {
+            return Err(RopeError::Base);
+        }
+        let half = head_dim / 2;
+        let mut cos = vec![0f32; max_positions * half];
+        let mut sin = vec![0f32; max_positions * half];
+        for p in 0..max_positions {
+            for i in 0..half {
+                let inv = f64::from(base).powf(-2.0 * i as f64 / head_dim as f64);
+                let (s, c) = (p as f64 * inv).sin_cos();
+                cos[p * half + i] = c as f32;
+                sin[p * half + i] = s as f32;
+            }
+        }
+        Ok(RopeTable {
+            head_dim,
+            base,
+            max_positions,
+            cos,
+            sin,
+        })
+    }
+
+    pub fn head_dim(&self) -> usize {
+        self.head_dim
+    }
+
+    pub fn base(&self) -> f32 {
+        self.base
+    }
+
+    /// Rotates `x` ([rows, heads, head_dim], row r at `positions[r]`) in place.
+    pub fn rotate(
+        &self,
+        x: &mut [f32],
+        heads: usize,
+        positions: &[i32],
+        style: RopeStyle,
+    ) -> Result<(), RopeError> {
+        let (d, half) = (self.head_dim, self.head_dim / 2);
+        let rows = positions.len();
+        if x.len() != rows * heads * d {
+            return Err(RopeError::Shape {
+                got: x.len(),
+                rows,
+                heads,
+                head_dim: d,
+            });
+        }
+        for (row, &pos) in x.chunks_exact_mut(heads * d).zip(positions) {
+            let p = usize::try_from(pos)
+                .ok()
+                .filter(|&p| p < self.max_positions)
+                .ok_or(RopeError::Position {
+                    pos,
+                    max: self.max_positions,
+                })?;
+            let (cos, sin) = (
+                &self.cos[p * half..(p + 1) * half],
+                &self.sin[p * half..(p + 1) * half],
+            );
+            for head in row.chunks_exact_mut(d) {
+                match style {
+                    RopeStyle::HalfSplit => {
+                        let (a, b) = head.split_at_mut(half);
+                        for i in 0..half {
+                            let (x0, x1) = (a[i], b[i]);
+                            a[i] = x0 * cos[i] - x1 * sin[i];
+                            b[i] = x1 * cos[i] + x0 * sin[i];
+                        }
+                    }
+                    RopeStyle::Interleaved => {
+                        for (i, pair) in head.chunks_exact_mut(2).enumerate() {
+                            let (x0, x1) = (pair[0], pair[1]);
+                            pair[0] = x0 * cos[i] - x1 * sin[i];
+                            pair[1] = x1 * cos[i] + x0 * sin[i];
+                        }
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}

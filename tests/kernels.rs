@@ -1,0 +1,404 @@
+//! Kernel properties and agreement with naive references written here from the formulas
+//! (no code shared with the kernels): pooling, decoding, probe distance, RoPE, attention,
+//! projection and region scores, including the edge cases (zero-area region, target behind the
+//! camera, one visual token, all-equal scores).
+
+use ipc_schemas::*;
+use proptest::prelude::*;
+use vigil::kernels::attention::{
+    targeted_attention, AttentionError, Heads, Inputs, Scratch, Shape,
+};
+use vigil::kernels::camera::{consistency, project, region_by_radius, CameraMap, NotVisible};
+use vigil::kernels::decode::{chunk_motion, decode_chunk, probe_distance, Motion};
+use vigil::kernels::pool::mean_pool;
+use vigil::kernels::rope::RopeTable;
+
+fn naive_rope(
+    x: &[f32],
+    heads: usize,
+    d: usize,
+    pos: &[i32],
+    base: f32,
+    style: RopeStyle,
+) -> Vec<f32> {
+    let mut out = x.to_vec();
+    for (r, &p) in pos.iter().enumerate() {
+        for h in 0..heads {
+            let o = (r * heads + h) * d;
+            for i in 0..d / 2 {
+                let theta = p as f64 * (base as f64).powf(-2.0 * i as f64 / d as f64);
+                let (s, c) = (theta.sin(), theta.cos());
+                let (a, b) = match style {
+                    RopeStyle::HalfSplit => (o + i, o + i + d / 2),
+                    RopeStyle::Interleaved => (o + 2 * i, o + 2 * i + 1),
+                };
+                let (x0, x1) = (x[a] as f64, x[b] as f64);
+                out[a] = (x0 * c - x1 * s) as f32;
+                out[b] = (x1 * c + x0 * s) as f32;
+            }
+        }
+    }
+    out
+}
+
+#[allow(clippy::too_many_arguments)]
+fn naive_attention(
+    n_act: usize,
+    n_heads: usize,
+    n_kv: usize,
+    d: usize,
+    n_vis: usize,
+    q: &[f32],
+    k: &[f32],
+    scale: f32,
+    heads: &[usize],
+) -> Vec<f64> {
+    let mut map = vec![0f64; n_vis];
+    for &h in heads {
+        let kv = h / (n_heads / n_kv);
+        for a in 0..n_act {
+            let s: Vec<f64> = (0..n_vis)
+                .map(|j| {
+                    (0..d)
+                        .map(|l| {
+                            q[(a * n_heads + h) * d + l] as f64 * k[(j * n_kv + kv) * d + l] as f64
+                        })
+                        .sum::<f64>()
+                        * scale as f64
+                })
+                .collect();
+            let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let z: f64 = s.iter().map(|v| (v - m).exp()).sum();
+            for j in 0..n_vis {
+                map[j] += (s[j] - m).exp() / z / (heads.len() * n_act) as f64;
+            }
+        }
+    }
+    map
+}
+
+#[allow(clippy::too_many_arguments)]
+fn attend(
+    shape: Shape,
+    q: &[f32],
+    k: &[f32],
+    scale: f32,
+    heads: Heads,
+    lse: Option<&[f32]>,
+    scratch: &mut Scratch,
+    map: &mut [f32],
+) -> Result<Option<f32>, AttentionError> {
+    targeted_attention(
+        &Inputs {
+            shape,
+            q,
+            k,
+            scale,
+            heads,
+            lse,
+        },
+        scratch,
+        map,
+    )
+}
+
+fn shape_strategy() -> impl Strategy<Value = (usize, usize, usize, usize, usize)> {
+    (1usize..5, 1usize..4, 1usize..3, 1usize..5, 1usize..40)
+        .prop_map(|(n_act, group, n_kv, half, n_vis)| (n_act, n_kv * group, n_kv, half * 2, n_vis))
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(64))]
+
+    #[test]
+    fn attention_matches_the_naive_reference((n_act, n_heads, n_kv, d, n_vis) in shape_strategy(), seed in any::<u64>(), interleaved in any::<bool>()) {
+        let mut rng = seed | 1;
+        let mut f = || { rng ^= rng << 13; rng ^= rng >> 7; rng ^= rng << 17; (rng >> 40) as f32 / (1u64 << 23) as f32 - 1.0 };
+        let mut q: Vec<f32> = (0..n_act * n_heads * d).map(|_| f()).collect();
+        let mut k: Vec<f32> = (0..n_vis * n_kv * d).map(|_| f()).collect();
+        let qpos: Vec<i32> = (0..n_act as i32).map(|i| 300 + i).collect();
+        let kpos: Vec<i32> = (1..=n_vis as i32).collect();
+        let style = if interleaved { RopeStyle::Interleaved } else { RopeStyle::HalfSplit };
+        let q_ref = naive_rope(&q, n_heads, d, &qpos, 10000.0, style);
+        let k_ref = naive_rope(&k, n_kv, d, &kpos, 10000.0, style);
+        let table = RopeTable::new(d, 10000.0, 512).expect("table");
+        table.rotate(&mut q, n_heads, &qpos, style).expect("rotate q");
+        table.rotate(&mut k, n_kv, &kpos, style).expect("rotate k");
+        for (a, b) in q.iter().zip(&q_ref).chain(k.iter().zip(&k_ref)) {
+            prop_assert!((a - b).abs() < 1e-5, "rope {a} vs {b}");
+        }
+        let scale = 1.0 / (d as f32).sqrt();
+        let mut map = vec![0f32; n_vis];
+        let mut scratch = Scratch::new(n_act, n_vis);
+        let shape = Shape { n_act, n_heads, n_kv_heads: n_kv, head_dim: d, n_vis };
+        attend(shape, &q, &k, scale, Heads::Mean, None, &mut scratch, &mut map).expect("attention");
+        let want = naive_attention(n_act, n_heads, n_kv, d, n_vis, &q, &k, scale, &(0..n_heads).collect::<Vec<_>>());
+        let total: f32 = map.iter().sum();
+        prop_assert!((total - 1.0).abs() < 1e-5);
+        for (m, w) in map.iter().zip(&want) {
+            prop_assert!(*m >= 0.0 && (*m as f64 - w).abs() < 1e-5, "{m} vs {w}");
+        }
+        let last = n_heads - 1;
+        attend(shape, &q, &k, scale, Heads::One(last), None, &mut scratch, &mut map).expect("one head");
+        let want = naive_attention(n_act, n_heads, n_kv, d, n_vis, &q, &k, scale, &[last]);
+        for (m, w) in map.iter().zip(&want) {
+            prop_assert!((*m as f64 - w).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn pooling_matches_f64_means(n in 1usize..20, dim in 1usize..300, seed in any::<u64>(), dtype in prop::sample::select(vec![Dtype::F32, Dtype::F16, Dtype::Bf16])) {
+        let mut rng = seed | 1;
+        let mut f = || { rng ^= rng << 13; rng ^= rng >> 7; rng ^= rng << 17; (rng >> 40) as f32 / (1u64 << 20) as f32 - 8.0 };
+        let vals: Vec<f32> = (0..n * dim).map(|_| f()).collect();
+        let (bytes, exact): (Vec<u8>, Vec<f64>) = match dtype {
+            Dtype::F32 => (vals.iter().flat_map(|v| v.to_le_bytes()).collect(), vals.iter().map(|&v| v as f64).collect()),
+            Dtype::F16 => {
+                let h: Vec<half::f16> = vals.iter().map(|&v| half::f16::from_f32(v)).collect();
+                (h.iter().flat_map(|v| v.to_bits().to_le_bytes()).collect(), h.iter().map(|v| v.to_f64()).collect())
+            }
+            Dtype::Bf16 => {
+                let h: Vec<half::bf16> = vals.iter().map(|&v| half::bf16::from_f32(v)).collect();
+                (h.iter().flat_map(|v| v.to_bits().to_le_bytes()).collect(), h.iter().map(|v| v.to_f64()).collect())
+            }
+        };
+        let start = n / 3;
+        let mut out = vec![0f32; dim];
+        mean_pool(&bytes, dtype, n, dim, start..n, &mut out).expect("pool");
+        for (j, o) in out.iter().enumerate() {
+            let want: f64 = (start..n).map(|i| exact[i * dim + j]).sum::<f64>() / (n - start) as f64;
+            prop_assert!((*o as f64 - want).abs() < 1e-5 * (1.0 + want.abs()), "{o} vs {want}");
+        }
+    }
+}
+
+#[test]
+fn attention_edge_cases() {
+    let mut scratch = Scratch::new(4, 16);
+    // One visual token: all mass on it.
+    let mut map = [0f32; 1];
+    let shape = Shape {
+        n_act: 2,
+        n_heads: 2,
+        n_kv_heads: 1,
+        head_dim: 4,
+        n_vis: 1,
+    };
+    attend(
+        shape,
+        &[0.3; 16],
+        &[0.7; 4],
+        0.5,
+        Heads::Mean,
+        None,
+        &mut scratch,
+        &mut map,
+    )
+    .expect("one token");
+    assert!((map[0] - 1.0).abs() < 1e-6);
+    // All-equal scores: uniform map, and given the log-sum-exp the vision share is exact.
+    let shape = Shape {
+        n_act: 3,
+        n_heads: 4,
+        n_kv_heads: 2,
+        head_dim: 2,
+        n_vis: 16,
+    };
+    let mut map = [0f32; 16];
+    let lse = vec![(32f32).ln(); 12]; // 16 visual keys of score 0 among 32 keys of score 0
+    let share = attend(
+        shape,
+        &[0.0; 24],
+        &[1.0; 64],
+        1.0,
+        Heads::Mean,
+        Some(&lse),
+        &mut scratch,
+        &mut map,
+    )
+    .expect("equal");
+    assert!(map.iter().all(|m| (m - 1.0 / 16.0).abs() < 1e-7));
+    assert!((share.expect("share") - 0.5).abs() < 1e-6);
+    // Bad shapes are errors, not panics.
+    let bad = Shape {
+        n_heads: 3,
+        ..shape
+    };
+    assert!(attend(
+        bad,
+        &[0.0; 18],
+        &[1.0; 64],
+        1.0,
+        Heads::Mean,
+        None,
+        &mut scratch,
+        &mut map
+    )
+    .is_err());
+    assert!(attend(
+        shape,
+        &[0.0; 24],
+        &[1.0; 64],
+        1.0,
+        Heads::One(4),
+        None,
+        &mut scratch,
+        &mut map
+    )
+    .is_err());
+    assert!(attend(
+        shape,
+        &[0.0; 24],
+        &[1.0; 64],
+        1.0,
+        Heads::Mean,
+        None,
+        &mut Scratch::new(1, 1),
+        &mut map
+    )
+    .is_err());
+    let table = RopeTable::new(2, 10000.0, 8).expect("table");
+    assert!(table
+        .rotate(&mut [0.0; 2], 1, &[9], RopeStyle::HalfSplit)
+        .is_err());
+    assert!(RopeTable::new(3, 10000.0, 8).is_err());
+}
+
+fn camera() -> (CameraInfo, Pose) {
+    let cam = CameraInfo {
+        camera_index: 0,
+        image_width: 256,
+        image_height: 256,
+        model_width: 224,
+        model_height: 224,
+        patch_size: 14,
+        grid_rows: 16,
+        grid_cols: 16,
+        fx: 200.0,
+        fy: 200.0,
+        cx: 128.0,
+        cy: 128.0,
+        affine: [0.875, 0.0, 0.0, 0.0, 0.875, 0.0],
+        ..Default::default()
+    };
+    // Looking down the base z axis from 1 m above the origin: camera z = −base z.
+    let pose = Pose {
+        position: [0.0, 0.0, 1.0],
+        quat_xyzw: [1.0, 0.0, 0.0, 0.0],
+    };
+    (cam, pose)
+}
+
+#[test]
+fn projection_region_and_scores() {
+    let (cam, pose) = camera();
+    let p = project([0.0, 0.0, 0.0], &cam, &pose).expect("visible");
+    assert_eq!(p.pixel, [128.0, 128.0]);
+    assert_eq!(p.patch, (8, 8));
+    assert_eq!(
+        project([0.0, 0.0, 2.0], &cam, &pose),
+        Err(NotVisible::Behind)
+    );
+    assert_eq!(
+        project([5.0, 0.0, 0.0], &cam, &pose),
+        Err(NotVisible::OutsideImage)
+    );
+    // Zero-area region: just the containing patch.
+    let mut mask = [0u8; 256];
+    assert_eq!(region_by_radius(&p, 0.0, &cam, &mut mask), 1);
+    assert_eq!(mask[8 * 16 + 8], 1);
+    let n = region_by_radius(&p, 14.0, &cam, &mut mask);
+    assert!(n > 1 && n < 20, "{n}");
+    // A map with all its mass in Ω scores lift n_vis / |Ω|; a uniform map scores lift 1.
+    let mut map = [0f32; 256];
+    let inside: Vec<usize> = (0..256).filter(|&i| mask[i] == 1).collect();
+    for &i in &inside {
+        map[i] = 1.0 / inside.len() as f32;
+    }
+    let s = consistency(&[CameraMap {
+        camera_index: 0,
+        cols: 16,
+        map: &map,
+        region: Some(&mask),
+    }])
+    .expect("scores");
+    assert!((s.c_t - 1.0).abs() < 1e-5 && (s.lift - 256.0 / n as f32).abs() < 1e-3);
+    assert!((s.entropy - (n as f32).ln()).abs() < 1e-4);
+    let uniform = [1.0 / 256.0; 256];
+    let s = consistency(&[CameraMap {
+        camera_index: 0,
+        cols: 16,
+        map: &uniform,
+        region: Some(&mask),
+    }])
+    .expect("scores");
+    assert!((s.lift - 1.0).abs() < 1e-4);
+    assert_eq!(
+        consistency(&[CameraMap {
+            camera_index: 0,
+            cols: 16,
+            map: &uniform,
+            region: None
+        }]),
+        Err(vigil::kernels::camera::ConsistencyError::TargetNotVisible)
+    );
+}
+
+fn libero_block() -> ActionDecoding {
+    let mut dec = ActionDecoding {
+        action_dim: 7,
+        action_space: ActionSpace::DeltaEe.into(),
+        rotation_repr: RotationRepr::EulerXyz.into(),
+        delta_frame: DeltaFrame::Base.into(),
+        translation_scale_m: 0.01,
+        rotation_scale_rad: 0.1,
+        gripper_index: 6,
+        gripper_threshold: 0.0,
+        gripper_sign: 1.0,
+        translation_index: 0,
+        rotation_index: 3,
+        ..Default::default()
+    };
+    for i in 0..7 {
+        dec.low[i] = -1.0;
+        dec.high[i] = 1.0;
+        dec.unnormalize_mask[i] = u8::from(i < 6);
+    }
+    dec
+}
+
+#[test]
+fn probe_distance_by_phase() {
+    let dec = libero_block();
+    // Two rows moving +x 1 cm each, gripper open; then a closing row.
+    let raw = [
+        1.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0,
+        0.0, 0.0, 1.0,
+    ];
+    let mut out = [0f32; 21];
+    decode_chunk(&raw, 3, &dec, &mut out).expect("decode");
+    assert!((out[0] - 0.01).abs() < 1e-7);
+    let m = chunk_motion(&out, 2, &dec, [0.0, 0.0, 0.0, 1.0]).expect("motion");
+    assert_eq!(m.close_row, None);
+    let (phase, d) = probe_distance([0.5, 0.1, 0.0], [0.0; 3], &m);
+    assert_eq!(phase, Phase::Approach);
+    assert!(
+        (d - 0.1).abs() < 1e-6,
+        "perpendicular distance to the +x ray: {d}"
+    );
+    let (_, away) = probe_distance([-0.5, 0.0, 0.0], [0.0; 3], &m);
+    assert!(away.is_infinite());
+    let m = chunk_motion(&out, 3, &dec, [0.0, 0.0, 0.0, 1.0]).expect("motion");
+    assert_eq!(m.close_row, Some(2));
+    let (phase, d) = probe_distance([0.02, 0.0, 0.03], [0.0; 3], &m);
+    assert_eq!(phase, Phase::Grasp);
+    assert!((d - 0.03).abs() < 1e-6);
+    let still = Motion {
+        net_translation: [0.0; 3],
+        close_row: None,
+        to_close: [0.0; 3],
+    };
+    assert!((probe_distance([0.3, 0.4, 0.0], [0.0; 3], &still).1 - 0.5).abs() < 1e-6);
+    assert!(decode_chunk(&raw[..20], 3, &dec, &mut out).is_err());
+    assert!(chunk_motion(&out, 4, &dec, [0.0, 0.0, 0.0, 1.0]).is_err());
+}

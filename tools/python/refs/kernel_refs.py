@@ -1,0 +1,684 @@
+"""Reference cases for vigil's numerical kernels, computed by outside implementations.
+
+    python tools/python/refs/kernel_refs.py OUTDIR
+
+writes four JSON files, each `{"cases": [...]}`, that the Rust kernel tests read and compare
+against:
+
+- `pool.json`: mean pooling of rows [start, end) of an f32/f16/bf16 tensor. The tensor is stored
+  as raw element bit patterns, made by numpy (f16) and ml_dtypes (bf16, round-to-nearest-even
+  from f32); the mean is numpy's float64 `mean`.
+- `decode.json`: OpenVLA/LIBERO action de-normalisation, the gripper-close test over the
+  executed rows, the net base-frame translation, and the probe distance. This is a plain
+  float64 numpy transcription of the spec, written apart from the Rust code.
+- `attention.json`: targeted action-to-vision attention maps and vision shares. RoPE, the
+  GQA/MQA head sharing, the scores and the softmax run in an ONNX graph executed by
+  onnxruntime (opset 23 `RotaryEmbedding`, `MatMul`, `Softmax`); numpy only averages the
+  result. Pre-rotated inputs are rotated by a numpy RoPE that is checked against the ONNX op.
+- `projection.json`: camera projection of a base-frame point with lens distortion by
+  `cv2.projectPoints`, then the image-to-model-input affine and the patch index.
+
+Conventions shared by every file: arrays are flattened row-major; a float is written as the
+Python float of a float32 value (so it parses back to that float32 exactly); every expected
+value is computed from the float32-rounded inputs exactly as written, in float64 unless the
+outside implementation works in float32 (onnxruntime); expected floats are then rounded to
+float32. All randomness comes from `numpy.random.default_rng` with fixed seeds, so the output is
+byte-for-byte deterministic.
+"""
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import cv2
+import ml_dtypes
+import numpy as np
+import onnx
+import onnxruntime as ort
+from onnx import TensorProto, helper
+
+F32 = np.float32
+F64 = np.float64
+
+
+# ---------------------------------------------------------------- JSON encoding
+
+
+def f32(x):
+    """`x` as a float32 array: the exact values a case writes and its references start from."""
+    return np.asarray(x, dtype=F32)
+
+
+def floats(x):
+    """A flat list of the Python floats of `x`'s float32 values."""
+    return [float(v) for v in f32(x).ravel()]
+
+
+def ints(x):
+    return [int(v) for v in np.asarray(x).ravel()]
+
+
+def write_cases(path, cases):
+    with open(path, "w") as f:
+        json.dump({"cases": cases}, f, allow_nan=False, separators=(",", ":"))
+        f.write("\n")
+
+
+# ---------------------------------------------------------------- rotations (xyzw quaternions)
+
+
+def quat_from_axis_angle(axis, angle):
+    axis = np.asarray(axis, dtype=F64)
+    axis = axis / np.linalg.norm(axis)
+    return np.concatenate([axis * math.sin(angle / 2), [math.cos(angle / 2)]])
+
+
+def quat_to_matrix(q_xyzw):
+    """The rotation matrix of a quaternion in x, y, z, w order (normalised first)."""
+    x, y, z, w = np.asarray(q_xyzw, dtype=F64) / np.linalg.norm(q_xyzw)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+IDENTITY_QUAT = f32([0.0, 0.0, 0.0, 1.0])
+
+
+# ---------------------------------------------------------------- pool.json
+
+STORAGE = {"f32": (F32, np.uint32), "f16": (np.float16, np.uint16), "bf16": (ml_dtypes.bfloat16, np.uint16)}
+
+
+def pool_case(name, seed, dtype, n_tokens, dim, start, end, offset=0.0):
+    """Rows of N(offset, 1) stored as `dtype`; the expected value is numpy's float64 mean."""
+    storage, bits = STORAGE[dtype]
+    x = np.random.default_rng(seed).normal(offset, 1.0, (n_tokens, dim)).astype(F32).astype(storage)
+    expected = x[start:end].astype(F64).mean(axis=0)
+    return {
+        "name": name,
+        "dtype": dtype,
+        "n_tokens": n_tokens,
+        "dim": dim,
+        "start": start,
+        "end": end,
+        "data_bits": ints(x.view(bits)),
+        "expected": floats(expected),
+    }
+
+
+def pool_cases():
+    return [
+        pool_case("f32_full_range", 1, "f32", 16, 64, 0, 16),
+        pool_case("f32_partial_range", 2, "f32", 20, 48, 3, 17),
+        pool_case("f32_single_row", 3, "f32", 9, 32, 4, 5),
+        pool_case("f32_dim37", 4, "f32", 12, 37, 2, 11),
+        pool_case("f32_offset_1000_cancellation", 5, "f32", 50, 40, 0, 50, offset=1000.0),
+        pool_case("f16_full_range", 6, "f16", 16, 64, 0, 16),
+        pool_case("f16_partial_range", 7, "f16", 20, 48, 5, 19),
+        pool_case("f16_single_row", 8, "f16", 9, 32, 8, 9),
+        pool_case("f16_dim37", 9, "f16", 12, 37, 1, 12),
+        pool_case("f16_big_n64_d4096", 10, "f16", 64, 4096, 0, 64),
+        pool_case("bf16_full_range", 11, "bf16", 16, 64, 0, 16),
+        pool_case("bf16_partial_range", 12, "bf16", 20, 48, 7, 13),
+        pool_case("bf16_single_row", 13, "bf16", 9, 32, 0, 1),
+        pool_case("bf16_dim37", 14, "bf16", 12, 37, 3, 9),
+    ]
+
+
+# ---------------------------------------------------------------- decode.json
+
+ACTION_DIM = 7
+GRIPPER_INDEX = 6
+TRANSLATION_SCALE_M = 0.05
+ROTATION_SCALE_RAD = 0.5
+DEFAULT_MASK = (1, 1, 1, 1, 1, 1, 0)
+# Percentile bounds in the style of OpenVLA's LIBERO statistics (asymmetric on purpose).
+LOW = f32([-0.7454, -0.6616, -0.9375, -0.1071, -0.1994, -0.1875, -1.0])
+HIGH = f32([0.9375, 0.8819, 0.9375, 0.1982, 0.3536, 0.1821, 1.0])
+SYMMETRIC_LOW = f32([-0.9375, -0.8819, -0.9375, -0.1982, -0.3536, -0.1875, -1.0])
+SYMMETRIC_HIGH = -SYMMETRIC_LOW
+EE_ROTATION = f32(quat_from_axis_angle([0.3, -0.5, 0.8], 2.1))
+
+
+def decode_actions(raw, low, high, mask, translation_scale, rotation_scale):
+    """De-normalise masked dims to [low, high], pass the others through, scale the deltas."""
+    x = raw.reshape(-1, ACTION_DIM).astype(F64)
+    low, high = low.astype(F64), high.astype(F64)
+    a = np.where(np.asarray(mask) == 1, 0.5 * (x + 1.0) * (high - low) + low, x)
+    a[:, 0:3] *= F64(translation_scale)
+    a[:, 3:6] *= F64(rotation_scale)
+    return a
+
+
+def first_closing_row(decoded, exec_horizon, threshold, sign):
+    closed = sign * (decoded[:exec_horizon, GRIPPER_INDEX] - F64(threshold)) > 0
+    return int(np.argmax(closed)) if closed.any() else -1
+
+
+def base_frame_translations(decoded, delta_frame, ee_quat):
+    t = decoded[:, 0:3]
+    return t @ quat_to_matrix(ee_quat).T if delta_frame == "ee" else t
+
+
+def probe_distance(p_hat, ee_position, translations, exec_horizon, close_row):
+    """Distance from the probe's predicted point to the grasp point, or to the approach ray."""
+    p_hat, ee_position = p_hat.astype(F64), ee_position.astype(F64)
+    if close_row >= 0:
+        p_close = ee_position + translations[: close_row + 1].sum(axis=0)
+        return float(np.linalg.norm(p_hat - p_close))
+    v = translations[:exec_horizon].sum(axis=0)
+    w = p_hat - ee_position
+    if np.linalg.norm(v) < 1e-9:
+        return float(np.linalg.norm(w))
+    if w @ v < 0:
+        return math.inf
+    return float(np.linalg.norm(w - (w @ v) / (v @ v) * v))
+
+
+def gripper_column(schedule, rng, mask, low, high, threshold, sign):
+    """Raw gripper values per row: 'o' open, 'c' closed, 't' exactly at the threshold."""
+    if mask[GRIPPER_INDEX] == 1:
+        assert "t" not in schedule, "'t' needs a pass-through gripper to hit the threshold exactly"
+        lo, hi = F64(low[GRIPPER_INDEX]), F64(high[GRIPPER_INDEX])
+        x_threshold = 2.0 * (F64(threshold) - lo) / (hi - lo) - 1.0
+    else:
+        x_threshold = F64(threshold)
+    margin = rng.uniform(0.2, 0.6, len(schedule))
+    direction = np.array([{"o": -1.0, "c": 1.0, "t": 0.0}[s] for s in schedule])
+    column = f32(x_threshold + sign * direction * margin)
+    assert np.all(np.abs(column) <= 1.0)
+    return column
+
+
+def decode_case(
+    name,
+    seed,
+    gripper,
+    exec_horizon,
+    *,
+    mask=DEFAULT_MASK,
+    low=LOW,
+    high=HIGH,
+    threshold=0.0,
+    sign=1,
+    delta_frame="base",
+    ee_quat=IDENTITY_QUAT,
+    along=1.5,
+    still=False,
+):
+    """One chunk of len(gripper) rows; p_hat sits `along` times the net motion ahead of the
+    end effector, plus a small offset across it. `still` zeroes the raw translation."""
+    rng = np.random.default_rng(seed)
+    chunk_len = len(gripper)
+    assert 1 <= exec_horizon <= chunk_len
+    raw = f32(rng.uniform(-1.0, 1.0, (chunk_len, ACTION_DIM)))
+    raw[:, GRIPPER_INDEX] = gripper_column(gripper, rng, mask, low, high, threshold, sign)
+    if still:
+        assert np.array_equal(low[:3], -high[:3]), "zero motion needs symmetric translation bounds"
+        raw[:, 0:3] = 0.0
+    threshold = F32(threshold)
+    ee_position = f32(rng.uniform([0.3, -0.2, 0.1], [0.6, 0.2, 0.4]))
+
+    decoded = decode_actions(raw, low, high, mask, F32(TRANSLATION_SCALE_M), F32(ROTATION_SCALE_RAD))
+    close_row = first_closing_row(decoded, exec_horizon, threshold, sign)
+    translations = base_frame_translations(decoded, delta_frame, ee_quat)
+    net = translations[:exec_horizon].sum(axis=0)
+    if still:
+        assert not net.any()
+    lateral = rng.normal(0.0, 0.02, 3)
+    if np.linalg.norm(net) > 0:
+        lateral -= (lateral @ net) / (net @ net) * net
+    p_hat = f32(ee_position + along * net + lateral)
+    distance = probe_distance(p_hat, ee_position, translations, exec_horizon, close_row)
+    return {
+        "name": name,
+        "action_dim": ACTION_DIM,
+        "chunk_len": chunk_len,
+        "exec_horizon": exec_horizon,
+        "raw": floats(raw),
+        "low": floats(low),
+        "high": floats(high),
+        "mask": list(mask),
+        "translation_scale_m": float(F32(TRANSLATION_SCALE_M)),
+        "rotation_scale_rad": float(F32(ROTATION_SCALE_RAD)),
+        "gripper_index": GRIPPER_INDEX,
+        "gripper_threshold": float(threshold),
+        "gripper_sign": sign,
+        "delta_frame": delta_frame,
+        "ee_position": floats(ee_position),
+        "ee_quat_xyzw": floats(ee_quat),
+        "p_hat": floats(p_hat),
+        "expected": {
+            "decoded": floats(decoded),
+            "closes": close_row >= 0,
+            "close_row": close_row,
+            "net_translation": floats(net),
+            "phase": "grasp" if close_row >= 0 else "approach",
+            "distance": "inf" if math.isinf(distance) else float(F32(distance)),
+        },
+    }
+
+
+def decode_cases():
+    return [
+        decode_case("base_sign_pos_closes_row0", 101, "cccccccc", 4),
+        decode_case("base_sign_pos_closes_row2", 102, "oocccccc", 4),
+        decode_case("base_sign_pos_closes_row5_beyond_exec4_approach", 103, "oooooccc", 4),
+        decode_case("base_sign_neg_threshold_0.1_closes_row1", 104, "occccccc", 5, sign=-1, threshold=0.1),
+        decode_case("base_sign_neg_never_closes_approach", 105, "oooooooo", 6, sign=-1),
+        decode_case("ee_frame_rotated_closes_row3", 106, "ooocccc", 5, delta_frame="ee", ee_quat=EE_ROTATION),
+        decode_case("ee_frame_rotated_approach", 107, "oooooooo", 8, delta_frame="ee", ee_quat=EE_ROTATION),
+        decode_case("approach_moving_away_inf", 108, "oooooooo", 4, along=-1.0),
+        decode_case(
+            "approach_zero_motion", 109, "oooooo", 3, low=SYMMETRIC_LOW, high=SYMMETRIC_HIGH, still=True
+        ),
+        decode_case("mask_passthrough_dim2", 110, "oooooooo", 5, mask=(1, 1, 0, 1, 1, 1, 0)),
+        decode_case(
+            "gripper_denormalised_bounds_0_1_threshold_0.5_closes_row1",
+            111,
+            "occcc",
+            3,
+            mask=(1, 1, 1, 1, 1, 1, 1),
+            low=np.concatenate([LOW[:6], f32([0.0])]),
+            high=np.concatenate([HIGH[:6], f32([1.0])]),
+            threshold=0.5,
+        ),
+        decode_case("gripper_exactly_at_threshold_is_open", 112, "ttttcccc", 4),
+        decode_case("single_row_chunk_closes_row0", 113, "c", 1),
+        decode_case(
+            "ee_frame_exec_equals_chunk_closes_last_row", 114, "ooooc", 5, delta_frame="ee", ee_quat=EE_ROTATION
+        ),
+    ]
+
+
+# ---------------------------------------------------------------- attention.json
+
+ORT_OPTIONS = ort.SessionOptions()
+ORT_OPTIONS.intra_op_num_threads = 1
+ORT_OPTIONS.inter_op_num_threads = 1
+ORT_OPTIONS.log_severity_level = 3
+
+
+def rope_angles(positions, head_dim, base):
+    """[len(positions), head_dim/2] angles p * base^(-2i/head_dim), in float64."""
+    inv_freq = F64(base) ** (-2.0 * np.arange(head_dim // 2) / head_dim)
+    return np.asarray(positions, dtype=F64)[:, None] * inv_freq
+
+
+def rope_numpy(x, positions, base, style):
+    """Rotate x[token, head, :] by its token's position: our own RoPE, used to pre-rotate."""
+    half = x.shape[-1] // 2
+    angles = rope_angles(positions, x.shape[-1], base)[:, None, :]
+    cos, sin = np.cos(angles), np.sin(angles)
+    x = x.astype(F64)
+    pairs = (slice(0, half), slice(half, None)) if style == "half_split" else (slice(0, None, 2), slice(1, None, 2))
+    first, second = x[..., pairs[0]], x[..., pairs[1]]
+    out = np.empty_like(x)
+    out[..., pairs[0]] = first * cos - second * sin
+    out[..., pairs[1]] = second * cos + first * sin
+    return f32(out)
+
+
+def attention_model(n_act, n_heads, n_kv_heads, head_dim, n_vis, *, interleaved, rotate_q, rotate_k, scale):
+    """The ONNX graph: optional RotaryEmbedding on Q and K (fed as [1, tokens, heads*head_dim]),
+    K's heads gathered per query head (GQA/MQA), then scale * Q K^T and Softmax over the visual
+    keys. Outputs `scores` and `probs` as [n_act, n_heads, n_vis], plus `q_rot`/`k_rot` for
+    whichever was rotated."""
+    fp, i64 = TensorProto.FLOAT, TensorProto.INT64
+    group = n_heads // n_kv_heads
+    inputs = [
+        helper.make_tensor_value_info("q", fp, [1, n_act, n_heads * head_dim]),
+        helper.make_tensor_value_info("k", fp, [1, n_vis, n_kv_heads * head_dim]),
+    ]
+    initializers = [
+        helper.make_tensor("q_shape", i64, [3], [n_act, n_heads, head_dim]),
+        helper.make_tensor("k_shape", i64, [3], [n_vis, n_kv_heads, head_dim]),
+        helper.make_tensor("kv_of_head", i64, [n_heads], [h // group for h in range(n_heads)]),
+        helper.make_tensor("scale", fp, [], [scale]),
+    ]
+    nodes, outputs = [], []
+    if rotate_q or rotate_k:
+        inputs += [helper.make_tensor_value_info(n, fp, ["max_pos", head_dim // 2]) for n in ("cos", "sin")]
+
+    def rotary(x, tokens, heads):
+        inputs.append(helper.make_tensor_value_info(f"{x}_pos", i64, [1, tokens]))
+        nodes.append(
+            helper.make_node(
+                "RotaryEmbedding",
+                [x, "cos", "sin", f"{x}_pos"],
+                [f"{x}_rot"],
+                num_heads=heads,
+                interleaved=int(interleaved),
+            )
+        )
+        outputs.append(helper.make_tensor_value_info(f"{x}_rot", fp, [1, tokens, heads * head_dim]))
+        return f"{x}_rot"
+
+    q = rotary("q", n_act, n_heads) if rotate_q else "q"
+    k = rotary("k", n_vis, n_kv_heads) if rotate_k else "k"
+    nodes += [
+        helper.make_node("Reshape", [q, "q_shape"], ["q3"]),
+        helper.make_node("Transpose", ["q3"], ["q_heads"], perm=[1, 0, 2]),
+        helper.make_node("Reshape", [k, "k_shape"], ["k3"]),
+        helper.make_node("Transpose", ["k3"], ["k_t"], perm=[1, 2, 0]),
+        helper.make_node("Gather", ["k_t", "kv_of_head"], ["k_heads"], axis=0),
+        helper.make_node("MatMul", ["q_heads", "k_heads"], ["dots"]),
+        helper.make_node("Mul", ["dots", "scale"], ["scores_h"]),
+        helper.make_node("Softmax", ["scores_h"], ["probs_h"], axis=-1),
+        helper.make_node("Transpose", ["scores_h"], ["scores"], perm=[1, 0, 2]),
+        helper.make_node("Transpose", ["probs_h"], ["probs"], perm=[1, 0, 2]),
+    ]
+    outputs += [helper.make_tensor_value_info(n, fp, [n_act, n_heads, n_vis]) for n in ("scores", "probs")]
+    graph = helper.make_graph(nodes, "targeted_attention", inputs, outputs, initializers)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 23)])
+    onnx.checker.check_model(model, full_check=True)
+    return model
+
+
+def run_attention(q, k, q_pos, k_pos, *, style, base, rotate_q, rotate_k, scale):
+    """Run the ONNX graph; q is [n_act, n_heads, head_dim], k is [n_vis, n_kv_heads, head_dim]."""
+    (n_act, n_heads, head_dim), (n_vis, n_kv_heads, _) = q.shape, k.shape
+    model = attention_model(
+        n_act,
+        n_heads,
+        n_kv_heads,
+        head_dim,
+        n_vis,
+        interleaved=style == "interleaved",
+        rotate_q=rotate_q,
+        rotate_k=rotate_k,
+        scale=scale,
+    )
+    feeds = {"q": q.reshape(1, n_act, -1), "k": k.reshape(1, n_vis, -1)}
+    if rotate_q or rotate_k:
+        angles = rope_angles(np.arange(max(q_pos.max(), k_pos.max()) + 1), head_dim, base)
+        feeds |= {"cos": f32(np.cos(angles)), "sin": f32(np.sin(angles))}
+    if rotate_q:
+        feeds["q_pos"] = q_pos.astype(np.int64).reshape(1, -1)
+    if rotate_k:
+        feeds["k_pos"] = k_pos.astype(np.int64).reshape(1, -1)
+    session = ort.InferenceSession(model.SerializeToString(), ORT_OPTIONS, providers=["CPUExecutionProvider"])
+    names = [o.name for o in session.get_outputs()]
+    out = dict(zip(names, session.run(names, feeds)))
+    for x, shape in (("q", q.shape), ("k", k.shape)):
+        if f"{x}_rot" in out:
+            out[f"{x}_rot"] = out[f"{x}_rot"].reshape(shape)
+    return out
+
+
+def log_sum_exp(s, axis):
+    m = s.max(axis=axis, keepdims=True)
+    return (m + np.log(np.exp(s - m).sum(axis=axis, keepdims=True))).squeeze(axis)
+
+
+def attention_case(
+    name,
+    seed,
+    *,
+    n_act,
+    n_heads,
+    n_kv_heads,
+    head_dim,
+    n_vis,
+    style="half_split",
+    base=10000.0,
+    q_rotated=False,
+    k_rotated=False,
+    head=-1,
+    with_lse=False,
+    zero_q=False,
+    k_pos=None,
+    q_pos=None,
+):
+    """Random Q/K at sorted random positions (visual keys first, then the action queries).
+    With `with_lse`, each (query, head) also attends to 2 * n_vis random non-visual keys, whose
+    scores enter the log-sum-exp but not the map."""
+    rng = np.random.default_rng(seed)
+    q = f32(rng.normal(0.0, 1.0, (n_act, n_heads, head_dim)))
+    if zero_q:
+        q[:] = 0.0
+    k = f32(rng.normal(0.0, 1.0, (n_vis, n_kv_heads, head_dim)))
+    if k_pos is None:
+        k_pos = np.sort(rng.choice(4 * n_vis + 8, n_vis, replace=False))
+    if q_pos is None:
+        q_pos = k_pos.max() + 1 + np.sort(rng.choice(4 * n_act + 8, n_act, replace=False))
+    scale = float(F32(1.0 / math.sqrt(head_dim)))
+    common = {"style": style, "base": base, "scale": scale}
+
+    # Every case checks our numpy RoPE against the ONNX op on the unrotated inputs.
+    full = run_attention(q, k, q_pos, k_pos, rotate_q=True, rotate_k=True, **common)
+    q_np, k_np = rope_numpy(q, q_pos, base, style), rope_numpy(k, k_pos, base, style)
+    assert np.allclose(q_np, full["q_rot"], rtol=0, atol=1e-5), name
+    assert np.allclose(k_np, full["k_rot"], rtol=0, atol=1e-5), name
+    q_in, k_in = (q_np if q_rotated else q), (k_np if k_rotated else k)
+    if q_rotated or k_rotated:
+        out = run_attention(q_in, k_in, q_pos, k_pos, rotate_q=not q_rotated, rotate_k=not k_rotated, **common)
+    else:
+        out = full
+
+    heads = slice(None) if head < 0 else slice(head, head + 1)
+    probs = out["probs"].astype(F64)[:, heads, :]
+    expected_map = probs.mean(axis=1).mean(axis=0)
+    lse, share = None, None
+    if with_lse:
+        scores = out["scores"].astype(F64)
+        extra = rng.normal(scores.mean(), scores.std() + 0.5, (n_act, n_heads, 2 * n_vis))
+        lse = f32(log_sum_exp(np.concatenate([scores, extra], axis=-1), axis=-1))
+        weights = np.exp(scores - lse.astype(F64)[..., None])[:, heads, :]
+        share = float(F32(weights.sum(axis=-1).mean()))
+        assert 0.0 < share < 1.0
+    return {
+        "name": name,
+        "n_act": n_act,
+        "n_heads": n_heads,
+        "n_kv_heads": n_kv_heads,
+        "head_dim": head_dim,
+        "n_vis": n_vis,
+        "q": floats(q_in),
+        "k": floats(k_in),
+        "q_pos": ints(q_pos),
+        "k_pos": ints(k_pos),
+        "rope_style": style,
+        "rope_base": base,
+        "q_rotated": q_rotated,
+        "k_rotated": k_rotated,
+        "scale": scale,
+        "head": head,
+        "lse": None if lse is None else floats(lse),
+        "expected_map": floats(expected_map),
+        "expected_vision_share": share,
+    }
+
+
+def attention_cases():
+    small = {"n_act": 3, "n_heads": 4, "head_dim": 16, "n_vis": 10}
+    grouped = {"n_act": 4, "n_heads": 8, "head_dim": 32, "n_vis": 12}
+    return [
+        attention_case("mha_half_split", 201, n_kv_heads=4, **small),
+        attention_case("mha_interleaved", 202, n_kv_heads=4, style="interleaved", **small),
+        attention_case("gqa_8h_2kv_half_split", 203, n_kv_heads=2, **grouped),
+        attention_case("gqa_8h_2kv_interleaved_base_500000", 204, n_kv_heads=2, style="interleaved", base=500000.0, **grouped),
+        attention_case("mqa_8h_1kv_half_split", 205, n_kv_heads=1, **grouped),
+        attention_case("prerotated_q_only", 206, n_kv_heads=4, q_rotated=True, **small),
+        attention_case("prerotated_k_only_interleaved", 207, n_kv_heads=4, style="interleaved", k_rotated=True, **small),
+        attention_case("prerotated_q_and_k_gqa", 208, n_kv_heads=2, q_rotated=True, k_rotated=True, **grouped),
+        attention_case("gqa_with_lse_all_heads", 209, n_kv_heads=2, with_lse=True, **grouped),
+        attention_case("gqa_with_lse_head3", 210, n_kv_heads=2, head=3, with_lse=True, **grouped),
+        attention_case("mha_single_head_2", 211, n_kv_heads=4, head=2, **small),
+        attention_case("one_visual_token_with_lse", 212, n_act=3, n_heads=4, n_kv_heads=2, head_dim=16, n_vis=1, with_lse=True),
+        attention_case("all_equal_scores_zero_q", 213, n_kv_heads=4, zero_q=True, **small),
+        attention_case(
+            "openvla_like_7act_8h_d128_64vis_with_lse",
+            214,
+            n_act=7,
+            n_heads=8,
+            n_kv_heads=8,
+            head_dim=128,
+            n_vis=64,
+            with_lse=True,
+            k_pos=np.arange(1, 65),
+            q_pos=np.arange(287, 294),
+        ),
+    ]
+
+
+# ---------------------------------------------------------------- projection.json
+
+IMAGE_SIZE = 256
+# Pinhole of a 256x256 render with a 45 degree vertical field of view (LIBERO's agentview),
+# principal point at the image centre in OpenCV's convention (integer coordinates are pixel
+# centres), which also keeps the centred point off the patch edge at 128.
+FOCAL = IMAGE_SIZE / 2 / math.tan(math.radians(45 / 2))
+PRINCIPAL_POINT = (IMAGE_SIZE - 1) / 2
+NO_DISTORTION = (0.0, 0.0, 0.0, 0.0, 0.0)
+LENS_DISTORTION = (-0.12, 0.03, 0.0015, -0.0008, 0.004)
+IDENTITY_AFFINE = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+CROP224_ROT180_AFFINE = (-1.0, 0.0, 239.0, 0.0, -1.0, 239.0)
+RESIZE_224_AFFINE = (0.875, 0.0, 0.0, 0.0, 0.875, 0.0)
+RESIZE_224_PIXEL_CENTRE_AFFINE = (0.875, 0.0, -0.0625, 0.0, 0.875, -0.0625)
+
+
+def camera_looking_at(position, target, up=(0.0, 0.0, 1.0)):
+    """T_base<-cam of an OpenCV camera (x right, y down, z forward) at `position` facing `target`."""
+    z = np.subtract(target, position) / np.linalg.norm(np.subtract(target, position))
+    x = np.cross(z, up) / np.linalg.norm(np.cross(z, up))
+    rotation = np.column_stack([x, np.cross(z, x), z])
+    rvec = cv2.Rodrigues(rotation)[0].ravel()
+    return f32(position), f32(quat_from_axis_angle(rvec, np.linalg.norm(rvec)))
+
+
+CAM_POSITION, CAM_QUAT = camera_looking_at([1.0, 0.0, 1.45], [0.05, 0.0, 0.25])
+
+
+def point_from_camera(xyz_cam):
+    """The base-frame point with camera coordinates `xyz_cam` under the module's camera."""
+    return f32(CAM_POSITION.astype(F64) + quat_to_matrix(CAM_QUAT) @ np.asarray(xyz_cam, dtype=F64))
+
+
+def project_reference(point, cam_position, cam_quat, intrinsics, distortion, affine, image_size, model_size, patch_size):
+    """`(visible, pixel, model_px, patch)` for a base-frame point, projected by OpenCV."""
+    fx, fy, cx, cy = (F64(v) for v in intrinsics)
+    r_base_cam = quat_to_matrix(cam_quat)
+    r_cam_base = r_base_cam.T
+    t_cam_base = -r_cam_base @ cam_position.astype(F64)
+    if (r_cam_base @ point.astype(F64) + t_cam_base)[2] <= 0:
+        return False, None, None, None
+    camera_matrix = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    pixel, _ = cv2.projectPoints(
+        point.astype(F64).reshape(1, 1, 3),
+        cv2.Rodrigues(r_cam_base)[0],
+        t_cam_base,
+        camera_matrix,
+        distortion.astype(F64),
+    )
+    u, v = pixel.ravel()
+    a = affine.astype(F64)
+    model_px = np.array([a[0] * u + a[1] * v + a[2], a[3] * u + a[4] * v + a[5]])
+    (width, height), (model_w, model_h) = image_size, model_size
+    visible = bool(0 <= u < width and 0 <= v < height and 0 <= model_px[0] < model_w and 0 <= model_px[1] < model_h)
+    patch = [int(model_px[1] // patch_size), int(model_px[0] // patch_size)] if visible else None
+    if visible:
+        edge_gap = np.abs(model_px / patch_size - np.round(model_px / patch_size)) * patch_size
+        assert edge_gap.min() > 1e-3, "too close to a patch edge for a float32 kernel to agree"
+    return visible, [u, v], model_px, patch
+
+
+def projection_case(name, xyz_cam, *, distortion=NO_DISTORTION, affine=IDENTITY_AFFINE, model_size=IMAGE_SIZE, patch_size=16):
+    point = point_from_camera(xyz_cam)
+    intrinsics = f32([FOCAL, FOCAL, PRINCIPAL_POINT, PRINCIPAL_POINT])
+    distortion, affine = f32(distortion), f32(affine)
+    visible, pixel, model_px, patch = project_reference(
+        point,
+        CAM_POSITION,
+        CAM_QUAT,
+        intrinsics,
+        distortion,
+        affine,
+        (IMAGE_SIZE, IMAGE_SIZE),
+        (model_size, model_size),
+        patch_size,
+    )
+    return {
+        "name": name,
+        "point_base": floats(point),
+        "cam_position": floats(CAM_POSITION),
+        "cam_quat_xyzw": floats(CAM_QUAT),
+        "fx": float(intrinsics[0]),
+        "fy": float(intrinsics[1]),
+        "cx": float(intrinsics[2]),
+        "cy": float(intrinsics[3]),
+        "distortion": floats(distortion),
+        "image_width": IMAGE_SIZE,
+        "image_height": IMAGE_SIZE,
+        "affine": floats(affine),
+        "model_width": model_size,
+        "model_height": model_size,
+        "patch_size": patch_size,
+        "grid_rows": model_size // patch_size,
+        "grid_cols": model_size // patch_size,
+        "expected": {
+            "visible": visible,
+            "pixel": None if pixel is None else floats(pixel),
+            "model_px": None if model_px is None else floats(model_px),
+            "patch": patch,
+        },
+    }
+
+
+def projection_cases():
+    crop_rot = {"affine": CROP224_ROT180_AFFINE, "model_size": 224, "patch_size": 14}
+    return [
+        projection_case("centred_point_identity_affine", [0.0, 0.0, 1.2]),
+        projection_case("off_centre_point_identity_affine", [0.17, -0.09, 1.1]),
+        projection_case("off_centre_point_with_distortion", [0.21, 0.14, 0.9], distortion=LENS_DISTORTION),
+        projection_case("behind_camera", [0.05, 0.02, -0.5]),
+        projection_case("outside_image_right", [0.9, 0.0, 1.0]),
+        projection_case("crop224_rot180_affine_u'=239-u_v'=239-v", [0.12, -0.2, 1.3], **crop_rot),
+        projection_case("crop224_rot180_outside_crop_left_edge", [-0.4, 0.0, 1.0], **crop_rot),
+        projection_case(
+            "crop224_rot180_with_distortion", [-0.1, 0.16, 1.05], distortion=LENS_DISTORTION, **crop_rot
+        ),
+        projection_case(
+            "resize256to224_affine_u'=0.875u_v'=0.875v",
+            [-0.23, 0.08, 1.15],
+            affine=RESIZE_224_AFFINE,
+            model_size=224,
+            patch_size=14,
+        ),
+        projection_case(
+            "resize256to224_pixel_centre_affine_u'=0.875u-0.0625",
+            [0.3, 0.33, 1.4],
+            affine=RESIZE_224_PIXEL_CENTRE_AFFINE,
+            model_size=224,
+            patch_size=14,
+        ),
+    ]
+
+
+# ---------------------------------------------------------------- main
+
+
+def main(argv):
+    if len(argv) != 2:
+        sys.exit(f"usage: {argv[0]} OUTDIR")
+    out_dir = Path(argv[1])
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files = {
+        "pool.json": pool_cases(),
+        "decode.json": decode_cases(),
+        "attention.json": attention_cases(),
+        "projection.json": projection_cases(),
+    }
+    for file_name, cases in files.items():
+        write_cases(out_dir / file_name, cases)
+    counts = ", ".join(f"{name} ({len(cases)} cases)" for name, cases in files.items())
+    print(f"kernel refs: wrote {counts} to {out_dir}")
+
+
+if __name__ == "__main__":
+    main(sys.argv)
