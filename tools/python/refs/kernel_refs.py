@@ -24,6 +24,17 @@ value is computed from the float32-rounded inputs exactly as written, in float64
 outside implementation works in float32 (onnxruntime); expected floats are then rounded to
 float32. All randomness comes from `numpy.random.default_rng` with fixed seeds, so the output is
 byte-for-byte deterministic.
+
+Choices where the kernel spec leaves room:
+- decode and projection cases keep their expected values in a nested `"expected"` object; pool
+  has an `"expected"` list; attention has top-level `expected_map` / `expected_vision_share`.
+- decode: the translation/rotation scales apply to every delta dim, de-normalised or passed
+  through; the gripper test uses the gripper value after the mask (never scaled), and a value
+  exactly at the threshold is open; quaternions are normalised before use; a probe distance to
+  a ray pointing away is the JSON string "inf".
+- projection: a pixel is in the image when 0 <= u < width and 0 <= v < height (the same
+  half-open test for the model input), consistent with patch = floor(coordinate / patch_size);
+  `pixel` and `model_px` are null only behind the camera, `patch` whenever not visible.
 """
 
 import json
@@ -91,7 +102,11 @@ IDENTITY_QUAT = f32([0.0, 0.0, 0.0, 1.0])
 
 # ---------------------------------------------------------------- pool.json
 
-STORAGE = {"f32": (F32, np.uint32), "f16": (np.float16, np.uint16), "bf16": (ml_dtypes.bfloat16, np.uint16)}
+STORAGE = {
+    "f32": (F32, np.uint32),
+    "f16": (np.float16, np.uint16),
+    "bf16": (ml_dtypes.bfloat16, np.uint16),
+}
 
 
 def pool_case(name, seed, dtype, n_tokens, dim, start, end, offset=0.0):
@@ -224,7 +239,9 @@ def decode_case(
     threshold = F32(threshold)
     ee_position = f32(rng.uniform([0.3, -0.2, 0.1], [0.6, 0.2, 0.4]))
 
-    decoded = decode_actions(raw, low, high, mask, F32(TRANSLATION_SCALE_M), F32(ROTATION_SCALE_RAD))
+    decoded = decode_actions(
+        raw, low, high, mask, F32(TRANSLATION_SCALE_M), F32(ROTATION_SCALE_RAD)
+    )
     close_row = first_closing_row(decoded, exec_horizon, threshold, sign)
     translations = base_frame_translations(decoded, delta_frame, ee_quat)
     net = translations[:exec_horizon].sum(axis=0)
@@ -269,13 +286,25 @@ def decode_cases():
         decode_case("base_sign_pos_closes_row0", 101, "cccccccc", 4),
         decode_case("base_sign_pos_closes_row2", 102, "oocccccc", 4),
         decode_case("base_sign_pos_closes_row5_beyond_exec4_approach", 103, "oooooccc", 4),
-        decode_case("base_sign_neg_threshold_0.1_closes_row1", 104, "occccccc", 5, sign=-1, threshold=0.1),
+        decode_case(
+            "base_sign_neg_threshold_0.1_closes_row1", 104, "occccccc", 5, sign=-1, threshold=0.1
+        ),
         decode_case("base_sign_neg_never_closes_approach", 105, "oooooooo", 6, sign=-1),
-        decode_case("ee_frame_rotated_closes_row3", 106, "ooocccc", 5, delta_frame="ee", ee_quat=EE_ROTATION),
-        decode_case("ee_frame_rotated_approach", 107, "oooooooo", 8, delta_frame="ee", ee_quat=EE_ROTATION),
+        decode_case(
+            "ee_frame_rotated_closes_row3", 106, "ooocccc", 5, delta_frame="ee", ee_quat=EE_ROTATION
+        ),
+        decode_case(
+            "ee_frame_rotated_approach", 107, "oooooooo", 8, delta_frame="ee", ee_quat=EE_ROTATION
+        ),
         decode_case("approach_moving_away_inf", 108, "oooooooo", 4, along=-1.0),
         decode_case(
-            "approach_zero_motion", 109, "oooooo", 3, low=SYMMETRIC_LOW, high=SYMMETRIC_HIGH, still=True
+            "approach_zero_motion",
+            109,
+            "oooooo",
+            3,
+            low=SYMMETRIC_LOW,
+            high=SYMMETRIC_HIGH,
+            still=True,
         ),
         decode_case("mask_passthrough_dim2", 110, "oooooooo", 5, mask=(1, 1, 0, 1, 1, 1, 0)),
         decode_case(
@@ -291,7 +320,12 @@ def decode_cases():
         decode_case("gripper_exactly_at_threshold_is_open", 112, "ttttcccc", 4),
         decode_case("single_row_chunk_closes_row0", 113, "c", 1),
         decode_case(
-            "ee_frame_exec_equals_chunk_closes_last_row", 114, "ooooc", 5, delta_frame="ee", ee_quat=EE_ROTATION
+            "ee_frame_exec_equals_chunk_closes_last_row",
+            114,
+            "ooooc",
+            5,
+            delta_frame="ee",
+            ee_quat=EE_ROTATION,
         ),
     ]
 
@@ -316,7 +350,11 @@ def rope_numpy(x, positions, base, style):
     angles = rope_angles(positions, x.shape[-1], base)[:, None, :]
     cos, sin = np.cos(angles), np.sin(angles)
     x = x.astype(F64)
-    pairs = (slice(0, half), slice(half, None)) if style == "half_split" else (slice(0, None, 2), slice(1, None, 2))
+    pairs = (
+        (slice(0, half), slice(half, None))
+        if style == "half_split"
+        else (slice(0, None, 2), slice(1, None, 2))
+    )
     first, second = x[..., pairs[0]], x[..., pairs[1]]
     out = np.empty_like(x)
     out[..., pairs[0]] = first * cos - second * sin
@@ -324,7 +362,9 @@ def rope_numpy(x, positions, base, style):
     return f32(out)
 
 
-def attention_model(n_act, n_heads, n_kv_heads, head_dim, n_vis, *, interleaved, rotate_q, rotate_k, scale):
+def attention_model(
+    n_act, n_heads, n_kv_heads, head_dim, n_vis, *, interleaved, rotate_q, rotate_k, scale
+):
     """The ONNX graph: optional RotaryEmbedding on Q and K (fed as [1, tokens, heads*head_dim]),
     K's heads gathered per query head (GQA/MQA), then scale * Q K^T and Softmax over the visual
     keys. Outputs `scores` and `probs` as [n_act, n_heads, n_vis], plus `q_rot`/`k_rot` for
@@ -343,7 +383,9 @@ def attention_model(n_act, n_heads, n_kv_heads, head_dim, n_vis, *, interleaved,
     ]
     nodes, outputs = [], []
     if rotate_q or rotate_k:
-        inputs += [helper.make_tensor_value_info(n, fp, ["max_pos", head_dim // 2]) for n in ("cos", "sin")]
+        inputs += [
+            helper.make_tensor_value_info(n, fp, ["max_pos", head_dim // 2]) for n in ("cos", "sin")
+        ]
 
     def rotary(x, tokens, heads):
         inputs.append(helper.make_tensor_value_info(f"{x}_pos", i64, [1, tokens]))
@@ -373,7 +415,9 @@ def attention_model(n_act, n_heads, n_kv_heads, head_dim, n_vis, *, interleaved,
         helper.make_node("Transpose", ["scores_h"], ["scores"], perm=[1, 0, 2]),
         helper.make_node("Transpose", ["probs_h"], ["probs"], perm=[1, 0, 2]),
     ]
-    outputs += [helper.make_tensor_value_info(n, fp, [n_act, n_heads, n_vis]) for n in ("scores", "probs")]
+    outputs += [
+        helper.make_tensor_value_info(n, fp, [n_act, n_heads, n_vis]) for n in ("scores", "probs")
+    ]
     graph = helper.make_graph(nodes, "targeted_attention", inputs, outputs, initializers)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 23)])
     onnx.checker.check_model(model, full_check=True)
@@ -402,7 +446,9 @@ def run_attention(q, k, q_pos, k_pos, *, style, base, rotate_q, rotate_k, scale)
         feeds["q_pos"] = q_pos.astype(np.int64).reshape(1, -1)
     if rotate_k:
         feeds["k_pos"] = k_pos.astype(np.int64).reshape(1, -1)
-    session = ort.InferenceSession(model.SerializeToString(), ORT_OPTIONS, providers=["CPUExecutionProvider"])
+    session = ort.InferenceSession(
+        model.SerializeToString(), ORT_OPTIONS, providers=["CPUExecutionProvider"]
+    )
     names = [o.name for o in session.get_outputs()]
     out = dict(zip(names, session.run(names, feeds)))
     for x, shape in (("q", q.shape), ("k", k.shape)):
@@ -457,7 +503,9 @@ def attention_case(
     assert np.allclose(k_np, full["k_rot"], rtol=0, atol=1e-5), name
     q_in, k_in = (q_np if q_rotated else q), (k_np if k_rotated else k)
     if q_rotated or k_rotated:
-        out = run_attention(q_in, k_in, q_pos, k_pos, rotate_q=not q_rotated, rotate_k=not k_rotated, **common)
+        out = run_attention(
+            q_in, k_in, q_pos, k_pos, rotate_q=not q_rotated, rotate_k=not k_rotated, **common
+        )
     else:
         out = full
 
@@ -502,15 +550,40 @@ def attention_cases():
         attention_case("mha_half_split", 201, n_kv_heads=4, **small),
         attention_case("mha_interleaved", 202, n_kv_heads=4, style="interleaved", **small),
         attention_case("gqa_8h_2kv_half_split", 203, n_kv_heads=2, **grouped),
-        attention_case("gqa_8h_2kv_interleaved_base_500000", 204, n_kv_heads=2, style="interleaved", base=500000.0, **grouped),
+        attention_case(
+            "gqa_8h_2kv_interleaved_base_500000",
+            204,
+            n_kv_heads=2,
+            style="interleaved",
+            base=500000.0,
+            **grouped,
+        ),
         attention_case("mqa_8h_1kv_half_split", 205, n_kv_heads=1, **grouped),
         attention_case("prerotated_q_only", 206, n_kv_heads=4, q_rotated=True, **small),
-        attention_case("prerotated_k_only_interleaved", 207, n_kv_heads=4, style="interleaved", k_rotated=True, **small),
-        attention_case("prerotated_q_and_k_gqa", 208, n_kv_heads=2, q_rotated=True, k_rotated=True, **grouped),
+        attention_case(
+            "prerotated_k_only_interleaved",
+            207,
+            n_kv_heads=4,
+            style="interleaved",
+            k_rotated=True,
+            **small,
+        ),
+        attention_case(
+            "prerotated_q_and_k_gqa", 208, n_kv_heads=2, q_rotated=True, k_rotated=True, **grouped
+        ),
         attention_case("gqa_with_lse_all_heads", 209, n_kv_heads=2, with_lse=True, **grouped),
         attention_case("gqa_with_lse_head3", 210, n_kv_heads=2, head=3, with_lse=True, **grouped),
         attention_case("mha_single_head_2", 211, n_kv_heads=4, head=2, **small),
-        attention_case("one_visual_token_with_lse", 212, n_act=3, n_heads=4, n_kv_heads=2, head_dim=16, n_vis=1, with_lse=True),
+        attention_case(
+            "one_visual_token_with_lse",
+            212,
+            n_act=3,
+            n_heads=4,
+            n_kv_heads=2,
+            head_dim=16,
+            n_vis=1,
+            with_lse=True,
+        ),
         attention_case("all_equal_scores_zero_q", 213, n_kv_heads=4, zero_q=True, **small),
         attention_case(
             "openvla_like_7act_8h_d128_64vis_with_lse",
@@ -538,13 +611,17 @@ PRINCIPAL_POINT = (IMAGE_SIZE - 1) / 2
 NO_DISTORTION = (0.0, 0.0, 0.0, 0.0, 0.0)
 LENS_DISTORTION = (-0.12, 0.03, 0.0015, -0.0008, 0.004)
 IDENTITY_AFFINE = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+# LIBERO's input: centre crop 224 of 256 (offset 16), then rotate 180: u' = 223 - (u - 16).
 CROP224_ROT180_AFFINE = (-1.0, 0.0, 239.0, 0.0, -1.0, 239.0)
 RESIZE_224_AFFINE = (0.875, 0.0, 0.0, 0.0, 0.875, 0.0)
+# The same resize with pixel centres mapped to pixel centres: u' = (u + 0.5) * 0.875 - 0.5.
 RESIZE_224_PIXEL_CENTRE_AFFINE = (0.875, 0.0, -0.0625, 0.0, 0.875, -0.0625)
 
 
 def camera_looking_at(position, target, up=(0.0, 0.0, 1.0)):
-    """T_base<-cam of an OpenCV camera (x right, y down, z forward) at `position` facing `target`."""
+    """T_base<-cam of an OpenCV camera (x right, y down, z forward) at `position`, facing `target`.
+
+    Returns the position and the xyzw quaternion, both as float32."""
     z = np.subtract(target, position) / np.linalg.norm(np.subtract(target, position))
     x = np.cross(z, up) / np.linalg.norm(np.cross(z, up))
     rotation = np.column_stack([x, np.cross(z, x), z])
@@ -560,7 +637,17 @@ def point_from_camera(xyz_cam):
     return f32(CAM_POSITION.astype(F64) + quat_to_matrix(CAM_QUAT) @ np.asarray(xyz_cam, dtype=F64))
 
 
-def project_reference(point, cam_position, cam_quat, intrinsics, distortion, affine, image_size, model_size, patch_size):
+def project_reference(
+    point,
+    cam_position,
+    cam_quat,
+    intrinsics,
+    distortion,
+    affine,
+    image_size,
+    model_size,
+    patch_size,
+):
     """`(visible, pixel, model_px, patch)` for a base-frame point, projected by OpenCV."""
     fx, fy, cx, cy = (F64(v) for v in intrinsics)
     r_base_cam = quat_to_matrix(cam_quat)
@@ -580,7 +667,12 @@ def project_reference(point, cam_position, cam_quat, intrinsics, distortion, aff
     a = affine.astype(F64)
     model_px = np.array([a[0] * u + a[1] * v + a[2], a[3] * u + a[4] * v + a[5]])
     (width, height), (model_w, model_h) = image_size, model_size
-    visible = bool(0 <= u < width and 0 <= v < height and 0 <= model_px[0] < model_w and 0 <= model_px[1] < model_h)
+    visible = bool(
+        0 <= u < width
+        and 0 <= v < height
+        and 0 <= model_px[0] < model_w
+        and 0 <= model_px[1] < model_h
+    )
     patch = [int(model_px[1] // patch_size), int(model_px[0] // patch_size)] if visible else None
     if visible:
         edge_gap = np.abs(model_px / patch_size - np.round(model_px / patch_size)) * patch_size
@@ -588,7 +680,15 @@ def project_reference(point, cam_position, cam_quat, intrinsics, distortion, aff
     return visible, [u, v], model_px, patch
 
 
-def projection_case(name, xyz_cam, *, distortion=NO_DISTORTION, affine=IDENTITY_AFFINE, model_size=IMAGE_SIZE, patch_size=16):
+def projection_case(
+    name,
+    xyz_cam,
+    *,
+    distortion=NO_DISTORTION,
+    affine=IDENTITY_AFFINE,
+    model_size=IMAGE_SIZE,
+    patch_size=16,
+):
     point = point_from_camera(xyz_cam)
     intrinsics = f32([FOCAL, FOCAL, PRINCIPAL_POINT, PRINCIPAL_POINT])
     distortion, affine = f32(distortion), f32(affine)
@@ -635,13 +735,18 @@ def projection_cases():
     return [
         projection_case("centred_point_identity_affine", [0.0, 0.0, 1.2]),
         projection_case("off_centre_point_identity_affine", [0.17, -0.09, 1.1]),
-        projection_case("off_centre_point_with_distortion", [0.21, 0.14, 0.9], distortion=LENS_DISTORTION),
+        projection_case(
+            "off_centre_point_with_distortion", [0.21, 0.14, 0.9], distortion=LENS_DISTORTION
+        ),
         projection_case("behind_camera", [0.05, 0.02, -0.5]),
         projection_case("outside_image_right", [0.9, 0.0, 1.0]),
         projection_case("crop224_rot180_affine_u'=239-u_v'=239-v", [0.12, -0.2, 1.3], **crop_rot),
         projection_case("crop224_rot180_outside_crop_left_edge", [-0.4, 0.0, 1.0], **crop_rot),
         projection_case(
-            "crop224_rot180_with_distortion", [-0.1, 0.16, 1.05], distortion=LENS_DISTORTION, **crop_rot
+            "crop224_rot180_with_distortion",
+            [-0.1, 0.16, 1.05],
+            distortion=LENS_DISTORTION,
+            **crop_rot,
         ),
         projection_case(
             "resize256to224_affine_u'=0.875u_v'=0.875v",
