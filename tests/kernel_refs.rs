@@ -14,7 +14,9 @@ use std::sync::OnceLock;
 
 use ipc_schemas::*;
 use serde_json::Value;
-use vigil::kernels::attention::{targeted_attention, Heads, Inputs, Scratch, Shape};
+use vigil::kernels::attention::{
+    targeted_attention, transpose_keys, Heads, Inputs, Scratch, Shape,
+};
 use vigil::kernels::camera::{project, NotVisible};
 use vigil::kernels::decode::{chunk_motion, decode_chunk, probe_distance};
 use vigil::kernels::pool::mean_pool;
@@ -224,10 +226,12 @@ fn attention_matches_onnx_runtime() {
         let lse = c["lse"].as_array().map(|_| f32s(&c["lse"]));
         let mut scratch = Scratch::new(shape.n_act, shape.n_vis);
         let mut map = vec![0f32; shape.n_vis];
+        let mut kt = vec![0f32; k.len()];
+        transpose_keys(shape, &k, &mut kt).expect("transpose");
         let inputs = Inputs {
             shape,
             q: &q,
-            k: &k,
+            kt: &kt,
             scale: c["scale"].as_f64().expect("scale") as f32,
             heads,
             lse: lse.as_deref(),

@@ -6,7 +6,7 @@
 use ipc_schemas::*;
 use proptest::prelude::*;
 use vigil::kernels::attention::{
-    targeted_attention, AttentionError, Heads, Inputs, Scratch, Shape,
+    targeted_attention, transpose_keys, AttentionError, Heads, Inputs, Scratch, Shape,
 };
 use vigil::kernels::camera::{consistency, project, region_by_radius, CameraMap, NotVisible};
 use vigil::kernels::decode::{chunk_motion, decode_chunk, probe_distance, Motion};
@@ -88,11 +88,13 @@ fn attend(
     scratch: &mut Scratch,
     map: &mut [f32],
 ) -> Result<Option<f32>, AttentionError> {
+    let mut kt = vec![0f32; k.len()];
+    transpose_keys(shape, k, &mut kt)?;
     targeted_attention(
         &Inputs {
             shape,
             q,
-            k,
+            kt: &kt,
             scale,
             heads,
             lse,

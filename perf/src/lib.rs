@@ -7,7 +7,9 @@
 use std::hint::black_box;
 
 use ipc_schemas::*;
-use vigil::kernels::attention::{targeted_attention, Heads, Inputs, Scratch, Shape};
+use vigil::kernels::attention::{
+    targeted_attention, transpose_keys, Heads, Inputs, Scratch, Shape,
+};
 use vigil::kernels::camera::{consistency, project, region_by_radius, CameraMap};
 use vigil::kernels::convert::to_f32;
 use vigil::kernels::decode::{chunk_motion, decode_chunk, probe_distance};
@@ -153,11 +155,14 @@ fn attention_cases(name: &'static str, floor: &'static str, shape: Shape) -> [Ca
     let mut scratch = Scratch::new(shape.n_act, shape.n_vis);
     let mut map = vec![0f32; shape.n_vis];
     let scale = 1.0 / (shape.head_dim as f32).sqrt();
+    // Keys are transposed when k_vis arrives (see keys_case); the critical path sees them ready.
+    let mut kt = vec![0f32; k.len()];
+    transpose_keys(shape, &k, &mut kt).unwrap_or_else(|e| panic!("{e}"));
     let run = Box::new(move || {
         let inputs = Inputs {
             shape,
             q: black_box(&q),
-            k: black_box(&k),
+            kt: black_box(&kt),
             scale,
             heads: Heads::Mean,
             lse: None,
@@ -196,6 +201,35 @@ fn rope_case(
             .rotate(&mut x, heads, &positions, RopeStyle::HalfSplit)
             .ok();
         black_box(&x);
+    });
+    [
+        Case {
+            name,
+            floor: Some(floor),
+            bytes,
+            run,
+        },
+        floor_case,
+    ]
+}
+
+/// What `k_vis` arrival costs: convert bf16 → f32, rotate, transpose for the score kernel.
+fn keys_case(name: &'static str, floor: &'static str, shape: Shape) -> [Case; 2] {
+    let d = shape.head_dim;
+    let table = RopeTable::new(d, 10_000.0, 4096).unwrap_or_else(|e| panic!("{e}"));
+    let raw = tensor_bytes(shape.n_vis * shape.n_kv_heads * d, Dtype::Bf16, 9);
+    let positions: Vec<i32> = (1..=shape.n_vis as i32).collect();
+    let mut k = vec![0f32; shape.n_vis * shape.n_kv_heads * d];
+    let mut kt = k.clone();
+    let floor_case = read_case(floor, raw.clone());
+    let bytes = raw.len();
+    let run = Box::new(move || {
+        to_f32(black_box(&raw), Dtype::Bf16, &mut k).ok();
+        table
+            .rotate(&mut k, shape.n_kv_heads, &positions, RopeStyle::HalfSplit)
+            .ok();
+        transpose_keys(shape, &k, &mut kt).ok();
+        black_box(&kt);
     });
     [
         Case {
@@ -348,13 +382,10 @@ pub fn cases() -> Vec<Case> {
         2048,
         Dtype::F16,
     ));
-    v.extend(rope_case(
-        "rope_k/openvla_bf16",
+    v.extend(keys_case(
+        "keys_prepare/openvla_bf16",
         "read/openvla_k_bf16",
-        256,
-        32,
-        128,
-        Dtype::Bf16,
+        openvla,
     ));
     v.extend(rope_case(
         "rope_q/openvla_bf16",
@@ -364,14 +395,7 @@ pub fn cases() -> Vec<Case> {
         128,
         Dtype::Bf16,
     ));
-    v.extend(rope_case(
-        "rope_k/pi0_bf16",
-        "read/pi0_k_bf16",
-        768,
-        1,
-        256,
-        Dtype::Bf16,
-    ));
+    v.extend(keys_case("keys_prepare/pi0_bf16", "read/pi0_k_bf16", pi0));
     v.extend(rope_case(
         "rope_q/pi0_bf16",
         "read/pi0_q_bf16",

@@ -1,13 +1,17 @@
 //! Targeted action-to-vision attention (DESIGN §3.2): only the sub-matrix of emitting action
 //! queries × visual keys is built.
 //!
-//! For each selected query head h (with GQA/MQA it reads KV head h / (n_heads / n_kv_heads)):
-//! S = scale · Q_h K_kvᵀ  (n_act × n_vis, a strided GEMM over the rotated tensors in place),
+//! Keys are rotated and transposed once when `k_vis` arrives ([`transpose_keys`]: per KV head a
+//! head_dim × n_vis block), so the critical path is the queries only. For each selected query
+//! head h (with GQA/MQA it reads KV head h / (n_heads / n_kv_heads)):
+//! S = scale · Q_h K_kvᵀ  (n_act × n_vis, the register-blocked kernel of [`super::scores`]),
 //! A = row-softmax of S over the visual keys, and M += A / (n_selected · n_act), so M is the
 //! mean over heads (or the one selected head) and emitting queries, summing to 1. When the VLA
 //! gives the log-sum-exp ℓ over its full key set, the true weights exp(s − ℓ) are also summed
 //! over the visual keys: their mean over (query, head) is the vision share of the attention.
 //! M is laid out like K's rows: camera blocks, each a row-major patch grid.
+
+use super::scores;
 
 /// Which heads to average.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -65,57 +69,35 @@ fn size(what: &'static str, got: usize, want: usize) -> Result<(), AttentionErro
     }
 }
 
-/// A row-major matrix view whose rows are `row` elements apart.
-#[derive(Clone, Copy)]
-struct Strided<'a> {
-    data: &'a [f32],
-    row: usize,
-}
-
-/// C (m × n, row-major, contiguous) = alpha · A Bᵀ for A (m × k) and B (n × k).
-fn gemm_abt(
-    m: usize,
-    n: usize,
-    k: usize,
-    alpha: f32,
-    a: Strided<'_>,
-    b: Strided<'_>,
-    c: &mut [f32],
-) {
-    assert!(m > 0 && n > 0 && k > 0);
-    assert!((m - 1) * a.row + k <= a.data.len(), "A out of bounds");
-    assert!((n - 1) * b.row + k <= b.data.len(), "B out of bounds");
-    assert!(c.len() >= m * n, "C out of bounds");
-    // SAFETY: the asserts above bound every element sgemm reads — A[i, l] at i·a.row + l and
-    // B[j, l] at j·b.row + l for i < m, j < n, l < k — and writes — C[i, j] at i·n + j — inside
-    // the three slices; `c` is borrowed exclusively and does not alias `a` or `b`.
-    unsafe {
-        matrixmultiply::sgemm(
-            m,
-            k,
-            n,
-            alpha,
-            a.data.as_ptr(),
-            a.row as isize,
-            1,
-            b.data.as_ptr(),
-            1,
-            b.row as isize,
-            0.0,
-            c.as_mut_ptr(),
-            n as isize,
-            1,
-        );
+/// Transposes rotated K [n_vis, n_kv_heads, head_dim] into `kt` [n_kv_heads, head_dim, n_vis].
+pub fn transpose_keys(shape: Shape, k: &[f32], kt: &mut [f32]) -> Result<(), AttentionError> {
+    let Shape {
+        n_kv_heads,
+        head_dim: d,
+        n_vis,
+        ..
+    } = shape;
+    size("k", k.len(), n_vis * n_kv_heads * d)?;
+    size("kt", kt.len(), n_vis * n_kv_heads * d)?;
+    for (j, row) in k.chunks_exact(n_kv_heads * d).enumerate() {
+        for (kv, head) in row.chunks_exact(d).enumerate() {
+            let block = &mut kt[kv * d * n_vis..(kv + 1) * d * n_vis];
+            for (l, &x) in head.iter().enumerate() {
+                block[l * n_vis + j] = x;
+            }
+        }
     }
+    Ok(())
 }
 
-/// One step's attention inputs: rotated Q [n_act, n_heads, head_dim], rotated
-/// K [n_vis, n_kv_heads, head_dim], and optionally the log-sum-exp ℓ [n_act, n_heads].
+/// One step's attention inputs: rotated Q [n_act, n_heads, head_dim], rotated keys transposed
+/// by [`transpose_keys`] [n_kv_heads, head_dim, n_vis], and optionally the log-sum-exp
+/// ℓ [n_act, n_heads].
 #[derive(Clone, Copy, Debug)]
 pub struct Inputs<'a> {
     pub shape: Shape,
     pub q: &'a [f32],
-    pub k: &'a [f32],
+    pub kt: &'a [f32],
     pub scale: f32,
     pub heads: Heads,
     pub lse: Option<&'a [f32]>,
@@ -130,7 +112,7 @@ pub fn targeted_attention(
     let Inputs {
         shape,
         q,
-        k,
+        kt,
         scale,
         heads,
         lse,
@@ -149,7 +131,7 @@ pub fn targeted_attention(
         });
     }
     size("q", q.len(), n_act * n_heads * d)?;
-    size("k", k.len(), n_vis * n_kv_heads * d)?;
+    size("kt", kt.len(), n_vis * n_kv_heads * d)?;
     size("map", map.len(), n_vis)?;
     if let Some(l) = lse {
         size("lse", l.len(), n_act * n_heads)?;
@@ -180,15 +162,17 @@ pub fn targeted_attention(
     let mut share = 0f64;
     for h in selected.clone() {
         let kv = h / group;
-        let a = Strided {
-            data: &q[h * d..],
-            row: n_heads * d,
-        };
-        let b = Strided {
-            data: &k[kv * d..],
-            row: n_kv_heads * d,
-        };
-        gemm_abt(n_act, n_vis, d, scale, a, b, scores);
+        let block = &kt[kv * d * n_vis..(kv + 1) * d * n_vis];
+        scores::scale_q_kt(
+            &q[h * d..],
+            n_heads * d,
+            block,
+            n_act,
+            d,
+            n_vis,
+            scale,
+            scores,
+        );
         for (a, row) in scores.chunks_exact_mut(n_vis).enumerate() {
             if let Some(l) = lse {
                 let l = l[a * n_heads + h];

@@ -1,11 +1,25 @@
 //! Element conversion of raw little-endian tensor bytes (f32, f16, bf16) to f32.
 //!
-//! Payloads are 64-byte aligned, so f32 rows are read in place; f16 goes through `half`'s
-//! converter (F16C where the CPU has it, detected at run time); bf16 is the upper half of an f32
-//! and widens with a shift.
+//! Payloads are 64-byte aligned, so f32 rows are read in place; bf16 is the upper half of an f32
+//! and widens with a shift; f16 widens with a branch-free bit trick (below) that the compiler
+//! vectorises, exact for every value.
 
-use half::f16;
 use ipc_schemas::Dtype;
+
+/// binary16 → binary32: move exponent and mantissa into place, rescale by 2¹¹² (which also
+/// makes subnormals exact), restore the all-ones exponent of Inf/NaN, then the sign.
+#[inline(always)]
+fn f16_to_f32(bits: u16) -> f32 {
+    let h = u32::from(bits);
+    let magnitude = f32::from_bits((h & 0x7fff) << 13) * f32::from_bits(0x7780_0000);
+    let special = if h & 0x7c00 == 0x7c00 { 0x7f80_0000 } else { 0 };
+    f32::from_bits(magnitude.to_bits() | special | ((h & 0x8000) << 16))
+}
+
+#[inline(always)]
+fn bf16_to_f32(bits: u16) -> f32 {
+    f32::from_bits(u32::from(bits) << 16)
+}
 
 /// Why a conversion could not run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
@@ -36,36 +50,23 @@ pub fn to_f32(bytes: &[u8], dtype: Dtype, out: &mut [f32]) -> Result<(), Convert
                 }
             }
         },
-        Dtype::F16 => match bytemuck::try_cast_slice::<u8, f16>(bytes) {
-            Ok(src) => {
-                use half::slice::HalfFloatSliceExt;
-                src.convert_to_f32_slice(out);
+        Dtype::F16 => {
+            for (o, b) in out.iter_mut().zip(bytes.chunks_exact(2)) {
+                *o = f16_to_f32(u16::from_le_bytes([b[0], b[1]]));
             }
-            Err(_) => {
-                for (o, b) in out.iter_mut().zip(bytes.chunks_exact(2)) {
-                    *o = f16::from_bits(u16::from_le_bytes([b[0], b[1]])).to_f32();
-                }
-            }
-        },
+        }
         Dtype::Bf16 => {
             for (o, b) in out.iter_mut().zip(bytes.chunks_exact(2)) {
-                *o = f32::from_bits(u32::from(u16::from_le_bytes([b[0], b[1]])) << 16);
+                *o = bf16_to_f32(u16::from_le_bytes([b[0], b[1]]));
             }
         }
     }
     Ok(())
 }
 
-/// Adds the elements of `bytes` (`acc.len()` elements of `dtype`) to `acc`, converting through
-/// `tmp` in blocks so f16 rows use the fast converter without a row-sized buffer.
-pub fn accumulate(
-    bytes: &[u8],
-    dtype: Dtype,
-    acc: &mut [f32],
-    tmp: &mut [f32],
-) -> Result<(), ConvertError> {
-    let size = dtype.size();
-    if bytes.len() != acc.len() * size || tmp.is_empty() {
+/// Adds the elements of `bytes` (`acc.len()` elements of `dtype`) to `acc`.
+pub fn accumulate(bytes: &[u8], dtype: Dtype, acc: &mut [f32]) -> Result<(), ConvertError> {
+    if bytes.len() != acc.len() * dtype.size() {
         return Err(ConvertError::Size {
             dtype,
             got: bytes.len(),
@@ -80,22 +81,32 @@ pub fn accumulate(
                 .zip(bytes.chunks_exact(4))
                 .for_each(|(a, b)| *a += f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
         },
+        Dtype::F16 => acc
+            .iter_mut()
+            .zip(bytes.chunks_exact(2))
+            .for_each(|(a, b)| *a += f16_to_f32(u16::from_le_bytes([b[0], b[1]]))),
         Dtype::Bf16 => acc
             .iter_mut()
             .zip(bytes.chunks_exact(2))
-            .for_each(|(a, b)| {
-                *a += f32::from_bits(u32::from(u16::from_le_bytes([b[0], b[1]])) << 16)
-            }),
-        Dtype::F16 => {
-            for (a, b) in acc
-                .chunks_mut(tmp.len())
-                .zip(bytes.chunks(tmp.len() * size))
-            {
-                let t = &mut tmp[..a.len()];
-                to_f32(b, dtype, t)?;
-                a.iter_mut().zip(t.iter()).for_each(|(x, y)| *x += y);
+            .for_each(|(a, b)| *a += bf16_to_f32(u16::from_le_bytes([b[0], b[1]]))),
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn f16_widening_is_exact_for_every_bit_pattern() {
+        for bits in 0..=u16::MAX {
+            let want = half::f16::from_bits(bits).to_f32();
+            let got = f16_to_f32(bits);
+            if want.is_nan() {
+                assert!(got.is_nan(), "{bits:#06x}");
+            } else {
+                assert_eq!(got.to_bits(), want.to_bits(), "{bits:#06x}");
             }
         }
     }
-    Ok(())
 }

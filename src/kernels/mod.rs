@@ -15,3 +15,4 @@ pub mod decode;
 pub mod geometry;
 pub mod pool;
 pub mod rope;
+pub mod scores;

@@ -7,9 +7,6 @@ use ipc_schemas::Dtype;
 
 use super::convert::{accumulate, ConvertError};
 
-/// Conversion block for f16 rows: small enough for the stack.
-const BLOCK: usize = 256;
-
 /// Why pooling could not run.
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum PoolError {
@@ -67,9 +64,8 @@ pub fn mean_pool(
     }
     out.fill(0.0);
     let row_bytes = dim * dtype.size();
-    let mut tmp = [0f32; BLOCK];
     for row in data[range.start * row_bytes..range.end * row_bytes].chunks_exact(row_bytes) {
-        accumulate(row, dtype, out, &mut tmp)?;
+        accumulate(row, dtype, out)?;
     }
     let inv = 1.0 / (range.end - range.start) as f32;
     out.iter_mut().for_each(|v| *v *= inv);
