@@ -79,11 +79,18 @@ pub fn transpose_keys(shape: Shape, k: &[f32], kt: &mut [f32]) -> Result<(), Att
     } = shape;
     size("k", k.len(), n_vis * n_kv_heads * d)?;
     size("kt", kt.len(), n_vis * n_kv_heads * d)?;
-    for (j, row) in k.chunks_exact(n_kv_heads * d).enumerate() {
-        for (kv, head) in row.chunks_exact(d).enumerate() {
-            let block = &mut kt[kv * d * n_vis..(kv + 1) * d * n_vis];
-            for (l, &x) in head.iter().enumerate() {
-                block[l * n_vis + j] = x;
+    // Blocks of 16 head-dim rows: each key row is read in contiguous runs and the 16 output
+    // rows it writes stay in cache as j advances.
+    const B: usize = 16;
+    for kv in 0..n_kv_heads {
+        let block = &mut kt[kv * d * n_vis..(kv + 1) * d * n_vis];
+        for l0 in (0..d).step_by(B) {
+            let l1 = (l0 + B).min(d);
+            for j in 0..n_vis {
+                let src = &k[(j * n_kv_heads + kv) * d + l0..(j * n_kv_heads + kv) * d + l1];
+                for (i, &x) in src.iter().enumerate() {
+                    block[(l0 + i) * n_vis + j] = x;
+                }
             }
         }
     }
@@ -174,20 +181,8 @@ pub fn targeted_attention(
             scores,
         );
         for (a, row) in scores.chunks_exact_mut(n_vis).enumerate() {
-            if let Some(l) = lse {
-                let l = l[a * n_heads + h];
-                share += row.iter().map(|&s| f64::from((s - l).exp())).sum::<f64>();
-            }
-            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let mut sum = 0f32;
-            for s in row.iter_mut() {
-                *s = (*s - max).exp();
-                sum += *s;
-            }
-            let w = weight / sum;
-            map.iter_mut()
-                .zip(row.iter())
-                .for_each(|(m, &p)| *m += p * w);
+            let l = lse.map(|l| l[a * n_heads + h]);
+            share += f64::from(scores::softmax_accumulate(row, weight, l, map));
         }
     }
     Ok(lse.map(|_| (share / (selected.len() * n_act) as f64) as f32))

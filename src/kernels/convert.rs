@@ -64,7 +64,8 @@ pub fn to_f32(bytes: &[u8], dtype: Dtype, out: &mut [f32]) -> Result<(), Convert
     Ok(())
 }
 
-/// Adds the elements of `bytes` (`acc.len()` elements of `dtype`) to `acc`.
+/// Adds the elements of `bytes` (`acc.len()` elements of `dtype`) to `acc`. Compiled for the
+/// baseline target and with AVX2, chosen at run time.
 pub fn accumulate(bytes: &[u8], dtype: Dtype, acc: &mut [f32]) -> Result<(), ConvertError> {
     if bytes.len() != acc.len() * dtype.size() {
         return Err(ConvertError::Size {
@@ -73,6 +74,27 @@ pub fn accumulate(bytes: &[u8], dtype: Dtype, acc: &mut [f32]) -> Result<(), Con
             want: acc.len(),
         });
     }
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above), the only requirement of
+            // calling a function compiled with that target feature.
+            unsafe { accumulate_avx2(bytes, dtype, acc) };
+            return Ok(());
+        }
+    }
+    accumulate_body(bytes, dtype, acc);
+    Ok(())
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn accumulate_avx2(bytes: &[u8], dtype: Dtype, acc: &mut [f32]) {
+    accumulate_body(bytes, dtype, acc);
+}
+
+#[inline(always)]
+fn accumulate_body(bytes: &[u8], dtype: Dtype, acc: &mut [f32]) {
     match dtype {
         Dtype::F32 => match bytemuck::try_cast_slice::<u8, f32>(bytes) {
             Ok(src) => acc.iter_mut().zip(src).for_each(|(a, s)| *a += s),
@@ -81,16 +103,28 @@ pub fn accumulate(bytes: &[u8], dtype: Dtype, acc: &mut [f32]) -> Result<(), Con
                 .zip(bytes.chunks_exact(4))
                 .for_each(|(a, b)| *a += f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
         },
-        Dtype::F16 => acc
-            .iter_mut()
-            .zip(bytes.chunks_exact(2))
-            .for_each(|(a, b)| *a += f16_to_f32(u16::from_le_bytes([b[0], b[1]]))),
-        Dtype::Bf16 => acc
-            .iter_mut()
-            .zip(bytes.chunks_exact(2))
-            .for_each(|(a, b)| *a += bf16_to_f32(u16::from_le_bytes([b[0], b[1]]))),
+        Dtype::F16 | Dtype::Bf16 => {
+            let widen = if dtype == Dtype::F16 {
+                f16_to_f32
+            } else {
+                bf16_to_f32
+            };
+            match bytemuck::try_cast_slice::<u8, u16>(bytes) {
+                Ok(src) if dtype == Dtype::F16 => acc
+                    .iter_mut()
+                    .zip(src)
+                    .for_each(|(a, &h)| *a += f16_to_f32(h)),
+                Ok(src) => acc
+                    .iter_mut()
+                    .zip(src)
+                    .for_each(|(a, &h)| *a += bf16_to_f32(h)),
+                Err(_) => acc
+                    .iter_mut()
+                    .zip(bytes.chunks_exact(2))
+                    .for_each(|(a, b)| *a += widen(u16::from_le_bytes([b[0], b[1]]))),
+            }
+        }
     }
-    Ok(())
 }
 
 #[cfg(test)]

@@ -12,6 +12,7 @@ pub mod attention;
 pub mod camera;
 pub mod convert;
 pub mod decode;
+pub mod fastmath;
 pub mod geometry;
 pub mod pool;
 pub mod rope;

@@ -1,13 +1,18 @@
 //! The score kernel S = scale · Q Kᵀ for a few query rows against many keys, with the keys
 //! pre-transposed (head_dim × n_vis) so every step of the inner loop is a broadcast of one
-//! query element times a contiguous run of keys.
+//! query element times a contiguous run of keys; and the row softmax that folds each score row
+//! into the attention map, with the vectorisable exp of [`super::fastmath`] and eight-lane
+//! partial sums (so the reductions vectorise too).
 //!
 //! The loop is register-blocked (4 query rows × 16 keys of accumulators) and written so the
 //! compiler vectorises it; it is compiled twice — for the baseline target and with AVX2 + FMA —
 //! and the AVX2 build is chosen at run time when the CPU has it. Both builds compute the same
 //! sums in the same order except that the FMA build fuses each multiply-add.
 
+use super::fastmath;
+
 const ROWS: usize = 4;
+const LANES: usize = 8;
 const COLS: usize = 16;
 
 /// `out` (n_act × n_vis, row-major) = scale · Q Kᵀ, Q row a at `q[a · q_row ..][.. d]`,
@@ -69,6 +74,41 @@ fn madd<const FMA: bool>(acc: f32, a: f32, b: f32) -> f32 {
     }
 }
 
+/// One tile: R query rows × COLS keys, accumulated over the whole head dim in registers.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn tile<const R: usize, const FMA: bool>(
+    q: &[f32],
+    q_row: usize,
+    kt: &[f32],
+    a0: usize,
+    j0: usize,
+    d: usize,
+    n_vis: usize,
+    scale: f32,
+    out: &mut [f32],
+) {
+    let qr: [&[f32]; R] = core::array::from_fn(|r| &q[(a0 + r) * q_row..(a0 + r) * q_row + d]);
+    let mut acc = [[0f32; COLS]; R];
+    for l in 0..d {
+        let Ok(k) = <&[f32; COLS]>::try_from(&kt[l * n_vis + j0..l * n_vis + j0 + COLS]) else {
+            unreachable!("a slice of COLS elements")
+        };
+        for r in 0..R {
+            let qv = qr[r][l];
+            for c in 0..COLS {
+                acc[r][c] = madd::<FMA>(acc[r][c], qv, k[c]);
+            }
+        }
+    }
+    for (r, acc_r) in acc.iter().enumerate() {
+        let o = &mut out[(a0 + r) * n_vis + j0..(a0 + r) * n_vis + j0 + COLS];
+        for (o, &v) in o.iter_mut().zip(acc_r) {
+            *o = v * scale;
+        }
+    }
+}
+
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn body<const FMA: bool>(
@@ -81,48 +121,90 @@ fn body<const FMA: bool>(
     scale: f32,
     out: &mut [f32],
 ) {
-    let mut a0 = 0;
-    while a0 < n_act {
-        let rows = (n_act - a0).min(ROWS);
-        let mut j0 = 0;
-        while j0 < n_vis {
-            let cols = (n_vis - j0).min(COLS);
-            let mut acc = [[0f32; COLS]; ROWS];
-            if rows == ROWS && cols == COLS {
-                let qr: [&[f32]; ROWS] =
-                    core::array::from_fn(|r| &q[(a0 + r) * q_row..(a0 + r) * q_row + d]);
-                for l in 0..d {
-                    let Ok(k) =
-                        <&[f32; COLS]>::try_from(&kt[l * n_vis + j0..l * n_vis + j0 + COLS])
-                    else {
-                        unreachable!("a slice of COLS elements")
-                    };
-                    for r in 0..ROWS {
-                        let qv = qr[r][l];
-                        for c in 0..COLS {
-                            acc[r][c] = madd::<FMA>(acc[r][c], qv, k[c]);
-                        }
-                    }
-                }
-            } else {
-                for r in 0..rows {
-                    let qa = &q[(a0 + r) * q_row..(a0 + r) * q_row + d];
-                    for (l, &qv) in qa.iter().enumerate() {
-                        let k = &kt[l * n_vis + j0..l * n_vis + j0 + cols];
-                        for c in 0..cols {
-                            acc[r][c] = madd::<FMA>(acc[r][c], qv, k[c]);
-                        }
-                    }
-                }
+    // Key tiles outermost: one tile's d × COLS block of Kᵀ stays in L1 while every query row
+    // passes over it.
+    let full = n_vis - n_vis % COLS;
+    for j0 in (0..full).step_by(COLS) {
+        let mut a0 = 0;
+        while a0 < n_act {
+            match n_act - a0 {
+                1 => tile::<1, FMA>(q, q_row, kt, a0, j0, d, n_vis, scale, out),
+                2 => tile::<2, FMA>(q, q_row, kt, a0, j0, d, n_vis, scale, out),
+                3 => tile::<3, FMA>(q, q_row, kt, a0, j0, d, n_vis, scale, out),
+                _ => tile::<ROWS, FMA>(q, q_row, kt, a0, j0, d, n_vis, scale, out),
             }
-            for (r, acc_r) in acc.iter().enumerate().take(rows) {
-                let o = &mut out[(a0 + r) * n_vis + j0..(a0 + r) * n_vis + j0 + cols];
-                for (o, &v) in o.iter_mut().zip(acc_r) {
-                    *o = v * scale;
-                }
-            }
-            j0 += COLS;
+            a0 += ROWS;
         }
-        a0 += ROWS;
     }
+    // The last keys when n_vis is not a multiple of COLS.
+    for a in 0..n_act {
+        let qa = &q[a * q_row..a * q_row + d];
+        for j in full..n_vis {
+            let mut acc = 0f32;
+            for (l, &qv) in qa.iter().enumerate() {
+                acc = madd::<FMA>(acc, qv, kt[l * n_vis + j]);
+            }
+            out[a * n_vis + j] = acc * scale;
+        }
+    }
+}
+
+/// Softmax of one score row, folded into the map: `map += weight · softmax(row)`. With the
+/// row's log-sum-exp ℓ over the full key set, returns Σ_j exp(s_j − ℓ) (this row's vision
+/// share), else 0. Overwrites `row`.
+pub fn softmax_accumulate(row: &mut [f32], weight: f32, lse: Option<f32>, map: &mut [f32]) -> f32 {
+    assert_eq!(row.len(), map.len(), "row and map differ in length");
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU supports AVX2 and FMA (checked just above), the only requirement
+            // of calling a function compiled with those target features.
+            return unsafe { softmax_avx2(row, weight, lse, map) };
+        }
+    }
+    softmax_body(row, weight, lse, map)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn softmax_avx2(row: &mut [f32], weight: f32, lse: Option<f32>, map: &mut [f32]) -> f32 {
+    softmax_body(row, weight, lse, map)
+}
+
+/// reduce(map(v)) over `values` in eight independent lanes, then across the lanes.
+#[inline(always)]
+fn lanes(
+    values: &[f32],
+    init: f32,
+    map: impl Fn(f32) -> f32,
+    reduce: impl Fn(f32, f32) -> f32,
+) -> f32 {
+    let mut acc = [init; LANES];
+    let mut chunks = values.chunks_exact(LANES);
+    for c in &mut chunks {
+        for i in 0..LANES {
+            acc[i] = reduce(acc[i], map(c[i]));
+        }
+    }
+    let tail = chunks
+        .remainder()
+        .iter()
+        .fold(init, |a, &v| reduce(a, map(v)));
+    acc.iter().fold(tail, |a, &v| reduce(a, v))
+}
+
+#[inline(always)]
+fn softmax_body(row: &mut [f32], weight: f32, lse: Option<f32>, map: &mut [f32]) -> f32 {
+    let share = match lse {
+        Some(l) => lanes(row, 0.0, |s| fastmath::exp(s - l), |a, b| a + b),
+        None => 0.0,
+    };
+    let max = lanes(row, f32::NEG_INFINITY, |s| s, f32::max);
+    row.iter_mut().for_each(|s| *s = fastmath::exp(*s - max));
+    let w = weight / lanes(row, 0.0, |p| p, |a, b| a + b);
+    map.iter_mut()
+        .zip(row.iter())
+        .for_each(|(m, &p)| *m += p * w);
+    share
 }
