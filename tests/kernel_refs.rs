@@ -14,9 +14,7 @@ use std::sync::OnceLock;
 
 use ipc_schemas::*;
 use serde_json::Value;
-use vigil::kernels::attention::{
-    targeted_attention, transpose_keys, Heads, Inputs, Scratch, Shape,
-};
+use vigil::kernels::attention::{prepare_keys, targeted_attention, Heads, Inputs, Scratch, Shape};
 use vigil::kernels::camera::{project, NotVisible};
 use vigil::kernels::decode::{chunk_motion, decode_chunk, probe_distance};
 use vigil::kernels::pool::mean_pool;
@@ -208,17 +206,18 @@ fn attention_matches_onnx_runtime() {
             max_pos,
         )
         .expect("table");
-        let (mut q, mut k) = (f32s(&c["q"]), f32s(&c["k"]));
+        let (mut q, k) = (f32s(&c["q"]), f32s(&c["k"]));
         if c["q_rotated"] != true {
             table
                 .rotate(&mut q, shape.n_heads, &q_pos, style)
                 .expect("rotate q");
         }
-        if c["k_rotated"] != true {
-            table
-                .rotate(&mut k, shape.n_kv_heads, &k_pos, style)
-                .expect("rotate k");
-        }
+        // Keys go through the arrival path: raw f32 bytes, rotated (unless pre-rotated) and
+        // transposed in one pass.
+        let k_bytes: Vec<u8> = k.iter().flat_map(|x| x.to_le_bytes()).collect();
+        let rope = (c["k_rotated"] != true).then_some((&table, style));
+        let mut kt = vec![0f32; k.len()];
+        prepare_keys(shape, &k_bytes, Dtype::F32, &k_pos, rope, &mut kt).expect("prepare keys");
         let heads = match c["head"].as_i64().expect("head") {
             -1 => Heads::Mean,
             h => Heads::One(h as usize),
@@ -226,8 +225,6 @@ fn attention_matches_onnx_runtime() {
         let lse = c["lse"].as_array().map(|_| f32s(&c["lse"]));
         let mut scratch = Scratch::new(shape.n_act, shape.n_vis);
         let mut map = vec![0f32; shape.n_vis];
-        let mut kt = vec![0f32; k.len()];
-        transpose_keys(shape, &k, &mut kt).expect("transpose");
         let inputs = Inputs {
             shape,
             q: &q,

@@ -8,7 +8,7 @@ use std::hint::black_box;
 
 use ipc_schemas::*;
 use vigil::kernels::attention::{
-    targeted_attention, transpose_keys, Heads, Inputs, Scratch, Shape,
+    prepare_keys, targeted_attention, transpose_keys, Heads, Inputs, Scratch, Shape,
 };
 use vigil::kernels::camera::{consistency, project, region_by_radius, CameraMap};
 use vigil::kernels::convert::to_f32;
@@ -93,8 +93,9 @@ fn pool_case(
     ]
 }
 
-/// The attention floor: the same per-head QKᵀ GEMMs, nothing else.
-fn gemm_floor(shape: Shape, q: &[f32], k: &[f32], c: &mut [f32]) {
+/// The attention floor: the same per-head QKᵀ GEMMs (for the heads attention computes), nothing
+/// else.
+fn gemm_floor(shape: Shape, heads: core::ops::Range<usize>, q: &[f32], k: &[f32], c: &mut [f32]) {
     let Shape {
         n_act,
         n_heads,
@@ -107,10 +108,12 @@ fn gemm_floor(shape: Shape, q: &[f32], k: &[f32], c: &mut [f32]) {
             && k.len() == n_vis * n_kv_heads * d
             && c.len() >= n_act * n_vis
     );
-    for h in 0..n_heads {
+    assert!(heads.end <= n_heads);
+    for h in heads {
         let kv = h / (n_heads / n_kv_heads);
-        // SAFETY: the assert bounds every element read — q[a·n_heads·d + h·d + l] and
-        // k[j·n_kv·d + kv·d + l] for a < n_act, j < n_vis, l < d — and written — c[a·n_vis + j].
+        // SAFETY: the asserts bound every element read — q[a·n_heads·d + h·d + l] and
+        // k[j·n_kv·d + kv·d + l] for a < n_act, j < n_vis, l < d, h < n_heads — and written —
+        // c[a·n_vis + j].
         unsafe {
             matrixmultiply::sgemm(
                 n_act,
@@ -132,7 +135,12 @@ fn gemm_floor(shape: Shape, q: &[f32], k: &[f32], c: &mut [f32]) {
     }
 }
 
-fn attention_cases(name: &'static str, floor: &'static str, shape: Shape) -> [Case; 2] {
+fn attention_cases(
+    name: &'static str,
+    floor: &'static str,
+    shape: Shape,
+    heads: Heads,
+) -> [Case; 2] {
     let mut f = rng(7);
     let q: Vec<f32> = (0..shape.n_act * shape.n_heads * shape.head_dim)
         .map(|_| f())
@@ -142,20 +150,24 @@ fn attention_cases(name: &'static str, floor: &'static str, shape: Shape) -> [Ca
         .collect();
     let bytes = (q.len() + k.len()) * 4;
     let (q2, k2) = (q.clone(), k.clone());
+    let range = match heads {
+        Heads::Mean => 0..shape.n_heads,
+        Heads::One(h) => h..h + 1,
+    };
     let mut c = vec![0f32; shape.n_act * shape.n_vis];
     let floor_case = Case {
         name: floor,
         floor: None,
         bytes,
         run: Box::new(move || {
-            gemm_floor(shape, black_box(&q2), black_box(&k2), &mut c);
+            gemm_floor(shape, range.clone(), black_box(&q2), black_box(&k2), &mut c);
             black_box(&c);
         }),
     };
     let mut scratch = Scratch::new(shape.n_act, shape.n_vis);
     let mut map = vec![0f32; shape.n_vis];
     let scale = 1.0 / (shape.head_dim as f32).sqrt();
-    // Keys are transposed when k_vis arrives (see keys_case); the critical path sees them ready.
+    // Keys are prepared when k_vis arrives (see keys_case); the critical path sees them ready.
     let mut kt = vec![0f32; k.len()];
     transpose_keys(shape, &k, &mut kt).unwrap_or_else(|e| panic!("{e}"));
     let run = Box::new(move || {
@@ -164,7 +176,7 @@ fn attention_cases(name: &'static str, floor: &'static str, shape: Shape) -> [Ca
             q: black_box(&q),
             kt: black_box(&kt),
             scale,
-            heads: Heads::Mean,
+            heads,
             lse: None,
         };
         targeted_attention(&inputs, &mut scratch, &mut map).ok();
@@ -219,16 +231,20 @@ fn keys_case(name: &'static str, floor: &'static str, shape: Shape) -> [Case; 2]
     let table = RopeTable::new(d, 10_000.0, 4096).unwrap_or_else(|e| panic!("{e}"));
     let raw = tensor_bytes(shape.n_vis * shape.n_kv_heads * d, Dtype::Bf16, 9);
     let positions: Vec<i32> = (1..=shape.n_vis as i32).collect();
-    let mut k = vec![0f32; shape.n_vis * shape.n_kv_heads * d];
-    let mut kt = k.clone();
+    let mut kt = vec![0f32; shape.n_vis * shape.n_kv_heads * d];
     let floor_case = read_case(floor, raw.clone());
     let bytes = raw.len();
     let run = Box::new(move || {
-        to_f32(black_box(&raw), Dtype::Bf16, &mut k).ok();
-        table
-            .rotate(&mut k, shape.n_kv_heads, &positions, RopeStyle::HalfSplit)
-            .ok();
-        transpose_keys(shape, &k, &mut kt).ok();
+        let rope = Some((&table, RopeStyle::HalfSplit));
+        prepare_keys(
+            shape,
+            black_box(&raw),
+            Dtype::Bf16,
+            &positions,
+            rope,
+            &mut kt,
+        )
+        .ok();
         black_box(&kt);
     });
     [
@@ -408,8 +424,26 @@ pub fn cases() -> Vec<Case> {
         "attention/openvla",
         "gemm_qk/openvla",
         openvla,
+        Heads::Mean,
     ));
-    v.extend(attention_cases("attention/pi0", "gemm_qk/pi0", pi0));
+    v.extend(attention_cases(
+        "attention/openvla_head",
+        "gemm_qk/openvla_head",
+        openvla,
+        Heads::One(5),
+    ));
+    v.extend(attention_cases(
+        "attention/pi0",
+        "gemm_qk/pi0",
+        pi0,
+        Heads::Mean,
+    ));
+    v.extend(attention_cases(
+        "attention/pi0_head",
+        "gemm_qk/pi0_head",
+        pi0,
+        Heads::One(5),
+    ));
     v.push(region_case());
     v.push(decode_case("decode_probe/openvla_h1", 1, 1));
     v.push(decode_case("decode_probe/pi0_h50", 50, 5));

@@ -11,7 +11,14 @@
 //! over the visual keys: their mean over (query, head) is the vision share of the attention.
 //! M is laid out like K's rows: camera blocks, each a row-major patch grid.
 
+use ipc_schemas::{Dtype, RopeStyle};
+
+use super::convert::{to_f32, ConvertError};
+use super::rope::{RopeError, RopeTable};
 use super::scores;
+
+/// Largest head_dim [`prepare_keys`] handles (its tile lives on the stack).
+pub const MAX_HEAD_DIM: usize = 512;
 
 /// Which heads to average.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -90,6 +97,69 @@ pub fn transpose_keys(shape: Shape, k: &[f32], kt: &mut [f32]) -> Result<(), Att
                 let src = &k[(j * n_kv_heads + kv) * d + l0..(j * n_kv_heads + kv) * d + l1];
                 for (i, &x) in src.iter().enumerate() {
                     block[(l0 + i) * n_vis + j] = x;
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Why keys could not be prepared.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum PrepareError {
+    #[error(transparent)]
+    Shape(#[from] AttentionError),
+    #[error(transparent)]
+    Convert(#[from] ConvertError),
+    #[error(transparent)]
+    Rope(#[from] RopeError),
+    #[error("head_dim {0} exceeds {MAX_HEAD_DIM}")]
+    HeadDim(usize),
+}
+
+/// What `k_vis` arrival does, in one pass: widen raw K [n_vis, n_kv_heads, head_dim] of `dtype`
+/// to f32, rotate each key at its position (unless `rope` is None: already rotated), and write
+/// it transposed into `kt` [n_kv_heads, head_dim, n_vis], sixteen keys at a time.
+pub fn prepare_keys(
+    shape: Shape,
+    k: &[u8],
+    dtype: Dtype,
+    positions: &[i32],
+    rope: Option<(&RopeTable, RopeStyle)>,
+    kt: &mut [f32],
+) -> Result<(), PrepareError> {
+    const J: usize = 16;
+    let Shape {
+        n_kv_heads,
+        head_dim: d,
+        n_vis,
+        ..
+    } = shape;
+    if d > MAX_HEAD_DIM {
+        return Err(PrepareError::HeadDim(d));
+    }
+    let es = dtype.size();
+    size("k", k.len(), n_vis * n_kv_heads * d * es)?;
+    size("kt", kt.len(), n_vis * n_kv_heads * d)?;
+    size("positions", positions.len(), n_vis)?;
+    let mut tile = [0f32; J * MAX_HEAD_DIM];
+    for j0 in (0..n_vis).step_by(J) {
+        let jn = J.min(n_vis - j0);
+        for kv in 0..n_kv_heads {
+            for jj in 0..jn {
+                let j = j0 + jj;
+                let at = (j * n_kv_heads + kv) * d * es;
+                let head = &mut tile[jj * d..(jj + 1) * d];
+                to_f32(&k[at..at + d * es], dtype, head)?;
+                if let Some((table, style)) = rope {
+                    table.rotate_head(head, positions[j], style)?;
+                }
+            }
+            let block = &mut kt[kv * d * n_vis..(kv + 1) * d * n_vis];
+            for l in 0..d {
+                let dst = &mut block[l * n_vis + j0..l * n_vis + j0 + jn];
+                for (jj, o) in dst.iter_mut().enumerate() {
+                    *o = tile[jj * d + l];
                 }
             }
         }

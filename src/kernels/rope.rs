@@ -74,6 +74,53 @@ impl RopeTable {
         self.base
     }
 
+    /// Rotates one head vector (head_dim values) at position `pos` in place.
+    pub fn rotate_head(
+        &self,
+        head: &mut [f32],
+        pos: i32,
+        style: RopeStyle,
+    ) -> Result<(), RopeError> {
+        let (d, half) = (self.head_dim, self.head_dim / 2);
+        if head.len() != d {
+            return Err(RopeError::Shape {
+                got: head.len(),
+                rows: 1,
+                heads: 1,
+                head_dim: d,
+            });
+        }
+        let p = usize::try_from(pos)
+            .ok()
+            .filter(|&p| p < self.max_positions)
+            .ok_or(RopeError::Position {
+                pos,
+                max: self.max_positions,
+            })?;
+        let (cos, sin) = (
+            &self.cos[p * half..(p + 1) * half],
+            &self.sin[p * half..(p + 1) * half],
+        );
+        match style {
+            RopeStyle::HalfSplit => {
+                let (a, b) = head.split_at_mut(half);
+                for i in 0..half {
+                    let (x0, x1) = (a[i], b[i]);
+                    a[i] = x0 * cos[i] - x1 * sin[i];
+                    b[i] = x1 * cos[i] + x0 * sin[i];
+                }
+            }
+            RopeStyle::Interleaved => {
+                for (i, pair) in head.chunks_exact_mut(2).enumerate() {
+                    let (x0, x1) = (pair[0], pair[1]);
+                    pair[0] = x0 * cos[i] - x1 * sin[i];
+                    pair[1] = x1 * cos[i] + x0 * sin[i];
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// Rotates `x` ([rows, heads, head_dim], row r at `positions[r]`) in place.
     pub fn rotate(
         &self,
@@ -82,7 +129,7 @@ impl RopeTable {
         positions: &[i32],
         style: RopeStyle,
     ) -> Result<(), RopeError> {
-        let (d, half) = (self.head_dim, self.head_dim / 2);
+        let d = self.head_dim;
         let rows = positions.len();
         if x.len() != rows * heads * d {
             return Err(RopeError::Shape {
@@ -93,35 +140,8 @@ impl RopeTable {
             });
         }
         for (row, &pos) in x.chunks_exact_mut(heads * d).zip(positions) {
-            let p = usize::try_from(pos)
-                .ok()
-                .filter(|&p| p < self.max_positions)
-                .ok_or(RopeError::Position {
-                    pos,
-                    max: self.max_positions,
-                })?;
-            let (cos, sin) = (
-                &self.cos[p * half..(p + 1) * half],
-                &self.sin[p * half..(p + 1) * half],
-            );
             for head in row.chunks_exact_mut(d) {
-                match style {
-                    RopeStyle::HalfSplit => {
-                        let (a, b) = head.split_at_mut(half);
-                        for i in 0..half {
-                            let (x0, x1) = (a[i], b[i]);
-                            a[i] = x0 * cos[i] - x1 * sin[i];
-                            b[i] = x1 * cos[i] + x0 * sin[i];
-                        }
-                    }
-                    RopeStyle::Interleaved => {
-                        for (i, pair) in head.chunks_exact_mut(2).enumerate() {
-                            let (x0, x1) = (pair[0], pair[1]);
-                            pair[0] = x0 * cos[i] - x1 * sin[i];
-                            pair[1] = x1 * cos[i] + x0 * sin[i];
-                        }
-                    }
-                }
+                self.rotate_head(head, pos, style)?;
             }
         }
         Ok(())
