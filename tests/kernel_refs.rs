@@ -212,16 +212,17 @@ fn attention_matches_onnx_runtime() {
                 .rotate(&mut q, shape.n_heads, &q_pos, style)
                 .expect("rotate q");
         }
-        // Keys go through the arrival path: raw f32 bytes, rotated (unless pre-rotated) and
-        // transposed in one pass.
-        let k_bytes: Vec<u8> = k.iter().flat_map(|x| x.to_le_bytes()).collect();
-        let rope = (c["k_rotated"] != true).then_some((&table, style));
-        let mut kt = vec![0f32; k.len()];
-        prepare_keys(shape, &k_bytes, Dtype::F32, &k_pos, rope, &mut kt).expect("prepare keys");
         let heads = match c["head"].as_i64().expect("head") {
             -1 => Heads::Mean,
             h => Heads::One(h as usize),
         };
+        // Keys go through the arrival path (only the KV heads the selected heads read): raw f32 bytes, rotated (unless pre-rotated) and
+        // transposed in one pass.
+        let k_bytes: Vec<u8> = k.iter().flat_map(|x| x.to_le_bytes()).collect();
+        let rope = (c["k_rotated"] != true).then_some((&table, style));
+        let mut kt = vec![0f32; k.len()];
+        prepare_keys(shape, heads, &k_bytes, Dtype::F32, &k_pos, rope, &mut kt)
+            .expect("prepare keys");
         let lse = c["lse"].as_array().map(|_| f32s(&c["lse"]));
         let mut scratch = Scratch::new(shape.n_act, shape.n_vis);
         let mut map = vec![0f32; shape.n_vis];

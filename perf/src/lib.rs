@@ -226,18 +226,24 @@ fn rope_case(
 }
 
 /// What `k_vis` arrival costs: convert bf16 → f32, rotate, transpose for the score kernel.
-fn keys_case(name: &'static str, floor: &'static str, shape: Shape) -> [Case; 2] {
+fn keys_case(name: &'static str, floor: &'static str, shape: Shape, heads: Heads) -> [Case; 2] {
     let d = shape.head_dim;
     let table = RopeTable::new(d, 10_000.0, 4096).unwrap_or_else(|e| panic!("{e}"));
     let raw = tensor_bytes(shape.n_vis * shape.n_kv_heads * d, Dtype::Bf16, 9);
     let positions: Vec<i32> = (1..=shape.n_vis as i32).collect();
     let mut kt = vec![0f32; shape.n_vis * shape.n_kv_heads * d];
-    let floor_case = read_case(floor, raw.clone());
-    let bytes = raw.len();
+    // The floor reads the bytes the kernel reads: all of K, or one KV head's share of it.
+    let touched = match heads {
+        Heads::Mean => raw.len(),
+        Heads::One(_) => raw.len() / shape.n_kv_heads,
+    };
+    let floor_case = read_case(floor, raw[..touched].to_vec());
+    let bytes = touched;
     let run = Box::new(move || {
         let rope = Some((&table, RopeStyle::HalfSplit));
         prepare_keys(
             shape,
+            heads,
             black_box(&raw),
             Dtype::Bf16,
             &positions,
@@ -402,6 +408,13 @@ pub fn cases() -> Vec<Case> {
         "keys_prepare/openvla_bf16",
         "read/openvla_k_bf16",
         openvla,
+        Heads::Mean,
+    ));
+    v.extend(keys_case(
+        "keys_prepare/openvla_head_bf16",
+        "read/openvla_k_bf16_one_head",
+        openvla,
+        Heads::One(5),
     ));
     v.extend(rope_case(
         "rope_q/openvla_bf16",
@@ -411,7 +424,12 @@ pub fn cases() -> Vec<Case> {
         128,
         Dtype::Bf16,
     ));
-    v.extend(keys_case("keys_prepare/pi0_bf16", "read/pi0_k_bf16", pi0));
+    v.extend(keys_case(
+        "keys_prepare/pi0_bf16",
+        "read/pi0_k_bf16",
+        pi0,
+        Heads::Mean,
+    ));
     v.extend(rope_case(
         "rope_q/pi0_bf16",
         "read/pi0_q_bf16",

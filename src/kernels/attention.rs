@@ -119,9 +119,48 @@ pub enum PrepareError {
 
 /// What `k_vis` arrival does, in one pass: widen raw K [n_vis, n_kv_heads, head_dim] of `dtype`
 /// to f32, rotate each key at its position (unless `rope` is None: already rotated), and write
-/// it transposed into `kt` [n_kv_heads, head_dim, n_vis], sixteen keys at a time.
+/// it transposed into `kt` [n_kv_heads, head_dim, n_vis], sixteen keys at a time. Only the KV
+/// heads that `heads` reads are prepared (one, once a head is selected); the rest of `kt` is
+/// left as it was. Compiled for the baseline target and with AVX2 + FMA, chosen at run time.
 pub fn prepare_keys(
     shape: Shape,
+    heads: Heads,
+    k: &[u8],
+    dtype: Dtype,
+    positions: &[i32],
+    rope: Option<(&RopeTable, RopeStyle)>,
+    kt: &mut [f32],
+) -> Result<(), PrepareError> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU supports AVX2 and FMA (checked just above), the only requirement
+            // of calling a function compiled with those target features.
+            return unsafe { prepare_keys_avx2(shape, heads, k, dtype, positions, rope, kt) };
+        }
+    }
+    prepare_keys_body(shape, heads, k, dtype, positions, rope, kt)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn prepare_keys_avx2(
+    shape: Shape,
+    heads: Heads,
+    k: &[u8],
+    dtype: Dtype,
+    positions: &[i32],
+    rope: Option<(&RopeTable, RopeStyle)>,
+    kt: &mut [f32],
+) -> Result<(), PrepareError> {
+    prepare_keys_body(shape, heads, k, dtype, positions, rope, kt)
+}
+
+#[inline(always)]
+fn prepare_keys_body(
+    shape: Shape,
+    heads: Heads,
     k: &[u8],
     dtype: Dtype,
     positions: &[i32],
@@ -130,11 +169,24 @@ pub fn prepare_keys(
 ) -> Result<(), PrepareError> {
     const J: usize = 16;
     let Shape {
+        n_heads,
         n_kv_heads,
         head_dim: d,
         n_vis,
         ..
     } = shape;
+    if n_kv_heads == 0 || n_heads % n_kv_heads != 0 {
+        return Err(AttentionError::Groups {
+            n_heads,
+            n_kv_heads,
+        }
+        .into());
+    }
+    let kv_heads = match heads {
+        Heads::Mean => 0..n_kv_heads,
+        Heads::One(h) if h < n_heads => h / (n_heads / n_kv_heads)..h / (n_heads / n_kv_heads) + 1,
+        Heads::One(head) => return Err(AttentionError::Head { head, n_heads }.into()),
+    };
     if d > MAX_HEAD_DIM {
         return Err(PrepareError::HeadDim(d));
     }
@@ -145,7 +197,7 @@ pub fn prepare_keys(
     let mut tile = [0f32; J * MAX_HEAD_DIM];
     for j0 in (0..n_vis).step_by(J) {
         let jn = J.min(n_vis - j0);
-        for kv in 0..n_kv_heads {
+        for kv in kv_heads.clone() {
             for jj in 0..jn {
                 let j = j0 + jj;
                 let at = (j * n_kv_heads + kv) * d * es;

@@ -33,6 +33,7 @@ pub enum ConvertError {
 }
 
 /// Converts `bytes` (exactly `out.len()` elements of `dtype`) into `out`.
+#[inline(always)]
 pub fn to_f32(bytes: &[u8], dtype: Dtype, out: &mut [f32]) -> Result<(), ConvertError> {
     if bytes.len() != out.len() * dtype.size() {
         return Err(ConvertError::Size {
@@ -64,10 +65,12 @@ pub fn to_f32(bytes: &[u8], dtype: Dtype, out: &mut [f32]) -> Result<(), Convert
     Ok(())
 }
 
-/// Adds the elements of `bytes` (`acc.len()` elements of `dtype`) to `acc`. Compiled for the
-/// baseline target and with AVX2, chosen at run time.
-pub fn accumulate(bytes: &[u8], dtype: Dtype, acc: &mut [f32]) -> Result<(), ConvertError> {
-    if bytes.len() != acc.len() * dtype.size() {
+/// Adds every row of `bytes` — whole rows of `acc.len()` elements of `dtype` — to `acc`.
+/// Four rows go per pass over `acc`, and the loop is compiled for the baseline target and with
+/// AVX2, chosen at run time.
+pub fn accumulate_rows(bytes: &[u8], dtype: Dtype, acc: &mut [f32]) -> Result<(), ConvertError> {
+    let row = acc.len() * dtype.size();
+    if row == 0 || !bytes.len().is_multiple_of(row) {
         return Err(ConvertError::Size {
             dtype,
             got: bytes.len(),
@@ -94,36 +97,47 @@ fn accumulate_avx2(bytes: &[u8], dtype: Dtype, acc: &mut [f32]) {
 }
 
 #[inline(always)]
+fn sum_rows<T: Copy>(src: &[T], acc: &mut [f32], widen: impl Fn(T) -> f32) {
+    let dim = acc.len();
+    let mut quads = src.chunks_exact(4 * dim);
+    for q in &mut quads {
+        let (r0, rest) = q.split_at(dim);
+        let (r1, rest) = rest.split_at(dim);
+        let (r2, r3) = rest.split_at(dim);
+        for ((((a, &x0), &x1), &x2), &x3) in acc.iter_mut().zip(r0).zip(r1).zip(r2).zip(r3) {
+            *a += (widen(x0) + widen(x1)) + (widen(x2) + widen(x3));
+        }
+    }
+    for r in quads.remainder().chunks_exact(dim) {
+        for (a, &x) in acc.iter_mut().zip(r) {
+            *a += widen(x);
+        }
+    }
+}
+
+#[inline(always)]
 fn accumulate_body(bytes: &[u8], dtype: Dtype, acc: &mut [f32]) {
     match dtype {
         Dtype::F32 => match bytemuck::try_cast_slice::<u8, f32>(bytes) {
-            Ok(src) => acc.iter_mut().zip(src).for_each(|(a, s)| *a += s),
-            Err(_) => acc
-                .iter_mut()
-                .zip(bytes.chunks_exact(4))
-                .for_each(|(a, b)| *a += f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+            Ok(src) => sum_rows(src, acc, |x| x),
+            Err(_) => sum_rows(
+                bytemuck::cast_slice::<u8, [u8; 4]>(bytes),
+                acc,
+                f32::from_le_bytes,
+            ),
         },
-        Dtype::F16 | Dtype::Bf16 => {
-            let widen = if dtype == Dtype::F16 {
-                f16_to_f32
-            } else {
-                bf16_to_f32
-            };
-            match bytemuck::try_cast_slice::<u8, u16>(bytes) {
-                Ok(src) if dtype == Dtype::F16 => acc
-                    .iter_mut()
-                    .zip(src)
-                    .for_each(|(a, &h)| *a += f16_to_f32(h)),
-                Ok(src) => acc
-                    .iter_mut()
-                    .zip(src)
-                    .for_each(|(a, &h)| *a += bf16_to_f32(h)),
-                Err(_) => acc
-                    .iter_mut()
-                    .zip(bytes.chunks_exact(2))
-                    .for_each(|(a, b)| *a += widen(u16::from_le_bytes([b[0], b[1]]))),
-            }
-        }
+        Dtype::F16 => match bytemuck::try_cast_slice::<u8, u16>(bytes) {
+            Ok(src) => sum_rows(src, acc, f16_to_f32),
+            Err(_) => sum_rows(bytemuck::cast_slice::<u8, [u8; 2]>(bytes), acc, |b| {
+                f16_to_f32(u16::from_le_bytes(b))
+            }),
+        },
+        Dtype::Bf16 => match bytemuck::try_cast_slice::<u8, u16>(bytes) {
+            Ok(src) => sum_rows(src, acc, bf16_to_f32),
+            Err(_) => sum_rows(bytemuck::cast_slice::<u8, [u8; 2]>(bytes), acc, |b| {
+                bf16_to_f32(u16::from_le_bytes(b))
+            }),
+        },
     }
 }
 

@@ -5,7 +5,7 @@ use core::ops::Range;
 
 use ipc_schemas::Dtype;
 
-use super::convert::{accumulate, ConvertError};
+use super::convert::{accumulate_rows, ConvertError};
 
 /// Why pooling could not run.
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
@@ -64,9 +64,11 @@ pub fn mean_pool(
     }
     out.fill(0.0);
     let row_bytes = dim * dtype.size();
-    for row in data[range.start * row_bytes..range.end * row_bytes].chunks_exact(row_bytes) {
-        accumulate(row, dtype, out)?;
-    }
+    accumulate_rows(
+        &data[range.start * row_bytes..range.end * row_bytes],
+        dtype,
+        out,
+    )?;
     let inv = 1.0 / (range.end - range.start) as f32;
     out.iter_mut().for_each(|v| *v *= inv);
     Ok(())

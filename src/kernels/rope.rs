@@ -75,6 +75,7 @@ impl RopeTable {
     }
 
     /// Rotates one head vector (head_dim values) at position `pos` in place.
+    #[inline(always)]
     pub fn rotate_head(
         &self,
         head: &mut [f32],
