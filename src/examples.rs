@@ -400,24 +400,10 @@ pub fn example(signal: Signal, source: Source, seed: u64) -> RawFrame {
 }
 
 fn example_context(source: Source, seed: u64) -> RawFrame {
-    let mut dec = ActionDecoding {
-        action_dim: 7,
-        action_space: ActionSpace::DeltaEe.into(),
-        rotation_repr: RotationRepr::EulerXyz.into(),
-        delta_frame: DeltaFrame::Base.into(),
-        translation_scale_m: 0.01,
-        rotation_scale_rad: 0.1,
-        gripper_index: 6,
-        gripper_threshold: 0.5,
-        gripper_sign: 1.0,
-        translation_index: 0,
-        rotation_index: 3,
-        ..Default::default()
-    };
+    let mut dec = libero_decoding(DeltaFrame::Base, 0.5);
     for i in 0..7 {
         dec.low[i] = -1.0 + 0.01 * i as f32;
         dec.high[i] = 1.0 + 0.01 * i as f32;
-        dec.unnormalize_mask[i] = u8::from(i < 6);
     }
     let camera = |index: u32, mount: CameraMount, rows: u32| CameraInfo {
         camera_index: index,
@@ -460,6 +446,59 @@ fn example_context(source: Source, seed: u64) -> RawFrame {
         mask_bytes: 6,
     };
     frame(&h, vec![0, 1, 0, 0, 1, 1])
+}
+
+/// A LIBERO-style decoding block: 7 dims (x y z, Euler x y z, gripper), bounds [−1, 1]
+/// un-normalised except the gripper, 1 cm and 0.1 rad per unit, the gripper closed above
+/// `threshold`.
+pub fn libero_decoding(delta_frame: DeltaFrame, threshold: f32) -> ActionDecoding {
+    let mut dec = ActionDecoding {
+        action_dim: 7,
+        action_space: ActionSpace::DeltaEe.into(),
+        rotation_repr: RotationRepr::EulerXyz.into(),
+        delta_frame: delta_frame.into(),
+        translation_scale_m: 0.01,
+        rotation_scale_rad: 0.1,
+        gripper_index: 6,
+        gripper_threshold: threshold,
+        gripper_sign: 1.0,
+        translation_index: 0,
+        rotation_index: 3,
+        ..Default::default()
+    };
+    for i in 0..7 {
+        dec.low[i] = -1.0;
+        dec.high[i] = 1.0;
+        dec.unnormalize_mask[i] = u8::from(i < 6);
+    }
+    dec
+}
+
+/// A 256 × 256 camera 1 m above the base origin looking straight down (its z axis is the
+/// base's −z), feeding a 224 × 224 model input of 16 × 16 patches of 14 px through `affine`.
+pub fn overhead_camera(affine: [f32; 6]) -> (CameraInfo, Pose) {
+    let cam = CameraInfo {
+        convention: CameraConvention::OpenCv.into(),
+        mount: CameraMount::Static.into(),
+        image_width: 256,
+        image_height: 256,
+        model_width: 224,
+        model_height: 224,
+        patch_size: 14,
+        grid_rows: 16,
+        grid_cols: 16,
+        fx: 200.0,
+        fy: 200.0,
+        cx: 128.0,
+        cy: 128.0,
+        affine,
+        ..Default::default()
+    };
+    let pose = Pose {
+        position: [0.0, 0.0, 1.0],
+        quat_xyzw: [1.0, 0.0, 0.0, 0.0],
+    };
+    (cam, pose)
 }
 
 /// Applies `corruption` to an example frame of a VLA signal (`hidden`, `k_vis`, `q_act`,

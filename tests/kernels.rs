@@ -5,6 +5,7 @@
 
 use ipc_schemas::*;
 use proptest::prelude::*;
+use vigil::examples::{libero_decoding, overhead_camera};
 use vigil::kernels::attention::{
     targeted_attention, transpose_keys, AttentionError, Heads, Inputs, Scratch, Shape,
 };
@@ -266,34 +267,9 @@ fn attention_edge_cases() {
     assert!(RopeTable::new(3, 10000.0, 8).is_err());
 }
 
-fn camera() -> (CameraInfo, Pose) {
-    let cam = CameraInfo {
-        camera_index: 0,
-        image_width: 256,
-        image_height: 256,
-        model_width: 224,
-        model_height: 224,
-        patch_size: 14,
-        grid_rows: 16,
-        grid_cols: 16,
-        fx: 200.0,
-        fy: 200.0,
-        cx: 128.0,
-        cy: 128.0,
-        affine: [0.875, 0.0, 0.0, 0.0, 0.875, 0.0],
-        ..Default::default()
-    };
-    // Looking down the base z axis from 1 m above the origin: camera z = −base z.
-    let pose = Pose {
-        position: [0.0, 0.0, 1.0],
-        quat_xyzw: [1.0, 0.0, 0.0, 0.0],
-    };
-    (cam, pose)
-}
-
 #[test]
 fn projection_region_and_scores() {
-    let (cam, pose) = camera();
+    let (cam, pose) = overhead_camera([0.875, 0.0, 0.0, 0.0, 0.875, 0.0]);
     let p = project([0.0, 0.0, 0.0], &cam, &pose).expect("visible");
     assert_eq!(p.pixel, [128.0, 128.0]);
     assert_eq!(p.patch, (8, 8));
@@ -346,32 +322,9 @@ fn projection_region_and_scores() {
     );
 }
 
-fn libero_block() -> ActionDecoding {
-    let mut dec = ActionDecoding {
-        action_dim: 7,
-        action_space: ActionSpace::DeltaEe.into(),
-        rotation_repr: RotationRepr::EulerXyz.into(),
-        delta_frame: DeltaFrame::Base.into(),
-        translation_scale_m: 0.01,
-        rotation_scale_rad: 0.1,
-        gripper_index: 6,
-        gripper_threshold: 0.0,
-        gripper_sign: 1.0,
-        translation_index: 0,
-        rotation_index: 3,
-        ..Default::default()
-    };
-    for i in 0..7 {
-        dec.low[i] = -1.0;
-        dec.high[i] = 1.0;
-        dec.unnormalize_mask[i] = u8::from(i < 6);
-    }
-    dec
-}
-
 #[test]
 fn probe_distance_by_phase() {
-    let dec = libero_block();
+    let dec = libero_decoding(DeltaFrame::Base, 0.0);
     // Two rows moving +x 1 cm each, gripper open; then a closing row.
     let raw = [
         1.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0,

@@ -3,46 +3,15 @@
 //! iceoryx2 0.10 (`loan_slice` creates a reference-counted sample state on the heap). vigil's
 //! own code on that path adds nothing; the test pins both figures so a regression shows.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-
 use ipc_schemas::validate::validate_hidden;
 use ipc_schemas::*;
 use vigil::ipc::{create_node, IpcEnv, SignalPublisher, SignalSubscriber};
 
-struct Counting;
-
-static COUNTING: AtomicBool = AtomicBool::new(false);
-static ALLOCS: AtomicU64 = AtomicU64::new(0);
-
-fn allocs() -> u64 {
-    ALLOCS.load(Ordering::SeqCst)
-}
-
-// SAFETY: forwards every call unchanged to the system allocator; it only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-        }
-        // SAFETY: same contract as ours, passed through.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as ours, passed through.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-        }
-        // SAFETY: same contract as ours, passed through.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
+#[path = "common/counting.rs"]
+mod counting;
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: counting::Counting = counting::Counting;
 
 #[test]
 fn send_receive_and_validate_do_not_allocate_in_steady_state() {
@@ -78,7 +47,7 @@ fn send_receive_and_validate_do_not_allocate_in_steady_state() {
 
     let mut step = |i: u64| -> (u64, u64) {
         header.common.step = i;
-        let a0 = allocs();
+        let a0 = counting::allocs();
         publisher
             .send_with(&header, dim as usize * 4, |p| {
                 for (j, b) in p.chunks_exact_mut(4).enumerate() {
@@ -86,14 +55,14 @@ fn send_receive_and_validate_do_not_allocate_in_steady_state() {
                 }
             })
             .expect("send");
-        let a1 = allocs();
+        let a1 = counting::allocs();
         let w = subscriber.drain_events();
         assert!(w.sent >= 1);
         let sample = subscriber.receive().expect("receive").expect("a sample");
         assert_eq!(sample.user_header().common.step, i);
         validate_hidden(sample.user_header(), sample.payload(), &limits, &expect).expect("valid");
         drop(sample);
-        (a1 - a0, allocs() - a1)
+        (a1 - a0, counting::allocs() - a1)
     };
     let (mut warm_send, mut warm_receive) = (0, 0);
     for i in 0..20 {
@@ -101,7 +70,7 @@ fn send_receive_and_validate_do_not_allocate_in_steady_state() {
         warm_send += s;
         warm_receive += r;
     }
-    COUNTING.store(true, Ordering::SeqCst);
+    counting::count(true);
     let steps = 2000u64;
     let (mut send_allocs, mut receive_allocs) = (0, 0);
     for i in 20..20 + steps {
@@ -109,7 +78,7 @@ fn send_receive_and_validate_do_not_allocate_in_steady_state() {
         send_allocs += s;
         receive_allocs += r;
     }
-    COUNTING.store(false, Ordering::SeqCst);
+    counting::count(false);
     assert_eq!(
         (warm_send, warm_receive),
         (0, 0),

@@ -2,10 +2,8 @@
 //! preparation, query rotation, attention, projection, region scores, decoding and the probe
 //! distance — counted with a counting global allocator over many steps.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-
 use ipc_schemas::*;
+use vigil::examples::{libero_decoding, overhead_camera};
 use vigil::kernels::attention::{prepare_keys, targeted_attention, Heads, Inputs, Scratch, Shape};
 use vigil::kernels::camera::{consistency, project, region_by_radius, CameraMap};
 use vigil::kernels::convert::to_f32;
@@ -13,35 +11,11 @@ use vigil::kernels::decode::{chunk_motion, decode_chunk, probe_distance};
 use vigil::kernels::pool::mean_pool;
 use vigil::kernels::rope::RopeTable;
 
-struct Counting;
-
-static COUNTING: AtomicBool = AtomicBool::new(false);
-static ALLOCS: AtomicU64 = AtomicU64::new(0);
-
-// SAFETY: forwards every call unchanged to the system allocator; it only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-        }
-        // SAFETY: same contract as ours, passed through.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as ours, passed through.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-        }
-        // SAFETY: same contract as ours, passed through.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
+#[path = "common/counting.rs"]
+mod counting;
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: counting::Counting = counting::Counting;
 
 #[test]
 fn a_monitor_step_of_kernels_does_not_allocate() {
@@ -84,39 +58,8 @@ fn a_monitor_step_of_kernels_does_not_allocate() {
     let mut scratch = Scratch::new(7, 256);
     let mut map = vec![0f32; 256];
     let mut mask = [0u8; 256];
-    let cam = CameraInfo {
-        image_width: 256,
-        image_height: 256,
-        model_width: 224,
-        model_height: 224,
-        patch_size: 14,
-        grid_rows: 16,
-        grid_cols: 16,
-        fx: 200.0,
-        fy: 200.0,
-        cx: 128.0,
-        cy: 128.0,
-        affine: [-0.875, 0.0, 224.0, 0.0, -0.875, 224.0],
-        ..Default::default()
-    };
-    let pose = Pose {
-        position: [0.0, 0.0, 1.0],
-        quat_xyzw: [1.0, 0.0, 0.0, 0.0],
-    };
-    let mut dec = ActionDecoding {
-        action_dim: 7,
-        rotation_repr: RotationRepr::EulerXyz.into(),
-        delta_frame: DeltaFrame::Ee.into(),
-        translation_scale_m: 0.01,
-        rotation_scale_rad: 0.1,
-        gripper_index: 6,
-        gripper_sign: 1.0,
-        rotation_index: 3,
-        ..Default::default()
-    };
-    for i in 0..7 {
-        (dec.low[i], dec.high[i], dec.unnormalize_mask[i]) = (-1.0, 1.0, u8::from(i < 6));
-    }
+    let (cam, pose) = overhead_camera([-0.875, 0.0, 224.0, 0.0, -0.875, 224.0]);
+    let dec = libero_decoding(DeltaFrame::Ee, 0.0);
     let raw_chunk = [0.3f32, -0.1, 0.05, 0.0, 0.0, 0.0, -1.0];
     let mut decoded = [0f32; 7];
 
@@ -160,11 +103,11 @@ fn a_monitor_step_of_kernels_does_not_allocate() {
         assert!(s.c_t > 0.0 && d.is_finite());
     };
     step(Heads::Mean);
-    COUNTING.store(true, Ordering::SeqCst);
+    counting::count(true);
     for _ in 0..5 {
         step(Heads::Mean);
         step(Heads::One(5));
     }
-    COUNTING.store(false, Ordering::SeqCst);
-    assert_eq!(ALLOCS.load(Ordering::SeqCst), 0);
+    counting::count(false);
+    assert_eq!(counting::allocs(), 0);
 }

@@ -7,6 +7,7 @@
 use std::hint::black_box;
 
 use ipc_schemas::*;
+use vigil::examples::{libero_decoding, overhead_camera};
 use vigil::kernels::attention::{
     prepare_keys, targeted_attention, transpose_keys, Heads, Inputs, Scratch, Shape,
 };
@@ -15,6 +16,9 @@ use vigil::kernels::convert::to_f32;
 use vigil::kernels::decode::{chunk_motion, decode_chunk, probe_distance};
 use vigil::kernels::pool::mean_pool;
 use vigil::kernels::rope::RopeTable;
+
+/// LIBERO's model input: the 256 px image scaled to 224 and rotated by 180°.
+const LIBERO_AFFINE: [f32; 6] = [-0.875, 0.0, 224.0, 0.0, -0.875, 224.0];
 
 /// One benchmark: a name, the floor it is compared with, and the work of one call.
 pub struct Case {
@@ -264,33 +268,8 @@ fn keys_case(name: &'static str, floor: &'static str, shape: Shape, heads: Heads
     ]
 }
 
-fn openvla_camera() -> (CameraInfo, Pose) {
-    let cam = CameraInfo {
-        image_width: 256,
-        image_height: 256,
-        model_width: 224,
-        model_height: 224,
-        patch_size: 14,
-        grid_rows: 16,
-        grid_cols: 16,
-        fx: 200.0,
-        fy: 200.0,
-        cx: 128.0,
-        cy: 128.0,
-        affine: [-0.875, 0.0, 224.0, 0.0, -0.875, 224.0],
-        ..Default::default()
-    };
-    (
-        cam,
-        Pose {
-            position: [0.0, 0.0, 1.0],
-            quat_xyzw: [1.0, 0.0, 0.0, 0.0],
-        },
-    )
-}
-
 fn region_case() -> Case {
-    let (cam, pose) = openvla_camera();
+    let (cam, pose) = overhead_camera(LIBERO_AFFINE);
     let mut f = rng(11);
     let map: Vec<f32> = (0..256).map(|_| f().abs() / 128.0).collect();
     let mut mask = [0u8; 256];
@@ -313,31 +292,8 @@ fn region_case() -> Case {
     }
 }
 
-fn libero_block() -> ActionDecoding {
-    let mut dec = ActionDecoding {
-        action_dim: 7,
-        action_space: ActionSpace::DeltaEe.into(),
-        rotation_repr: RotationRepr::EulerXyz.into(),
-        delta_frame: DeltaFrame::Ee.into(),
-        translation_scale_m: 0.01,
-        rotation_scale_rad: 0.1,
-        gripper_index: 6,
-        gripper_threshold: 0.0,
-        gripper_sign: 1.0,
-        translation_index: 0,
-        rotation_index: 3,
-        ..Default::default()
-    };
-    for i in 0..7 {
-        dec.low[i] = -1.0;
-        dec.high[i] = 1.0;
-        dec.unnormalize_mask[i] = u8::from(i < 6);
-    }
-    dec
-}
-
 fn decode_case(name: &'static str, rows: usize, exec: usize) -> Case {
-    let dec = libero_block();
+    let dec = libero_decoding(DeltaFrame::Ee, 0.0);
     let mut f = rng(5);
     let raw: Vec<f32> = (0..rows * 7).map(|_| f()).collect();
     let mut out = vec![0f32; rows * 7];
