@@ -7,6 +7,7 @@
 
 pub mod clock;
 pub mod examples;
+pub mod inspect;
 pub mod ipc;
 pub mod kernels;
 pub mod logging;

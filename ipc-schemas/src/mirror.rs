@@ -347,3 +347,76 @@ pub fn layout_json() -> String {
     o.push('}');
     o
 }
+
+/// Renders a header's raw bytes as JSON, field by field from the layout tables, for tools that
+/// show any frame (`vigil inspect`). Floats that JSON cannot hold are the strings `"inf"`,
+/// `"-inf"`, `"nan"`. `None` when the type name is unknown or the bytes are short.
+pub fn header_json(type_name: &str, bytes: &[u8]) -> Option<String> {
+    let all = structs();
+    let s = all.iter().find(|s| s.type_name == type_name)?;
+    let mut out = String::new();
+    render_struct(&all, s, bytes, &mut out)?;
+    Some(out)
+}
+
+fn render_struct(all: &[StructInfo], s: &StructInfo, bytes: &[u8], out: &mut String) -> Option<()> {
+    if bytes.len() < s.size {
+        return None;
+    }
+    out.push('{');
+    for (i, f) in s.fields.iter().enumerate() {
+        if i > 0 {
+            out.push(',');
+        }
+        let _ = write!(out, "\"{}\":", f.name);
+        render_value(all, &f.rust_type, &bytes[f.offset..f.offset + f.size], out)?;
+    }
+    out.push('}');
+    Some(())
+}
+
+fn render_value(all: &[StructInfo], ty: &str, bytes: &[u8], out: &mut String) -> Option<()> {
+    if let Some(inner) = ty.strip_prefix('[').and_then(|t| t.strip_suffix(']')) {
+        let (elem, n) = inner.rsplit_once("; ")?;
+        let n: usize = n.parse().ok()?;
+        let size = bytes.len().checked_div(n)?;
+        out.push('[');
+        for i in 0..n {
+            if i > 0 {
+                out.push(',');
+            }
+            render_value(all, elem, &bytes[i * size..(i + 1) * size], out)?;
+        }
+        out.push(']');
+        return Some(());
+    }
+    let float = |v: f64, out: &mut String| {
+        if v.is_finite() {
+            let _ = write!(out, "{v}");
+        } else {
+            let _ = write!(
+                out,
+                "\"{}\"",
+                if v.is_nan() {
+                    "nan"
+                } else if v > 0.0 {
+                    "inf"
+                } else {
+                    "-inf"
+                }
+            );
+        }
+    };
+    match ty {
+        "u8" => write!(out, "{}", bytes.first()?).ok()?,
+        "u16" => write!(out, "{}", u16::from_le_bytes(bytes.try_into().ok()?)).ok()?,
+        "u32" => write!(out, "{}", u32::from_le_bytes(bytes.try_into().ok()?)).ok()?,
+        "u64" => write!(out, "{}", u64::from_le_bytes(bytes.try_into().ok()?)).ok()?,
+        "i32" => write!(out, "{}", i32::from_le_bytes(bytes.try_into().ok()?)).ok()?,
+        "i64" => write!(out, "{}", i64::from_le_bytes(bytes.try_into().ok()?)).ok()?,
+        "f32" => float(f64::from(f32::from_le_bytes(bytes.try_into().ok()?)), out),
+        "f64" => float(f64::from_le_bytes(bytes.try_into().ok()?), out),
+        name => render_struct(all, all.iter().find(|s| s.name == name)?, bytes, out)?,
+    }
+    Some(())
+}

@@ -225,6 +225,44 @@ pub fn service_name(
     Ok(name)
 }
 
+/// The parts of a contract service name.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct NameParts<'a> {
+    pub prefix: &'a str,
+    pub robot: &'a str,
+    /// `None` for robot-wide services.
+    pub source: Option<Source>,
+    pub signal: Signal,
+    pub layer: Option<u32>,
+}
+
+/// Splits a service name built by [`service_name`]; `None` for any other name.
+pub fn parse_service_name(name: &str) -> Option<NameParts<'_>> {
+    let mut parts = name.split('/');
+    let (prefix, robot, segment, signal) =
+        (parts.next()?, parts.next()?, parts.next()?, parts.next()?);
+    let layer = parts
+        .next()
+        .map(|l| l.parse::<u32>().ok())
+        .map_or(Some(None), |l| l.map(Some))?;
+    if parts.next().is_some() {
+        return None;
+    }
+    let signal = Signal::from_name(signal)?;
+    let source = match segment {
+        SHARED_SEGMENT => None,
+        s => Some(Source::from_name(s).filter(|s| *s != Source::None)?),
+    };
+    let parsed = NameParts {
+        prefix,
+        robot,
+        source,
+        signal,
+        layer,
+    };
+    (service_name(prefix, robot, source, signal, layer).ok()? == name).then_some(parsed)
+}
+
 /// The publish-subscribe port factory of a signal.
 pub type PubSubFactory<H> = ps_factory::PortFactory<ipc::Service, [u8], H>;
 /// The event port factory of a signal.

@@ -280,3 +280,63 @@ fn signal_qos_is_one_publisher_except_stats_and_history_only_where_latched() {
         assert_eq!(Signal::from_name(s.as_str()), Some(s));
     }
 }
+
+#[test]
+fn headers_render_as_json_field_by_field() {
+    let mut h = MonitorHeader {
+        common: Common::new(Source::Base, 3, 9, 1),
+        d_t: f32::INFINITY,
+        p_hat: [0.5, -0.25, 1.0],
+        phase: Phase::Grasp.into(),
+        ..Default::default()
+    };
+    h.compute_ns[3] = 7000;
+    let text = mirror::header_json(MonitorHeader::TYPE_NAME, bytemuck::bytes_of(&h)).expect("json");
+    let v: Value = serde_json::from_str(&text).expect("valid json");
+    assert_eq!(v["common"]["step"], 9);
+    assert_eq!(v["common"]["schema_version"], SCHEMA_VERSION);
+    assert_eq!(v["d_t"], "inf");
+    assert_eq!(v["p_hat"][1], -0.25);
+    assert_eq!(v["compute_ns"][3], 7000);
+    let ctx = ContextHeader::default();
+    let text =
+        mirror::header_json(ContextHeader::TYPE_NAME, bytemuck::bytes_of(&ctx)).expect("json");
+    let v: Value = serde_json::from_str(&text).expect("valid json");
+    assert_eq!(v["cameras"].as_array().expect("cameras").len(), 4);
+    assert_eq!(
+        v["cameras"][2]["pose"]["quat_xyzw"]
+            .as_array()
+            .expect("quat")
+            .len(),
+        4
+    );
+    assert!(mirror::header_json("vigil::Nope/v1", &[0; 8]).is_none());
+    assert!(mirror::header_json(MonitorHeader::TYPE_NAME, &[0; 8]).is_none());
+}
+
+#[test]
+fn service_names_parse_back() {
+    use service::parse_service_name;
+    for &sig in Signal::ALL {
+        let source = (sig.scope() == Scope::PerSource).then_some(Source::Strong);
+        let layer = sig.layered().then_some(12);
+        let name = service_name("vigil", "arm", source, sig, layer).expect("name");
+        let p = parse_service_name(&name).expect("parses");
+        assert_eq!(
+            (p.prefix, p.robot, p.source, p.signal, p.layer),
+            ("vigil", "arm", source, sig, layer)
+        );
+    }
+    for bad in [
+        "vigil/arm/base/hidden",
+        "vigil/arm/base/action/3",
+        "vigil/arm/shared/action",
+        "vigil/arm/none/action",
+        "a/b/base/hidden/x",
+        "a/b/base/nope",
+        "a/b/c/d/e/f",
+        "vigil/arm/base/hidden/08",
+    ] {
+        assert!(parse_service_name(bad).is_none(), "{bad}");
+    }
+}

@@ -7,7 +7,6 @@ use core::time::Duration;
 use std::collections::BTreeMap;
 
 use clap::{Args, Subcommand};
-use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use ipc_schemas::validate::validate_raw;
@@ -332,29 +331,12 @@ fn echo(a: &EchoArgs) -> Result<(), Failure> {
 }
 
 fn nodes(a: &NodesArgs) -> Result<(), Failure> {
-    let config = IpcEnv::from_env().config()?;
-    let mut rows = Vec::new();
-    Node::<ipc::Service>::list(&config, |state| {
-        let (kind, id, details) = match &state {
-            NodeState::Alive(v) => ("alive", format!("{:?}", v.id()), v.details().clone()),
-            NodeState::Dead(v) => ("dead", format!("{:?}", v.id()), v.details().clone()),
-            NodeState::Inaccessible(id) => ("inaccessible", format!("{id:?}"), None),
-            NodeState::Undefined(id) => ("undefined", format!("{id:?}"), None),
-        };
-        let name = details.as_ref().map(|d| d.name().to_string());
-        rows.push(json!({"state": kind, "id": id, "name": name}));
-        CallbackProgression::Continue
-    })
-    .map_err(|e| anyhow::anyhow!("cannot list nodes: {e:?}"))?;
+    let rows = vigil::inspect::nodes(&IpcEnv::from_env().config()?)?;
     if a.json {
-        emit(&json!(rows));
+        emit(&serde_json::to_value(&rows)?);
     } else {
         for r in &rows {
-            println!(
-                "{:<13} {}",
-                r["state"].as_str().unwrap_or(""),
-                r["name"].as_str().unwrap_or("-")
-            );
+            println!("{:<13} {}", r.state, r.name.as_deref().unwrap_or("-"));
         }
     }
     Ok(())

@@ -1,0 +1,191 @@
+//! `vigil inspect`: like `ros2 topic hz` and `echo` for vigil — the live services of a robot
+//! and their nodes, per-service rate, payload size, last header and rejected frames by reason.
+//! It samples for `--duration` seconds (or until SIGINT/SIGTERM), then prints a summary.
+
+use core::time::Duration;
+use std::time::Instant;
+
+use clap::Args as ClapArgs;
+use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
+use serde_json::json;
+use vigil::clock::monotonic_ns;
+use vigil::inspect::{discover, nodes, ServiceInfo, Tally};
+use vigil::ipc::{create_node, IpcEnv};
+use vigil::tap::{open_subscriber, AnySubscriber};
+
+use super::emit;
+use crate::Failure;
+
+#[derive(ClapArgs, Debug)]
+pub struct Args {
+    /// First segment of the service names to inspect.
+    #[arg(long, default_value = "vigil")]
+    pub prefix: String,
+    /// Robot to inspect; every robot under the prefix when omitted.
+    #[arg(long)]
+    pub robot: Option<String>,
+    /// Seconds to sample before printing the summary (0: until SIGINT/SIGTERM).
+    #[arg(long, default_value_t = 0.0)]
+    pub duration: f64,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Services are looked up again this often, so late publishers are picked up.
+const ROUND: Duration = Duration::from_millis(500);
+
+pub fn run(a: &Args) -> Result<(), Failure> {
+    let env = IpcEnv::from_env();
+    let config = env.config()?;
+    let node = create_node("vigil-inspect", &env)?.node;
+    let started = Instant::now();
+    let until = (a.duration > 0.0).then(|| Duration::from_secs_f64(a.duration));
+    let (mut infos, mut subs, mut tallies): (
+        Vec<ServiceInfo>,
+        Vec<Box<dyn AnySubscriber>>,
+        Vec<Tally>,
+    ) = Default::default();
+    let mut skipped: Vec<ServiceInfo> = Vec::new();
+    let mut stop = false;
+    while !stop {
+        for info in discover(&config, &a.prefix, a.robot.as_deref())? {
+            if infos.iter().chain(&skipped).any(|i| i.name == info.name) {
+                continue;
+            }
+            if !info.compatible {
+                skipped.push(info);
+                continue;
+            }
+            match open_subscriber(&node, info.signal, &info.name) {
+                Ok(s) => {
+                    subs.push(s);
+                    tallies.push(Tally::default());
+                    infos.push(info);
+                }
+                Err(e) => {
+                    vigil::log!(
+                        vigil::logging::Level::Warn,
+                        "vigil-inspect",
+                        "skipping {}: {e}",
+                        info.name
+                    );
+                    skipped.push(info);
+                }
+            }
+        }
+        let left = until.map(|u| u.saturating_sub(started.elapsed()));
+        let round = left.map_or(ROUND, |l| l.min(ROUND));
+        if subs.is_empty() {
+            stop = node.wait(round).is_err() || left.is_some_and(|l| l <= round);
+            continue;
+        }
+        let waitset = WaitSetBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<ipc::Service>()
+            .map_err(|e| anyhow::anyhow!("cannot create a WaitSet: {e:?}"))?;
+        let mut guards = Vec::with_capacity(subs.len());
+        for s in &subs {
+            guards.push(
+                waitset
+                    .attach_notification(s.listener())
+                    .map_err(|e| anyhow::anyhow!("cannot attach {}: {e:?}", s.service()))?,
+            );
+        }
+        let round_start = Instant::now();
+        while let Some(remaining) = round.checked_sub(round_start.elapsed()) {
+            let result = waitset.wait_and_process_once_with_timeout(
+                |id| {
+                    for ((s, g), (tally, info)) in
+                        subs.iter().zip(&guards).zip(tallies.iter_mut().zip(&infos))
+                    {
+                        if id.has_event_from(g) {
+                            s.drain_events();
+                            let _ = s.update_connections();
+                            let _ = s.drain(&mut |header, payload| {
+                                tally.add(info.signal, info.source, header, payload, monotonic_ns())
+                            });
+                        }
+                    }
+                    CallbackProgression::Continue
+                },
+                remaining,
+            );
+            match result {
+                Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => {
+                    stop = true;
+                    break;
+                }
+                Ok(_) => {}
+                Err(e) => return Err(anyhow::anyhow!("WaitSet failed: {e:?}").into()),
+            }
+        }
+        if until.is_some_and(|u| started.elapsed() >= u) {
+            stop = true;
+        }
+    }
+    report(a, started.elapsed(), &config, &infos, &tallies, &skipped)
+}
+
+fn report(
+    a: &Args,
+    elapsed: Duration,
+    config: &Config,
+    infos: &[ServiceInfo],
+    tallies: &[Tally],
+    skipped: &[ServiceInfo],
+) -> Result<(), Failure> {
+    let nodes = nodes(config)?;
+    let services: Vec<_> = infos
+        .iter()
+        .zip(tallies)
+        .map(|(i, t)| {
+            let header = (!t.last_header.is_empty())
+                .then(|| ipc_schemas::mirror::header_json(&i.header_type, &t.last_header))
+                .flatten()
+                .and_then(|h| serde_json::from_str::<serde_json::Value>(&h).ok());
+            json!({
+                "name": i.name, "robot": i.robot, "signal": i.signal.as_str(),
+                "source": i.source.map(|s| s.as_str()), "layer": i.layer,
+                "header_type": i.header_type, "nodes": i.nodes,
+                "frames": t.frames, "rate_hz": t.rate_hz(),
+                "payload_bytes_last": t.payload_last, "payload_bytes_mean": t.payload_mean(),
+                "rejected": t.rejected, "last_header": header,
+            })
+        })
+        .collect();
+    let incompatible: Vec<_> = skipped.iter().map(|i| json!({"name": i.name, "header_type": i.header_type, "expected": i.signal.header_type_name()})).collect();
+    if a.json {
+        emit(
+            &json!({"event": "summary", "duration_s": elapsed.as_secs_f64(), "nodes": nodes, "services": services, "skipped": incompatible}),
+        );
+        return Ok(());
+    }
+    println!("nodes ({}):", nodes.len());
+    for n in &nodes {
+        println!("  {:<13} {}", n.state, n.name.as_deref().unwrap_or("-"));
+    }
+    println!(
+        "\n{:<44} {:>8} {:>9} {:>10}  rejected",
+        "service", "frames", "rate Hz", "payload B"
+    );
+    for s in &services {
+        let rate = s["rate_hz"]
+            .as_f64()
+            .map_or("-".to_string(), |r| format!("{r:.1}"));
+        let (frames, bytes) = (s["frames"].to_string(), s["payload_bytes_last"].to_string());
+        let name = s["name"].as_str().unwrap_or("");
+        println!(
+            "{name:<44} {frames:>8} {rate:>9} {bytes:>10}  {}",
+            s["rejected"]
+        );
+    }
+    for s in &incompatible {
+        println!(
+            "skipped {} (header {}, expected {})",
+            s["name"], s["header_type"], s["expected"]
+        );
+    }
+    Ok(())
+}
