@@ -11,6 +11,7 @@ pub mod inspect;
 pub mod ipc;
 pub mod kernels;
 pub mod logging;
+pub mod policy;
 pub mod tap;
 
 pub use ipc_schemas as schemas;

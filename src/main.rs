@@ -32,6 +32,9 @@ enum Command {
     /// Low-level IPC tools: publish, receive and list frames and nodes.
     #[command(subcommand)]
     Ipc(cmd::ipc::IpcCommand),
+    /// Policy files: check one.
+    #[command(subcommand)]
+    Policy(cmd::policy::PolicyCommand),
     /// Run vigil end to end as separate processes and print a summary (for now: a
     /// publisher/subscriber round trip of every signal).
     Demo(cmd::demo::Args),
@@ -75,6 +78,7 @@ fn main() -> ExitCode {
         Command::Schema(args) => cmd::schema::run(&args),
         Command::Inspect(args) => cmd::inspect::run(&args),
         Command::Ipc(c) => cmd::ipc::run(c),
+        Command::Policy(c) => cmd::policy::run(c),
         Command::Demo(args) => cmd::demo::run(&args),
     };
     match result {

@@ -3,6 +3,7 @@
 pub mod demo;
 pub mod inspect;
 pub mod ipc;
+pub mod policy;
 pub mod schema;
 
 use clap::Args;
