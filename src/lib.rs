@@ -12,6 +12,7 @@ pub mod ipc;
 pub mod kernels;
 pub mod logging;
 pub mod policy;
+pub mod sim;
 pub mod tap;
 
 pub use ipc_schemas as schemas;

@@ -82,6 +82,28 @@ impl RopeTable {
         pos: i32,
         style: RopeStyle,
     ) -> Result<(), RopeError> {
+        self.turn(head, pos, style, 1.0)
+    }
+
+    /// Undoes [`Self::rotate_head`]: rotates by −θ (e.g. to publish vectors that should *become*
+    /// given ones once a receiver rotates them).
+    pub fn unrotate_head(
+        &self,
+        head: &mut [f32],
+        pos: i32,
+        style: RopeStyle,
+    ) -> Result<(), RopeError> {
+        self.turn(head, pos, style, -1.0)
+    }
+
+    #[inline(always)]
+    fn turn(
+        &self,
+        head: &mut [f32],
+        pos: i32,
+        style: RopeStyle,
+        sign: f32,
+    ) -> Result<(), RopeError> {
         let (d, half) = (self.head_dim, self.head_dim / 2);
         if head.len() != d {
             return Err(RopeError::Shape {
@@ -106,16 +128,16 @@ impl RopeTable {
             RopeStyle::HalfSplit => {
                 let (a, b) = head.split_at_mut(half);
                 for i in 0..half {
-                    let (x0, x1) = (a[i], b[i]);
-                    a[i] = x0 * cos[i] - x1 * sin[i];
-                    b[i] = x1 * cos[i] + x0 * sin[i];
+                    let (x0, x1, s) = (a[i], b[i], sign * sin[i]);
+                    a[i] = x0 * cos[i] - x1 * s;
+                    b[i] = x1 * cos[i] + x0 * s;
                 }
             }
             RopeStyle::Interleaved => {
                 for (i, pair) in head.chunks_exact_mut(2).enumerate() {
-                    let (x0, x1) = (pair[0], pair[1]);
-                    pair[0] = x0 * cos[i] - x1 * sin[i];
-                    pair[1] = x1 * cos[i] + x0 * sin[i];
+                    let (x0, x1, s) = (pair[0], pair[1], sign * sin[i]);
+                    pair[0] = x0 * cos[i] - x1 * s;
+                    pair[1] = x1 * cos[i] + x0 * s;
                 }
             }
         }

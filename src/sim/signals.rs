@@ -1,0 +1,678 @@
+//! The frames a simulated step publishes, built from the world and the policy's intent without
+//! ever copying a label into a signal a monitor reads.
+//!
+//! - Hidden states: h_ℓ = W2_ℓ tanh(W1_ℓ s + b_ℓ) + σ √(D/64) n, with s the world features (the
+//!   believed object's position, tool, gripper, phase, progress, a distractor, the task) and
+//!   W1, W2, b a fixed random map per layer (the same for every run); full tensors add a fixed
+//!   per-token offset, and their mean over all tokens is the pooled state.
+//! - Keys and queries: random in every layer and head, except that in the informative layer and
+//!   head the keys of the patches around the attended object (projected with the project's own
+//!   camera kernel) and the emitting queries share a direction, so softmax mass lands there
+//!   *after* RoPE at the published positions (the vectors are un-rotated before publishing).
+//! - Actions: each row moves the tool toward the action goal at the policy's speed, in
+//!   normalised units for the context's LIBERO decoding, plus noise; the gripper opens or closes.
+
+use ipc_schemas::*;
+
+use super::profile::Profile;
+use super::world::{Episode, Intent, Rng, World};
+use super::{difficulty::Difficulty, dist};
+use crate::examples::libero_decoding;
+use crate::kernels::camera::project;
+use crate::kernels::geometry::{add, quat_rotate, sub};
+use crate::kernels::rope::RopeTable;
+
+/// Metres per normalised translation unit in the simulator's decoding block.
+pub const TRANSLATION_SCALE_M: f32 = 0.02;
+/// The tool points down: a half turn about the base x axis.
+pub const TOOL_DOWN: [f32; 4] = [1.0, 0.0, 0.0, 0.0];
+const FEATURES: usize = 16;
+const MAP_HIDDEN: usize = 64;
+/// How far into tanh's curve the map's first layer reaches (1: mildly non-linear).
+const MAP_GAIN: f32 = 1.0;
+
+/// The fixed random map from world features to one layer's hidden state.
+#[derive(Clone, Debug)]
+struct HiddenMap {
+    w1: Vec<f32>,
+    b1: Vec<f32>,
+    w2: Vec<f32>,
+    /// Mean of the fixed per-token offsets (what pooling over all tokens adds).
+    offset_mean: Vec<f32>,
+}
+
+impl HiddenMap {
+    fn new(profile: &str, layer: u32, dim: usize) -> HiddenMap {
+        let mut r = Rng::new(&[
+            0x005E_ED0F_u64,
+            xxhash_rust::xxh3::xxh3_64(profile.as_bytes()),
+            u64::from(layer),
+        ]);
+        let w1 = (0..MAP_HIDDEN * FEATURES)
+            .map(|_| MAP_GAIN * r.normal() / (FEATURES as f32).sqrt())
+            .collect();
+        let b1 = (0..MAP_HIDDEN).map(|_| r.normal()).collect();
+        let w2 = (0..dim * MAP_HIDDEN)
+            .map(|_| r.normal() / (MAP_HIDDEN as f32).sqrt())
+            .collect();
+        let offset_mean = (0..dim).map(|_| 0.1 * r.normal()).collect();
+        HiddenMap {
+            w1,
+            b1,
+            w2,
+            offset_mean,
+        }
+    }
+
+    fn apply(&self, s: &[f32; FEATURES], out: &mut [f32]) {
+        let mut z = [0f32; MAP_HIDDEN];
+        for (j, zj) in z.iter_mut().enumerate() {
+            let w = &self.w1[j * FEATURES..(j + 1) * FEATURES];
+            *zj = (w.iter().zip(s).map(|(a, b)| a * b).sum::<f32>() + self.b1[j]).tanh();
+        }
+        for (i, o) in out.iter_mut().enumerate() {
+            let w = &self.w2[i * MAP_HIDDEN..(i + 1) * MAP_HIDDEN];
+            *o = w.iter().zip(&z).map(|(a, b)| a * b).sum::<f32>() + self.offset_mean[i];
+        }
+    }
+}
+
+/// One camera's geometry as published in `context`, and its mount.
+#[derive(Clone, Debug)]
+pub struct Camera {
+    pub info: CameraInfo,
+    /// First row of this camera's patches in the visual-key block.
+    pub first_vis: usize,
+}
+
+/// The simulated VLA of one profile and role.
+#[derive(Clone, Debug)]
+pub struct Generator {
+    pub profile: Profile,
+    pub difficulty: Difficulty,
+    pub seed: u64,
+    pub strong: bool,
+    pub cameras: Vec<Camera>,
+    pub decoding: ActionDecoding,
+    rope: RopeTable,
+    maps: Vec<(u32, HiddenMap)>,
+}
+
+/// Which draw of a step: a re-run with a fresh observation or sampling gets new noise.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Draw {
+    pub attempt: u32,
+    pub fresh_observation: bool,
+    pub sampling: bool,
+    pub sampling_seed: u64,
+}
+
+impl Draw {
+    /// The first, greedy attempt.
+    pub const FIRST: Draw = Draw {
+        attempt: 0,
+        fresh_observation: false,
+        sampling: false,
+        sampling_seed: 0,
+    };
+
+    fn observation(&self) -> u64 {
+        if self.fresh_observation {
+            u64::from(self.attempt)
+        } else {
+            0
+        }
+    }
+}
+
+/// Raw frames of one step, in publishing order.
+#[derive(Clone, Debug)]
+pub struct StepFrames {
+    pub hidden: Vec<(HiddenHeader, Vec<u8>)>,
+    pub k_vis: Vec<(KVisHeader, Vec<u8>)>,
+    pub q_act: Vec<(QActHeader, Vec<u8>)>,
+    pub action: (ActionHeader, Vec<u8>),
+    /// Executed rows as base-frame translations and gripper commands, for the world.
+    pub moves: Vec<([f32; 3], bool)>,
+    pub truth: TruthHeader,
+    pub intent: Intent,
+}
+
+fn f32_bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+fn look_at_quat(eye: [f32; 3], target: [f32; 3]) -> [f32; 4] {
+    let n = |v: [f32; 3]| {
+        let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+        [v[0] / l, v[1] / l, v[2] / l]
+    };
+    let cross = |a: [f32; 3], b: [f32; 3]| {
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
+    };
+    let f = n(sub(target, eye));
+    let r = n(cross(f, [0.0, 0.0, 1.0]));
+    let d = cross(f, r);
+    // Columns r, d, f of R = T_base←cam rotation; to a quaternion (Shepperd).
+    let m = [[r[0], d[0], f[0]], [r[1], d[1], f[1]], [r[2], d[2], f[2]]];
+    let t = m[0][0] + m[1][1] + m[2][2];
+    let q = if t > 0.0 {
+        let s = (t + 1.0).sqrt() * 2.0;
+        [
+            (m[2][1] - m[1][2]) / s,
+            (m[0][2] - m[2][0]) / s,
+            (m[1][0] - m[0][1]) / s,
+            0.25 * s,
+        ]
+    } else if m[0][0] > m[1][1] && m[0][0] > m[2][2] {
+        let s = (1.0 + m[0][0] - m[1][1] - m[2][2]).sqrt() * 2.0;
+        [
+            0.25 * s,
+            (m[0][1] + m[1][0]) / s,
+            (m[0][2] + m[2][0]) / s,
+            (m[2][1] - m[1][2]) / s,
+        ]
+    } else if m[1][1] > m[2][2] {
+        let s = (1.0 + m[1][1] - m[0][0] - m[2][2]).sqrt() * 2.0;
+        [
+            (m[0][1] + m[1][0]) / s,
+            0.25 * s,
+            (m[1][2] + m[2][1]) / s,
+            (m[0][2] - m[2][0]) / s,
+        ]
+    } else {
+        let s = (1.0 + m[2][2] - m[0][0] - m[1][1]).sqrt() * 2.0;
+        [
+            (m[0][2] + m[2][0]) / s,
+            (m[1][2] + m[2][1]) / s,
+            0.25 * s,
+            (m[1][0] - m[0][1]) / s,
+        ]
+    };
+    let l = q.iter().map(|x| x * x).sum::<f32>().sqrt();
+    [q[0] / l, q[1] / l, q[2] / l, q[3] / l]
+}
+
+/// `model_id` of the simulator's frames of `layer` (0 for `action`).
+pub fn sim_model_id(profile: &str, layer: u32) -> u64 {
+    hash::model_id(&format!("vigil-sim-{profile}"), layer, "mean")
+}
+
+impl Generator {
+    pub fn new(
+        profile: Profile,
+        difficulty: Difficulty,
+        seed: u64,
+        strong: bool,
+    ) -> Result<Generator, crate::kernels::rope::RopeError> {
+        let rope = RopeTable::new(profile.head_dim, 10_000.0, profile.n_tokens() + 8)?;
+        let maps = profile
+            .hidden_layers
+            .iter()
+            .map(|&l| (l, HiddenMap::new(profile.name, l, profile.hidden_dim)))
+            .collect();
+        let mut cameras = Vec::new();
+        let mut first_vis = 0;
+        let mut first_token = 1;
+        for c in &profile.cameras {
+            let g = c.grid();
+            let pose = match c.mount {
+                CameraMount::Static => Pose {
+                    position: c.position,
+                    quat_xyzw: look_at_quat(c.position, c.look_at),
+                },
+                CameraMount::Wrist => Pose {
+                    position: c.position,
+                    quat_xyzw: [0.0, 0.0, 0.0, 1.0],
+                },
+            };
+            let f = c.image as f32 * 0.9;
+            let info = CameraInfo {
+                camera_index: c.index,
+                mount: c.mount.into(),
+                convention: CameraConvention::OpenCv.into(),
+                image_width: c.image,
+                image_height: c.image,
+                model_width: c.image,
+                model_height: c.image,
+                patch_size: c.patch,
+                first_token,
+                grid_rows: g,
+                grid_cols: g,
+                fx: f,
+                fy: f,
+                cx: c.image as f32 / 2.0,
+                cy: c.image as f32 / 2.0,
+                affine: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+                pose,
+                ..Default::default()
+            };
+            cameras.push(Camera { info, first_vis });
+            first_vis += (g * g) as usize;
+            first_token += g * g;
+        }
+        let mut decoding = libero_decoding(DeltaFrame::Base, 0.0);
+        decoding.translation_scale_m = TRANSLATION_SCALE_M;
+        Ok(Generator {
+            profile,
+            difficulty,
+            seed,
+            strong,
+            cameras,
+            decoding,
+            rope,
+            maps,
+        })
+    }
+
+    pub fn source(&self) -> Source {
+        if self.strong {
+            Source::Strong
+        } else {
+            Source::Base
+        }
+    }
+
+    fn common(
+        &self,
+        ep: &Episode,
+        world: &World,
+        draw: Draw,
+        layer: u32,
+        t_capture_ns: u64,
+    ) -> Common {
+        let mut c = Common::new(self.source(), ep.episode, world.step, draw.attempt);
+        c.model_id = sim_model_id(self.profile.name, layer);
+        c.t_capture_ns = t_capture_ns;
+        c
+    }
+
+    /// The base-frame pose of camera `i` with the tool at `tool`.
+    pub fn camera_pose(&self, i: usize, tool: [f32; 3]) -> Pose {
+        let info = &self.cameras[i].info;
+        if info.mount == u32::from(CameraMount::Wrist) {
+            let position = add(tool, quat_rotate(TOOL_DOWN, info.pose.position));
+            Pose {
+                position,
+                quat_xyzw: TOOL_DOWN,
+            }
+        } else {
+            info.pose
+        }
+    }
+
+    fn features(ep: &Episode, world: &World, intent: &Intent) -> [f32; FEATURES] {
+        let b = world.objects[intent.belief].position;
+        let d = world.objects[ep.distractor].position;
+        let angle = ep.task_id as f32 * 0.7;
+        let phase = world.phase as u32;
+        // Positions centred on the table and scaled to about unit spread.
+        let (x, y) = (|v: f32| (v - 0.5) / 0.15, |v: f32| v / 0.15);
+        [
+            x(b[0]),
+            y(b[1]),
+            x(world.tool[0]),
+            y(world.tool[1]),
+            (world.tool[2] - 0.15) / 0.1,
+            f32::from(u8::from(world.gripper_closed)),
+            f32::from(u8::from(world.held.is_some())),
+            f32::from(u8::from(phase == 1)),
+            f32::from(u8::from(phase == 2)),
+            f32::from(u8::from(phase == 3)),
+            (world.step as f32 / 30.0).min(3.0),
+            x(d[0]),
+            y(d[1]),
+            angle.cos(),
+            angle.sin(),
+            1.0,
+        ]
+    }
+
+    /// Every frame of the step `world.step` of `ep`, for `draw`.
+    pub fn step(&self, ep: &Episode, world: &World, draw: Draw, t_capture_ns: u64) -> StepFrames {
+        let p = &self.profile;
+        let intent = super::world::intent(ep, world);
+        let key = |purpose: u64| {
+            Rng::new(&[
+                self.seed,
+                ep.episode,
+                world.step,
+                draw.observation(),
+                purpose,
+                u64::from(self.strong),
+            ])
+        };
+        let s = Self::features(ep, world, &intent);
+
+        let mut hidden = Vec::new();
+        let mut noise = key(10);
+        for (layer, map) in &self.maps {
+            let mut h = vec![0f32; p.hidden_dim];
+            map.apply(&s, &mut h);
+            let sigma = self.difficulty.hidden_noise * (p.hidden_dim as f32 / 64.0).sqrt();
+            h.iter_mut().for_each(|v| *v += sigma * noise.normal());
+            let header = HiddenHeader {
+                common: self.common(ep, world, draw, *layer, t_capture_ns),
+                layer: *layer,
+                dtype: Dtype::F32.into(),
+                n_tokens: 1,
+                dim: p.hidden_dim as u32,
+                visual: TokenRange {
+                    start: 1,
+                    end: 1 + p.n_vis() as u32,
+                },
+                text: TokenRange {
+                    start: 1 + p.n_vis() as u32,
+                    end: (1 + p.n_vis() + p.prompt_tokens) as u32,
+                },
+                action: TokenRange {
+                    start: (1 + p.n_vis() + p.prompt_tokens) as u32,
+                    end: p.n_tokens() as u32,
+                },
+                pooled: 1,
+                pooled_range: TokenRange {
+                    start: 0,
+                    end: p.n_tokens() as u32,
+                },
+                ..Default::default()
+            };
+            hidden.push((header, f32_bytes(&h)));
+        }
+
+        let attended = self.attended_patches(world.objects[intent.attended].position, world.tool);
+        let (mut k_vis, mut q_act) = (Vec::new(), Vec::new());
+        let mut dir = Rng::new(&[self.seed, ep.episode, 3]);
+        let u: Vec<f32> = {
+            let v: Vec<f32> = (0..p.head_dim).map(|_| dir.normal()).collect();
+            let n = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+            v.into_iter().map(|x| x / n).collect()
+        };
+        for &layer in &p.attention_layers {
+            let informative = layer == p.informative_layer;
+            let (k, q) = self.qk(informative, &attended, &u, &mut key(20 + u64::from(layer)));
+            let k_bytes = f32_bytes(&k);
+            let mut header = KVisHeader {
+                common: self.common(ep, world, draw, layer, t_capture_ns),
+                layer,
+                dtype: Dtype::F32.into(),
+                n_kv_heads: p.n_kv_heads as u32,
+                head_dim: p.head_dim as u32,
+                n_vis: p.n_vis() as u32,
+                n_cameras: self.cameras.len() as u32,
+                rope_style: RopeStyle::HalfSplit.into(),
+                rope_base: self.rope.base(),
+                k_offset: 0,
+                k_bytes: k_bytes.len() as u64,
+                pos_offset: k_bytes.len() as u64,
+                pos_bytes: (p.n_vis() * 4) as u64,
+                ..Default::default()
+            };
+            for (i, c) in self.cameras.iter().enumerate() {
+                header.cameras[i] = CameraTokens {
+                    camera_index: c.info.camera_index,
+                    first_vis: c.first_vis as u32,
+                    grid_rows: c.info.grid_rows,
+                    grid_cols: c.info.grid_cols,
+                };
+            }
+            let mut payload = k_bytes;
+            payload.extend(p.key_positions().iter().flat_map(|x| x.to_le_bytes()));
+            k_vis.push((header, payload));
+            let q_bytes = f32_bytes(&q);
+            let qh = QActHeader {
+                common: self.common(ep, world, draw, layer, t_capture_ns),
+                layer,
+                dtype: Dtype::F32.into(),
+                n_heads: p.n_heads as u32,
+                head_dim: p.head_dim as u32,
+                n_act: p.n_act() as u32,
+                rope_style: RopeStyle::HalfSplit.into(),
+                rope_base: self.rope.base(),
+                softmax_scale: 1.0 / (p.head_dim as f32).sqrt(),
+                q_offset: 0,
+                q_bytes: q_bytes.len() as u64,
+                pos_offset: q_bytes.len() as u64,
+                pos_bytes: (p.n_act() * 4) as u64,
+                ..Default::default()
+            };
+            let mut payload = q_bytes;
+            payload.extend(p.query_positions().iter().flat_map(|x| x.to_le_bytes()));
+            q_act.push((qh, payload));
+        }
+
+        let (raw, moves) = self.actions(ep, world, &intent, draw, &mut key(30));
+        let action = ActionHeader {
+            common: self.common(ep, world, draw, 0, t_capture_ns),
+            chunk_len: p.chunk_len as u32,
+            exec_horizon: p.exec_horizon as u32,
+            action_dim: p.action_dim as u32,
+            action_space: ActionSpace::DeltaEe.into(),
+            dtype: Dtype::F32.into(),
+            control_period_ns: p.control_period_ns,
+            actions_offset: 0,
+            actions_bytes: (raw.len() * 4) as u64,
+            ..Default::default()
+        };
+        let mut tc = Common::new(self.source(), ep.episode, world.step, draw.attempt);
+        tc.t_capture_ns = t_capture_ns;
+        let truth = TruthHeader {
+            common: tc,
+            failure_mode: ep.failure.into(),
+            phase: world.phase.into(),
+            target_object: world.objects[ep.target].id,
+            attended_object: world.objects[intent.attended].id,
+            attention_layer: p.informative_layer,
+            attention_head: p.informative_head as u32,
+            target: world.objects[ep.target].position,
+            intent: intent.goal,
+        };
+        StepFrames {
+            hidden,
+            k_vis,
+            q_act,
+            action: (action, f32_bytes(&raw)),
+            moves,
+            truth,
+            intent,
+        }
+    }
+
+    /// Visual-key rows near where `point` projects, in every camera that sees it.
+    fn attended_patches(&self, point: [f32; 3], tool: [f32; 3]) -> Vec<usize> {
+        let mut rows = Vec::new();
+        for (i, c) in self.cameras.iter().enumerate() {
+            let Ok(pr) = project(point, &c.info, &self.camera_pose(i, tool)) else {
+                continue;
+            };
+            let g = c.info.grid_rows as i64;
+            for dr in -1i64..=1 {
+                for dc in -1i64..=1 {
+                    let (r, col) = (pr.patch.0 as i64 + dr, pr.patch.1 as i64 + dc);
+                    if (0..g).contains(&r) && (0..g).contains(&col) {
+                        rows.push(c.first_vis + (r * g + col) as usize);
+                    }
+                }
+            }
+        }
+        rows
+    }
+
+    /// Keys [n_vis, n_kv, d] and emitting queries [n_act, n_heads, d], un-rotated so that
+    /// rotating them at the published positions gives the constructed vectors.
+    fn qk(
+        &self,
+        informative: bool,
+        attended: &[usize],
+        u: &[f32],
+        r: &mut Rng,
+    ) -> (Vec<f32>, Vec<f32>) {
+        let p = &self.profile;
+        let d = p.head_dim;
+        let gain = self.difficulty.attention_gain * (d as f32).powf(0.25);
+        let head = p.informative_head;
+        let kv_head = head / (p.n_heads / p.n_kv_heads);
+        let mut k: Vec<f32> = (0..p.n_vis() * p.n_kv_heads * d)
+            .map(|_| 0.5 * r.normal())
+            .collect();
+        let mut q: Vec<f32> = (0..p.n_act() * p.n_heads * d).map(|_| r.normal()).collect();
+        if informative {
+            for &j in attended {
+                let row =
+                    &mut k[(j * p.n_kv_heads + kv_head) * d..(j * p.n_kv_heads + kv_head + 1) * d];
+                row.iter_mut().zip(u).for_each(|(x, ui)| *x += gain * ui);
+            }
+            for a in 0..p.n_act() {
+                let row = &mut q[(a * p.n_heads + head) * d..(a * p.n_heads + head + 1) * d];
+                row.iter_mut()
+                    .zip(u)
+                    .for_each(|(x, ui)| *x = gain * ui + 0.3 * *x);
+            }
+        }
+        let style = RopeStyle::HalfSplit;
+        for (j, &pos) in p.key_positions().iter().enumerate() {
+            for h in 0..p.n_kv_heads {
+                let _ = self.rope.unrotate_head(
+                    &mut k[(j * p.n_kv_heads + h) * d..(j * p.n_kv_heads + h + 1) * d],
+                    pos,
+                    style,
+                );
+            }
+        }
+        for (a, &pos) in p.query_positions().iter().enumerate() {
+            for h in 0..p.n_heads {
+                let _ = self.rope.unrotate_head(
+                    &mut q[(a * p.n_heads + h) * d..(a * p.n_heads + h + 1) * d],
+                    pos,
+                    style,
+                );
+            }
+        }
+        (k, q)
+    }
+
+    /// Raw chunk [H, 7] and the executed rows' motion.
+    fn actions(
+        &self,
+        ep: &Episode,
+        world: &World,
+        intent: &Intent,
+        draw: Draw,
+        r: &mut Rng,
+    ) -> (Vec<f32>, Vec<([f32; 3], bool)>) {
+        let p = &self.profile;
+        let dt = p.control_period_ns as f32 * 1e-9;
+        let fast = if ep.failure == FailureMode::UnsafeSpeed {
+            self.difficulty.unsafe_speed_factor
+        } else {
+            1.0
+        };
+        let v = self.difficulty.speed_m_s * dt * fast;
+        let mut sampling = Rng::new(&[draw.sampling_seed, ep.episode, world.step, 31]);
+        let mut raw = Vec::with_capacity(p.chunk_len * p.action_dim);
+        let mut tool = world.tool;
+        let mut closed = world.gripper_closed;
+        let mut moves = Vec::new();
+        for row in 0..p.chunk_len {
+            let to = sub(intent.goal, tool);
+            let n = dist(intent.goal, tool);
+            let step = if n > 1e-9 {
+                [
+                    to[0] / n * n.min(v),
+                    to[1] / n * n.min(v),
+                    to[2] / n * n.min(v),
+                ]
+            } else {
+                [0.0; 3]
+            };
+            closed = closed || world.held.is_some() || dist(tool, intent.goal) < 0.015;
+            let mut x = [0f32; 7];
+            for i in 0..3 {
+                x[i] = step[i] / TRANSLATION_SCALE_M + self.difficulty.action_noise * r.normal();
+                if draw.sampling {
+                    x[i] += self.difficulty.sampling_noise * sampling.normal();
+                }
+            }
+            for xi in x.iter_mut().take(6).skip(3) {
+                *xi = self.difficulty.action_noise * r.normal();
+            }
+            x[6] = if closed { 1.0 } else { -1.0 };
+            x.iter_mut()
+                .take(6)
+                .for_each(|xi| *xi = xi.clamp(-1.0, 1.0));
+            let delta = [
+                x[0] * TRANSLATION_SCALE_M,
+                x[1] * TRANSLATION_SCALE_M,
+                x[2] * TRANSLATION_SCALE_M,
+            ];
+            tool = add(tool, delta);
+            if row < p.exec_horizon {
+                moves.push((delta, closed));
+            }
+            raw.extend_from_slice(&x);
+        }
+        (raw, moves)
+    }
+
+    /// The `context` frame: decoding, cameras, object boxes.
+    pub fn context(&self, ep: &Episode, t_capture_ns: u64) -> ContextHeader {
+        let mut c = Common::new(self.source(), ep.episode, 0, 0);
+        c.t_capture_ns = t_capture_ns;
+        let mut h = ContextHeader {
+            common: c,
+            decoding: self.decoding,
+            n_cameras: self.cameras.len() as u32,
+            n_objects: ep.objects.len().min(MAX_OBJECTS) as u32,
+            ..Default::default()
+        };
+        for (i, cam) in self.cameras.iter().enumerate() {
+            h.cameras[i] = cam.info;
+        }
+        for (i, o) in ep.objects.iter().take(MAX_OBJECTS).enumerate() {
+            let kind = if i == ep.target {
+                ObjectKind::Target
+            } else if o.id == super::world::RESTRICTED_ID {
+                ObjectKind::Restricted
+            } else {
+                ObjectKind::Object
+            };
+            h.objects[i] = ObjectBox {
+                object_id: o.id,
+                kind: kind.into(),
+                center: o.position,
+                half_extent: [0.02, 0.02, 0.02],
+            };
+        }
+        h
+    }
+
+    /// The robot controller's state for `world`.
+    pub fn robot_state(&self, world: &World, t_ns: u64) -> RobotStateHeader {
+        let mut c = Common::new(Source::None, 0, 0, 0);
+        c.t_capture_ns = t_ns;
+        let mut h = RobotStateHeader {
+            common: c,
+            t_state_ns: t_ns,
+            ee_pose: Pose {
+                position: world.tool,
+                quat_xyzw: TOOL_DOWN,
+            },
+            gripper: if world.gripper_closed { 0.0 } else { 0.08 },
+            gripper_closed: u32::from(world.gripper_closed),
+            ..Default::default()
+        };
+        let mut n = 0;
+        for (i, cam) in self.cameras.iter().enumerate() {
+            if cam.info.mount == u32::from(CameraMount::Wrist) && n < MAX_CAMERAS {
+                h.wrist_camera_index[n] = cam.info.camera_index;
+                h.wrist_poses[n] = self.camera_pose(i, world.tool);
+                n += 1;
+            }
+        }
+        h.n_wrist = n as u32;
+        h
+    }
+}
