@@ -151,10 +151,11 @@ impl Tally {
         }
     }
 
-    /// Frames per second between the first and the last frame.
+    /// Frames per second between the first and the last frame (from three frames on: two
+    /// frames may be a kept history sample and its successor, microseconds apart).
     pub fn rate_hz(&self) -> Option<f64> {
         match (self.first_ns, self.last_ns) {
-            (Some(a), Some(b)) if b > a && self.frames > 1 => {
+            (Some(a), Some(b)) if b > a && self.frames > 2 => {
                 Some((self.frames - 1) as f64 * 1e9 / (b - a) as f64)
             }
             _ => None,

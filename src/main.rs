@@ -27,6 +27,8 @@ struct Cli {
 enum Command {
     /// Print the shared-memory contract: layouts, codes and services.
     Schema(cmd::schema::Args),
+    /// The simulated VLA, robot and operator (or the stronger model with --role strong).
+    Sim(cmd::sim::Args),
     /// Live services of a robot: rates, payload sizes, last headers, rejected frames.
     Inspect(cmd::inspect::Args),
     /// Low-level IPC tools: publish, receive and list frames and nodes.
@@ -76,6 +78,7 @@ fn main() -> ExitCode {
     });
     let result = match cli.command {
         Command::Schema(args) => cmd::schema::run(&args),
+        Command::Sim(args) => cmd::sim::run(&args),
         Command::Inspect(args) => cmd::inspect::run(&args),
         Command::Ipc(c) => cmd::ipc::run(c),
         Command::Policy(c) => cmd::policy::run(c),

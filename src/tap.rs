@@ -72,8 +72,9 @@ pub trait AnySubscriber {
     fn listener(&self) -> &iceoryx2::port::listener::Listener<ipc::Service>;
     fn drain_events(&self) -> Wakeups;
     fn update_connections(&self) -> Result<(), ReceiveError>;
-    /// Calls `f(header bytes, payload)` for every pending sample, in place; returns the count.
-    fn drain(&self, f: &mut dyn FnMut(&[u8], &[u8])) -> Result<usize, ReceiveError>;
+    /// Calls `f(header bytes, payload)` for pending samples, in place, at most `max` of them (a
+    /// consumer slower than its publisher must not spin here forever); returns the count.
+    fn drain(&self, max: usize, f: &mut dyn FnMut(&[u8], &[u8])) -> Result<usize, ReceiveError>;
 }
 
 /// Errors of the erased ports.
@@ -122,9 +123,10 @@ impl<H: SignalHeader> AnySubscriber for SignalSubscriber<H> {
     fn update_connections(&self) -> Result<(), ReceiveError> {
         SignalSubscriber::update_connections(self)
     }
-    fn drain(&self, f: &mut dyn FnMut(&[u8], &[u8])) -> Result<usize, ReceiveError> {
+    fn drain(&self, max: usize, f: &mut dyn FnMut(&[u8], &[u8])) -> Result<usize, ReceiveError> {
         let mut n = 0;
-        while let Some(sample) = self.receive()? {
+        while n < max {
+            let Some(sample) = self.receive()? else { break };
             f(bytemuck::bytes_of(sample.user_header()), sample.payload());
             n += 1;
         }

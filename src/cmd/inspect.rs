@@ -17,6 +17,9 @@ use vigil::tap::{open_subscriber, AnySubscriber};
 use super::emit;
 use crate::Failure;
 
+/// Most samples taken from one service per wake-up; the rest wait for the next one.
+const DRAIN_MAX: usize = 16;
+
 #[derive(ClapArgs, Debug)]
 pub struct Args {
     /// First segment of the service names to inspect.
@@ -103,7 +106,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
                         if id.has_event_from(g) {
                             s.drain_events();
                             let _ = s.update_connections();
-                            let _ = s.drain(&mut |header, payload| {
+                            let _ = s.drain(DRAIN_MAX, &mut |header, payload| {
                                 tally.add(info.signal, info.source, header, payload, monotonic_ns())
                             });
                         }

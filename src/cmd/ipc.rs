@@ -20,6 +20,9 @@ use vigil::tap::{self, FrameRecord};
 use super::{emit, targets, LiveArgs};
 use crate::Failure;
 
+/// Most samples taken from one service per wake-up; the rest wait for the next one.
+const DRAIN_MAX: usize = 16;
+
 #[derive(Subcommand, Debug)]
 pub enum IpcCommand {
     /// Publish example frames of the given signals (valid, or broken on purpose).
@@ -273,7 +276,7 @@ fn echo(a: &EchoArgs) -> Result<(), Failure> {
                         source: (s.signal().scope() == Scope::PerSource).then_some(a.live.source),
                         model_id: a.model_id,
                     };
-                    let drained = s.drain(&mut |header, payload| {
+                    let drained = s.drain(DRAIN_MAX, &mut |header, payload| {
                         let verdict = validate_raw(s.signal(), header, payload, &limits, &expect);
                         if let Err(e) = &verdict {
                             *rejected.entry(e.kind().to_string()).or_default() += 1;

@@ -5,6 +5,7 @@ pub mod inspect;
 pub mod ipc;
 pub mod policy;
 pub mod schema;
+pub mod sim;
 
 use clap::Args;
 use ipc_schemas::{service_name, Scope, Signal, Source};

@@ -1,0 +1,355 @@
+//! `vigil sim`: the simulated VLA (base or stronger model), robot controller and operator as
+//! one process publishing on the contract's services — a thin publisher around `vigil::sim`.
+//!
+//! Per step, at `--hz`: `robot_state`, then `hidden` (every configured layer, pooled) and
+//! `k_vis` (attention layers) as after a prefill, then `q_act` and `action` as after the
+//! decode, then `truth`. Episodes open with `episode` start and `context`, and close with
+//! `episode` end and the outcome. Between steps the process sleeps on its `rerun` listener and
+//! answers each request for the current step with a new attempt (same observation + greedy
+//! reproduces the chunk bit for bit; a fresh observation or sampling draws anew). The robot
+//! executes the first attempt's executed rows (there is no router yet to send commands).
+//! With `--role strong` it publishes only the `strong` source's signals, on request: it follows
+//! `episode` and `robot_state` to know the scene and the tool, and answers `rerun` requests.
+
+use core::time::Duration;
+
+use clap::Args as ClapArgs;
+use iceoryx2::prelude::*;
+use ipc_schemas::*;
+use serde_json::json;
+use vigil::clock::monotonic_ns;
+use vigil::ipc::{create_node, IpcEnv, SignalPublisher, SignalSubscriber};
+use vigil::logging::Level;
+use vigil::sim::difficulty::FROZEN;
+use vigil::sim::profile::Profile;
+use vigil::sim::signals::{Draw, Generator, StepFrames};
+use vigil::sim::world::{advance, success, Episode, World};
+
+use super::emit;
+use crate::Failure;
+
+/// Which model the process plays.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Role {
+    /// The base VLA, and the robot controller and operator.
+    Vla,
+    /// The stronger model: answers `rerun` requests on the `strong` source.
+    Strong,
+}
+
+#[derive(ClapArgs, Debug)]
+pub struct Args {
+    #[arg(long, default_value = "vigil")]
+    pub prefix: String,
+    #[arg(long, default_value = "robot0")]
+    pub robot: String,
+    /// Shapes and token layout: tiny, openvla or pi0.
+    #[arg(long, default_value = "openvla")]
+    pub profile: String,
+    /// Steps per second.
+    #[arg(long, default_value_t = 10.0)]
+    pub hz: f64,
+    /// Episodes to run (0: until SIGINT/SIGTERM).
+    #[arg(long, default_value_t = 0)]
+    pub episodes: u64,
+    /// Seed of scenes, failure modes and noise.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// The model to play.
+    #[arg(long, value_enum, default_value = "vla")]
+    pub role: Role,
+}
+
+struct Ports {
+    hidden: Vec<SignalPublisher<HiddenHeader>>,
+    k_vis: Vec<SignalPublisher<KVisHeader>>,
+    q_act: Vec<SignalPublisher<QActHeader>>,
+    action: SignalPublisher<ActionHeader>,
+    truth: SignalPublisher<TruthHeader>,
+    context: SignalPublisher<ContextHeader>,
+    rerun: SignalSubscriber<RerunHeader>,
+}
+
+fn name(
+    a: &Args,
+    source: Option<Source>,
+    signal: Signal,
+    layer: Option<u32>,
+) -> Result<String, Failure> {
+    service_name(&a.prefix, &a.robot, source, signal, layer).map_err(Failure::usage)
+}
+
+fn open_ports(a: &Args, node: &Node<ipc::Service>, gen: &Generator) -> Result<Ports, Failure> {
+    let p = &gen.profile;
+    let src = Some(gen.source());
+    let mut ports = Ports {
+        hidden: Vec::new(),
+        k_vis: Vec::new(),
+        q_act: Vec::new(),
+        action: SignalPublisher::open(
+            node,
+            &name(a, src, Signal::Action, None)?,
+            p.chunk_len * p.action_dim * 4,
+        )?,
+        truth: SignalPublisher::open(node, &name(a, src, Signal::Truth, None)?, 0)?,
+        context: SignalPublisher::open(node, &name(a, src, Signal::Context, None)?, 0)?,
+        rerun: SignalSubscriber::open(node, &name(a, src, Signal::Rerun, None)?)?,
+    };
+    for &l in &p.hidden_layers {
+        ports.hidden.push(SignalPublisher::open(
+            node,
+            &name(a, src, Signal::Hidden, Some(l))?,
+            p.hidden_dim * 4,
+        )?);
+    }
+    for &l in &p.attention_layers {
+        let k = p.n_vis() * (p.n_kv_heads * p.head_dim + 1) * 4;
+        let q = p.n_act() * (p.n_heads * p.head_dim + 1) * 4;
+        ports.k_vis.push(SignalPublisher::open(
+            node,
+            &name(a, src, Signal::KVis, Some(l))?,
+            k,
+        )?);
+        ports.q_act.push(SignalPublisher::open(
+            node,
+            &name(a, src, Signal::QAct, Some(l))?,
+            q,
+        )?);
+    }
+    Ok(ports)
+}
+
+/// Sends with `t_publish_ns` stamped now.
+fn send<H: SignalHeader>(
+    port: &SignalPublisher<H>,
+    header: &H,
+    payload: &[u8],
+) -> Result<(), Failure> {
+    let mut h = *header;
+    h.common_mut().t_publish_ns = monotonic_ns();
+    port.send(&h, payload)?;
+    Ok(())
+}
+
+fn publish_step(ports: &Ports, f: &StepFrames) -> Result<(), Failure> {
+    for (port, (h, p)) in ports.hidden.iter().zip(&f.hidden) {
+        send(port, h, p)?;
+    }
+    for (port, (h, p)) in ports.k_vis.iter().zip(&f.k_vis) {
+        send(port, h, p)?;
+    }
+    for (port, (h, p)) in ports.q_act.iter().zip(&f.q_act) {
+        send(port, h, p)?;
+    }
+    send(&ports.action, &f.action.0, &f.action.1)?;
+    send(&ports.truth, &f.truth, &[])
+}
+
+/// Answers pending re-run requests for step `world.step` of `ep`; returns how many.
+fn answer_reruns(
+    ports: &Ports,
+    gen: &Generator,
+    ep: &Episode,
+    world: &World,
+) -> Result<u64, Failure> {
+    ports.rerun.drain_events();
+    let mut answered = 0;
+    while let Some(sample) = ports.rerun.receive()? {
+        let r = *sample.user_header();
+        let expect = Expect {
+            source: None,
+            model_id: None,
+        };
+        if let Err(e) = validate::validate_rerun(&r, sample.payload(), &expect) {
+            vigil::log!(Level::Warn, "vigil-sim", "rejected a rerun request: {e}");
+            continue;
+        }
+        if r.common.episode != ep.episode || r.common.step != world.step || r.common.attempt == 0 {
+            vigil::log!(Level::Warn, "vigil-sim", "ignored a rerun of episode {} step {} attempt {}: the current step is {} of episode {}", r.common.episode, r.common.step, r.common.attempt, world.step, ep.episode);
+            continue;
+        }
+        let draw = Draw {
+            attempt: r.common.attempt,
+            fresh_observation: r.observation == u32::from(ObservationMode::Fresh),
+            sampling: r.sampling == u32::from(Sampling::Sample),
+            sampling_seed: r.seed,
+        };
+        publish_step(ports, &gen.step(ep, world, draw, monotonic_ns()))?;
+        answered += 1;
+    }
+    Ok(answered)
+}
+
+fn episode_frame(ep: &Episode, end: Option<bool>) -> EpisodeHeader {
+    let mut c = Common::new(Source::None, ep.episode, 0, 0);
+    c.t_capture_ns = monotonic_ns();
+    EpisodeHeader {
+        common: c,
+        event: if end.is_some() {
+            EpisodeEvent::End
+        } else {
+            EpisodeEvent::Start
+        }
+        .into(),
+        outcome: match end {
+            None => Outcome::NotApplicable,
+            Some(true) => Outcome::Success,
+            Some(false) => Outcome::Failure,
+        }
+        .into(),
+        judged_by: if end.is_some() {
+            Judge::Automatic
+        } else {
+            Judge::NotApplicable
+        }
+        .into(),
+        task_id: ep.task_id,
+        instruction_id: ep.instruction_id,
+        instruction_hash: hash::text_hash(&format!("task {}", ep.task_id)),
+    }
+}
+
+pub fn run(a: &Args) -> Result<(), Failure> {
+    let profile = Profile::by_name(&a.profile).map_err(Failure::usage)?;
+    if !(a.hz.is_finite() && a.hz > 0.0 && a.hz <= 1000.0) {
+        return Err(Failure::usage(anyhow::anyhow!("--hz must be in (0, 1000]")));
+    }
+    let gen = Generator::new(profile, FROZEN, a.seed, a.role == Role::Strong)
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let node = create_node(
+        if a.role == Role::Strong {
+            "vigil-sim-strong"
+        } else {
+            "vigil-sim"
+        },
+        &IpcEnv::from_env(),
+    )?
+    .node;
+    let ports = open_ports(a, &node, &gen)?;
+    match a.role {
+        Role::Vla => run_vla(a, &node, &gen, &ports),
+        Role::Strong => run_strong(a, &node, &gen, &ports),
+    }
+}
+
+fn run_vla(
+    a: &Args,
+    node: &Node<ipc::Service>,
+    gen: &Generator,
+    ports: &Ports,
+) -> Result<(), Failure> {
+    let robot = SignalPublisher::<RobotStateHeader>::open(
+        node,
+        &name(a, None, Signal::RobotState, None)?,
+        0,
+    )?;
+    let episodes =
+        SignalPublisher::<EpisodeHeader>::open(node, &name(a, None, Signal::Episode, None)?, 0)?;
+    emit(&json!({"event": "ready", "profile": gen.profile.name, "source": gen.source().as_str()}));
+    let period = Duration::from_secs_f64(1.0 / a.hz);
+    let (mut steps, mut reruns, mut successes) = (0u64, 0u64, 0u64);
+    let mut e = 0;
+    'run: while a.episodes == 0 || e < a.episodes {
+        let ep = Episode::draw(a.seed, e, false, &gen.difficulty);
+        let mut world = World::start(&ep);
+        send(&episodes, &episode_frame(&ep, None), &[])?;
+        send(&ports.context, &gen.context(&ep, monotonic_ns()), &[])?;
+        while !world.done(&ep) {
+            if node.wait(Duration::ZERO).is_err() {
+                break 'run;
+            }
+            let start = std::time::Instant::now();
+            let t = monotonic_ns();
+            send(&robot, &gen.robot_state(&world, t), &[])?;
+            let frames = gen.step(&ep, &world, Draw::FIRST, t);
+            publish_step(ports, &frames)?;
+            steps += 1;
+            // Sleep on the rerun listener until the period ends, answering requests.
+            while let Some(left) = period.checked_sub(start.elapsed()) {
+                if node.wait(Duration::ZERO).is_err() {
+                    break 'run;
+                }
+                ports.rerun.wait(left);
+                reruns += answer_reruns(ports, gen, &ep, &world)?;
+            }
+            advance(&ep, &mut world, &frames.moves, &gen.difficulty);
+        }
+        let ok = success(&ep, &world);
+        successes += u64::from(ok);
+        send(&episodes, &episode_frame(&ep, Some(ok)), &[])?;
+        emit(
+            &json!({"event": "episode", "episode": ep.episode, "failure": ep.failure.as_str(), "success": ok, "steps": world.step}),
+        );
+        e += 1;
+    }
+    emit(
+        &json!({"event": "summary", "episodes": e, "steps": steps, "reruns": reruns, "successes": successes}),
+    );
+    Ok(())
+}
+
+fn run_strong(
+    a: &Args,
+    node: &Node<ipc::Service>,
+    gen: &Generator,
+    ports: &Ports,
+) -> Result<(), Failure> {
+    let robot = SignalSubscriber::<RobotStateHeader>::open(
+        node,
+        &name(a, None, Signal::RobotState, None)?,
+    )?;
+    let episodes =
+        SignalSubscriber::<EpisodeHeader>::open(node, &name(a, None, Signal::Episode, None)?)?;
+    emit(&json!({"event": "ready", "profile": gen.profile.name, "source": gen.source().as_str()}));
+    let mut ep = Episode::draw(a.seed, 0, true, &gen.difficulty);
+    let mut world = World::start(&ep);
+    let mut answered = 0u64;
+    while node.wait(Duration::ZERO).is_ok() {
+        let _ = ports.rerun.wait(Duration::from_millis(50));
+        while let Some(s) = episodes.receive()? {
+            let h = s.user_header();
+            if h.event == u32::from(EpisodeEvent::Start) && h.common.episode != ep.episode {
+                ep = Episode::draw(a.seed, h.common.episode, true, &gen.difficulty);
+                world = World::start(&ep);
+            }
+        }
+        while let Some(s) = robot.receive()? {
+            let h = s.user_header();
+            world.tool = h.ee_pose.position;
+            world.gripper_closed = h.gripper_closed == 1;
+        }
+        // The stronger model answers for whatever step the router asks about, from the
+        // current observation.
+        ports.rerun.drain_events();
+        while let Some(sample) = ports.rerun.receive()? {
+            let r = *sample.user_header();
+            if validate::validate_rerun(
+                &r,
+                sample.payload(),
+                &Expect {
+                    source: None,
+                    model_id: None,
+                },
+            )
+            .is_err()
+                || r.common.episode != ep.episode
+            {
+                continue;
+            }
+            world.step = r.common.step;
+            let draw = Draw {
+                attempt: r.common.attempt,
+                fresh_observation: true,
+                sampling: r.sampling == u32::from(Sampling::Sample),
+                sampling_seed: r.seed,
+            };
+            publish_step(ports, &gen.step(&ep, &world, draw, monotonic_ns()))?;
+            answered += 1;
+        }
+        if a.episodes > 0 && ep.episode >= a.episodes {
+            break;
+        }
+    }
+    emit(&json!({"event": "summary", "answered": answered}));
+    Ok(())
+}
