@@ -1,7 +1,9 @@
-//! `vigil demo`: runs vigil's processes end to end and prints a summary. Today the pipeline is
-//! the IPC layer alone: an `ipc echo` process subscribes to every signal, an `ipc send` process
-//! publishes one example frame on each, and the demo checks that every frame arrived bit for
-//! bit and valid. The sidecar, router and recorder join as they are built.
+//! `vigil demo`: runs vigil's processes end to end and prints a summary. Today that is two
+//! stages: an IPC round trip (an `ipc echo` process subscribes to every signal, an `ipc send`
+//! process publishes one example frame on each, and every frame must arrive bit for bit and
+//! valid), then the simulator (`vigil sim` runs a few episodes while `vigil inspect` watches
+//! every service, rates, sizes and rejects). The sidecar, router and recorder join as they are
+//! built.
 
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader};
@@ -19,6 +21,12 @@ use crate::Failure;
 pub struct Args {
     #[command(flatten)]
     pub live: LiveArgs,
+    /// Simulator profile of the second stage: tiny, openvla or pi0.
+    #[arg(long, default_value = "tiny")]
+    pub profile: String,
+    /// Simulated episodes.
+    #[arg(long, default_value_t = 3)]
+    pub episodes: u64,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
@@ -116,33 +124,110 @@ pub fn run(a: &Args) -> Result<(), Failure> {
             valid += 1;
         }
     }
-    let ok = send_ok && echo_ok && matched == n && valid == n;
+    let ipc_ok = send_ok && echo_ok && matched == n && valid == n;
+    let sim = simulate(a)?;
+    let sim_ok = sim["ok"] == true;
+    let ok = ipc_ok && sim_ok;
     let summary = json!({
-        "pipeline": "ipc round trip (send -> echo)",
-        "signals": n,
-        "sent": sent_frames.len(),
-        "received_bit_exact": matched,
-        "received_valid": valid,
+        "ipc_round_trip": {"signals": n, "sent": sent_frames.len(), "received_bit_exact": matched, "received_valid": valid, "ok": ipc_ok},
+        "simulation": sim,
         "elapsed_s": started.elapsed().as_secs_f64(),
         "ok": ok,
     });
     if a.json {
         emit(&summary);
     } else {
-        println!("vigil demo: {}", summary["pipeline"].as_str().unwrap_or(""));
-        println!("  signals            {n}");
-        println!("  sent               {}", sent_frames.len());
-        println!("  received bit-exact {matched}");
-        println!("  received valid     {valid}");
+        println!("vigil demo");
+        println!("  1. IPC round trip: {n} signals, {} sent, {matched} received bit-exact, {valid} valid", sent_frames.len());
+        println!("  2. simulator ({}, {} episodes):", a.profile, a.episodes);
+        for e in sim["episodes"].as_array().into_iter().flatten() {
+            println!(
+                "       episode {}: {} after {} steps (failure mode: {})",
+                e["episode"],
+                if e["success"] == true {
+                    "success"
+                } else {
+                    "failure"
+                },
+                e["steps"],
+                e["failure"].as_str().unwrap_or("?")
+            );
+        }
+        for s in sim["services"].as_array().into_iter().flatten() {
+            let rate = s["rate_hz"]
+                .as_f64()
+                .map_or("-".into(), |r| format!("{r:.0} Hz"));
+            let (frames, bytes) = (s["frames"].to_string(), s["payload_bytes_last"].to_string());
+            println!(
+                "       {:<40} {frames:>6} frames {rate:>8} {bytes:>9} B  rejected {}",
+                s["name"].as_str().unwrap_or(""),
+                s["rejected"]
+            );
+        }
         println!(
-            "  elapsed            {:.2} s",
-            started.elapsed().as_secs_f64()
+            "  elapsed {:.2} s — {}",
+            started.elapsed().as_secs_f64(),
+            if ok { "OK" } else { "FAILED" }
         );
-        println!("  result             {}", if ok { "OK" } else { "FAILED" });
     }
     if ok {
         Ok(())
     } else {
-        Err(anyhow::anyhow!("the round trip lost or changed frames").into())
+        Err(anyhow::anyhow!("the demo found lost, changed or rejected frames").into())
     }
+}
+
+/// Stage 2: the simulator runs `--episodes` while `vigil inspect` watches every service.
+fn simulate(a: &Args) -> Result<Value, Failure> {
+    let base = [
+        "--prefix".to_string(),
+        a.live.prefix.clone(),
+        "--robot".into(),
+        a.live.robot.clone(),
+    ];
+    let mut inspect_args: Vec<String> = ["inspect", "--json"].map(String::from).to_vec();
+    inspect_args.extend(base.iter().cloned());
+    let (mut inspect, mut inspect_out) = spawn(&inspect_args)?;
+    let mut sim_args: Vec<String> = ["sim", "--hz", "50"].map(String::from).to_vec();
+    sim_args.extend(base.iter().cloned());
+    sim_args.extend([
+        "--profile".into(),
+        a.profile.clone(),
+        "--episodes".into(),
+        a.episodes.to_string(),
+    ]);
+    let (mut sim, mut sim_out) = spawn(&sim_args)?;
+    let sim_lines = events(&mut sim_out, "summary")?;
+    let sim_ok = sim.wait()?.success();
+    // SAFETY: kill(2) only sends SIGTERM to our own child, whose pid we hold; it reads no memory.
+    unsafe { libc::kill(inspect.id() as i32, libc::SIGTERM) };
+    let seen = events(&mut inspect_out, "summary")?;
+    let inspect_ok = inspect.wait()?.success();
+    let services = seen
+        .last()
+        .map(|v| v["services"].clone())
+        .unwrap_or(Value::Null);
+    let rejected: u64 = services
+        .as_array()
+        .into_iter()
+        .flatten()
+        .flat_map(|s| {
+            s["rejected"]
+                .as_object()
+                .into_iter()
+                .flatten()
+                .map(|(_, v)| v.as_u64().unwrap_or(0))
+        })
+        .sum();
+    let episodes: Vec<Value> = sim_lines
+        .iter()
+        .filter(|v| v["event"] == "episode")
+        .cloned()
+        .collect();
+    Ok(json!({
+        "episodes": episodes,
+        "services": services,
+        "rejected": rejected,
+        "ok": sim_ok && inspect_ok && rejected == 0 && episodes.len() as u64 == a.episodes,
+    }))
 }
