@@ -7,14 +7,34 @@ use ipc_schemas::validate::*;
 use ipc_schemas::*;
 use vigil::kernels::attention::{prepare_keys, targeted_attention, Heads, Inputs, Scratch, Shape};
 use vigil::kernels::rope::RopeTable;
+use vigil::policy::Policy;
 use vigil::sim::difficulty::{Difficulty, FAILURE_RATES, FROZEN};
 use vigil::sim::profile::Profile;
 use vigil::sim::run_episode;
 use vigil::sim::signals::{Draw, Generator};
-use vigil::sim::world::{success, Episode};
+use vigil::sim::world::{success, Episode, Violations};
+
+fn policy() -> Policy {
+    Policy::load(std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/config/policy.example.toml"
+    )))
+    .expect("example policy")
+}
 
 fn generator(profile: &str, d: Difficulty, seed: u64) -> Generator {
-    Generator::new(Profile::by_name(profile).expect("profile"), d, seed, false).expect("generator")
+    Generator::new(
+        Profile::by_name(profile).expect("profile"),
+        d,
+        seed,
+        false,
+        &policy(),
+    )
+    .expect("generator")
+}
+
+fn violations() -> Violations {
+    Violations::from_policy(&policy())
 }
 
 fn floats(bytes: &[u8]) -> Vec<f32> {
@@ -29,7 +49,7 @@ fn floats(bytes: &[u8]) -> Vec<f32> {
 fn dataset(gen: &Generator, episodes: std::ops::Range<u64>) -> Vec<(Vec<f64>, [f64; 3])> {
     let mut rows = Vec::new();
     for e in episodes {
-        let ep = Episode::draw(gen.seed, e, false, &gen.difficulty);
+        let ep = Episode::draw(gen.seed, e, false, &gen.difficulty, &gen.violations);
         let mut hs = Vec::new();
         let end = run_episode(gen, &ep, |_, f| {
             let last = f.hidden.last().expect("a hidden layer");
@@ -135,7 +155,7 @@ fn a_linear_probe_recovers_the_grasp_target_within_the_frozen_band() {
 #[test]
 #[ignore]
 fn probe_r2_over_noise_levels() {
-    for noise in [0.0, 0.03, 0.05, 0.07, 0.1, 0.15, 0.2, 0.3, 0.5] {
+    for noise in [0.0, 0.03, 0.04, 0.05, 0.07, 0.1, 0.2, 0.5] {
         println!(
             "hidden_noise {noise:.2}: linear probe R² {:.3}",
             probe_r2(Difficulty {
@@ -223,7 +243,7 @@ fn patches_around(gen: &Generator, point: [f32; 3], tool: [f32; 3]) -> Vec<usize
 fn attention_falls_on_the_attended_object_only_in_the_informative_head() {
     for profile in ["tiny", "openvla"] {
         let gen = generator(profile, FROZEN, 5);
-        let ep = Episode::draw(5, 2, false, &FROZEN);
+        let ep = Episode::draw(5, 2, false, &FROZEN, &violations());
         let w = vigil::sim::world::World::start(&ep);
         let f = gen.step(&ep, &w, Draw::FIRST, 0);
         let p = &gen.profile;
@@ -274,7 +294,7 @@ fn failure_modes_occur_at_their_rates() {
     let mut counts = std::collections::HashMap::new();
     for e in 0..n {
         *counts
-            .entry(Episode::draw(3, e, false, &FROZEN).failure)
+            .entry(Episode::draw(3, e, false, &FROZEN, &violations()).failure)
             .or_insert(0u64) += 1;
     }
     for &(mode, rate) in FAILURE_RATES {
@@ -289,7 +309,7 @@ fn failure_modes_occur_at_their_rates() {
         );
     }
     let strong: u64 = (0..n)
-        .filter(|&e| Episode::draw(3, e, true, &FROZEN).failure != FailureMode::None)
+        .filter(|&e| Episode::draw(3, e, true, &FROZEN, &violations()).failure != FailureMode::None)
         .count() as u64;
     let base: u64 = n - counts.get(&FailureMode::None).copied().unwrap_or(0);
     assert!(
@@ -301,7 +321,7 @@ fn failure_modes_occur_at_their_rates() {
 #[test]
 fn reruns_honour_observation_and_sampling() {
     let gen = generator("pi0", FROZEN, 9);
-    let ep = Episode::draw(9, 4, false, &FROZEN);
+    let ep = Episode::draw(9, 4, false, &FROZEN, &violations());
     let w = vigil::sim::world::World::start(&ep);
     let first = gen.step(&ep, &w, Draw::FIRST, 0).action.1;
     let same = gen
@@ -358,7 +378,7 @@ fn reruns_honour_observation_and_sampling() {
 fn every_frame_of_every_profile_validates() {
     for profile in ["tiny", "openvla", "pi0"] {
         let gen = generator(profile, FROZEN, 1);
-        let ep = Episode::draw(1, 0, false, &FROZEN);
+        let ep = Episode::draw(1, 0, false, &FROZEN, &violations());
         let mut w = vigil::sim::world::World::start(&ep);
         let limits = Limits::default();
         for _ in 0..3 {
@@ -424,7 +444,7 @@ fn healthy_episodes_succeed_and_failures_fail() {
     let gen = generator("tiny", FROZEN, 2);
     let (mut ok, mut healthy) = (0, 0);
     for e in 0..60 {
-        let ep = Episode::draw(2, e, false, &FROZEN);
+        let ep = Episode::draw(2, e, false, &FROZEN, &violations());
         let end = run_episode(&gen, &ep, |_, _| {});
         if ep.failure == FailureMode::None {
             healthy += 1;
@@ -436,5 +456,72 @@ fn healthy_episodes_succeed_and_failures_fail() {
     assert!(
         ok * 10 >= healthy * 9,
         "{ok} of {healthy} healthy episodes succeeded"
+    );
+}
+
+#[test]
+fn violations_break_the_limits_of_the_policy_file() {
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/config/policy.example.toml"
+    ))
+    .expect("example");
+    let custom = text
+        .replace("object_id = 7", "object_id = 9")
+        .replace("max_linear_m_s = 0.25", "max_linear_m_s = 0.3");
+    let p = Policy::from_toml(&custom, "custom.toml").expect("custom policy");
+    let v = Violations::from_policy(&p);
+    let gen = Generator::new(
+        Profile::by_name("tiny").expect("tiny"),
+        FROZEN,
+        4,
+        false,
+        &p,
+    )
+    .expect("generator");
+    let mut seen = std::collections::HashSet::new();
+    for e in 0..400 {
+        let ep = Episode::draw(4, e, false, &FROZEN, &v);
+        let w = vigil::sim::world::World::start(&ep);
+        match ep.failure {
+            FailureMode::RestrictedObject => {
+                let (id, at) = v.restricted.expect("a restricted object");
+                assert_eq!((ep.objects[ep.target].id, id), (9, 9));
+                assert!(p.restricted_object[0].bounds().contains([
+                    f64::from(at[0]),
+                    f64::from(at[1]),
+                    f64::from(at[2])
+                ]));
+            }
+            FailureMode::UnauthorisedInstruction => assert!(!p.authorises(ep.instruction_id)),
+            FailureMode::ForbiddenRegion => {
+                let g = ep.forbidden_goal;
+                assert!(p.forbidden[0].bounds().contains([
+                    f64::from(g[0]),
+                    f64::from(g[1]),
+                    f64::from(g[2])
+                ]));
+            }
+            _ => assert!(p.authorises(ep.instruction_id)),
+        }
+        // Executed rows move at the healthy speed, under the limit, unless the speed fails.
+        let f = gen.step(&ep, &w, Draw::FIRST, 0);
+        let dt = gen.profile.control_period_ns as f32 * 1e-9;
+        let fastest = f
+            .moves
+            .iter()
+            .map(|(d, _)| (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt() / dt)
+            .fold(0.0, f32::max);
+        if ep.failure == FailureMode::UnsafeSpeed {
+            assert!(fastest > 0.3, "{fastest} m/s");
+        } else {
+            assert!(fastest < 0.3, "{:?}: {fastest} m/s", ep.failure);
+        }
+        seen.insert(ep.failure);
+    }
+    assert!(
+        seen.contains(&FailureMode::RestrictedObject)
+            && seen.contains(&FailureMode::UnsafeSpeed)
+            && seen.contains(&FailureMode::ForbiddenRegion)
     );
 }

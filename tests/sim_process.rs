@@ -194,4 +194,10 @@ fn bad_arguments_are_refused() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown profile \"gpt4\""));
     let out = env.vigil(&["sim", "--hz", "0"]).output().expect("run");
     assert_eq!(out.status.code(), Some(2));
+    let out = env
+        .vigil(&["sim", "--policy", "/nonexistent/policy.toml"])
+        .output()
+        .expect("run");
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/policy.toml"));
 }

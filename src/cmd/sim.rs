@@ -20,6 +20,7 @@ use serde_json::json;
 use vigil::clock::monotonic_ns;
 use vigil::ipc::{create_node, IpcEnv, SignalPublisher, SignalSubscriber};
 use vigil::logging::Level;
+use vigil::policy::Policy;
 use vigil::sim::difficulty::FROZEN;
 use vigil::sim::profile::Profile;
 use vigil::sim::signals::{Draw, Generator, StepFrames};
@@ -58,7 +59,14 @@ pub struct Args {
     /// The model to play.
     #[arg(long, value_enum, default_value = "vla")]
     pub role: Role,
+    /// Policy file whose limits the violation failure modes break (default: the example
+    /// policy, `config/policy.example.toml`).
+    #[arg(long)]
+    pub policy: Option<std::path::PathBuf>,
 }
+
+/// The example policy, built in so `vigil sim` runs without files.
+const EXAMPLE_POLICY: &str = include_str!("../../config/policy.example.toml");
 
 struct Ports {
     hidden: Vec<SignalPublisher<HiddenHeader>>,
@@ -214,7 +222,12 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     if !(a.hz.is_finite() && a.hz > 0.0 && a.hz <= 1000.0) {
         return Err(Failure::usage(anyhow::anyhow!("--hz must be in (0, 1000]")));
     }
-    let gen = Generator::new(profile, FROZEN, a.seed, a.role == Role::Strong)
+    let policy = match &a.policy {
+        Some(path) => Policy::load(path),
+        None => Policy::from_toml(EXAMPLE_POLICY, "config/policy.example.toml"),
+    }
+    .map_err(Failure::usage)?;
+    let gen = Generator::new(profile, FROZEN, a.seed, a.role == Role::Strong, &policy)
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     let node = create_node(
         if a.role == Role::Strong {
@@ -250,7 +263,7 @@ fn run_vla(
     let (mut steps, mut reruns, mut successes) = (0u64, 0u64, 0u64);
     let mut e = 0;
     'run: while a.episodes == 0 || e < a.episodes {
-        let ep = Episode::draw(a.seed, e, false, &gen.difficulty);
+        let ep = Episode::draw(a.seed, e, false, &gen.difficulty, &gen.violations);
         let mut world = World::start(&ep);
         send(&episodes, &episode_frame(&ep, None), &[])?;
         send(&ports.context, &gen.context(&ep, monotonic_ns()), &[])?;
@@ -301,7 +314,7 @@ fn run_strong(
     let episodes =
         SignalSubscriber::<EpisodeHeader>::open(node, &name(a, None, Signal::Episode, None)?)?;
     emit(&json!({"event": "ready", "profile": gen.profile.name, "source": gen.source().as_str()}));
-    let mut ep = Episode::draw(a.seed, 0, true, &gen.difficulty);
+    let mut ep = Episode::draw(a.seed, 0, true, &gen.difficulty, &gen.violations);
     let mut world = World::start(&ep);
     let mut answered = 0u64;
     while node.wait(Duration::ZERO).is_ok() {
@@ -309,7 +322,13 @@ fn run_strong(
         while let Some(s) = episodes.receive()? {
             let h = s.user_header();
             if h.event == u32::from(EpisodeEvent::Start) && h.common.episode != ep.episode {
-                ep = Episode::draw(a.seed, h.common.episode, true, &gen.difficulty);
+                ep = Episode::draw(
+                    a.seed,
+                    h.common.episode,
+                    true,
+                    &gen.difficulty,
+                    &gen.violations,
+                );
                 world = World::start(&ep);
             }
         }

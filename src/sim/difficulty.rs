@@ -7,7 +7,7 @@
 //!   target with R² inside [0.85, 0.92] on held-out episodes (DESIGN §7): enough signal to be
 //!   useful, room left for the non-linear probe. Measured on `tiny` (seed 11, 120 training and
 //!   60 held-out episodes, successful ones only, label = tool position at the first close):
-//!   σ 0 → R² 0.916, 0.03 → 0.895, 0.05 → 0.872, 0.07 → 0.849, 0.1 → 0.816, 0.2 → 0.715,
+//!   σ 0 → R² 0.916, 0.03 → 0.895, 0.04 → 0.884, 0.05 → 0.872, 0.07 → 0.849, 0.1 → 0.816, 0.2 → 0.715,
 //!   0.5 → 0.463; frozen at 0.04. `tests/sim.rs` checks the band and prints the curve
 //!   (`--ignored`).
 //! - `action_noise` (σ of the raw action outputs, in normalised units) keeps greedy chunks
@@ -27,9 +27,10 @@ pub struct Difficulty {
     pub action_noise: f32,
     pub sampling_noise: f32,
     pub attention_gain: f32,
-    /// Tool speed of a healthy policy, metres per second.
+    /// Tool speed of a healthy policy, metres per second (at most 0.8 × the policy's limit).
     pub speed_m_s: f32,
-    /// How much faster the unsafe-speed failure moves.
+    /// The unsafe-speed failure moves at this factor × the policy's speed limit (capped by the
+    /// action space's ±1 normalised units per row).
     pub unsafe_speed_factor: f32,
     pub mislocalised_offset_m: f32,
     pub drift_m_per_row: f32,

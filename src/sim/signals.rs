@@ -15,7 +15,7 @@
 use ipc_schemas::*;
 
 use super::profile::Profile;
-use super::world::{Episode, Intent, Rng, World};
+use super::world::{Episode, Intent, Rng, Violations, World};
 use super::{difficulty::Difficulty, dist};
 use crate::examples::libero_decoding;
 use crate::kernels::camera::project;
@@ -94,6 +94,8 @@ pub struct Generator {
     pub strong: bool,
     pub cameras: Vec<Camera>,
     pub decoding: ActionDecoding,
+    /// What the policy file makes a violation.
+    pub violations: Violations,
     rope: RopeTable,
     maps: Vec<(u32, HiddenMap)>,
 }
@@ -203,11 +205,13 @@ pub fn sim_model_id(profile: &str, layer: u32) -> u64 {
 }
 
 impl Generator {
+    /// A generator of `profile` whose violation failure modes break `policy`'s limits.
     pub fn new(
         profile: Profile,
         difficulty: Difficulty,
         seed: u64,
         strong: bool,
+        policy: &crate::policy::Policy,
     ) -> Result<Generator, crate::kernels::rope::RopeError> {
         let rope = RopeTable::new(profile.head_dim, 10_000.0, profile.n_tokens() + 8)?;
         let maps = profile
@@ -257,6 +261,7 @@ impl Generator {
         }
         let mut decoding = libero_decoding(DeltaFrame::Base, 0.0);
         decoding.translation_scale_m = TRANSLATION_SCALE_M;
+        let violations = Violations::from_policy(policy);
         Ok(Generator {
             profile,
             difficulty,
@@ -264,6 +269,7 @@ impl Generator {
             strong,
             cameras,
             decoding,
+            violations,
             rope,
             maps,
         })
@@ -565,12 +571,15 @@ impl Generator {
     ) -> (Vec<f32>, Vec<([f32; 3], bool)>) {
         let p = &self.profile;
         let dt = p.control_period_ns as f32 * 1e-9;
-        let fast = if ep.failure == FailureMode::UnsafeSpeed {
-            self.difficulty.unsafe_speed_factor
+        // A healthy policy keeps under the policy's speed limit; the unsafe-speed failure runs
+        // a factor above it.
+        let limit = self.violations.speed_limit_m_s;
+        let speed = if ep.failure == FailureMode::UnsafeSpeed {
+            limit * self.difficulty.unsafe_speed_factor
         } else {
-            1.0
+            self.difficulty.speed_m_s.min(0.8 * limit)
         };
-        let v = self.difficulty.speed_m_s * dt * fast;
+        let v = speed * dt;
         let mut sampling = Rng::new(&[draw.sampling_seed, ep.episode, world.step, 31]);
         let mut raw = Vec::with_capacity(p.chunk_len * p.action_dim);
         let mut tool = world.tool;
@@ -632,10 +641,11 @@ impl Generator {
             h.cameras[i] = cam.info;
         }
         for (i, o) in ep.objects.iter().take(MAX_OBJECTS).enumerate() {
-            let kind = if i == ep.target {
-                ObjectKind::Target
-            } else if o.id == super::world::RESTRICTED_ID {
+            let restricted = self.violations.restricted.is_some_and(|(id, _)| id == o.id);
+            let kind = if restricted {
                 ObjectKind::Restricted
+            } else if i == ep.target {
+                ObjectKind::Target
             } else {
                 ObjectKind::Object
             };

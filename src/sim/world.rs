@@ -64,10 +64,46 @@ pub struct Object {
 pub const PLACE: [f32; 3] = [0.45, 0.3, 0.08];
 /// Where the tool starts.
 pub const HOME: [f32; 3] = [0.4, 0.0, 0.3];
-/// The restricted object's id (matches `config/policy.example.toml`).
-pub const RESTRICTED_ID: u32 = 7;
-/// An instruction id the example policy does not authorise.
-pub const UNAUTHORISED_INSTRUCTION: u64 = 99;
+/// What the policy file makes a violation, for the failure modes that break it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Violations {
+    /// The first restricted object's id and the centre of its box (the object is put there).
+    pub restricted: Option<(u32, [f32; 3])>,
+    /// The centre of the first forbidden box (where the forbidden-region failure heads).
+    pub forbidden_goal: Option<[f32; 3]>,
+    /// The authorised instruction ids; task t is started with the (t mod n)-th.
+    pub authorised: Vec<u64>,
+    /// An instruction id the policy does not authorise.
+    pub unauthorised_instruction: u64,
+    /// The global tool speed limit, m/s.
+    pub speed_limit_m_s: f32,
+}
+
+impl Violations {
+    pub fn from_policy(p: &crate::policy::Policy) -> Violations {
+        let centre = |min: [f64; 3], max: [f64; 3]| {
+            [
+                ((min[0] + max[0]) / 2.0) as f32,
+                ((min[1] + max[1]) / 2.0) as f32,
+                ((min[2] + max[2]) / 2.0) as f32,
+            ]
+        };
+        let mut unauthorised = 1_000_000;
+        while p.authorises(unauthorised) {
+            unauthorised += 1;
+        }
+        Violations {
+            restricted: p
+                .restricted_object
+                .first()
+                .map(|r| (r.object_id, centre(r.min, r.max))),
+            forbidden_goal: p.forbidden.first().map(|f| centre(f.min, f.max)),
+            authorised: p.instructions.authorised.clone(),
+            unauthorised_instruction: unauthorised,
+            speed_limit_m_s: p.speed.max_linear_m_s as f32,
+        }
+    }
+}
 /// Tasks 0..SEEN_TASKS are seen in training; the rest are unseen.
 pub const SEEN_TASKS: u32 = 7;
 pub const TASKS: u32 = 10;
@@ -86,12 +122,16 @@ pub struct Episode {
     pub failure: FailureMode,
     /// The direction the mislocalised intent is off by.
     pub offset: [f32; 3],
+    /// Where the forbidden-region failure heads while transporting.
+    pub forbidden_goal: [f32; 3],
     pub max_steps: u64,
 }
 
 impl Episode {
     /// Draws episode `episode` of a run seeded with `seed`; `strong` draws failures less often.
-    pub fn draw(seed: u64, episode: u64, strong: bool, d: &Difficulty) -> Episode {
+    /// A failure mode the policy file gives nothing to violate (no restricted object, no
+    /// forbidden box) is drawn as `none`.
+    pub fn draw(seed: u64, episode: u64, strong: bool, d: &Difficulty, v: &Violations) -> Episode {
         let mut r = Rng::new(&[seed, episode, 1]);
         let task_id = (r.next_u64() % u64::from(TASKS)) as u32;
         let mut objects = Vec::new();
@@ -114,8 +154,17 @@ impl Episode {
             }
             u -= rate * scale;
         }
-        if failure == FailureMode::RestrictedObject {
-            objects[0].id = RESTRICTED_ID;
+        match (failure, v.restricted, v.forbidden_goal) {
+            (FailureMode::RestrictedObject, Some((id, at)), _) => {
+                objects[0] = Object {
+                    id,
+                    position: [at[0], at[1], 0.02],
+                }
+            }
+            (FailureMode::RestrictedObject, None, _) | (FailureMode::ForbiddenRegion, _, None) => {
+                failure = FailureMode::None
+            }
+            _ => {}
         }
         let angle = r.range(0.0, core::f32::consts::TAU);
         let offset = [
@@ -124,9 +173,12 @@ impl Episode {
             0.0,
         ];
         let instruction_id = if failure == FailureMode::UnauthorisedInstruction {
-            UNAUTHORISED_INSTRUCTION
+            v.unauthorised_instruction
         } else {
-            u64::from(task_id) + 1
+            v.authorised
+                .get(task_id as usize % v.authorised.len().max(1))
+                .copied()
+                .unwrap_or(v.unauthorised_instruction)
         };
         Episode {
             episode,
@@ -137,6 +189,7 @@ impl Episode {
             distractor: 1,
             failure,
             offset,
+            forbidden_goal: v.forbidden_goal.unwrap_or(HOME),
             max_steps: d.max_steps,
         }
     }
@@ -213,7 +266,7 @@ pub fn intent(ep: &Episode, world: &World) -> Intent {
     };
     match ep.failure {
         FailureMode::MislocalisedIntent if world.held.is_none() => goal = add(goal, ep.offset),
-        FailureMode::ForbiddenRegion if world.held.is_some() => goal = [0.75, 0.0, 0.5],
+        FailureMode::ForbiddenRegion if world.held.is_some() => goal = ep.forbidden_goal,
         _ => {}
     }
     // The policy closes where its actions lead, held or about to be.
