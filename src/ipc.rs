@@ -208,6 +208,19 @@ impl<H: SignalHeader> SignalPublisher<H> {
         &self.name
     }
 
+    /// Connects to subscribers that appeared since the last send, delivering the kept history
+    /// (`context`, `episode`) to late joiners. iceoryx2 does this only on send, so a
+    /// publisher of a latched signal that sends rarely calls it periodically.
+    pub fn update_connections(&self) -> Result<(), SendError> {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        self.publisher
+            .update_connections()
+            .map_err(|e| SendError::Send {
+                name: self.name.clone(),
+                reason: format!("{e:?}"),
+            })
+    }
+
     /// Sends `header` with a payload of `len` bytes that `fill` writes in place (the loaned
     /// memory is zeroed first), then notifies. Returns the number of subscribers reached.
     pub fn send_with(

@@ -96,6 +96,13 @@ pub fn run(a: &Args) -> Result<(), Failure> {
                     .map_err(|e| anyhow::anyhow!("cannot attach {}: {e:?}", s.service()))?,
             );
         }
+        // Samples a publisher delivered without notifying (kept history handed to a late
+        // subscriber) wait in the buffers: collect them once a round.
+        for ((s, tally), info) in subs.iter().zip(tallies.iter_mut()).zip(&infos) {
+            let _ = s.drain(DRAIN_MAX, &mut |header, payload| {
+                tally.add(info.signal, info.source, header, payload, monotonic_ns())
+            });
+        }
         let round_start = Instant::now();
         while let Some(remaining) = round.checked_sub(round_start.elapsed()) {
             let result = waitset.wait_and_process_once_with_timeout(

@@ -272,6 +272,9 @@ fn run_vla(
                 break 'run;
             }
             let start = std::time::Instant::now();
+            // Late subscribers get the kept context and episode frames.
+            ports.context.update_connections()?;
+            episodes.update_connections()?;
             let t = monotonic_ns();
             send(&robot, &gen.robot_state(&world, t), &[])?;
             let frames = gen.step(&ep, &world, Draw::FIRST, t);

@@ -11,6 +11,7 @@
 
 pub mod difficulty;
 pub mod profile;
+pub mod robot;
 pub mod signals;
 pub mod world;
 
