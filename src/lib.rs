@@ -10,9 +10,11 @@ pub mod examples;
 pub mod inspect;
 pub mod ipc;
 pub mod kernels;
+pub mod logfile;
 pub mod logging;
 pub mod policy;
 pub mod sim;
 pub mod tap;
+pub mod watch;
 
 pub use ipc_schemas as schemas;

@@ -40,6 +40,11 @@ enum Command {
     /// Run vigil end to end as separate processes and print a summary (for now: a
     /// publisher/subscriber round trip of every signal).
     Demo(cmd::demo::Args),
+    /// Record every vigil service of a robot into one MCAP file (the only log writer).
+    Record(cmd::record::Args),
+    /// MCAP logs: inspect one, or recover a damaged one.
+    #[command(subcommand)]
+    Log(cmd::log::LogCommand),
 }
 
 /// A failure with the exit code it maps to.
@@ -83,6 +88,8 @@ fn main() -> ExitCode {
         Command::Ipc(c) => cmd::ipc::run(c),
         Command::Policy(c) => cmd::policy::run(c),
         Command::Demo(args) => cmd::demo::run(&args),
+        Command::Record(args) => cmd::record::run(&args),
+        Command::Log(c) => cmd::log::run(c),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

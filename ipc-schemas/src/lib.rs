@@ -12,6 +12,7 @@ pub mod codes;
 pub mod hash;
 pub mod layout;
 pub mod mirror;
+pub mod proto;
 pub mod records;
 pub mod service;
 pub mod validate;

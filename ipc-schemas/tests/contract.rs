@@ -90,6 +90,21 @@ fn python_mirror_is_current() {
     );
 }
 
+#[test]
+fn proto_mirror_is_current() {
+    let path = format!("{CRATE}/proto/{}", ipc_schemas::proto::FILE);
+    let fresh = ipc_schemas::proto::render().expect("every field maps to protobuf");
+    if std::env::var_os("VIGIL_UPDATE_MIRRORS").is_some() {
+        std::fs::create_dir_all(std::path::Path::new(&path).parent().expect("dir")).expect("mkdir");
+        std::fs::write(&path, &fresh).expect("write proto");
+    }
+    let committed = std::fs::read_to_string(&path).expect("proto file");
+    assert!(
+        committed == fresh,
+        "{path} is stale: run `VIGIL_UPDATE_MIRRORS=1 cargo test -p ipc-schemas`"
+    );
+}
+
 const BEGIN: &str = "<!-- BEGIN GENERATED LAYOUT -->\n";
 const END: &str = "<!-- END GENERATED LAYOUT -->";
 

@@ -7,18 +7,14 @@ use std::time::Instant;
 
 use clap::Args as ClapArgs;
 use iceoryx2::prelude::*;
-use iceoryx2::waitset::WaitSetRunResult;
 use serde_json::json;
 use vigil::clock::monotonic_ns;
-use vigil::inspect::{discover, nodes, ServiceInfo, Tally};
+use vigil::inspect::{nodes, ServiceInfo, Tally};
 use vigil::ipc::{create_node, IpcEnv};
-use vigil::tap::{open_subscriber, AnySubscriber};
+use vigil::watch::{RoundEnd, Watch};
 
 use super::emit;
 use crate::Failure;
-
-/// Most samples taken from one service per wake-up; the rest wait for the next one.
-const DRAIN_MAX: usize = 16;
 
 #[derive(ClapArgs, Debug)]
 pub struct Args {
@@ -41,101 +37,33 @@ const ROUND: Duration = Duration::from_millis(500);
 
 pub fn run(a: &Args) -> Result<(), Failure> {
     let env = IpcEnv::from_env();
-    let config = env.config()?;
     let node = create_node("vigil-inspect", &env)?.node;
+    let mut watch = Watch::new(&node, env.config()?, &a.prefix, a.robot.as_deref());
     let started = Instant::now();
     let until = (a.duration > 0.0).then(|| Duration::from_secs_f64(a.duration));
-    let (mut infos, mut subs, mut tallies): (
-        Vec<ServiceInfo>,
-        Vec<Box<dyn AnySubscriber>>,
-        Vec<Tally>,
-    ) = Default::default();
-    let mut skipped: Vec<ServiceInfo> = Vec::new();
-    let mut stop = false;
-    while !stop {
-        for info in discover(&config, &a.prefix, a.robot.as_deref())? {
-            if infos.iter().chain(&skipped).any(|i| i.name == info.name) {
-                continue;
-            }
-            if !info.compatible {
-                skipped.push(info);
-                continue;
-            }
-            match open_subscriber(&node, info.signal, &info.name) {
-                Ok(s) => {
-                    subs.push(s);
-                    tallies.push(Tally::default());
-                    infos.push(info);
-                }
-                Err(e) => {
-                    vigil::log!(
-                        vigil::logging::Level::Warn,
-                        "vigil-inspect",
-                        "skipping {}: {e}",
-                        info.name
-                    );
-                    skipped.push(info);
-                }
-            }
-        }
+    let mut tallies: Vec<Tally> = Vec::new();
+    loop {
+        watch.discover().map_err(anyhow::Error::from)?;
+        tallies.resize_with(watch.infos.len(), Tally::default);
         let left = until.map(|u| u.saturating_sub(started.elapsed()));
         let round = left.map_or(ROUND, |l| l.min(ROUND));
-        if subs.is_empty() {
-            stop = node.wait(round).is_err() || left.is_some_and(|l| l <= round);
-            continue;
-        }
-        let waitset = WaitSetBuilder::new()
-            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
-            .create::<ipc::Service>()
-            .map_err(|e| anyhow::anyhow!("cannot create a WaitSet: {e:?}"))?;
-        let mut guards = Vec::with_capacity(subs.len());
-        for s in &subs {
-            guards.push(
-                waitset
-                    .attach_notification(s.listener())
-                    .map_err(|e| anyhow::anyhow!("cannot attach {}: {e:?}", s.service()))?,
-            );
-        }
-        // Samples a publisher delivered without notifying (kept history handed to a late
-        // subscriber) wait in the buffers: collect them once a round.
-        for ((s, tally), info) in subs.iter().zip(tallies.iter_mut()).zip(&infos) {
-            let _ = s.drain(DRAIN_MAX, &mut |header, payload| {
-                tally.add(info.signal, info.source, header, payload, monotonic_ns())
-            });
-        }
-        let round_start = Instant::now();
-        while let Some(remaining) = round.checked_sub(round_start.elapsed()) {
-            let result = waitset.wait_and_process_once_with_timeout(
-                |id| {
-                    for ((s, g), (tally, info)) in
-                        subs.iter().zip(&guards).zip(tallies.iter_mut().zip(&infos))
-                    {
-                        if id.has_event_from(g) {
-                            s.drain_events();
-                            let _ = s.update_connections();
-                            let _ = s.drain(DRAIN_MAX, &mut |header, payload| {
-                                tally.add(info.signal, info.source, header, payload, monotonic_ns())
-                            });
-                        }
-                    }
-                    CallbackProgression::Continue
-                },
-                remaining,
-            );
-            match result {
-                Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => {
-                    stop = true;
-                    break;
-                }
-                Ok(_) => {}
-                Err(e) => return Err(anyhow::anyhow!("WaitSet failed: {e:?}").into()),
-            }
-        }
-        if until.is_some_and(|u| started.elapsed() >= u) {
-            stop = true;
+        let end = watch
+            .round(round, &mut |i, info, header, payload| {
+                tallies[i].add(info.signal, info.source, header, payload, monotonic_ns())
+            })
+            .map_err(anyhow::Error::from)?;
+        if end == RoundEnd::Terminate || until.is_some_and(|u| started.elapsed() >= u) {
+            break;
         }
     }
-    report(a, started.elapsed(), &config, &infos, &tallies, &skipped)
+    report(
+        a,
+        started.elapsed(),
+        watch.config(),
+        &watch.infos,
+        &tallies,
+        &watch.skipped,
+    )
 }
 
 fn report(

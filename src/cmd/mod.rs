@@ -3,7 +3,9 @@
 pub mod demo;
 pub mod inspect;
 pub mod ipc;
+pub mod log;
 pub mod policy;
+pub mod record;
 pub mod schema;
 pub mod sim;
 

@@ -1,0 +1,278 @@
+//! `vigil record`: the one MCAP writer. Subscribes to every vigil service of a robot (all
+//! sources, services that appear later too) and writes one file per run, or a rotated set.
+//! Runs until SIGINT/SIGTERM or `--duration`, then finishes the file and prints a summary.
+
+use core::time::Duration;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use clap::{Args as ClapArgs, ValueEnum};
+use ipc_schemas::validate::Limits;
+use serde_json::json;
+use vigil::clock::{monotonic_ns, MonotonicClock};
+use vigil::ipc::{create_node, IpcEnv};
+use vigil::logfile::recorder::{RecordOptions, Recorder, ServiceDesc, TensorPolicy};
+use vigil::logfile::writer::{LogWriter, WriterOptions};
+use vigil::logfile::{meta, LOG_FORMAT};
+use vigil::watch::{RoundEnd, Watch};
+
+use super::emit;
+use crate::Failure;
+
+/// Chunk compression.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Compression {
+    None,
+    Lz4,
+}
+
+#[derive(ClapArgs, Debug)]
+pub struct Args {
+    /// The MCAP file to write (with rotation, `_0000`, `_0001`… are inserted before `.mcap`).
+    #[arg(long, default_value = "vigil.mcap")]
+    pub out: PathBuf,
+    /// First segment of the service names.
+    #[arg(long, default_value = "vigil")]
+    pub prefix: String,
+    /// Robot whose services are recorded.
+    #[arg(long, default_value = "robot0")]
+    pub robot: String,
+    /// Which tensors to keep: per-role hidden means every step (pooled), plus full tensors
+    /// around triggers (window) or always (all), or no tensors at all (none).
+    #[arg(long, value_enum, default_value = "pooled")]
+    pub tensors: TensorPolicy,
+    /// K of `--tensors window`: steps kept before and after each trigger.
+    #[arg(long, default_value_t = 10)]
+    pub window: u64,
+    /// Chunk compression (float tensors barely compress).
+    #[arg(long, value_enum, default_value = "none")]
+    pub compression: Compression,
+    /// Uncompressed KiB per chunk.
+    #[arg(long, default_value_t = 1024)]
+    pub chunk_kib: u64,
+    /// Flush (and write the recorder's counters) this often, ms.
+    #[arg(long, default_value_t = 1000)]
+    pub flush_ms: u64,
+    /// fdatasync after every flush.
+    #[arg(long)]
+    pub sync: bool,
+    /// Start a new file after this many MB.
+    #[arg(long)]
+    pub rotate_mb: Option<u64>,
+    /// Start a new file after this many seconds.
+    #[arg(long)]
+    pub rotate_secs: Option<u64>,
+    /// Frames the writer's queue holds before new ones are dropped (and counted).
+    #[arg(long, default_value_t = 256)]
+    pub queue: usize,
+    /// Seconds to record (0: until SIGINT/SIGTERM).
+    #[arg(long, default_value_t = 0.0)]
+    pub duration: f64,
+    /// Extra run metadata, KEY=VALUE (e.g. profile=openvla); repeatable.
+    #[arg(long = "meta", value_parser = parse_kv)]
+    pub meta: Vec<(String, String)>,
+    /// Policy file to store with the run (checked first).
+    #[arg(long)]
+    pub policy: Option<PathBuf>,
+    /// Thresholds file to store with the run.
+    #[arg(long)]
+    pub thresholds: Option<PathBuf>,
+    /// Model directory whose manifests (*.json, *.toml) are stored with the run.
+    #[arg(long)]
+    pub models: Option<PathBuf>,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn parse_kv(s: &str) -> Result<(String, String), String> {
+    s.split_once('=')
+        .filter(|(k, _)| !k.is_empty())
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .ok_or_else(|| format!("expected KEY=VALUE, got {s:?}"))
+}
+
+/// Services are looked up again this often, so late publishers are picked up.
+const ROUND: Duration = Duration::from_millis(200);
+
+fn read_input(path: &Path) -> Result<Vec<u8>, Failure> {
+    std::fs::read(path)
+        .map_err(|e| Failure::usage(anyhow::anyhow!("cannot read {}: {e}", path.display())))
+}
+
+type Attachments = Vec<(String, String, Vec<u8>)>;
+
+/// Run metadata and the files stored with it.
+fn run_record(a: &Args) -> Result<(BTreeMap<String, String>, Attachments), Failure> {
+    let mut m = BTreeMap::new();
+    let mut put = |k: &str, v: String| {
+        m.insert(k.to_string(), v);
+    };
+    put("vigil_version", env!("CARGO_PKG_VERSION").into());
+    put("schema_version", ipc_schemas::SCHEMA_VERSION.to_string());
+    put(meta::LOG_FORMAT, LOG_FORMAT.into());
+    put("prefix", a.prefix.clone());
+    put("robot", a.robot.clone());
+    put("tensors", a.tensors.as_str().into());
+    put("window", a.window.to_string());
+    put("compression", format!("{:?}", a.compression).to_lowercase());
+    put("chunk_kib", a.chunk_kib.to_string());
+    put("flush_ms", a.flush_ms.to_string());
+    put("sync", a.sync.to_string());
+    put("queue", a.queue.to_string());
+    put("started_monotonic_ns", monotonic_ns().to_string());
+    let unix = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos());
+    put("started_unix_ns", unix.to_string());
+    put("pid", std::process::id().to_string());
+    put(
+        "command_line",
+        std::env::args().collect::<Vec<_>>().join(" "),
+    );
+    put(
+        "clock",
+        "CLOCK_MONOTONIC ns; log_time is the recorder's receive time".into(),
+    );
+    let mut files: Attachments = Vec::new();
+    if let Some(p) = &a.policy {
+        let text = String::from_utf8(read_input(p)?)
+            .map_err(|_| Failure::usage(anyhow::anyhow!("{} is not UTF-8", p.display())))?;
+        vigil::policy::Policy::from_toml(&text, &p.display().to_string())
+            .map_err(Failure::usage)?;
+        put("policy_file", p.display().to_string());
+        put(
+            "policy_xxh3",
+            format!("{:016x}", xxhash_rust::xxh3::xxh3_64(text.as_bytes())),
+        );
+        files.push((
+            "policy.toml".into(),
+            "application/toml".into(),
+            text.into_bytes(),
+        ));
+    }
+    if let Some(p) = &a.thresholds {
+        let data = read_input(p)?;
+        put("thresholds_file", p.display().to_string());
+        put(
+            "thresholds_xxh3",
+            format!("{:016x}", xxhash_rust::xxh3::xxh3_64(&data)),
+        );
+        files.push(("thresholds".into(), "application/octet-stream".into(), data));
+    }
+    if let Some(dir) = &a.models {
+        let entries = std::fs::read_dir(dir).map_err(|e| {
+            Failure::usage(anyhow::anyhow!(
+                "cannot read model directory {}: {e}",
+                dir.display()
+            ))
+        })?;
+        let mut paths: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).collect();
+        paths.sort();
+        put("models_dir", dir.display().to_string());
+        for p in paths {
+            let ext = p.extension().and_then(|e| e.to_str()).unwrap_or("");
+            let name = p
+                .file_name()
+                .map_or_else(String::new, |n| n.to_string_lossy().into_owned());
+            let data = read_input(&p)?;
+            match ext {
+                "json" | "toml" => {
+                    let media = if ext == "json" {
+                        "application/json"
+                    } else {
+                        "application/toml"
+                    };
+                    files.push((format!("models/{name}"), media.into(), data));
+                }
+                "onnx" => put(
+                    &format!("model_xxh3/{name}"),
+                    format!("{:016x}", xxhash_rust::xxh3::xxh3_64(&data)),
+                ),
+                _ => {}
+            }
+        }
+    }
+    for (k, v) in &a.meta {
+        put(k, v.clone());
+    }
+    Ok((m, files))
+}
+
+pub fn run(a: &Args) -> Result<(), Failure> {
+    if a.chunk_kib == 0 || a.queue == 0 || a.flush_ms == 0 {
+        return Err(Failure::usage(anyhow::anyhow!(
+            "--chunk-kib, --queue and --flush-ms must be positive"
+        )));
+    }
+    let (run_meta, attachments) = run_record(a)?;
+    let clock = Arc::new(MonotonicClock);
+    let wopts = WriterOptions {
+        out: a.out.clone(),
+        compression: match a.compression {
+            Compression::None => None,
+            Compression::Lz4 => Some(mcap::Compression::Lz4),
+        },
+        chunk_size: a.chunk_kib * 1024,
+        rotate_bytes: a.rotate_mb.map(|m| m * 1_000_000),
+        rotate_ns: a.rotate_secs.map(|s| s * 1_000_000_000),
+        sync: a.sync,
+    };
+    let writer = LogWriter::create(wopts, meta::RUN, run_meta, attachments, monotonic_ns())?;
+    let ropts = RecordOptions {
+        tensors: a.tensors,
+        window: a.window,
+        queue: a.queue,
+        flush_ns: a.flush_ms * 1_000_000,
+        limits: Limits::default(),
+    };
+    let recorder = Recorder::spawn(writer, ropts, clock)?;
+
+    let env = IpcEnv::from_env();
+    let node = create_node("vigil-record", &env)?.node;
+    let mut watch = Watch::new(&node, env.config()?, &a.prefix, Some(&a.robot));
+    let started = Instant::now();
+    let until = (a.duration > 0.0).then(|| Duration::from_secs_f64(a.duration));
+    emit(&json!({"event": "recording", "out": a.out, "tensors": a.tensors.as_str()}));
+    loop {
+        for i in watch.discover().map_err(anyhow::Error::from)? {
+            let info = &watch.infos[i];
+            recorder.register(
+                i,
+                ServiceDesc {
+                    name: info.name.clone(),
+                    signal: info.signal,
+                    source: info.source,
+                    layer: info.layer,
+                },
+            );
+        }
+        let left = until.map(|u| u.saturating_sub(started.elapsed()));
+        let round = left.map_or(ROUND, |l| l.min(ROUND));
+        let end = watch
+            .round(round, &mut |i, _, header, payload| {
+                recorder.offer(i, monotonic_ns(), header, payload)
+            })
+            .map_err(anyhow::Error::from)?;
+        if end == RoundEnd::Terminate || until.is_some_and(|u| started.elapsed() >= u) {
+            break;
+        }
+    }
+    let summary = recorder.finish()?;
+    let secs = started.elapsed().as_secs_f64();
+    if a.json {
+        emit(&json!({"event": "summary", "duration_s": secs, "record": summary}));
+    } else {
+        println!(
+            "recorded {} frames ({} dropped, {} rejected) into {} file(s), {:.1} MB in {secs:.1} s",
+            summary.received,
+            summary.dropped_queue,
+            summary.rejected,
+            summary.files.len(),
+            summary.bytes_written as f64 / 1e6
+        );
+    }
+    Ok(())
+}
