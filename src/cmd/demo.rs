@@ -2,7 +2,8 @@
 //! stages: an IPC round trip (an `ipc echo` process subscribes to every signal, an `ipc send`
 //! process publishes one example frame on each, and every frame must arrive bit for bit and
 //! valid), then the simulator (`vigil sim` runs a few episodes while `vigil inspect` watches
-//! every service, rates, sizes and rejects). The sidecar, router and recorder join as they are
+//! every service, rates, sizes and rejects, and `vigil record` logs them all to
+//! `--out DIR/demo.mcap`, which is then read back). The sidecar and router join as they are
 //! built.
 
 use std::collections::BTreeMap;
@@ -27,6 +28,9 @@ pub struct Args {
     /// Simulated episodes.
     #[arg(long, default_value_t = 3)]
     pub episodes: u64,
+    /// Directory for the run's MCAP log (`demo.mcap`).
+    #[arg(long, default_value = "vigil-demo")]
+    pub out: std::path::PathBuf,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
@@ -164,6 +168,18 @@ pub fn run(a: &Args) -> Result<(), Failure> {
                 s["rejected"]
             );
         }
+        let log = &sim["log"];
+        println!(
+            "  3. log {}: {} messages on {} topics, {} dropped, {} rejected, complete: {}",
+            log["file"].as_str().unwrap_or("?"),
+            log["read_back"]["messages"],
+            log["read_back"]["topics"]
+                .as_object()
+                .map_or(0, |t| t.len()),
+            log["recorder"]["dropped_queue"],
+            log["recorder"]["rejected"],
+            log["read_back"]["complete"]
+        );
         println!(
             "  elapsed {:.2} s — {}",
             started.elapsed().as_secs_f64(),
@@ -188,6 +204,17 @@ fn simulate(a: &Args) -> Result<Value, Failure> {
     let mut inspect_args: Vec<String> = ["inspect", "--json"].map(String::from).to_vec();
     inspect_args.extend(base.iter().cloned());
     let (mut inspect, mut inspect_out) = spawn(&inspect_args)?;
+    std::fs::create_dir_all(&a.out)
+        .map_err(|e| Failure::usage(anyhow::anyhow!("cannot create {}: {e}", a.out.display())))?;
+    let log = a.out.join("demo.mcap");
+    let mut record_args: Vec<String> = ["record", "--json", "--tensors", "pooled", "--meta"]
+        .map(String::from)
+        .to_vec();
+    record_args.extend([format!("profile={}", a.profile), "--out".into()]);
+    record_args.push(log.to_string_lossy().into_owned());
+    record_args.extend(base.iter().cloned());
+    let (mut record, mut record_out) = spawn(&record_args)?;
+    events(&mut record_out, "recording")?;
     let mut sim_args: Vec<String> = ["sim", "--hz", "50"].map(String::from).to_vec();
     sim_args.extend(base.iter().cloned());
     sim_args.extend([
@@ -203,6 +230,20 @@ fn simulate(a: &Args) -> Result<Value, Failure> {
     unsafe { libc::kill(inspect.id() as i32, libc::SIGTERM) };
     let seen = events(&mut inspect_out, "summary")?;
     let inspect_ok = inspect.wait()?.success();
+    // SAFETY: as above, our own child.
+    unsafe { libc::kill(record.id() as i32, libc::SIGTERM) };
+    let recorded = events(&mut record_out, "summary")?;
+    let record_ok = record.wait()?.success();
+    let logged = read_log(&log);
+    let rec = recorded
+        .last()
+        .map(|v| v["record"].clone())
+        .unwrap_or(Value::Null);
+    let log_ok = record_ok
+        && rec["dropped_queue"] == 0
+        && rec["rejected"] == 0
+        && logged["complete"] == true
+        && logged["messages"].as_u64().is_some_and(|m| m > 0);
     let services = seen
         .last()
         .map(|v| v["services"].clone())
@@ -228,6 +269,30 @@ fn simulate(a: &Args) -> Result<Value, Failure> {
         "episodes": episodes,
         "services": services,
         "rejected": rejected,
-        "ok": sim_ok && inspect_ok && rejected == 0 && episodes.len() as u64 == a.episodes,
+        "log": {"file": log, "recorder": rec, "read_back": logged, "ok": log_ok},
+        "ok": sim_ok && inspect_ok && log_ok && rejected == 0 && episodes.len() as u64 == a.episodes,
     }))
+}
+
+/// Reads the demo's log back: message counts per topic, through vigil's own reader.
+fn read_log(path: &std::path::Path) -> Value {
+    use vigil::logfile::reader::{ChannelInfo, LogReader, MessageMeta, Visitor};
+    #[derive(Default)]
+    struct Counts(BTreeMap<String, u64>);
+    impl Visitor for Counts {
+        fn message(&mut self, c: &ChannelInfo, _: MessageMeta, _: &[u8]) -> Result<(), String> {
+            *self.0.entry(c.topic.clone()).or_default() += 1;
+            Ok(())
+        }
+    }
+    let mut counts = Counts::default();
+    match LogReader::open(path).and_then(|mut r| {
+        let report = r.read(&mut counts)?;
+        Ok((r.complete(), report))
+    }) {
+        Ok((complete, report)) => json!({
+            "complete": complete, "messages": report.messages, "topics": counts.0,
+        }),
+        Err(e) => json!({"error": e.to_string()}),
+    }
 }

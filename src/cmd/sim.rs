@@ -63,6 +63,17 @@ pub struct Args {
     /// policy, `config/policy.example.toml`).
     #[arg(long)]
     pub policy: Option<std::path::PathBuf>,
+    /// Publish hidden states pooled on the VLA side (one row, the default for real VLAs) or
+    /// full (every token, so per-role means can be taken).
+    #[arg(long, value_enum, default_value = "pooled")]
+    pub hidden: HiddenMode,
+}
+
+/// What `hidden` frames carry.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum HiddenMode {
+    Pooled,
+    Full,
 }
 
 /// The example policy, built in so `vigil sim` runs without files.
@@ -107,7 +118,7 @@ fn open_ports(a: &Args, node: &Node<ipc::Service>, gen: &Generator) -> Result<Po
         ports.hidden.push(SignalPublisher::open(
             node,
             &name(a, src, Signal::Hidden, Some(l))?,
-            p.hidden_dim * 4,
+            gen.hidden_bytes(),
         )?);
     }
     for &l in &p.attention_layers {
@@ -229,6 +240,10 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     .map_err(Failure::usage)?;
     let gen = Generator::new(profile, FROZEN, a.seed, a.role == Role::Strong, &policy)
         .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let gen = match a.hidden {
+        HiddenMode::Pooled => gen,
+        HiddenMode::Full => gen.with_full_hidden(),
+    };
     let node = create_node(
         if a.role == Role::Strong {
             "vigil-sim-strong"

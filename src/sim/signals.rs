@@ -98,6 +98,9 @@ pub struct Generator {
     pub violations: Violations,
     rope: RopeTable,
     maps: Vec<(u32, HiddenMap)>,
+    /// Per layer, fixed zero-mean per-token deviations (n_tokens × dim) when publishing full
+    /// hidden states; `None` publishes pooled rows.
+    token_noise: Option<Vec<Vec<f32>>>,
 }
 
 /// Which draw of a step: a re-run with a fresh observation or sampling gets new noise.
@@ -217,7 +220,41 @@ impl Generator {
             violations,
             rope,
             maps,
+            token_noise: None,
         })
+    }
+
+    /// Publishes full hidden states (n_tokens × dim, every token) instead of pooled rows: each
+    /// token is the pooled state plus a fixed deviation, zero-mean over the tokens, so the mean
+    /// over all tokens is the pooled state and every token role has its own mean.
+    pub fn with_full_hidden(mut self) -> Self {
+        let (n, d) = (self.profile.n_tokens(), self.profile.hidden_dim);
+        let noise = self
+            .maps
+            .iter()
+            .map(|(layer, _)| {
+                let mut r = Rng::new(&[0x0070_C3E5, u64::from(*layer), n as u64, d as u64]);
+                // Role-dependent offsets plus token noise, then centred per column.
+                let mut e: Vec<f32> = (0..n * d).map(|_| 0.05 * r.normal()).collect();
+                for col in 0..d {
+                    let mean = (0..n).map(|t| e[t * d + col]).sum::<f32>() / n as f32;
+                    (0..n).for_each(|t| e[t * d + col] -= mean);
+                }
+                e
+            })
+            .collect();
+        self.token_noise = Some(noise);
+        self
+    }
+
+    /// Bytes of one `hidden` payload.
+    pub fn hidden_bytes(&self) -> usize {
+        let rows = if self.token_noise.is_some() {
+            self.profile.n_tokens()
+        } else {
+            1
+        };
+        rows * self.profile.hidden_dim * 4
     }
 
     pub fn source(&self) -> Source {
@@ -301,16 +338,18 @@ impl Generator {
 
         let mut hidden = Vec::new();
         let mut noise = key(10);
-        for (layer, map) in &self.maps {
+        for (li, (layer, map)) in self.maps.iter().enumerate() {
             let mut h = vec![0f32; p.hidden_dim];
             map.apply(&s, &mut h);
             let sigma = self.difficulty.hidden_noise * (p.hidden_dim as f32 / 64.0).sqrt();
             h.iter_mut().for_each(|v| *v += sigma * noise.normal());
-            let header = HiddenHeader {
+            let full = self.token_noise.as_ref().map(|t| &t[li]);
+            let n = full.map_or(1, |_| p.n_tokens());
+            let mut header = HiddenHeader {
                 common: self.common(ep, world, draw, *layer, t_capture_ns),
                 layer: *layer,
                 dtype: Dtype::F32.into(),
-                n_tokens: 1,
+                n_tokens: n as u32,
                 dim: p.hidden_dim as u32,
                 visual: TokenRange {
                     start: 1,
@@ -331,7 +370,18 @@ impl Generator {
                 },
                 ..Default::default()
             };
-            hidden.push((header, f32_bytes(&h)));
+            let payload = match full {
+                Some(e) => {
+                    header.pooled = 0;
+                    header.pooled_range = TokenRange::default();
+                    let rows = e
+                        .chunks_exact(p.hidden_dim)
+                        .flat_map(|row| row.iter().zip(&h).map(|(d, v)| v + d).collect::<Vec<_>>());
+                    f32_bytes(&rows.collect::<Vec<f32>>())
+                }
+                None => f32_bytes(&h),
+            };
+            hidden.push((header, payload));
         }
 
         let attended = self.attended_patches(world.objects[intent.attended].position, world.tool);
