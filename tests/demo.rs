@@ -1,4 +1,5 @@
-//! `vigil demo` end to end: both stages pass and the JSON summary says what ran.
+//! `vigil demo` end to end: both stages pass, the run's log is complete and read back, and the
+//! JSON summary says what ran.
 
 mod common;
 
@@ -7,7 +8,8 @@ use common::Env;
 #[test]
 fn the_demo_runs_both_stages() {
     let env = Env::new("demo");
-    let mut demo = env.spawn(&["demo", "--json", "--episodes", "2"]);
+    let out = format!("{}/demo-out", env.root);
+    let mut demo = env.spawn(&["demo", "--json", "--episodes", "2", "--out", &out]);
     assert!(demo.wait().success(), "{}", demo.stderr_text());
     let last = demo.seen.last().expect("a summary line").clone();
     assert_eq!(last["ok"], true, "{last}");
@@ -24,4 +26,13 @@ fn the_demo_runs_both_stages() {
             .len()
             >= 10
     );
+    let log = &last["simulation"]["log"];
+    assert_eq!(log["ok"], true, "{log}");
+    assert_eq!(log["read_back"]["complete"], true);
+    let topics = log["read_back"]["topics"].as_object().expect("topics");
+    assert!(
+        topics.keys().any(|t| t.starts_with("/base/hidden_pooled/")),
+        "{log}"
+    );
+    assert!(std::path::Path::new(&format!("{out}/demo.mcap")).exists());
 }

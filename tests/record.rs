@@ -150,7 +150,10 @@ fn recorded_openvla_sim_decodes_in_python_to_what_was_published() {
             )
             .expect("round");
         for (p, &s) in pubs.iter().zip(&extra) {
-            let f = example(s, Source::Base, 100 + round);
+            let mut f = example(s, Source::Base, 100 + round);
+            if s == Signal::Stats {
+                f.payload = stats_payload(round);
+            }
             p.send_raw(&f.header, &f.payload).expect("send");
         }
     }
@@ -272,6 +275,43 @@ fn recorded_openvla_sim_decodes_in_python_to_what_was_published() {
     assert!(rows
         .iter()
         .any(|r| r["schema"] == "foxglove.Log" && r["foxglove"]["message"] == "recording started"));
+    // Latency histograms of `stats` are decoded into plottable percentiles.
+    let lat: Vec<&Value> = rows
+        .iter()
+        .filter(|r| r["schema"] == "vigil.v1.StageLatency")
+        .collect();
+    assert!(!lat.is_empty(), "no latency records");
+    for l in lat {
+        let f = &l["fields"];
+        assert_eq!(f["stage"], 1);
+        // 1000 samples of 1..=1000 µs: the median is 500 µs within the histogram's precision.
+        let p50: f64 = f["p50_ns"]
+            .as_str()
+            .and_then(|v| v.parse().ok())
+            .expect("p50");
+        assert!((p50 - 500_000.0).abs() < 1_000.0, "{f}");
+        assert_eq!(f["count"], "1000");
+    }
+}
+
+/// A `stats` payload with one real HdrHistogram: stage 1, 1..=1000 µs.
+fn stats_payload(_round: u64) -> Vec<u8> {
+    use hdrhistogram::serialization::{Serializer, V2Serializer};
+    let mut h =
+        hdrhistogram::Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3).expect("hist");
+    for us in 1..=1000u64 {
+        h.record(us * 1000).expect("record");
+    }
+    let mut bytes = Vec::new();
+    V2Serializer::new()
+        .serialize(&h, &mut bytes)
+        .expect("serialize");
+    [
+        1u32.to_le_bytes().as_slice(),
+        &(bytes.len() as u32).to_le_bytes(),
+        &bytes,
+    ]
+    .concat()
 }
 
 fn send_step<H: SignalHeader>(
@@ -421,11 +461,17 @@ fn window_policy_writes_exactly_k_steps_around_each_trigger() {
         // Paced so the subscriber buffers (4 samples) never overflow.
         std::thread::sleep(Duration::from_millis(25));
     }
+    // A hole in a step sequence is counted: episode 2 skips steps 3 and 4.
+    for step in [0, 1, 2, 5] {
+        send_step(&hidden, &fh, 2, step);
+        std::thread::sleep(Duration::from_millis(25));
+    }
     std::thread::sleep(Duration::from_millis(300));
     rec.signal("TERM");
     let summary = rec.wait_event("summary");
     assert!(rec.wait().success(), "{}", rec.stderr_text());
     assert_eq!(summary["record"]["dropped_queue"], 0, "{summary}");
+    assert_eq!(summary["record"]["steps_missed"], 2, "{summary}");
 
     let mut v = Steps::default();
     LogReader::open(&out)
@@ -639,4 +685,98 @@ fn bad_files_get_clear_errors() {
         .output()
         .expect("record");
     assert_eq!(o.status.code(), Some(2));
+}
+
+/// Unmounts a test's tmpfs even when the test fails.
+struct Mount(PathBuf);
+
+impl Drop for Mount {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg(&self.0).status();
+    }
+}
+
+fn free_bytes(dir: &Path) -> u64 {
+    let out = Command::new("df")
+        .args(["--output=avail", "-B1"])
+        .arg(dir)
+        .output()
+        .expect("df");
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .nth(1)
+        .and_then(|l| l.trim().parse().ok())
+        .unwrap_or(0)
+}
+
+#[test]
+fn a_full_disk_is_counted_and_recording_resumes_in_a_new_file() {
+    let env = Env::new("rec_full");
+    let mnt = PathBuf::from(&env.root).join("small");
+    std::fs::create_dir_all(&mnt).expect("dir");
+    let mounted = Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=4m", "tmpfs"])
+        .arg(&mnt)
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !mounted {
+        eprintln!("skipped: mounting a small tmpfs needs root");
+        return;
+    }
+    let _guard = Mount(mnt.clone());
+    let ballast = mnt.join("ballast");
+    std::fs::write(&ballast, vec![0u8; 2 << 20]).expect("ballast");
+    let out = mnt.join("run.mcap");
+    let out_s = out.to_string_lossy().into_owned();
+    let mut rec = env.spawn(&[
+        "record",
+        "--out",
+        &out_s,
+        "--tensors",
+        "all",
+        "--flush-ms",
+        "100",
+        "--chunk-kib",
+        "256",
+        "--json",
+    ]);
+    rec.wait_event("recording");
+    let mut sim = env.spawn(&["sim", "--profile", "tiny", "--hz", "50"]);
+    sim.wait_event("ready");
+    let start = std::time::Instant::now();
+    while free_bytes(&mnt) > 64 << 10 {
+        assert!(
+            start.elapsed() < common::HANG_GUARD,
+            "the disk never filled"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    std::thread::sleep(Duration::from_millis(1500));
+    assert!(
+        rec.child.try_wait().expect("status").is_none(),
+        "the recorder died on a full disk"
+    );
+    std::fs::remove_file(&ballast).expect("free space");
+    std::thread::sleep(Duration::from_millis(1500));
+    sim.signal("TERM");
+    assert!(sim.wait().success());
+    rec.signal("TERM");
+    let summary = rec.wait_event("summary");
+    assert!(rec.wait().success(), "{}", rec.stderr_text());
+    let r = &summary["record"];
+    assert!(r["write_errors"].as_u64() >= Some(1), "{summary}");
+    assert!(r["lost_to_errors"].as_u64() >= Some(1), "{summary}");
+    let files: Vec<PathBuf> = serde_json::from_value(r["files"].clone()).expect("files");
+    assert!(files.len() >= 2, "{summary}");
+    let mut v = Steps::default();
+    let mut last = LogReader::open(files.last().expect("file")).expect("open");
+    assert!(
+        last.complete(),
+        "the file opened after the disk freed up is finished"
+    );
+    last.read(&mut v).expect("read");
+    assert!(v.messages > 0);
+    // The file the disk filled up is readable up to its last flush.
+    let mut first = LogReader::open(&files[0]).expect("open");
+    first.read(&mut Steps::default()).expect("readable prefix");
 }

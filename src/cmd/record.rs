@@ -266,9 +266,10 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         emit(&json!({"event": "summary", "duration_s": secs, "record": summary}));
     } else {
         println!(
-            "recorded {} frames ({} dropped, {} rejected) into {} file(s), {:.1} MB in {secs:.1} s",
+            "recorded {} frames ({} dropped, {} steps missing, {} rejected) into {} file(s), {:.1} MB in {secs:.1} s",
             summary.received,
             summary.dropped_queue,
+            summary.steps_missed,
             summary.rejected,
             summary.files.len(),
             summary.bytes_written as f64 / 1e6

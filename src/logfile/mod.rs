@@ -18,6 +18,8 @@ pub mod codec;
 pub mod reader;
 pub mod recorder;
 pub mod records;
+pub mod sections;
+pub mod stats;
 pub mod window;
 pub mod writer;
 
@@ -80,6 +82,8 @@ pub enum ChannelKind {
     Rejects,
     /// Log lines (`foxglove.Log`).
     Log,
+    /// Per-stage latency percentiles decoded from `stats` (`vigil.v1.StageLatency`).
+    Latency,
 }
 
 impl ChannelKind {
@@ -91,6 +95,7 @@ impl ChannelKind {
             ChannelKind::Stats => "stats",
             ChannelKind::Rejects => "rejects",
             ChannelKind::Log => "log",
+            ChannelKind::Latency => "latency",
         }
     }
 }
@@ -113,6 +118,7 @@ impl ChannelSpec {
             ChannelKind::Stats => "vigil.v1.RecorderStats".to_string(),
             ChannelKind::Rejects => "vigil.v1.RejectedFrame".to_string(),
             ChannelKind::Log => "foxglove.Log".to_string(),
+            ChannelKind::Latency => "vigil.v1.StageLatency".to_string(),
         };
         let mut metadata = BTreeMap::new();
         metadata.insert(meta::KIND.to_string(), kind.name().to_string());

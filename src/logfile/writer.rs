@@ -102,6 +102,8 @@ pub struct LogWriter {
     attachments: Vec<(String, String, Vec<u8>)>,
     bytes: Arc<AtomicU64>,
     paths: Vec<PathBuf>,
+    /// A write error made it start a new file: later files are numbered.
+    restarted: bool,
 }
 
 fn rotated_path(out: &Path, index: usize) -> PathBuf {
@@ -134,13 +136,47 @@ impl LogWriter {
             attachments,
             bytes: Arc::new(AtomicU64::new(0)),
             paths: Vec::new(),
+            restarted: false,
         };
         w.open_file(log_ns)?;
         Ok(w)
     }
 
     fn rotating(&self) -> bool {
-        self.opts.rotate_bytes.is_some() || self.opts.rotate_ns.is_some()
+        self.opts.rotate_bytes.is_some() || self.opts.rotate_ns.is_some() || self.restarted
+    }
+
+    /// Abandons the open file (after a write error; it stays readable up to its last flush)
+    /// and starts the next one, `<stem>_<n>.mcap`.
+    pub fn restart(&mut self, log_ns: u64) -> Result<(), WriteError> {
+        if let Some(open) = self.open.take() {
+            // Its summary may not fit; what was flushed is readable and recoverable.
+            drop(open);
+        }
+        self.restarted = true;
+        self.open_file(log_ns)
+    }
+
+    /// Whether the output's file system has room for a few chunks (statvfs).
+    pub fn has_room(&self) -> bool {
+        let dir = self
+            .opts
+            .out
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."));
+        let Ok(c) = std::ffi::CString::new(dir.as_os_str().as_encoded_bytes()) else {
+            return false;
+        };
+        // SAFETY: statvfs only writes into the zeroed struct we own and reads the NUL-terminated
+        // path we pass; both outlive the call.
+        let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+        // SAFETY: as above.
+        if unsafe { libc::statvfs(c.as_ptr(), &mut st) } != 0 {
+            return false;
+        }
+        let free = st.f_bavail.saturating_mul(st.f_frsize);
+        free >= 2 * self.opts.chunk_size + (1 << 20)
     }
 
     fn open_file(&mut self, log_ns: u64) -> Result<(), WriteError> {

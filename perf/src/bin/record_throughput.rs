@@ -292,7 +292,7 @@ fn main() {
             "target_hz": hz, "achieved_hz": step as f64 / elapsed, "frames_sent": sent,
             "frames_reaching_recorder": reached, "received": received,
             "lost_in_shm": reached.saturating_sub(received),
-            "dropped_queue": dropped, "steps_logged": lat.actions, "frames_per_step": per_step,
+            "dropped_queue": dropped, "steps_missed": r["steps_missed"].as_u64().unwrap_or(0), "steps_logged": lat.actions, "frames_per_step": per_step,
             "step_mb": step_bytes as f64 / 1e6, "mb_per_s": bytes as f64 / 1e6 / elapsed,
             "floor_write_mb_per_s": floor, "recorder_cpu_percent": cpu,
             "latency_p50_ms": ms(0.5), "latency_p99_ms": ms(0.99), "latency_p999_ms": ms(0.999), "latency_max_ms": lat.h.max() as f64 / 1e6,

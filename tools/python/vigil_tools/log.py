@@ -235,6 +235,10 @@ def _dump(path):
                 row["header_hex"] = raw.hex()
             if hasattr(m, "tensors"):
                 row["tensors"] = {t.name: xxhash.xxh3_64_hexdigest(t.data) for t in m.tensors}
+            if c.schema in ("vigil.v1.StageLatency", "vigil.v1.RecorderStats"):
+                from google.protobuf.json_format import MessageToDict
+
+                row["fields"] = MessageToDict(m, preserving_proto_field_name=True)
             if c.schema.startswith("foxglove."):
                 row["foxglove"] = _foxglove(c.schema, m)
             if hasattr(m, "roles"):
