@@ -177,6 +177,22 @@ fn options(out: &Path) -> WriterOptions {
     }
 }
 
+/// Encodes example action frame `i` into `buf`.
+fn action_message(codec: &Codec, i: u64, buf: &mut Vec<u8>) {
+    let f = example(Signal::Action, Source::Base, i + 1);
+    let src = Some(Source::Base);
+    let t = frame_tensors(
+        Signal::Action,
+        &f.header,
+        &f.payload,
+        &Limits::default(),
+        src,
+    )
+    .expect("valid");
+    buf.clear();
+    codec.encode_frame(Signal::Action, &f.header, &t, buf);
+}
+
 /// Writes `n` action frames (flushing every 10) and returns the file's bytes.
 fn write_actions(path: &Path, n: u64, tweak: impl Fn(&mut ChannelSpec)) -> Vec<u8> {
     let codec = Codec::new().expect("codec");
@@ -192,17 +208,7 @@ fn write_actions(path: &Path, n: u64, tweak: impl Fn(&mut ChannelSpec)) -> Vec<u
     let h = w.channel(spec, false);
     let mut buf = Vec::new();
     for i in 0..n {
-        let f = example(Signal::Action, Source::Base, i + 1);
-        let t = frame_tensors(
-            Signal::Action,
-            &f.header,
-            &f.payload,
-            &Limits::default(),
-            Some(Source::Base),
-        )
-        .expect("valid");
-        buf.clear();
-        codec.encode_frame(Signal::Action, &f.header, &t, &mut buf);
+        action_message(&codec, i, &mut buf);
         w.write(h, 10 + i, 10 + i, &buf).expect("write");
         if i % 10 == 9 {
             w.flush().expect("flush");
@@ -358,17 +364,7 @@ fn rotated_files_each_explain_themselves() {
     codec.encode_frame(Signal::Context, &c.header, &Tensors::default(), &mut buf);
     w.write(ctx, 5, 5, &buf).expect("context");
     for i in 0..40 {
-        let f = example(Signal::Action, Source::Base, i + 1);
-        let t = frame_tensors(
-            Signal::Action,
-            &f.header,
-            &f.payload,
-            &Limits::default(),
-            Some(Source::Base),
-        )
-        .expect("valid");
-        buf.clear();
-        codec.encode_frame(Signal::Action, &f.header, &t, &mut buf);
+        action_message(&codec, i, &mut buf);
         w.write(act, 10 + i, 10 + i, &buf).expect("write");
     }
     let files = w.finish().expect("finish");

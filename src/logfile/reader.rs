@@ -266,14 +266,7 @@ impl LogReader {
             if let mcap::records::Record::Attachment { header, data, .. } =
                 mcap::parse_record(op, &body).map_err(|e| self.mcap_err(e))?
             {
-                let a = mcap::Attachment {
-                    log_time: header.log_time,
-                    create_time: header.create_time,
-                    name: header.name,
-                    media_type: header.media_type,
-                    data,
-                };
-                v.attachment(&a).map_err(visit)?;
+                v.attachment(&attachment(header, data)).map_err(visit)?;
             }
         }
         let mut ids: Vec<u16> = summary.channels.keys().copied().collect();
@@ -405,14 +398,7 @@ impl LogReader {
                         }
                         Record::Metadata(m) => v.metadata(&m.name, &m.metadata).map_err(visit)?,
                         Record::Attachment { header, data, .. } => {
-                            let a = mcap::Attachment {
-                                log_time: header.log_time,
-                                create_time: header.create_time,
-                                name: header.name,
-                                media_type: header.media_type,
-                                data,
-                            };
-                            v.attachment(&a).map_err(visit)?;
+                            v.attachment(&attachment(header, data)).map_err(visit)?;
                         }
                         Record::DataEnd(_) => break,
                         _ => {}
@@ -421,6 +407,19 @@ impl LogReader {
             }
         }
         Ok(report)
+    }
+}
+
+fn attachment<'a>(
+    header: mcap::records::AttachmentHeader,
+    data: std::borrow::Cow<'a, [u8]>,
+) -> mcap::Attachment<'a> {
+    mcap::Attachment {
+        log_time: header.log_time,
+        create_time: header.create_time,
+        name: header.name,
+        media_type: header.media_type,
+        data,
     }
 }
 
