@@ -466,6 +466,31 @@ fn window_policy_writes_exactly_k_steps_around_each_trigger() {
         send_step(&hidden, &fh, 2, step);
         std::thread::sleep(Duration::from_millis(25));
     }
+    // Once a router publishes decisions, they trigger and monitor triggers no longer do:
+    // episode 3 has a decision trigger at step 5 and a monitor trigger at step 15.
+    let decision = SignalPublisher::<DecisionHeader>::open(
+        &node,
+        &service_name(&env.prefix, "robot0", None, Signal::Decision, None).expect("name"),
+        0,
+    )
+    .expect("pub");
+    let fd = example(Signal::Decision, Source::Base, 1);
+    while send_step(&decision, &fd, 0, 0) == 0 {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    for step in 0..20u64 {
+        send_step(&hidden, &fh, 3, step);
+        send_step(&kvis, &fk, 3, step);
+        let mut m: MonitorHeader = bytemuck::pod_read_unaligned(&fm.header);
+        (m.common.episode, m.common.step) = (3, step);
+        m.triggers = if step == 15 { Trigger::SAFE } else { 0 };
+        monitor.send(&m, &[]).expect("send");
+        let mut d: DecisionHeader = bytemuck::pod_read_unaligned(&fd.header);
+        (d.common.episode, d.common.step) = (3, step);
+        d.triggered = u32::from(step == 5);
+        decision.send(&d, &[]).expect("send");
+        std::thread::sleep(Duration::from_millis(25));
+    }
     std::thread::sleep(Duration::from_millis(300));
     rec.signal("TERM");
     let summary = rec.wait_event("summary");
@@ -503,7 +528,17 @@ fn window_policy_writes_exactly_k_steps_around_each_trigger() {
         .map(|(s, _)| s)
         .collect();
     assert_eq!(pooled, (0..steps).collect::<Vec<_>>());
-    assert_eq!(summary["record"]["triggers"], 2);
+    let full3: Vec<u64> = steps_of(&v, &kvis_topic, 3)
+        .into_iter()
+        .filter(|&(_, t)| t)
+        .map(|(s, _)| s)
+        .collect();
+    assert_eq!(
+        full3,
+        (2..=8).collect::<Vec<_>>(),
+        "decision triggers, monitor triggers not"
+    );
+    assert_eq!(summary["record"]["triggers"], 3);
 }
 
 #[test]

@@ -82,7 +82,6 @@ pub struct FrameBuf {
 }
 
 enum Job {
-    Service(usize, ServiceDesc),
     Frame(FrameBuf),
 }
 
@@ -127,6 +126,7 @@ pub enum RecordError {
 /// The subscriber side of the pipeline.
 pub struct Recorder {
     tx: Option<Sender<Job>>,
+    services: Sender<(usize, ServiceDesc)>,
     free: Receiver<FrameBuf>,
     counters: Arc<Counters>,
     thread: Option<JoinHandle<Result<Summary, RecordError>>>,
@@ -140,18 +140,22 @@ impl Recorder {
         clock: Arc<dyn Clock>,
     ) -> Result<Recorder, RecordError> {
         let (tx, rx) = bounded(opts.queue.max(1));
+        // Registrations are rare and must never wait for the disk: their own unbounded channel,
+        // drained by the writer before every frame (so a service is known before its frames).
+        let (services, service_rx) = crossbeam_channel::unbounded();
         let (free_tx, free) = bounded(opts.queue.max(1) * 2 + 64);
         let counters = Arc::new(Counters::default());
         let mut state = State::new(writer, opts, clock, free_tx, Arc::clone(&counters))?;
         let thread = std::thread::Builder::new()
             .name("vigil-record-writer".into())
-            .spawn(move || state.run(rx))
+            .spawn(move || state.run(rx, service_rx))
             .map_err(|e| WriteError::Create {
                 path: "writer thread".into(),
                 source: e,
             })?;
         Ok(Recorder {
             tx: Some(tx),
+            services,
             free,
             counters,
             thread: Some(thread),
@@ -160,9 +164,7 @@ impl Recorder {
 
     /// Announces service `index` (before its first frame).
     pub fn register(&self, index: usize, desc: ServiceDesc) {
-        if let Some(tx) = &self.tx {
-            let _ = tx.send(Job::Service(index, desc));
-        }
+        let _ = self.services.send((index, desc));
     }
 
     /// Copies a frame of service `index` and queues it; a full queue drops and counts it.

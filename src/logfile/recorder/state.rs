@@ -101,14 +101,21 @@ impl State {
         })
     }
 
-    pub(super) fn run(&mut self, rx: Receiver<Job>) -> Result<Summary, RecordError> {
+    pub(super) fn run(
+        &mut self,
+        rx: Receiver<Job>,
+        services: Receiver<(usize, ServiceDesc)>,
+    ) -> Result<Summary, RecordError> {
         let every = self.opts.flush_ns.max(1_000_000);
         let mut next = self.clock.now_ns() + every;
         self.log_line(LogLevel::Info, "recording started")?;
         loop {
             let wait = Duration::from_nanos(next.saturating_sub(self.clock.now_ns()));
-            match rx.recv_timeout(wait) {
-                Ok(Job::Service(i, desc)) => self.register(i, desc),
+            let job = rx.recv_timeout(wait);
+            while let Ok((i, desc)) = services.try_recv() {
+                self.register(i, desc);
+            }
+            match job {
                 Ok(Job::Frame(buf)) if self.broken => {
                     self.lost_to_errors += 1;
                     self.recycle(buf);
