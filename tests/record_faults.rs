@@ -293,3 +293,47 @@ fn a_full_disk_is_counted_and_recording_resumes_in_a_new_file() {
     let mut first = LogReader::open(&files[0]).expect("open");
     first.read(&mut Steps::default()).expect("readable prefix");
 }
+
+#[test]
+fn the_queue_bound_in_bytes_drops_and_counts_what_does_not_fit() {
+    let env = Env::new("rec_qmb");
+    let out = out_dir(&env).join("small-queue.mcap");
+    let out_s = out.to_string_lossy().into_owned();
+    let mut rec = env.spawn(&[
+        "record",
+        "--out",
+        &out_s,
+        "--tensors",
+        "all",
+        "--queue-mb",
+        "1",
+        "--json",
+    ]);
+    rec.wait_event("recording");
+    // openvla keys are 4 MB a frame: none fits a 1 MB queue; everything else does.
+    let mut sim = env.spawn(&["sim", "--profile", "openvla", "--hz", "10"]);
+    sim.wait_event("ready");
+    std::thread::sleep(Duration::from_millis(2000));
+    sim.signal("TERM");
+    assert!(sim.wait().success());
+    rec.signal("TERM");
+    let summary = rec.wait_event("summary");
+    assert!(rec.wait().success(), "{}", rec.stderr_text());
+    assert!(
+        summary["record"]["dropped_queue"].as_u64() >= Some(4),
+        "{summary}"
+    );
+    let mut v = Steps::default();
+    LogReader::open(&out)
+        .expect("open")
+        .read(&mut v)
+        .expect("read");
+    assert!(
+        v.by_topic.keys().all(|t| !t.starts_with("/base/k_vis")),
+        "{:?}",
+        v.by_topic.keys()
+    );
+    assert!(v.by_topic.contains_key("/base/action"));
+    let warned = v.stats.last().expect("stats").dropped_queue;
+    assert!(warned >= 4, "the drops are in the log's own counters");
+}

@@ -67,6 +67,9 @@ pub struct Args {
     /// Frames the writer's queue holds before new ones are dropped (and counted).
     #[arg(long, default_value_t = 256)]
     pub queue: usize,
+    /// MB of payload the writer's queue holds at most (bounds the recorder's memory).
+    #[arg(long, default_value_t = 512)]
+    pub queue_mb: u64,
     /// Seconds to record (0: until SIGINT/SIGTERM).
     #[arg(long, default_value_t = 0.0)]
     pub duration: f64,
@@ -122,6 +125,7 @@ fn run_record(a: &Args) -> Result<(BTreeMap<String, String>, Attachments), Failu
     put("flush_ms", a.flush_ms.to_string());
     put("sync", a.sync.to_string());
     put("queue", a.queue.to_string());
+    put("queue_mb", a.queue_mb.to_string());
     put("started_monotonic_ns", monotonic_ns().to_string());
     let unix = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -202,9 +206,9 @@ fn run_record(a: &Args) -> Result<(BTreeMap<String, String>, Attachments), Failu
 }
 
 pub fn run(a: &Args) -> Result<(), Failure> {
-    if a.chunk_kib == 0 || a.queue == 0 || a.flush_ms == 0 {
+    if a.chunk_kib == 0 || a.queue == 0 || a.queue_mb == 0 || a.flush_ms == 0 {
         return Err(Failure::usage(anyhow::anyhow!(
-            "--chunk-kib, --queue and --flush-ms must be positive"
+            "--chunk-kib, --queue, --queue-mb and --flush-ms must be positive"
         )));
     }
     let (run_meta, attachments) = run_record(a)?;
@@ -225,6 +229,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         tensors: a.tensors,
         window: a.window,
         queue: a.queue,
+        queue_bytes: a.queue_mb * 1_000_000,
         flush_ns: a.flush_ms * 1_000_000,
         limits: Limits::default(),
     };

@@ -58,6 +58,8 @@ pub struct RecordOptions {
     pub window: u64,
     /// Frames the queue holds.
     pub queue: usize,
+    /// Payload bytes the queue holds; a frame that would exceed it is dropped and counted.
+    pub queue_bytes: u64,
     /// Counters are written and the file flushed this often, ns.
     pub flush_ns: u64,
     pub limits: Limits,
@@ -90,6 +92,8 @@ enum Job {
 pub struct Counters {
     pub received: AtomicU64,
     pub dropped_queue: AtomicU64,
+    /// Payload bytes queued and not yet handled by the writing thread.
+    pub queued_bytes: AtomicU64,
 }
 
 /// What a finished recording did.
@@ -126,6 +130,7 @@ pub enum RecordError {
 /// The subscriber side of the pipeline.
 pub struct Recorder {
     tx: Option<Sender<Job>>,
+    queue_bytes: u64,
     services: Sender<(usize, ServiceDesc)>,
     free: Receiver<FrameBuf>,
     counters: Arc<Counters>,
@@ -140,6 +145,7 @@ impl Recorder {
         clock: Arc<dyn Clock>,
     ) -> Result<Recorder, RecordError> {
         let (tx, rx) = bounded(opts.queue.max(1));
+        let queue_bytes = opts.queue_bytes;
         // Registrations are rare and must never wait for the disk: their own unbounded channel,
         // drained by the writer before every frame (so a service is known before its frames).
         let (services, service_rx) = crossbeam_channel::unbounded();
@@ -155,6 +161,7 @@ impl Recorder {
             })?;
         Ok(Recorder {
             tx: Some(tx),
+            queue_bytes,
             services,
             free,
             counters,
@@ -169,8 +176,14 @@ impl Recorder {
 
     /// Copies a frame of service `index` and queues it; a full queue drops and counts it.
     pub fn offer(&self, index: usize, recv_ns: u64, header: &[u8], payload: &[u8]) {
-        self.counters.received.fetch_add(1, Ordering::Relaxed);
+        let c = &self.counters;
+        c.received.fetch_add(1, Ordering::Relaxed);
         let Some(tx) = &self.tx else { return };
+        let len = payload.len() as u64;
+        if c.queued_bytes.load(Ordering::Relaxed) + len > self.queue_bytes {
+            c.dropped_queue.fetch_add(1, Ordering::Relaxed);
+            return;
+        }
         let mut buf = self.free.try_recv().unwrap_or_default();
         buf.service = index;
         buf.recv_ns = recv_ns;
@@ -178,10 +191,12 @@ impl Recorder {
         buf.header.extend_from_slice(header);
         buf.payload.clear();
         buf.payload.extend_from_slice(payload);
+        c.queued_bytes.fetch_add(len, Ordering::Relaxed);
         if let Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) =
             tx.try_send(Job::Frame(buf))
         {
-            self.counters.dropped_queue.fetch_add(1, Ordering::Relaxed);
+            c.queued_bytes.fetch_sub(len, Ordering::Relaxed);
+            c.dropped_queue.fetch_add(1, Ordering::Relaxed);
         }
     }
 

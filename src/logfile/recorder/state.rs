@@ -117,10 +117,12 @@ impl State {
             }
             match job {
                 Ok(Job::Frame(buf)) if self.broken => {
+                    self.dequeued(&buf);
                     self.lost_to_errors += 1;
                     self.recycle(buf);
                 }
                 Ok(Job::Frame(buf)) => {
+                    self.dequeued(&buf);
                     if let Err(e) = self.frame(buf) {
                         self.write_failed(&e);
                     }
@@ -255,6 +257,11 @@ impl State {
         self.scratch.clear();
         encode_log(now, level, "vigil-record", message, &mut self.scratch);
         self.put(self.log, now, now)
+    }
+
+    fn dequeued(&self, buf: &FrameBuf) {
+        let len = buf.payload.len() as u64;
+        self.counters.queued_bytes.fetch_sub(len, Ordering::Relaxed);
     }
 
     fn flush_with_stats(&mut self, queued: usize) -> Result<(), RecordError> {
