@@ -510,8 +510,11 @@ impl Visitor for Rewriter {
 }
 
 /// Rewrites what is readable of `input` as a complete, indexed file at `output`.
+/// It reads linearly even when the summary looks sound, so a damaged index cannot stop it;
+/// messages keep their file order.
 pub fn recover(input: &Path, output: &Path) -> Result<Recovered, ReadError> {
     let mut reader = LogReader::open(input)?;
+    reader.summary = None;
     let file = File::create(output).map_err(|source| ReadError::Io {
         path: output.to_path_buf(),
         source,
