@@ -34,18 +34,11 @@ struct Seen {
 fn recorded_openvla_sim_decodes_in_python_to_what_was_published() {
     let env = Env::new("rec_sim");
     let out = out_dir(&env).join("run.mcap");
-    let out_s = out.to_string_lossy().into_owned();
-    let mut rec = env.spawn(&[
-        "record",
-        "--out",
-        &out_s,
-        "--tensors",
-        "all",
-        "--json",
-        "--meta",
-        "profile=openvla",
-    ]);
-    rec.wait_event("recording");
+    let mut rec = start_record(
+        &env,
+        &out,
+        &["--tensors", "all", "--meta", "profile=openvla"],
+    );
     let mut sim = env.spawn(&["sim", "--profile", "openvla", "--hz", "10"]);
     sim.wait_event("ready");
 
@@ -70,9 +63,7 @@ fn recorded_openvla_sim_decodes_in_python_to_what_was_published() {
     let mut watch = Watch::new(&node, config, &env.prefix, Some("robot0"));
     let mut seen: HashMap<String, Seen> = HashMap::new();
     for round in 0..16u64 {
-        for i in watch.discover().expect("discover") {
-            let _ = &watch.infos[i];
-        }
+        watch.discover().expect("discover");
         watch
             .round(
                 Duration::from_millis(200),
@@ -85,7 +76,7 @@ fn recorded_openvla_sim_decodes_in_python_to_what_was_published() {
                         info.source,
                     )
                     .expect("sim frames are valid");
-                    let mut tensors: BTreeMap<String, String> = t
+                    let tensors: BTreeMap<String, String> = t
                         .iter()
                         .map(|t| (t.name.to_string(), hex64(xxh3_64(t.data))))
                         .collect();
@@ -98,7 +89,6 @@ fn recorded_openvla_sim_decodes_in_python_to_what_was_published() {
                         let k = &payload[h.k_offset as usize..(h.k_offset + h.k_bytes) as usize];
                         assert_eq!(tensors["k"], hex64(xxh3_64(k)));
                     }
-                    tensors.retain(|_, _| true);
                     let topic = vigil::logfile::topic(info.signal, info.source, info.layer);
                     seen.insert(hex64(xxh3_64(header)), Seen { topic, tensors });
                 },
@@ -107,16 +97,14 @@ fn recorded_openvla_sim_decodes_in_python_to_what_was_published() {
         for (p, &s) in pubs.iter().zip(&extra) {
             let mut f = example(s, Source::Base, 100 + round);
             if s == Signal::Stats {
-                f.payload = stats_payload(round);
+                f.payload = stats_payload();
             }
             p.send_raw(&f.header, &f.payload).expect("send");
         }
     }
     sim.signal("TERM");
     assert!(sim.wait().success(), "{}", sim.stderr_text());
-    rec.signal("TERM");
-    let summary = rec.wait_event("summary");
-    assert!(rec.wait().success(), "{}", rec.stderr_text());
+    let summary = stop_record(&mut rec);
     assert_eq!(summary["record"]["dropped_queue"], 0, "{summary}");
     assert_eq!(summary["record"]["rejected"], 0, "{summary}");
 
@@ -250,7 +238,7 @@ fn recorded_openvla_sim_decodes_in_python_to_what_was_published() {
 }
 
 /// A `stats` payload with one real HdrHistogram: stage 1, 1..=1000 µs.
-fn stats_payload(_round: u64) -> Vec<u8> {
+fn stats_payload() -> Vec<u8> {
     use hdrhistogram::serialization::{Serializer, V2Serializer};
     let mut h =
         hdrhistogram::Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3).expect("hist");
@@ -273,7 +261,6 @@ fn stats_payload(_round: u64) -> Vec<u8> {
 fn window_policy_writes_exactly_k_steps_around_each_trigger() {
     let env = Env::new("rec_window");
     let out = out_dir(&env).join("window.mcap");
-    let out_s = out.to_string_lossy().into_owned();
     let node = create_node("rec-window", &ipc_env(&env))
         .expect("node")
         .node;
@@ -299,19 +286,11 @@ fn window_policy_writes_exactly_k_steps_around_each_trigger() {
         example(Signal::KVis, Source::Base, 1),
         example(Signal::Monitor, Source::Base, 1),
     );
-    let mut rec = env.spawn(&[
-        "record",
-        "--out",
-        &out_s,
-        "--tensors",
-        "window",
-        "--window",
-        "3",
-        "--flush-ms",
-        "100",
-        "--json",
-    ]);
-    rec.wait_event("recording");
+    let mut rec = start_record(
+        &env,
+        &out,
+        &["--tensors", "window", "--window", "3", "--flush-ms", "100"],
+    );
     // Episode 0 warms up until the recorder is connected to all three services.
     let mut warm = 0;
     while send_step(&hidden, &fh, 0, warm) == 0
@@ -369,9 +348,7 @@ fn window_policy_writes_exactly_k_steps_around_each_trigger() {
         std::thread::sleep(Duration::from_millis(25));
     }
     std::thread::sleep(Duration::from_millis(300));
-    rec.signal("TERM");
-    let summary = rec.wait_event("summary");
-    assert!(rec.wait().success(), "{}", rec.stderr_text());
+    let summary = stop_record(&mut rec);
     assert_eq!(summary["record"]["dropped_queue"], 0, "{summary}");
     assert_eq!(summary["record"]["steps_missed"], 2, "{summary}");
 

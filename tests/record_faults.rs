@@ -25,17 +25,7 @@ fn sigkilled_recorder_keeps_everything_flushed_and_recovers() {
     let dir = out_dir(&env);
     let (out, fixed) = (dir.join("killed.mcap"), dir.join("fixed.mcap"));
     let out_s = out.to_string_lossy().into_owned();
-    let mut rec = env.spawn(&[
-        "record",
-        "--out",
-        &out_s,
-        "--tensors",
-        "pooled",
-        "--flush-ms",
-        "200",
-        "--json",
-    ]);
-    rec.wait_event("recording");
+    let mut rec = start_record(&env, &out, &["--tensors", "pooled", "--flush-ms", "200"]);
     let mut sim = env.spawn(&["sim", "--profile", "tiny", "--hz", "50"]);
     sim.wait_event("ready");
     std::thread::sleep(Duration::from_millis(2500));
@@ -240,20 +230,18 @@ fn a_full_disk_is_counted_and_recording_resumes_in_a_new_file() {
     let ballast = mnt.join("ballast");
     std::fs::write(&ballast, vec![0u8; 2 << 20]).expect("ballast");
     let out = mnt.join("run.mcap");
-    let out_s = out.to_string_lossy().into_owned();
-    let mut rec = env.spawn(&[
-        "record",
-        "--out",
-        &out_s,
-        "--tensors",
-        "all",
-        "--flush-ms",
-        "100",
-        "--chunk-kib",
-        "256",
-        "--json",
-    ]);
-    rec.wait_event("recording");
+    let mut rec = start_record(
+        &env,
+        &out,
+        &[
+            "--tensors",
+            "all",
+            "--flush-ms",
+            "100",
+            "--chunk-kib",
+            "256",
+        ],
+    );
     let mut sim = env.spawn(&["sim", "--profile", "tiny", "--hz", "50"]);
     sim.wait_event("ready");
     let start = std::time::Instant::now();
@@ -273,9 +261,7 @@ fn a_full_disk_is_counted_and_recording_resumes_in_a_new_file() {
     std::thread::sleep(Duration::from_millis(1500));
     sim.signal("TERM");
     assert!(sim.wait().success());
-    rec.signal("TERM");
-    let summary = rec.wait_event("summary");
-    assert!(rec.wait().success(), "{}", rec.stderr_text());
+    let summary = stop_record(&mut rec);
     let r = &summary["record"];
     assert!(r["write_errors"].as_u64() >= Some(1), "{summary}");
     assert!(r["lost_to_errors"].as_u64() >= Some(1), "{summary}");
@@ -298,27 +284,14 @@ fn a_full_disk_is_counted_and_recording_resumes_in_a_new_file() {
 fn the_queue_bound_in_bytes_drops_and_counts_what_does_not_fit() {
     let env = Env::new("rec_qmb");
     let out = out_dir(&env).join("small-queue.mcap");
-    let out_s = out.to_string_lossy().into_owned();
-    let mut rec = env.spawn(&[
-        "record",
-        "--out",
-        &out_s,
-        "--tensors",
-        "all",
-        "--queue-mb",
-        "1",
-        "--json",
-    ]);
-    rec.wait_event("recording");
+    let mut rec = start_record(&env, &out, &["--tensors", "all", "--queue-mb", "1"]);
     // openvla keys are 4 MB a frame: none fits a 1 MB queue; everything else does.
     let mut sim = env.spawn(&["sim", "--profile", "openvla", "--hz", "10"]);
     sim.wait_event("ready");
     std::thread::sleep(Duration::from_millis(2000));
     sim.signal("TERM");
     assert!(sim.wait().success());
-    rec.signal("TERM");
-    let summary = rec.wait_event("summary");
-    assert!(rec.wait().success(), "{}", rec.stderr_text());
+    let summary = stop_record(&mut rec);
     assert!(
         summary["record"]["dropped_queue"].as_u64() >= Some(4),
         "{summary}"

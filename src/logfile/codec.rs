@@ -197,13 +197,10 @@ impl Codec {
         tensors: &Tensors,
         out: &mut Vec<u8>,
     ) {
-        let p = self.header_plan(signal);
-        if header.len() != p.size {
+        if header.len() != self.header_plan(signal).size {
             return;
         }
-        encode_key(1, LEN, out);
-        encode_varint(self.struct_len(p, header) as u64, out);
-        self.write_struct(p, header, out);
+        self.encode_header_field(1, signal, header, out);
         for t in tensors.iter() {
             encode_tensor(2, t, out);
         }

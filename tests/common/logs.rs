@@ -15,7 +15,7 @@ use vigil::logfile::codec::Codec;
 use vigil::logfile::reader::{ChannelInfo, MessageMeta, Visitor};
 use vigil::logfile::{pb, STATS_TOPIC};
 
-use super::common::Env;
+use super::common::{Env, Proc};
 
 pub fn ipc_env(env: &Env) -> IpcEnv {
     IpcEnv {
@@ -137,4 +137,22 @@ pub fn steps_of(v: &Steps, topic: &str, episode: u64) -> Vec<(u64, bool)> {
                 .collect()
         })
         .unwrap_or_default()
+}
+
+/// Starts `vigil record --out OUT --json ARGS…` and waits until it is recording.
+pub fn start_record(env: &Env, out: &Path, args: &[&str]) -> Proc {
+    let out = out.to_string_lossy().into_owned();
+    let mut all = vec!["record", "--out", &out, "--json"];
+    all.extend_from_slice(args);
+    let mut rec = env.spawn(&all);
+    rec.wait_event("recording");
+    rec
+}
+
+/// SIGTERMs a recorder, asserts it exited cleanly, and returns its summary line.
+pub fn stop_record(rec: &mut Proc) -> Value {
+    rec.signal("TERM");
+    let summary = rec.wait_event("summary");
+    assert!(rec.wait().success(), "{}", rec.stderr_text());
+    summary
 }

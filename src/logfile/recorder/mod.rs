@@ -26,8 +26,7 @@ use super::{image_topic, meta, pb, pooled_topic, topic, ChannelKind, ChannelSpec
 use crate::clock::Clock;
 
 /// Which tensors are logged (DESIGN §5). Headers of every frame are always logged.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
-#[serde(rename_all = "snake_case")]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum TensorPolicy {
     /// Hidden, Q and K tensors never (their headers still are).
     None,
