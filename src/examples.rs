@@ -9,6 +9,8 @@ use bytemuck::bytes_of;
 use ipc_schemas::hash::model_id;
 use ipc_schemas::*;
 
+use crate::sim::profile::libero_decoding;
+
 /// The checkpoint string example VLA frames hash into their `model_id`.
 pub const EXAMPLE_CHECKPOINT: &str = "example-vla";
 /// The layer of example layered signals.
@@ -29,8 +31,22 @@ pub struct RawFrame {
     pub payload: Vec<u8>,
 }
 
+impl RawFrame {
+    /// Replaces the payload and states its length in the header's `payload_len`, as a
+    /// publishing port would.
+    pub fn set_payload(&mut self, payload: Vec<u8>) {
+        let n = core::mem::size_of::<Common>();
+        if let Some(bytes) = self.header.get_mut(..n) {
+            let mut c: Common = bytemuck::pod_read_unaligned(bytes);
+            c.payload_len = payload.len() as u64;
+            bytes.copy_from_slice(bytes_of(&c));
+        }
+        self.payload = payload;
+    }
+}
+
 /// Ways to break a frame, each caught by validation with its own reason.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Corruption {
     /// Payload one element shorter than the header implies.
@@ -49,11 +65,13 @@ pub enum Corruption {
     Nan,
     /// An infinity in the tensor.
     Inf,
+    /// `Common::payload_len` one block longer than the payload sent.
+    LyingLength,
 }
 
 impl Corruption {
     /// Every corruption.
-    pub const ALL: [Corruption; 8] = [
+    pub const ALL: [Corruption; 9] = [
         Corruption::ShortPayload,
         Corruption::ZeroDim,
         Corruption::OversizedDim,
@@ -62,18 +80,36 @@ impl Corruption {
         Corruption::WrongModel,
         Corruption::Nan,
         Corruption::Inf,
+        Corruption::LyingLength,
     ];
 
     /// The `FrameError::kind` validation reports for this corruption.
     pub fn expected_kind(self) -> &'static str {
         match self {
-            Corruption::ShortPayload => "payload_length",
+            Corruption::ShortPayload | Corruption::LyingLength => "payload_length",
             Corruption::ZeroDim => "zero_dim",
             Corruption::OversizedDim => "above_limit",
             Corruption::UnknownCode => "unknown_code",
             Corruption::WrongVersion => "schema_version",
             Corruption::WrongModel => "model_mismatch",
             Corruption::Nan | Corruption::Inf => "non_finite",
+        }
+    }
+}
+
+impl crate::Named for Corruption {
+    const ALL: &'static [Corruption] = &Corruption::ALL;
+    fn name(self) -> &'static str {
+        match self {
+            Corruption::ShortPayload => "short-payload",
+            Corruption::ZeroDim => "zero-dim",
+            Corruption::OversizedDim => "oversized-dim",
+            Corruption::UnknownCode => "unknown-code",
+            Corruption::WrongVersion => "wrong-version",
+            Corruption::WrongModel => "wrong-model",
+            Corruption::Nan => "nan",
+            Corruption::Inf => "inf",
+            Corruption::LyingLength => "lying-length",
         }
     }
 }
@@ -113,10 +149,13 @@ fn common(source: Source, seed: u64, vla: bool) -> Common {
     c
 }
 
+/// A frame whose `payload_len` states its payload, as a publishing port would stamp it.
 fn frame<H: SignalHeader>(h: &H, payload: Vec<u8>) -> RawFrame {
+    let mut h = *h;
+    h.common_mut().payload_len = payload.len() as u64;
     RawFrame {
         signal: H::SIGNAL,
-        header: bytes_of(h).to_vec(),
+        header: bytes_of(&h).to_vec(),
         payload,
     }
 }
@@ -448,59 +487,6 @@ fn example_context(source: Source, seed: u64) -> RawFrame {
     frame(&h, vec![0, 1, 0, 0, 1, 1])
 }
 
-/// A LIBERO-style decoding block: 7 dims (x y z, Euler x y z, gripper), bounds [−1, 1]
-/// un-normalised except the gripper, 1 cm and 0.1 rad per unit, the gripper closed above
-/// `threshold`.
-pub fn libero_decoding(delta_frame: DeltaFrame, threshold: f32) -> ActionDecoding {
-    let mut dec = ActionDecoding {
-        action_dim: 7,
-        action_space: ActionSpace::DeltaEe.into(),
-        rotation_repr: RotationRepr::EulerXyz.into(),
-        delta_frame: delta_frame.into(),
-        translation_scale_m: 0.01,
-        rotation_scale_rad: 0.1,
-        gripper_index: 6,
-        gripper_threshold: threshold,
-        gripper_sign: 1.0,
-        translation_index: 0,
-        rotation_index: 3,
-        ..Default::default()
-    };
-    for i in 0..7 {
-        dec.low[i] = -1.0;
-        dec.high[i] = 1.0;
-        dec.unnormalize_mask[i] = u8::from(i < 6);
-    }
-    dec
-}
-
-/// A 256 × 256 camera 1 m above the base origin looking straight down (its z axis is the
-/// base's −z), feeding a 224 × 224 model input of 16 × 16 patches of 14 px through `affine`.
-pub fn overhead_camera(affine: [f32; 6]) -> (CameraInfo, Pose) {
-    let cam = CameraInfo {
-        convention: CameraConvention::OpenCv.into(),
-        mount: CameraMount::Static.into(),
-        image_width: 256,
-        image_height: 256,
-        model_width: 224,
-        model_height: 224,
-        patch_size: 14,
-        grid_rows: 16,
-        grid_cols: 16,
-        fx: 200.0,
-        fy: 200.0,
-        cx: 128.0,
-        cy: 128.0,
-        affine,
-        ..Default::default()
-    };
-    let pose = Pose {
-        position: [0.0, 0.0, 1.0],
-        quat_xyzw: [1.0, 0.0, 0.0, 0.0],
-    };
-    (cam, pose)
-}
-
 /// Applies `corruption` to an example frame of a VLA signal (`hidden`, `k_vis`, `q_act`,
 /// `action`). Returns `None` for other signals.
 pub fn corrupt(frame: &RawFrame, corruption: Corruption) -> Option<RawFrame> {
@@ -571,12 +557,18 @@ pub fn corrupt(frame: &RawFrame, corruption: Corruption) -> Option<RawFrame> {
     Some(f)
 }
 
-/// Corruptions that live in the common block or the payload bytes.
+/// Corruptions that live in the common block or the payload bytes; `payload_len` states the
+/// payload that is sent unless the corruption is a lying length.
 fn apply_common(c: &mut Common, payload: &mut Vec<u8>, float_at: usize, corruption: Corruption) {
+    c.payload_len = payload.len() as u64;
     match corruption {
+        Corruption::LyingLength => c.payload_len += ipc_schemas::service::PAYLOAD_ALIGNMENT as u64,
         Corruption::WrongVersion => c.schema_version = SCHEMA_VERSION + 1,
         Corruption::WrongModel => c.model_id ^= 1,
-        Corruption::ShortPayload => payload.truncate(payload.len().saturating_sub(4)),
+        Corruption::ShortPayload => {
+            payload.truncate(payload.len().saturating_sub(4));
+            c.payload_len = payload.len() as u64;
+        }
         Corruption::Nan => payload[float_at..float_at + 4].copy_from_slice(&f32::NAN.to_le_bytes()),
         Corruption::Inf => {
             payload[float_at + 4..float_at + 8].copy_from_slice(&f32::NEG_INFINITY.to_le_bytes())

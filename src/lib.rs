@@ -1,20 +1,36 @@
 //! vigil: a zero-copy shared-memory safety monitor for Vision-Language-Action robot policies.
 //!
 //! The contract of what crosses shared memory is the `ipc-schemas` crate. This library holds
-//! what vigil's processes share: iceoryx2 plumbing ([`ipc`]), signal-agnostic taps for tools
-//! ([`tap`]), example frames ([`examples`]), the injected clock ([`clock`]) and logging
-//! ([`logging`]). The `vigil` binary is a thin set of subcommands around them.
+//! what vigil's processes share, and data flows through it in this order: iceoryx2 plumbing
+//! ([`ipc`]: nodes, typed and type-erased ports, discovery, the watch loop) brings frames in
+//! place; the monitor kernels ([`kernels`]) are pure functions over their payloads; the MCAP
+//! log ([`logfile`]: codec, writer, recorder, reader) records them; the simulator ([`sim`])
+//! plays the VLA, robot and operator for tests and demos. Beside them: the policy file
+//! ([`policy`]), example and corrupted frames ([`examples`]), per-service tallies for `vigil
+//! inspect` ([`inspect`]), the injected clock ([`clock`]) and stderr diagnostics ([`diag`]).
+//! The `vigil` binary is a thin set of subcommands around them.
 
 pub mod clock;
+pub mod diag;
 pub mod examples;
 pub mod inspect;
 pub mod ipc;
 pub mod kernels;
 pub mod logfile;
-pub mod logging;
 pub mod policy;
 pub mod sim;
-pub mod tap;
-pub mod watch;
 
 pub use ipc_schemas as schemas;
+
+/// A closed set of values that command lines and configuration files spell by name (the
+/// library stays free of any command-line parser; `vigil`'s commands build theirs from this).
+pub trait Named: Sized + Copy + 'static {
+    /// Every value, in the order help texts list them.
+    const ALL: &'static [Self];
+    /// The spelling of `self`.
+    fn name(self) -> &'static str;
+    /// The value spelled `s`, if any.
+    fn from_name(s: &str) -> Option<Self> {
+        Self::ALL.iter().copied().find(|v| v.name() == s)
+    }
+}

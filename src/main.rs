@@ -6,7 +6,7 @@ mod cmd;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
-use vigil::logging::{self, Level};
+use vigil::diag::{self, Level};
 
 /// vigil: a zero-copy shared-memory safety monitor for Vision-Language-Action robot policies.
 ///
@@ -16,7 +16,7 @@ use vigil::logging::{self, Level};
 #[command(name = "vigil", version, about, long_about = None)]
 struct Cli {
     /// Most verbose log level printed to stderr.
-    #[arg(long, global = true, value_enum, default_value = "info")]
+    #[arg(long, global = true, value_parser = cmd::named::<Level>(), default_value = "info")]
     log_level: Level,
 
     #[command(subcommand)]
@@ -75,7 +75,7 @@ impl<E: Into<anyhow::Error>> From<E> for Failure {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    logging::set_level(cli.log_level);
+    diag::set_level(cli.log_level);
     iceoryx2::prelude::set_log_level(match cli.log_level {
         Level::Debug => iceoryx2::prelude::LogLevel::Info,
         Level::Info | Level::Warn => iceoryx2::prelude::LogLevel::Warn,
@@ -94,7 +94,7 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(f) => {
-            vigil::log!(Level::Error, "vigil", "{:#}", f.error);
+            vigil::diag!(Level::Error, "vigil", "{:#}", f.error);
             ExitCode::from(f.code)
         }
     }

@@ -5,7 +5,6 @@
 
 use ipc_schemas::*;
 use proptest::prelude::*;
-use vigil::examples::{libero_decoding, overhead_camera};
 use vigil::kernels::attention::{
     targeted_attention, transpose_keys, AttentionError, Heads, Inputs, Scratch, Shape,
 };
@@ -13,6 +12,7 @@ use vigil::kernels::camera::{consistency, project, region_by_radius, CameraMap, 
 use vigil::kernels::decode::{chunk_motion, decode_chunk, probe_distance, Motion};
 use vigil::kernels::pool::mean_pool;
 use vigil::kernels::rope::RopeTable;
+use vigil::sim::profile::{libero_decoding, overhead_camera};
 
 fn naive_rope(
     x: &[f32],

@@ -37,7 +37,9 @@ fn every_example_frame_round_trips_bit_exact() {
             let tensors = frame_tensors(signal, &f.header, &f.payload, &Limits::default(), src)
                 .unwrap_or_else(|e| panic!("{signal:?} example rejected: {e}"));
             let mut msg = Vec::new();
-            codec.encode_frame(signal, &f.header, &tensors, &mut msg);
+            codec
+                .encode_frame(signal, &f.header, &tensors, &mut msg)
+                .expect("encoded");
             let back = codec.decode_frame(signal, &msg).expect("decodes");
             assert_eq!(back.header, f.header, "{signal:?} header");
             let total: usize = back.tensors.iter().map(|t| t.data.len()).sum();
@@ -190,7 +192,9 @@ fn action_message(codec: &Codec, i: u64, buf: &mut Vec<u8>) {
     )
     .expect("valid");
     buf.clear();
-    codec.encode_frame(Signal::Action, &f.header, &t, buf);
+    codec
+        .encode_frame(Signal::Action, &f.header, &t, buf)
+        .expect("encoded");
 }
 
 /// Writes `n` action frames (flushing every 10) and returns the file's bytes.
@@ -361,7 +365,9 @@ fn rotated_files_each_explain_themselves() {
     let act = w.channel(act_spec, false);
     let mut buf = Vec::new();
     let c = example(Signal::Context, Source::Base, 1);
-    codec.encode_frame(Signal::Context, &c.header, &Tensors::default(), &mut buf);
+    codec
+        .encode_frame(Signal::Context, &c.header, &Tensors::default(), &mut buf)
+        .expect("encoded");
     w.write(ctx, 5, 5, &buf).expect("context");
     for i in 0..40 {
         action_message(&codec, i, &mut buf);

@@ -59,8 +59,8 @@ fn send_receive_and_validate_do_not_allocate_in_steady_state() {
         let w = subscriber.drain_events();
         assert!(w.sent >= 1);
         let sample = subscriber.receive().expect("receive").expect("a sample");
-        assert_eq!(sample.user_header().common.step, i);
-        validate_hidden(sample.user_header(), sample.payload(), &limits, &expect).expect("valid");
+        assert_eq!(sample.header().common.step, i);
+        validate_hidden(sample.header(), sample.payload(), &limits, &expect).expect("valid");
         drop(sample);
         (a1 - a0, counting::allocs() - a1)
     };

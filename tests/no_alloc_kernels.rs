@@ -3,13 +3,13 @@
 //! distance — counted with a counting global allocator over many steps.
 
 use ipc_schemas::*;
-use vigil::examples::{libero_decoding, overhead_camera};
 use vigil::kernels::attention::{prepare_keys, targeted_attention, Heads, Inputs, Scratch, Shape};
 use vigil::kernels::camera::{consistency, project, region_by_radius, CameraMap};
 use vigil::kernels::convert::to_f32;
 use vigil::kernels::decode::{chunk_motion, decode_chunk, probe_distance};
 use vigil::kernels::pool::mean_pool;
 use vigil::kernels::rope::RopeTable;
+use vigil::sim::profile::{libero_decoding, overhead_camera};
 
 #[path = "common/counting.rs"]
 mod counting;

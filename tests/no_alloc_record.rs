@@ -34,7 +34,9 @@ fn encoding_frames_does_not_allocate() {
             out.clear();
             let t = frame_tensors(f.signal, &f.header, &f.payload, &limits, src(f.signal))
                 .expect("valid");
-            codec.encode_frame(f.signal, &f.header, &t, out);
+            codec
+                .encode_frame(f.signal, &f.header, &t, out)
+                .expect("encoded");
             if f.signal == Signal::Hidden {
                 let h: HiddenHeader = bytemuck::pod_read_unaligned(&f.header);
                 out.clear();
@@ -85,7 +87,9 @@ fn encoding_frames_does_not_allocate() {
     out.clear();
     let t =
         frame_tensors(f.signal, &f.header, &f.payload, &limits, Some(Source::Base)).expect("valid");
-    codec.encode_frame(f.signal, &f.header, &t, &mut out);
+    codec
+        .encode_frame(f.signal, &f.header, &t, &mut out)
+        .expect("encoded");
     for i in 0..2000 {
         w.write(h, i, i, &out).expect("write");
     }

@@ -17,11 +17,11 @@ use ipc_schemas::*;
 use logs::*;
 use serde_json::Value;
 use vigil::examples::{example, EXAMPLE_LAYER};
+use vigil::ipc::tap::open_publisher;
+use vigil::ipc::watch::Watch;
 use vigil::ipc::{create_node, SignalPublisher};
 use vigil::logfile::codec::frame_tensors;
 use vigil::logfile::reader::LogReader;
-use vigil::tap::open_publisher;
-use vigil::watch::Watch;
 use xxhash_rust::xxh3::xxh3_64;
 
 /// What the test's own subscriber saw of one frame: its tensors' hashes by name.
@@ -60,7 +60,7 @@ fn recorded_openvla_sim_decodes_in_python_to_what_was_published() {
         })
         .collect();
     let config = ipc_env(&env).config().expect("config");
-    let mut watch = Watch::new(&node, config, &env.prefix, Some("robot0"));
+    let mut watch = Watch::new(&node, config, &env.prefix, Some("robot0"), "test-watch");
     let mut seen: HashMap<String, Seen> = HashMap::new();
     for round in 0..16u64 {
         watch.discover().expect("discover");
@@ -97,7 +97,7 @@ fn recorded_openvla_sim_decodes_in_python_to_what_was_published() {
         for (p, &s) in pubs.iter().zip(&extra) {
             let mut f = example(s, Source::Base, 100 + round);
             if s == Signal::Stats {
-                f.payload = stats_payload();
+                f.set_payload(stats_payload());
             }
             p.send_raw(&f.header, &f.payload).expect("send");
         }

@@ -146,12 +146,10 @@ fn bad_files_get_clear_errors() {
     let h = w.channel(spec, false);
     let f = example(Signal::Episode, Source::Base, 1);
     let mut buf = Vec::new();
-    Codec::new().expect("codec").encode_frame(
-        Signal::Episode,
-        &f.header,
-        &Default::default(),
-        &mut buf,
-    );
+    Codec::new()
+        .expect("codec")
+        .encode_frame(Signal::Episode, &f.header, &Default::default(), &mut buf)
+        .expect("encoded");
     w.write(h, 1, 1, &buf).expect("write");
     w.finish().expect("finish");
     let o = env

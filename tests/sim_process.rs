@@ -67,7 +67,7 @@ fn next_action(sub: &SignalSubscriber<ActionHeader>) -> Option<(ActionHeader, Ve
     while std::time::Instant::now() < deadline {
         sub.wait(Duration::from_millis(100));
         if let Ok(Some(s)) = sub.receive() {
-            return Some((*s.user_header(), s.payload().to_vec()));
+            return Some((*s.header(), s.payload().to_vec()));
         }
     }
     None
@@ -180,7 +180,7 @@ fn next_action_within(
     sub.receive()
         .ok()
         .flatten()
-        .map(|s| (*s.user_header(), s.payload().to_vec()))
+        .map(|s| (*s.header(), s.payload().to_vec()))
 }
 
 #[test]

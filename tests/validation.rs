@@ -100,7 +100,7 @@ fn record_defects_are_caught() {
         "unknown_code"
     );
     let mut long = ep.clone();
-    long.payload = vec![0];
+    long.set_payload(vec![0]);
     assert_eq!(kind(&long), "payload_length");
 
     let m = example(Signal::Monitor, Source::Base, 1);

@@ -27,7 +27,12 @@ pub use vla::*;
 
 /// Version of this contract; every frame carries it in `Common::schema_version` and every
 /// type name ends in `/v<SCHEMA_VERSION>`.
-pub const SCHEMA_VERSION: u32 = 1;
+///
+/// - v1: `[u8]` payloads aligned to 64 bytes (which made iceoryx2 reserve 64 bytes per byte).
+/// - v2: payloads are slices of 64-byte [`service::PayloadBlock`]s whose byte length is
+///   `Common::payload_len` (formerly `reserved1`); per-signal QoS sized for the signal's
+///   subscribers (see `Signal::qos`).
+pub const SCHEMA_VERSION: u32 = 2;
 
 /// An integer code that names no variant of its enum.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]

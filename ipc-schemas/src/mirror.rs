@@ -210,6 +210,25 @@ pub fn python() -> String {
         );
         let _ = writeln!(o, "        return {}", py_str(s.type_name));
     }
+    let _ = writeln!(
+        o,
+        "\n\nclass PayloadBlock(ctypes.Structure):\n    \"\"\"One 64-byte block of a payload slice; \
+         open services with payload_alignment(PAYLOAD_ALIGNMENT).\"\"\"\n"
+    );
+    let _ = writeln!(
+        o,
+        "    _fields_ = [(\"bytes\", (ctypes.c_uint8 * {}))]\n\n    @staticmethod\n    def type_name() -> str:",
+        service::PAYLOAD_ALIGNMENT
+    );
+    let _ = writeln!(
+        o,
+        "        \"\"\"iceoryx2 type name, identical to the Rust side.\"\"\""
+    );
+    let _ = writeln!(
+        o,
+        "        return {}",
+        py_str(service::PAYLOAD_BLOCK_TYPE_NAME)
+    );
     let _ = writeln!(o, "\n\n@dataclass(frozen=True)\nclass Qos:\n    \"\"\"Quality of service of a signal; both sides must agree.\"\"\"\n");
     for f in [
         "max_publishers",
@@ -249,9 +268,20 @@ pub fn markdown() -> String {
     let _ = writeln!(o, "### Services\n");
     let _ = writeln!(
         o,
-        "| signal | name | header | max publishers | history | subscriber buffer |"
+        "Payload element: `{}` ({} bytes, aligned to {}); a payload of `payload_len` bytes is \
+         `ceil(payload_len / {})` blocks. Samples per publisher = max subscribers × (buffer + \
+         borrowed) + history + loans: iceoryx2 preallocates that many frames of the publisher's \
+         maximum size in its data segment.\n",
+        service::PAYLOAD_BLOCK_TYPE_NAME,
+        service::PAYLOAD_ALIGNMENT,
+        service::PAYLOAD_ALIGNMENT,
+        service::PAYLOAD_ALIGNMENT,
     );
-    let _ = writeln!(o, "|---|---|---|---|---|---|");
+    let _ = writeln!(
+        o,
+        "| signal | name | header | max publishers | max subscribers | history | subscriber buffer | borrowed | loans | samples per publisher |"
+    );
+    let _ = writeln!(o, "|---|---|---|---|---|---|---|---|---|---|");
     for &sig in Signal::ALL {
         let src = if sig.scope() == Scope::Shared {
             service::SHARED_SEGMENT
@@ -262,11 +292,15 @@ pub fn markdown() -> String {
         let q = sig.qos();
         let _ = writeln!(
             o,
-            "| `{s}` | `<prefix>/<robot>/{src}/{s}{layer}` | `{}` | {} | {} | {} |",
+            "| `{s}` | `<prefix>/<robot>/{src}/{s}{layer}` | `{}` | {} | {} | {} | {} | {} | {} | {} |",
             sig.header_type_name(),
             q.max_publishers,
+            q.max_subscribers,
             q.history_size,
             q.subscriber_max_buffer_size,
+            q.subscriber_max_borrowed_samples,
+            q.max_loaned_samples,
+            q.samples_per_publisher(),
             s = sig.as_str(),
         );
     }

@@ -1,7 +1,7 @@
 //! Services: names, quality of service, and the one place where ports are opened.
 //!
-//! A signal is a publish-subscribe service with a `[u8]` slice payload and its header as the
-//! iceoryx2 user header, plus an event service of the same name on which every publisher
+//! A signal is a publish-subscribe service with a slice of 64-byte [`PayloadBlock`]s as payload
+//! (its byte length in `Common::payload_len`) and its header as the iceoryx2 user header, plus an event service of the same name on which every publisher
 //! notifies after each send, so subscribers sleep until data arrives. Names follow
 //! `<prefix>/<robot>/<source>/<signal>[/<layer>]`; robot-wide services (`robot_state`,
 //! `episode`, `operator`, `command`, `decision`, `stats`) use the source segment `shared`.
@@ -23,6 +23,48 @@ use crate::vla::*;
 pub const SHARED_SEGMENT: &str = "shared";
 /// Alignment of every payload: a cache line, which also aligns f32, i32 and u64 sections.
 pub const PAYLOAD_ALIGNMENT: usize = 64;
+
+/// The element of every payload slice: one cache line of bytes.
+///
+/// iceoryx2 reserves `align(element size, payload alignment)` bytes per element, so a `[u8]`
+/// payload aligned to 64 would reserve 64 bytes for every byte. A 64-byte, 64-aligned element
+/// keeps the payload aligned to a cache line and reserves exactly what it holds: a payload of
+/// `len` bytes is `len.div_ceil(64)` blocks, `len` is `Common::payload_len`, and the bytes after
+/// it in the last block are padding (zero when vigil publishes).
+#[repr(C)]
+#[repr(align(64))]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable, ZeroCopySend)]
+#[type_name("vigil::PayloadBlock/v2")]
+pub struct PayloadBlock(pub [u8; PAYLOAD_ALIGNMENT]);
+
+/// The iceoryx2 type name of [`PayloadBlock`] (the same literal as its `type_name` attribute;
+/// a Python test opens a Rust-created service with it, so a mismatch cannot go unnoticed).
+pub const PAYLOAD_BLOCK_TYPE_NAME: &str = "vigil::PayloadBlock/v2";
+
+impl Default for PayloadBlock {
+    fn default() -> Self {
+        bytemuck::Zeroable::zeroed()
+    }
+}
+
+const _: () = assert!(core::mem::size_of::<PayloadBlock>() == PAYLOAD_ALIGNMENT);
+const _: () = assert!(core::mem::align_of::<PayloadBlock>() == PAYLOAD_ALIGNMENT);
+
+/// Blocks that hold a payload of `len` bytes.
+pub const fn blocks_for(len: usize) -> usize {
+    len.div_ceil(PAYLOAD_ALIGNMENT)
+}
+
+/// The payload bytes of a received slice: the first `payload_len` bytes when the slice has
+/// exactly the blocks that length needs, else every byte of the slice — which then fails the
+/// length check of validation, so a lying `payload_len` is rejected, never trusted.
+pub fn payload_bytes(blocks: &[PayloadBlock], payload_len: u64) -> &[u8] {
+    let bytes: &[u8] = bytemuck::cast_slice(blocks);
+    match usize::try_from(payload_len) {
+        Ok(len) if blocks_for(len) == blocks.len() => &bytes[..len],
+        _ => bytes,
+    }
+}
 /// Event id notified after each send.
 pub const EVENT_SENT: usize = 1;
 /// Event id a listener receives when a notifier's process died (dead-node detection).
@@ -53,13 +95,54 @@ pub struct Qos {
     pub max_listeners: usize,
 }
 
+impl Qos {
+    /// Samples iceoryx2 preallocates in each publisher's data segment: every subscriber may
+    /// hold a full buffer and its borrowed samples at once, plus the kept history and the
+    /// publisher's own loans.
+    pub const fn samples_per_publisher(&self) -> usize {
+        self.max_subscribers
+            * (self.subscriber_max_buffer_size + self.subscriber_max_borrowed_samples)
+            + self.history_size
+            + self.max_loaned_samples
+    }
+
+    /// Bytes one publisher's data segment needs for frames of up to `max_payload` bytes with a
+    /// `header_size`-byte user header: [`Qos::samples_per_publisher`] chunks, each iceoryx2's
+    /// sample header ([`IOX2_SAMPLE_HEADER_BYTES`]) and the user header, padded to a block,
+    /// then the payload's blocks.
+    pub const fn segment_bytes(&self, header_size: usize, max_payload: usize) -> usize {
+        let headers = (IOX2_SAMPLE_HEADER_BYTES + header_size).div_ceil(PAYLOAD_ALIGNMENT);
+        let chunk = (headers + blocks_for(max_payload)) * PAYLOAD_ALIGNMENT;
+        chunk * self.samples_per_publisher()
+    }
+}
+
+/// Upper bound of iceoryx2 0.10's own per-sample header (node id, publisher id, element count
+/// and payload offset: 48 bytes on 64-bit Linux); only used to state a segment's expected size.
+pub const IOX2_SAMPLE_HEADER_BYTES: usize = 64;
+
+/// Big tensors (`hidden`, `k_vis`, `q_act`): a few subscribers (a sidecar, the recorder, a
+/// tool) with buffers deep enough for a burst of steps while one of them writes to disk. Every
+/// extra subscriber costs (buffer + borrowed) full frames of shared memory per publisher.
+const TENSOR_QOS: Qos = Qos {
+    max_publishers: 1,
+    max_subscribers: 4,
+    max_nodes: 8,
+    history_size: 0,
+    subscriber_max_buffer_size: 8,
+    subscriber_max_borrowed_samples: 2,
+    max_loaned_samples: 2,
+    max_listeners: 4,
+};
+
+/// Small frames: room for every vigil process and a few tools.
 const SIGNAL_QOS: Qos = Qos {
     max_publishers: 1,
     max_subscribers: 8,
     max_nodes: 12,
     history_size: 0,
-    subscriber_max_buffer_size: 4,
-    subscriber_max_borrowed_samples: 4,
+    subscriber_max_buffer_size: 8,
+    subscriber_max_borrowed_samples: 2,
     max_loaned_samples: 2,
     max_listeners: 8,
 };
@@ -123,11 +206,11 @@ macro_rules! signals {
 
 signals! {
     /// Hidden states of one layer.
-    Hidden = "hidden", HiddenHeader, PerSource, layered = true, SIGNAL_QOS;
+    Hidden = "hidden", HiddenHeader, PerSource, layered = true, TENSOR_QOS;
     /// Visual keys of one layer.
-    KVis = "k_vis", KVisHeader, PerSource, layered = true, SIGNAL_QOS;
+    KVis = "k_vis", KVisHeader, PerSource, layered = true, TENSOR_QOS;
     /// Emitting action queries of one layer.
-    QAct = "q_act", QActHeader, PerSource, layered = true, SIGNAL_QOS;
+    QAct = "q_act", QActHeader, PerSource, layered = true, TENSOR_QOS;
     /// The action chunk.
     Action = "action", ActionHeader, PerSource, layered = false, SIGNAL_QOS;
     /// Decoding and camera context (keeps the last sample for late subscribers).
@@ -154,6 +237,23 @@ signals! {
     Truth = "truth", TruthHeader, PerSource, layered = false, SIGNAL_QOS;
     /// Predicted 2D traces (later).
     Trace = "trace", TraceHeader, PerSource, layered = false, SIGNAL_QOS;
+}
+
+impl Signal {
+    /// The deepest subscriber buffer of any signal: a drain of this many samples empties a
+    /// subscriber that is not being refilled.
+    pub const MAX_SUBSCRIBER_BUFFER: usize = {
+        let mut max = 0;
+        let mut i = 0;
+        while i < Signal::ALL.len() {
+            let b = Signal::ALL[i].qos().subscriber_max_buffer_size;
+            if b > max {
+                max = b;
+            }
+            i += 1;
+        }
+        max
+    };
 }
 
 /// A header type bound to its signal.
@@ -264,7 +364,7 @@ pub fn parse_service_name(name: &str) -> Option<NameParts<'_>> {
 }
 
 /// The publish-subscribe port factory of a signal.
-pub type PubSubFactory<H> = ps_factory::PortFactory<ipc::Service, [u8], H>;
+pub type PubSubFactory<H> = ps_factory::PortFactory<ipc::Service, [PayloadBlock], H>;
 /// The event port factory of a signal.
 pub type EventFactory = event_factory::PortFactory<ipc::Service>;
 
@@ -303,7 +403,7 @@ pub fn open_pubsub<H: SignalHeader>(
         reason: "payload alignment is not a power of two".into(),
     })?;
     node.service_builder(&iox_name(name)?)
-        .publish_subscribe::<[u8]>()
+        .publish_subscribe::<[PayloadBlock]>()
         .user_header::<H>()
         .payload_alignment(alignment)
         .enable_safe_overflow(true)
@@ -347,10 +447,15 @@ pub fn open_event(
 pub fn publisher_builder<H: SignalHeader>(
     factory: &PubSubFactory<H>,
     max_payload_bytes: usize,
-) -> iceoryx2::service::port_factory::publisher::PortFactoryPublisher<'_, ipc::Service, [u8], H> {
+) -> iceoryx2::service::port_factory::publisher::PortFactoryPublisher<
+    '_,
+    ipc::Service,
+    [PayloadBlock],
+    H,
+> {
     factory
         .publisher_builder()
         .max_loaned_samples(H::SIGNAL.qos().max_loaned_samples)
-        .initial_max_slice_len(max_payload_bytes.max(1))
+        .initial_max_slice_len(blocks_for(max_payload_bytes).max(1))
         .allocation_strategy(AllocationStrategy::Static)
 }

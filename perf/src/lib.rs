@@ -7,7 +7,6 @@
 use std::hint::black_box;
 
 use ipc_schemas::*;
-use vigil::examples::{libero_decoding, overhead_camera};
 use vigil::kernels::attention::{
     prepare_keys, targeted_attention, transpose_keys, Heads, Inputs, Scratch, Shape,
 };
@@ -16,6 +15,7 @@ use vigil::kernels::convert::to_f32;
 use vigil::kernels::decode::{chunk_motion, decode_chunk, probe_distance};
 use vigil::kernels::pool::mean_pool;
 use vigil::kernels::rope::RopeTable;
+use vigil::sim::profile::{libero_decoding, overhead_camera};
 
 /// LIBERO's model input: the 256 px image scaled to 224 and rotated by 180°.
 const LIBERO_AFFINE: [f32; 6] = [-0.875, 0.0, 224.0, 0.0, -0.875, 224.0];

@@ -15,6 +15,7 @@ use clap::Args as ClapArgs;
 use ipc_schemas::Signal;
 use serde_json::{json, Value};
 
+use super::outln;
 use super::{emit, LiveArgs};
 use crate::Failure;
 
@@ -141,11 +142,11 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     if a.json {
         emit(&summary);
     } else {
-        println!("vigil demo");
-        println!("  1. IPC round trip: {n} signals, {} sent, {matched} received bit-exact, {valid} valid", sent_frames.len());
-        println!("  2. simulator ({}, {} episodes):", a.profile, a.episodes);
+        outln!("vigil demo");
+        outln!("  1. IPC round trip: {n} signals, {} sent, {matched} received bit-exact, {valid} valid", sent_frames.len());
+        outln!("  2. simulator ({}, {} episodes):", a.profile, a.episodes);
         for e in sim["episodes"].as_array().into_iter().flatten() {
-            println!(
+            outln!(
                 "       episode {}: {} after {} steps (failure mode: {})",
                 e["episode"],
                 if e["success"] == true {
@@ -162,14 +163,14 @@ pub fn run(a: &Args) -> Result<(), Failure> {
                 .as_f64()
                 .map_or("-".into(), |r| format!("{r:.0} Hz"));
             let (frames, bytes) = (s["frames"].to_string(), s["payload_bytes_last"].to_string());
-            println!(
+            outln!(
                 "       {:<40} {frames:>6} frames {rate:>8} {bytes:>9} B  rejected {}",
                 s["name"].as_str().unwrap_or(""),
                 s["rejected"]
             );
         }
         let log = &sim["log"];
-        println!(
+        outln!(
             "  3. log {}: {} messages on {} topics, {} dropped, {} rejected, complete: {}",
             log["file"].as_str().unwrap_or("?"),
             log["read_back"]["messages"],
@@ -180,7 +181,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
             log["recorder"]["rejected"],
             log["read_back"]["complete"]
         );
-        println!(
+        outln!(
             "  elapsed {:.2} s — {}",
             started.elapsed().as_secs_f64(),
             if ok { "OK" } else { "FAILED" }

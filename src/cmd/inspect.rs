@@ -9,11 +9,13 @@ use clap::Args as ClapArgs;
 use iceoryx2::prelude::*;
 use serde_json::json;
 use vigil::clock::monotonic_ns;
-use vigil::inspect::{nodes, ServiceInfo, Tally};
+use vigil::inspect::Tally;
+use vigil::ipc::discover::{nodes, ServiceInfo};
+use vigil::ipc::watch::{RoundEnd, Watch};
 use vigil::ipc::{create_node, IpcEnv};
-use vigil::watch::{RoundEnd, Watch};
 
 use super::emit;
+use super::outln;
 use crate::Failure;
 
 #[derive(ClapArgs, Debug)]
@@ -25,7 +27,7 @@ pub struct Args {
     #[arg(long)]
     pub robot: Option<String>,
     /// Seconds to sample before printing the summary (0: until SIGINT/SIGTERM).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = super::seconds)]
     pub duration: f64,
     /// Print the summary as JSON.
     #[arg(long)]
@@ -38,7 +40,13 @@ const ROUND: Duration = Duration::from_millis(500);
 pub fn run(a: &Args) -> Result<(), Failure> {
     let env = IpcEnv::from_env();
     let node = create_node("vigil-inspect", &env)?.node;
-    let mut watch = Watch::new(&node, env.config()?, &a.prefix, a.robot.as_deref());
+    let mut watch = Watch::new(
+        &node,
+        env.config()?,
+        &a.prefix,
+        a.robot.as_deref(),
+        "vigil-inspect",
+    );
     let started = Instant::now();
     let until = (a.duration > 0.0).then(|| Duration::from_secs_f64(a.duration));
     let mut tallies: Vec<Tally> = Vec::new();
@@ -100,13 +108,16 @@ fn report(
         );
         return Ok(());
     }
-    println!("nodes ({}):", nodes.len());
+    outln!("nodes ({}):", nodes.len());
     for n in &nodes {
-        println!("  {:<13} {}", n.state, n.name.as_deref().unwrap_or("-"));
+        outln!("  {:<13} {}", n.state, n.name.as_deref().unwrap_or("-"));
     }
-    println!(
+    outln!(
         "\n{:<44} {:>8} {:>9} {:>10}  rejected",
-        "service", "frames", "rate Hz", "payload B"
+        "service",
+        "frames",
+        "rate Hz",
+        "payload B"
     );
     for s in &services {
         let rate = s["rate_hz"]
@@ -114,15 +125,17 @@ fn report(
             .map_or("-".to_string(), |r| format!("{r:.1}"));
         let (frames, bytes) = (s["frames"].to_string(), s["payload_bytes_last"].to_string());
         let name = s["name"].as_str().unwrap_or("");
-        println!(
+        outln!(
             "{name:<44} {frames:>8} {rate:>9} {bytes:>10}  {}",
             s["rejected"]
         );
     }
     for s in &incompatible {
-        println!(
+        outln!(
             "skipped {} (header {}, expected {})",
-            s["name"], s["header_type"], s["expected"]
+            s["name"],
+            s["header_type"],
+            s["expected"]
         );
     }
     Ok(())

@@ -12,11 +12,12 @@ use iceoryx2::waitset::WaitSetRunResult;
 use ipc_schemas::validate::validate_raw;
 use ipc_schemas::{Expect, Limits, Scope};
 use serde_json::json;
+use vigil::diag::Level;
 use vigil::examples::{self, Corruption};
+use vigil::ipc::tap::{self, FrameRecord};
 use vigil::ipc::{create_node, IpcEnv, Wakeups};
-use vigil::logging::Level;
-use vigil::tap::{self, FrameRecord};
 
+use super::outln;
 use super::{emit, targets, LiveArgs};
 use crate::Failure;
 
@@ -53,17 +54,17 @@ pub struct SendArgs {
     #[command(flatten)]
     pub which: SignalArgs,
     /// Rounds of frames (one frame per signal per round).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=1_000_000_000))]
     pub count: u64,
     /// Pause between rounds (and between the batches of --corrupt), milliseconds.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, value_parser = super::millis())]
     pub interval_ms: u64,
     /// Seed of the example frames (round i uses seed + i).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Break frames this way (VLA signals only; repeatable: each round sends every signal once
     /// per corruption, in order).
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = super::named::<Corruption>())]
     pub corrupt: Vec<Corruption>,
     /// With --corrupt: end each round with one valid frame per signal.
     #[arg(long)]
@@ -71,16 +72,16 @@ pub struct SendArgs {
     /// Keep the publishers alive this long after the last send, milliseconds. A subscriber
     /// that had not yet connected when a publisher left never sees its samples (iceoryx2
     /// connects lazily), so short-lived senders linger.
-    #[arg(long, default_value_t = 200)]
+    #[arg(long, default_value_t = 200, value_parser = super::millis())]
     pub linger_ms: u64,
     /// Pause before the first round, milliseconds (lets subscribers connect).
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, value_parser = super::millis())]
     pub delay_ms: u64,
     /// Keep the publishers alive after sending, until SIGINT/SIGTERM.
     #[arg(long)]
     pub hold: bool,
     /// Static payload capacity of each publisher, bytes.
-    #[arg(long, default_value_t = 1 << 16)]
+    #[arg(long, default_value_t = 1 << 16, value_parser = super::payload_bytes)]
     pub max_payload: usize,
 }
 
@@ -94,7 +95,7 @@ pub struct EchoArgs {
     #[arg(long)]
     pub count: Option<u64>,
     /// Exit after this many seconds without reaching --count (0: wait forever).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = super::seconds)]
     pub timeout_s: f64,
     /// Expected model_id of VLA frames, hex; any when omitted.
     #[arg(long, value_parser = parse_hex_u64)]
@@ -126,7 +127,7 @@ pub fn run(command: IpcCommand) -> Result<(), Failure> {
 fn node(name: &str) -> Result<Node<ipc::Service>, Failure> {
     let handle = create_node(name, &IpcEnv::from_env())?;
     if handle.cleaned_dead_nodes > 0 || handle.failed_cleanups > 0 {
-        vigil::log!(
+        vigil::diag!(
             Level::Info,
             name,
             "removed stale resources of {} dead node(s); {} could not be removed",
@@ -217,7 +218,12 @@ fn echo(a: &EchoArgs) -> Result<(), Failure> {
     let node = node("vigil-echo")?;
     let mut subscribers = Vec::with_capacity(targets.len());
     for t in &targets {
-        subscribers.push(tap::open_subscriber(&node, t.signal, &t.service(&a.live)?)?);
+        subscribers.push(tap::open_subscriber(
+            &node,
+            t.signal,
+            &t.service(&a.live)?,
+            "vigil-ipc-echo",
+        )?);
     }
     let waitset = WaitSetBuilder::new()
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
@@ -280,7 +286,7 @@ fn echo(a: &EchoArgs) -> Result<(), Failure> {
                         let verdict = validate_raw(s.signal(), header, payload, &limits, &expect);
                         if let Err(e) = &verdict {
                             *rejected.entry(e.kind().to_string()).or_default() += 1;
-                            vigil::log!(Level::Warn, "vigil-echo", "rejected a frame on {}: {e}", s.service());
+                            vigil::diag!(Level::Warn, "vigil-echo", "rejected a frame on {}: {e}", s.service());
                         }
                         let shown: &[u8] = if a.no_payload { &[] } else { payload };
                         let mut rec = FrameRecord::new(s.signal(), s.service(), header, shown).with_verdict(verdict);
@@ -334,12 +340,12 @@ fn echo(a: &EchoArgs) -> Result<(), Failure> {
 }
 
 fn nodes(a: &NodesArgs) -> Result<(), Failure> {
-    let rows = vigil::inspect::nodes(&IpcEnv::from_env().config()?)?;
+    let rows = vigil::ipc::discover::nodes(&IpcEnv::from_env().config()?)?;
     if a.json {
         emit(&serde_json::to_value(&rows)?);
     } else {
         for r in &rows {
-            println!("{:<13} {}", r.state, r.name.as_deref().unwrap_or("-"));
+            outln!("{:<13} {}", r.state, r.name.as_deref().unwrap_or("-"));
         }
     }
     Ok(())

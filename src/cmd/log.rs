@@ -10,6 +10,7 @@ use serde_json::json;
 use vigil::logfile::reader::{recover, ChannelInfo, LogReader, MessageMeta, Visitor};
 
 use super::emit;
+use super::outln;
 use crate::Failure;
 
 #[derive(Subcommand, Debug)]
@@ -121,10 +122,10 @@ fn info(a: &InfoArgs) -> Result<(), Failure> {
         }));
         return Ok(());
     }
-    println!("file:      {}", a.file.display());
+    outln!("file:      {}", a.file.display());
     match &reader.summary_problem {
-        None => println!("complete:  yes (read through the index, in log-time order)"),
-        Some(p) => println!(
+        None => outln!("complete:  yes (read through the index, in log-time order)"),
+        Some(p) => outln!(
             "complete:  NO — {p}; read linearly{} (run `vigil log recover`)",
             report
                 .stopped
@@ -132,33 +133,40 @@ fn info(a: &InfoArgs) -> Result<(), Failure> {
                 .map_or(String::new(), |s| format!(", stopped at: {s}"))
         ),
     }
-    println!("messages:  {}", report.messages);
-    println!(
+    outln!("messages:  {}", report.messages);
+    outln!(
         "duration:  {}",
         duration_s.map_or("-".into(), |d| format!("{d:.3} s"))
     );
-    println!(
+    outln!(
         "\n{:<36} {:>8} {:>12}  schema",
-        "topic", "messages", "bytes"
+        "topic",
+        "messages",
+        "bytes"
     );
     for c in &channels {
-        println!(
+        outln!(
             "{:<36} {:>8} {:>12}  {}",
-            c.topic, c.messages, c.bytes, c.schema
+            c.topic,
+            c.messages,
+            c.bytes,
+            c.schema
         );
     }
     for m in &v.metadata {
-        println!("\nmetadata {}:", m["name"]);
+        outln!("\nmetadata {}:", m["name"]);
         if let Some(map) = m["metadata"].as_object() {
             for (k, val) in map {
-                println!("  {k} = {}", val.as_str().unwrap_or_default());
+                outln!("  {k} = {}", val.as_str().unwrap_or_default());
             }
         }
     }
     for at in &v.attachments {
-        println!(
+        outln!(
             "attachment {} ({}, {} bytes)",
-            at["name"], at["media_type"], at["bytes"]
+            at["name"],
+            at["media_type"],
+            at["bytes"]
         );
     }
     Ok(())
@@ -172,7 +180,7 @@ fn recover_cmd(a: &RecoverArgs) -> Result<(), Failure> {
     if a.json {
         emit(&json!({"file": a.file, "out": a.out, "recovered": r}));
     } else {
-        println!(
+        outln!(
             "recovered {} messages on {} channels, {} metadata records and {} attachments into {}{}",
             r.read.messages,
             r.channels,

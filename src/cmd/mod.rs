@@ -9,10 +9,60 @@ pub mod record;
 pub mod schema;
 pub mod sim;
 
+use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::Args;
 use ipc_schemas::{service_name, Scope, Signal, Source};
+use vigil::Named;
 
 use crate::Failure;
+
+/// A number of seconds: finite, at least 0 and at most [`MAX_SECONDS`] (so turning it into a
+/// `Duration` or nanoseconds cannot overflow). Bad values exit with code 2, never panic.
+pub fn seconds(s: &str) -> Result<f64, String> {
+    let v: f64 = s.parse().map_err(|_| format!("{s:?} is not a number"))?;
+    if !(v.is_finite() && (0.0..=MAX_SECONDS).contains(&v)) {
+        return Err(format!("{s} must be between 0 and {MAX_SECONDS} seconds"));
+    }
+    Ok(v)
+}
+
+/// Longest duration any flag accepts, seconds (about 115 days).
+pub const MAX_SECONDS: f64 = 1e7;
+
+/// A rate in Hz between [`MIN_HZ`] and [`MAX_HZ`], so its period is a representable duration.
+pub fn hz(s: &str) -> Result<f64, String> {
+    let v: f64 = s.parse().map_err(|_| format!("{s:?} is not a number"))?;
+    if !(v.is_finite() && (MIN_HZ..=MAX_HZ).contains(&v)) {
+        return Err(format!("{s} must be between {MIN_HZ} and {MAX_HZ} Hz"));
+    }
+    Ok(v)
+}
+
+pub const MIN_HZ: f64 = 1e-3;
+
+/// Milliseconds of a pause or timeout flag: at most an hour.
+pub fn millis() -> clap::builder::RangedU64ValueParser<u64> {
+    clap::builder::RangedU64ValueParser::new().range(0..=3_600_000)
+}
+
+/// A payload capacity in bytes: 1 up to the contract's default payload limit.
+pub fn payload_bytes(s: &str) -> Result<usize, String> {
+    let v: usize = s
+        .parse()
+        .map_err(|_| format!("{s:?} is not a byte count"))?;
+    let max = ipc_schemas::Limits::default().max_payload_bytes;
+    if v == 0 || v as u64 > max {
+        return Err(format!("{s} must be between 1 and {max} bytes"));
+    }
+    Ok(v)
+}
+pub const MAX_HZ: f64 = 1000.0;
+
+/// A clap value parser for a library enum spelled by name (its possible values in `--help`).
+pub fn named<T: Named + Send + Sync>() -> impl TypedValueParser<Value = T> {
+    PossibleValuesParser::new(T::ALL.iter().map(|v| v.name()))
+        .try_map(|s| T::from_name(&s).ok_or_else(|| format!("unknown value {s:?}")))
+}
 
 /// Flags shared by the live processes.
 #[derive(Args, Debug, Clone)]
@@ -97,10 +147,42 @@ pub fn targets(specs: &[String], all: bool, default_layer: u32) -> Result<Vec<Ta
         .collect()
 }
 
-/// Prints one JSON line to stdout and flushes, so a parent process sees it at once.
+/// Prints one JSON line to stdout and flushes, so a parent process sees it at once. A live
+/// process keeps running when nobody reads its events any more (a closed pipe).
 pub fn emit(value: &serde_json::Value) {
     use std::io::Write;
     let mut out = std::io::stdout().lock();
     let _ = writeln!(out, "{value}");
     let _ = out.flush();
 }
+
+/// Writes to stdout; when the reader has gone (a closed pipe, as in `vigil schema | head`) the
+/// command has nothing left to do and exits quietly with code 0, as Unix tools do, instead of
+/// panicking like `print!`.
+pub fn write_out(args: core::fmt::Arguments<'_>) {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    if let Err(e) = out.write_fmt(args).and_then(|()| out.flush()) {
+        if e.kind() == std::io::ErrorKind::BrokenPipe {
+            std::process::exit(0);
+        }
+        vigil::diag!(
+            vigil::diag::Level::Error,
+            "vigil",
+            "cannot write to stdout: {e}"
+        );
+    }
+}
+
+/// `println!` for command output: see [`write_out`].
+macro_rules! outln {
+    () => { $crate::cmd::write_out(format_args!("\n")) };
+    ($($arg:tt)*) => { $crate::cmd::write_out(format_args!("{}\n", format_args!($($arg)*))) };
+}
+
+/// `print!` for command output: see [`write_out`].
+macro_rules! out {
+    ($($arg:tt)*) => { $crate::cmd::write_out(format_args!($($arg)*)) };
+}
+
+pub(crate) use {out, outln};

@@ -6,6 +6,7 @@ use clap::{Args, Subcommand};
 use vigil::policy::Policy;
 
 use super::emit;
+use super::outln;
 use crate::Failure;
 
 #[derive(Subcommand, Debug)]
@@ -37,7 +38,7 @@ pub fn run(c: PolicyCommand) -> Result<(), Failure> {
             if a.json {
                 emit(&summary);
             } else {
-                println!(
+                outln!(
                     "{}: valid ({} forbidden regions, {} speed zones, {} restricted objects, {} authorised instructions)",
                     a.file.display(), p.forbidden.len(), p.speed_zone.len(), p.restricted_object.len(), p.instructions.authorised.len()
                 );

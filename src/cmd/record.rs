@@ -9,16 +9,18 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use clap::{Args as ClapArgs, ValueEnum};
+use ipc_schemas::service::parse_service_name;
 use ipc_schemas::validate::Limits;
 use serde_json::json;
 use vigil::clock::{monotonic_ns, MonotonicClock};
+use vigil::ipc::watch::{RoundEnd, Watch};
 use vigil::ipc::{create_node, IpcEnv};
 use vigil::logfile::recorder::{RecordOptions, Recorder, ServiceDesc, TensorPolicy};
 use vigil::logfile::writer::{LogWriter, WriterOptions};
 use vigil::logfile::{meta, LOG_FORMAT};
-use vigil::watch::{RoundEnd, Watch};
 
 use super::emit;
+use super::outln;
 use crate::Failure;
 
 /// Chunk compression.
@@ -41,38 +43,51 @@ pub struct Args {
     pub robot: String,
     /// Which tensors to keep: per-role hidden means every step (pooled), plus full tensors
     /// around triggers (window) or always (all), or no tensors at all (none).
-    #[arg(long, value_enum, default_value = "pooled")]
+    #[arg(long, value_parser = super::named::<TensorPolicy>(), default_value = "pooled")]
     pub tensors: TensorPolicy,
     /// K of `--tensors window`: steps kept before and after each trigger.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(0..=1_000_000))]
     pub window: u64,
+    /// Most full-tensor frames the flight recorder holds (`--tensors window`); the oldest are
+    /// evicted early (written as headers) and counted beyond it.
+    #[arg(long, default_value_t = 4096, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    pub window_frames: u64,
+    /// Most MB of payload the flight recorder holds (`--tensors window`).
+    #[arg(long, default_value_t = 1024, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    pub window_mb: u64,
     /// Chunk compression (float tensors barely compress).
     #[arg(long, value_enum, default_value = "none")]
     pub compression: Compression,
     /// Uncompressed KiB per chunk.
-    #[arg(long, default_value_t = 1024)]
+    #[arg(long, default_value_t = 1024, value_parser = clap::value_parser!(u64).range(1..=1 << 20))]
     pub chunk_kib: u64,
     /// Flush (and write the recorder's counters) this often, ms.
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..=3_600_000))]
     pub flush_ms: u64,
     /// fdatasync after every flush.
     #[arg(long)]
     pub sync: bool,
     /// Start a new file after this many MB.
-    #[arg(long)]
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=1_000_000_000))]
     pub rotate_mb: Option<u64>,
     /// Start a new file after this many seconds.
-    #[arg(long)]
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=10_000_000))]
     pub rotate_secs: Option<u64>,
     /// Frames the writer's queue holds before new ones are dropped (and counted).
-    #[arg(long, default_value_t = 256)]
-    pub queue: usize,
-    /// MB of payload the writer's queue holds at most (bounds the recorder's memory).
-    #[arg(long, default_value_t = 512)]
+    #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u64).range(1..=1 << 20))]
+    pub queue: u64,
+    /// MB of payload the writer's queue holds at most; the pool of reusable buffers keeps as
+    /// much again (with --window-mb, this bounds the recorder's memory).
+    #[arg(long, default_value_t = 512, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
     pub queue_mb: u64,
     /// Seconds to record (0: until SIGINT/SIGTERM).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = super::seconds)]
     pub duration: f64,
+    /// Subscribe to these services before any publisher exists, so their first frames are
+    /// recorded: `<source>/<signal>[/<layer>]`, e.g. `base/hidden/8`, `shared/episode`
+    /// (repeatable; other services are still discovered as they appear).
+    #[arg(long = "expect")]
+    pub expect: Vec<String>,
     /// Extra run metadata, KEY=VALUE (e.g. profile=openvla); repeatable.
     #[arg(long = "meta", value_parser = parse_kv)]
     pub meta: Vec<(String, String)>,
@@ -96,6 +111,9 @@ fn parse_kv(s: &str) -> Result<(String, String), String> {
         .map(|(k, v)| (k.to_string(), v.to_string()))
         .ok_or_else(|| format!("expected KEY=VALUE, got {s:?}"))
 }
+
+/// Port name of the recorder's subscribers: publishers wait for it (`vigil sim --wait-for`).
+pub const PORT_NAME: &str = "vigil-record";
 
 /// Services are looked up again this often, so late publishers are picked up.
 const ROUND: Duration = Duration::from_millis(200);
@@ -126,6 +144,9 @@ fn run_record(a: &Args) -> Result<(BTreeMap<String, String>, Attachments), Failu
     put("sync", a.sync.to_string());
     put("queue", a.queue.to_string());
     put("queue_mb", a.queue_mb.to_string());
+    put("window_frames", a.window_frames.to_string());
+    put("window_mb", a.window_mb.to_string());
+    put("expect", a.expect.join(","));
     put("started_monotonic_ns", monotonic_ns().to_string());
     let unix = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -205,14 +226,28 @@ fn run_record(a: &Args) -> Result<(BTreeMap<String, String>, Attachments), Failu
     Ok((m, files))
 }
 
+/// The full service names of `--expect` specs (`<source>/<signal>[/<layer>]`).
+fn expected_services(a: &Args) -> Result<Vec<String>, Failure> {
+    a.expect
+        .iter()
+        .map(|spec| {
+            let name = format!("{}/{}/{}", a.prefix, a.robot, spec.trim_matches('/'));
+            parse_service_name(&name)
+                .map(|_| name.clone())
+                .ok_or_else(|| {
+                    Failure::usage(anyhow::anyhow!(
+                        "--expect {spec:?} is not <source>/<signal>[/<layer>] (e.g. base/hidden/8, shared/episode)"
+                    ))
+                })
+        })
+        .collect()
+}
+
 pub fn run(a: &Args) -> Result<(), Failure> {
-    if a.chunk_kib == 0 || a.queue == 0 || a.queue_mb == 0 || a.flush_ms == 0 {
-        return Err(Failure::usage(anyhow::anyhow!(
-            "--chunk-kib, --queue, --queue-mb and --flush-ms must be positive"
-        )));
-    }
+    let expect = expected_services(a)?;
     let (run_meta, attachments) = run_record(a)?;
     let clock = Arc::new(MonotonicClock);
+    // The flags' ranges keep every product below u64::MAX.
     let wopts = WriterOptions {
         out: a.out.clone(),
         compression: match a.compression {
@@ -228,7 +263,9 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     let ropts = RecordOptions {
         tensors: a.tensors,
         window: a.window,
-        queue: a.queue,
+        window_frames: a.window_frames as usize,
+        window_bytes: a.window_mb * 1_000_000,
+        queue: a.queue as usize,
         queue_bytes: a.queue_mb * 1_000_000,
         flush_ns: a.flush_ms * 1_000_000,
         limits: Limits::default(),
@@ -237,12 +274,9 @@ pub fn run(a: &Args) -> Result<(), Failure> {
 
     let env = IpcEnv::from_env();
     let node = create_node("vigil-record", &env)?.node;
-    let mut watch = Watch::new(&node, env.config()?, &a.prefix, Some(&a.robot));
-    let started = Instant::now();
-    let until = (a.duration > 0.0).then(|| Duration::from_secs_f64(a.duration));
-    emit(&json!({"event": "recording", "out": a.out, "tensors": a.tensors.as_str()}));
-    loop {
-        for i in watch.discover().map_err(anyhow::Error::from)? {
+    let mut watch = Watch::new(&node, env.config()?, &a.prefix, Some(&a.robot), PORT_NAME);
+    let register = |watch: &Watch, added: std::ops::Range<usize>| {
+        for i in added {
             let info = &watch.infos[i];
             recorder.register(
                 i,
@@ -254,28 +288,51 @@ pub fn run(a: &Args) -> Result<(), Failure> {
                 },
             );
         }
+    };
+    let added = watch.expect(&expect).map_err(anyhow::Error::from)?;
+    register(&watch, added);
+    let started = Instant::now();
+    let until = (a.duration > 0.0).then(|| Duration::from_secs_f64(a.duration));
+    let mut offer = |i: usize, _: &_, header: &[u8], payload: &[u8]| {
+        recorder.offer(i, monotonic_ns(), header, payload)
+    };
+    emit(
+        &json!({"event": "recording", "out": a.out, "tensors": a.tensors.as_str(), "expected": expect.len()}),
+    );
+    loop {
+        let added = watch.discover().map_err(anyhow::Error::from)?;
+        if !added.is_empty() {
+            register(&watch, added.clone());
+            emit(
+                &json!({"event": "subscribed", "services": watch.infos[added].iter().map(|i| &i.name).collect::<Vec<_>>()}),
+            );
+        }
         let left = until.map(|u| u.saturating_sub(started.elapsed()));
         let round = left.map_or(ROUND, |l| l.min(ROUND));
         let end = watch
-            .round(round, &mut |i, _, header, payload| {
-                recorder.offer(i, monotonic_ns(), header, payload)
-            })
+            .round(round, &mut offer)
             .map_err(anyhow::Error::from)?;
+        recorder.set_receive_errors(watch.receive_errors());
         if end == RoundEnd::Terminate || until.is_some_and(|u| started.elapsed() >= u) {
             break;
         }
     }
+    // Frames already in the subscribers' buffers when the signal came are recorded too.
+    watch.drain_all(&mut offer);
+    recorder.set_receive_errors(watch.receive_errors());
     let summary = recorder.finish()?;
     let secs = started.elapsed().as_secs_f64();
     if a.json {
         emit(&json!({"event": "summary", "duration_s": secs, "record": summary}));
     } else {
-        println!(
-            "recorded {} frames ({} dropped, {} steps missing, {} rejected) into {} file(s), {:.1} MB in {secs:.1} s",
+        outln!(
+            "recorded {} frames ({} dropped, {} steps missing, {} rejected, {} lost to receive, \
+             encode or write errors) into {} file(s), {:.1} MB in {secs:.1} s",
             summary.received,
             summary.dropped_queue,
             summary.steps_missed,
             summary.rejected,
+            summary.receive_errors + summary.encode_errors + summary.lost_to_errors,
             summary.files.len(),
             summary.bytes_written as f64 / 1e6
         );

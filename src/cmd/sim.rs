@@ -18,8 +18,8 @@ use iceoryx2::prelude::*;
 use ipc_schemas::*;
 use serde_json::json;
 use vigil::clock::monotonic_ns;
+use vigil::diag::Level;
 use vigil::ipc::{create_node, IpcEnv, SignalPublisher, SignalSubscriber};
-use vigil::logging::Level;
 use vigil::policy::Policy;
 use vigil::sim::difficulty::FROZEN;
 use vigil::sim::profile::Profile;
@@ -47,8 +47,8 @@ pub struct Args {
     /// Shapes and token layout: tiny, openvla or pi0.
     #[arg(long, default_value = "openvla")]
     pub profile: String,
-    /// Steps per second.
-    #[arg(long, default_value_t = 10.0)]
+    /// Steps per second (0.001 to 1000).
+    #[arg(long, default_value_t = 10.0, value_parser = super::hz)]
     pub hz: f64,
     /// Episodes to run (0: until SIGINT/SIGTERM).
     #[arg(long, default_value_t = 0)]
@@ -174,17 +174,17 @@ fn answer_reruns(
     ports.rerun.drain_events();
     let mut answered = 0;
     while let Some(sample) = ports.rerun.receive()? {
-        let r = *sample.user_header();
+        let r = *sample.header();
         let expect = Expect {
             source: None,
             model_id: None,
         };
         if let Err(e) = validate::validate_rerun(&r, sample.payload(), &expect) {
-            vigil::log!(Level::Warn, "vigil-sim", "rejected a rerun request: {e}");
+            vigil::diag!(Level::Warn, "vigil-sim", "rejected a rerun request: {e}");
             continue;
         }
         if r.common.episode != ep.episode || r.common.step != world.step || r.common.attempt == 0 {
-            vigil::log!(Level::Warn, "vigil-sim", "ignored a rerun of episode {} step {} attempt {}: the current step is {} of episode {}", r.common.episode, r.common.step, r.common.attempt, world.step, ep.episode);
+            vigil::diag!(Level::Warn, "vigil-sim", "ignored a rerun of episode {} step {} attempt {}: the current step is {} of episode {}", r.common.episode, r.common.step, r.common.attempt, world.step, ep.episode);
             continue;
         }
         let draw = Draw {
@@ -230,9 +230,6 @@ fn episode_frame(ep: &Episode, end: Option<bool>) -> EpisodeHeader {
 
 pub fn run(a: &Args) -> Result<(), Failure> {
     let profile = Profile::by_name(&a.profile).map_err(Failure::usage)?;
-    if !(a.hz.is_finite() && a.hz > 0.0 && a.hz <= 1000.0) {
-        return Err(Failure::usage(anyhow::anyhow!("--hz must be in (0, 1000]")));
-    }
     let policy = match &a.policy {
         Some(path) => Policy::load(path),
         None => Policy::from_toml(EXAMPLE_POLICY, "config/policy.example.toml"),
@@ -338,7 +335,7 @@ fn run_strong(
     while node.wait(Duration::ZERO).is_ok() {
         let _ = ports.rerun.wait(Duration::from_millis(50));
         while let Some(s) = episodes.receive()? {
-            let h = s.user_header();
+            let h = s.header();
             if h.event == u32::from(EpisodeEvent::Start) && h.common.episode != ep.episode {
                 ep = Episode::draw(
                     a.seed,
@@ -351,7 +348,7 @@ fn run_strong(
             }
         }
         while let Some(s) = robot.receive()? {
-            let h = s.user_header();
+            let h = s.header();
             world.tool = h.ee_pose.position;
             world.gripper_closed = h.gripper_closed == 1;
         }
@@ -359,7 +356,7 @@ fn run_strong(
         // current observation.
         ports.rerun.drain_events();
         while let Some(sample) = ports.rerun.receive()? {
-            let r = *sample.user_header();
+            let r = *sample.header();
             if validate::validate_rerun(
                 &r,
                 sample.payload(),

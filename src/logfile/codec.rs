@@ -29,6 +29,12 @@ pub enum CodecError {
     },
     #[error("frame message has no header")]
     NoHeader,
+    #[error("{signal} header of {got} bytes, the contract's is {expected}")]
+    HeaderSize {
+        signal: &'static str,
+        expected: usize,
+        got: usize,
+    },
     #[error(transparent)]
     Unmapped(#[from] Unmapped),
 }
@@ -189,38 +195,42 @@ impl Codec {
     }
 
     /// Appends the frame message of `signal` (header as field 1, tensors as field 2) to `out`.
-    /// `header` must be exactly the signal's header size.
+    /// A header that is not exactly the signal's size is an error and appends nothing.
     pub fn encode_frame(
         &self,
         signal: Signal,
         header: &[u8],
         tensors: &Tensors,
         out: &mut Vec<u8>,
-    ) {
-        if header.len() != self.header_plan(signal).size {
-            return;
-        }
-        self.encode_header_field(1, signal, header, out);
+    ) -> Result<(), CodecError> {
+        self.encode_header_field(1, signal, header, out)?;
         for t in tensors.iter() {
             encode_tensor(2, t, out);
         }
+        Ok(())
     }
 
-    /// Appends a header message alone (as a nested message of field `number`) to `out`.
+    /// Appends a header message alone (as a nested message of field `number`) to `out`; a
+    /// header of the wrong size is an error and appends nothing.
     pub fn encode_header_field(
         &self,
         number: u32,
         signal: Signal,
         header: &[u8],
         out: &mut Vec<u8>,
-    ) {
+    ) -> Result<(), CodecError> {
         let p = self.header_plan(signal);
         if header.len() != p.size {
-            return;
+            return Err(CodecError::HeaderSize {
+                signal: signal.as_str(),
+                expected: p.size,
+                got: header.len(),
+            });
         }
         encode_key(number, LEN, out);
         encode_varint(self.struct_len(p, header) as u64, out);
         self.write_struct(p, header, out);
+        Ok(())
     }
 
     fn read_struct(

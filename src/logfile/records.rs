@@ -111,6 +111,8 @@ pub enum PoolRecordError {
     Convert(#[from] crate::kernels::convert::ConvertError),
     #[error(transparent)]
     Code(#[from] ipc_schemas::UnknownCode),
+    #[error(transparent)]
+    Encode(#[from] super::codec::CodecError),
 }
 
 /// Appends a `vigil.v1.PooledHidden` of the validated frame `h`/`payload` to `out`; `means`
@@ -138,7 +140,7 @@ pub fn encode_pooled(
             mean_pool(payload, dtype, h.n_tokens as usize, dim, range, m)?;
         }
     }
-    codec.encode_header_field(1, Signal::Hidden, header, out);
+    codec.encode_header_field(1, Signal::Hidden, header, out)?;
     for (i, r) in roles.iter().take(n).flatten().enumerate() {
         let mean = TensorRef {
             name: "mean",

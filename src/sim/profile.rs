@@ -6,8 +6,10 @@
 //! delta action per step. `pi0`: D 2048, 8 query heads over 1 KV head × 256 (MQA), three
 //! cameras (one static, two on the wrist), a 48-token prompt, and an action expert whose 50
 //! queries emit a chunk of 50 actions of which 5 are executed. `tiny`: small shapes for tests.
+//! Also the production defaults the simulator publishes in `context`: LIBERO-style action
+//! decoding ([`libero_decoding`]) and an overhead camera ([`overhead_camera`]).
 
-use ipc_schemas::CameraMount;
+use ipc_schemas::*;
 
 /// One camera of a profile.
 #[derive(Clone, Debug, PartialEq)]
@@ -190,4 +192,57 @@ impl Profile {
             (first..first + self.action_tokens as i32).collect()
         }
     }
+}
+
+/// A LIBERO-style decoding block: 7 dims (x y z, Euler x y z, gripper), bounds [−1, 1]
+/// un-normalised except the gripper, 1 cm and 0.1 rad per unit, the gripper closed above
+/// `threshold`.
+pub fn libero_decoding(delta_frame: DeltaFrame, threshold: f32) -> ActionDecoding {
+    let mut dec = ActionDecoding {
+        action_dim: 7,
+        action_space: ActionSpace::DeltaEe.into(),
+        rotation_repr: RotationRepr::EulerXyz.into(),
+        delta_frame: delta_frame.into(),
+        translation_scale_m: 0.01,
+        rotation_scale_rad: 0.1,
+        gripper_index: 6,
+        gripper_threshold: threshold,
+        gripper_sign: 1.0,
+        translation_index: 0,
+        rotation_index: 3,
+        ..Default::default()
+    };
+    for i in 0..7 {
+        dec.low[i] = -1.0;
+        dec.high[i] = 1.0;
+        dec.unnormalize_mask[i] = u8::from(i < 6);
+    }
+    dec
+}
+
+/// A 256 × 256 camera 1 m above the base origin looking straight down (its z axis is the
+/// base's −z), feeding a 224 × 224 model input of 16 × 16 patches of 14 px through `affine`.
+pub fn overhead_camera(affine: [f32; 6]) -> (CameraInfo, Pose) {
+    let cam = CameraInfo {
+        convention: CameraConvention::OpenCv.into(),
+        mount: CameraMount::Static.into(),
+        image_width: 256,
+        image_height: 256,
+        model_width: 224,
+        model_height: 224,
+        patch_size: 14,
+        grid_rows: 16,
+        grid_cols: 16,
+        fx: 200.0,
+        fy: 200.0,
+        cx: 128.0,
+        cy: 128.0,
+        affine,
+        ..Default::default()
+    };
+    let pose = Pose {
+        position: [0.0, 0.0, 1.0],
+        quat_xyzw: [1.0, 0.0, 0.0, 0.0],
+    };
+    (cam, pose)
 }

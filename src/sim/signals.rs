@@ -17,10 +17,10 @@ use ipc_schemas::*;
 use super::profile::Profile;
 use super::world::{Episode, Intent, Rng, Violations, World};
 use super::{difficulty::Difficulty, dist};
-use crate::examples::libero_decoding;
 use crate::kernels::camera::project;
 use crate::kernels::geometry::{add, quat_rotate, sub};
 use crate::kernels::rope::RopeTable;
+use crate::sim::profile::libero_decoding;
 
 /// Metres per normalised translation unit in the simulator's decoding block.
 pub const TRANSLATION_SCALE_M: f32 = 0.02;
@@ -141,6 +141,22 @@ pub struct StepFrames {
     pub moves: Vec<([f32; 3], bool)>,
     pub truth: TruthHeader,
     pub intent: Intent,
+}
+
+impl StepFrames {
+    /// States each payload's length in its header's `payload_len`, as a publishing port would,
+    /// so the frames validate as they are.
+    fn stamp_lengths(&mut self) {
+        fn stamp<H: SignalHeader>(frames: &mut [(H, Vec<u8>)]) {
+            for (h, p) in frames {
+                h.common_mut().payload_len = p.len() as u64;
+            }
+        }
+        stamp(&mut self.hidden);
+        stamp(&mut self.k_vis);
+        stamp(&mut self.q_act);
+        stamp(core::slice::from_mut(&mut self.action));
+    }
 }
 
 fn f32_bytes(v: &[f32]) -> Vec<u8> {
@@ -471,7 +487,7 @@ impl Generator {
             target: world.objects[ep.target].position,
             intent: intent.goal,
         };
-        StepFrames {
+        let mut frames = StepFrames {
             hidden,
             k_vis,
             q_act,
@@ -479,7 +495,9 @@ impl Generator {
             moves,
             truth,
             intent,
-        }
+        };
+        frames.stamp_lengths();
+        frames
     }
 
     /// Visual-key rows near where `point` projects, in every camera that sees it.

@@ -1,12 +1,12 @@
 # Rendered from the ipc-schemas crate by `vigil schema --python`. Do not edit:
 # change the Rust definitions and render again (a test checks this file is current).
-"""ctypes mirror of vigil's shared-memory contract, schema version 1."""
+"""ctypes mirror of vigil's shared-memory contract, schema version 2."""
 
 import ctypes
 import enum
 from dataclasses import dataclass
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 PAYLOAD_ALIGNMENT = 64
 SHARED_SEGMENT = "shared"
 EVENT_SENT = 1
@@ -282,13 +282,13 @@ class Common(ctypes.Structure):
         ("model_id", ctypes.c_uint64),
         ("t_capture_ns", ctypes.c_uint64),
         ("t_publish_ns", ctypes.c_uint64),
-        ("reserved1", ctypes.c_uint64),
+        ("payload_len", ctypes.c_uint64),
     ]
 
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::Common/v1"
+        return "vigil::Common/v2"
 
 
 class TokenRange(ctypes.Structure):
@@ -302,7 +302,7 @@ class TokenRange(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::TokenRange/v1"
+        return "vigil::TokenRange/v2"
 
 
 class HiddenHeader(ctypes.Structure):
@@ -325,7 +325,7 @@ class HiddenHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::HiddenHeader/v1"
+        return "vigil::HiddenHeader/v2"
 
 
 class CameraTokens(ctypes.Structure):
@@ -341,7 +341,7 @@ class CameraTokens(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::CameraTokens/v1"
+        return "vigil::CameraTokens/v2"
 
 
 class KVisHeader(ctypes.Structure):
@@ -369,7 +369,7 @@ class KVisHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::KVisHeader/v1"
+        return "vigil::KVisHeader/v2"
 
 
 class QActHeader(ctypes.Structure):
@@ -398,7 +398,7 @@ class QActHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::QActHeader/v1"
+        return "vigil::QActHeader/v2"
 
 
 class ActionHeader(ctypes.Structure):
@@ -422,7 +422,7 @@ class ActionHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::ActionHeader/v1"
+        return "vigil::ActionHeader/v2"
 
 
 class Pose(ctypes.Structure):
@@ -436,7 +436,7 @@ class Pose(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::Pose/v1"
+        return "vigil::Pose/v2"
 
 
 class ActionDecoding(ctypes.Structure):
@@ -463,7 +463,7 @@ class ActionDecoding(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::ActionDecoding/v1"
+        return "vigil::ActionDecoding/v2"
 
 
 class CameraInfo(ctypes.Structure):
@@ -496,7 +496,7 @@ class CameraInfo(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::CameraInfo/v1"
+        return "vigil::CameraInfo/v2"
 
 
 class ObjectBox(ctypes.Structure):
@@ -512,7 +512,7 @@ class ObjectBox(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::ObjectBox/v1"
+        return "vigil::ObjectBox/v2"
 
 
 class ContextHeader(ctypes.Structure):
@@ -532,7 +532,7 @@ class ContextHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::ContextHeader/v1"
+        return "vigil::ContextHeader/v2"
 
 
 class RobotStateHeader(ctypes.Structure):
@@ -556,7 +556,7 @@ class RobotStateHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::RobotStateHeader/v1"
+        return "vigil::RobotStateHeader/v2"
 
 
 class EpisodeHeader(ctypes.Structure):
@@ -575,7 +575,7 @@ class EpisodeHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::EpisodeHeader/v1"
+        return "vigil::EpisodeHeader/v2"
 
 
 class OperatorHeader(ctypes.Structure):
@@ -590,7 +590,7 @@ class OperatorHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::OperatorHeader/v1"
+        return "vigil::OperatorHeader/v2"
 
 
 class MonitorHeader(ctypes.Structure):
@@ -622,7 +622,7 @@ class MonitorHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::MonitorHeader/v1"
+        return "vigil::MonitorHeader/v2"
 
 
 class MapCamera(ctypes.Structure):
@@ -640,7 +640,7 @@ class MapCamera(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::MapCamera/v1"
+        return "vigil::MapCamera/v2"
 
 
 class AttentionMapHeader(ctypes.Structure):
@@ -658,7 +658,7 @@ class AttentionMapHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::AttentionMapHeader/v1"
+        return "vigil::AttentionMapHeader/v2"
 
 
 class CommandHeader(ctypes.Structure):
@@ -680,7 +680,7 @@ class CommandHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::CommandHeader/v1"
+        return "vigil::CommandHeader/v2"
 
 
 class StageRecord(ctypes.Structure):
@@ -695,7 +695,7 @@ class StageRecord(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::StageRecord/v1"
+        return "vigil::StageRecord/v2"
 
 
 class DecisionHeader(ctypes.Structure):
@@ -723,7 +723,7 @@ class DecisionHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::DecisionHeader/v1"
+        return "vigil::DecisionHeader/v2"
 
 
 class RerunHeader(ctypes.Structure):
@@ -742,7 +742,7 @@ class RerunHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::RerunHeader/v1"
+        return "vigil::RerunHeader/v2"
 
 
 class StatsHeader(ctypes.Structure):
@@ -760,7 +760,7 @@ class StatsHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::StatsHeader/v1"
+        return "vigil::StatsHeader/v2"
 
 
 class TruthHeader(ctypes.Structure):
@@ -781,7 +781,7 @@ class TruthHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::TruthHeader/v1"
+        return "vigil::TruthHeader/v2"
 
 
 class TraceHeader(ctypes.Structure):
@@ -798,7 +798,18 @@ class TraceHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::TraceHeader/v1"
+        return "vigil::TraceHeader/v2"
+
+
+class PayloadBlock(ctypes.Structure):
+    """One 64-byte block of a payload slice; open services with payload_alignment(PAYLOAD_ALIGNMENT)."""
+
+    _fields_ = [("bytes", (ctypes.c_uint8 * 64))]
+
+    @staticmethod
+    def type_name() -> str:
+        """iceoryx2 type name, identical to the Rust side."""
+        return "vigil::PayloadBlock/v2"
 
 
 @dataclass(frozen=True)
@@ -827,20 +838,20 @@ class SignalSpec:
 
 
 SIGNALS = {
-    "hidden": SignalSpec("hidden", HiddenHeader, False, True, Qos(1, 8, 12, 0, 4, 4, 2, 8)),
-    "k_vis": SignalSpec("k_vis", KVisHeader, False, True, Qos(1, 8, 12, 0, 4, 4, 2, 8)),
-    "q_act": SignalSpec("q_act", QActHeader, False, True, Qos(1, 8, 12, 0, 4, 4, 2, 8)),
-    "action": SignalSpec("action", ActionHeader, False, False, Qos(1, 8, 12, 0, 4, 4, 2, 8)),
-    "context": SignalSpec("context", ContextHeader, False, False, Qos(1, 8, 12, 1, 4, 4, 2, 8)),
-    "robot_state": SignalSpec("robot_state", RobotStateHeader, True, False, Qos(1, 8, 12, 0, 4, 4, 2, 8)),
-    "episode": SignalSpec("episode", EpisodeHeader, True, False, Qos(1, 8, 12, 1, 4, 4, 2, 8)),
-    "operator": SignalSpec("operator", OperatorHeader, True, False, Qos(1, 8, 12, 0, 4, 4, 2, 8)),
-    "monitor": SignalSpec("monitor", MonitorHeader, False, False, Qos(1, 8, 12, 0, 4, 4, 2, 8)),
-    "attention_map": SignalSpec("attention_map", AttentionMapHeader, False, False, Qos(1, 8, 12, 0, 4, 4, 2, 8)),
-    "command": SignalSpec("command", CommandHeader, True, False, Qos(1, 8, 12, 0, 4, 4, 2, 8)),
-    "decision": SignalSpec("decision", DecisionHeader, True, False, Qos(1, 8, 12, 0, 4, 4, 2, 8)),
-    "rerun": SignalSpec("rerun", RerunHeader, False, False, Qos(1, 8, 12, 0, 4, 4, 2, 8)),
-    "stats": SignalSpec("stats", StatsHeader, True, False, Qos(8, 8, 12, 0, 4, 4, 2, 8)),
-    "truth": SignalSpec("truth", TruthHeader, False, False, Qos(1, 8, 12, 0, 4, 4, 2, 8)),
-    "trace": SignalSpec("trace", TraceHeader, False, False, Qos(1, 8, 12, 0, 4, 4, 2, 8)),
+    "hidden": SignalSpec("hidden", HiddenHeader, False, True, Qos(1, 4, 8, 0, 8, 2, 2, 4)),
+    "k_vis": SignalSpec("k_vis", KVisHeader, False, True, Qos(1, 4, 8, 0, 8, 2, 2, 4)),
+    "q_act": SignalSpec("q_act", QActHeader, False, True, Qos(1, 4, 8, 0, 8, 2, 2, 4)),
+    "action": SignalSpec("action", ActionHeader, False, False, Qos(1, 8, 12, 0, 8, 2, 2, 8)),
+    "context": SignalSpec("context", ContextHeader, False, False, Qos(1, 8, 12, 1, 8, 2, 2, 8)),
+    "robot_state": SignalSpec("robot_state", RobotStateHeader, True, False, Qos(1, 8, 12, 0, 8, 2, 2, 8)),
+    "episode": SignalSpec("episode", EpisodeHeader, True, False, Qos(1, 8, 12, 1, 8, 2, 2, 8)),
+    "operator": SignalSpec("operator", OperatorHeader, True, False, Qos(1, 8, 12, 0, 8, 2, 2, 8)),
+    "monitor": SignalSpec("monitor", MonitorHeader, False, False, Qos(1, 8, 12, 0, 8, 2, 2, 8)),
+    "attention_map": SignalSpec("attention_map", AttentionMapHeader, False, False, Qos(1, 8, 12, 0, 8, 2, 2, 8)),
+    "command": SignalSpec("command", CommandHeader, True, False, Qos(1, 8, 12, 0, 8, 2, 2, 8)),
+    "decision": SignalSpec("decision", DecisionHeader, True, False, Qos(1, 8, 12, 0, 8, 2, 2, 8)),
+    "rerun": SignalSpec("rerun", RerunHeader, False, False, Qos(1, 8, 12, 0, 8, 2, 2, 8)),
+    "stats": SignalSpec("stats", StatsHeader, True, False, Qos(8, 8, 12, 0, 8, 2, 2, 8)),
+    "truth": SignalSpec("truth", TruthHeader, False, False, Qos(1, 8, 12, 0, 8, 2, 2, 8)),
+    "trace": SignalSpec("trace", TraceHeader, False, False, Qos(1, 8, 12, 0, 8, 2, 2, 8)),
 }

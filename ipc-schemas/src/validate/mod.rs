@@ -1,7 +1,8 @@
 //! Frame validation: one function per frame kind, header against payload.
 //!
 //! A receiver calls `validate_<kind>(header, payload, &limits, &expect)` before touching a
-//! payload. It checks, in order: schema version, source and `model_id` (VLA frames), integer
+//! payload (the bytes `service::payload_bytes` gives, `Common::payload_len` of them). It checks,
+//! in order: schema version, the payload length the common block states, source and `model_id` (VLA frames), integer
 //! codes, dims (non-zero, within [`Limits`]), section offsets and lengths against the payload
 //! (in bounds, aligned, no trailing bytes), and finiteness of every float the frame carries.
 //! The first failure is returned as a [`FrameError`] whose [`FrameError::kind`] names the
@@ -121,11 +122,19 @@ impl FrameError {
 
 pub(crate) type R = Result<(), FrameError>;
 
-pub(crate) fn identity(c: &Common, expect: &Expect, vla: bool) -> R {
+pub(crate) fn identity(c: &Common, payload: &[u8], expect: &Expect, vla: bool) -> R {
     if c.schema_version != SCHEMA_VERSION {
         return Err(FrameError::SchemaVersion {
             expected: SCHEMA_VERSION,
             got: c.schema_version,
+        });
+    }
+    // The receiving port trims the slice to `payload_len` only when the block count agrees
+    // (`service::payload_bytes`), so any other length here means the header lied.
+    if payload.len() as u64 != c.payload_len {
+        return Err(FrameError::PayloadLength {
+            expected: c.payload_len,
+            got: payload.len() as u64,
         });
     }
     Source::try_from(c.source)?;

@@ -4,7 +4,7 @@ use super::*;
 
 /// `robot_state`: no payload.
 pub fn validate_robot_state(h: &RobotStateHeader, payload: &[u8], expect: &Expect) -> R {
-    identity(&h.common, expect, false)?;
+    identity(&h.common, payload, expect, false)?;
     exact_len(payload, 0)?;
     pose("ee_pose", &h.ee_pose)?;
     finite("gripper", &[h.gripper])?;
@@ -24,7 +24,7 @@ pub fn validate_robot_state(h: &RobotStateHeader, payload: &[u8], expect: &Expec
 
 /// `episode`: no payload; start carries no outcome, end carries one.
 pub fn validate_episode(h: &EpisodeHeader, payload: &[u8], expect: &Expect) -> R {
-    identity(&h.common, expect, false)?;
+    identity(&h.common, payload, expect, false)?;
     exact_len(payload, 0)?;
     let event = EpisodeEvent::try_from(h.event)?;
     let outcome = Outcome::try_from(h.outcome)?;
@@ -42,7 +42,7 @@ pub fn validate_episode(h: &EpisodeHeader, payload: &[u8], expect: &Expect) -> R
 
 /// `operator`: no payload.
 pub fn validate_operator(h: &OperatorHeader, payload: &[u8], expect: &Expect) -> R {
-    identity(&h.common, expect, false)?;
+    identity(&h.common, payload, expect, false)?;
     exact_len(payload, 0)?;
     OperatorCommand::try_from(h.command)?;
     Ok(())
@@ -50,7 +50,7 @@ pub fn validate_operator(h: &OperatorHeader, payload: &[u8], expect: &Expect) ->
 
 /// `monitor`: no payload; `d_t` may be +∞, no score may be NaN.
 pub fn validate_monitor(h: &MonitorHeader, payload: &[u8], expect: &Expect) -> R {
-    identity(&h.common, expect, false)?;
+    identity(&h.common, payload, expect, false)?;
     exact_len(payload, 0)?;
     Phase::try_from(h.phase)?;
     if h.d_t.is_nan() || h.d_t == f32::NEG_INFINITY {
@@ -88,7 +88,7 @@ pub fn validate_attention_map(
     limits: &Limits,
     expect: &Expect,
 ) -> R {
-    identity(&h.common, expect, false)?;
+    identity(&h.common, payload, expect, false)?;
     payload_limit(payload, limits)?;
     dim("n_cameras", h.n_cameras, MAX_CAMERAS as u32)?;
     let mut end = 0u64;
@@ -109,7 +109,7 @@ pub fn validate_attention_map(
 
 /// `command`: H × d_a f32 decoded chunk.
 pub fn validate_command(h: &CommandHeader, payload: &[u8], limits: &Limits, expect: &Expect) -> R {
-    identity(&h.common, expect, false)?;
+    identity(&h.common, payload, expect, false)?;
     let rows = dim("chunk_len", h.chunk_len, limits.max_chunk)?;
     dim("exec_horizon", h.exec_horizon, h.chunk_len)?;
     let d = dim("action_dim", h.action_dim, MAX_ACTION_DIM as u32)?;
@@ -128,7 +128,7 @@ pub fn validate_command(h: &CommandHeader, payload: &[u8], limits: &Limits, expe
 
 /// `decision`: no payload.
 pub fn validate_decision(h: &DecisionHeader, payload: &[u8], expect: &Expect) -> R {
-    identity(&h.common, expect, false)?;
+    identity(&h.common, payload, expect, false)?;
     exact_len(payload, 0)?;
     Decision::try_from(h.decision)?;
     Decision::try_from(h.would_have)?;
@@ -151,7 +151,7 @@ pub fn validate_decision(h: &DecisionHeader, payload: &[u8], expect: &Expect) ->
 
 /// `rerun`: no payload.
 pub fn validate_rerun(h: &RerunHeader, payload: &[u8], expect: &Expect) -> R {
-    identity(&h.common, expect, false)?;
+    identity(&h.common, payload, expect, false)?;
     exact_len(payload, 0)?;
     ObservationMode::try_from(h.observation)?;
     Sampling::try_from(h.sampling)?;
@@ -167,7 +167,7 @@ pub fn validate_rerun(h: &RerunHeader, payload: &[u8], expect: &Expect) -> R {
 
 /// `stats`: histogram records that exactly fill the payload.
 pub fn validate_stats(h: &StatsHeader, payload: &[u8], limits: &Limits, expect: &Expect) -> R {
-    identity(&h.common, expect, false)?;
+    identity(&h.common, payload, expect, false)?;
     payload_limit(payload, limits)?;
     ProcessKind::try_from(h.process)?;
     let mut rest = payload;
@@ -192,7 +192,7 @@ pub fn validate_stats(h: &StatsHeader, payload: &[u8], limits: &Limits, expect: 
 
 /// `truth`: no payload.
 pub fn validate_truth(h: &TruthHeader, payload: &[u8], expect: &Expect) -> R {
-    identity(&h.common, expect, false)?;
+    identity(&h.common, payload, expect, false)?;
     exact_len(payload, 0)?;
     FailureMode::try_from(h.failure_mode)?;
     Phase::try_from(h.phase)?;
@@ -202,7 +202,7 @@ pub fn validate_truth(h: &TruthHeader, payload: &[u8], expect: &Expect) -> R {
 
 /// `trace`: L × 2 f32.
 pub fn validate_trace(h: &TraceHeader, payload: &[u8], limits: &Limits, expect: &Expect) -> R {
-    identity(&h.common, expect, false)?;
+    identity(&h.common, payload, expect, false)?;
     let l = dim("length", h.length, limits.max_trace)?;
     dim("image_width", h.image_width, 1 << 16)?;
     dim("image_height", h.image_height, 1 << 16)?;

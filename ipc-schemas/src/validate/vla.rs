@@ -9,7 +9,7 @@ pub fn validate_hidden(
     limits: &Limits,
     expect: &Expect,
 ) -> Result<Dtype, FrameError> {
-    identity(&h.common, expect, true)?;
+    identity(&h.common, payload, expect, true)?;
     payload_limit(payload, limits)?;
     at_most("layer", h.layer, limits.max_layer)?;
     let dtype = Dtype::try_from(h.dtype)?;
@@ -46,7 +46,7 @@ pub fn validate_k_vis<'a>(
     limits: &Limits,
     expect: &Expect,
 ) -> Result<(&'a [u8], &'a [u8]), FrameError> {
-    identity(&h.common, expect, true)?;
+    identity(&h.common, payload, expect, true)?;
     payload_limit(payload, limits)?;
     at_most("layer", h.layer, limits.max_layer)?;
     let dtype = Dtype::try_from(h.dtype)?;
@@ -141,7 +141,7 @@ pub fn validate_q_act<'a>(
     limits: &Limits,
     expect: &Expect,
 ) -> Result<[&'a [u8]; 3], FrameError> {
-    identity(&h.common, expect, true)?;
+    identity(&h.common, payload, expect, true)?;
     payload_limit(payload, limits)?;
     at_most("layer", h.layer, limits.max_layer)?;
     let dtype = Dtype::try_from(h.dtype)?;
@@ -204,7 +204,7 @@ pub fn validate_action<'a>(
     limits: &Limits,
     expect: &Expect,
 ) -> Result<[&'a [u8]; 2], FrameError> {
-    identity(&h.common, expect, true)?;
+    identity(&h.common, payload, expect, true)?;
     payload_limit(payload, limits)?;
     let rows = dim("chunk_len", h.chunk_len, limits.max_chunk)?;
     dim("exec_horizon", h.exec_horizon, h.chunk_len)?;
@@ -254,7 +254,7 @@ pub fn validate_context<'a>(
     limits: &Limits,
     expect: &Expect,
 ) -> Result<&'a [u8], FrameError> {
-    identity(&h.common, expect, false)?;
+    identity(&h.common, payload, expect, false)?;
     payload_limit(payload, limits)?;
     let dec = &h.decoding;
     let d = dim("decoding.action_dim", dec.action_dim, MAX_ACTION_DIM as u32)? as usize;

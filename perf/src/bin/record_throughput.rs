@@ -147,8 +147,8 @@ fn main() {
         service_name(&tag, "robot0", Some(Source::Base), s, l)
             .unwrap_or_else(|e| fail(e.to_string()))
     };
-    let open = |s: Signal, l: Option<u32>, max: usize| -> Box<dyn vigil::tap::AnyPublisher> {
-        vigil::tap::open_publisher(&node, s, &name(s, l), max)
+    let open = |s: Signal, l: Option<u32>, max: usize| -> Box<dyn vigil::ipc::tap::AnyPublisher> {
+        vigil::ipc::tap::open_publisher(&node, s, &name(s, l), max)
             .unwrap_or_else(|e| fail(e.to_string()))
     };
     let f0 = &frames[0];
@@ -239,10 +239,11 @@ fn main() {
                 c.step = step;
                 c.t_publish_ns = monotonic_ns();
             };
-            let mut send = |p: &dyn vigil::tap::AnyPublisher, header: &[u8], payload: &[u8]| {
-                sent += 1;
-                reached += p.send_raw(header, payload).map_or(0, |n| n.min(1) as u64);
-            };
+            let mut send =
+                |p: &dyn vigil::ipc::tap::AnyPublisher, header: &[u8], payload: &[u8]| {
+                    sent += 1;
+                    reached += p.send_raw(header, payload).map_or(0, |n| n.min(1) as u64);
+                };
             for ((h, pl), p) in f.hidden.iter().zip(&hidden) {
                 let mut h = *h;
                 stamp(&mut h.common);

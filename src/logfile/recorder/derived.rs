@@ -16,17 +16,17 @@ impl State {
             Ok(h) => h,
             Err(_) => return Ok(()),
         };
-        self.scratch.clear();
+        self.out.scratch.clear();
         let r = encode_pooled(
-            &self.codec,
+            &self.out.codec,
             &h,
             &buf.header,
             &buf.payload,
             &mut self.means,
-            &mut self.scratch,
+            &mut self.out.scratch,
         );
         match r {
-            Ok(()) => self.put(pooled, buf.recv_ns, h.common.t_publish_ns),
+            Ok(()) => self.out.put(pooled, buf.recv_ns, h.common.t_publish_ns),
             Err(e) => {
                 let name = ch.desc.name.clone();
                 self.reject(buf, &name, "pooling", &e.to_string())
@@ -48,15 +48,17 @@ impl State {
         for r in crate::logfile::stats::stage_latencies(&h, &buf.payload) {
             match r {
                 Ok(l) => {
-                    self.scratch.clear();
-                    l.encode(&mut self.scratch)
+                    self.out.scratch.clear();
+                    l.encode(&mut self.out.scratch)
                         .map_err(|e| CodecError::Malformed {
                             message: "StageLatency",
                             why: e.to_string(),
                         })?;
-                    self.put(handle, buf.recv_ns, h.common.t_publish_ns)?;
+                    self.out.put(handle, buf.recv_ns, h.common.t_publish_ns)?;
                 }
-                Err(e) => self.log_line(LogLevel::Warning, &format!("{name}: {e}"))?,
+                Err(e) => self
+                    .out
+                    .log_line(LogLevel::Warning, &format!("{name}: {e}"))?,
             }
         }
         Ok(())
@@ -86,7 +88,7 @@ impl State {
                         None,
                         &ch.desc.name,
                     );
-                    let handle = self.w.channel(spec, false);
+                    let handle = self.out.w.channel(spec, false);
                     ch.images[slot] = Some(handle);
                     handle
                 }
@@ -95,16 +97,16 @@ impl State {
             let Some(grid) = buf.payload.get(o..o.saturating_add(n)) else {
                 continue;
             };
-            self.scratch.clear();
+            self.out.scratch.clear();
             encode_image(
                 h.common.t_capture_ns,
                 cam.camera_index,
                 cam.rows,
                 cam.cols,
                 grid,
-                &mut self.scratch,
+                &mut self.out.scratch,
             );
-            self.put(handle, buf.recv_ns, h.common.t_publish_ns)?;
+            self.out.put(handle, buf.recv_ns, h.common.t_publish_ns)?;
         }
         Ok(())
     }
@@ -116,29 +118,39 @@ impl State {
         kind: &str,
         reason: &str,
     ) -> Result<(), RecordError> {
-        self.rejected += 1;
-        self.scratch.clear();
+        self.losses.rejected += 1;
+        let n = self.losses.rejected;
+        self.out.scratch.clear();
         encode_rejected(
             service,
             kind,
             reason,
             &buf.header,
             &buf.payload,
-            &mut self.scratch,
+            &mut self.out.scratch,
         );
-        self.put(
-            self.rejects,
+        self.out.put(
+            self.out.rejects,
             buf.recv_ns,
             super::state::common(&buf.header).t_publish_ns,
         )?;
-        if self.rejected <= 20 || self.rejected.is_power_of_two() {
-            let line = format!(
-                "rejected a frame of {service} ({} so far): {reason}",
-                self.rejected
-            );
-            crate::log!(crate::logging::Level::Warn, "vigil-record", "{line}");
-            self.log_line(LogLevel::Warning, &line)?;
+        // Every reject is in /vigil/rejects; the lines say so once they thin out.
+        if n <= REJECTS_PRINTED || n.is_power_of_two() {
+            let mut line = format!("rejected a frame of {service} ({n} so far): {reason}");
+            if n == REJECTS_PRINTED {
+                let next = (REJECTS_PRINTED + 1).next_power_of_two();
+                line.push_str(&format!(
+                    "; further rejections are reported only at counts {next}, {}, … (every \
+                     rejected frame is kept in {})",
+                    next * 2,
+                    crate::logfile::REJECTS_TOPIC
+                ));
+            }
+            self.out.warn(&line);
         }
         Ok(())
     }
 }
+
+/// Rejections reported one by one before the lines thin out to powers of two.
+pub(super) const REJECTS_PRINTED: u64 = 20;

@@ -1,12 +1,19 @@
 //! The recording pipeline: a subscriber loop offers frames, a writing thread logs them.
 //!
-//! [`Recorder::offer`] copies a frame out of shared memory into a buffer from a free list and
+//! [`Recorder::offer`] copies a frame out of shared memory into a buffer from a bounded pool and
 //! `try_send`s it into a bounded crossbeam queue; when the queue is full the frame is dropped
-//! and counted, so subscribing never waits for the disk. The writing thread validates each
-//! frame (rejects go whole to `/vigil/rejects`), applies the [`TensorPolicy`], encodes with the
-//! [`Codec`] into one reused buffer and writes through [`LogWriter`]; buffers go back to the
-//! free list. It writes the recorder's counters and flushes every `flush_ns` and after every
-//! trigger, and finishes the file when the queue closes. Time comes from an injected clock.
+//! and counted, so subscribing never waits for the disk. The writing thread (`state`) validates
+//! each frame (rejects go whole to `/vigil/rejects`), applies the [`TensorPolicy`] — with the
+//! flight recorder of the `window` policy — and derives per-role means, images and latency
+//! percentiles (`derived`); `output` encodes with the [`Codec`] into one reused buffer, writes
+//! through [`LogWriter`] and survives a full disk; `losses` counts every frame that did not
+//! make it and says so in the file. It writes the counters and flushes every `flush_ns` and
+//! after every trigger, and finishes the file when the queue closes. Time comes from an
+//! injected clock.
+//!
+//! Memory: payload bytes in the queue ≤ `queue_bytes`, in the flight recorder's ring ≤
+//! `window_bytes`, and in the pool of reusable buffers ≤ `queue_bytes`, so the recorder holds
+//! at most about 2 × `queue_bytes` + `window_bytes` of frame data.
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -26,7 +33,7 @@ use super::{image_topic, meta, pb, pooled_topic, topic, ChannelKind, ChannelSpec
 use crate::clock::Clock;
 
 /// Which tensors are logged (DESIGN §5). Headers of every frame are always logged.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum TensorPolicy {
     /// Hidden, Q and K tensors never (their headers still are).
     None,
@@ -49,15 +56,33 @@ impl TensorPolicy {
     }
 }
 
+impl crate::Named for TensorPolicy {
+    const ALL: &'static [TensorPolicy] = &[
+        TensorPolicy::None,
+        TensorPolicy::Pooled,
+        TensorPolicy::Window,
+        TensorPolicy::All,
+    ];
+    fn name(self) -> &'static str {
+        self.as_str()
+    }
+}
+
 /// How the pipeline runs.
 #[derive(Clone, Debug)]
 pub struct RecordOptions {
     pub tensors: TensorPolicy,
     /// K of the `window` policy.
     pub window: u64,
+    /// Most full-tensor frames the flight recorder's ring holds (`window` policy); beyond it
+    /// the oldest are evicted (written as headers) and counted.
+    pub window_frames: usize,
+    /// Most payload bytes the flight recorder's ring holds.
+    pub window_bytes: u64,
     /// Frames the queue holds.
     pub queue: usize,
     /// Payload bytes the queue holds; a frame that would exceed it is dropped and counted.
+    /// Also the most payload capacity the pool of reusable buffers keeps.
     pub queue_bytes: u64,
     /// Counters are written and the file flushed this often, ns.
     pub flush_ns: u64,
@@ -82,6 +107,13 @@ pub struct FrameBuf {
     payload: Vec<u8>,
 }
 
+impl FrameBuf {
+    /// Heap bytes the buffer holds (what it costs while pooled).
+    fn capacity(&self) -> u64 {
+        (self.header.capacity() + self.payload.capacity()) as u64
+    }
+}
+
 enum Job {
     Frame(FrameBuf),
 }
@@ -93,10 +125,55 @@ pub struct Counters {
     pub dropped_queue: AtomicU64,
     /// Payload bytes queued and not yet handled by the writing thread.
     pub queued_bytes: AtomicU64,
+    /// Receive calls of the subscriber loop that failed (reported by the caller).
+    pub receive_errors: AtomicU64,
+}
+
+/// Buffers that go back and forth between the subscriber loop and the writing thread, so
+/// frames are copied without allocating once the pool is warm. The capacity it keeps is
+/// bounded: a buffer that would take it over the bound is freed instead of pooled.
+struct Pool {
+    free_tx: Sender<FrameBuf>,
+    free_rx: Receiver<FrameBuf>,
+    kept: AtomicU64,
+    max_kept: u64,
+}
+
+impl Pool {
+    fn new(buffers: usize, max_kept: u64) -> Pool {
+        let (free_tx, free_rx) = bounded(buffers);
+        Pool {
+            free_tx,
+            free_rx,
+            kept: AtomicU64::new(0),
+            max_kept,
+        }
+    }
+
+    fn take(&self) -> FrameBuf {
+        match self.free_rx.try_recv() {
+            Ok(buf) => {
+                self.kept.fetch_sub(buf.capacity(), Ordering::Relaxed);
+                buf
+            }
+            Err(_) => FrameBuf::default(),
+        }
+    }
+
+    fn give(&self, buf: FrameBuf) {
+        let cap = buf.capacity();
+        if self.kept.load(Ordering::Relaxed).saturating_add(cap) > self.max_kept {
+            return;
+        }
+        self.kept.fetch_add(cap, Ordering::Relaxed);
+        if self.free_tx.try_send(buf).is_err() {
+            self.kept.fetch_sub(cap, Ordering::Relaxed);
+        }
+    }
 }
 
 /// What a finished recording did.
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct Summary {
     pub files: Vec<std::path::PathBuf>,
     pub received: u64,
@@ -106,8 +183,19 @@ pub struct Summary {
     pub triggers: u64,
     pub window_frames: u64,
     pub window_discarded: u64,
-    /// Steps missing from VLA services' step sequences (see `RecorderStats.steps_missed`).
+    /// Frames the flight recorder's ring evicted to stay within its bounds.
+    pub window_evicted: u64,
+    /// Steps missing from VLA services' step sequences (see `RecorderStats.steps_missed`),
+    /// including those of [`Summary::steps_missed_start`].
     pub steps_missed: u64,
+    /// Steps missing before the first frame of an episode a VLA service recorded.
+    pub steps_missed_start: u64,
+    /// Frames of a service the writing thread had no registration for.
+    pub unregistered: u64,
+    /// Receive calls of the subscriber loop that failed.
+    pub receive_errors: u64,
+    /// Frames that could not be encoded (counted and logged, never written empty).
+    pub encode_errors: u64,
     /// Writes that failed (full disk, I/O errors); the recorder kept running.
     pub write_errors: u64,
     /// Frames dropped while no file could be written.
@@ -122,6 +210,8 @@ pub enum RecordError {
     Write(#[from] WriteError),
     #[error(transparent)]
     Codec(#[from] CodecError),
+    #[error("cannot start the writing thread")]
+    Thread(#[source] std::io::Error),
     #[error("the writing thread panicked")]
     Panicked,
 }
@@ -131,7 +221,7 @@ pub struct Recorder {
     tx: Option<Sender<Job>>,
     queue_bytes: u64,
     services: Sender<(usize, ServiceDesc)>,
-    free: Receiver<FrameBuf>,
+    pool: Arc<Pool>,
     counters: Arc<Counters>,
     thread: Option<JoinHandle<Result<Summary, RecordError>>>,
 }
@@ -148,21 +238,27 @@ impl Recorder {
         // Registrations are rare and must never wait for the disk: their own unbounded channel,
         // drained by the writer before every frame (so a service is known before its frames).
         let (services, service_rx) = crossbeam_channel::unbounded();
-        let (free_tx, free) = bounded(opts.queue.max(1) * 2 + 64);
+        let pool = Arc::new(Pool::new(
+            opts.queue.max(1).saturating_mul(2).saturating_add(64),
+            queue_bytes,
+        ));
         let counters = Arc::new(Counters::default());
-        let mut state = State::new(writer, opts, clock, free_tx, Arc::clone(&counters))?;
+        let mut state = State::new(
+            writer,
+            opts,
+            clock,
+            Arc::clone(&pool),
+            Arc::clone(&counters),
+        )?;
         let thread = std::thread::Builder::new()
             .name("vigil-record-writer".into())
             .spawn(move || state.run(rx, service_rx))
-            .map_err(|e| WriteError::Create {
-                path: "writer thread".into(),
-                source: e,
-            })?;
+            .map_err(RecordError::Thread)?;
         Ok(Recorder {
             tx: Some(tx),
             queue_bytes,
             services,
-            free,
+            pool,
             counters,
             thread: Some(thread),
         })
@@ -179,11 +275,11 @@ impl Recorder {
         c.received.fetch_add(1, Ordering::Relaxed);
         let Some(tx) = &self.tx else { return };
         let len = payload.len() as u64;
-        if c.queued_bytes.load(Ordering::Relaxed) + len > self.queue_bytes {
+        if c.queued_bytes.load(Ordering::Relaxed).saturating_add(len) > self.queue_bytes {
             c.dropped_queue.fetch_add(1, Ordering::Relaxed);
             return;
         }
-        let mut buf = self.free.try_recv().unwrap_or_default();
+        let mut buf = self.pool.take();
         buf.service = index;
         buf.recv_ns = recv_ns;
         buf.header.clear();
@@ -197,6 +293,11 @@ impl Recorder {
             c.queued_bytes.fetch_sub(len, Ordering::Relaxed);
             c.dropped_queue.fetch_add(1, Ordering::Relaxed);
         }
+    }
+
+    /// Reports receive errors of the subscriber loop (they are logged in the file).
+    pub fn set_receive_errors(&self, n: u64) {
+        self.counters.receive_errors.store(n, Ordering::Relaxed);
     }
 
     pub fn counters(&self) -> &Counters {
@@ -214,6 +315,8 @@ impl Recorder {
 }
 
 mod derived;
+mod losses;
+mod output;
 mod state;
 
 use state::State;

@@ -1,50 +1,48 @@
-//! The writing thread of the recording pipeline: per-frame validation, the tensor policy, the
-//! flight recorder and triggers, timed flushes and the recorder's own counters.
+//! The writing thread of the recording pipeline: the registry of recorded services, per-frame
+//! validation and dispatch by signal and tensor policy, the flight recorder and triggers, and
+//! the timed flush with the recorder's counters. Writing is [`Output`]'s, counting losses is
+//! [`Losses`]'.
 
+use super::losses::{External, Losses, Sequence};
+use super::output::Output;
 use super::*;
 
+/// The channels of one recorded service.
 pub(super) struct Channels {
     pub(super) desc: ServiceDesc,
-    /// Last (episode, step) of a VLA service, for counting missed steps.
-    pub(super) last_step: Option<(u64, u64)>,
+    /// Step sequence of a VLA service, for counting missed steps.
+    pub(super) steps: Sequence,
     pub(super) frame: ChannelHandle,
     pub(super) pooled: Option<ChannelHandle>,
     pub(super) latency: Option<ChannelHandle>,
     pub(super) images: [Option<ChannelHandle>; 4],
 }
 
+/// The `window` policy's ring and what it wrote.
+pub(super) struct Flight {
+    pub(super) ring: FlightRecorder<FrameBuf>,
+    /// Reused list of frames leaving the ring.
+    pub(super) aged: Vec<FrameBuf>,
+    /// Full-tensor frames written from windows.
+    pub(super) frames: u64,
+    /// Frames that left the ring outside any window (written as headers).
+    pub(super) discarded: u64,
+}
+
 pub(super) struct State {
-    pub(super) w: LogWriter,
+    pub(super) out: Output,
     pub(super) opts: RecordOptions,
-    pub(super) clock: Arc<dyn Clock>,
-    pub(super) codec: Codec,
-    pub(super) free: Sender<FrameBuf>,
+    pub(super) pool: Arc<Pool>,
     pub(super) counters: Arc<Counters>,
     pub(super) services: Vec<Option<Channels>>,
-    pub(super) window: FlightRecorder<FrameBuf>,
-    pub(super) stats: ChannelHandle,
-    pub(super) rejects: ChannelHandle,
-    pub(super) log: ChannelHandle,
-    pub(super) scratch: Vec<u8>,
+    pub(super) flight: Flight,
+    pub(super) losses: Losses,
+    /// Scratch of the per-role means.
     pub(super) means: Vec<f32>,
-    /// Reused list of frames leaving the flight recorder.
-    pub(super) aged: Vec<FrameBuf>,
+    /// (source, model_id) pairs already announced in a `vigil.model` record.
     pub(super) models: Vec<(Option<Source>, u64)>,
     pub(super) decision_seen: bool,
-    pub(super) last_ns: u64,
-    pub(super) written: u64,
-    pub(super) rejected: u64,
     pub(super) triggers: u64,
-    pub(super) window_frames: u64,
-    pub(super) window_discarded: u64,
-    pub(super) steps_missed: u64,
-    /// Loss counters last reported in a log line.
-    pub(super) reported_lost: (u64, u64),
-    /// A write failed (full disk, I/O error): frames are dropped and counted until a new file
-    /// can be opened.
-    pub(super) broken: bool,
-    pub(super) write_errors: u64,
-    pub(super) lost_to_errors: u64,
 }
 
 pub(super) fn common(header: &[u8]) -> Common {
@@ -56,48 +54,30 @@ pub(super) fn common(header: &[u8]) -> Common {
 
 impl State {
     pub(super) fn new(
-        mut w: LogWriter,
+        w: LogWriter,
         opts: RecordOptions,
         clock: Arc<dyn Clock>,
-        free: Sender<FrameBuf>,
+        pool: Arc<Pool>,
         counters: Arc<Counters>,
     ) -> Result<State, RecordError> {
-        let spec = |t: &str, k| ChannelSpec::new(t.to_string(), k, None, "");
-        let stats = w.channel(spec(crate::logfile::STATS_TOPIC, ChannelKind::Stats), false);
-        let rejects = w.channel(
-            spec(crate::logfile::REJECTS_TOPIC, ChannelKind::Rejects),
-            false,
-        );
-        let log = w.channel(spec(crate::logfile::LOG_TOPIC, ChannelKind::Log), false);
-        let held = (opts.window as usize + crate::logfile::window::SLACK as usize + 1) * 16;
+        let ring = FlightRecorder::new(opts.window, opts.window_frames, opts.window_bytes);
         Ok(State {
-            window: FlightRecorder::new(opts.window, held),
-            w,
+            out: Output::new(w, clock)?,
+            flight: Flight {
+                ring,
+                aged: Vec::with_capacity(64),
+                frames: 0,
+                discarded: 0,
+            },
             opts,
-            clock,
-            codec: Codec::new()?,
-            free,
+            pool,
             counters,
             services: Vec::new(),
-            stats,
-            rejects,
-            log,
-            scratch: Vec::with_capacity(1 << 20),
+            losses: Losses::default(),
             means: Vec::new(),
-            aged: Vec::with_capacity(64),
             models: Vec::new(),
             decision_seen: false,
-            last_ns: 0,
-            written: 0,
-            rejected: 0,
             triggers: 0,
-            window_frames: 0,
-            window_discarded: 0,
-            steps_missed: 0,
-            reported_lost: (0, 0),
-            broken: false,
-            write_errors: 0,
-            lost_to_errors: 0,
         })
     }
 
@@ -107,85 +87,96 @@ impl State {
         services: Receiver<(usize, ServiceDesc)>,
     ) -> Result<Summary, RecordError> {
         let every = self.opts.flush_ns.max(1_000_000);
-        let mut next = self.clock.now_ns() + every;
-        self.log_line(LogLevel::Info, "recording started")?;
+        let mut next = self.out.now_ns().saturating_add(every);
+        self.out.log_line(LogLevel::Info, "recording started")?;
         loop {
-            let wait = Duration::from_nanos(next.saturating_sub(self.clock.now_ns()));
+            let wait = Duration::from_nanos(next.saturating_sub(self.out.now_ns()));
             let job = rx.recv_timeout(wait);
             while let Ok((i, desc)) = services.try_recv() {
                 self.register(i, desc);
             }
             match job {
-                Ok(Job::Frame(buf)) if self.broken => {
+                Ok(Job::Frame(buf)) if self.out.broken() => {
                     self.dequeued(&buf);
-                    self.lost_to_errors += 1;
-                    self.recycle(buf);
+                    self.out.lost_to_errors += 1;
+                    self.pool.give(buf);
                 }
                 Ok(Job::Frame(buf)) => {
                     self.dequeued(&buf);
                     if let Err(e) = self.frame(buf) {
-                        self.write_failed(&e);
+                        self.out.write_failed(&e);
                     }
                 }
                 Err(RecvTimeoutError::Timeout) => {}
                 Err(RecvTimeoutError::Disconnected) => break,
             }
-            if self.clock.now_ns() >= next {
-                if self.broken {
-                    self.try_resume();
+            if self.out.now_ns() >= next {
+                if self.out.broken() {
+                    self.out.try_resume();
                 } else if let Err(e) = self.flush_with_stats(rx.len()) {
-                    self.write_failed(&e);
+                    self.out.write_failed(&e);
                 }
-                next = self.clock.now_ns() + every;
+                next = self.out.now_ns().saturating_add(every);
             }
         }
-        if self.broken {
-            self.try_resume();
+        self.end()
+    }
+
+    /// After the queue closed: what the ring still holds is written as headers, a last line
+    /// and the counters, then the file set is finished.
+    fn end(&mut self) -> Result<Summary, RecordError> {
+        if self.out.broken() {
+            self.out.try_resume();
         }
-        let mut aged = std::mem::take(&mut self.aged);
-        self.window.clear(&mut |b| aged.push(b));
-        self.window_discarded += aged.len() as u64;
-        if !self.broken {
+        let mut aged = std::mem::take(&mut self.flight.aged);
+        self.flight.ring.clear(&mut |b| aged.push(b));
+        self.flight.discarded += aged.len() as u64;
+        if !self.out.broken() {
             let end = self
                 .unwritten(&mut aged)
-                .and_then(|()| self.log_line(LogLevel::Info, "recording finished"))
+                .and_then(|()| self.out.log_line(LogLevel::Info, "recording finished"))
                 .and_then(|()| self.write_stats(0));
             if let Err(e) = end {
-                self.write_failed(&e);
+                self.out.write_failed(&e);
             }
         }
-        let files = match self.w.finish() {
-            Ok(files) => files,
-            Err(e) if self.write_errors > 0 => {
-                crate::log!(
-                    crate::logging::Level::Error,
-                    "vigil-record",
-                    "finishing the log: {e}"
-                );
-                self.w.paths().to_vec()
-            }
-            Err(e) => return Err(e.into()),
-        };
+        let files = self.out.finish()?;
         Ok(Summary {
             files,
-            received: self.counters.received.load(Ordering::Relaxed),
-            dropped_queue: self.counters.dropped_queue.load(Ordering::Relaxed),
-            written: self.written,
-            rejected: self.rejected,
-            triggers: self.triggers,
-            window_frames: self.window_frames,
-            window_discarded: self.window_discarded,
-            steps_missed: self.steps_missed,
-            write_errors: self.write_errors,
-            lost_to_errors: self.lost_to_errors,
-            bytes_written: self.w.bytes_written(),
+            bytes_written: self.out.w.bytes_written(),
+            ..self.summary()
         })
     }
 
+    /// The counters as they stand.
+    pub(super) fn summary(&self) -> Summary {
+        let l = &self.losses;
+        Summary {
+            files: Vec::new(),
+            received: self.counters.received.load(Ordering::Relaxed),
+            dropped_queue: self.counters.dropped_queue.load(Ordering::Relaxed),
+            written: self.out.written,
+            rejected: l.rejected,
+            triggers: self.triggers,
+            window_frames: self.flight.frames,
+            window_discarded: self.flight.discarded,
+            window_evicted: self.flight.ring.evicted(),
+            steps_missed: l.steps_missed,
+            steps_missed_start: l.steps_missed_start,
+            unregistered: l.unregistered,
+            receive_errors: self.counters.receive_errors.load(Ordering::Relaxed),
+            encode_errors: l.encode_errors,
+            write_errors: self.out.write_errors,
+            lost_to_errors: self.out.lost_to_errors,
+            bytes_written: self.out.w.bytes_written(),
+        }
+    }
+
     pub(super) fn register(&mut self, i: usize, desc: ServiceDesc) {
+        let w = &mut self.out.w;
         let t = topic(desc.signal, desc.source, desc.layer);
         let latched = matches!(desc.signal, Signal::Context | Signal::Episode);
-        let frame = self.w.channel(
+        let frame = w.channel(
             ChannelSpec::new(
                 t,
                 ChannelKind::Frame(desc.signal),
@@ -202,7 +193,7 @@ impl State {
                     Some(Signal::Hidden),
                     &desc.name,
                 );
-                self.w.channel(spec, false)
+                w.channel(spec, false)
             });
         let latency = (desc.signal == Signal::Stats).then(|| {
             let spec = ChannelSpec::new(
@@ -211,52 +202,19 @@ impl State {
                 None,
                 &desc.name,
             );
-            self.w.channel(spec, false)
+            w.channel(spec, false)
         });
         if self.services.len() <= i {
             self.services.resize_with(i + 1, || None);
         }
         self.services[i] = Some(Channels {
             desc,
-            last_step: None,
+            steps: Sequence::default(),
             frame,
             pooled,
             latency,
             images: [None; 4],
         });
-    }
-
-    pub(super) fn recycle(&self, buf: FrameBuf) {
-        let _ = self.free.try_send(buf);
-    }
-
-    pub(super) fn put(
-        &mut self,
-        h: ChannelHandle,
-        log_ns: u64,
-        publish_ns: u64,
-    ) -> Result<(), RecordError> {
-        self.last_ns = self.last_ns.max(log_ns);
-        self.w.write(h, log_ns, publish_ns, &self.scratch)?;
-        self.written += 1;
-        Ok(())
-    }
-
-    /// Log time of the recorder's own records: now, unless frames received earlier are still
-    /// queued, so that a file read in file order stays in log-time order.
-    pub(super) fn own_time(&self, queued: usize) -> u64 {
-        if queued == 0 {
-            self.clock.now_ns().max(self.last_ns)
-        } else {
-            self.last_ns
-        }
-    }
-
-    pub(super) fn log_line(&mut self, level: LogLevel, message: &str) -> Result<(), RecordError> {
-        let now = self.own_time(0);
-        self.scratch.clear();
-        encode_log(now, level, "vigil-record", message, &mut self.scratch);
-        self.put(self.log, now, now)
     }
 
     fn dequeued(&self, buf: &FrameBuf) {
@@ -266,85 +224,53 @@ impl State {
 
     fn flush_with_stats(&mut self, queued: usize) -> Result<(), RecordError> {
         self.write_stats(queued)?;
-        Ok(self.w.flush()?)
-    }
-
-    /// A write failed: stop writing this file, count, and say so once.
-    pub(super) fn write_failed(&mut self, e: &RecordError) {
-        self.write_errors += 1;
-        if !self.broken {
-            self.broken = true;
-            crate::log!(
-                crate::logging::Level::Error,
-                "vigil-record",
-                "{e}; dropping and counting frames until a new file can be written"
-            );
-        }
-    }
-
-    /// Opens the next file once the file system has room again.
-    pub(super) fn try_resume(&mut self) {
-        if !self.w.has_room() {
-            return;
-        }
-        match self.w.restart(self.clock.now_ns()) {
-            Ok(()) => {
-                self.broken = false;
-                let line = format!(
-                    "resumed in {} after {} write errors; {} frames lost to them",
-                    self.w
-                        .paths()
-                        .last()
-                        .map_or_else(String::new, |p| p.display().to_string()),
-                    self.write_errors,
-                    self.lost_to_errors
-                );
-                crate::log!(crate::logging::Level::Warn, "vigil-record", "{line}");
-                if let Err(e) = self.log_line(LogLevel::Warning, &line) {
-                    self.write_failed(&e);
-                }
-            }
-            Err(e) => self.write_failed(&e.into()),
-        }
+        Ok(self.out.w.flush()?)
     }
 
     pub(super) fn write_stats(&mut self, queue_depth: usize) -> Result<(), RecordError> {
-        let now = self.own_time(queue_depth);
+        let now = self.out.own_time(queue_depth);
+        let sum = self.summary();
         let s = pb::RecorderStats {
-            t_ns: self.clock.now_ns(),
-            received: self.counters.received.load(Ordering::Relaxed),
-            written: self.written,
-            dropped_queue: self.counters.dropped_queue.load(Ordering::Relaxed),
-            rejected: self.rejected,
-            bytes_written: self.w.bytes_written(),
-            window_frames: self.window_frames,
-            triggers: self.triggers,
+            t_ns: self.out.now_ns(),
+            received: sum.received,
+            written: sum.written,
+            dropped_queue: sum.dropped_queue,
+            rejected: sum.rejected,
+            bytes_written: sum.bytes_written,
+            window_frames: sum.window_frames,
+            triggers: sum.triggers,
             queue_depth: queue_depth as u64,
-            files: self.w.paths().len() as u64,
-            window_discarded: self.window_discarded,
-            steps_missed: self.steps_missed,
+            files: self.out.w.paths().len() as u64,
+            window_discarded: sum.window_discarded,
+            steps_missed: sum.steps_missed,
+            steps_missed_start: sum.steps_missed_start,
+            window_evicted: sum.window_evicted,
+            unregistered: sum.unregistered,
+            receive_errors: sum.receive_errors,
+            encode_errors: sum.encode_errors,
+            write_errors: sum.write_errors,
+            lost_to_errors: sum.lost_to_errors,
         };
-        self.scratch.clear();
-        s.encode(&mut self.scratch)
+        self.out.scratch.clear();
+        s.encode(&mut self.out.scratch)
             .map_err(|e| CodecError::Malformed {
                 message: "RecorderStats",
                 why: e.to_string(),
             })?;
-        self.put(self.stats, now, now)?;
-        let lost = (s.dropped_queue, s.steps_missed);
-        if lost != self.reported_lost {
-            let line = format!(
-                "{} frames dropped (writer queue full) and {} steps missing so far",
-                lost.0, lost.1
-            );
-            crate::log!(crate::logging::Level::Warn, "vigil-record", "{line}");
-            self.log_line(LogLevel::Warning, &line)?;
-            self.reported_lost = lost;
+        self.out.put(self.out.stats, now, now)?;
+        let ext = External {
+            dropped_queue: sum.dropped_queue,
+            receive_errors: sum.receive_errors,
+            window_evicted: sum.window_evicted,
+        };
+        if let Some(line) = self.losses.report(ext) {
+            self.out.warn(&line);
         }
         Ok(())
     }
 
-    /// Writes the frame message of `buf`, with or without its tensors.
+    /// Writes the frame message of `buf`, with or without its tensors. A frame that cannot be
+    /// encoded is counted and logged, never written as an empty message.
     pub(super) fn write_frame(
         &mut self,
         buf: &FrameBuf,
@@ -366,15 +292,32 @@ impl State {
         } else {
             Default::default()
         };
-        self.scratch.clear();
-        self.codec
-            .encode_frame(signal, &buf.header, &tensors, &mut self.scratch);
-        self.put(frame, buf.recv_ns, common(&buf.header).t_publish_ns)
+        self.out.scratch.clear();
+        if let Err(e) =
+            self.out
+                .codec
+                .encode_frame(signal, &buf.header, &tensors, &mut self.out.scratch)
+        {
+            self.losses.encode_errors += 1;
+            let line = format!("cannot encode a frame of {}: {e}", ch.desc.name);
+            self.out.warn(&line);
+            return Ok(());
+        }
+        self.out
+            .put(frame, buf.recv_ns, common(&buf.header).t_publish_ns)
     }
 
     pub(super) fn frame(&mut self, buf: FrameBuf) -> Result<(), RecordError> {
         let Some(ch) = self.services.get(buf.service).and_then(Option::as_ref) else {
-            self.recycle(buf);
+            self.losses.unregistered += 1;
+            if self.losses.unregistered.is_power_of_two() {
+                let line = format!(
+                    "a frame of service #{} arrived before its registration ({} so far)",
+                    buf.service, self.losses.unregistered
+                );
+                self.out.warn(&line);
+            }
+            self.pool.give(buf);
             return Ok(());
         };
         let (signal, source) = (ch.desc.signal, ch.desc.source);
@@ -382,7 +325,7 @@ impl State {
         if let Err(e) = verdict {
             let name = ch.desc.name.clone();
             self.reject(&buf, &name, e.kind(), &e.to_string())?;
-            self.recycle(buf);
+            self.pool.give(buf);
             return Ok(());
         }
         let c = common(&buf.header);
@@ -395,7 +338,7 @@ impl State {
             );
             m.insert("model_id".into(), format!("{:#018x}", c.model_id));
             m.insert("first_service".into(), ch.desc.name.clone());
-            self.w.metadata(meta::MODEL, m)?;
+            self.out.w.metadata(meta::MODEL, m)?;
         }
         let key = StepKey {
             episode: c.episode,
@@ -416,20 +359,7 @@ impl State {
                 }
                 match self.opts.tensors {
                     TensorPolicy::All => self.write_frame(&buf, true)?,
-                    TensorPolicy::Window => {
-                        let mut aged = std::mem::take(&mut self.aged);
-                        let now = self.window.offer(key, buf, &mut |b| aged.push(b));
-                        self.window_discarded += aged.len() as u64;
-                        let r = self.unwritten(&mut aged);
-                        self.aged = aged;
-                        r?;
-                        if let Some(b) = now {
-                            self.window_frames += 1;
-                            self.write_frame(&b, true)?;
-                            self.recycle(b);
-                        }
-                        return Ok(());
-                    }
+                    TensorPolicy::Window => return self.hold(key, buf),
                     TensorPolicy::Pooled if signal == Signal::Hidden => {}
                     TensorPolicy::None | TensorPolicy::Pooled => self.write_frame(&buf, false)?,
                 }
@@ -453,23 +383,37 @@ impl State {
             }
             _ => self.write_frame(&buf, true)?,
         }
-        self.recycle(buf);
+        self.pool.give(buf);
+        Ok(())
+    }
+
+    /// Offers a full-tensor frame to the flight recorder: written now inside an open window,
+    /// else held; what leaves the ring is written as headers.
+    fn hold(&mut self, key: StepKey, buf: FrameBuf) -> Result<(), RecordError> {
+        let mut aged = std::mem::take(&mut self.flight.aged);
+        let bytes = buf.payload.len() as u64;
+        let now = self
+            .flight
+            .ring
+            .offer(key, buf, bytes, &mut |b| aged.push(b));
+        self.flight.discarded += aged.len() as u64;
+        let r = self.unwritten(&mut aged);
+        self.flight.aged = aged;
+        r?;
+        if let Some(b) = now {
+            self.flight.frames += 1;
+            let r = self.write_frame(&b, true);
+            self.pool.give(b);
+            r?;
+        }
         Ok(())
     }
 
     /// Counts steps a VLA service skipped within an episode: a re-run repeats a step, a lost
-    /// frame leaves a hole.
+    /// frame leaves a hole, a late start misses the first steps.
     pub(super) fn count_missed(&mut self, service: usize, episode: u64, step: u64) {
-        let Some(ch) = self.services.get_mut(service).and_then(Option::as_mut) else {
-            return;
-        };
-        if let Some((e, s)) = ch.last_step {
-            if e == episode && step > s + 1 {
-                self.steps_missed += step - s - 1;
-            }
-        }
-        if ch.last_step.is_none_or(|(e, s)| e != episode || step > s) {
-            ch.last_step = Some((episode, step));
+        if let Some(ch) = self.services.get_mut(service).and_then(Option::as_mut) {
+            self.losses.missing(ch.steps.see(episode, step));
         }
     }
 
@@ -491,25 +435,25 @@ impl State {
     pub(super) fn trigger(&mut self, key: StepKey) -> Result<(), RecordError> {
         self.triggers += 1;
         if self.opts.tensors == TensorPolicy::Window {
-            let mut released = std::mem::take(&mut self.aged);
-            self.window.trigger(key, &mut |b| released.push(b));
+            let mut released = std::mem::take(&mut self.flight.aged);
+            self.flight.ring.trigger(key, &mut |b| released.push(b));
             let mut r = Ok(());
             for b in released.drain(..) {
-                self.window_frames += 1;
+                self.flight.frames += 1;
                 if r.is_ok() {
                     r = self.write_frame(&b, true);
                 }
-                self.recycle(b);
+                self.pool.give(b);
             }
-            self.aged = released;
+            self.flight.aged = released;
             r?;
         }
-        self.w.flush()?;
+        self.out.w.flush()?;
         Ok(())
     }
 
     /// Writes frames that left the flight recorder's ring outside any window: as headers
-    /// (hidden frames not at all — their pooled record has the header), then recycles them.
+    /// (hidden frames not at all — their pooled record has the header), then pools them.
     pub(super) fn unwritten(&mut self, aged: &mut Vec<FrameBuf>) -> Result<(), RecordError> {
         let mut r = Ok(());
         for b in aged.drain(..) {
@@ -521,7 +465,7 @@ impl State {
             if r.is_ok() && !hidden {
                 r = self.write_frame(&b, false);
             }
-            self.recycle(b);
+            self.pool.give(b);
         }
         r
     }

@@ -9,8 +9,12 @@ import vigil_ipc as ipc
 from conftest import REPO, run_vigil
 
 
-def rust_layouts():
+def rust_contract():
     return json.loads(run_vigil("schema", "--format", "json"))
+
+
+def rust_layouts():
+    return rust_contract()["layouts"]
 
 
 def test_every_struct_has_the_rust_layout_and_type_name():
@@ -28,6 +32,27 @@ def test_every_struct_has_the_rust_layout_and_type_name():
         for f in rust["fields"]:
             descr = getattr(cls, f["name"])
             assert (descr.offset, descr.size) == (f["offset"], f["size"]), f"{name}.{f['name']}"
+
+
+def test_codes_services_and_the_payload_block_match_the_rust_contract():
+    c = rust_contract()
+    assert c["schema_version"] == ipc.SCHEMA_VERSION
+    block = c["payload_block"]
+    assert ipc.PayloadBlock.type_name() == block["type_name"]
+    assert ctypes.sizeof(ipc.PayloadBlock) == block["size"] == ipc.PAYLOAD_ALIGNMENT
+    for name, code in c["codes"].items():
+        cls = getattr(ipc, name)
+        for v in code["variants"]:
+            value = 1 << v["code"] if code["kind"] == "bits" else v["code"]
+            assert cls[v["name"].upper()] == value, (name, v["name"])
+    assert set(c["services"]) == set(ipc.SIGNALS)
+    for signal, svc in c["services"].items():
+        spec = ipc.SIGNALS[signal]
+        assert spec.header.type_name() == svc["header"], signal
+        assert (spec.shared, spec.layered) == (svc["shared"], svc["layered"]), signal
+        for field, value in svc["qos"].items():
+            if field != "samples_per_publisher":
+                assert getattr(spec.qos, field) == value, (signal, field)
 
 
 def test_every_signal_names_a_mirrored_header():

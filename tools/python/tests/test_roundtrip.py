@@ -238,6 +238,6 @@ def test_header_struct_is_copied_whole_so_no_field_is_left_uninitialised(env, vi
     assert f["valid"], f.get("error")
     h = ipc.EpisodeHeader.from_buffer_copy(bytes.fromhex(f["header_hex"]))
     assert (h.common.episode, h.task_id, h.instruction_hash) == (12, 2, ipc.text_hash("pick up the cube"))
-    assert h.common.reserved0 == 0 and h.common.reserved1 == 0 and h.common.model_id == 0
+    assert h.common.reserved0 == 0 and h.common.payload_len == 0 and h.common.model_id == 0
     assert ctypes.sizeof(h) == len(bytes.fromhex(f["header_hex"]))
     pub.close()

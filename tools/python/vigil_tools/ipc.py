@@ -5,8 +5,9 @@ variables as the Rust side), and opens a signal's publish-subscribe and event se
 contract's QoS, so a Python VLA process and vigil always agree on what they open.
 """
 
-import ctypes
 import os
+
+import ctypes
 
 import iceoryx2 as iox2
 
@@ -45,12 +46,14 @@ def create_node(name: str):
 
 
 def open_pubsub(node, name: str, signal: str):
-    """The publish-subscribe service of `signal` with the contract's QoS."""
+    """The publish-subscribe service of `signal` with the contract's QoS. The payload is a
+    slice of 64-byte `PayloadBlock`s (ctypes cannot declare their 64-byte alignment, so it is
+    requested with `payload_alignment`); its byte length is the header's `common.payload_len`."""
     spec = ipc.SIGNALS[signal]
     q = spec.qos
     return (
         node.service_builder(iox2.ServiceName.new(name))
-        .publish_subscribe(iox2.Slice[ctypes.c_uint8])
+        .publish_subscribe(iox2.Slice[ipc.PayloadBlock])
         .user_header(spec.header)
         .payload_alignment(iox2.Alignment.new(ipc.PAYLOAD_ALIGNMENT))
         .enable_safe_overflow(True)
@@ -84,3 +87,21 @@ def service_for(prefix: str, robot: str, source: str, signal: str, layer=None) -
     """The service name of `signal`, taking the source only where the signal has one."""
     spec = ipc.SIGNALS[signal]
     return ipc.service_name(prefix, robot, None if spec.shared else source, signal, layer)
+
+
+def blocks_for(nbytes: int) -> int:
+    """Blocks that hold a payload of `nbytes` bytes."""
+    return -(-int(nbytes) // ipc.PAYLOAD_ALIGNMENT)
+
+
+def payload_view(sample, payload_len: int):
+    """The payload bytes of a received sample: its first `payload_len` bytes when the slice has
+    exactly the blocks that length needs, else every byte (validation then rejects the frame).
+
+    iceoryx2 0.10's Python `Slice.len()` counts bytes, not elements (upstream issue 1533), so
+    the element count comes from the sample header."""
+    blocks = sample.header.number_of_elements
+    n = blocks * ipc.PAYLOAD_ALIGNMENT
+    if blocks_for(payload_len) == blocks:
+        n = payload_len
+    return ctypes.string_at(sample.payload_ptr, n) if n else b""

@@ -19,7 +19,7 @@ import numpy as np
 
 import vigil_ipc as ipc
 
-from .ipc import create_node, open_event, open_pubsub, service_for
+from .ipc import blocks_for, create_node, open_event, open_pubsub, service_for
 
 _DTYPES = {np.dtype(np.float32): ipc.Dtype.F32, np.dtype(np.float16): ipc.Dtype.F16}
 
@@ -63,7 +63,8 @@ class _Port:
         self._event = open_event(node, name, signal)
         self.publisher = (
             self._pubsub.publisher_builder()
-            .initial_max_slice_len(self.max_payload)
+            .initial_max_slice_len(blocks_for(self.max_payload))
+            .max_loaned_samples(ipc.SIGNALS[signal].qos.max_loaned_samples)
             .allocation_strategy(iox2.AllocationStrategy.Static)
             .create()
         )
@@ -119,33 +120,40 @@ class Publisher:
 
     # -- the one send path -----------------------------------------------------------------
 
-    def _send(self, signal, layer, header, nbytes, write=None):
-        """Loans `nbytes`, copies `header` in, lets `write(u8 view)` fill the payload, sends."""
+    def _send(self, signal, layer, header, nbytes, write=None, stamp_len=True):
+        """Loans the blocks of `nbytes` bytes, copies `header` in (stamping `payload_len` and
+        `t_publish_ns`), lets `write(u8 view)` fill the payload, zeroes the padding, sends."""
         port = self._ports.get((signal, layer)) or self.open(signal, layer, max(nbytes, 1))
         if nbytes > port.max_payload:
             raise ValueError(
                 f"{signal} frame of {nbytes} bytes exceeds the publisher's {port.max_payload}; "
                 "open() it with a larger max_payload"
             )
-        sample = port.publisher.loan_slice_uninit(nbytes)
+        blocks = blocks_for(nbytes)
+        sample = port.publisher.loan_slice_uninit(blocks)
         size = ctypes.sizeof(port.header_type)
         ctypes.memmove(sample.user_header_ptr, ctypes.addressof(header), size)
-        if nbytes and write is not None:
-            view = np.frombuffer((ctypes.c_uint8 * nbytes).from_address(sample.payload_ptr),
-                                 dtype=np.uint8)
-            write(view)
-        stamp = ctypes.c_uint64(time.monotonic_ns())
-        offset = ipc.Common.t_publish_ns.offset
-        ctypes.memmove(sample.user_header_ptr + offset, ctypes.addressof(stamp), 8)
+        padded = blocks * ipc.PAYLOAD_ALIGNMENT
+        if padded:
+            loaned = np.frombuffer((ctypes.c_uint8 * padded).from_address(sample.payload_ptr),
+                                   dtype=np.uint8)
+            loaned[nbytes:] = 0
+            if nbytes and write is not None:
+                write(loaned[:nbytes])
+        if stamp_len:
+            _put_u64(sample.user_header_ptr, ipc.Common.payload_len.offset, nbytes)
+        _put_u64(sample.user_header_ptr, ipc.Common.t_publish_ns.offset, time.monotonic_ns())
         reached = sample.assume_init().send()
         port.notifier.notify()
         return reached
 
-    def send_raw(self, signal: str, header, payload=b"", layer=None):
-        """Sends a prebuilt header (every field set by the caller) and payload bytes as they are.
+    def send_raw(self, signal: str, header, payload=b"", layer=None, stamp_len=True):
+        """Sends a prebuilt header (every field set by the caller; `payload_len` too when
+        `stamp_len` is False, to send a frame whose length lies) and payload bytes as they are.
         For custom frames and tests; the signal methods below build headers themselves."""
         data = np.frombuffer(memoryview(payload).cast("B"), dtype=np.uint8)
-        return self._send(signal, layer, header, data.size, lambda v: np.copyto(v, data))
+        return self._send(signal, layer, header, data.size, lambda v: np.copyto(v, data),
+                          stamp_len=stamp_len)
 
     # -- VLA signals -------------------------------------------------------------------------
 
@@ -285,6 +293,12 @@ class Publisher:
                               event=ipc.EpisodeEvent.END, outcome=ipc.Outcome[outcome.upper()],
                               judged_by=ipc.Judge[judged_by.upper()], task_id=task_id)
         return self.send_raw("episode", h)
+
+
+def _put_u64(address, offset, value):
+    """Writes a little-endian u64 into a loaned header."""
+    v = ctypes.c_uint64(int(value))
+    ctypes.memmove(address + offset, ctypes.addressof(v), 8)
 
 
 def _write_sections(view, parts):

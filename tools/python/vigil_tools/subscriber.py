@@ -12,7 +12,7 @@ import numpy as np
 
 import vigil_ipc as ipc
 
-from .ipc import create_node, open_event, open_pubsub, service_for
+from .ipc import create_node, open_event, open_pubsub, payload_view, service_for
 
 
 @dataclass
@@ -37,14 +37,15 @@ class Subscriber:
     """Receives one signal of one robot (and source, for per-source signals)."""
 
     def __init__(self, signal, robot="robot0", prefix="vigil", source="base", layer=None, *,
-                 node=None, node_name="vigil-py-subscriber"):
+                 node=None, node_name="vigil-py-subscriber", port_name="vigil-py"):
         self.signal = signal
         self.header_type = ipc.SIGNALS[signal].header
         self.name = service_for(prefix, robot, source, signal, layer)
         self.node = node if node is not None else create_node(node_name)
         self._pubsub = open_pubsub(self.node, self.name, signal)
         self._event = open_event(self.node, self.name, signal)
-        self.subscriber = self._pubsub.subscriber_builder().create()
+        self.subscriber = (self._pubsub.subscriber_builder()
+                           .name(iox2.PortName.new(port_name)).create())
         self.listener = self._event.listener_builder().create()
         self.dead_publishers = 0
 
@@ -59,17 +60,14 @@ class Subscriber:
         return cls("command", robot, prefix, **kw)
 
     def receive(self):
-        """The next pending frame, or None."""
+        """The next pending frame, or None. The payload is the header's `payload_len` bytes."""
         sample = self.subscriber.receive()
         if sample is None:
             return None
         try:
             size = ctypes.sizeof(self.header_type)
             header = self.header_type.from_buffer_copy(ctypes.string_at(sample.user_header_ptr, size))
-            # iceoryx2 0.10's Python Slice.len() counts bytes, not elements (upstream issue 1533);
-            # the payload is u8, but read the sample header's element count explicitly anyway.
-            n = sample.header.number_of_elements
-            payload = ctypes.string_at(sample.payload_ptr, n) if n else b""
+            payload = payload_view(sample, header.common.payload_len)
         finally:
             sample.delete()
         return Frame(self.signal, header, payload)

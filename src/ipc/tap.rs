@@ -1,15 +1,19 @@
 //! Signal-agnostic taps: publish or receive any signal as raw bytes, for tools and tests.
 //!
-//! The monitors use the typed ports of [`crate::ipc`] directly. Tools that handle every
-//! signal alike (`vigil ipc send`/`echo`, later `vigil inspect` and `vigil record`) go through
+//! The monitors use the typed ports of [`crate::ipc::ports`] directly. Tools that handle every
+//! signal alike (`vigil ipc send`/`echo`, `vigil inspect`, `vigil record`) go through
 //! [`AnyPublisher`] and [`AnySubscriber`], which erase the header type; [`FrameRecord`] is the
-//! JSON-lines form of a frame they print, with the validation verdict.
+//! JSON-lines form of a frame they print, with the validation verdict. A raw send keeps the
+//! header exactly as given — `payload_len` included — so tools can publish deliberately broken
+//! frames.
 
 use iceoryx2::prelude::*;
 use ipc_schemas::*;
 use serde::{Deserialize, Serialize};
 
-use crate::ipc::{IpcError, ReceiveError, SendError, SignalPublisher, SignalSubscriber, Wakeups};
+use crate::ipc::ports::{
+    PortError, ReceiveError, SendError, SignalPublisher, SignalSubscriber, Wakeups,
+};
 
 /// A frame as printed by the tools: one JSON object per line.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -61,7 +65,7 @@ impl FrameRecord {
 pub trait AnyPublisher {
     fn signal(&self) -> Signal;
     fn service(&self) -> &str;
-    /// Sends raw header bytes (exactly the header's size) and payload.
+    /// Sends raw header bytes (exactly the header's size, sent as they are) and payload.
     fn send_raw(&self, header: &[u8], payload: &[u8]) -> Result<usize, TapError>;
 }
 
@@ -103,7 +107,7 @@ impl<H: SignalHeader> AnyPublisher for SignalPublisher<H> {
             expected: core::mem::size_of::<H>(),
             got: header.len(),
         })?;
-        Ok(self.send(&h, payload)?)
+        Ok(self.send_verbatim(&h, payload)?)
     }
 }
 
@@ -127,7 +131,7 @@ impl<H: SignalHeader> AnySubscriber for SignalSubscriber<H> {
         let mut n = 0;
         while n < max {
             let Some(sample) = self.receive()? else { break };
-            f(bytemuck::bytes_of(sample.user_header()), sample.payload());
+            f(bytemuck::bytes_of(sample.header()), sample.payload());
             n += 1;
         }
         Ok(n)
@@ -212,15 +216,16 @@ pub fn open_publisher(
     signal: Signal,
     service: &str,
     max_payload: usize,
-) -> Result<Box<dyn AnyPublisher>, IpcError> {
+) -> Result<Box<dyn AnyPublisher>, PortError> {
     with_header!(signal, H => Ok(Box::new(SignalPublisher::<H>::open(node, service, max_payload)?)))
 }
 
-/// Opens a subscriber of `signal` on `service`.
+/// Opens a subscriber of `signal` on `service` whose port is named `port_name`.
 pub fn open_subscriber(
     node: &Node<ipc::Service>,
     signal: Signal,
     service: &str,
-) -> Result<Box<dyn AnySubscriber>, IpcError> {
-    with_header!(signal, H => Ok(Box::new(SignalSubscriber::<H>::open(node, service)?)))
+    port_name: &str,
+) -> Result<Box<dyn AnySubscriber>, PortError> {
+    with_header!(signal, H => Ok(Box::new(SignalSubscriber::<H>::open_named(node, service, port_name)?)))
 }

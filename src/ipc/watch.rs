@@ -1,0 +1,256 @@
+//! Watching every service of a robot: the subscriber loop `vigil inspect` and `vigil record`
+//! share.
+//!
+//! [`Watch::expect`] subscribes to named services before any publisher exists (creating them
+//! with the contract's QoS), so a publisher that starts later connects to the subscriber at
+//! its first send and nothing at the start of a run is lost. [`Watch::round`] first subscribes
+//! to services that appeared since the last round (found by [`discover`]; services with a
+//! foreign header type are skipped), then sleeps on one WaitSet over all their listeners for
+//! the round's length and hands every received frame, in place, to a callback. Each wake-up
+//! drains at most [`DRAIN_MAX`] samples per service so a slow consumer cannot spin; every round
+//! also drains all services once, which is how history samples (`context`, `episode`) arrive —
+//! they come without a notification. SIGINT and SIGTERM end the round and are reported; the
+//! caller then calls [`Watch::drain_all`] so frames received before the signal are not lost.
+//! Receive errors are counted and logged, never dropped silently.
+
+use core::cell::Cell;
+use core::time::Duration;
+use std::time::Instant;
+
+use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
+use ipc_schemas::service::parse_service_name;
+use ipc_schemas::Signal;
+
+use super::discover::{discover, DiscoverError, ServiceInfo};
+use super::ports::{PortError, ReceiveError};
+use super::tap::{open_subscriber, AnySubscriber};
+use crate::diag::Level;
+
+/// Most samples taken from one service per wake-up; the rest wait for the next one. At least
+/// a subscriber's whole buffer, so one drain empties a service that is not being refilled.
+pub const DRAIN_MAX: usize = 16;
+
+const _: () = assert!(DRAIN_MAX >= Signal::MAX_SUBSCRIBER_BUFFER);
+
+/// Why watching failed.
+#[derive(Debug, thiserror::Error)]
+pub enum WatchError {
+    #[error(transparent)]
+    Discover(#[from] DiscoverError),
+    #[error("cannot create a WaitSet")]
+    WaitSetCreate(#[from] iceoryx2::waitset::WaitSetCreateError),
+    #[error("cannot attach {service:?} to the WaitSet")]
+    Attach {
+        service: String,
+        #[source]
+        source: iceoryx2::waitset::WaitSetAttachmentError,
+    },
+    #[error("waiting on the WaitSet failed")]
+    Wait(#[from] iceoryx2::waitset::WaitSetRunError),
+    #[error("{0:?} is not a contract service name")]
+    NotAContractName(String),
+    #[error(transparent)]
+    Port(#[from] PortError),
+}
+
+/// What a round hands each frame to: `(index, service, header bytes, payload)`.
+pub type OnFrame<'f> = dyn FnMut(usize, &ServiceInfo, &[u8], &[u8]) + 'f;
+
+/// How a round ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RoundEnd {
+    Elapsed,
+    /// SIGINT or SIGTERM arrived.
+    Terminate,
+}
+
+/// The services being watched, by index (stable for the life of the watch).
+pub struct Watch<'n> {
+    node: &'n Node<ipc::Service>,
+    config: Config,
+    prefix: String,
+    robot: Option<String>,
+    port_name: String,
+    pub infos: Vec<ServiceInfo>,
+    subs: Vec<Box<dyn AnySubscriber>>,
+    pub skipped: Vec<ServiceInfo>,
+    /// Receive calls that failed (the frames they would have returned are lost); a `Cell`
+    /// because the WaitSet's guards borrow the subscribers while errors are counted.
+    receive_errors: Cell<u64>,
+}
+
+impl<'n> Watch<'n> {
+    /// A watch of the services under `prefix` (and `robot`, if given) whose subscriber ports are
+    /// named `port_name` (the watcher's role, e.g. `vigil-record`).
+    pub fn new(
+        node: &'n Node<ipc::Service>,
+        config: Config,
+        prefix: &str,
+        robot: Option<&str>,
+        port_name: &str,
+    ) -> Self {
+        Watch {
+            node,
+            config,
+            prefix: prefix.to_string(),
+            robot: robot.map(str::to_string),
+            port_name: port_name.to_string(),
+            infos: Vec::new(),
+            subs: Vec::new(),
+            skipped: Vec::new(),
+            receive_errors: Cell::new(0),
+        }
+    }
+
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+
+    /// Receive calls that failed so far (each lost what it would have returned).
+    pub fn receive_errors(&self) -> u64 {
+        self.receive_errors.get()
+    }
+
+    fn known(&self, name: &str) -> bool {
+        self.infos
+            .iter()
+            .chain(&self.skipped)
+            .any(|i| i.name == name)
+    }
+
+    /// Subscribes to the services named in `names` now, creating those that do not exist yet;
+    /// returns the indices added (names already watched are skipped).
+    pub fn expect(&mut self, names: &[String]) -> Result<std::ops::Range<usize>, WatchError> {
+        let first = self.infos.len();
+        for name in names {
+            if self.known(name) {
+                continue;
+            }
+            let parts = parse_service_name(name)
+                .ok_or_else(|| WatchError::NotAContractName(name.clone()))?;
+            let sub = open_subscriber(self.node, parts.signal, name, &self.port_name)?;
+            self.subs.push(sub);
+            self.infos.push(ServiceInfo {
+                name: name.clone(),
+                robot: parts.robot.to_string(),
+                signal: parts.signal,
+                source: parts.source,
+                layer: parts.layer,
+                header_type: parts.signal.header_type_name().to_string(),
+                compatible: true,
+                nodes: 0,
+            });
+        }
+        Ok(first..self.infos.len())
+    }
+
+    /// Subscribes to services that appeared; returns the indices added.
+    pub fn discover(&mut self) -> Result<std::ops::Range<usize>, WatchError> {
+        let first = self.infos.len();
+        for info in discover(&self.config, &self.prefix, self.robot.as_deref())? {
+            if self.known(&info.name) {
+                continue;
+            }
+            if !info.compatible {
+                self.skipped.push(info);
+                continue;
+            }
+            match open_subscriber(self.node, info.signal, &info.name, &self.port_name) {
+                Ok(s) => {
+                    self.subs.push(s);
+                    self.infos.push(info);
+                }
+                Err(e) => {
+                    crate::diag!(Level::Warn, "watch", "skipping {}: {e}", info.name);
+                    self.skipped.push(info);
+                }
+            }
+        }
+        Ok(first..self.infos.len())
+    }
+
+    /// Takes up to [`DRAIN_MAX`] pending frames of subscriber `i`, counting a receive error.
+    fn drain_one(&self, i: usize, f: &mut OnFrame<'_>) {
+        let (Some(s), Some(info)) = (self.subs.get(i), self.infos.get(i)) else {
+            return;
+        };
+        if let Err(e) = s.drain(DRAIN_MAX, &mut |h, p| f(i, info, h, p)) {
+            self.receive_failed(&e);
+        }
+    }
+
+    fn receive_failed(&self, e: &ReceiveError) {
+        let n = self.receive_errors.get() + 1;
+        self.receive_errors.set(n);
+        if n <= 10 || n.is_power_of_two() {
+            crate::diag!(Level::Warn, "watch", "{e} ({n} receive errors so far)");
+        }
+    }
+
+    /// Drains every service once (after a termination request, before finishing).
+    pub fn drain_all(&self, f: &mut OnFrame<'_>) {
+        for i in 0..self.subs.len() {
+            if let Some(s) = self.subs.get(i) {
+                s.drain_events();
+            }
+            self.drain_one(i, f);
+        }
+    }
+
+    /// Watches for `round`, calling `f(index, info, header, payload)` for every frame.
+    pub fn round(&mut self, round: Duration, f: &mut OnFrame<'_>) -> Result<RoundEnd, WatchError> {
+        if self.subs.is_empty() {
+            return Ok(match self.node.wait(round) {
+                Ok(()) => RoundEnd::Elapsed,
+                Err(_) => RoundEnd::Terminate,
+            });
+        }
+        let waitset = WaitSetBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<ipc::Service>()?;
+        let mut guards = Vec::with_capacity(self.subs.len());
+        for s in &self.subs {
+            guards.push(
+                waitset
+                    .attach_notification(s.listener())
+                    .map_err(|source| WatchError::Attach {
+                        service: s.service().to_string(),
+                        source,
+                    })?,
+            );
+        }
+        for i in 0..self.subs.len() {
+            self.drain_one(i, f);
+        }
+        let start = Instant::now();
+        while let Some(remaining) = round.checked_sub(start.elapsed()) {
+            let result = waitset.wait_and_process_once_with_timeout(
+                |id| {
+                    for (i, ((s, g), info)) in
+                        self.subs.iter().zip(&guards).zip(&self.infos).enumerate()
+                    {
+                        if id.has_event_from(g) {
+                            s.drain_events();
+                            if let Err(e) = s.update_connections() {
+                                self.receive_failed(&e);
+                            }
+                            if let Err(e) = s.drain(DRAIN_MAX, &mut |h, p| f(i, info, h, p)) {
+                                self.receive_failed(&e);
+                            }
+                        }
+                    }
+                    CallbackProgression::Continue
+                },
+                remaining,
+            );
+            match result? {
+                WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt => {
+                    return Ok(RoundEnd::Terminate)
+                }
+                _ => {}
+            }
+        }
+        Ok(RoundEnd::Elapsed)
+    }
+}
