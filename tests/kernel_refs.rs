@@ -17,6 +17,7 @@ use serde_json::Value;
 use vigil::kernels::attention::{prepare_keys, targeted_attention, Heads, Inputs, Scratch, Shape};
 use vigil::kernels::camera::{project, NotVisible};
 use vigil::kernels::decode::{chunk_motion, decode_chunk, probe_distance};
+use vigil::kernels::geometry::{add, quat_conj, quat_rotate, sub};
 use vigil::kernels::pool::mean_pool;
 use vigil::kernels::rope::RopeTable;
 
@@ -70,6 +71,45 @@ fn f3(v: &Value) -> [f32; 3] {
 
 fn u(v: &Value) -> usize {
     v.as_u64().expect("unsigned") as usize
+}
+
+/// A vector or point moved by the pose (q, t) as frames.json names the move.
+fn moved(what: &str, q: [f32; 4], t: [f32; 3], v: [f32; 3]) -> [f32; 3] {
+    match what {
+        "rotated" => quat_rotate(q, v),
+        "inverse_rotated" => quat_rotate(quat_conj(q), v),
+        "frame_to_base" => add(t, quat_rotate(q, v)),
+        "base_to_frame" => quat_rotate(quat_conj(q), sub(v, t)),
+        other => panic!("unknown move {other}"),
+    }
+}
+
+#[test]
+fn quaternion_frames_match_scipy() {
+    for c in cases("frames.json") {
+        let name = &c["name"];
+        let q = f32s(&c["quat_xyzw"]);
+        let q = [q[0], q[1], q[2], q[3]];
+        let t = f3(&c["position"]);
+        let vectors = f32s(&c["vectors"]);
+        for what in [
+            "rotated",
+            "inverse_rotated",
+            "frame_to_base",
+            "base_to_frame",
+        ] {
+            let want = f32s(&c["expected"][what]);
+            for (v, w) in vectors.chunks_exact(3).zip(want.chunks_exact(3)) {
+                let got = moved(what, q, t, [v[0], v[1], v[2]]);
+                for (g, w) in got.iter().zip(w) {
+                    assert!(
+                        (g - w).abs() <= 2e-6 * (1.0 + w.abs()),
+                        "{name} {what}: {g} vs {w}"
+                    );
+                }
+            }
+        }
+    }
 }
 
 #[test]

@@ -48,6 +48,7 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 from onnx import TensorProto, helper
+from scipy.spatial.transform import Rotation
 
 F32 = np.float32
 F64 = np.float64
@@ -77,27 +78,66 @@ def write_cases(path, cases):
 
 
 # ---------------------------------------------------------------- rotations (xyzw quaternions)
+# Every quaternion and frame transform goes through scipy's `Rotation`, whose quaternion order is
+# x, y, z, w by default (the contract's), so no reference shares a hand-written formula with
+# geometry.rs.
 
 
-def quat_from_axis_angle(axis, angle):
-    axis = np.asarray(axis, dtype=F64)
-    axis = axis / np.linalg.norm(axis)
-    return np.concatenate([axis * math.sin(angle / 2), [math.cos(angle / 2)]])
+def rotation(q_xyzw):
+    return Rotation.from_quat(np.asarray(q_xyzw, dtype=F64))
 
 
-def quat_to_matrix(q_xyzw):
-    """The rotation matrix of a quaternion in x, y, z, w order (normalised first)."""
-    x, y, z, w = np.asarray(q_xyzw, dtype=F64) / np.linalg.norm(q_xyzw)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+def quat_of(r):
+    """The xyzw quaternion of a scipy rotation, as float32."""
+    return f32(r.as_quat())
 
 
 IDENTITY_QUAT = f32([0.0, 0.0, 0.0, 1.0])
+
+
+# ---------------------------------------------------------------- frames.json
+
+
+def frames_case(name, seed, quat, position, n_vectors=4):
+    """Random vectors and points moved by one pose T_base<-frame = (R, t): R v, R^-1 v, the
+    frame-to-base point t + R v and the base-to-frame point R^-1 (v - t)."""
+    v = f32(np.random.default_rng(seed).normal(0.0, 1.0, (n_vectors, 3)))
+    quat, position = f32(quat), f32(position)
+    r, t = rotation(quat), position.astype(F64)
+    v64 = v.astype(F64)
+    return {
+        "name": name,
+        "quat_xyzw": floats(quat),
+        "position": floats(position),
+        "vectors": floats(v),
+        "expected": {
+            "rotated": floats(r.apply(v64)),
+            "inverse_rotated": floats(r.inv().apply(v64)),
+            "frame_to_base": floats(t + r.apply(v64)),
+            "base_to_frame": floats(r.inv().apply(v64 - t)),
+        },
+    }
+
+
+def frames_cases():
+    random = Rotation.random(3, rng=np.random.default_rng(301))
+    quarter_z = Rotation.from_euler("z", 90, degrees=True)
+    # LIBERO's end effector points down: half a turn about x, so w = 0.
+    pointing_down = Rotation.from_euler("x", 180, degrees=True)
+    tilted = Rotation.from_rotvec([0.3, -0.5, 0.8])
+    return [
+        frames_case("identity", 311, IDENTITY_QUAT, [0.1, -0.2, 0.3]),
+        frames_case("quarter_turn_about_z", 312, quat_of(quarter_z), [0.0, 0.0, 0.0]),
+        frames_case("half_turn_about_x_w0", 313, quat_of(pointing_down), [0.5, 0.0, 0.9]),
+        # q and -q are the same rotation; a kernel that mixed up w's sign would rotate backwards.
+        frames_case("negative_w_same_rotation", 314, -quat_of(tilted), [-0.3, 0.4, 1.1]),
+        frames_case(
+            "tiny_angle_1e-4_rad", 315, quat_of(Rotation.from_rotvec([1e-4, 0, 0])), [1, 2, 3]
+        ),
+    ] + [
+        frames_case(f"random_{i}", 320 + i, quat_of(random[i]), rng_position)
+        for i, rng_position in enumerate(np.random.default_rng(302).uniform(-1.0, 1.0, (3, 3)))
+    ]
 
 
 # ---------------------------------------------------------------- pool.json
@@ -157,7 +197,10 @@ LOW = f32([-0.7454, -0.6616, -0.9375, -0.1071, -0.1994, -0.1875, -1.0])
 HIGH = f32([0.9375, 0.8819, 0.9375, 0.1982, 0.3536, 0.1821, 1.0])
 SYMMETRIC_LOW = f32([-0.9375, -0.8819, -0.9375, -0.1982, -0.3536, -0.1875, -1.0])
 SYMMETRIC_HIGH = -SYMMETRIC_LOW
-EE_ROTATION = f32(quat_from_axis_angle([0.3, -0.5, 0.8], 2.1))
+EE_ROTATION = quat_of(
+    Rotation.from_rotvec(2.1 * np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8]))
+)
+EE_POINTING_DOWN = quat_of(Rotation.from_euler("xyz", [180, 0, 30], degrees=True))
 
 
 def decode_actions(raw, low, high, mask, translation_scale, rotation_scale):
@@ -177,7 +220,7 @@ def first_closing_row(decoded, exec_horizon, threshold, sign):
 
 def base_frame_translations(decoded, delta_frame, ee_quat):
     t = decoded[:, 0:3]
-    return t @ quat_to_matrix(ee_quat).T if delta_frame == "ee" else t
+    return rotation(ee_quat).apply(t) if delta_frame == "ee" else t
 
 
 def probe_distance(p_hat, ee_position, translations, exec_horizon, close_row):
@@ -319,6 +362,22 @@ def decode_cases():
         ),
         decode_case("gripper_exactly_at_threshold_is_open", 112, "ttttcccc", 4),
         decode_case("single_row_chunk_closes_row0", 113, "c", 1),
+        decode_case(
+            "ee_frame_pointing_down_w0_closes_row2",
+            115,
+            "oocccc",
+            4,
+            delta_frame="ee",
+            ee_quat=EE_POINTING_DOWN,
+        ),
+        decode_case(
+            "ee_frame_negative_w_approach",
+            116,
+            "oooooo",
+            6,
+            delta_frame="ee",
+            ee_quat=-EE_ROTATION,
+        ),
         decode_case(
             "ee_frame_exec_equals_chunk_closes_last_row",
             114,
@@ -624,17 +683,20 @@ def camera_looking_at(position, target, up=(0.0, 0.0, 1.0)):
     Returns the position and the xyzw quaternion, both as float32."""
     z = np.subtract(target, position) / np.linalg.norm(np.subtract(target, position))
     x = np.cross(z, up) / np.linalg.norm(np.cross(z, up))
-    rotation = np.column_stack([x, np.cross(z, x), z])
-    rvec = cv2.Rodrigues(rotation)[0].ravel()
-    return f32(position), f32(quat_from_axis_angle(rvec, np.linalg.norm(rvec)))
+    return f32(position), quat_of(Rotation.from_matrix(np.column_stack([x, np.cross(z, x), z])))
 
 
 CAM_POSITION, CAM_QUAT = camera_looking_at([1.0, 0.0, 1.45], [0.05, 0.0, 0.25])
+# A wrist camera above the gripper looking down (its z along the base's -z), turned 30 degrees
+# about the base z and tilted 10 degrees: a pose with w far from 1 and no axis-aligned column.
+WRIST_POSITION = f32([0.45, 0.1, 0.6])
+WRIST_QUAT = quat_of(Rotation.from_euler("zyx", [30, 10, 180], degrees=True))
 
 
-def point_from_camera(xyz_cam):
-    """The base-frame point with camera coordinates `xyz_cam` under the module's camera."""
-    return f32(CAM_POSITION.astype(F64) + quat_to_matrix(CAM_QUAT) @ np.asarray(xyz_cam, dtype=F64))
+def point_from_camera(xyz_cam, pose=(CAM_POSITION, CAM_QUAT)):
+    """The base-frame point t + R p_cam with camera coordinates `xyz_cam` under `pose`."""
+    position, quat = pose
+    return f32(position.astype(F64) + rotation(quat).apply(np.asarray(xyz_cam, dtype=F64)))
 
 
 def project_reference(
@@ -650,15 +712,15 @@ def project_reference(
 ):
     """`(visible, pixel, model_px, patch)` for a base-frame point, projected by OpenCV."""
     fx, fy, cx, cy = (F64(v) for v in intrinsics)
-    r_base_cam = quat_to_matrix(cam_quat)
-    r_cam_base = r_base_cam.T
-    t_cam_base = -r_cam_base @ cam_position.astype(F64)
-    if (r_cam_base @ point.astype(F64) + t_cam_base)[2] <= 0:
+    # T_cam<-base, the inverse of the camera's pose, is what OpenCV's rvec/tvec describe.
+    cam_from_base = rotation(cam_quat).inv()
+    t_cam_base = -cam_from_base.apply(cam_position.astype(F64))
+    if (cam_from_base.apply(point.astype(F64)) + t_cam_base)[2] <= 0:
         return False, None, None, None
     camera_matrix = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
     pixel, _ = cv2.projectPoints(
         point.astype(F64).reshape(1, 1, 3),
-        cv2.Rodrigues(r_cam_base)[0],
+        cam_from_base.as_rotvec(),
         t_cam_base,
         camera_matrix,
         distortion.astype(F64),
@@ -688,14 +750,16 @@ def projection_case(
     affine=IDENTITY_AFFINE,
     model_size=IMAGE_SIZE,
     patch_size=16,
+    pose=(CAM_POSITION, CAM_QUAT),
 ):
-    point = point_from_camera(xyz_cam)
+    point = point_from_camera(xyz_cam, pose)
+    cam_position, cam_quat = pose
     intrinsics = f32([FOCAL, FOCAL, PRINCIPAL_POINT, PRINCIPAL_POINT])
     distortion, affine = f32(distortion), f32(affine)
     visible, pixel, model_px, patch = project_reference(
         point,
-        CAM_POSITION,
-        CAM_QUAT,
+        cam_position,
+        cam_quat,
         intrinsics,
         distortion,
         affine,
@@ -706,8 +770,8 @@ def projection_case(
     return {
         "name": name,
         "point_base": floats(point),
-        "cam_position": floats(CAM_POSITION),
-        "cam_quat_xyzw": floats(CAM_QUAT),
+        "cam_position": floats(cam_position),
+        "cam_quat_xyzw": floats(cam_quat),
         "fx": float(intrinsics[0]),
         "fy": float(intrinsics[1]),
         "cx": float(intrinsics[2]),
@@ -732,6 +796,7 @@ def projection_case(
 
 def projection_cases():
     crop_rot = {"affine": CROP224_ROT180_AFFINE, "model_size": 224, "patch_size": 14}
+    wrist = (WRIST_POSITION, WRIST_QUAT)
     return [
         projection_case("centred_point_identity_affine", [0.0, 0.0, 1.2]),
         projection_case("off_centre_point_identity_affine", [0.17, -0.09, 1.1]),
@@ -762,6 +827,13 @@ def projection_cases():
             model_size=224,
             patch_size=14,
         ),
+        projection_case(
+            "wrist_camera_looking_down_with_distortion",
+            [0.08, -0.11, 0.45],
+            distortion=LENS_DISTORTION,
+            pose=wrist,
+        ),
+        projection_case("wrist_camera_behind", [0.1, 0.1, -0.2], pose=wrist),
     ]
 
 
@@ -774,6 +846,7 @@ def main(argv):
     out_dir = Path(argv[1])
     out_dir.mkdir(parents=True, exist_ok=True)
     files = {
+        "frames.json": frames_cases(),
         "pool.json": pool_cases(),
         "decode.json": decode_cases(),
         "attention.json": attention_cases(),
