@@ -219,6 +219,51 @@ fn decoding_and_probe_distance_match_numpy() {
 }
 
 #[test]
+fn rope_matches_onnx_runtime_with_the_transformers_schedule() {
+    for c in cases("rope.json") {
+        let name = &c["name"];
+        let (d, heads) = (u(&c["head_dim"]), u(&c["heads"]));
+        let style =
+            RopeStyle::from_name(c["rope_style"].as_str().expect("style")).expect("style name");
+        let positions: Vec<i32> = c["positions"]
+            .as_array()
+            .expect("positions")
+            .iter()
+            .map(|p| p.as_i64().expect("pos") as i32)
+            .collect();
+        let max_pos = positions.iter().copied().max().unwrap_or(0) as usize + 1;
+        let table = RopeTable::new(d, c["rope_base"].as_f64().expect("base") as f32, max_pos)
+            .expect("table");
+        let (x, want) = (f32s(&c["x"]), f32s(&c["expected"]));
+        let mut got = x.clone();
+        table
+            .rotate(&mut got, heads, &positions, style)
+            .expect("rotate");
+        // Both sides multiply-add in f32 from f32 tables, so an f32-computed table (off by
+        // ~1e-7·p rad) or a wrong exponent shows up far above this.
+        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+            assert!(
+                (g - w).abs() <= 1e-6 * (1.0 + w.abs()),
+                "{name}[{i}]: {g} vs {w}"
+            );
+        }
+        // Rotating back by −θ returns the input.
+        let mut back = want.clone();
+        for (row, &p) in back.chunks_exact_mut(heads * d).zip(&positions) {
+            for head in row.chunks_exact_mut(d) {
+                table.unrotate_head(head, p, style).expect("unrotate");
+            }
+        }
+        for (i, (b, x)) in back.iter().zip(&x).enumerate() {
+            assert!(
+                (b - x).abs() <= 2e-6 * (1.0 + x.abs()),
+                "{name}[{i}] unrotated: {b} vs {x}"
+            );
+        }
+    }
+}
+
+#[test]
 fn attention_matches_onnx_runtime() {
     for c in cases("attention.json") {
         let name = &c["name"];

@@ -389,36 +389,148 @@ def decode_cases():
     ]
 
 
-# ---------------------------------------------------------------- attention.json
-
 ORT_OPTIONS = ort.SessionOptions()
 ORT_OPTIONS.intra_op_num_threads = 1
 ORT_OPTIONS.inter_op_num_threads = 1
 ORT_OPTIONS.log_severity_level = 3
 
 
-def rope_angles(positions, head_dim, base):
-    """[len(positions), head_dim/2] angles p * base^(-2i/head_dim), in float64."""
-    inv_freq = F64(base) ** (-2.0 * np.arange(head_dim // 2) / head_dim)
-    return np.asarray(positions, dtype=F64)[:, None] * inv_freq
+# ---------------------------------------------------------------- RoPE (rope.json, attention.json)
+# The frequency schedule is HuggingFace transformers' default RoPE (`LlamaRotaryEmbedding` and
+# `_compute_default_rope_parameters` in `modeling_rope_utils.py`), recomputed here from that code
+# rather than from DESIGN §3.2's formula:
+#     inv_freq = 1.0 / (base ** (arange(0, dim, 2, dtype=int64).float() / dim))
+#     freqs = outer(positions, inv_freq); emb = cat(freqs, freqs); cos, sin = emb.cos(), emb.sin()
+# transformers evaluates it in float32, which puts its angle at position p off by up to about
+# 1e-7 p rad; here the same expression is evaluated in float64, the precision rope.rs promises
+# (tabulated in f64, stored in f32), so the cases can tell an f32 table from an f64 one.
+# onnxruntime's RotaryEmbedding takes its cos/sin caches as inputs (it cannot build them), so it
+# is fed these; the pairing of dims and the rotation itself are then onnxruntime's.
 
 
-def rope_numpy(x, positions, base, style):
-    """Rotate x[token, head, :] by its token's position: our own RoPE, used to pre-rotate."""
-    half = x.shape[-1] // 2
-    angles = rope_angles(positions, x.shape[-1], base)[:, None, :]
-    cos, sin = np.cos(angles), np.sin(angles)
-    x = x.astype(F64)
-    pairs = (
-        (slice(0, half), slice(half, None))
-        if style == "half_split"
-        else (slice(0, None, 2), slice(1, None, 2))
+def hf_freqs(positions, head_dim, base):
+    """[len(positions), head_dim/2] angles: transformers' inv_freq expression, in float64."""
+    inv_freq = 1.0 / (
+        F64(base) ** (np.arange(0, head_dim, 2, dtype=np.int64).astype(F64) / head_dim)
     )
-    first, second = x[..., pairs[0]], x[..., pairs[1]]
-    out = np.empty_like(x)
-    out[..., pairs[0]] = first * cos - second * sin
-    out[..., pairs[1]] = second * cos + first * sin
-    return f32(out)
+    return np.outer(np.asarray(positions, dtype=F64), inv_freq)
+
+
+def hf_rope(x, positions, base, style):
+    """Rotate x[token, head, :] as transformers does, in float64: Llama's
+    `x * cos + rotate_half(x) * sin` over emb = cat(freqs, freqs) for the half-split style,
+    GPT-J's `x * cos + rotate_every_two(x) * sin` over repeat_interleave(freqs, 2) for the
+    interleaved one. Used to pre-rotate inputs, and checked against onnxruntime every time."""
+    freqs = hf_freqs(positions, x.shape[-1], base)[:, None, :]
+    x = x.astype(F64)
+    if style == "half_split":
+        emb = np.concatenate([freqs, freqs], axis=-1)
+        x1, x2 = np.split(x, 2, axis=-1)
+        rotated = np.concatenate([-x2, x1], axis=-1)
+    else:
+        emb = np.repeat(freqs, 2, axis=-1)
+        rotated = np.stack([-x[..., 1::2], x[..., 0::2]], axis=-1).reshape(x.shape)
+    return f32(x * np.cos(emb) + rotated * np.sin(emb))
+
+
+def ort_caches(max_position, head_dim, base):
+    """RotaryEmbedding's cos_cache and sin_cache, [max_position + 1, head_dim/2] float32."""
+    freqs = hf_freqs(np.arange(max_position + 1), head_dim, base)
+    return f32(np.cos(freqs)), f32(np.sin(freqs))
+
+
+def run_ort(model, feeds):
+    session = ort.InferenceSession(
+        model.SerializeToString(), ORT_OPTIONS, providers=["CPUExecutionProvider"]
+    )
+    names = [o.name for o in session.get_outputs()]
+    return dict(zip(names, session.run(names, feeds)))
+
+
+def rotary_model(tokens, heads, head_dim, interleaved):
+    """x [1, tokens, heads*head_dim] rotated by an opset-23 RotaryEmbedding at `positions`."""
+    fp, i64 = TensorProto.FLOAT, TensorProto.INT64
+    inputs = [
+        helper.make_tensor_value_info("x", fp, [1, tokens, heads * head_dim]),
+        helper.make_tensor_value_info("cos", fp, ["max_pos", head_dim // 2]),
+        helper.make_tensor_value_info("sin", fp, ["max_pos", head_dim // 2]),
+        helper.make_tensor_value_info("positions", i64, [1, tokens]),
+    ]
+    node = helper.make_node(
+        "RotaryEmbedding",
+        ["x", "cos", "sin", "positions"],
+        ["y"],
+        num_heads=heads,
+        interleaved=int(interleaved),
+    )
+    outputs = [helper.make_tensor_value_info("y", fp, [1, tokens, heads * head_dim])]
+    graph = helper.make_graph([node], "rotary", inputs, outputs)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 23)])
+    onnx.checker.check_model(model, full_check=True)
+    return model
+
+
+def rope_case(name, seed, *, head_dim, heads, positions, base=10000.0, style="half_split"):
+    """Random heads at `positions` rotated by onnxruntime with transformers' schedule."""
+    positions = np.asarray(positions, dtype=np.int64)
+    x = f32(np.random.default_rng(seed).normal(0.0, 1.0, (len(positions), heads, head_dim)))
+    cos, sin = ort_caches(positions.max(), head_dim, base)
+    model = rotary_model(len(positions), heads, head_dim, style == "interleaved")
+    feeds = {"x": x.reshape(1, len(positions), -1), "cos": cos, "sin": sin}
+    y = run_ort(model, feeds | {"positions": positions.reshape(1, -1)})["y"].reshape(x.shape)
+    assert np.allclose(hf_rope(x, positions, base, style), y, rtol=0, atol=1e-5), name
+    return {
+        "name": name,
+        "head_dim": head_dim,
+        "heads": heads,
+        "rope_base": base,
+        "rope_style": style,
+        "positions": ints(positions),
+        "x": floats(x),
+        "expected": floats(y),
+    }
+
+
+def rope_cases():
+    return [
+        rope_case(
+            "llama2_d128_base1e4_half_split",
+            401,
+            head_dim=128,
+            heads=2,
+            positions=[0, 1, 2, 287, 4095],
+        ),
+        rope_case(
+            "llama3_d128_base5e5_half_split",
+            402,
+            head_dim=128,
+            heads=2,
+            positions=[0, 17, 1000, 8191],
+            base=500000.0,
+        ),
+        rope_case(
+            "gptj_d64_base1e4_interleaved",
+            403,
+            head_dim=64,
+            heads=3,
+            positions=[0, 3, 255, 2047],
+            style="interleaved",
+        ),
+        rope_case(
+            "interleaved_d128_base1e6_far_position",
+            404,
+            head_dim=128,
+            heads=1,
+            positions=[1, 16383],
+            base=1000000.0,
+            style="interleaved",
+        ),
+        rope_case("gemma_d256_base1e4_half_split", 405, head_dim=256, heads=1, positions=[5, 511]),
+        rope_case("smallest_d2_half_split", 406, head_dim=2, heads=4, positions=[0, 1, 100]),
+    ]
+
+
+# ---------------------------------------------------------------- attention.json
 
 
 def attention_model(
@@ -499,17 +611,13 @@ def run_attention(q, k, q_pos, k_pos, *, style, base, rotate_q, rotate_k, scale)
     )
     feeds = {"q": q.reshape(1, n_act, -1), "k": k.reshape(1, n_vis, -1)}
     if rotate_q or rotate_k:
-        angles = rope_angles(np.arange(max(q_pos.max(), k_pos.max()) + 1), head_dim, base)
-        feeds |= {"cos": f32(np.cos(angles)), "sin": f32(np.sin(angles))}
+        cos, sin = ort_caches(max(q_pos.max(), k_pos.max()), head_dim, base)
+        feeds |= {"cos": cos, "sin": sin}
     if rotate_q:
         feeds["q_pos"] = q_pos.astype(np.int64).reshape(1, -1)
     if rotate_k:
         feeds["k_pos"] = k_pos.astype(np.int64).reshape(1, -1)
-    session = ort.InferenceSession(
-        model.SerializeToString(), ORT_OPTIONS, providers=["CPUExecutionProvider"]
-    )
-    names = [o.name for o in session.get_outputs()]
-    out = dict(zip(names, session.run(names, feeds)))
+    out = run_ort(model, feeds)
     for x, shape in (("q", q.shape), ("k", k.shape)):
         if f"{x}_rot" in out:
             out[f"{x}_rot"] = out[f"{x}_rot"].reshape(shape)
@@ -555,9 +663,9 @@ def attention_case(
     scale = float(F32(1.0 / math.sqrt(head_dim)))
     common = {"style": style, "base": base, "scale": scale}
 
-    # Every case checks our numpy RoPE against the ONNX op on the unrotated inputs.
+    # Every case checks the numpy (transformers) RoPE against the ONNX op on the unrotated inputs.
     full = run_attention(q, k, q_pos, k_pos, rotate_q=True, rotate_k=True, **common)
-    q_np, k_np = rope_numpy(q, q_pos, base, style), rope_numpy(k, k_pos, base, style)
+    q_np, k_np = hf_rope(q, q_pos, base, style), hf_rope(k, k_pos, base, style)
     assert np.allclose(q_np, full["q_rot"], rtol=0, atol=1e-5), name
     assert np.allclose(k_np, full["k_rot"], rtol=0, atol=1e-5), name
     q_in, k_in = (q_np if q_rotated else q), (k_np if k_rotated else k)
@@ -849,6 +957,7 @@ def main(argv):
         "frames.json": frames_cases(),
         "pool.json": pool_cases(),
         "decode.json": decode_cases(),
+        "rope.json": rope_cases(),
         "attention.json": attention_cases(),
         "projection.json": projection_cases(),
     }
