@@ -291,7 +291,7 @@ fn attention_matches_onnx_runtime() {
             max_pos,
         )
         .expect("table");
-        let (mut q, k) = (f32s(&c["q"]), f32s(&c["k"]));
+        let mut q = f32s(&c["q"]);
         if c["q_rotated"] != true {
             table
                 .rotate(&mut q, shape.n_heads, &q_pos, style)
@@ -301,13 +301,22 @@ fn attention_matches_onnx_runtime() {
             -1 => Heads::Mean,
             h => Heads::One(h as usize),
         };
-        // Keys go through the arrival path (only the KV heads the selected heads read): raw f32 bytes, rotated (unless pre-rotated) and
-        // transposed in one pass.
-        let k_bytes: Vec<u8> = k.iter().flat_map(|x| x.to_le_bytes()).collect();
+        // Keys go through the arrival path (only the KV heads the selected heads read): raw bytes
+        // as published (f32, or the bf16/f16 bit patterns), widened, rotated (unless pre-rotated)
+        // and transposed in one pass.
+        let k_dtype = Dtype::from_name(c["k_dtype"].as_str().expect("k_dtype")).expect("dtype");
+        let k_bytes: Vec<u8> = match k_dtype {
+            Dtype::F32 => f32s(&c["k"]).iter().flat_map(|x| x.to_le_bytes()).collect(),
+            _ => c["k_bits"]
+                .as_array()
+                .expect("k_bits")
+                .iter()
+                .flat_map(|b| (b.as_u64().expect("bits") as u16).to_le_bytes())
+                .collect(),
+        };
         let rope = (c["k_rotated"] != true).then_some((&table, style));
-        let mut kt = vec![0f32; k.len()];
-        prepare_keys(shape, heads, &k_bytes, Dtype::F32, &k_pos, rope, &mut kt)
-            .expect("prepare keys");
+        let mut kt = vec![0f32; shape.n_vis * shape.n_kv_heads * shape.head_dim];
+        prepare_keys(shape, heads, &k_bytes, k_dtype, &k_pos, rope, &mut kt).expect("prepare keys");
         let lse = c["lse"].as_array().map(|_| f32s(&c["lse"]));
         let mut scratch = Scratch::new(shape.n_act, shape.n_vis);
         let mut map = vec![0f32; shape.n_vis];

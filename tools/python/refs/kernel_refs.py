@@ -533,18 +533,25 @@ def rope_cases():
 # ---------------------------------------------------------------- attention.json
 
 
+ONNX_TYPE = {"f32": TensorProto.FLOAT, "f16": TensorProto.FLOAT16, "bf16": TensorProto.BFLOAT16}
+
+
 def attention_model(
-    n_act, n_heads, n_kv_heads, head_dim, n_vis, *, interleaved, rotate_q, rotate_k, scale
+    n_act, n_heads, n_kv_heads, head_dim, n_vis, *, interleaved, rotate_q, rotate_k, scale, k_dtype
 ):
-    """The ONNX graph: optional RotaryEmbedding on Q and K (fed as [1, tokens, heads*head_dim]),
-    K's heads gathered per query head (GQA/MQA), then scale * Q K^T and Softmax over the visual
-    keys. Outputs `scores` and `probs` as [n_act, n_heads, n_vis], plus `q_rot`/`k_rot` for
-    whichever was rotated."""
+    """The ONNX graph: K of `k_dtype` widened by a `Cast` to float, optional RotaryEmbedding on Q
+    and K (fed as [1, tokens, heads*head_dim]), K's heads gathered per query head (GQA/MQA, in
+    transformers' `repeat_kv` order), then scale * Q K^T and Softmax over the visual keys.
+    Outputs `scores` and `probs` as [n_act, n_heads, n_vis], plus `q_rot`/`k_rot` for whichever
+    was rotated."""
     fp, i64 = TensorProto.FLOAT, TensorProto.INT64
     group = n_heads // n_kv_heads
+    k_input = "k" if k_dtype == "f32" else "k_stored"
     inputs = [
         helper.make_tensor_value_info("q", fp, [1, n_act, n_heads * head_dim]),
-        helper.make_tensor_value_info("k", fp, [1, n_vis, n_kv_heads * head_dim]),
+        helper.make_tensor_value_info(
+            k_input, ONNX_TYPE[k_dtype], [1, n_vis, n_kv_heads * head_dim]
+        ),
     ]
     initializers = [
         helper.make_tensor("q_shape", i64, [3], [n_act, n_heads, head_dim]),
@@ -553,6 +560,8 @@ def attention_model(
         helper.make_tensor("scale", fp, [], [scale]),
     ]
     nodes, outputs = [], []
+    if k_dtype != "f32":
+        nodes.append(helper.make_node("Cast", [k_input], ["k"], to=fp))
     if rotate_q or rotate_k:
         inputs += [
             helper.make_tensor_value_info(n, fp, ["max_pos", head_dim // 2]) for n in ("cos", "sin")
@@ -595,8 +604,9 @@ def attention_model(
     return model
 
 
-def run_attention(q, k, q_pos, k_pos, *, style, base, rotate_q, rotate_k, scale):
-    """Run the ONNX graph; q is [n_act, n_heads, head_dim], k is [n_vis, n_kv_heads, head_dim]."""
+def run_attention(q, k, q_pos, k_pos, *, style, base, rotate_q, rotate_k, scale, k_dtype):
+    """Run the ONNX graph; q is [n_act, n_heads, head_dim] float32, k is
+    [n_vis, n_kv_heads, head_dim] stored as `k_dtype`."""
     (n_act, n_heads, head_dim), (n_vis, n_kv_heads, _) = q.shape, k.shape
     model = attention_model(
         n_act,
@@ -608,8 +618,17 @@ def run_attention(q, k, q_pos, k_pos, *, style, base, rotate_q, rotate_k, scale)
         rotate_q=rotate_q,
         rotate_k=rotate_k,
         scale=scale,
+        k_dtype=k_dtype,
     )
-    feeds = {"q": q.reshape(1, n_act, -1), "k": k.reshape(1, n_vis, -1)}
+    feeds = {"q": q.reshape(1, n_act, -1)}
+    if k_dtype == "f32":
+        feeds["k"] = k.reshape(1, n_vis, -1)
+    else:
+        # onnxruntime's numpy binding has no bfloat16: hand it the bit patterns with their type.
+        bits = np.ascontiguousarray(k.reshape(1, n_vis, -1)).view(np.uint16)
+        feeds["k_stored"] = ort.OrtValue.ortvalue_from_numpy_with_onnx_type(
+            bits, ONNX_TYPE[k_dtype]
+        )
     if rotate_q or rotate_k:
         cos, sin = ort_caches(max(q_pos.max(), k_pos.max()), head_dim, base)
         feeds |= {"cos": cos, "sin": sin}
@@ -647,28 +666,32 @@ def attention_case(
     zero_q=False,
     k_pos=None,
     q_pos=None,
+    k_dtype="f32",
 ):
     """Random Q/K at sorted random positions (visual keys first, then the action queries).
     With `with_lse`, each (query, head) also attends to 2 * n_vis random non-visual keys, whose
-    scores enter the log-sum-exp but not the map."""
+    scores enter the log-sum-exp but not the map. K is stored as `k_dtype` (rounded to nearest
+    even from float32 by numpy or ml_dtypes), the form in which the VLA publishes it; a
+    pre-rotated K is rotated first, then stored."""
     rng = np.random.default_rng(seed)
+    storage = STORAGE[k_dtype][0]
     q = f32(rng.normal(0.0, 1.0, (n_act, n_heads, head_dim)))
     if zero_q:
         q[:] = 0.0
-    k = f32(rng.normal(0.0, 1.0, (n_vis, n_kv_heads, head_dim)))
+    k = f32(rng.normal(0.0, 1.0, (n_vis, n_kv_heads, head_dim))).astype(storage)
     if k_pos is None:
         k_pos = np.sort(rng.choice(4 * n_vis + 8, n_vis, replace=False))
     if q_pos is None:
         q_pos = k_pos.max() + 1 + np.sort(rng.choice(4 * n_act + 8, n_act, replace=False))
     scale = float(F32(1.0 / math.sqrt(head_dim)))
-    common = {"style": style, "base": base, "scale": scale}
+    common = {"style": style, "base": base, "scale": scale, "k_dtype": k_dtype}
 
     # Every case checks the numpy (transformers) RoPE against the ONNX op on the unrotated inputs.
     full = run_attention(q, k, q_pos, k_pos, rotate_q=True, rotate_k=True, **common)
     q_np, k_np = hf_rope(q, q_pos, base, style), hf_rope(k, k_pos, base, style)
     assert np.allclose(q_np, full["q_rot"], rtol=0, atol=1e-5), name
     assert np.allclose(k_np, full["k_rot"], rtol=0, atol=1e-5), name
-    q_in, k_in = (q_np if q_rotated else q), (k_np if k_rotated else k)
+    q_in, k_in = (q_np if q_rotated else q), (k_np.astype(storage) if k_rotated else k)
     if q_rotated or k_rotated:
         out = run_attention(
             q_in, k_in, q_pos, k_pos, rotate_q=not q_rotated, rotate_k=not k_rotated, **common
@@ -695,7 +718,8 @@ def attention_case(
         "head_dim": head_dim,
         "n_vis": n_vis,
         "q": floats(q_in),
-        "k": floats(k_in),
+        "k_dtype": k_dtype,
+        **({"k": floats(k_in)} if k_dtype == "f32" else {"k_bits": ints(k_in.view(np.uint16))}),
         "q_pos": ints(q_pos),
         "k_pos": ints(k_pos),
         "rope_style": style,
@@ -761,6 +785,64 @@ def attention_cases():
             head_dim=128,
             n_vis=64,
             with_lse=True,
+            k_pos=np.arange(1, 65),
+            q_pos=np.arange(287, 294),
+        ),
+    ] + attention_16bit_key_cases()
+
+
+def attention_16bit_key_cases():
+    """Keys published as bf16 or f16, so prepare_keys widens, rotates and transposes them in one
+    pass while onnxruntime casts, rotates and multiplies in separate ops. n_vis = 37 leaves the
+    pass's 16-key tiles a remainder of 5."""
+    grouped = {"n_act": 4, "n_heads": 8, "head_dim": 64, "n_vis": 37}
+    return [
+        attention_case("bf16_keys_gqa_half_split", 221, n_kv_heads=2, k_dtype="bf16", **grouped),
+        attention_case(
+            "f16_keys_mqa_interleaved",
+            222,
+            n_kv_heads=1,
+            style="interleaved",
+            k_dtype="f16",
+            **grouped,
+        ),
+        attention_case(
+            "bf16_keys_gqa_head5_with_lse",
+            223,
+            n_kv_heads=2,
+            head=5,
+            with_lse=True,
+            k_dtype="bf16",
+            **grouped,
+        ),
+        attention_case(
+            "f16_keys_prerotated_gqa_base_500000",
+            224,
+            n_kv_heads=4,
+            k_rotated=True,
+            base=500000.0,
+            k_dtype="f16",
+            **grouped,
+        ),
+        attention_case(
+            "bf16_keys_prerotated_interleaved",
+            225,
+            n_kv_heads=2,
+            style="interleaved",
+            k_rotated=True,
+            k_dtype="bf16",
+            **grouped,
+        ),
+        attention_case(
+            "openvla_like_bf16_keys_4h_d128_64vis_with_lse",
+            226,
+            n_act=7,
+            n_heads=4,
+            n_kv_heads=4,
+            head_dim=128,
+            n_vis=64,
+            with_lse=True,
+            k_dtype="bf16",
             k_pos=np.arange(1, 65),
             q_pos=np.arange(287, 294),
         ),
