@@ -15,7 +15,9 @@ use std::sync::OnceLock;
 use ipc_schemas::*;
 use serde_json::Value;
 use vigil::kernels::attention::{prepare_keys, targeted_attention, Heads, Inputs, Scratch, Shape};
-use vigil::kernels::camera::{project, NotVisible};
+use vigil::kernels::camera::{
+    consistency, project, region_by_radius, CameraMap, ConsistencyError, NotVisible, Projection,
+};
 use vigil::kernels::decode::{chunk_motion, decode_chunk, probe_distance};
 use vigil::kernels::geometry::{add, quat_conj, quat_rotate, sub};
 use vigil::kernels::pool::mean_pool;
@@ -394,6 +396,105 @@ fn projection_matches_opencv() {
                 e["pixel"].is_null(),
                 "{name}: {err}"
             );
+        }
+    }
+}
+
+#[test]
+fn region_by_radius_matches_numpy() {
+    for c in cases("region.json") {
+        let name = &c["name"];
+        let cam = CameraInfo {
+            patch_size: u(&c["patch_size"]) as u32,
+            grid_rows: u(&c["grid_rows"]) as u32,
+            grid_cols: u(&c["grid_cols"]) as u32,
+            ..Default::default()
+        };
+        let (px, patch) = (f32s(&c["model_px"]), c["patch"].as_array().expect("patch"));
+        let p = Projection {
+            pixel: [px[0], px[1]],
+            model_px: [px[0], px[1]],
+            patch: (u(&patch[0]), u(&patch[1])),
+        };
+        let mut mask = vec![7u8; u(&c["grid_rows"]) * u(&c["grid_cols"])];
+        let n = region_by_radius(
+            &p,
+            c["radius_px"].as_f64().expect("radius") as f32,
+            &cam,
+            &mut mask,
+        );
+        let want: Vec<u8> = c["expected_mask"]
+            .as_array()
+            .expect("mask")
+            .iter()
+            .map(|m| m.as_u64().expect("0/1") as u8)
+            .collect();
+        assert_eq!(mask, want, "{name}");
+        assert_eq!(n, u(&c["expected_size"]), "{name}");
+    }
+}
+
+#[test]
+fn region_scores_match_numpy_and_scipy() {
+    for c in cases("scores.json") {
+        let name = &c["name"];
+        let cams = c["cameras"].as_array().expect("cameras");
+        let maps: Vec<Vec<f32>> = cams.iter().map(|m| f32s(&m["map"])).collect();
+        let regions: Vec<Option<Vec<u8>>> = cams
+            .iter()
+            .map(|m| {
+                m["region"].as_array().map(|r| {
+                    r.iter()
+                        .map(|x| x.as_u64().expect("mask value") as u8)
+                        .collect()
+                })
+            })
+            .collect();
+        let views: Vec<CameraMap<'_>> = cams
+            .iter()
+            .zip(&maps)
+            .zip(&regions)
+            .map(|((m, map), region)| CameraMap {
+                camera_index: u(&m["camera_index"]) as u32,
+                cols: u(&m["cols"]),
+                map,
+                region: region.as_deref(),
+            })
+            .collect();
+        let e = &c["expected"];
+        match (consistency(&views), e["error"].as_str()) {
+            (Ok(s), None) => {
+                let close = |got: f32, key: &str, tol: f64| {
+                    let w = e[key].as_f64().expect("number");
+                    assert!(
+                        (f64::from(got) - w).abs() <= tol * (1.0 + w.abs()),
+                        "{name}: {key} {got} vs {w}"
+                    );
+                };
+                // f32 running sums over up to 512 cells against float64.
+                close(s.c_t, "c_t", 1e-5);
+                close(s.lift, "lift", 1e-5);
+                close(s.entropy, "entropy", 1e-5);
+                assert_eq!(s.region_size, u(&e["region_size"]), "{name}");
+                let peak = e["peak"].as_array().expect("peak");
+                assert_eq!(
+                    (s.peak.0 as usize, s.peak.1, s.peak.2),
+                    (u(&peak[0]), u(&peak[1]), u(&peak[2])),
+                    "{name}: peak"
+                );
+            }
+            (Err(err), Some(want)) => {
+                let got = match err {
+                    ConsistencyError::TargetNotVisible => "target_not_visible",
+                    ConsistencyError::EmptyRegion => "empty_region",
+                    ConsistencyError::RegionSize(cam) => {
+                        assert_eq!(cam as usize, u(&e["camera"]), "{name}");
+                        "region_size"
+                    }
+                };
+                assert_eq!(got, want, "{name}");
+            }
+            (got, want) => panic!("{name}: got {got:?}, expected {want:?}"),
         }
     }
 }

@@ -47,6 +47,7 @@ import ml_dtypes
 import numpy as np
 import onnx
 import onnxruntime as ort
+import scipy.special
 from onnx import TensorProto, helper
 from scipy.spatial.transform import Rotation
 
@@ -1027,6 +1028,189 @@ def projection_cases():
     ]
 
 
+# ---------------------------------------------------------------- region.json, scores.json
+# Ω by radius (region.json) is a numpy transcription of camera.rs's rule: the patches whose
+# centres lie within the radius (inclusive) of the model-input point, plus the patch containing
+# it. The scores (scores.json) use outside definitions where there are any: the entropy is
+# scipy.special.entr summed (-x ln x with 0 ln 0 = 0), the peak is numpy.argmax over the cameras'
+# maps in order (the first of tied maxima); c_t and lift are the spec's sums, transcribed.
+# When scores cannot be computed, the expected error is camera.rs's (a transcription): a region
+# whose length differs from its map, then no camera seeing the target, then an empty Ω.
+
+GRID_PATCH = 14
+GRID = 16
+
+
+def radius_region(model_px, radius, patch_size=GRID_PATCH, rows=GRID, cols=GRID):
+    """Ω as a [rows, cols] 0/1 mask, and the patch (row, col) containing `model_px`."""
+    u, v = (F64(c) for c in f32(model_px))
+    centres_v, centres_u = np.meshgrid(
+        (np.arange(rows) + 0.5) * patch_size, (np.arange(cols) + 0.5) * patch_size, indexing="ij"
+    )
+    inside = (centres_u - u) ** 2 + (centres_v - v) ** 2 <= F64(F32(radius)) ** 2
+    patch = (int(v // patch_size), int(u // patch_size))
+    inside[patch] = True
+    return inside.astype(np.uint8), patch
+
+
+def region_case(name, model_px, radius):
+    mask, patch = radius_region(model_px, radius)
+    return {
+        "name": name,
+        "model_px": floats(model_px),
+        "patch": list(patch),
+        "radius_px": float(F32(radius)),
+        "patch_size": GRID_PATCH,
+        "grid_rows": GRID,
+        "grid_cols": GRID,
+        "expected_mask": ints(mask),
+        "expected_size": int(mask.sum()),
+    }
+
+
+def region_cases():
+    return [
+        region_case("radius_0_containing_patch_only", [100.3, 60.7], 0.0),
+        # Centres at (49, 49) and (63, 49) are exactly 7 px from (56, 49): the rule is inclusive.
+        region_case("radius_exactly_to_centres_inclusive", [56.0, 49.0], 7.0),
+        region_case("radius_20_interior", [100.3, 60.7], 20.0),
+        region_case("radius_30_clipped_at_corner", [3.2, 218.9], 30.0),
+        # A point at a patch corner with a small radius reaches no centre but its own patch's.
+        region_case("radius_2_point_at_patch_corner", [42.01, 84.01], 2.0),
+        region_case("radius_covers_whole_grid", [112.0, 112.0], 400.0),
+    ]
+
+
+def camera_map(camera_index, rows, cols, values, region=None):
+    values = f32(values).reshape(rows * cols)
+    return {
+        "camera_index": camera_index,
+        "rows": rows,
+        "cols": cols,
+        "map": values,
+        "region": None if region is None else np.asarray(region, dtype=np.uint8).ravel(),
+    }
+
+
+def scores_reference(cameras):
+    maps = [c["map"].astype(F64) for c in cameras]
+    n_vis = sum(len(m) for m in maps)
+    for c in cameras:
+        if c["region"] is not None and len(c["region"]) != len(c["map"]):
+            return {"error": "region_size", "camera": c["camera_index"]}
+    seen = [c for c in cameras if c["region"] is not None]
+    if not seen:
+        return {"error": "target_not_visible"}
+    omega = sum(int(np.count_nonzero(c["region"])) for c in seen)
+    if omega == 0:
+        return {"error": "empty_region"}
+    c_t = sum(c["map"].astype(F64)[c["region"] != 0].sum() for c in seen)
+    flat = np.concatenate(maps)
+    at = int(np.argmax(flat))
+    starts = np.cumsum([0] + [len(m) for m in maps])
+    k = int(np.searchsorted(starts, at, side="right")) - 1
+    row, col = divmod(at - int(starts[k]), cameras[k]["cols"])
+    return {
+        "c_t": float(F32(c_t)),
+        "lift": float(F32(c_t / (omega / n_vis))),
+        "region_size": omega,
+        "peak": [cameras[k]["camera_index"], row, col],
+        "entropy": float(F32(scipy.special.entr(flat).sum())),
+    }
+
+
+def scores_case(name, cameras):
+    expected = scores_reference(cameras)
+    return {
+        "name": name,
+        "cameras": [
+            {
+                "camera_index": c["camera_index"],
+                "rows": c["rows"],
+                "cols": c["cols"],
+                "map": floats(c["map"]),
+                "region": None if c["region"] is None else ints(c["region"]),
+            }
+            for c in cameras
+        ],
+        "expected": expected,
+    }
+
+
+def attention_like(rng, sizes, concentration=0.3):
+    """Maps for cameras of `sizes` patches that together sum to 1, peaky like attention."""
+    m = rng.gamma(concentration, 1.0, sum(sizes))
+    return np.split(f32(m / m.sum()), np.cumsum(sizes)[:-1])
+
+
+def scores_cases():
+    rng = np.random.default_rng(501)
+    ring, _ = radius_region([100.3, 60.7], 20.0)
+    corner, _ = radius_region([3.2, 218.9], 30.0)
+    small, _ = radius_region([30.0, 30.0], 10.0, rows=8, cols=8)
+    n = GRID * GRID
+
+    one = attention_like(rng, [n])[0]
+    two = attention_like(rng, [n, 64])
+    blind = attention_like(rng, [n, n])
+    blind[1][37] = 2 * blind[0].max()  # the peak sits in the camera that does not see the target
+    blind = [b / sum(x.sum() for x in blind) for b in blind]
+
+    tied = f32(np.full(n, 0.5 / n))
+    tied_other = tied.copy()
+    tied[[40, 7]] = tied_other[0] = 4.0 / n  # ties within camera 0 (cells 7, 40), then camera 1
+    tied_sum = tied.sum() + tied_other.sum()
+    tied, tied_other = tied / tied_sum, tied_other / tied_sum
+
+    sparse = np.zeros(n)
+    sparse[[3, 77, 150, 151, 255]] = [0.1, 0.2, 0.3, 0.15, 0.25]
+    mask_255 = np.zeros((GRID, GRID))
+    mask_255[5:9, 2:12] = 255  # a target mask from `context`: any non-zero value is in Ω
+    mask_255[9, 4] = 1
+
+    return [
+        scores_case("one_camera_radius_region", [camera_map(0, GRID, GRID, one, ring)]),
+        scores_case(
+            "two_cameras_both_see_target_16x16_and_8x8",
+            [camera_map(0, GRID, GRID, two[0], corner), camera_map(1, 8, 8, two[1], small)],
+        ),
+        scores_case(
+            "second_camera_blind_holds_the_peak_indices_1_0",
+            [camera_map(1, GRID, GRID, blind[0], ring), camera_map(0, GRID, GRID, blind[1])],
+        ),
+        scores_case(
+            "uniform_map_ties_everywhere_lift_1",
+            [
+                camera_map(0, GRID, GRID, np.full(n, 0.5 / n), ring),
+                camera_map(1, GRID, GRID, np.full(n, 0.5 / n), corner),
+            ],
+        ),
+        scores_case(
+            "tied_maxima_first_in_camera_then_row_major",
+            [camera_map(0, GRID, GRID, tied, ring), camera_map(1, GRID, GRID, tied_other, ring)],
+        ),
+        scores_case(
+            "zero_mass_cells_and_no_mass_in_region",
+            [camera_map(0, GRID, GRID, sparse, radius_region([200.0, 20.0], 15.0)[0])],
+        ),
+        scores_case(
+            "all_mass_in_region_lift_n_vis_over_omega",
+            [camera_map(0, GRID, GRID, np.where(ring == 1, 1.0 / ring.sum(), 0.0), ring)],
+        ),
+        scores_case("target_mask_values_255", [camera_map(0, GRID, GRID, one, mask_255)]),
+        scores_case("all_zero_map", [camera_map(0, GRID, GRID, np.zeros(n), ring)]),
+        scores_case(
+            "error_no_camera_sees_target",
+            [camera_map(0, GRID, GRID, np.full(n, 1.0 / n)), camera_map(1, 8, 8, np.zeros(64))],
+        ),
+        scores_case("error_empty_region", [camera_map(0, GRID, GRID, one, np.zeros(n))]),
+        scores_case(
+            "error_region_size_mismatch_camera_1",
+            [camera_map(0, GRID, GRID, one, ring), camera_map(1, 8, 8, two[1], ring)],
+        ),
+    ]
+
+
 # ---------------------------------------------------------------- main
 
 
@@ -1042,6 +1226,8 @@ def main(argv):
         "rope.json": rope_cases(),
         "attention.json": attention_cases(),
         "projection.json": projection_cases(),
+        "region.json": region_cases(),
+        "scores.json": scores_cases(),
     }
     for file_name, cases in files.items():
         write_cases(out_dir / file_name, cases)
