@@ -1,12 +1,15 @@
-//! The kernels against outside implementations: numpy (pooling, LIBERO decoding), ONNX Runtime
-//! running an opset-23 `RotaryEmbedding` + `MatMul` + `Softmax` graph (attention), and
-//! `cv2.projectPoints` (projection). `tools/python/refs/kernel_refs.py` writes the cases; this
-//! test runs it with the project's venv (`scripts/setup.sh`) and compares.
+//! The kernels against the reference cases of `tools/python/refs/kernel_refs.py`, which says per
+//! file which references are outside implementations (scipy's `Rotation` for frames, an ONNX
+//! Runtime `Cast` + `RotaryEmbedding` + `MatMul` + `Softmax` graph with transformers' RoPE
+//! schedule, `cv2.projectPoints`, numpy/ml_dtypes, scipy's entropy) and which transcribe the
+//! spec (decoding, Ω, c_t, lift). This test runs the script with the project's venv
+//! (`scripts/setup.sh`) and compares.
 //!
-//! Tolerances: pooling 1e-5 relative (f32 accumulation against f64); decoding 1e-6 absolute and
-//! distances 1e-5 relative; attention maps 2e-6 absolute and vision share 1e-5 (ONNX Runtime
-//! computes in f32 too); RoPE is checked through the maps; projection 2e-3 px (f32 against
-//! OpenCV's f64).
+//! Tolerances: frames 2e-6 relative; pooling 1e-5 relative (f32 accumulation against f64);
+//! decoding 1e-6 absolute and distances 1e-5 relative; RoPE 1e-6 relative (both sides rotate in
+//! f32 from f32 tables); attention maps 2e-6 absolute and vision share 1e-5 (ONNX Runtime
+//! computes in f32 too); projection 2e-3 px (f32 against OpenCV's f64); scores 1e-5 relative,
+//! masks and peaks exact.
 
 use std::path::PathBuf;
 use std::process::Command;

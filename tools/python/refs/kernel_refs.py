@@ -1,22 +1,42 @@
-"""Reference cases for vigil's numerical kernels, computed by outside implementations.
+"""Reference cases for vigil's numerical kernels, from outside implementations where one exists.
 
     python tools/python/refs/kernel_refs.py OUTDIR
 
-writes four JSON files, each `{"cases": [...]}`, that the Rust kernel tests read and compare
-against:
+writes eight JSON files, each `{"cases": [...]}`, that tests/kernel_refs.rs reads and compares
+against the Rust kernels. Per file, which references are independent (an outside library
+computes them) and which transcribe the spec (DESIGN §3.1-3.2 in numpy, written apart from the
+Rust code but by us, so a misreading of the spec shared by both would not show):
 
-- `pool.json`: mean pooling of rows [start, end) of an f32/f16/bf16 tensor. The tensor is stored
-  as raw element bit patterns, made by numpy (f16) and ml_dtypes (bf16, round-to-nearest-even
-  from f32); the mean is numpy's float64 `mean`.
-- `decode.json`: OpenVLA/LIBERO action de-normalisation, the gripper-close test over the
-  executed rows, the net base-frame translation, and the probe distance. This is a plain
-  float64 numpy transcription of the spec, written apart from the Rust code.
-- `attention.json`: targeted action-to-vision attention maps and vision shares. RoPE, the
-  GQA/MQA head sharing, the scores and the softmax run in an ONNX graph executed by
-  onnxruntime (opset 23 `RotaryEmbedding`, `MatMul`, `Softmax`); numpy only averages the
-  result. Pre-rotated inputs are rotated by a numpy RoPE that is checked against the ONNX op.
-- `projection.json`: camera projection of a base-frame point with lens distortion by
-  `cv2.projectPoints`, then the image-to-model-input affine and the patch index.
+- `frames.json` (geometry.rs): vectors and points moved by xyzw-quaternion poses: R v, R^-1 v,
+  T_base<-frame p and its inverse. Independent: scipy's `Rotation`.
+- `pool.json` (pool.rs): the mean of rows [start, end) of an f32/f16/bf16 tensor stored as raw
+  bit patterns. Independent: numpy (f16) and ml_dtypes (bf16, round-to-nearest-even from f32)
+  make the stored values; the mean is numpy's float64 `mean`.
+- `decode.json` (decode.rs): OpenVLA/LIBERO action de-normalisation, the gripper-close test over
+  the executed rows, the net base-frame translation and the probe distance. Transcribed: the
+  de-normalisation, the gripper test and the phase-dependent distance (no package implements
+  them). Independent: EE-frame deltas are rotated into the base frame by scipy's `Rotation`.
+- `rope.json` (rope.rs): heads rotated at positions up to 16383, both styles. Independent: the
+  rotation is onnxruntime's opset-23 `RotaryEmbedding`; its cos/sin caches, an input the op
+  cannot build itself, follow HuggingFace transformers' default RoPE schedule, recomputed in
+  numpy from transformers' code (not from our spec; see the RoPE section below).
+- `attention.json` (attention.rs, scores.rs): targeted action-to-vision maps and vision shares,
+  keys published as f32, f16 or bf16. Independent: the key `Cast` to float, RoPE, the GQA/MQA
+  head gather, the scores and the softmax run in an onnxruntime graph (`Cast`,
+  `RotaryEmbedding`, `Gather`, `MatMul`, `Softmax`) with the schedule of rope.json; pre-rotated
+  inputs are rotated by transformers' Llama/GPT-J rotation recomputed in numpy and checked
+  against the ONNX op. Transcribed: the mean over heads and queries, and the vision share from
+  a given log-sum-exp.
+- `projection.json` (camera.rs `project`): a base-frame point through the camera pose, pinhole
+  and lens distortion to a pixel, the model-input affine and the patch. Independent:
+  `cv2.projectPoints`, with T_cam<-base from scipy's `Rotation`. Transcribed: the affine, the
+  in-image test and the patch index.
+- `region.json` (camera.rs `region_by_radius`): the region Ω by radius. Transcribed.
+- `scores.json` (camera.rs `consistency`): c_t, lift, |Ω|, the peak and the entropy of M_t on
+  maps with known regions over one or two cameras, with ties, zero-mass cells and the error
+  cases. Independent: the entropy (scipy.special.entr summed, 0 ln 0 = 0) and the peak's tie
+  rule (numpy.argmax, the first maximum in camera then row-major order). Transcribed: c_t, lift
+  and |Ω| (sums the spec defines), and which error is raised when scores cannot be computed.
 
 Conventions shared by every file: arrays are flattened row-major; a float is written as the
 Python float of a float32 value (so it parses back to that float32 exactly); every expected
@@ -26,12 +46,16 @@ float32. All randomness comes from `numpy.random.default_rng` with fixed seeds, 
 byte-for-byte deterministic.
 
 Choices where the kernel spec leaves room:
-- decode and projection cases keep their expected values in a nested `"expected"` object; pool
-  has an `"expected"` list; attention has top-level `expected_map` / `expected_vision_share`.
+- frames, decode, projection and scores cases keep their expected values in a nested
+  `"expected"` object; pool and rope have an `"expected"` list; attention has top-level
+  `expected_map` / `expected_vision_share`, and its keys as `k` (f32 values) or `k_bits` (f16 or
+  bf16 bit patterns) by `k_dtype`; region has `expected_mask` / `expected_size`.
 - decode: the translation/rotation scales apply to every delta dim, de-normalised or passed
   through; the gripper test uses the gripper value after the mask (never scaled), and a value
-  exactly at the threshold is open; quaternions are normalised before use; a probe distance to
-  a ray pointing away is the JSON string "inf".
+  exactly at the threshold is open; a probe distance to a ray pointing away is the JSON string
+  "inf".
+- quaternions: the contract promises unit quaternions and the kernels do not normalise; scipy
+  does, so every case's quaternion is unit up to its float32 rounding.
 - projection: a pixel is in the image when 0 <= u < width and 0 <= v < height (the same
   half-open test for the model input), consistent with patch = floor(coordinate / patch_size);
   `pixel` and `model_px` are null only behind the camera, `patch` whenever not visible.
