@@ -216,7 +216,11 @@ fn simulate(a: &Args) -> Result<Value, Failure> {
     record_args.extend(base.iter().cloned());
     let (mut record, mut record_out) = spawn(&record_args)?;
     events(&mut record_out, "recording")?;
-    let mut sim_args: Vec<String> = ["sim", "--hz", "50"].map(String::from).to_vec();
+    // The recorder subscribes within a discovery round of the sim's services appearing; the
+    // sim waits for it, so the log holds every step from the first.
+    let mut sim_args: Vec<String> = ["sim", "--hz", "50", "--wait-for", "vigil-record"]
+        .map(String::from)
+        .to_vec();
     sim_args.extend(base.iter().cloned());
     sim_args.extend([
         "--profile".into(),

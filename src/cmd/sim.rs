@@ -19,6 +19,7 @@ use ipc_schemas::*;
 use serde_json::json;
 use vigil::clock::monotonic_ns;
 use vigil::diag::Level;
+use vigil::ipc::tap::AnyPublisher;
 use vigil::ipc::{create_node, IpcEnv, SignalPublisher, SignalSubscriber};
 use vigil::policy::Policy;
 use vigil::sim::difficulty::FROZEN;
@@ -67,6 +68,14 @@ pub struct Args {
     /// full (every token, so per-role means can be taken).
     #[arg(long, value_enum, default_value = "pooled")]
     pub hidden: HiddenMode,
+    /// Before the first frame, wait until every service this process publishes has a
+    /// subscriber port of this name (repeatable; `vigil-record` is the recorder's), so the
+    /// start of the run reaches it: iceoryx2 connects lazily and loses frames sent earlier.
+    #[arg(long = "wait-for")]
+    pub wait_for: Vec<String>,
+    /// Seconds to wait for the --wait-for subscribers before giving up (exit 1).
+    #[arg(long, default_value_t = 30.0, value_parser = super::seconds)]
+    pub wait_timeout: f64,
 }
 
 /// What `hidden` frames carry.
@@ -136,6 +145,42 @@ fn open_ports(a: &Args, node: &Node<ipc::Service>, gen: &Generator) -> Result<Po
         )?);
     }
     Ok(ports)
+}
+
+impl Ports {
+    /// Every publisher, type-erased.
+    fn publishers(&self) -> Vec<&dyn AnyPublisher> {
+        let mut all: Vec<&dyn AnyPublisher> = Vec::new();
+        all.extend(self.hidden.iter().map(|p| p as &dyn AnyPublisher));
+        all.extend(self.k_vis.iter().map(|p| p as &dyn AnyPublisher));
+        all.extend(self.q_act.iter().map(|p| p as &dyn AnyPublisher));
+        all.extend([
+            &self.action as &dyn AnyPublisher,
+            &self.truth,
+            &self.context,
+        ]);
+        all
+    }
+}
+
+/// Waits for the `--wait-for` subscribers on every publisher in `ports`, then reports it.
+fn wait_for_subscribers(
+    a: &Args,
+    node: &Node<ipc::Service>,
+    ports: &[&dyn AnyPublisher],
+) -> Result<(), Failure> {
+    if a.wait_for.is_empty() {
+        return Ok(());
+    }
+    let timeout = Duration::from_secs_f64(a.wait_timeout);
+    let started = std::time::Instant::now();
+    for p in ports {
+        let left = timeout.saturating_sub(started.elapsed());
+        p.wait_for_subscribers(node, &a.wait_for, left)
+            .map_err(anyhow::Error::from)?;
+    }
+    emit(&json!({"event": "subscribers", "names": a.wait_for, "waited_ms": started.elapsed().as_millis() as u64}));
+    Ok(())
 }
 
 /// Sends with `t_publish_ns` stamped now.
@@ -270,6 +315,9 @@ fn run_vla(
     )?;
     let episodes =
         SignalPublisher::<EpisodeHeader>::open(node, &name(a, None, Signal::Episode, None)?, 0)?;
+    let mut all = ports.publishers();
+    all.extend([&robot as &dyn AnyPublisher, &episodes]);
+    wait_for_subscribers(a, node, &all)?;
     emit(&json!({"event": "ready", "profile": gen.profile.name, "source": gen.source().as_str()}));
     let period = Duration::from_secs_f64(1.0 / a.hz);
     let (mut steps, mut reruns, mut successes) = (0u64, 0u64, 0u64);
@@ -328,6 +376,7 @@ fn run_strong(
     )?;
     let episodes =
         SignalSubscriber::<EpisodeHeader>::open(node, &name(a, None, Signal::Episode, None)?)?;
+    wait_for_subscribers(a, node, &ports.publishers())?;
     emit(&json!({"event": "ready", "profile": gen.profile.name, "source": gen.source().as_str()}));
     let mut ep = Episode::draw(a.seed, 0, true, &gen.difficulty, &gen.violations);
     let mut world = World::start(&ep);

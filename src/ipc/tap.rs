@@ -12,7 +12,7 @@ use ipc_schemas::*;
 use serde::{Deserialize, Serialize};
 
 use crate::ipc::ports::{
-    PortError, ReceiveError, SendError, SignalPublisher, SignalSubscriber, Wakeups,
+    PortError, ReceiveError, SendError, SignalPublisher, SignalSubscriber, WaitError, Wakeups,
 };
 
 /// A frame as printed by the tools: one JSON object per line.
@@ -67,6 +67,13 @@ pub trait AnyPublisher {
     fn service(&self) -> &str;
     /// Sends raw header bytes (exactly the header's size, sent as they are) and payload.
     fn send_raw(&self, header: &[u8], payload: &[u8]) -> Result<usize, TapError>;
+    /// See [`SignalPublisher::wait_for_subscribers`].
+    fn wait_for_subscribers(
+        &self,
+        node: &Node<ipc::Service>,
+        names: &[String],
+        timeout: core::time::Duration,
+    ) -> Result<(), WaitError>;
 }
 
 /// A subscriber of some signal, header type erased.
@@ -108,6 +115,14 @@ impl<H: SignalHeader> AnyPublisher for SignalPublisher<H> {
             got: header.len(),
         })?;
         Ok(self.send_verbatim(&h, payload)?)
+    }
+    fn wait_for_subscribers(
+        &self,
+        node: &Node<ipc::Service>,
+        names: &[String],
+        timeout: core::time::Duration,
+    ) -> Result<(), WaitError> {
+        SignalPublisher::wait_for_subscribers(self, node, names, timeout)
     }
 }
 
