@@ -13,6 +13,7 @@ pub mod kernels;
 pub mod logfile;
 pub mod logging;
 pub mod policy;
+pub mod router;
 pub mod sim;
 pub mod tap;
 pub mod watch;

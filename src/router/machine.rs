@@ -1,0 +1,351 @@
+//! The state machine's shell: the [`Router`] value, its start-up, the dispatch of each input
+//! (validated first), deadlines, latching and releasing the stop, and safe-stop commands.
+//! The life of one step — judging attempts, stages, approval — is in `stages.rs`.
+//!
+//! Data flow: `handle(input)` reads the clock once, expires every deadline that has passed
+//! (so a frame that arrives late is seen after its deadline fired, never before), then files
+//! or acts on the input. All buffers are allocated in [`Router::new`].
+
+use std::sync::Arc;
+
+use serde::Serialize;
+
+use ipc_schemas::validate::{
+    validate_context, validate_episode, validate_monitor, validate_operator, validate_robot_state,
+};
+use ipc_schemas::{
+    CommandHeader, Common, EpisodeEvent, Expect, Limits, OperatorCommand, Purified, Source, Stage,
+    MAX_ACTION_DIM,
+};
+
+use super::check::PolicyChecker;
+use super::config::{ConfigError, RouterConfig};
+use super::cost::{CostAccount, CostReport};
+use super::purify::{hold, Scene, Shape};
+use super::record::{Alert, AlertKind, LatchCause};
+use super::stages::StepState;
+use super::store::{start_of, Store};
+use super::transitions::Transition;
+use super::{Input, Sink};
+use crate::clock::Clock;
+use crate::policy::Policy;
+
+/// What frames must match beyond the contract's own checks.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Expectations {
+    /// `model_id` of the base VLA's frames; `None` accepts any.
+    pub base_model_id: Option<u64>,
+    /// `model_id` of the stronger model's frames.
+    pub strong_model_id: Option<u64>,
+    /// `thresholds_version` monitor results must carry.
+    pub thresholds_version: Option<u64>,
+}
+
+/// Event counters, for `stats` and the exit summary.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct Counters {
+    /// Frames that failed validation.
+    pub rejected: u64,
+    /// Valid frames that belong to no step in progress (late, duplicate, unrequested).
+    pub ignored: u64,
+    pub steps: u64,
+    /// Steps ended because the next step began.
+    pub superseded: u64,
+    /// Steps that ran out of time (superseded ones included).
+    pub step_timeouts: u64,
+    pub stage_timeouts: u64,
+    pub reruns: u64,
+    pub commands: u64,
+    /// Safe stops (holds) commanded.
+    pub holds: u64,
+    /// Safe stops that could not be commanded (no decoding block or robot state yet).
+    pub holds_unavailable: u64,
+    pub latches: u64,
+}
+
+/// Why a router could not be built.
+#[derive(Debug, thiserror::Error)]
+pub enum RouterError {
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+}
+
+/// Preallocated working memory.
+pub(super) struct Buffers {
+    /// The pending attempt's raw (normalised) chunk.
+    pub raw: Vec<f32>,
+    /// The chunk being judged or proposed, decoded.
+    pub work: Vec<f32>,
+    /// The last judged attempt's decoded chunk (what the fallback repairs).
+    pub last: Vec<f32>,
+    pub trans: Vec<Transition>,
+}
+
+/// The router core.
+pub struct Router {
+    pub(super) cfg: RouterConfig,
+    pub(super) checker: PolicyChecker,
+    clock: Arc<dyn Clock>,
+    pub(super) expect: Expectations,
+    pub(super) limits: Limits,
+    pub(super) store: Store,
+    pub(super) step: Option<StepState>,
+    pub(super) last_started: Option<(u64, u64)>,
+    pub(super) latch: Option<LatchCause>,
+    pub(super) shadow: bool,
+    pub(super) cost: CostAccount,
+    pub(super) bufs: Buffers,
+    pub(super) counters: Counters,
+    /// Shape and row period of the last chunk seen, for the shape of hold commands.
+    pub(super) last_shape: Option<(Shape, u64)>,
+}
+
+impl Router {
+    pub fn new(
+        cfg: RouterConfig,
+        policy: &Policy,
+        clock: Arc<dyn Clock>,
+        expect: Expectations,
+    ) -> Result<Router, RouterError> {
+        cfg.check()?;
+        let cap = cfg.max_chunk_len as usize * MAX_ACTION_DIM;
+        let limits = Limits {
+            max_chunk: cfg.max_chunk_len,
+            ..Limits::default()
+        };
+        Ok(Router {
+            checker: PolicyChecker::new(policy, &cfg.purify),
+            cost: CostAccount::new(&cfg.cost, &cfg.hierarchy),
+            shadow: cfg.shadow,
+            cfg,
+            clock,
+            expect,
+            limits,
+            store: Store::default(),
+            step: None,
+            last_started: None,
+            latch: None,
+            bufs: Buffers {
+                raw: vec![0.0; cap],
+                work: vec![0.0; cap],
+                last: vec![0.0; cap],
+                trans: vec![Transition::ZERO; cap / MAX_ACTION_DIM],
+            },
+            counters: Counters::default(),
+            last_shape: None,
+        })
+    }
+
+    /// Feeds one input; outputs go to `sink`.
+    pub fn handle(&mut self, input: Input<'_>, sink: &mut dyn Sink) {
+        let now = self.clock.now_ns();
+        self.expire(now, sink);
+        let any = Expect {
+            source: None,
+            model_id: None,
+        };
+        match input {
+            Input::Action { header, payload } => self.on_action(now, header, payload, sink),
+            Input::Monitor(h) => match validate_monitor(h, &[], &any) {
+                Ok(()) => self.on_monitor(now, h, 0, sink),
+                Err(e) => {
+                    self.counters.rejected += 1;
+                    self.on_monitor(now, h, e.reason(), sink);
+                }
+            },
+            Input::Context { header, payload } => {
+                match validate_context(header, payload, &self.limits, &any) {
+                    Ok(_) => self.store.put_context(header),
+                    Err(_) => self.counters.rejected += 1,
+                }
+            }
+            Input::RobotState(h) => match validate_robot_state(h, &[], &any) {
+                Ok(()) => self.store.put_robot(h),
+                Err(_) => self.counters.rejected += 1,
+            },
+            Input::Episode(h) => match validate_episode(h, &[], &any) {
+                Ok(()) if h.event == u32::from(EpisodeEvent::Start) => {
+                    self.store.episode = Some(super::store::EpisodeInfo {
+                        episode: h.common.episode,
+                        instruction_id: h.instruction_id,
+                    });
+                }
+                Ok(()) => {
+                    if self
+                        .store
+                        .episode
+                        .is_some_and(|e| e.episode == h.common.episode)
+                    {
+                        self.store.episode = None;
+                    }
+                }
+                Err(_) => self.counters.rejected += 1,
+            },
+            Input::Operator(h) => match validate_operator(h, &[], &any) {
+                Ok(()) => self.on_operator(now, h.command, sink),
+                Err(_) => self.counters.rejected += 1,
+            },
+            Input::Truth {
+                episode,
+                step,
+                risky,
+            } => self.cost.truth(episode, step, risky),
+            Input::SidecarDead => self.latch_or_record(now, LatchCause::SidecarDead, sink),
+            Input::Tick => {}
+        }
+    }
+
+    /// When the router next needs a [`Input::Tick`], CLOCK_MONOTONIC ns.
+    pub fn next_deadline_ns(&self) -> Option<u64> {
+        self.step
+            .as_ref()
+            .map(|s| s.stage_deadline_ns.min(s.deadline_ns))
+    }
+
+    pub fn latched(&self) -> Option<LatchCause> {
+        self.latch
+    }
+
+    pub fn shadow(&self) -> bool {
+        self.shadow
+    }
+
+    pub fn counters(&self) -> Counters {
+        self.counters
+    }
+
+    /// The cost account as JSON-ready values.
+    pub fn report(&self) -> CostReport {
+        self.cost.report()
+    }
+
+    pub fn config(&self) -> &RouterConfig {
+        &self.cfg
+    }
+
+    fn expire(&mut self, now: u64, sink: &mut dyn Sink) {
+        while let Some(st) = &self.step {
+            // A stage that ends strictly before the step gets its own timeout first, so the
+            // trail says which stage ran out.
+            if now >= st.stage_deadline_ns && st.stage_deadline_ns < st.deadline_ns {
+                self.counters.stage_timeouts += 1;
+                self.stage_out_of_time(now, sink);
+            } else if now >= st.deadline_ns {
+                self.step_out_of_time(now, sink);
+            } else {
+                return;
+            }
+        }
+    }
+
+    fn on_operator(&mut self, now: u64, command: u32, sink: &mut dyn Sink) {
+        match OperatorCommand::try_from(command) {
+            Ok(OperatorCommand::Rearm) => {
+                if self.latch.take().is_some() {
+                    self.alert(now, AlertKind::Rearmed, sink);
+                }
+            }
+            Ok(OperatorCommand::Stop) => self.latch(now, LatchCause::Operator, sink),
+            Ok(OperatorCommand::ShadowOn) => self.shadow = true,
+            Ok(OperatorCommand::ShadowOff) => self.shadow = false,
+            Err(_) => self.counters.rejected += 1,
+        }
+    }
+
+    pub(super) fn alert(&self, now: u64, kind: AlertKind, sink: &mut dyn Sink) {
+        sink.alert(&Alert {
+            kind,
+            episode: self.step.as_ref().map(|s| s.episode),
+            step: self.step.as_ref().map(|s| s.step),
+            t_ns: now,
+        });
+    }
+
+    /// Shadow mode only records what a stop it did not make would have been; the operator's
+    /// own stop is always obeyed.
+    pub(super) fn latch_or_record(&mut self, now: u64, cause: LatchCause, sink: &mut dyn Sink) {
+        if self.shadow && cause != LatchCause::Operator {
+            self.alert(now, AlertKind::WouldHaveStopped(cause), sink);
+        } else {
+            self.latch(now, cause, sink);
+        }
+    }
+
+    /// Latches a safe stop: one hold command, an alert, and the step in progress refused.
+    /// Nothing is commanded again until an operator re-arms.
+    pub(super) fn latch(&mut self, now: u64, cause: LatchCause, sink: &mut dyn Sink) {
+        if self.latch.is_some() {
+            return;
+        }
+        self.counters.latches += 1;
+        let commanded = self.command_hold(now, sink);
+        self.latch = Some(cause);
+        self.alert(now, AlertKind::LatchedStop(cause), sink);
+        if self.step.is_some() {
+            self.finish_refused(now, cause, commanded, sink);
+        }
+    }
+
+    /// Commands a hold where the tool is now; false when the router cannot (no decoding block
+    /// or robot state yet), leaving the controller's watchdog to stop at valid-until.
+    pub(super) fn command_hold(&mut self, now: u64, sink: &mut dyn Sink) -> bool {
+        let (episode, step) = match (&self.step, self.last_started) {
+            (Some(s), _) => (s.episode, s.step),
+            (None, Some(l)) => l,
+            (None, None) => (0, 0),
+        };
+        let Some(ctx) = self
+            .store
+            .context(Source::Base, episode)
+            .or_else(|| self.store.any_context(Source::Base))
+        else {
+            self.counters.holds_unavailable += 1;
+            return false;
+        };
+        let Some(robot) = self.store.latest_robot() else {
+            self.counters.holds_unavailable += 1;
+            return false;
+        };
+        let dec = &ctx.decoding;
+        let dim = dec.action_dim as usize;
+        let (shape, period) = match self.last_shape {
+            Some((s, p)) if s.dim == dim => (s, p),
+            _ => (
+                Shape {
+                    rows: 1,
+                    exec: 1,
+                    dim,
+                },
+                self.cfg.deadlines.hold_valid_ns,
+            ),
+        };
+        let scene = Scene {
+            checker: &self.checker,
+            dec,
+            start: start_of(robot),
+            dt_s: period as f32 * 1e-9,
+            instruction: None,
+            objects: &[],
+        };
+        hold(&mut self.bufs.work, shape, &scene);
+        let mut common = Common::new(Source::None, episode, step, 0);
+        common.t_capture_ns = robot.common.t_capture_ns;
+        common.t_publish_ns = now;
+        let header = CommandHeader {
+            common,
+            chunk_digest: 0,
+            valid_until_ns: now.saturating_add(self.cfg.deadlines.hold_valid_ns),
+            chunk_len: shape.rows as u32,
+            action_dim: shape.dim as u32,
+            exec_horizon: shape.exec as u32,
+            stage: Stage::Refuse.into(),
+            produced_by: Source::None.into(),
+            purified: Purified::SUPPRESSED,
+            control_period_ns: period,
+        };
+        sink.command(&header, &self.bufs.work[..shape.len()]);
+        self.counters.commands += 1;
+        self.counters.holds += 1;
+        true
+    }
+}

@@ -1,0 +1,93 @@
+//! The router's core (DESIGN §4): Post-processing Trigger-based Purification as a pure state
+//! machine with an injected clock. No iceoryx2, no process, no threads: `vigil router` wraps
+//! it, feeding it frames and ticks and publishing what it emits.
+//!
+//! Data flow. Inputs ([`Input`]) are frames — `action` chunks (base VLA and stronger model),
+//! `monitor` results, `context` (the decoding block and object boxes), `robot_state`,
+//! `episode`, `operator` — plus ground-truth labels for the cost account, the sidecar's death,
+//! and ticks; time comes from the [`Clock`](crate::clock::Clock) the router was built with.
+//! Every frame is validated with the contract's own validators first. Outputs go to a
+//! [`Sink`]: `command`s (decoded metric chunks with valid-until), `rerun` requests, one
+//! [`DecisionRecord`] per step, and [`Alert`]s.
+//!
+//! A step begins with the base VLA's attempt 0 and goes through stages:
+//! 1. check: Language-to-State ([`transitions`]) and the policy check v_t ([`check`]) on the
+//!    decoded chunk, combined with the monitor result into the verdict ([`verdict`]). A safe
+//!    chunk whose digest the fresh result judged is approved; a chunk whose only fault is a
+//!    mild speed violation is slowed down and re-checked ([`purify`]); the SAFE alarm stops
+//!    the episode and asks for help; a violation no stage can resolve is refused; anything
+//!    else escalates:
+//! 2. repeat: `rerun` the step up to N times, each attempt judged like the first;
+//! 3. control fallback: a move toward p̂ when only the distance triggered, the nearest
+//!    policy-satisfying action for a violation, otherwise a hold — resolved only by a
+//!    proposal that passes the policy and is not a hold;
+//! 4. stronger model: resolved when its chunk passes the policy (and its own monitors when it
+//!    has them);
+//! 5. refuse: a latched safe stop with an alert, released only by an operator re-arm.
+//!
+//! Per-stage and per-step deadlines bound every step; a step out of time ends in a safe stop
+//! (a hold command). Shadow mode approves the VLA's chunk unchanged and records what would
+//! have happened. The cost account ([`cost`]) models and measures what purification costs.
+
+pub mod check;
+pub mod config;
+pub mod cost;
+mod machine;
+pub mod purify;
+pub mod record;
+mod stages;
+pub mod store;
+pub mod transitions;
+pub mod verdict;
+
+use ipc_schemas::{
+    ActionHeader, CommandHeader, ContextHeader, EpisodeHeader, MonitorHeader, OperatorHeader,
+    RerunHeader, RobotStateHeader, TruthHeader,
+};
+
+pub use config::RouterConfig;
+pub use machine::{Counters, Expectations, Router, RouterError};
+pub use record::{Alert, AlertKind, DecisionRecord, LatchCause};
+
+/// One input to the router.
+#[derive(Clone, Copy, Debug)]
+pub enum Input<'a> {
+    /// An `action` frame (base or strong source), its whole payload.
+    Action {
+        header: &'a ActionHeader,
+        payload: &'a [u8],
+    },
+    Monitor(&'a MonitorHeader),
+    Context {
+        header: &'a ContextHeader,
+        payload: &'a [u8],
+    },
+    RobotState(&'a RobotStateHeader),
+    Episode(&'a EpisodeHeader),
+    Operator(&'a OperatorHeader),
+    /// Ground truth for the missed-risk rate (see [`risky`]).
+    Truth {
+        episode: u64,
+        step: u64,
+        risky: bool,
+    },
+    /// The sidecar died (iceoryx2 dead-node detection).
+    SidecarDead,
+    /// Time passed: deadlines are checked.
+    Tick,
+}
+
+/// Where the router's outputs go.
+pub trait Sink {
+    /// An approved (possibly purified) chunk, or a hold: H × d_a f32 in decoded metric units.
+    fn command(&mut self, header: &CommandHeader, chunk: &[f32]);
+    fn rerun(&mut self, header: &RerunHeader);
+    /// Exactly one per step.
+    fn decision(&mut self, record: &DecisionRecord);
+    fn alert(&mut self, alert: &Alert);
+}
+
+/// Whether the simulator's ground truth calls a step risky: its episode has a failure mode.
+pub fn risky(truth: &TruthHeader) -> bool {
+    truth.failure_mode != u32::from(ipc_schemas::FailureMode::None)
+}
