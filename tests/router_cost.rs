@@ -1,0 +1,206 @@
+//! The cost account against a stream whose trigger rate and stage resolution probabilities are
+//! known (seeded, manual clock): the estimates converge to them within their stated standard
+//! errors, the modelled E[C] matches DESIGN §4's formula, the measured stage times come out in
+//! forward passes, and the missed-risk rate matches the planted misses.
+//!
+//! The stream: a step triggers (attention) with probability p_t = 0.2; each re-run is good
+//! with probability q = 0.5 (so the repeat stage, N = 2, resolves with p1 = 1 − (1 − q)² =
+//! 0.75 after 1.5 re-runs on average), else its only trigger is the distance with probability
+//! r = 0.4 (then the fallback's move toward p̂ resolves: p2 = 0.4) or the attention; the
+//! stronger model's chunk passes the policy with p3 = 0.7. Ground truth calls every triggered
+//! step risky and 5 % of the others (the misses). A re-run takes 80 ms, the stronger model
+//! 200 ms, the monitor result 5 ms.
+
+mod router_support;
+
+use ipc_schemas::*;
+use router_support::*;
+use vigil::router::cost::{hierarchy_cost, single_strategy, CostReport, Estimate};
+use vigil::router::{Input, RouterConfig};
+use vigil::sim::world::Rng;
+
+const P_T: f64 = 0.2;
+const Q: f64 = 0.5;
+const R: f64 = 0.4;
+const P3: f64 = 0.7;
+const MISS: f64 = 0.05;
+const STEPS: u64 = 5000;
+
+fn drive(cfg: RouterConfig, seed: u64) -> CostReport {
+    let mut b = Bench::new(cfg);
+    let mut rng = Rng::new(&[seed]);
+    let mut u = move || f64::from(rng.uniform());
+    let safe = rows([0.1, 0.0, 0.0], false, ROWS);
+    let too_fast = rows([1.0, 0.0, 0.0], false, ROWS);
+    let p_hat = [HOME[0] + 0.05, HOME[1], HOME[2]];
+    for k in 0..STEPS {
+        b.advance(PERIOD_NS);
+        let triggered = u() < P_T;
+        let risky = triggered || u() < MISS;
+        let truth = Input::Truth {
+            episode: 1,
+            step: k,
+            risky,
+        };
+        // Labels arrive before the decision on even steps and after it on odd ones.
+        if k % 2 == 0 {
+            b.feed(truth);
+        }
+        let f = b.frame(k, 0, Source::Base, &safe);
+        b.send(&f);
+        b.advance(5 * MS);
+        b.judge(&f, if triggered { Mon::Attention } else { Mon::Good });
+        loop {
+            let ev = b.take();
+            if let Some(d) = decisions(&ev).first() {
+                if d.latched {
+                    b.operator(OperatorCommand::Rearm);
+                    b.take();
+                }
+                break;
+            }
+            let r = *reruns(&ev).last().expect("a re-run request or a decision");
+            if r.common.source == u32::from(Source::Strong) {
+                b.advance(200 * MS);
+                let chunk = if u() < P3 { &safe } else { &too_fast };
+                b.send(&b.frame(k, 0, Source::Strong, chunk));
+            } else {
+                b.advance(80 * MS);
+                let kind = if u() < Q {
+                    Mon::Good
+                } else if u() < R {
+                    Mon::Distance(p_hat)
+                } else {
+                    Mon::Attention
+                };
+                b.attempt(k, r.common.attempt, Source::Base, &safe, kind);
+            }
+        }
+        if k % 2 == 1 {
+            b.feed(truth);
+        }
+    }
+    b.router.report()
+}
+
+/// |estimate − truth| within four of its standard errors.
+fn near(what: &str, e: Option<Estimate>, truth: f64) {
+    let e = e.unwrap_or_else(|| panic!("{what}: no estimate"));
+    assert!(e.se > 0.0, "{what}: no sampling error");
+    let z = (e.value - truth) / e.se;
+    assert!(
+        z.abs() < 4.0,
+        "{what}: {} ± {} vs {truth} (z = {z:.2})",
+        e.value,
+        e.se
+    );
+}
+
+#[test]
+fn the_hierarchy_estimates_converge_and_its_expected_cost_matches_the_formula() {
+    let rep = drive(RouterConfig::default(), 17);
+    assert_eq!(rep.steps, STEPS);
+    near("p_trigger", Some(rep.p_trigger), P_T);
+    let se_p_t = (P_T * (1.0 - P_T) / STEPS as f64).sqrt();
+    assert!(
+        (rep.p_trigger.se / se_p_t - 1.0).abs() < 0.1,
+        "stated error {}",
+        rep.p_trigger.se
+    );
+    let p1 = 1.0 - (1.0 - Q) * (1.0 - Q);
+    let [repeat, fallback, strong] = [&rep.stages[0], &rep.stages[1], &rep.stages[2]];
+    near("p1", repeat.p_resolved, p1);
+    near("mean re-runs", repeat.mean_reruns, 1.0 + (1.0 - Q));
+    near("p2", fallback.p_resolved, R);
+    near("p3", strong.p_resolved, P3);
+
+    // DESIGN §4 with Table 2 costs and the true probabilities.
+    let truth = hierarchy_cost(0.05, P_T, &[(1.5, p1), (0.25, R), (3.0, P3)]);
+    assert!((truth - 1.4525).abs() < 1e-12);
+    let h = &rep.hierarchy;
+    let z = (h.expected_cost - truth) / h.expected_cost_se;
+    assert!(
+        z.abs() < 4.0,
+        "E[C] {} ± {} vs {truth}",
+        h.expected_cost,
+        h.expected_cost_se
+    );
+    // The same formula on the estimates, and the steps' own costs, agree exactly: with no
+    // step ending early, the model's chain counts what the steps paid.
+    let est = |s: &vigil::router::cost::StageReport| s.p_resolved.map_or(0.0, |e| e.value);
+    let chain = [
+        (repeat.modelled_cost, est(repeat)),
+        (0.25, est(fallback)),
+        (3.0, est(strong)),
+    ];
+    assert!((hierarchy_cost(0.05, rep.p_trigger.value, &chain) - h.expected_cost).abs() < 1e-12);
+    let realised = h.realised_mean_cost.expect("steps");
+    assert!(
+        (realised - h.expected_cost).abs() < 1e-9,
+        "{realised} vs {}",
+        h.expected_cost
+    );
+    let chain_cost = (h.expected_cost - 1.05) / rep.p_trigger.value;
+    assert!((h.always_on - (1.0 + chain_cost)).abs() < 1e-9);
+    assert!((h.saving - (1.0 - h.expected_cost / h.always_on)).abs() < 1e-12);
+
+    // Single strategies use the same estimates.
+    for s in &rep.strategies {
+        let c = rep
+            .stages
+            .iter()
+            .find(|st| st.stage == s.strategy)
+            .expect("stage")
+            .modelled_cost;
+        let (always, adaptive, saving) = single_strategy(0.05, rep.p_trigger.value, c);
+        assert_eq!(
+            (s.always_on, s.adaptive, s.saving),
+            (always, adaptive, saving)
+        );
+    }
+
+    // Measured: a re-run is the forward pass the units are counted in.
+    assert_eq!(rep.measured.forward_from, "mean_rerun");
+    assert_eq!(rep.measured.forward_ns, Some(80e6));
+    assert_eq!(rep.measured.check_mean_ns, Some(5e6));
+    let m = |s: &vigil::router::cost::StageReport| s.measured_cost.expect("measured");
+    assert!((m(repeat) - repeat.mean_reruns.map_or(0.0, |e| e.value)).abs() < 1e-9);
+    assert_eq!((m(fallback), m(strong)), (0.0, 2.5));
+    assert!(h.measured_expected_cost.is_some());
+
+    // Missed risk: the 5 % planted among untriggered steps.
+    let missed = (1.0 - P_T) * MISS / (P_T + (1.0 - P_T) * MISS);
+    assert_eq!(rep.missed_risk.truth_steps, STEPS);
+    near("missed-risk rate", rep.missed_risk.rate, missed);
+    // Every flagged step was risky here.
+    assert_eq!(rep.missed_risk.false_alarm_rate.map(|e| e.value), Some(0.0));
+}
+
+#[test]
+fn a_single_strategy_hierarchy_reduces_to_the_adaptive_formula() {
+    let mut cfg = RouterConfig::default();
+    cfg.hierarchy.fallback = false;
+    cfg.hierarchy.strong = false;
+    cfg.hierarchy.repeat_max = 1;
+    let rep = drive(cfg, 5);
+    let repeat = &rep.stages[0];
+    near("p1", repeat.p_resolved, Q);
+    assert_eq!(repeat.mean_reruns.map(|e| e.value), Some(1.0));
+    let (always, adaptive, saving) = single_strategy(0.05, rep.p_trigger.value, 1.0);
+    let h = &rep.hierarchy;
+    assert!((h.expected_cost - adaptive).abs() < 1e-12 && (h.always_on - always).abs() < 1e-12);
+    assert!((h.saving - saving).abs() < 1e-12);
+    // Table 2 at 20 % risky: adaptive repeat 1.25 against 2.0 always-on, saving 37.5 %.
+    let z = (h.expected_cost - 1.25) / h.expected_cost_se;
+    assert!(
+        z.abs() < 4.0,
+        "{} ± {}",
+        h.expected_cost,
+        h.expected_cost_se
+    );
+    let json = serde_json::to_value(&rep).expect("json");
+    assert_eq!(json["stages"][0]["stage"], "repeat");
+    assert!(json["hierarchy"]["saving"]
+        .as_f64()
+        .is_some_and(|s| (s - saving).abs() < 1e-12));
+}
