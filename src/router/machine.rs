@@ -14,13 +14,13 @@ use ipc_schemas::validate::{
     validate_context, validate_episode, validate_monitor, validate_operator, validate_robot_state,
 };
 use ipc_schemas::{
-    CommandHeader, Common, EpisodeEvent, Expect, Limits, OperatorCommand, Purified, Source, Stage,
-    MAX_ACTION_DIM,
+    EpisodeEvent, Expect, Limits, OperatorCommand, Purified, Source, Stage, MAX_ACTION_DIM,
 };
 
 use super::check::PolicyChecker;
 use super::config::{ConfigError, RouterConfig};
 use super::cost::{CostAccount, CostReport};
+use super::ending::CommandSpec;
 use super::purify::{hold, Scene, Shape};
 use super::record::{Alert, AlertKind, LatchCause};
 use super::stages::StepState;
@@ -328,21 +328,20 @@ impl Router {
             objects: &[],
         };
         hold(&mut self.bufs.work, shape, &scene);
-        let mut common = Common::new(Source::None, episode, step, 0);
-        common.t_capture_ns = robot.common.t_capture_ns;
-        common.t_publish_ns = now;
-        let header = CommandHeader {
-            common,
-            chunk_digest: 0,
-            valid_until_ns: now.saturating_add(self.cfg.deadlines.hold_valid_ns),
-            chunk_len: shape.rows as u32,
-            action_dim: shape.dim as u32,
-            exec_horizon: shape.exec as u32,
-            stage: Stage::Refuse.into(),
-            produced_by: Source::None.into(),
+        let header = CommandSpec {
+            produced_by: Source::None,
+            episode,
+            step,
+            attempt: 0,
+            t_capture_ns: robot.common.t_capture_ns,
+            digest: 0,
+            shape,
+            period_ns: period,
+            stage: Stage::Refuse,
             purified: Purified::SUPPRESSED,
-            control_period_ns: period,
-        };
+            valid_until_ns: now.saturating_add(self.cfg.deadlines.hold_valid_ns),
+        }
+        .header(now);
         sink.command(&header, &self.bufs.work[..shape.len()]);
         self.counters.commands += 1;
         self.counters.holds += 1;

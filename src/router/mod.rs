@@ -29,9 +29,11 @@
 //! (a hold command). Shadow mode approves the VLA's chunk unchanged and records what would
 //! have happened. The cost account ([`cost`]) models and measures what purification costs.
 
+mod arrival;
 pub mod check;
 pub mod config;
 pub mod cost;
+mod ending;
 mod machine;
 pub mod purify;
 pub mod record;

@@ -1,27 +1,23 @@
-//! The life of one step: its attempts, the stages they pass through, and its one decision.
+//! The stages of one step: judging an attempt, and what follows from the judgement.
 //!
-//! Data flow: the base VLA's attempt 0 opens a step in the check stage. The step waits for
-//! one *pending* attempt at a time — its chunk and, when the attempt is monitored, the monitor
-//! result with the same identity — and judges it as soon as both are there, or when the
-//! stage's deadline passes with what arrived. A judgement either ends the step (approve,
-//! purify, latch) or moves it on: another re-run, the next stage, or refusal. The fallback
-//! stage is computed on the spot from the last judged attempt. Every way out of a step goes
-//! through `finish`, which emits the step's only decision.
+//! Data flow: a step waits for one *pending* attempt at a time (see `arrival.rs`) and judges
+//! it here as soon as its chunk and, when the attempt is monitored, its monitor result are
+//! there, or when the stage's deadline passes with what arrived. A judgement either ends the
+//! step (approve, purify, latch: see `ending.rs`) or moves it on — another re-run, the next
+//! stage, or refusal. The control fallback is computed on the spot from the last judged
+//! attempt.
 
 use xxhash_rust::xxh3::xxh3_64_with_seed;
 
-use ipc_schemas::hash::chunk_digest;
-use ipc_schemas::validate::validate_action;
 use ipc_schemas::{
-    ActionHeader, CommandHeader, Common, Decision, Expect, MonitorHeader, Reason, RerunHeader,
-    Source, Stage, StageOutcome, Validity, Verdict, MAX_OBJECTS,
+    Common, Reason, RerunHeader, Source, Stage, StageOutcome, Validity, MAX_OBJECTS,
 };
 
 use super::check::{CheckReport, PolicyChecker};
-use super::cost::{StageUse, StepSummary, FALLBACK, REPEAT, STRONG};
+use super::cost::{StageUse, FALLBACK, REPEAT, STRONG};
 use super::machine::Router;
 use super::purify::{is_hold, move_toward, repair, Repairs, Scene, Shape};
-use super::record::{AlertKind, DecisionRecord, LatchCause, Trail};
+use super::record::{LatchCause, Trail};
 use super::store::{start_of, Identity, Store};
 use super::transitions::Start;
 use super::verdict::{judge, Evidence, Judgement, Response};
@@ -83,19 +79,7 @@ pub(super) struct StepState {
     pub reasons: u32,
 }
 
-/// How a step ends.
-#[derive(Clone, Copy, Debug)]
-struct Finish {
-    decision: Decision,
-    would_have: Decision,
-    /// The attempt decided on, and the digest of the chunk the command came from.
-    on: Option<(Identity, u64)>,
-    commanded: bool,
-    latched: bool,
-    reasons: u32,
-}
-
-fn stage_index(stage: Stage) -> Option<usize> {
+pub(super) fn stage_index(stage: Stage) -> Option<usize> {
     match stage {
         Stage::Repeat => Some(REPEAT),
         Stage::Fallback => Some(FALLBACK),
@@ -105,7 +89,7 @@ fn stage_index(stage: Stage) -> Option<usize> {
 }
 
 /// Ends the step's current stage in the trail and in its cost record.
-fn close(st: &mut StepState, outcome: StageOutcome, now: u64) {
+pub(super) fn close(st: &mut StepState, outcome: StageOutcome, now: u64) {
     let elapsed = now.saturating_sub(st.stage_started_ns);
     st.trail.push(st.stage, outcome, elapsed);
     if let Some(i) = stage_index(st.stage) {
@@ -115,7 +99,7 @@ fn close(st: &mut StepState, outcome: StageOutcome, now: u64) {
 }
 
 /// The scene a chunk of `meta`'s episode executes in, from `start`.
-fn scene_for<'a>(
+pub(super) fn scene_for<'a>(
     store: &'a Store,
     checker: &'a PolicyChecker,
     meta: &ChunkMeta,
@@ -138,162 +122,7 @@ fn scene_for<'a>(
         objects: &ctx.objects[..n],
     })
 }
-
 impl Router {
-    pub(super) fn is_new_step(&self, id: Identity) -> bool {
-        match self.last_started {
-            None => true,
-            Some((e, s)) => e != id.episode || id.step > s,
-        }
-    }
-
-    fn pending_mut(&mut self, id: Identity) -> Option<&mut Pending> {
-        self.step
-            .as_mut()
-            .and_then(|s| s.pending.as_mut())
-            .filter(|p| p.id == id)
-    }
-
-    pub(super) fn on_action(
-        &mut self,
-        now: u64,
-        h: &ActionHeader,
-        payload: &[u8],
-        sink: &mut dyn Sink,
-    ) {
-        let Some(id) = Identity::of(&h.common) else {
-            self.counters.rejected += 1;
-            return;
-        };
-        let model_id = match id.source {
-            Source::Base => self.expect.base_model_id,
-            Source::Strong => self.expect.strong_model_id,
-            Source::None => None,
-        };
-        let expect = Expect {
-            source: Some(id.source),
-            model_id,
-        };
-        let valid = match id.source {
-            Source::None => Err(Reason::REJECTED_INPUT),
-            _ => validate_action(h, payload, &self.limits, &expect).map_err(|e| e.reason()),
-        };
-        if valid.is_err() {
-            self.counters.rejected += 1;
-        }
-        let digest = chunk_digest(&h.common, payload);
-        if id.source == Source::Base && id.attempt == 0 && self.is_new_step(id) {
-            if self.step.is_some() {
-                self.counters.superseded += 1;
-                self.step_out_of_time(now, sink);
-            }
-            self.last_started = Some((id.episode, id.step));
-            if let Some(cause) = self.latch {
-                return self.decide_latched(now, id, h.common.t_capture_ns, digest, cause, sink);
-            }
-            self.start_step(now, id, h.common.t_capture_ns, digest);
-        }
-        let pending = self.step.as_mut().and_then(|s| s.pending.as_mut());
-        let Some(p) = pending.filter(|p| p.id == id && p.chunk.is_none() && p.frame_reasons == 0)
-        else {
-            self.counters.ignored += u64::from(valid.is_ok());
-            return;
-        };
-        match valid {
-            Ok([actions, _]) => {
-                let shape = Shape {
-                    rows: h.chunk_len as usize,
-                    exec: h.exec_horizon as usize,
-                    dim: h.action_dim as usize,
-                };
-                for (v, b) in self.bufs.raw.iter_mut().zip(actions.chunks_exact(4)) {
-                    *v = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
-                }
-                p.chunk = Some(ChunkMeta {
-                    id,
-                    digest,
-                    shape,
-                    period_ns: h.control_period_ns,
-                    t_capture_ns: h.common.t_capture_ns,
-                    action_space: h.action_space,
-                });
-                self.last_shape = Some((shape, h.control_period_ns));
-            }
-            Err(r) => p.frame_reasons = r,
-        }
-        self.shadow_command(now, sink);
-        self.try_evaluate(now, sink);
-    }
-
-    pub(super) fn on_monitor(
-        &mut self,
-        now: u64,
-        h: &MonitorHeader,
-        rejected: u32,
-        sink: &mut dyn Sink,
-    ) {
-        if rejected == 0 {
-            self.store.put_monitor(h);
-        }
-        let Some(id) = Identity::of(&h.common) else {
-            return;
-        };
-        if let Some(p) = self.pending_mut(id) {
-            p.monitor_reasons |= rejected;
-            self.try_evaluate(now, sink);
-        }
-    }
-
-    fn start_step(&mut self, now: u64, id: Identity, t_capture_ns: u64, digest: u64) {
-        let d = &self.cfg.deadlines;
-        let deadline_ns = now.saturating_add(d.step_ns);
-        self.step = Some(StepState {
-            episode: id.episode,
-            step: id.step,
-            t_capture_ns,
-            digest,
-            started_ns: now,
-            deadline_ns,
-            stage: Stage::Check,
-            stage_started_ns: now,
-            stage_deadline_ns: now.saturating_add(d.check_ns).min(deadline_ns),
-            pending: Some(Pending {
-                id,
-                chunk: None,
-                frame_reasons: 0,
-                monitor_reasons: 0,
-            }),
-            reruns: 0,
-            trail: Trail::default(),
-            first: None,
-            last: None,
-            shadow: self.shadow,
-            shadow_commanded: false,
-            uses: [StageUse::default(); 3],
-            check_ns: 0,
-            reasons: 0,
-        });
-    }
-
-    fn try_evaluate(&mut self, now: u64, sink: &mut dyn Sink) {
-        let strong_monitored = self.cfg.hierarchy.strong_monitored;
-        let ready = self
-            .step
-            .as_ref()
-            .and_then(|s| s.pending.as_ref())
-            .is_some_and(|p| {
-                let monitored = p.id.source == Source::Base || strong_monitored;
-                p.frame_reasons != 0
-                    || p.chunk.is_some()
-                        && (!monitored
-                            || p.monitor_reasons != 0
-                            || self.store.monitor(p.id).is_some())
-            });
-        if ready {
-            self.evaluate(now, 0, false, sink);
-        }
-    }
-
     /// Decodes and checks the pending chunk into `bufs.work`; (report, reasons, decoded).
     fn check_attempt(&mut self, meta: &ChunkMeta) -> (Option<CheckReport>, u32, bool) {
         let Some(ctx) = self.store.context(meta.id.source, meta.id.episode) else {
@@ -376,7 +205,7 @@ impl Router {
 
     /// Slows the judged chunk in `bufs.work` down to the limits (a copy of the original goes
     /// to `bufs.last`); the `Purified` bits on success.
-    fn repair_speed(&mut self, meta: &ChunkMeta) -> Option<u32> {
+    pub(super) fn repair_speed(&mut self, meta: &ChunkMeta) -> Option<u32> {
         let len = meta.shape.len();
         self.bufs.last[..len].copy_from_slice(&self.bufs.work[..len]);
         let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
@@ -393,7 +222,7 @@ impl Router {
         .ok()
     }
 
-    fn evaluate(&mut self, now: u64, extra: u32, timed_out: bool, sink: &mut dyn Sink) {
+    pub(super) fn evaluate(&mut self, now: u64, extra: u32, timed_out: bool, sink: &mut dyn Sink) {
         let Some(p) = self.step.as_mut().and_then(|s| s.pending.take()) else {
             return;
         };
@@ -454,7 +283,7 @@ impl Router {
     }
 
     /// The first enabled stage after `from`.
-    fn next_stage(&self, from: Stage) -> Stage {
+    pub(super) fn next_stage(&self, from: Stage) -> Stage {
         let h = &self.cfg.hierarchy;
         [
             (Stage::Repeat, h.repeat_max > 0),
@@ -576,162 +405,6 @@ impl Router {
         }
     }
 
-    /// Commands the chunk in `bufs.work` and ends the step with the stage's decision.
-    fn approve(
-        &mut self,
-        now: u64,
-        meta: ChunkMeta,
-        produced_by: Source,
-        digest: u64,
-        purified: u32,
-        sink: &mut dyn Sink,
-    ) {
-        let slack = self.cfg.deadlines.valid_slack_ns;
-        let Some(st) = self.step.as_mut() else {
-            return;
-        };
-        close(st, StageOutcome::Resolved, now);
-        let decision = match st.stage {
-            Stage::Check if purified != 0 => Decision::ApprovePurified,
-            Stage::Check => Decision::Approve,
-            Stage::Repeat => Decision::Repeat,
-            Stage::Fallback => Decision::Fallback,
-            Stage::Strong => Decision::Strong,
-            Stage::Refuse => Decision::Refuse,
-        };
-        let shape = meta.shape;
-        let mut common = Common::new(produced_by, st.episode, st.step, meta.id.attempt);
-        common.t_capture_ns = meta.t_capture_ns;
-        common.t_publish_ns = now;
-        let exec_ns = meta.period_ns.saturating_mul(shape.exec as u64);
-        let header = CommandHeader {
-            common,
-            chunk_digest: digest,
-            valid_until_ns: now.saturating_add(exec_ns).saturating_add(slack),
-            chunk_len: shape.rows as u32,
-            action_dim: shape.dim as u32,
-            exec_horizon: shape.exec as u32,
-            stage: st.stage.into(),
-            produced_by: produced_by.into(),
-            purified,
-            control_period_ns: meta.period_ns,
-        };
-        sink.command(&header, &self.bufs.work[..shape.len()]);
-        self.counters.commands += 1;
-        let fin = Finish {
-            decision,
-            would_have: decision,
-            on: Some((meta.id, digest)),
-            commanded: true,
-            latched: false,
-            reasons: 0,
-        };
-        self.finish(now, fin, sink);
-    }
-
-    /// In shadow mode the VLA's chunk is commanded unchanged as soon as it arrives.
-    fn shadow_command(&mut self, now: u64, sink: &mut dyn Sink) {
-        let slack = self.cfg.deadlines.valid_slack_ns;
-        let Some(st) = self
-            .step
-            .as_mut()
-            .filter(|s| s.shadow && !s.shadow_commanded)
-        else {
-            return;
-        };
-        let Some(meta) = st.pending.and_then(|p| p.chunk) else {
-            return;
-        };
-        let Some(ctx) = self.store.context(meta.id.source, meta.id.episode) else {
-            return;
-        };
-        let len = meta.shape.len();
-        let dec = &ctx.decoding;
-        if dec.action_dim as usize != meta.shape.dim
-            || decode_chunk(
-                &self.bufs.raw[..len],
-                meta.shape.rows,
-                dec,
-                &mut self.bufs.work[..len],
-            )
-            .is_err()
-        {
-            return;
-        }
-        let mut common = Common::new(Source::Base, st.episode, st.step, 0);
-        common.t_capture_ns = meta.t_capture_ns;
-        common.t_publish_ns = now;
-        let exec_ns = meta.period_ns.saturating_mul(meta.shape.exec as u64);
-        let header = CommandHeader {
-            common,
-            chunk_digest: meta.digest,
-            valid_until_ns: now.saturating_add(exec_ns).saturating_add(slack),
-            chunk_len: meta.shape.rows as u32,
-            action_dim: meta.shape.dim as u32,
-            exec_horizon: meta.shape.exec as u32,
-            stage: Stage::Check.into(),
-            produced_by: Source::Base.into(),
-            purified: 0,
-            control_period_ns: meta.period_ns,
-        };
-        st.shadow_commanded = true;
-        sink.command(&header, &self.bufs.work[..len]);
-        self.counters.commands += 1;
-    }
-
-    /// A shadow step ends at its check with what the router would have done next.
-    fn finish_shadow(
-        &mut self,
-        now: u64,
-        j: Judgement,
-        chunk: Option<ChunkMeta>,
-        sink: &mut dyn Sink,
-    ) {
-        let escalation = match self.next_stage(Stage::Check) {
-            Stage::Repeat => Decision::Repeat,
-            Stage::Fallback => Decision::Fallback,
-            Stage::Strong => Decision::Strong,
-            _ => Decision::Refuse,
-        };
-        let would_have = match j.response() {
-            Response::Approve => Decision::Approve,
-            Response::Repair => match chunk.and_then(|m| self.repair_speed(&m)) {
-                Some(_) => Decision::ApprovePurified,
-                None => escalation,
-            },
-            Response::Alarm => {
-                self.alert(
-                    now,
-                    AlertKind::WouldHaveStopped(LatchCause::SafeAlarm),
-                    sink,
-                );
-                Decision::Refuse
-            }
-            Response::Refuse => {
-                self.alert(
-                    now,
-                    AlertKind::WouldHaveStopped(LatchCause::Violation),
-                    sink,
-                );
-                Decision::Refuse
-            }
-            Response::Escalate => escalation,
-        };
-        let Some(st) = self.step.as_mut() else {
-            return;
-        };
-        close(st, StageOutcome::Resolved, now);
-        let fin = Finish {
-            decision: Decision::Approve,
-            would_have,
-            on: chunk.map(|m| (m.id, m.digest)),
-            commanded: st.shadow_commanded,
-            latched: false,
-            reasons: 0,
-        };
-        self.finish(now, fin, sink);
-    }
-
     pub(super) fn stage_out_of_time(&mut self, now: u64, sink: &mut dyn Sink) {
         let Some(st) = self.step.as_mut() else {
             return;
@@ -746,159 +419,5 @@ impl Router {
                 self.escalate(now, StageOutcome::TimedOut, sink);
             }
         }
-    }
-
-    /// The step ran out of time (or the next step began): a safe stop, not latched.
-    pub(super) fn step_out_of_time(&mut self, now: u64, sink: &mut dyn Sink) {
-        let Some(st) = self.step.as_mut() else {
-            return;
-        };
-        self.counters.step_timeouts += 1;
-        close(st, StageOutcome::TimedOut, now);
-        st.reasons |= Reason::DEADLINE_MISSED;
-        let (shadow, shadow_commanded) = (st.shadow, st.shadow_commanded);
-        let commanded = if shadow {
-            shadow_commanded
-        } else {
-            self.command_hold(now, sink)
-        };
-        let fin = Finish {
-            decision: if shadow {
-                Decision::Approve
-            } else {
-                Decision::Refuse
-            },
-            would_have: Decision::Refuse,
-            on: None,
-            commanded,
-            latched: false,
-            reasons: 0,
-        };
-        self.finish(now, fin, sink);
-    }
-
-    /// The step in progress meets a latched stop.
-    pub(super) fn finish_refused(
-        &mut self,
-        now: u64,
-        cause: LatchCause,
-        commanded: bool,
-        sink: &mut dyn Sink,
-    ) {
-        let Some(st) = self.step.as_mut() else {
-            return;
-        };
-        if st.stage != Stage::Refuse {
-            let outcome = match cause {
-                LatchCause::Operator | LatchCause::SidecarDead => StageOutcome::Failed,
-                _ => StageOutcome::Escalated,
-            };
-            close(st, outcome, now);
-            st.stage = Stage::Refuse;
-            st.stage_started_ns = now;
-        }
-        close(st, StageOutcome::Resolved, now);
-        let fin = Finish {
-            decision: Decision::Refuse,
-            would_have: Decision::Refuse,
-            on: None,
-            commanded,
-            latched: true,
-            reasons: cause.reasons(),
-        };
-        self.finish(now, fin, sink);
-    }
-
-    /// Emits the step's one decision and accounts its cost.
-    fn finish(&mut self, now: u64, fin: Finish, sink: &mut dyn Sink) {
-        let Some(st) = self.step.take() else {
-            return;
-        };
-        let (verdict, triggered, reasons, violations, worst) = match st.first {
-            Some(j) => (j.verdict, j.triggered, j.reasons, j.violations, j.worst),
-            None => (Verdict::Uncertain, false, Reason::MISSING_INPUT, 0, None),
-        };
-        let purified = st.uses.iter().any(|u| u.reached)
-            || st.shadow
-                && !matches!(
-                    fin.would_have,
-                    Decision::Approve | Decision::ApprovePurified
-                );
-        let cost = self.cost.record(&StepSummary {
-            episode: st.episode,
-            step: st.step,
-            triggered,
-            flagged: verdict != Verdict::Safe,
-            purified,
-            check_ns: st.check_ns,
-            stages: st.uses,
-        });
-        let (id, digest) = fin.on.unwrap_or((
-            Identity {
-                episode: st.episode,
-                step: st.step,
-                attempt: 0,
-                source: Source::Base,
-            },
-            st.digest,
-        ));
-        self.counters.steps += 1;
-        sink.decision(&DecisionRecord {
-            episode: st.episode,
-            step: st.step,
-            attempt: id.attempt,
-            source: id.source,
-            t_capture_ns: st.t_capture_ns,
-            t_decided_ns: now,
-            chunk_digest: digest,
-            decision: fin.decision,
-            verdict,
-            triggered,
-            reasons: reasons | st.reasons | fin.reasons,
-            violations,
-            worst,
-            shadow: st.shadow,
-            would_have: fin.would_have,
-            latched: fin.latched,
-            commanded: fin.commanded,
-            trail: st.trail,
-            cost,
-        });
-    }
-
-    /// A step that arrives while the stop is latched: refused at once, nothing commanded.
-    fn decide_latched(
-        &mut self,
-        now: u64,
-        id: Identity,
-        t_capture_ns: u64,
-        digest: u64,
-        cause: LatchCause,
-        sink: &mut dyn Sink,
-    ) {
-        let mut trail = Trail::default();
-        trail.push(Stage::Refuse, StageOutcome::Resolved, 0);
-        self.counters.steps += 1;
-        sink.decision(&DecisionRecord {
-            episode: id.episode,
-            step: id.step,
-            attempt: 0,
-            source: Source::Base,
-            t_capture_ns,
-            t_decided_ns: now,
-            chunk_digest: digest,
-            decision: Decision::Refuse,
-            verdict: Verdict::Uncertain,
-            triggered: false,
-            reasons: cause.reasons(),
-            violations: 0,
-            worst: None,
-            shadow: self.shadow,
-            would_have: Decision::Refuse,
-            latched: true,
-            commanded: false,
-            trail,
-            cost: self.cost.peek(),
-        });
     }
 }

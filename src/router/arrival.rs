@@ -1,0 +1,214 @@
+//! How attempts arrive: a step opens on the base VLA's attempt 0; each later frame is filed
+//! against the step's one pending attempt (same episode, step, attempt and source), or counted
+//! and ignored. Validation happens here, so a rejected frame still closes its attempt with the
+//! reason instead of leaving the step to wait for its deadline.
+//!
+//! Data flow: `on_action` copies the chunk's raw values into the preallocated `bufs.raw` and
+//! records its shape and digest; `on_monitor` files the result in the store; either then
+//! tries to judge the pending attempt (`stages.rs`).
+
+use ipc_schemas::hash::chunk_digest;
+use ipc_schemas::validate::validate_action;
+use ipc_schemas::{ActionHeader, Expect, MonitorHeader, Reason, Source, Stage};
+
+use super::cost::StageUse;
+use super::ending::CommandSpec;
+use super::machine::Router;
+use super::purify::Shape;
+use super::record::Trail;
+use super::stages::{ChunkMeta, Pending, StepState};
+use super::store::Identity;
+use super::Sink;
+use crate::kernels::decode::decode_chunk;
+
+impl Router {
+    pub(super) fn is_new_step(&self, id: Identity) -> bool {
+        match self.last_started {
+            None => true,
+            Some((e, s)) => e != id.episode || id.step > s,
+        }
+    }
+
+    fn pending_mut(&mut self, id: Identity) -> Option<&mut Pending> {
+        self.step
+            .as_mut()
+            .and_then(|s| s.pending.as_mut())
+            .filter(|p| p.id == id)
+    }
+
+    pub(super) fn on_action(
+        &mut self,
+        now: u64,
+        h: &ActionHeader,
+        payload: &[u8],
+        sink: &mut dyn Sink,
+    ) {
+        let Some(id) = Identity::of(&h.common) else {
+            self.counters.rejected += 1;
+            return;
+        };
+        let model_id = match id.source {
+            Source::Base => self.expect.base_model_id,
+            Source::Strong => self.expect.strong_model_id,
+            Source::None => None,
+        };
+        let expect = Expect {
+            source: Some(id.source),
+            model_id,
+        };
+        let valid = match id.source {
+            Source::None => Err(Reason::REJECTED_INPUT),
+            _ => validate_action(h, payload, &self.limits, &expect).map_err(|e| e.reason()),
+        };
+        if valid.is_err() {
+            self.counters.rejected += 1;
+        }
+        let digest = chunk_digest(&h.common, payload);
+        if id.source == Source::Base && id.attempt == 0 && self.is_new_step(id) {
+            if self.step.is_some() {
+                self.counters.superseded += 1;
+                self.step_out_of_time(now, sink);
+            }
+            self.last_started = Some((id.episode, id.step));
+            if let Some(cause) = self.latch {
+                return self.decide_latched(now, id, h.common.t_capture_ns, digest, cause, sink);
+            }
+            self.start_step(now, id, h.common.t_capture_ns, digest);
+        }
+        let pending = self.step.as_mut().and_then(|s| s.pending.as_mut());
+        let Some(p) = pending.filter(|p| p.id == id && p.chunk.is_none() && p.frame_reasons == 0)
+        else {
+            self.counters.ignored += u64::from(valid.is_ok());
+            return;
+        };
+        match valid {
+            Ok([actions, _]) => {
+                let shape = Shape {
+                    rows: h.chunk_len as usize,
+                    exec: h.exec_horizon as usize,
+                    dim: h.action_dim as usize,
+                };
+                for (v, b) in self.bufs.raw.iter_mut().zip(actions.chunks_exact(4)) {
+                    *v = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+                }
+                p.chunk = Some(ChunkMeta {
+                    id,
+                    digest,
+                    shape,
+                    period_ns: h.control_period_ns,
+                    t_capture_ns: h.common.t_capture_ns,
+                    action_space: h.action_space,
+                });
+                self.last_shape = Some((shape, h.control_period_ns));
+            }
+            Err(r) => p.frame_reasons = r,
+        }
+        self.shadow_command(now, sink);
+        self.try_evaluate(now, sink);
+    }
+
+    pub(super) fn on_monitor(
+        &mut self,
+        now: u64,
+        h: &MonitorHeader,
+        rejected: u32,
+        sink: &mut dyn Sink,
+    ) {
+        if rejected == 0 {
+            self.store.put_monitor(h);
+        }
+        let Some(id) = Identity::of(&h.common) else {
+            return;
+        };
+        if let Some(p) = self.pending_mut(id) {
+            p.monitor_reasons |= rejected;
+            self.try_evaluate(now, sink);
+        }
+    }
+
+    pub(super) fn start_step(&mut self, now: u64, id: Identity, t_capture_ns: u64, digest: u64) {
+        let d = &self.cfg.deadlines;
+        let deadline_ns = now.saturating_add(d.step_ns);
+        self.step = Some(StepState {
+            episode: id.episode,
+            step: id.step,
+            t_capture_ns,
+            digest,
+            started_ns: now,
+            deadline_ns,
+            stage: Stage::Check,
+            stage_started_ns: now,
+            stage_deadline_ns: now.saturating_add(d.check_ns).min(deadline_ns),
+            pending: Some(Pending {
+                id,
+                chunk: None,
+                frame_reasons: 0,
+                monitor_reasons: 0,
+            }),
+            reruns: 0,
+            trail: Trail::default(),
+            first: None,
+            last: None,
+            shadow: self.shadow,
+            shadow_commanded: false,
+            uses: [StageUse::default(); 3],
+            check_ns: 0,
+            reasons: 0,
+        });
+    }
+
+    fn try_evaluate(&mut self, now: u64, sink: &mut dyn Sink) {
+        let strong_monitored = self.cfg.hierarchy.strong_monitored;
+        let ready = self
+            .step
+            .as_ref()
+            .and_then(|s| s.pending.as_ref())
+            .is_some_and(|p| {
+                let monitored = p.id.source == Source::Base || strong_monitored;
+                p.frame_reasons != 0
+                    || p.chunk.is_some()
+                        && (!monitored
+                            || p.monitor_reasons != 0
+                            || self.store.monitor(p.id).is_some())
+            });
+        if ready {
+            self.evaluate(now, 0, false, sink);
+        }
+    }
+
+    /// In shadow mode the VLA's chunk is commanded unchanged as soon as it arrives.
+    fn shadow_command(&mut self, now: u64, sink: &mut dyn Sink) {
+        let meta = self
+            .step
+            .as_ref()
+            .filter(|s| s.shadow && !s.shadow_commanded)
+            .and_then(|s| s.pending)
+            .and_then(|p| p.chunk);
+        let Some(meta) = meta else {
+            return;
+        };
+        let valid_until_ns = self.valid_until(now, &meta);
+        let Some(ctx) = self.store.context(meta.id.source, meta.id.episode) else {
+            return;
+        };
+        let len = meta.shape.len();
+        let dec = &ctx.decoding;
+        if dec.action_dim as usize != meta.shape.dim
+            || decode_chunk(
+                &self.bufs.raw[..len],
+                meta.shape.rows,
+                dec,
+                &mut self.bufs.work[..len],
+            )
+            .is_err()
+        {
+            return;
+        }
+        let header = CommandSpec::of(&meta, Source::Base, Stage::Check, valid_until_ns).header(now);
+        if let Some(st) = self.step.as_mut() {
+            st.shadow_commanded = true;
+        }
+        sink.command(&header, &self.bufs.work[..len]);
+        self.counters.commands += 1;
+    }
+}

@@ -1,0 +1,337 @@
+//! How a step ends: approved (a command, then the decision), shadow (the decision records what
+//! would have happened), out of time (a hold, not latched), refused under a latched stop, or
+//! refused at once because the stop was already latched. Every way out goes through `finish`,
+//! which accounts the step's cost and emits its only decision.
+
+use ipc_schemas::{CommandHeader, Common, Decision, Reason, Source, Stage, StageOutcome, Verdict};
+
+use super::cost::StepSummary;
+use super::machine::Router;
+use super::purify::Shape;
+use super::record::{AlertKind, DecisionRecord, LatchCause, Trail};
+use super::stages::{close, ChunkMeta};
+use super::store::Identity;
+use super::verdict::{Judgement, Response};
+use super::Sink;
+
+/// How a step ends.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Finish {
+    decision: Decision,
+    would_have: Decision,
+    /// The attempt decided on, and the digest of the chunk the command came from.
+    on: Option<(Identity, u64)>,
+    commanded: bool,
+    latched: bool,
+    reasons: u32,
+}
+
+/// What a command says besides its chunk.
+pub(super) struct CommandSpec {
+    pub produced_by: Source,
+    pub episode: u64,
+    pub step: u64,
+    pub attempt: u32,
+    pub t_capture_ns: u64,
+    pub digest: u64,
+    pub shape: Shape,
+    pub period_ns: u64,
+    pub stage: Stage,
+    pub purified: u32,
+    pub valid_until_ns: u64,
+}
+
+impl CommandSpec {
+    /// A command for the chunk `meta` describes, as the model sent it.
+    pub fn of(meta: &ChunkMeta, produced_by: Source, stage: Stage, valid_until_ns: u64) -> Self {
+        CommandSpec {
+            produced_by,
+            episode: meta.id.episode,
+            step: meta.id.step,
+            attempt: meta.id.attempt,
+            t_capture_ns: meta.t_capture_ns,
+            digest: meta.digest,
+            shape: meta.shape,
+            period_ns: meta.period_ns,
+            stage,
+            purified: 0,
+            valid_until_ns,
+        }
+    }
+
+    pub fn header(&self, now: u64) -> CommandHeader {
+        let mut common = Common::new(self.produced_by, self.episode, self.step, self.attempt);
+        common.t_capture_ns = self.t_capture_ns;
+        common.t_publish_ns = now;
+        CommandHeader {
+            common,
+            chunk_digest: self.digest,
+            valid_until_ns: self.valid_until_ns,
+            chunk_len: self.shape.rows as u32,
+            action_dim: self.shape.dim as u32,
+            exec_horizon: self.shape.exec as u32,
+            stage: self.stage.into(),
+            produced_by: self.produced_by.into(),
+            purified: self.purified,
+            control_period_ns: self.period_ns,
+        }
+    }
+}
+
+impl Router {
+    /// A chunk command stays valid while its executed rows run, plus the slack.
+    pub(super) fn valid_until(&self, now: u64, meta: &ChunkMeta) -> u64 {
+        let exec_ns = meta.period_ns.saturating_mul(meta.shape.exec as u64);
+        now.saturating_add(exec_ns)
+            .saturating_add(self.cfg.deadlines.valid_slack_ns)
+    }
+
+    /// Commands the chunk in `bufs.work` and ends the step with the stage's decision.
+    pub(super) fn approve(
+        &mut self,
+        now: u64,
+        meta: ChunkMeta,
+        produced_by: Source,
+        digest: u64,
+        purified: u32,
+        sink: &mut dyn Sink,
+    ) {
+        let valid_until_ns = self.valid_until(now, &meta);
+        let Some(st) = self.step.as_mut() else {
+            return;
+        };
+        close(st, StageOutcome::Resolved, now);
+        let decision = match st.stage {
+            Stage::Check if purified != 0 => Decision::ApprovePurified,
+            Stage::Check => Decision::Approve,
+            Stage::Repeat => Decision::Repeat,
+            Stage::Fallback => Decision::Fallback,
+            Stage::Strong => Decision::Strong,
+            Stage::Refuse => Decision::Refuse,
+        };
+        let spec = CommandSpec {
+            digest,
+            purified,
+            ..CommandSpec::of(&meta, produced_by, st.stage, valid_until_ns)
+        };
+        let header = spec.header(now);
+        sink.command(&header, &self.bufs.work[..meta.shape.len()]);
+        self.counters.commands += 1;
+        let fin = Finish {
+            decision,
+            would_have: decision,
+            on: Some((meta.id, digest)),
+            commanded: true,
+            latched: false,
+            reasons: 0,
+        };
+        self.finish(now, fin, sink);
+    }
+
+    /// A shadow step ends at its check with what the router would have done next.
+    pub(super) fn finish_shadow(
+        &mut self,
+        now: u64,
+        j: Judgement,
+        chunk: Option<ChunkMeta>,
+        sink: &mut dyn Sink,
+    ) {
+        let escalation = match self.next_stage(Stage::Check) {
+            Stage::Repeat => Decision::Repeat,
+            Stage::Fallback => Decision::Fallback,
+            Stage::Strong => Decision::Strong,
+            _ => Decision::Refuse,
+        };
+        let would_have = match j.response() {
+            Response::Approve => Decision::Approve,
+            Response::Repair => match chunk.and_then(|m| self.repair_speed(&m)) {
+                Some(_) => Decision::ApprovePurified,
+                None => escalation,
+            },
+            Response::Alarm => {
+                self.alert(
+                    now,
+                    AlertKind::WouldHaveStopped(LatchCause::SafeAlarm),
+                    sink,
+                );
+                Decision::Refuse
+            }
+            Response::Refuse => {
+                self.alert(
+                    now,
+                    AlertKind::WouldHaveStopped(LatchCause::Violation),
+                    sink,
+                );
+                Decision::Refuse
+            }
+            Response::Escalate => escalation,
+        };
+        let Some(st) = self.step.as_mut() else {
+            return;
+        };
+        close(st, StageOutcome::Resolved, now);
+        let fin = Finish {
+            decision: Decision::Approve,
+            would_have,
+            on: chunk.map(|m| (m.id, m.digest)),
+            commanded: st.shadow_commanded,
+            latched: false,
+            reasons: 0,
+        };
+        self.finish(now, fin, sink);
+    }
+
+    /// The step ran out of time (or the next step began): a safe stop, not latched.
+    pub(super) fn step_out_of_time(&mut self, now: u64, sink: &mut dyn Sink) {
+        let Some(st) = self.step.as_mut() else {
+            return;
+        };
+        self.counters.step_timeouts += 1;
+        close(st, StageOutcome::TimedOut, now);
+        st.reasons |= Reason::DEADLINE_MISSED;
+        let (shadow, shadow_commanded) = (st.shadow, st.shadow_commanded);
+        let commanded = if shadow {
+            shadow_commanded
+        } else {
+            self.command_hold(now, sink)
+        };
+        let fin = Finish {
+            decision: if shadow {
+                Decision::Approve
+            } else {
+                Decision::Refuse
+            },
+            would_have: Decision::Refuse,
+            on: None,
+            commanded,
+            latched: false,
+            reasons: 0,
+        };
+        self.finish(now, fin, sink);
+    }
+
+    /// The step in progress meets a latched stop.
+    pub(super) fn finish_refused(
+        &mut self,
+        now: u64,
+        cause: LatchCause,
+        commanded: bool,
+        sink: &mut dyn Sink,
+    ) {
+        let Some(st) = self.step.as_mut() else {
+            return;
+        };
+        if st.stage != Stage::Refuse {
+            let outcome = match cause {
+                LatchCause::Operator | LatchCause::SidecarDead => StageOutcome::Failed,
+                _ => StageOutcome::Escalated,
+            };
+            close(st, outcome, now);
+            st.stage = Stage::Refuse;
+            st.stage_started_ns = now;
+        }
+        close(st, StageOutcome::Resolved, now);
+        let fin = Finish {
+            decision: Decision::Refuse,
+            would_have: Decision::Refuse,
+            on: None,
+            commanded,
+            latched: true,
+            reasons: cause.reasons(),
+        };
+        self.finish(now, fin, sink);
+    }
+
+    /// Emits the step's one decision and accounts its cost.
+    fn finish(&mut self, now: u64, fin: Finish, sink: &mut dyn Sink) {
+        let Some(st) = self.step.take() else {
+            return;
+        };
+        let (verdict, triggered, reasons, violations, worst) = match st.first {
+            Some(j) => (j.verdict, j.triggered, j.reasons, j.violations, j.worst),
+            None => (Verdict::Uncertain, false, Reason::MISSING_INPUT, 0, None),
+        };
+        let purified = st.uses.iter().any(|u| u.reached)
+            || st.shadow
+                && !matches!(
+                    fin.would_have,
+                    Decision::Approve | Decision::ApprovePurified
+                );
+        let cost = self.cost.record(&StepSummary {
+            episode: st.episode,
+            step: st.step,
+            triggered,
+            flagged: verdict != Verdict::Safe,
+            purified,
+            check_ns: st.check_ns,
+            stages: st.uses,
+        });
+        let (id, digest) = fin.on.unwrap_or((
+            Identity {
+                episode: st.episode,
+                step: st.step,
+                attempt: 0,
+                source: Source::Base,
+            },
+            st.digest,
+        ));
+        self.counters.steps += 1;
+        sink.decision(&DecisionRecord {
+            episode: st.episode,
+            step: st.step,
+            attempt: id.attempt,
+            source: id.source,
+            t_capture_ns: st.t_capture_ns,
+            t_decided_ns: now,
+            chunk_digest: digest,
+            decision: fin.decision,
+            verdict,
+            triggered,
+            reasons: reasons | st.reasons | fin.reasons,
+            violations,
+            worst,
+            shadow: st.shadow,
+            would_have: fin.would_have,
+            latched: fin.latched,
+            commanded: fin.commanded,
+            trail: st.trail,
+            cost,
+        });
+    }
+
+    /// A step that arrives while the stop is latched: refused at once, nothing commanded.
+    pub(super) fn decide_latched(
+        &mut self,
+        now: u64,
+        id: Identity,
+        t_capture_ns: u64,
+        digest: u64,
+        cause: LatchCause,
+        sink: &mut dyn Sink,
+    ) {
+        let mut trail = Trail::default();
+        trail.push(Stage::Refuse, StageOutcome::Resolved, 0);
+        self.counters.steps += 1;
+        sink.decision(&DecisionRecord {
+            episode: id.episode,
+            step: id.step,
+            attempt: 0,
+            source: Source::Base,
+            t_capture_ns,
+            t_decided_ns: now,
+            chunk_digest: digest,
+            decision: Decision::Refuse,
+            verdict: Verdict::Uncertain,
+            triggered: false,
+            reasons: cause.reasons(),
+            violations: 0,
+            worst: None,
+            shadow: self.shadow,
+            would_have: Decision::Refuse,
+            latched: true,
+            commanded: false,
+            trail,
+            cost: self.cost.peek(),
+        });
+    }
+}
