@@ -542,3 +542,28 @@ fn operator_stop_and_a_dead_sidecar_latch() {
     b.feed(vigil::router::Input::SidecarDead);
     assert_eq!(b.router.latched(), Some(LatchCause::SidecarDead));
 }
+
+#[test]
+fn joint_space_chunks_are_never_approved_and_get_no_invented_hold() {
+    let mut b = Bench::new(cfg());
+    let mut c = context(1, Source::Base);
+    c.decoding.action_space = ActionSpace::Joint.into();
+    b.feed(vigil::router::Input::Context {
+        header: &c,
+        payload: &[],
+    });
+    let mut f = b.frame(0, 0, Source::Base, &rows([0.1, 0.0, 0.0], false, ROWS));
+    f.header.action_space = ActionSpace::Joint.into();
+    b.send(&f);
+    b.judge(&f, Mon::Good);
+    // Through the repeat and the stronger model's deadlines to the latched stop.
+    b.advance(150 * MS);
+    b.advance(300 * MS);
+    let ev = b.take();
+    assert!(
+        commands(&ev).is_empty(),
+        "zeros in joint space would be a move, not a hold"
+    );
+    assert!(only_decision(&ev).latched);
+    assert_eq!(b.router.counters().holds_unavailable, 1);
+}

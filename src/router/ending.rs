@@ -251,11 +251,13 @@ impl Router {
             Some(j) => (j.verdict, j.triggered, j.reasons, j.violations, j.worst),
             None => (Verdict::Uncertain, false, Reason::MISSING_INPUT, 0, None),
         };
+        // A shadow step never runs a stage; it counts as sent to purification when the
+        // router would have sent it there.
         let purified = st.uses.iter().any(|u| u.reached)
             || st.shadow
-                && !matches!(
+                && matches!(
                     fin.would_have,
-                    Decision::Approve | Decision::ApprovePurified
+                    Decision::Repeat | Decision::Fallback | Decision::Strong
                 );
         let cost = self.cost.record(&StepSummary {
             episode: st.episode,

@@ -58,7 +58,8 @@ pub struct Counters {
     pub commands: u64,
     /// Safe stops (holds) commanded.
     pub holds: u64,
-    /// Safe stops that could not be commanded (no decoding block or robot state yet).
+    /// Safe stops that could not be commanded (no decoding block or robot state yet, or a
+    /// joint-space decoding block, which has no hold the router can compute).
     pub holds_unavailable: u64,
     pub latches: u64,
 }
@@ -225,13 +226,14 @@ impl Router {
 
     fn expire(&mut self, now: u64, sink: &mut dyn Sink) {
         while let Some(st) = &self.step {
-            // A stage that ends strictly before the step gets its own timeout first, so the
-            // trail says which stage ran out.
-            if now >= st.stage_deadline_ns && st.stage_deadline_ns < st.deadline_ns {
+            // The step's deadline first: after a late tick, a stage that ran out and the step
+            // that ran out are both past, and starting the next stage then would only ask for
+            // answers nobody can wait for.
+            if now >= st.deadline_ns {
+                self.step_out_of_time(now, sink);
+            } else if now >= st.stage_deadline_ns {
                 self.counters.stage_timeouts += 1;
                 self.stage_out_of_time(now, sink);
-            } else if now >= st.deadline_ns {
-                self.step_out_of_time(now, sink);
             } else {
                 return;
             }
@@ -327,7 +329,10 @@ impl Router {
             instruction: None,
             objects: &[],
         };
-        hold(&mut self.bufs.work, shape, &scene);
+        if !hold(&mut self.bufs.work, shape, &scene) {
+            self.counters.holds_unavailable += 1;
+            return false;
+        }
         let header = CommandSpec {
             produced_by: Source::None,
             episode,

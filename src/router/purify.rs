@@ -259,11 +259,20 @@ fn hold_from(
 }
 
 /// The safe stop: every row holds the tool where it is, the gripper as it is.
-pub fn hold(out: &mut [f32], shape: Shape, scene: &Scene<'_>) {
+/// False, writing nothing, when the action space has no Cartesian hold: zeros in joint space
+/// would command every joint to 0 rad.
+pub fn hold(out: &mut [f32], shape: Shape, scene: &Scene<'_>) -> bool {
+    if !matches!(
+        layout(scene.dec),
+        Ok((ActionSpace::DeltaEe | ActionSpace::AbsoluteEe, _, _))
+    ) {
+        return false;
+    }
     for row in out[..shape.len()].chunks_exact_mut(shape.dim) {
         let s = &scene.start;
         hold_row(row, scene, s.position, s.quat_xyzw, s.gripper_closed);
     }
+    true
 }
 
 /// The fallback's move: the executed rows step at most `step_m` each toward `target`, the
@@ -275,10 +284,12 @@ pub fn move_toward(
     target: [f32; 3],
     step_m: f32,
 ) {
-    hold(out, shape, scene);
     let Ok((space, _, _)) = layout(scene.dec) else {
         return;
     };
+    if !hold(out, shape, scene) {
+        return;
+    }
     let t0 = scene.dec.translation_index as usize;
     let ee_frame =
         ipc_schemas::DeltaFrame::try_from(scene.dec.delta_frame) == Ok(ipc_schemas::DeltaFrame::Ee);
