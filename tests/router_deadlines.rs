@@ -185,9 +185,10 @@ fn the_next_step_supersedes_a_step_still_in_purification() {
 }
 
 fn shadow() -> RouterConfig {
-    let mut c = RouterConfig::default();
-    c.shadow = true;
-    c
+    RouterConfig {
+        shadow: true,
+        ..RouterConfig::default()
+    }
 }
 
 #[test]
