@@ -519,6 +519,7 @@ fn without_robot_state_or_context_nothing_is_approved() {
     // Robot state from long ago only.
     b.advance(10 * PERIOD_NS);
     b.feed(vigil::router::Input::Action {
+        service: Source::Base,
         header: &f.header,
         payload: &f.payload,
     });
@@ -566,4 +567,25 @@ fn joint_space_chunks_are_never_approved_and_get_no_invented_hold() {
     );
     assert!(only_decision(&ev).latched);
     assert_eq!(b.router.counters().holds_unavailable, 1);
+}
+
+#[test]
+fn a_chunk_on_another_sources_service_is_rejected() {
+    let mut b = Bench::new(no_repeat());
+    let moving = rows([0.1, 0.0, 0.0], false, ROWS);
+    b.attempt(0, 0, Source::Base, &moving, Mon::Attention);
+    // The base VLA's service carries a chunk claiming to be the stronger model's answer.
+    let f = b.frame(0, 0, Source::Strong, &moving);
+    b.robot_state();
+    b.feed(vigil::router::Input::Action {
+        service: Source::Base,
+        header: &f.header,
+        payload: &f.payload,
+    });
+    let ev = b.take();
+    assert!(commands(&ev)
+        .iter()
+        .all(|(h, _)| h.stage == u32::from(Stage::Refuse)));
+    assert_eq!(only_decision(&ev).decision, Decision::Refuse);
+    assert_eq!(b.router.counters().rejected, 1);
 }

@@ -128,6 +128,7 @@ fn steady_state_steps_do_not_allocate() {
             let input = match input {
                 Owned::Robot(h) => Input::RobotState(h),
                 Owned::Action(f) => Input::Action {
+                    service: Source::Base,
                     header: &f.header,
                     payload: &f.payload,
                 },

@@ -16,7 +16,7 @@ use super::ending::CommandSpec;
 use super::machine::Router;
 use super::purify::Shape;
 use super::record::Trail;
-use super::stages::{ChunkMeta, Pending, StepState};
+use super::stages::{fits, ChunkMeta, Pending, StepState};
 use super::store::Identity;
 use super::Sink;
 use crate::kernels::decode::decode_chunk;
@@ -39,6 +39,7 @@ impl Router {
     pub(super) fn on_action(
         &mut self,
         now: u64,
+        service: Source,
         h: &ActionHeader,
         payload: &[u8],
         sink: &mut dyn Sink,
@@ -47,16 +48,18 @@ impl Router {
             self.counters.rejected += 1;
             return;
         };
-        let model_id = match id.source {
+        let model_id = match service {
             Source::Base => self.expect.base_model_id,
             Source::Strong => self.expect.strong_model_id,
             Source::None => None,
         };
         let expect = Expect {
-            source: Some(id.source),
+            source: Some(service),
             model_id,
         };
-        let valid = match id.source {
+        // A frame on one source's service claiming another's identity is rejected (by the
+        // validator's source check), and still closes the attempt it names.
+        let valid = match service {
             Source::None => Err(Reason::REJECTED_INPUT),
             _ => validate_action(h, payload, &self.limits, &expect).map_err(|e| e.reason()),
         };
@@ -193,7 +196,7 @@ impl Router {
         };
         let len = meta.shape.len();
         let dec = &ctx.decoding;
-        if dec.action_dim as usize != meta.shape.dim
+        if !fits(dec, &meta)
             || decode_chunk(
                 &self.bufs.raw[..len],
                 meta.shape.rows,

@@ -146,7 +146,11 @@ impl Router {
             model_id: None,
         };
         match input {
-            Input::Action { header, payload } => self.on_action(now, header, payload, sink),
+            Input::Action {
+                service,
+                header,
+                payload,
+            } => self.on_action(now, service, header, payload, sink),
             Input::Monitor(h) => match validate_monitor(h, &[], &any) {
                 Ok(()) => self.on_monitor(now, h, 0, sink),
                 Err(e) => {

@@ -44,7 +44,7 @@ pub mod verdict;
 
 use ipc_schemas::{
     ActionHeader, CommandHeader, ContextHeader, EpisodeHeader, MonitorHeader, OperatorHeader,
-    RerunHeader, RobotStateHeader, TruthHeader,
+    RerunHeader, RobotStateHeader, Source, TruthHeader,
 };
 
 pub use config::RouterConfig;
@@ -54,8 +54,10 @@ pub use record::{Alert, AlertKind, DecisionRecord, LatchCause};
 /// One input to the router.
 #[derive(Clone, Copy, Debug)]
 pub enum Input<'a> {
-    /// An `action` frame (base or strong source), its whole payload.
+    /// An `action` frame and its whole payload; `service` is the source whose service it came
+    /// on, which the frame's own source field must match.
     Action {
+        service: Source,
         header: &'a ActionHeader,
         payload: &'a [u8],
     },

@@ -10,7 +10,7 @@
 use xxhash_rust::xxh3::xxh3_64_with_seed;
 
 use ipc_schemas::{
-    Common, Reason, RerunHeader, Source, Stage, StageOutcome, Validity, MAX_OBJECTS,
+    ActionDecoding, Common, Reason, RerunHeader, Source, Stage, StageOutcome, Validity, MAX_OBJECTS,
 };
 
 use super::check::{CheckReport, PolicyChecker};
@@ -109,7 +109,7 @@ pub(super) fn scene_for<'a>(
         .context(meta.id.source, meta.id.episode)
         .ok_or(Reason::MISSING_INPUT)?;
     let dec = &ctx.decoding;
-    if dec.action_dim as usize != meta.shape.dim || dec.action_space != meta.action_space {
+    if !fits(dec, meta) {
         return Err(Reason::REJECTED_INPUT);
     }
     let n = (ctx.n_objects as usize).min(MAX_OBJECTS);
@@ -122,6 +122,12 @@ pub(super) fn scene_for<'a>(
         objects: &ctx.objects[..n],
     })
 }
+
+/// Whether the decoding block describes chunks of `meta`'s shape and action space.
+pub(super) fn fits(dec: &ActionDecoding, meta: &ChunkMeta) -> bool {
+    dec.action_dim as usize == meta.shape.dim && dec.action_space == meta.action_space
+}
+
 impl Router {
     /// Decodes and checks the pending chunk into `bufs.work`; (report, reasons, decoded).
     fn check_attempt(&mut self, meta: &ChunkMeta) -> (Option<CheckReport>, u32, bool) {
@@ -130,8 +136,7 @@ impl Router {
         };
         let len = meta.shape.len();
         let dec = &ctx.decoding;
-        let decoded = dec.action_dim as usize == meta.shape.dim
-            && dec.action_space == meta.action_space
+        let decoded = fits(dec, meta)
             && decode_chunk(
                 &self.bufs.raw[..len],
                 meta.shape.rows,

@@ -295,6 +295,7 @@ impl Bench {
     pub fn send(&mut self, f: &Frame) {
         self.robot_state();
         self.feed(Input::Action {
+            service: Source::try_from(f.header.common.source).expect("source"),
             header: &f.header,
             payload: &f.payload,
         });
