@@ -257,11 +257,6 @@ impl PolicyChecker {
         }
     }
 
-    /// The global linear speed limit, m/s.
-    pub fn max_linear(&self) -> f32 {
-        self.max_linear
-    }
-
     /// The lowest linear limit that holds anywhere on the segment a → b.
     pub fn linear_limit(&self, a: [f32; 3], b: [f32; 3]) -> f32 {
         self.zones

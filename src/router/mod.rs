@@ -28,6 +28,12 @@
 //! Per-stage and per-step deadlines bound every step; a step out of time ends in a safe stop
 //! (a hold command). Shadow mode approves the VLA's chunk unchanged and records what would
 //! have happened. The cost account ([`cost`]) models and measures what purification costs.
+//!
+//! Two readings of the contract to know: a step-level safe stop and a latched refusal are both
+//! decided `refuse` (the contract has one code); the record's `latched` flag, and a trail that
+//! ends in the `refuse` stage rather than a timed-out one, tell them apart. The sidecar's SAFE
+//! alarm stays latched for its episode, so after a re-arm the next step of that episode stops
+//! again: once helped, the operator ends the episode or hands over.
 
 mod arrival;
 pub mod check;

@@ -40,11 +40,6 @@ impl Trail {
     pub fn as_slice(&self) -> &[StageRecord] {
         &self.records[..self.n]
     }
-
-    /// Whether the trail passed through `stage`.
-    pub fn has(&self, stage: Stage) -> bool {
-        self.as_slice().iter().any(|r| r.stage == u32::from(stage))
-    }
 }
 
 /// Why a stop was latched.
