@@ -18,6 +18,7 @@ pub mod ipc;
 pub mod kernels;
 pub mod logfile;
 pub mod policy;
+pub mod router;
 pub mod sim;
 
 pub use ipc_schemas as schemas;

@@ -1,0 +1,428 @@
+//! The stages of one step: judging an attempt, and what follows from the judgement.
+//!
+//! Data flow: a step waits for one *pending* attempt at a time (see `arrival.rs`) and judges
+//! it here as soon as its chunk and, when the attempt is monitored, its monitor result are
+//! there, or when the stage's deadline passes with what arrived. A judgement either ends the
+//! step (approve, purify, latch: see `ending.rs`) or moves it on — another re-run, the next
+//! stage, or refusal. The control fallback is computed on the spot from the last judged
+//! attempt.
+
+use xxhash_rust::xxh3::xxh3_64_with_seed;
+
+use ipc_schemas::{
+    ActionDecoding, Common, Reason, RerunHeader, Source, Stage, StageOutcome, Validity, MAX_OBJECTS,
+};
+
+use super::check::{CheckReport, PolicyChecker};
+use super::cost::{StageUse, FALLBACK, REPEAT, STRONG};
+use super::machine::Router;
+use super::purify::{is_hold, move_toward, repair, Repairs, Scene, Shape};
+use super::record::{LatchCause, Trail};
+use super::store::{start_of, Identity, Store};
+use super::transitions::Start;
+use super::verdict::{judge, Evidence, Judgement, Response};
+use super::Sink;
+use crate::kernels::decode::decode_chunk;
+
+/// A chunk that arrived for the pending attempt (its raw values are in `bufs.raw`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(super) struct ChunkMeta {
+    pub id: Identity,
+    pub digest: u64,
+    pub shape: Shape,
+    pub period_ns: u64,
+    pub t_capture_ns: u64,
+    pub action_space: u32,
+}
+
+/// The attempt a step is waiting for.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(super) struct Pending {
+    pub id: Identity,
+    pub chunk: Option<ChunkMeta>,
+    /// Reasons its action frame was rejected.
+    pub frame_reasons: u32,
+    /// Reasons its monitor result was rejected.
+    pub monitor_reasons: u32,
+}
+
+/// The last judged attempt whose chunk decoded (its values are in `bufs.last`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(super) struct Judged {
+    pub meta: ChunkMeta,
+    pub judgement: Judgement,
+    pub p_hat: Option<[f32; 3]>,
+}
+
+/// One step in progress.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(super) struct StepState {
+    pub episode: u64,
+    pub step: u64,
+    pub t_capture_ns: u64,
+    pub digest: u64,
+    pub started_ns: u64,
+    pub deadline_ns: u64,
+    pub stage: Stage,
+    pub stage_started_ns: u64,
+    pub stage_deadline_ns: u64,
+    pub pending: Option<Pending>,
+    pub reruns: u32,
+    pub trail: Trail,
+    pub first: Option<Judgement>,
+    pub last: Option<Judged>,
+    pub shadow: bool,
+    pub shadow_commanded: bool,
+    pub uses: [StageUse; 3],
+    pub check_ns: u64,
+    /// The router's own reasons (deadline missed).
+    pub reasons: u32,
+}
+
+pub(super) fn stage_index(stage: Stage) -> Option<usize> {
+    match stage {
+        Stage::Repeat => Some(REPEAT),
+        Stage::Fallback => Some(FALLBACK),
+        Stage::Strong => Some(STRONG),
+        _ => None,
+    }
+}
+
+/// Ends the step's current stage in the trail and in its cost record.
+pub(super) fn close(st: &mut StepState, outcome: StageOutcome, now: u64) {
+    let elapsed = now.saturating_sub(st.stage_started_ns);
+    st.trail.push(st.stage, outcome, elapsed);
+    if let Some(i) = stage_index(st.stage) {
+        st.uses[i].elapsed_ns += elapsed;
+        st.uses[i].resolved |= outcome == StageOutcome::Resolved;
+    }
+}
+
+/// The scene a chunk of `meta`'s episode executes in, from `start`.
+pub(super) fn scene_for<'a>(
+    store: &'a Store,
+    checker: &'a PolicyChecker,
+    meta: &ChunkMeta,
+    start: Start,
+) -> Result<Scene<'a>, u32> {
+    let ctx = store
+        .context(meta.id.source, meta.id.episode)
+        .ok_or(Reason::MISSING_INPUT)?;
+    let dec = &ctx.decoding;
+    if !fits(dec, meta) {
+        return Err(Reason::REJECTED_INPUT);
+    }
+    let n = (ctx.n_objects as usize).min(MAX_OBJECTS);
+    Ok(Scene {
+        checker,
+        dec,
+        start,
+        dt_s: meta.period_ns as f32 * 1e-9,
+        instruction: store.instruction(meta.id.episode),
+        objects: &ctx.objects[..n],
+    })
+}
+
+/// Whether the decoding block describes chunks of `meta`'s shape and action space.
+pub(super) fn fits(dec: &ActionDecoding, meta: &ChunkMeta) -> bool {
+    dec.action_dim as usize == meta.shape.dim && dec.action_space == meta.action_space
+}
+
+impl Router {
+    /// Decodes and checks the pending chunk into `bufs.work`; (report, reasons, decoded).
+    fn check_attempt(&mut self, meta: &ChunkMeta) -> (Option<CheckReport>, u32, bool) {
+        let Some(ctx) = self.store.context(meta.id.source, meta.id.episode) else {
+            return (None, Reason::MISSING_INPUT, false);
+        };
+        let len = meta.shape.len();
+        let dec = &ctx.decoding;
+        let decoded = fits(dec, meta)
+            && decode_chunk(
+                &self.bufs.raw[..len],
+                meta.shape.rows,
+                dec,
+                &mut self.bufs.work[..len],
+            )
+            .is_ok();
+        if !decoded {
+            return (None, Reason::REJECTED_INPUT, false);
+        }
+        let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
+        let Some(robot) = self.store.robot_at(meta.t_capture_ns, tolerance) else {
+            return (None, Reason::MISSING_INPUT, true);
+        };
+        match scene_for(&self.store, &self.checker, meta, start_of(robot)) {
+            Ok(scene) => {
+                let missing = if scene.instruction.is_none() {
+                    Reason::MISSING_INPUT
+                } else {
+                    0
+                };
+                match scene.check(&self.bufs.work[..len], meta.shape, &mut self.bufs.trans) {
+                    Ok(rep) => (Some(rep), missing, true),
+                    Err(_) => (None, missing | Reason::REJECTED_INPUT, true),
+                }
+            }
+            Err(r) => (None, r, true),
+        }
+    }
+
+    /// Judges the pending attempt with what arrived; returns (judgement, p̂, decoded).
+    fn assess(&mut self, p: &Pending, extra: u32) -> (Judgement, Option<[f32; 3]>, bool) {
+        let monitored = p.id.source == Source::Base || self.cfg.hierarchy.strong_monitored;
+        let mut reasons = extra | p.frame_reasons | p.monitor_reasons;
+        let mut monitor = None;
+        if let (true, 0, Some(m)) = (monitored, p.monitor_reasons, self.store.monitor(p.id)) {
+            let digest_ok = p.chunk.is_some_and(|c| c.digest == m.chunk_digest);
+            let thresholds_ok = self
+                .expect
+                .thresholds_version
+                .is_none_or(|v| v == m.thresholds_version);
+            if !digest_ok {
+                reasons |= Reason::DIGEST_MISMATCH;
+            }
+            if !thresholds_ok {
+                reasons |= Reason::MODEL_MISMATCH;
+            }
+            if digest_ok && thresholds_ok {
+                monitor = Some(*m);
+            }
+        }
+        let (check, decoded) = match p.chunk {
+            Some(meta) => {
+                let (check, r, decoded) = self.check_attempt(&meta);
+                reasons |= r;
+                (check, decoded)
+            }
+            None => (None, false),
+        };
+        let evidence = Evidence {
+            monitor: monitor.as_ref(),
+            monitored,
+            reasons,
+            check: check.as_ref(),
+        };
+        let p_hat = monitor
+            .filter(|m| m.valid & Validity::DISTANCE != 0 && m.p_hat.iter().all(|v| v.is_finite()))
+            .map(|m| m.p_hat);
+        (judge(&evidence, &self.cfg.monitors), p_hat, decoded)
+    }
+
+    /// Slows the judged chunk in `bufs.work` down to the limits (a copy of the original goes
+    /// to `bufs.last`); the `Purified` bits on success.
+    pub(super) fn repair_speed(&mut self, meta: &ChunkMeta) -> Option<u32> {
+        let len = meta.shape.len();
+        self.bufs.last[..len].copy_from_slice(&self.bufs.work[..len]);
+        let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
+        let robot = self.store.robot_at(meta.t_capture_ns, tolerance)?;
+        let scene = scene_for(&self.store, &self.checker, meta, start_of(robot)).ok()?;
+        let work = &mut self.bufs.work[..len];
+        repair(
+            work,
+            meta.shape,
+            &scene,
+            &mut self.bufs.trans,
+            Repairs::SpeedOnly,
+        )
+        .ok()
+    }
+
+    pub(super) fn evaluate(&mut self, now: u64, extra: u32, timed_out: bool, sink: &mut dyn Sink) {
+        let Some(p) = self.step.as_mut().and_then(|s| s.pending.take()) else {
+            return;
+        };
+        let (j, p_hat, decoded) = self.assess(&p, extra);
+        let Some(st) = self.step.as_mut() else {
+            return;
+        };
+        if st.stage == Stage::Check {
+            st.first = Some(j);
+            st.check_ns = now.saturating_sub(st.started_ns);
+        }
+        if st.shadow {
+            return self.finish_shadow(now, j, p.chunk, sink);
+        }
+        let meta = p.chunk.filter(|_| decoded);
+        match (j.response(), meta) {
+            (Response::Approve, Some(m)) => {
+                return self.approve(now, m, m.id.source, m.digest, 0, sink)
+            }
+            (Response::Repair, Some(m)) => {
+                if let Some(bits) = self.repair_speed(&m) {
+                    return self.approve(now, m, m.id.source, m.digest, bits, sink);
+                }
+            }
+            (Response::Alarm, _) => return self.latch(now, LatchCause::SafeAlarm, sink),
+            (Response::Refuse, _) => return self.latch(now, LatchCause::Violation, sink),
+            (Response::Escalate, Some(_)) => {
+                std::mem::swap(&mut self.bufs.work, &mut self.bufs.last);
+            }
+            _ => {}
+        }
+        if let (Some(st), Some(m)) = (self.step.as_mut(), meta) {
+            st.last = Some(Judged {
+                meta: m,
+                judgement: j,
+                p_hat,
+            });
+        }
+        self.after_failed(now, timed_out, sink);
+    }
+
+    /// The attempt did not resolve its stage: re-run again, or move on.
+    fn after_failed(&mut self, now: u64, timed_out: bool, sink: &mut dyn Sink) {
+        let Some(st) = self.step.as_ref() else {
+            return;
+        };
+        if st.stage == Stage::Repeat && !timed_out && st.reruns < self.cfg.hierarchy.repeat_max {
+            let next = st.reruns + 1;
+            self.send_rerun(now, Source::Base, next, sink);
+        } else {
+            let outcome = if timed_out {
+                StageOutcome::TimedOut
+            } else {
+                StageOutcome::Escalated
+            };
+            self.escalate(now, outcome, sink);
+        }
+    }
+
+    /// The first enabled stage after `from`.
+    pub(super) fn next_stage(&self, from: Stage) -> Stage {
+        let h = &self.cfg.hierarchy;
+        [
+            (Stage::Repeat, h.repeat_max > 0),
+            (Stage::Fallback, h.fallback),
+            (Stage::Strong, h.strong),
+            (Stage::Refuse, true),
+        ]
+        .into_iter()
+        .filter(|&(s, on)| on && u32::from(s) > u32::from(from))
+        .map(|(s, _)| s)
+        .next()
+        .unwrap_or(Stage::Refuse)
+    }
+
+    fn escalate(&mut self, now: u64, outcome: StageOutcome, sink: &mut dyn Sink) {
+        let Some(from) = self.step.as_ref().map(|s| s.stage) else {
+            return;
+        };
+        let next = self.next_stage(from);
+        let Some(st) = self.step.as_mut() else {
+            return;
+        };
+        close(st, outcome, now);
+        st.stage = next;
+        st.stage_started_ns = now;
+        if let Some(i) = stage_index(next) {
+            st.uses[i].reached = true;
+        }
+        match next {
+            Stage::Repeat => self.send_rerun(now, Source::Base, 1, sink),
+            Stage::Fallback => self.run_fallback(now, sink),
+            Stage::Strong => self.send_rerun(now, Source::Strong, 0, sink),
+            _ => self.latch(now, LatchCause::Escalation, sink),
+        }
+    }
+
+    fn send_rerun(&mut self, now: u64, source: Source, attempt: u32, sink: &mut dyn Sink) {
+        let (d, h) = (&self.cfg.deadlines, &self.cfg.hierarchy);
+        let Some(st) = self.step.as_mut() else {
+            return;
+        };
+        let budget = if source == Source::Strong {
+            d.strong_ns
+        } else {
+            d.repeat_ns
+        };
+        st.stage_deadline_ns = now.saturating_add(budget).min(st.deadline_ns);
+        let id = Identity {
+            episode: st.episode,
+            step: st.step,
+            attempt,
+            source,
+        };
+        st.pending = Some(Pending {
+            id,
+            chunk: None,
+            frame_reasons: 0,
+            monitor_reasons: 0,
+        });
+        if source == Source::Base {
+            st.reruns = attempt;
+            st.uses[REPEAT].reruns += 1;
+        }
+        let mut key = [0u8; 24];
+        key[..8].copy_from_slice(&id.episode.to_le_bytes());
+        key[8..16].copy_from_slice(&id.step.to_le_bytes());
+        key[16..20].copy_from_slice(&attempt.to_le_bytes());
+        key[20..].copy_from_slice(&u32::from(source).to_le_bytes());
+        let mut common = Common::new(source, id.episode, id.step, attempt);
+        common.t_capture_ns = st.t_capture_ns;
+        common.t_publish_ns = now;
+        let header = RerunHeader {
+            common,
+            observation: ipc_schemas::ObservationMode::from(h.observation).into(),
+            sampling: ipc_schemas::Sampling::from(h.sampling).into(),
+            temperature: h.temperature,
+            reserved: 0,
+            seed: xxh3_64_with_seed(&key, h.seed),
+            deadline_ns: st.stage_deadline_ns,
+        };
+        self.counters.reruns += 1;
+        sink.rerun(&header);
+    }
+
+    /// The control fallback: resolved only by a proposal that passes the policy and is not a
+    /// hold.
+    fn run_fallback(&mut self, now: u64, sink: &mut dyn Sink) {
+        let last = self.step.as_ref().and_then(|s| s.last);
+        let robot = self.store.latest_robot().copied();
+        let (Some(last), Some(robot)) = (last, robot) else {
+            return self.escalate(now, StageOutcome::Failed, sink);
+        };
+        let meta = last.meta;
+        let Ok(scene) = scene_for(&self.store, &self.checker, &meta, start_of(&robot)) else {
+            return self.escalate(now, StageOutcome::Failed, sink);
+        };
+        let (shape, len) = (meta.shape, meta.shape.len());
+        let (work, trans) = (&mut self.bufs.work[..len], &mut self.bufs.trans);
+        let j = last.judgement;
+        let proposal = if j.violations != 0 {
+            work.copy_from_slice(&self.bufs.last[..len]);
+            repair(work, shape, &scene, trans, Repairs::All)
+                .ok()
+                .map(|bits| (bits, meta.digest))
+        } else if let (true, Some(target)) = (j.distance_only(), last.p_hat) {
+            let limit = self.checker.linear_limit(scene.start.position, target);
+            let speed =
+                self.cfg.purify.fallback_speed_m_s.min(limit) * self.cfg.purify.speed_margin;
+            move_toward(work, shape, &scene, target, speed * scene.dt_s);
+            let passes = scene.check(work, shape, trans).is_ok_and(|r| r.passes());
+            passes.then_some((ipc_schemas::Purified::SUPPRESSED, 0))
+        } else {
+            None
+        };
+        let resolved = proposal.filter(|_| !is_hold(work, shape, &scene, trans));
+        match resolved {
+            Some((bits, digest)) => self.approve(now, meta, Source::None, digest, bits, sink),
+            None => self.escalate(now, StageOutcome::Escalated, sink),
+        }
+    }
+
+    pub(super) fn stage_out_of_time(&mut self, now: u64, sink: &mut dyn Sink) {
+        let Some(st) = self.step.as_mut() else {
+            return;
+        };
+        st.reasons |= Reason::DEADLINE_MISSED;
+        match st.pending {
+            Some(p) if p.chunk.is_some() || p.frame_reasons != 0 => {
+                self.evaluate(now, Reason::DEADLINE_MISSED, true, sink);
+            }
+            _ => {
+                st.pending = None;
+                self.escalate(now, StageOutcome::TimedOut, sink);
+            }
+        }
+    }
+}
