@@ -179,7 +179,9 @@ fn wait_for_subscribers(
         p.wait_for_subscribers(node, &a.wait_for, left)
             .map_err(anyhow::Error::from)?;
     }
-    emit(&json!({"event": "subscribers", "names": a.wait_for, "waited_ms": started.elapsed().as_millis() as u64}));
+    emit(
+        &json!({"event": "subscribers", "names": a.wait_for, "waited_ms": started.elapsed().as_millis() as u64}),
+    );
     Ok(())
 }
 

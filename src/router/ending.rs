@@ -59,10 +59,13 @@ impl CommandSpec {
         }
     }
 
+    /// The command's header; `payload_len` states the chunk's H × d_a f32 bytes, so the
+    /// header describes its payload before any port stamps it.
     pub fn header(&self, now: u64) -> CommandHeader {
         let mut common = Common::new(self.produced_by, self.episode, self.step, self.attempt);
         common.t_capture_ns = self.t_capture_ns;
         common.t_publish_ns = now;
+        common.payload_len = (self.shape.rows * self.shape.dim * 4) as u64;
         CommandHeader {
             common,
             chunk_digest: self.digest,

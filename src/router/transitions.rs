@@ -324,7 +324,7 @@ pub fn from_quat(repr: RotationRepr, q: [f32; 4], out: &mut [f32]) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::examples::libero_decoding;
+    use crate::sim::profile::libero_decoding;
 
     fn start() -> Start {
         Start {

@@ -11,11 +11,11 @@ use ipc_schemas::hash::chunk_digest;
 use ipc_schemas::validate::{validate_command, validate_decision, validate_rerun};
 use ipc_schemas::*;
 use vigil::clock::ManualClock;
-use vigil::examples::libero_decoding;
 use vigil::policy::Policy;
 use vigil::router::{
     Alert, AlertKind, DecisionRecord, Expectations, Input, Router, RouterConfig, Sink,
 };
+use vigil::sim::profile::libero_decoding;
 
 pub const POLICY: &str = include_str!("../../config/policy.example.toml");
 pub const PERIOD_NS: u64 = 100_000_000;
@@ -276,6 +276,7 @@ impl Bench {
         let mut common = Common::new(source, self.episode, step, attempt);
         common.t_capture_ns = self.now();
         common.t_publish_ns = self.now();
+        common.payload_len = payload.len() as u64;
         let header = ActionHeader {
             common,
             chunk_len: raw.len() as u32,
