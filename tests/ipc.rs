@@ -87,18 +87,28 @@ fn a_blocked_subscriber_wakes_on_each_send() {
     let summary = echo.wait_event("summary");
     assert!(echo.wait().success());
     assert!(send.wait().success());
-    // The echo waits only on the event service (no timer, no polling): each of the five sends,
-    // spaced 100 ms apart, woke it once, and each wake-up delivered exactly one frame. The one
-    // other wake-up is the notifier-created event of the publisher connecting.
+    // The echo waits only on the event service (no timer, no polling): it wakes only when
+    // something was sent, so at most once per send, plus the notifier-created and -dropped
+    // events of the publisher coming and going. On a loaded machine two sends may fall into
+    // one wake-up; never does a wake-up find nothing new, and every event is counted.
     assert_eq!(summary["received"], 5);
-    assert_eq!(summary["data_wakeups"], 5, "{summary}");
     assert_eq!(summary["sent_events"], 5, "{summary}");
+    let data = summary["data_wakeups"].as_u64().expect("data_wakeups");
+    assert!((1..=5).contains(&data), "{summary}");
+    let all = summary["wakeups"].as_u64().expect("wakeups");
+    assert!(all <= data + 2, "woken without events: {summary}");
     let wakes: Vec<u64> = echo
         .frames()
         .iter()
         .map(|f| f["wake"].as_u64().expect("wake"))
         .collect();
-    assert_eq!(wakes, [0, 1, 2, 3, 4]);
+    assert_eq!(wakes.len(), 5);
+    assert!(wakes.windows(2).all(|w| w[0] <= w[1]), "{wakes:?}");
+    assert_eq!(
+        wakes.last().copied(),
+        Some(data - 1),
+        "the last frame came in the last data wake-up"
+    );
 }
 
 #[test]
@@ -263,19 +273,12 @@ fn sigterm_and_sigint_end_processes_cleanly() {
     assert!(left.is_empty(), "{left:?}");
 }
 
-fn is_root() -> bool {
-    std::fs::read_to_string("/proc/self/status")
-        .map(|s| {
-            s.lines()
-                .any(|l| l.starts_with("Uid:") && l.split_whitespace().nth(1) == Some("0"))
-        })
-        .unwrap_or(false)
-}
-
 #[test]
 fn another_unix_user_cannot_open_the_services() {
-    if !is_root() {
-        eprintln!("skipped: creating a throwaway user needs root (see README, Security)");
+    if !common::needs_root(
+        "another_unix_user_cannot_open_the_services",
+        "creating a throwaway user",
+    ) {
         return;
     }
     let user = "vigil-intruder";

@@ -221,7 +221,10 @@ fn a_full_disk_is_counted_and_recording_resumes_in_a_new_file() {
         .output()
         .is_ok_and(|o| o.status.success());
     if !mounted {
-        eprintln!("skipped: mounting a small tmpfs needs root");
+        common::cannot_run(
+            "a_full_disk_is_counted_and_recording_resumes_in_a_new_file",
+            "mounting a small tmpfs needs root",
+        );
         return;
     }
     let _guard = Mount(mnt.clone());

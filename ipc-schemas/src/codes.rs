@@ -308,7 +308,9 @@ bit_set! {
 }
 
 code_enum! {
-    /// Index of each counter in a `stats` frame's `counters` array.
+    /// Index of each counter in a `stats` frame's `counters` array. `vigil record` counts in
+    /// `frames_in` the frames of every service but `stats`, and in `frames_out` the messages
+    /// flushed to its file (what a crash cannot take back).
     pub enum Counter {
         FramesIn = 0 => "frames_in",
         FramesOut = 1 => "frames_out",
@@ -318,5 +320,8 @@ code_enum! {
         DeadlineMissed = 5 => "deadline_missed",
         Triggers = 6 => "triggers",
         LoanFailed = 7 => "loan_failed",
+        WriteErrors = 8 => "write_errors",
+        ReceiveErrors = 9 => "receive_errors",
+        StepsMissed = 10 => "steps_missed",
     }
 }

@@ -9,12 +9,20 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use clap::{Args as ClapArgs, ValueEnum};
+use core::cell::Cell;
+use std::sync::atomic::Ordering;
+
 use ipc_schemas::service::parse_service_name;
 use ipc_schemas::validate::Limits;
+use ipc_schemas::{service_name, Counter, ProcessKind, Signal, StatsHeader};
 use serde_json::json;
 use vigil::clock::{monotonic_ns, MonotonicClock};
+use vigil::diag::Level;
+use vigil::ipc::discover::ServiceInfo;
 use vigil::ipc::watch::{RoundEnd, Watch};
+use vigil::ipc::SignalPublisher;
 use vigil::ipc::{create_node, IpcEnv};
+use vigil::logfile::recorder::Counters;
 use vigil::logfile::recorder::{RecordOptions, Recorder, ServiceDesc, TensorPolicy};
 use vigil::logfile::writer::{LogWriter, WriterOptions};
 use vigil::logfile::{meta, LOG_FORMAT};
@@ -88,6 +96,10 @@ pub struct Args {
     /// (repeatable; other services are still discovered as they appear).
     #[arg(long = "expect")]
     pub expect: Vec<String>,
+    /// Publish the recorder's counters on the robot's `stats` service this often, ms (0:
+    /// never): frames in, messages flushed, drops, rejects, missing steps, errors.
+    #[arg(long, default_value_t = 1000, value_parser = super::millis())]
+    pub stats_ms: u64,
     /// Extra run metadata, KEY=VALUE (e.g. profile=openvla); repeatable.
     #[arg(long = "meta", value_parser = parse_kv)]
     pub meta: Vec<(String, String)>,
@@ -291,11 +303,28 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     };
     let added = watch.expect(&expect).map_err(anyhow::Error::from)?;
     register(&watch, added);
+    let stats = (a.stats_ms > 0)
+        .then(|| {
+            let name = service_name(&a.prefix, &a.robot, None, Signal::Stats, None)
+                .map_err(Failure::usage)?;
+            Ok::<_, Failure>(SignalPublisher::<StatsHeader>::open(&node, &name, 0)?)
+        })
+        .transpose()?;
     let started = Instant::now();
     let until = (a.duration > 0.0).then(|| Duration::from_secs_f64(a.duration));
-    let mut offer = |i: usize, _: &_, header: &[u8], payload: &[u8]| {
+    // Frames of every service but `stats` (the recorder records its own counters too).
+    let data_in = Cell::new(0u64);
+    let mut offer = |i: usize, info: &ServiceInfo, header: &[u8], payload: &[u8]| {
+        if info.signal != Signal::Stats {
+            data_in.set(data_in.get() + 1);
+        }
         recorder.offer(i, monotonic_ns(), header, payload)
     };
+    let round_len = match a.stats_ms {
+        0 => ROUND,
+        ms => ROUND.min(Duration::from_millis(ms)),
+    };
+    let (mut interval_start, mut next_stats) = (monotonic_ns(), Instant::now());
     emit(
         &json!({"event": "recording", "out": a.out, "tensors": a.tensors.as_str(), "expected": expect.len()}),
     );
@@ -308,11 +337,17 @@ pub fn run(a: &Args) -> Result<(), Failure> {
             );
         }
         let left = until.map(|u| u.saturating_sub(started.elapsed()));
-        let round = left.map_or(ROUND, |l| l.min(ROUND));
+        let round = left.map_or(round_len, |l| l.min(round_len));
         let end = watch
             .round(round, &mut offer)
             .map_err(anyhow::Error::from)?;
         recorder.set_receive_errors(watch.receive_errors());
+        if let Some(p) = &stats {
+            if Instant::now() >= next_stats {
+                publish_stats(p, recorder.counters(), data_in.get(), &mut interval_start);
+                next_stats = Instant::now() + Duration::from_millis(a.stats_ms);
+            }
+        }
         if end == RoundEnd::Terminate || until.is_some_and(|u| started.elapsed() >= u) {
             break;
         }
@@ -321,6 +356,14 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     watch.drain_all(&mut offer);
     recorder.set_receive_errors(watch.receive_errors());
     let summary = recorder.finish()?;
+    if let Some(p) = &stats {
+        publish_stats(
+            p,
+            &final_counters(&summary),
+            data_in.get(),
+            &mut interval_start,
+        );
+    }
     let secs = started.elapsed().as_secs_f64();
     if a.json {
         emit(&json!({"event": "summary", "duration_s": secs, "record": summary}));
@@ -338,4 +381,57 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         );
     }
     Ok(())
+}
+
+/// The counters of a finished recording, to publish once more at exit.
+fn final_counters(s: &vigil::logfile::recorder::Summary) -> Counters {
+    let c = Counters::default();
+    let set = |a: &std::sync::atomic::AtomicU64, v| a.store(v, Ordering::Relaxed);
+    set(&c.received, s.received);
+    set(&c.dropped_queue, s.dropped_queue);
+    set(&c.receive_errors, s.receive_errors);
+    set(&c.flushed, s.written);
+    set(&c.rejected, s.rejected);
+    set(&c.steps_missed, s.steps_missed);
+    set(&c.triggers, s.triggers);
+    set(&c.write_errors, s.write_errors);
+    c
+}
+
+/// Publishes the recorder's counters as a `stats` frame without histograms. A failed send is
+/// logged: the counters are also in the file.
+fn publish_stats(
+    p: &SignalPublisher<StatsHeader>,
+    c: &Counters,
+    frames_in: u64,
+    interval_start: &mut u64,
+) {
+    let now = monotonic_ns();
+    let mut h = StatsHeader {
+        common: ipc_schemas::Common::new(ipc_schemas::Source::None, 0, 0, 0),
+        process: ProcessKind::Record.into(),
+        n_histograms: 0,
+        interval_start_ns: *interval_start,
+        interval_end_ns: now,
+        ..Default::default()
+    };
+    h.common.t_capture_ns = now;
+    h.common.t_publish_ns = now;
+    let get = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed);
+    for (counter, value) in [
+        (Counter::FramesIn, frames_in),
+        (Counter::FramesOut, get(&c.flushed)),
+        (Counter::Rejected, get(&c.rejected)),
+        (Counter::Dropped, get(&c.dropped_queue)),
+        (Counter::Triggers, get(&c.triggers)),
+        (Counter::WriteErrors, get(&c.write_errors)),
+        (Counter::ReceiveErrors, get(&c.receive_errors)),
+        (Counter::StepsMissed, get(&c.steps_missed)),
+    ] {
+        h.counters[counter as usize] = value;
+    }
+    *interval_start = now;
+    if let Err(e) = p.send(&h, &[]) {
+        vigil::diag!(Level::Warn, "vigil-record", "cannot publish stats: {e}");
+    }
 }

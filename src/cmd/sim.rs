@@ -76,6 +76,10 @@ pub struct Args {
     /// Seconds to wait for the --wait-for subscribers before giving up (exit 1).
     #[arg(long, default_value_t = 30.0, value_parser = super::seconds)]
     pub wait_timeout: f64,
+    /// Keep the ports open this long after the last episode, ms: iceoryx2 subscribers drop a
+    /// publisher's undelivered samples once it is gone, so the last frames need time to be read.
+    #[arg(long, default_value_t = 500, value_parser = super::millis())]
+    pub linger_ms: u64,
 }
 
 /// What `hidden` frames carry.
@@ -363,6 +367,7 @@ fn run_vla(
     emit(
         &json!({"event": "summary", "episodes": e, "steps": steps, "reruns": reruns, "successes": successes}),
     );
+    let _ = node.wait(Duration::from_millis(a.linger_ms));
     Ok(())
 }
 

@@ -194,3 +194,31 @@ impl Drop for Proc {
         }
     }
 }
+
+/// Whether this process runs as root.
+pub fn is_root() -> bool {
+    std::fs::read_to_string("/proc/self/status")
+        .map(|s| {
+            s.lines()
+                .any(|l| l.starts_with("Uid:") && l.split_whitespace().nth(1) == Some("0"))
+        })
+        .unwrap_or(false)
+}
+
+/// A test that cannot run here: under `CI=true` (set by `.ci/run`) that is a failure, never a
+/// silent pass; elsewhere it is reported as skipped, by name.
+pub fn cannot_run(test: &str, why: &str) {
+    if std::env::var("CI").is_ok_and(|v| v == "true") {
+        panic!("{test} cannot run ({why}) and CI=true: CI must run it");
+    }
+    eprintln!("SKIPPED {test}: {why}");
+}
+
+/// `true` when running as root; else [`cannot_run`] and `false`.
+pub fn needs_root(test: &str, what: &str) -> bool {
+    if is_root() {
+        return true;
+    }
+    cannot_run(test, &format!("{what} needs root"));
+    false
+}

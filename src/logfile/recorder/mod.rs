@@ -127,6 +127,12 @@ pub struct Counters {
     pub queued_bytes: AtomicU64,
     /// Receive calls of the subscriber loop that failed (reported by the caller).
     pub receive_errors: AtomicU64,
+    /// Messages in the file as of the last flush (what a crash cannot take back).
+    pub flushed: AtomicU64,
+    pub rejected: AtomicU64,
+    pub steps_missed: AtomicU64,
+    pub triggers: AtomicU64,
+    pub write_errors: AtomicU64,
 }
 
 /// Buffers that go back and forth between the subscriber loop and the writing thread, so

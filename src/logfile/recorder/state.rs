@@ -110,6 +110,7 @@ impl State {
                 Err(RecvTimeoutError::Timeout) => {}
                 Err(RecvTimeoutError::Disconnected) => break,
             }
+            self.share_counters();
             if self.out.now_ns() >= next {
                 if self.out.broken() {
                     self.out.try_resume();
@@ -224,7 +225,27 @@ impl State {
 
     fn flush_with_stats(&mut self, queued: usize) -> Result<(), RecordError> {
         self.write_stats(queued)?;
-        Ok(self.out.w.flush()?)
+        self.flush()
+    }
+
+    /// Flushes the file and says how many messages it now holds for sure.
+    fn flush(&mut self) -> Result<(), RecordError> {
+        self.out.w.flush()?;
+        self.counters
+            .flushed
+            .store(self.out.written, Ordering::Relaxed);
+        Ok(())
+    }
+
+    /// Shares the writing thread's counters with the subscriber side, which publishes them.
+    fn share_counters(&self) {
+        let c = &self.counters;
+        c.rejected.store(self.losses.rejected, Ordering::Relaxed);
+        c.steps_missed
+            .store(self.losses.steps_missed, Ordering::Relaxed);
+        c.triggers.store(self.triggers, Ordering::Relaxed);
+        c.write_errors
+            .store(self.out.write_errors, Ordering::Relaxed);
     }
 
     pub(super) fn write_stats(&mut self, queue_depth: usize) -> Result<(), RecordError> {
@@ -448,8 +469,7 @@ impl State {
             self.flight.aged = released;
             r?;
         }
-        self.out.w.flush()?;
-        Ok(())
+        self.flush()
     }
 
     /// Writes frames that left the flight recorder's ring outside any window: as headers

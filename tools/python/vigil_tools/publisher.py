@@ -98,6 +98,23 @@ class Publisher:
             self._ports[key] = port
         return port
 
+    def wait_for_subscribers(self, count=1, timeout=10.0):
+        """Blocks until the service of every port opened so far has at least `count`
+        subscribers (for instance `vigil record` and the sidecar), then connects to them.
+
+        iceoryx2 connects lazily: a frame sent before a subscriber exists never reaches it, so
+        open() the ports first and call this before the first send of a run. Raises
+        `TimeoutError` naming the service still waiting after `timeout` seconds."""
+        deadline = time.monotonic() + timeout
+        for port in self._ports.values():
+            while port._pubsub.dynamic_config.number_of_subscribers < count:
+                if time.monotonic() > deadline:
+                    raise TimeoutError(
+                        f"{port.name} has {port._pubsub.dynamic_config.number_of_subscribers} "
+                        f"subscribers after {timeout} s, {count} awaited")
+                time.sleep(0.001)
+            port.publisher.update_connections()
+
     def close(self):
         """Drops every port (their shared memory goes with the last user)."""
         for port in self._ports.values():
