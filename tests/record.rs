@@ -39,8 +39,19 @@ fn recorded_openvla_sim_decodes_in_python_to_what_was_published() {
         &out,
         &["--tensors", "all", "--meta", "profile=openvla"],
     );
-    let mut sim = env.spawn(&["sim", "--profile", "openvla", "--hz", "10"]);
-    sim.wait_event("ready");
+    // The sim starts once the recorder and this test's watch have subscribed to all of its
+    // services, so both see it from its first frame.
+    let mut sim = env.spawn(&[
+        "sim",
+        "--profile",
+        "openvla",
+        "--hz",
+        "10",
+        "--wait-for",
+        "vigil-record",
+        "--wait-for",
+        "test-watch",
+    ]);
 
     // Records no process publishes yet (sidecar, router) come from the test.
     let node = create_node("rec-test", &ipc_env(&env)).expect("node").node;
@@ -95,6 +106,11 @@ fn recorded_openvla_sim_decodes_in_python_to_what_was_published() {
             )
             .expect("round");
         for (p, &s) in pubs.iter().zip(&extra) {
+            if round == 0 {
+                let names = ["vigil-record".to_string(), "test-watch".to_string()];
+                p.wait_for_subscribers(&node, &names, common::HANG_GUARD)
+                    .expect("the recorder subscribes");
+            }
             let mut f = example(s, Source::Base, 100 + round);
             if s == Signal::Stats {
                 f.set_payload(stats_payload());
@@ -107,6 +123,7 @@ fn recorded_openvla_sim_decodes_in_python_to_what_was_published() {
     let summary = stop_record(&mut rec);
     assert_eq!(summary["record"]["dropped_queue"], 0, "{summary}");
     assert_eq!(summary["record"]["rejected"], 0, "{summary}");
+    assert_eq!(summary["record"]["steps_missed"], 0, "{summary}");
 
     let rows = python_dump(&out);
     let (tail, rows) = rows.split_last().expect("rows");
@@ -143,14 +160,14 @@ fn recorded_openvla_sim_decodes_in_python_to_what_was_published() {
     for s in seen.values() {
         *per_topic.entry(s.topic.as_str()).or_default() += 1;
     }
+    // The recorder subscribed before the first frame of every service and loses nothing at
+    // 10 Hz, so every frame the test saw is in the log.
     for (topic, n) in &per_topic {
         let m = matched.get(*topic).copied().unwrap_or(0);
-        if !topic.ends_with("/context") && !topic.ends_with("/episode") {
-            assert!(
-                m * 10 >= n * 8,
-                "{topic}: {m} of the {n} frames the test saw are in the log"
-            );
-        }
+        assert_eq!(
+            m, *n,
+            "{topic}: {m} of the {n} frames the test saw are in the log"
+        );
     }
     for need in [
         "/base/hidden/8",
@@ -286,21 +303,39 @@ fn window_policy_writes_exactly_k_steps_around_each_trigger() {
         example(Signal::KVis, Source::Base, 1),
         example(Signal::Monitor, Source::Base, 1),
     );
+    // The recorder subscribes to the four services before the first frame (--expect), and the
+    // test waits for it to have received each step's frames before sending the next, so no
+    // subscriber buffer overflows however loaded the machine is, and every count is exact.
+    let hidden_spec = format!("base/hidden/{EXAMPLE_LAYER}");
+    let kvis_spec = format!("base/k_vis/{EXAMPLE_LAYER}");
+    let mut counters = RecorderCounters::open(&env);
     let mut rec = start_record(
         &env,
         &out,
-        &["--tensors", "window", "--window", "3", "--flush-ms", "100"],
+        &[
+            "--tensors",
+            "window",
+            "--window",
+            "3",
+            "--flush-ms",
+            "100",
+            "--stats-ms",
+            "20",
+            "--expect",
+            &hidden_spec,
+            "--expect",
+            &kvis_spec,
+            "--expect",
+            "base/monitor",
+            "--expect",
+            "shared/decision",
+        ],
     );
-    // Episode 0 warms up until the recorder is connected to all three services.
-    let mut warm = 0;
-    while send_step(&hidden, &fh, 0, warm) == 0
-        || send_step(&kvis, &fk, 0, warm) == 0
-        || send_step(&monitor, &fm, 0, warm) == 0
-    {
-        warm += 1;
-        assert!(warm < 600, "the recorder never subscribed");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let mut sent = 0u64;
+    let mut received = |n: u64| {
+        sent += n;
+        counters.wait_until(Counter::FramesIn, sent);
+    };
     let (k, steps, triggers) = (3u64, 40u64, [10u64, 25]);
     for step in 0..steps {
         send_step(&hidden, &fh, 1, step);
@@ -314,13 +349,12 @@ fn window_policy_writes_exactly_k_steps_around_each_trigger() {
             0
         };
         monitor.send(&m, &[]).expect("send");
-        // Paced so the subscriber buffers (4 samples) never overflow.
-        std::thread::sleep(Duration::from_millis(25));
+        received(3);
     }
     // A hole in a step sequence is counted: episode 2 skips steps 3 and 4.
     for step in [0, 1, 2, 5] {
         send_step(&hidden, &fh, 2, step);
-        std::thread::sleep(Duration::from_millis(25));
+        received(1);
     }
     // Once a router publishes decisions, they trigger and monitor triggers no longer do:
     // episode 3 has a decision trigger at step 5 and a monitor trigger at step 15.
@@ -331,9 +365,6 @@ fn window_policy_writes_exactly_k_steps_around_each_trigger() {
     )
     .expect("pub");
     let fd = example(Signal::Decision, Source::Base, 1);
-    while send_step(&decision, &fd, 0, 0) == 0 {
-        std::thread::sleep(Duration::from_millis(50));
-    }
     for step in 0..20u64 {
         send_step(&hidden, &fh, 3, step);
         send_step(&kvis, &fk, 3, step);
@@ -345,12 +376,12 @@ fn window_policy_writes_exactly_k_steps_around_each_trigger() {
         (d.common.episode, d.common.step) = (3, step);
         d.triggered = u32::from(step == 5);
         decision.send(&d, &[]).expect("send");
-        std::thread::sleep(Duration::from_millis(25));
+        received(4);
     }
-    std::thread::sleep(Duration::from_millis(300));
     let summary = stop_record(&mut rec);
     assert_eq!(summary["record"]["dropped_queue"], 0, "{summary}");
     assert_eq!(summary["record"]["steps_missed"], 2, "{summary}");
+    assert_eq!(summary["record"]["steps_missed_start"], 0, "{summary}");
 
     let mut v = Steps::default();
     LogReader::open(&out)

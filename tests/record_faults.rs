@@ -6,7 +6,6 @@ mod common;
 #[path = "common/logs.rs"]
 mod logs;
 
-use core::time::Duration;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -25,10 +24,16 @@ fn sigkilled_recorder_keeps_everything_flushed_and_recovers() {
     let dir = out_dir(&env);
     let (out, fixed) = (dir.join("killed.mcap"), dir.join("fixed.mcap"));
     let out_s = out.to_string_lossy().into_owned();
-    let mut rec = start_record(&env, &out, &["--tensors", "pooled", "--flush-ms", "200"]);
+    let mut counters = RecorderCounters::open(&env);
+    let mut rec = start_record(
+        &env,
+        &out,
+        &["--tensors", "pooled", "--flush-ms", "200", "--stats-ms", "20"],
+    );
     let mut sim = env.spawn(&["sim", "--profile", "tiny", "--hz", "50"]);
     sim.wait_event("ready");
-    std::thread::sleep(Duration::from_millis(2500));
+    // Killed once it reports more than 50 messages flushed: all of them must survive.
+    let flushed = counters.wait_until(Counter::FramesOut, 51)[Counter::FramesOut as usize];
     rec.signal("KILL");
     rec.wait();
     sim.signal("TERM");
@@ -47,6 +52,11 @@ fn sigkilled_recorder_keeps_everything_flushed_and_recovers() {
         last.written
     );
     assert!(last.written > 50, "{last:?}");
+    assert!(
+        v.messages >= flushed,
+        "{} messages read, {flushed} reported flushed before the kill",
+        v.messages
+    );
 
     let rows = python_dump(&out);
     let (tail, rows) = rows.split_last().expect("rows");
@@ -231,6 +241,7 @@ fn a_full_disk_is_counted_and_recording_resumes_in_a_new_file() {
     let ballast = mnt.join("ballast");
     std::fs::write(&ballast, vec![0u8; 2 << 20]).expect("ballast");
     let out = mnt.join("run.mcap");
+    let mut counters = RecorderCounters::open(&env);
     let mut rec = start_record(
         &env,
         &out,
@@ -241,25 +252,23 @@ fn a_full_disk_is_counted_and_recording_resumes_in_a_new_file() {
             "100",
             "--chunk-kib",
             "256",
+            "--stats-ms",
+            "20",
         ],
     );
     let mut sim = env.spawn(&["sim", "--profile", "tiny", "--hz", "50"]);
     sim.wait_event("ready");
-    let start = std::time::Instant::now();
-    while free_bytes(&mnt) > 64 << 10 {
-        assert!(
-            start.elapsed() < common::HANG_GUARD,
-            "the disk never filled"
-        );
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    std::thread::sleep(Duration::from_millis(1500));
+    // The disk fills up: the recorder reports a write error and keeps running.
+    let at_error = counters.wait_until(Counter::WriteErrors, 1);
+    assert!(free_bytes(&mnt) < 1 << 20, "the error came from a full disk");
     assert!(
         rec.child.try_wait().expect("status").is_none(),
         "the recorder died on a full disk"
     );
+    // Room again: it writes (and flushes) more messages, into a new file.
     std::fs::remove_file(&ballast).expect("free space");
-    std::thread::sleep(Duration::from_millis(1500));
+    let flushed = at_error[Counter::FramesOut as usize];
+    counters.wait_until(Counter::FramesOut, flushed + 20);
     sim.signal("TERM");
     assert!(sim.wait().success());
     let summary = stop_record(&mut rec);
@@ -285,11 +294,16 @@ fn a_full_disk_is_counted_and_recording_resumes_in_a_new_file() {
 fn the_queue_bound_in_bytes_drops_and_counts_what_does_not_fit() {
     let env = Env::new("rec_qmb");
     let out = out_dir(&env).join("small-queue.mcap");
-    let mut rec = start_record(&env, &out, &["--tensors", "all", "--queue-mb", "1"]);
+    let mut counters = RecorderCounters::open(&env);
+    let mut rec = start_record(
+        &env,
+        &out,
+        &["--tensors", "all", "--queue-mb", "1", "--stats-ms", "20"],
+    );
     // openvla keys are 4 MB a frame: none fits a 1 MB queue; everything else does.
     let mut sim = env.spawn(&["sim", "--profile", "openvla", "--hz", "10"]);
     sim.wait_event("ready");
-    std::thread::sleep(Duration::from_millis(2000));
+    counters.wait_until(Counter::Dropped, 4);
     sim.signal("TERM");
     assert!(sim.wait().success());
     let summary = stop_record(&mut rec);

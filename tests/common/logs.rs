@@ -10,7 +10,7 @@ use std::process::Command;
 use ipc_schemas::*;
 use prost::Message;
 use serde_json::Value;
-use vigil::ipc::{IpcEnv, SignalPublisher};
+use vigil::ipc::{create_node, IpcEnv, SignalPublisher, SignalSubscriber};
 use vigil::logfile::codec::Codec;
 use vigil::logfile::reader::{ChannelInfo, MessageMeta, Visitor};
 use vigil::logfile::{pb, STATS_TOPIC};
@@ -155,4 +155,50 @@ pub fn stop_record(rec: &mut Proc) -> Value {
     let summary = rec.wait_event("summary");
     assert!(rec.wait().success(), "{}", rec.stderr_text());
     summary
+}
+
+/// The counters `vigil record` publishes on `stats` (with `--stats-ms`): what a test waits on
+/// instead of sleeping.
+pub struct RecorderCounters {
+    sub: SignalSubscriber<StatsHeader>,
+    _node: iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
+    pub last: [u64; N_COUNTERS],
+}
+
+impl RecorderCounters {
+    /// Subscribes to the `stats` service of `env`'s robot0.
+    pub fn open(env: &Env) -> RecorderCounters {
+        let node = create_node("test-stats", &ipc_env(env))
+            .expect("node")
+            .node;
+        let name = service_name(&env.prefix, "robot0", None, Signal::Stats, None).expect("name");
+        RecorderCounters {
+            sub: SignalSubscriber::open_named(&node, &name, "test-stats").expect("subscriber"),
+            _node: node,
+            last: [0; N_COUNTERS],
+        }
+    }
+
+    /// Waits (on the listener, within the hang guard) until the recorder reports `counter` at
+    /// least `n`; returns every counter of that report.
+    pub fn wait_until(&mut self, counter: Counter, n: u64) -> [u64; N_COUNTERS] {
+        let deadline = std::time::Instant::now() + super::common::HANG_GUARD;
+        loop {
+            while let Some(s) = self.sub.receive().expect("receive") {
+                let h = s.header();
+                if h.process == u32::from(ProcessKind::Record) {
+                    self.last = h.counters;
+                }
+            }
+            if self.last[counter as usize] >= n {
+                return self.last;
+            }
+            assert!(
+                std::time::Instant::now() < deadline,
+                "the recorder never reported {counter:?} >= {n}: {:?}",
+                self.last
+            );
+            self.sub.wait(core::time::Duration::from_millis(100));
+        }
+    }
 }
