@@ -203,7 +203,7 @@ class FailureMode(enum.IntEnum):
 
 
 class Counter(enum.IntEnum):
-    """Index of each counter in a `stats` frame's `counters` array."""
+    """Index of each counter in a `stats` frame's `counters` array. `vigil record` counts in `frames_in` the frames of every service but `stats`, and in `frames_out` the messages flushed to its file (what a crash cannot take back)."""
 
     FRAMES_IN = 0
     FRAMES_OUT = 1
@@ -213,6 +213,9 @@ class Counter(enum.IntEnum):
     DEADLINE_MISSED = 5
     TRIGGERS = 6
     LOAN_FAILED = 7
+    WRITE_ERRORS = 8
+    RECEIVE_ERRORS = 9
+    STEPS_MISSED = 10
 
 
 class Validity(enum.IntFlag):

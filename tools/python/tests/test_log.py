@@ -8,34 +8,47 @@ import ml_dtypes
 import numpy as np
 
 import vigil_ipc as ipc
-from vigil_tools import Publisher
+from vigil_tools import Publisher, Subscriber
 from vigil_tools.log import load
 
 EXAMPLE_MODEL = ipc.model_id("example-vla", 8, "mean")
 ROLES = dict(visual=(1, 5), text=(5, 8), action=(8, 10))
 
 
+def wait_recorded(stats, n, timeout=60.0):
+    """Waits on the recorder's published counters until it has received `n` frames."""
+    deadline = time.monotonic() + timeout
+    seen = 0
+    while seen < n:
+        assert time.monotonic() < deadline, f"the recorder reported {seen} of {n} frames"
+        for f in stats.wait(0.5):
+            if f.header.process == ipc.ProcessKind.RECORD:
+                seen = f.header.counters[ipc.Counter.FRAMES_IN]
+    return seen
+
+
 def test_published_hidden_states_load_back_exactly(env, vigil, tmp_path):
     out = tmp_path / "py.mcap"
-    rec = vigil("record", "--out", str(out), "--tensors", "all", "--json", "--meta", "profile=py")
+    stats = Subscriber("stats", prefix=env.prefix, node_name="py-stats")
+    # The recorder subscribes before the publisher exists (--expect); the publisher waits for
+    # it before its first frame, so nothing is lost and nothing needs warming up.
+    rec = vigil("record", "--out", str(out), "--tensors", "all", "--json", "--meta", "profile=py",
+                "--expect", "base/hidden/8", "--stats-ms", "20")
     rec.wait_event("recording")
     pub = Publisher(prefix=env.prefix, model_id=EXAMPLE_MODEL, node_name="py-pub")
     rng = np.random.default_rng(3)
     frames = [rng.standard_normal((10, 16)).astype(ml_dtypes.bfloat16) for _ in range(12)]
     pub.open("hidden", 8, max_payload=frames[0].nbytes)
-    # Episode 0 warms up until the recorder has subscribed.
-    deadline = time.monotonic() + 60
-    while pub.hidden(8, frames[0], episode=0, step=0, **ROLES) == 0:
-        assert time.monotonic() < deadline, "the recorder never subscribed"
-        time.sleep(0.05)
+    pub.wait_for_subscribers(1, timeout=60)
     for step, h in enumerate(frames):
-        pub.hidden(8, h, episode=1, step=step, **ROLES)
-        time.sleep(0.02)  # paced: the subscriber buffer holds 4 samples
-    time.sleep(0.3)
+        assert pub.hidden(8, h, episode=1, step=step, **ROLES) == 1
+        # The subscriber buffer holds 8 samples: wait for each frame to be taken.
+        wait_recorded(stats, step + 1)
     rec.p.send_signal(signal.SIGTERM)
     summary = rec.wait_event("summary")
     assert rec.wait() == 0
     assert summary["record"]["dropped_queue"] == 0
+    assert summary["record"]["steps_missed"] == 0
 
     log = load(out)
     assert log.complete
@@ -43,6 +56,7 @@ def test_published_hidden_states_load_back_exactly(env, vigil, tmp_path):
     full = log.channels["/base/hidden/8"]
     eps = full.headers["common"]["episode"]
     got = [t for t, e in zip(full.tensors("hidden"), eps) if e == 1]
+    assert (eps == 1).all(), "no warm-up frames any more"
     assert len(got) == len(frames)
     for g, want in zip(got, frames):
         assert g.dtype == ml_dtypes.bfloat16 and g.shape == (10, 16)
