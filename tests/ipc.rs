@@ -349,3 +349,30 @@ fn another_unix_user_cannot_open_the_services() {
     owner.signal("TERM");
     assert!(owner.wait().success());
 }
+
+#[test]
+fn a_late_subscriber_gets_the_kept_history_of_an_idle_publisher() {
+    let env = Env::new("history");
+    let mut send = env.spawn(&["ipc", "send", "--signal", "context", "--hold"]);
+    // Sent before any subscriber exists: only the kept history can deliver it.
+    let sent = send.wait_event("frame");
+    assert_eq!(sent["subscribers"], 0, "{sent}");
+    let mut echo = env.spawn(&[
+        "ipc",
+        "echo",
+        "--signal",
+        "context",
+        "--count",
+        "1",
+        "--timeout-s",
+        "30",
+    ]);
+    let summary = echo.wait_event("summary");
+    assert!(echo.wait().success(), "{}", echo.stderr_text());
+    assert_eq!(summary["received"], 1, "{summary}");
+    let got = &echo.frames()[0];
+    assert_eq!(got["header_hex"], sent["header_hex"]);
+    assert_eq!(got["valid"], true, "{got}");
+    send.signal("TERM");
+    assert!(send.wait().success());
+}

@@ -28,7 +28,14 @@ fn sigkilled_recorder_keeps_everything_flushed_and_recovers() {
     let mut rec = start_record(
         &env,
         &out,
-        &["--tensors", "pooled", "--flush-ms", "200", "--stats-ms", "20"],
+        &[
+            "--tensors",
+            "pooled",
+            "--flush-ms",
+            "200",
+            "--stats-ms",
+            "20",
+        ],
     );
     let mut sim = env.spawn(&["sim", "--profile", "tiny", "--hz", "50"]);
     sim.wait_event("ready");
@@ -260,7 +267,10 @@ fn a_full_disk_is_counted_and_recording_resumes_in_a_new_file() {
     sim.wait_event("ready");
     // The disk fills up: the recorder reports a write error and keeps running.
     let at_error = counters.wait_until(Counter::WriteErrors, 1);
-    assert!(free_bytes(&mnt) < 1 << 20, "the error came from a full disk");
+    assert!(
+        free_bytes(&mnt) < 1 << 20,
+        "the error came from a full disk"
+    );
     assert!(
         rec.child.try_wait().expect("status").is_none(),
         "the recorder died on a full disk"

@@ -108,18 +108,22 @@ impl Qos {
 
     /// Bytes one publisher's data segment needs for frames of up to `max_payload` bytes with a
     /// `header_size`-byte user header: [`Qos::samples_per_publisher`] chunks, each iceoryx2's
-    /// sample header ([`IOX2_SAMPLE_HEADER_BYTES`]) and the user header, padded to a block,
-    /// then the payload's blocks.
+    /// own sample header ([`IOX2_SAMPLE_HEADER_BYTES`]) and the user header padded to a block,
+    /// then the payload's blocks (at least one).
     pub const fn segment_bytes(&self, header_size: usize, max_payload: usize) -> usize {
         let headers = (IOX2_SAMPLE_HEADER_BYTES + header_size).div_ceil(PAYLOAD_ALIGNMENT);
-        let chunk = (headers + blocks_for(max_payload)) * PAYLOAD_ALIGNMENT;
-        chunk * self.samples_per_publisher()
+        let blocks = if max_payload == 0 {
+            1
+        } else {
+            blocks_for(max_payload)
+        };
+        (headers + blocks) * PAYLOAD_ALIGNMENT * self.samples_per_publisher()
     }
 }
 
-/// Upper bound of iceoryx2 0.10's own per-sample header (node id, publisher id, element count
-/// and payload offset: 48 bytes on 64-bit Linux); only used to state a segment's expected size.
-pub const IOX2_SAMPLE_HEADER_BYTES: usize = 64;
+/// iceoryx2 0.10's own per-sample header on 64-bit Linux (node id, publisher id, element count,
+/// payload offset); the user header follows it at its alignment (8 for every vigil header).
+pub const IOX2_SAMPLE_HEADER_BYTES: usize = 48;
 
 /// Big tensors (`hidden`, `k_vis`, `q_act`): a few subscribers (a sidecar, the recorder, a
 /// tool) with buffers deep enough for a burst of steps while one of them writes to disk. Every

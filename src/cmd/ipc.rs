@@ -14,7 +14,7 @@ use ipc_schemas::{Expect, Limits, Scope};
 use serde_json::json;
 use vigil::diag::Level;
 use vigil::examples::{self, Corruption};
-use vigil::ipc::tap::{self, FrameRecord};
+use vigil::ipc::tap::{self, AnySubscriber, FrameRecord};
 use vigil::ipc::{create_node, IpcEnv, Wakeups};
 
 use super::outln;
@@ -23,6 +23,9 @@ use crate::Failure;
 
 /// Most samples taken from one service per wake-up; the rest wait for the next one.
 const DRAIN_MAX: usize = 16;
+
+/// Longest wait of `ipc echo` between drains of the latched signals' subscribers.
+const HISTORY_POLL: Duration = Duration::from_millis(100);
 
 #[derive(Subcommand, Debug)]
 pub enum IpcCommand {
@@ -205,7 +208,13 @@ fn send(a: &SendArgs) -> Result<(), Failure> {
         }
     }
     if a.hold {
-        while node.wait(Duration::from_millis(50)).is_ok() {}
+        // iceoryx2 hands kept history (`context`, `episode`) to a late subscriber only when the
+        // publisher updates its connections, which sending does; an idle publisher must do it.
+        while node.wait(Duration::from_millis(50)).is_ok() {
+            for p in &publishers {
+                p.update_connections()?;
+            }
+        }
     } else if a.linger_ms > 0 {
         let _ = node.wait(Duration::from_millis(a.linger_ms));
     }
@@ -245,10 +254,44 @@ fn echo(a: &EchoArgs) -> Result<(), Failure> {
     let mut received = 0u64;
     let mut wakes = 0u64;
     let mut data_wakes = 0u64;
-    let mut rejected: BTreeMap<String, u64> = BTreeMap::new();
     let mut events = Wakeups::default();
     let mut failure: Option<Failure> = None;
     let done = |received: u64| a.count.is_some_and(|c| received >= c);
+    let rejected = core::cell::RefCell::new(BTreeMap::<String, u64>::new());
+    // Prints the pending frames of `s` with their verdict; `wake` is the data wake-up they came
+    // in, `None` for a drain outside any notification (history samples).
+    let take = |s: &dyn AnySubscriber, wake: Option<u64>, received: &mut u64| {
+        let expect = Expect {
+            source: (s.signal().scope() == Scope::PerSource).then_some(a.live.source),
+            model_id: a.model_id,
+        };
+        s.drain(DRAIN_MAX, &mut |header, payload| {
+            let verdict = validate_raw(s.signal(), header, payload, &limits, &expect);
+            if let Err(e) = &verdict {
+                *rejected
+                    .borrow_mut()
+                    .entry(e.kind().to_string())
+                    .or_default() += 1;
+                vigil::diag!(
+                    Level::Warn,
+                    "vigil-echo",
+                    "rejected a frame on {}: {e}",
+                    s.service()
+                );
+            }
+            let shown: &[u8] = if a.no_payload { &[] } else { payload };
+            let mut rec =
+                FrameRecord::new(s.signal(), s.service(), header, shown).with_verdict(verdict);
+            rec.payload_len = payload.len();
+            rec.wake = wake;
+            if let Ok(mut v) = serde_json::to_value(rec) {
+                v["event"] = json!("frame");
+                emit(&v);
+            }
+            *received += 1;
+        })
+        .map(drop)
+    };
 
     while !done(received) {
         let remaining = match timeout {
@@ -260,6 +303,8 @@ fn echo(a: &EchoArgs) -> Result<(), Failure> {
         };
         let mut woke = false;
         let received_before = received;
+        // History samples (`context`, `episode`) arrive without a notification: every round
+        // ends with a drain of the latched signals' subscribers, and lasts at most HISTORY_POLL.
         let result = waitset.wait_and_process_once_with_timeout(
             |id| {
                 for (s, g) in subscribers.iter().zip(&guards) {
@@ -272,40 +317,17 @@ fn echo(a: &EchoArgs) -> Result<(), Failure> {
                         emit(&json!({"event": "publisher_dead", "service": s.service(), "count": w.dead}));
                     }
                     events.add(w);
-                    if w.other > 0 {
-                        if let Err(e) = s.update_connections() {
-                            failure = Some(Failure::from(e));
-                            return CallbackProgression::Stop;
-                        }
-                    }
-                    let expect = Expect {
-                        source: (s.signal().scope() == Scope::PerSource).then_some(a.live.source),
-                        model_id: a.model_id,
-                    };
-                    let drained = s.drain(DRAIN_MAX, &mut |header, payload| {
-                        let verdict = validate_raw(s.signal(), header, payload, &limits, &expect);
-                        if let Err(e) = &verdict {
-                            *rejected.entry(e.kind().to_string()).or_default() += 1;
-                            vigil::diag!(Level::Warn, "vigil-echo", "rejected a frame on {}: {e}", s.service());
-                        }
-                        let shown: &[u8] = if a.no_payload { &[] } else { payload };
-                        let mut rec = FrameRecord::new(s.signal(), s.service(), header, shown).with_verdict(verdict);
-                        rec.payload_len = payload.len();
-                        rec.wake = Some(data_wakes);
-                        if let Ok(mut v) = serde_json::to_value(rec) {
-                            v["event"] = json!("frame");
-                            emit(&v);
-                        }
-                        received += 1;
-                    });
-                    if let Err(e) = drained {
+                    let taken = s
+                        .update_connections()
+                        .and_then(|()| take(s.as_ref(), Some(data_wakes), &mut received));
+                    if let Err(e) = taken {
                         failure = Some(Failure::from(e));
                         return CallbackProgression::Stop;
                     }
                 }
                 CallbackProgression::Continue
             },
-            remaining,
+            remaining.min(HISTORY_POLL),
         );
         if woke {
             wakes += 1;
@@ -315,6 +337,14 @@ fn echo(a: &EchoArgs) -> Result<(), Failure> {
         }
         if let Some(f) = failure.take() {
             return Err(f);
+        }
+        if !done(received) {
+            for s in subscribers
+                .iter()
+                .filter(|s| s.signal().qos().history_size > 0)
+            {
+                take(s.as_ref(), None, &mut received)?;
+            }
         }
         match result {
             Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => break,
@@ -329,7 +359,7 @@ fn echo(a: &EchoArgs) -> Result<(), Failure> {
         "data_wakeups": data_wakes,
         "sent_events": events.sent,
         "dead_publishers": events.dead,
-        "rejected": rejected,
+        "rejected": rejected.into_inner(),
     }));
     if a.count.is_some_and(|c| received < c) {
         return Err(

@@ -114,39 +114,28 @@ fn name(
 fn open_ports(a: &Args, node: &Node<ipc::Service>, gen: &Generator) -> Result<Ports, Failure> {
     let p = &gen.profile;
     let src = Some(gen.source());
+    let open = |signal: Signal, layer: Option<u32>| -> Result<_, Failure> {
+        Ok((name(a, src, signal, layer)?, gen.max_payload(signal)))
+    };
+    let (action, action_max) = open(Signal::Action, None)?;
     let mut ports = Ports {
         hidden: Vec::new(),
         k_vis: Vec::new(),
         q_act: Vec::new(),
-        action: SignalPublisher::open(
-            node,
-            &name(a, src, Signal::Action, None)?,
-            p.chunk_len * p.action_dim * 4,
-        )?,
+        action: SignalPublisher::open(node, &action, action_max)?,
         truth: SignalPublisher::open(node, &name(a, src, Signal::Truth, None)?, 0)?,
         context: SignalPublisher::open(node, &name(a, src, Signal::Context, None)?, 0)?,
         rerun: SignalSubscriber::open(node, &name(a, src, Signal::Rerun, None)?)?,
     };
     for &l in &p.hidden_layers {
-        ports.hidden.push(SignalPublisher::open(
-            node,
-            &name(a, src, Signal::Hidden, Some(l))?,
-            gen.hidden_bytes(),
-        )?);
+        let (n, max) = open(Signal::Hidden, Some(l))?;
+        ports.hidden.push(SignalPublisher::open(node, &n, max)?);
     }
     for &l in &p.attention_layers {
-        let k = p.n_vis() * (p.n_kv_heads * p.head_dim + 1) * 4;
-        let q = p.n_act() * (p.n_heads * p.head_dim + 1) * 4;
-        ports.k_vis.push(SignalPublisher::open(
-            node,
-            &name(a, src, Signal::KVis, Some(l))?,
-            k,
-        )?);
-        ports.q_act.push(SignalPublisher::open(
-            node,
-            &name(a, src, Signal::QAct, Some(l))?,
-            q,
-        )?);
+        let (k, k_max) = open(Signal::KVis, Some(l))?;
+        ports.k_vis.push(SignalPublisher::open(node, &k, k_max)?);
+        let (q, q_max) = open(Signal::QAct, Some(l))?;
+        ports.q_act.push(SignalPublisher::open(node, &q, q_max)?);
     }
     Ok(ports)
 }

@@ -67,6 +67,8 @@ pub trait AnyPublisher {
     fn service(&self) -> &str;
     /// Sends raw header bytes (exactly the header's size, sent as they are) and payload.
     fn send_raw(&self, header: &[u8], payload: &[u8]) -> Result<usize, TapError>;
+    /// See [`SignalPublisher::update_connections`].
+    fn update_connections(&self) -> Result<(), SendError>;
     /// See [`SignalPublisher::wait_for_subscribers`].
     fn wait_for_subscribers(
         &self,
@@ -115,6 +117,9 @@ impl<H: SignalHeader> AnyPublisher for SignalPublisher<H> {
             got: header.len(),
         })?;
         Ok(self.send_verbatim(&h, payload)?)
+    }
+    fn update_connections(&self) -> Result<(), SendError> {
+        SignalPublisher::update_connections(self)
     }
     fn wait_for_subscribers(
         &self,
@@ -243,4 +248,60 @@ pub fn open_subscriber(
     port_name: &str,
 ) -> Result<Box<dyn AnySubscriber>, PortError> {
     with_header!(signal, H => Ok(Box::new(SignalSubscriber::<H>::open_named(node, service, port_name)?)))
+}
+
+/// One publisher's preallocated data segment.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+pub struct Segment {
+    /// iceoryx2's id of the publisher; its data segment file ends in `_<id>.data`.
+    pub publisher_id: u128,
+    /// Samples the segment holds (`Qos::samples_per_publisher`).
+    pub samples: usize,
+    /// Payload capacity of each sample, bytes.
+    pub max_payload: usize,
+    /// Apparent size of the segment's file under /dev/shm, when it was found.
+    pub file_bytes: Option<u64>,
+}
+
+/// The data segments of every publisher of `signal`'s service `service` (opened with the
+/// contract's QoS to read its dynamic configuration).
+pub fn segments(
+    node: &Node<ipc::Service>,
+    config: &Config,
+    signal: Signal,
+    service: &str,
+) -> Result<Vec<Segment>, PortError> {
+    let mut found = Vec::new();
+    with_header!(signal, H => {
+        let factory = ipc_schemas::service::open_pubsub::<H>(node, service)?;
+        factory.dynamic_config().list_publishers(|p| {
+            found.push(Segment {
+                publisher_id: p.publisher_id.value(),
+                samples: p.number_of_samples,
+                max_payload: p.max_slice_len * ipc_schemas::service::PAYLOAD_ALIGNMENT,
+                file_bytes: None,
+            });
+            CallbackProgression::Continue
+        });
+    });
+    let prefix = config.global.prefix.to_string();
+    let files: Vec<(String, u64)> = std::fs::read_dir("/dev/shm")
+        .map(|d| {
+            d.filter_map(Result::ok)
+                .filter_map(|e| {
+                    let name = e.file_name().to_string_lossy().into_owned();
+                    let len = e.metadata().ok()?.len();
+                    name.starts_with(&prefix).then_some((name, len))
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    for s in &mut found {
+        let suffix = format!("_{}.data", s.publisher_id);
+        s.file_bytes = files
+            .iter()
+            .find(|(n, _)| n.ends_with(&suffix))
+            .map(|&(_, len)| len);
+    }
+    Ok(found)
 }

@@ -264,6 +264,21 @@ impl Generator {
     }
 
     /// Bytes of one `hidden` payload.
+    /// The largest payload this generator publishes on `signal`, bytes: what its publishers
+    /// reserve (iceoryx2 preallocates every sample at this size).
+    pub fn max_payload(&self, signal: Signal) -> usize {
+        let p = &self.profile;
+        match signal {
+            Signal::Hidden => self.hidden_bytes(),
+            // K (f32 at most) and one i32 position per row.
+            Signal::KVis => p.n_vis() * (p.n_kv_heads * p.head_dim + 1) * 4,
+            // Q (f32 at most) and one i32 position per row (no log-sum-exp).
+            Signal::QAct => p.n_act() * (p.n_heads * p.head_dim + 1) * 4,
+            Signal::Action => p.chunk_len * p.action_dim * 4,
+            _ => 0,
+        }
+    }
+
     pub fn hidden_bytes(&self) -> usize {
         let rows = if self.token_noise.is_some() {
             self.profile.n_tokens()

@@ -168,9 +168,7 @@ pub struct RecorderCounters {
 impl RecorderCounters {
     /// Subscribes to the `stats` service of `env`'s robot0.
     pub fn open(env: &Env) -> RecorderCounters {
-        let node = create_node("test-stats", &ipc_env(env))
-            .expect("node")
-            .node;
+        let node = create_node("test-stats", &ipc_env(env)).expect("node").node;
         let name = service_name(&env.prefix, "robot0", None, Signal::Stats, None).expect("name");
         RecorderCounters {
             sub: SignalSubscriber::open_named(&node, &name, "test-stats").expect("subscriber"),
