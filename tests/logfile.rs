@@ -27,6 +27,54 @@ fn sources(signal: Signal) -> Option<Source> {
     (signal.scope() == Scope::PerSource).then_some(Source::Base)
 }
 
+/// Where the header itself says section `name` lies, read from the header's own fields (not
+/// from the codec's section table, which is what is under test).
+fn header_section(signal: Signal, header: &[u8], name: &str, len: usize) -> Option<(usize, usize)> {
+    let at = |o: u64, n: u64| Some((o as usize, n as usize));
+    match (signal, name) {
+        (Signal::Hidden, "hidden") | (Signal::Command, "chunk") | (Signal::Trace, "trace") => {
+            Some((0, len))
+        }
+        (Signal::Stats, "histograms") => Some((0, len)),
+        (Signal::KVis, _) => {
+            let h: KVisHeader = bytemuck::pod_read_unaligned(header);
+            match name {
+                "k" => at(h.k_offset, h.k_bytes),
+                "positions" => at(h.pos_offset, h.pos_bytes),
+                _ => None,
+            }
+        }
+        (Signal::QAct, _) => {
+            let h: QActHeader = bytemuck::pod_read_unaligned(header);
+            match name {
+                "q" => at(h.q_offset, h.q_bytes),
+                "positions" => at(h.pos_offset, h.pos_bytes),
+                "lse" => at(h.lse_offset, h.lse_bytes),
+                _ => None,
+            }
+        }
+        (Signal::Action, _) => {
+            let h: ActionHeader = bytemuck::pod_read_unaligned(header);
+            match name {
+                "actions" => at(h.actions_offset, h.actions_bytes),
+                "entropy" => at(h.entropy_offset, h.entropy_bytes),
+                _ => None,
+            }
+        }
+        (Signal::Context, "masks") => {
+            let h: ContextHeader = bytemuck::pod_read_unaligned(header);
+            at(h.mask_offset, h.mask_bytes)
+        }
+        (Signal::AttentionMap, _) => {
+            let h: AttentionMapHeader = bytemuck::pod_read_unaligned(header);
+            let i: usize = name.strip_prefix("camera")?.parse().ok()?;
+            let c = h.cameras.get(i)?;
+            at(c.offset, c.bytes)
+        }
+        _ => None,
+    }
+}
+
 #[test]
 fn every_example_frame_round_trips_bit_exact() {
     let codec = Codec::new().expect("codec");
@@ -48,13 +96,12 @@ fn every_example_frame_round_trips_bit_exact() {
                 "{signal:?} tensors exceed the payload"
             );
             for t in &back.tensors {
-                let at = f
-                    .payload
-                    .windows(t.data.len().max(1))
-                    .position(|w| t.data.is_empty() || w == t.data.as_slice());
-                assert!(
-                    at.is_some(),
-                    "{signal:?} tensor {} is not a payload section",
+                let (at, len) = header_section(signal, &f.header, &t.name, f.payload.len())
+                    .unwrap_or_else(|| panic!("{signal:?} has no section {}", t.name));
+                assert_eq!(
+                    t.data.as_slice(),
+                    &f.payload[at..at + len],
+                    "{signal:?} tensor {} is not the payload at offset {at}",
                     t.name
                 );
                 let elems: u64 = t.shape.iter().product();

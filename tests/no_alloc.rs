@@ -15,6 +15,7 @@ static GLOBAL: counting::Counting = counting::Counting;
 
 #[test]
 fn send_receive_and_validate_do_not_allocate_in_steady_state() {
+    assert!(counting::counts_allocations(), "the counting allocator counts");
     let id = std::process::id();
     let env = IpcEnv {
         config_file: None,
@@ -64,11 +65,8 @@ fn send_receive_and_validate_do_not_allocate_in_steady_state() {
         drop(sample);
         (a1 - a0, counting::allocs() - a1)
     };
-    let (mut warm_send, mut warm_receive) = (0, 0);
     for i in 0..20 {
-        let (s, r) = step(i);
-        warm_send += s;
-        warm_receive += r;
+        step(i);
     }
     counting::count(true);
     let steps = 2000u64;
@@ -79,11 +77,6 @@ fn send_receive_and_validate_do_not_allocate_in_steady_state() {
         receive_allocs += r;
     }
     counting::count(false);
-    assert_eq!(
-        (warm_send, warm_receive),
-        (0, 0),
-        "counting was off during warm-up"
-    );
     assert_eq!(
         receive_allocs, 0,
         "{receive_allocs} allocations receiving {steps} frames"

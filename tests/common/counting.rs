@@ -19,6 +19,19 @@ pub fn count(on: bool) {
     COUNTING.store(on, Ordering::SeqCst);
 }
 
+/// The instrument's own check, so a zero count means nothing was allocated and not that the
+/// counter is broken: one allocation made with counting on is counted. Leaves counting off
+/// and the count at zero.
+pub fn counts_allocations() -> bool {
+    ALLOCS.store(0, Ordering::SeqCst);
+    count(true);
+    drop(std::hint::black_box(Vec::<u8>::with_capacity(64)));
+    count(false);
+    let counted = allocs() == 1;
+    ALLOCS.store(0, Ordering::SeqCst);
+    counted
+}
+
 // SAFETY: forwards every call unchanged to the system allocator; it only counts.
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
