@@ -15,7 +15,10 @@ static GLOBAL: counting::Counting = counting::Counting;
 
 #[test]
 fn send_receive_and_validate_do_not_allocate_in_steady_state() {
-    assert!(counting::counts_allocations(), "the counting allocator counts");
+    assert!(
+        counting::counts_allocations(),
+        "the counting allocator counts"
+    );
     let id = std::process::id();
     let env = IpcEnv {
         config_file: None,

@@ -19,7 +19,10 @@ static GLOBAL: counting::Counting = counting::Counting;
 
 #[test]
 fn a_monitor_step_of_kernels_does_not_allocate() {
-    assert!(counting::counts_allocations(), "the counting allocator counts");
+    assert!(
+        counting::counts_allocations(),
+        "the counting allocator counts"
+    );
     // Start-up: every buffer and table, sized for the openvla shape.
     let shape = Shape {
         n_act: 7,

@@ -21,7 +21,10 @@ static GLOBAL: counting::Counting = counting::Counting;
 
 #[test]
 fn encoding_frames_does_not_allocate() {
-    assert!(counting::counts_allocations(), "the counting allocator counts");
+    assert!(
+        counting::counts_allocations(),
+        "the counting allocator counts"
+    );
     let codec = Codec::new().expect("codec");
     let limits = Limits::default();
     let frames: Vec<_> = Signal::ALL

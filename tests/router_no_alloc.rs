@@ -81,7 +81,10 @@ fn schedule(b: &mut Bench, k: u64, t: u64, out: &mut Vec<(u64, Owned)>) {
 
 #[test]
 fn steady_state_steps_do_not_allocate() {
-    assert!(counting::counts_allocations(), "the counting allocator counts");
+    assert!(
+        counting::counts_allocations(),
+        "the counting allocator counts"
+    );
     let mut builder = Bench::new(RouterConfig::default());
     let (warm, counted) = (40u64, 400u64);
     let mut inputs = Vec::new();
