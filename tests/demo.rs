@@ -34,5 +34,13 @@ fn the_demo_runs_both_stages() {
         topics.keys().any(|t| t.starts_with("/base/hidden_pooled/")),
         "{log}"
     );
+    // The start of the run is not lost: every step of every episode is in the log.
+    assert_eq!(log["every_step"], true, "{log}");
+    assert_eq!(log["recorder"]["steps_missed"], 0, "{log}");
+    for e in episodes {
+        let got = &log["read_back"]["action_steps"][e["episode"].to_string()];
+        assert_eq!(got["steps"], e["steps"], "{log}");
+        assert_eq!(got["from_step_0_without_gaps"], true, "{log}");
+    }
     assert!(std::path::Path::new(&format!("{out}/demo.mcap")).exists());
 }

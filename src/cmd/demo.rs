@@ -171,14 +171,16 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         }
         let log = &sim["log"];
         outln!(
-            "  3. log {}: {} messages on {} topics, {} dropped, {} rejected, complete: {}",
+            "  3. log {}: {} messages on {} topics, {} dropped, {} steps missing, {} rejected, every step of every episode: {}, complete: {}",
             log["file"].as_str().unwrap_or("?"),
             log["read_back"]["messages"],
             log["read_back"]["topics"]
                 .as_object()
                 .map_or(0, |t| t.len()),
             log["recorder"]["dropped_queue"],
+            log["recorder"]["steps_missed"],
             log["recorder"]["rejected"],
+            log["every_step"],
             log["read_back"]["complete"]
         );
         outln!(
@@ -244,9 +246,21 @@ fn simulate(a: &Args) -> Result<Value, Failure> {
         .last()
         .map(|v| v["record"].clone())
         .unwrap_or(Value::Null);
+    let episodes: Vec<Value> = sim_lines
+        .iter()
+        .filter(|v| v["event"] == "episode")
+        .cloned()
+        .collect();
+    // The log holds every step of every episode, from step 0.
+    let every_step = episodes.iter().all(|e| {
+        let got = &logged["action_steps"][e["episode"].to_string()];
+        got["steps"] == e["steps"] && got["from_step_0_without_gaps"] == true
+    });
     let log_ok = record_ok
         && rec["dropped_queue"] == 0
         && rec["rejected"] == 0
+        && rec["steps_missed"] == 0
+        && every_step
         && logged["complete"] == true
         && logged["messages"].as_u64().is_some_and(|m| m > 0);
     let services = seen
@@ -265,39 +279,75 @@ fn simulate(a: &Args) -> Result<Value, Failure> {
                 .map(|(_, v)| v.as_u64().unwrap_or(0))
         })
         .sum();
-    let episodes: Vec<Value> = sim_lines
-        .iter()
-        .filter(|v| v["event"] == "episode")
-        .cloned()
-        .collect();
     Ok(json!({
         "episodes": episodes,
         "services": services,
         "rejected": rejected,
-        "log": {"file": log, "recorder": rec, "read_back": logged, "ok": log_ok},
+        "log": {"file": log, "recorder": rec, "read_back": logged, "every_step": every_step, "ok": log_ok},
         "ok": sim_ok && inspect_ok && log_ok && rejected == 0 && episodes.len() as u64 == a.episodes,
     }))
 }
 
-/// Reads the demo's log back: message counts per topic, through vigil's own reader.
+/// Reads the demo's log back through vigil's own reader: message counts per topic, and the
+/// steps each episode has on the `action` channel.
 fn read_log(path: &std::path::Path) -> Value {
+    use std::collections::BTreeSet;
+    use vigil::logfile::codec::Codec;
     use vigil::logfile::reader::{ChannelInfo, LogReader, MessageMeta, Visitor};
-    #[derive(Default)]
-    struct Counts(BTreeMap<String, u64>);
+    struct Counts {
+        topics: BTreeMap<String, u64>,
+        steps: BTreeMap<u64, BTreeSet<u64>>,
+        codec: Option<Codec>,
+    }
     impl Visitor for Counts {
-        fn message(&mut self, c: &ChannelInfo, _: MessageMeta, _: &[u8]) -> Result<(), String> {
-            *self.0.entry(c.topic.clone()).or_default() += 1;
+        fn message(&mut self, c: &ChannelInfo, _: MessageMeta, data: &[u8]) -> Result<(), String> {
+            *self.topics.entry(c.topic.clone()).or_default() += 1;
+            if c.signal == Some(Signal::Action) {
+                let codec = self.codec.as_ref().ok_or("no codec")?;
+                let f = codec
+                    .decode_frame(Signal::Action, data)
+                    .map_err(|e| e.to_string())?;
+                let n = core::mem::size_of::<ipc_schemas::Common>();
+                let common: ipc_schemas::Common = f
+                    .header
+                    .get(..n)
+                    .and_then(|b| bytemuck::try_pod_read_unaligned(b).ok())
+                    .ok_or("short action header")?;
+                self.steps
+                    .entry(common.episode)
+                    .or_default()
+                    .insert(common.step);
+            }
             Ok(())
         }
     }
-    let mut counts = Counts::default();
+    let mut counts = Counts {
+        topics: BTreeMap::new(),
+        steps: BTreeMap::new(),
+        codec: Codec::new().ok(),
+    };
     match LogReader::open(path).and_then(|mut r| {
         let report = r.read(&mut counts)?;
         Ok((r.complete(), report))
     }) {
-        Ok((complete, report)) => json!({
-            "complete": complete, "messages": report.messages, "topics": counts.0,
-        }),
+        Ok((complete, report)) => {
+            // Each episode's recorded steps as (count, whether they are 0..count without gaps).
+            let steps: BTreeMap<String, Value> = counts
+                .steps
+                .iter()
+                .map(|(e, s)| {
+                    let whole = s.iter().copied().eq(0..s.len() as u64);
+                    (
+                        e.to_string(),
+                        json!({"steps": s.len(), "from_step_0_without_gaps": whole}),
+                    )
+                })
+                .collect();
+            json!({
+                "complete": complete, "messages": report.messages, "topics": counts.topics,
+                "action_steps": steps,
+            })
+        }
         Err(e) => json!({"error": e.to_string()}),
     }
 }
