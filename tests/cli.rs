@@ -1,0 +1,140 @@
+//! Every command-line value is checked before it is used: out-of-range, non-finite and
+//! overflowing values exit with code 2 and a message naming the flag, never a panic; and a
+//! command whose reader goes away (a closed pipe) exits quietly.
+
+mod common;
+
+use std::io::Read;
+use std::process::Stdio;
+
+use common::Env;
+
+/// Runs `vigil ARGS` and returns (exit code, stderr).
+fn run(env: &Env, args: &[&str]) -> (Option<i32>, String) {
+    let out = env.vigil(args).output().expect("vigil runs");
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn bad_values_exit_2_with_a_message_never_a_panic() {
+    let env = Env::new("cli");
+    let cases: &[(&[&str], &str)] = &[
+        (&["inspect", "--duration", "inf"], "--duration"),
+        (&["inspect", "--duration", "nan"], "--duration"),
+        (&["inspect", "--duration=-1"], "--duration"),
+        (&["inspect", "--duration", "1e300"], "--duration"),
+        (&["record", "--duration", "inf"], "--duration"),
+        (&["sim", "--hz", "1e-300"], "--hz"),
+        (&["sim", "--hz", "0"], "--hz"),
+        (&["sim", "--hz=-5"], "--hz"),
+        (&["sim", "--hz", "inf"], "--hz"),
+        (&["sim", "--hz", "1e9"], "--hz"),
+        (&["sim", "--wait-timeout", "inf"], "--wait-timeout"),
+        (
+            &["sim", "--linger-ms", "99999999999999999999"],
+            "--linger-ms",
+        ),
+        (
+            &["record", "--rotate-secs", "18446744073709551615"],
+            "--rotate-secs",
+        ),
+        (
+            &["record", "--rotate-mb", "18446744073709551615"],
+            "--rotate-mb",
+        ),
+        (
+            &["record", "--queue-mb", "18446744073709551615"],
+            "--queue-mb",
+        ),
+        (&["record", "--queue-mb", "0"], "--queue-mb"),
+        (&["record", "--queue", "0"], "--queue"),
+        (&["record", "--window", "18446744073709551615"], "--window"),
+        (&["record", "--window-mb", "0"], "--window-mb"),
+        (&["record", "--window-frames", "0"], "--window-frames"),
+        (
+            &["record", "--chunk-kib", "18446744073709551615"],
+            "--chunk-kib",
+        ),
+        (&["record", "--flush-ms", "0"], "--flush-ms"),
+        (
+            &["record", "--stats-ms", "18446744073709551615"],
+            "--stats-ms",
+        ),
+        (&["record", "--expect", "nonsense"], "--expect"),
+        (&["record", "--tensors", "some"], "--tensors"),
+        (
+            &["ipc", "send", "--signal", "action", "--interval-ms", "1e3"],
+            "--interval-ms",
+        ),
+        (
+            &["ipc", "send", "--signal", "action", "--count", "0"],
+            "--count",
+        ),
+        (
+            &["ipc", "send", "--signal", "action", "--max-payload", "0"],
+            "--max-payload",
+        ),
+        (
+            &["ipc", "send", "--signal", "action", "--corrupt", "mangled"],
+            "--corrupt",
+        ),
+        (
+            &["ipc", "echo", "--signal", "action", "--timeout-s", "inf"],
+            "--timeout-s",
+        ),
+        (&["sim", "--log-level", "loud"], "--log-level"),
+    ];
+    for (args, flag) in cases {
+        let (code, stderr) = run(&env, args);
+        assert_eq!(code, Some(2), "vigil {args:?}: {stderr}");
+        assert!(
+            !stderr.contains("panicked"),
+            "vigil {args:?} panicked: {stderr}"
+        );
+        assert!(
+            stderr.contains(flag),
+            "vigil {args:?} does not name {flag}: {stderr}"
+        );
+    }
+}
+
+#[test]
+fn a_closed_pipe_ends_a_command_quietly() {
+    let env = Env::new("cli_pipe");
+    for format in ["json", "markdown", "python"] {
+        let (mut reader, writer) = std::io::pipe().expect("pipe");
+        // A one-page pipe, so the contract (25-50 KB) cannot fit and the writer meets the
+        // closed end, as `vigil schema | head` does.
+        // SAFETY: F_SETPIPE_SZ on a pipe descriptor this test owns; no memory is passed.
+        let set = unsafe {
+            libc::fcntl(
+                std::os::fd::AsRawFd::as_raw_fd(&writer),
+                libc::F_SETPIPE_SZ,
+                4096,
+            )
+        };
+        assert!(set >= 4096, "cannot shrink the pipe");
+        let mut child = env
+            .vigil(&["schema", "--format", format])
+            .stdout(writer)
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawn");
+        let mut first = [0u8; 10];
+        reader.read_exact(&mut first).expect("some output");
+        drop(reader);
+        let status = child.wait().expect("wait");
+        let mut stderr = String::new();
+        child
+            .stderr
+            .take()
+            .expect("stderr")
+            .read_to_string(&mut stderr)
+            .expect("stderr");
+        assert!(!stderr.contains("panicked"), "{format}: {stderr}");
+        assert_eq!(status.code(), Some(0), "{format}: {stderr}");
+    }
+}
