@@ -230,7 +230,7 @@ fn a_killed_publisher_is_cleaned_up_and_a_restarted_one_works() {
     assert!(restarted.wait().success(), "{}", restarted.stderr_text());
     assert!(restarted
         .stderr_text()
-        .contains("removed stale resources of 1 dead node"));
+        .contains("removed the stale resources of 1 dead node"));
     let summary = echo.wait_event("summary");
     assert!(echo.wait().success());
     assert_eq!(summary["received"], 2);
@@ -240,6 +240,21 @@ fn a_killed_publisher_is_cleaned_up_and_a_restarted_one_works() {
     );
     let after = nodes(&env);
     assert_eq!(count_state(&after, "dead"), 0, "{after:?}");
+
+    // Every vigil process logs the clean-up its start-up did, not only the IPC tools.
+    let mut victim = env.spawn(&["ipc", "send", "--signal", "action", "--hold"]);
+    victim.wait_event("frame");
+    victim.signal("KILL");
+    let _ = victim.wait();
+    let mut inspect = env.spawn(&["inspect", "--duration", "0.1", "--json"]);
+    assert!(inspect.wait().success(), "{}", inspect.stderr_text());
+    assert!(
+        inspect
+            .stderr_text()
+            .contains("vigil-inspect: removed the stale resources of 1 dead node"),
+        "{}",
+        inspect.stderr_text()
+    );
 }
 
 #[test]

@@ -128,17 +128,7 @@ pub fn run(command: IpcCommand) -> Result<(), Failure> {
 }
 
 fn node(name: &str) -> Result<Node<ipc::Service>, Failure> {
-    let handle = create_node(name, &IpcEnv::from_env())?;
-    if handle.cleaned_dead_nodes > 0 || handle.failed_cleanups > 0 {
-        vigil::diag!(
-            Level::Info,
-            name,
-            "removed stale resources of {} dead node(s); {} could not be removed",
-            handle.cleaned_dead_nodes,
-            handle.failed_cleanups
-        );
-    }
-    Ok(handle.node)
+    Ok(create_node(name, &IpcEnv::from_env())?.node)
 }
 
 fn send(a: &SendArgs) -> Result<(), Failure> {
