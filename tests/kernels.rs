@@ -357,3 +357,99 @@ fn probe_distance_by_phase() {
     assert!(decode_chunk(&raw[..20], 3, &dec, &mut out).is_err());
     assert!(chunk_motion(&out, 4, &dec, [0.0, 0.0, 0.0, 1.0]).is_err());
 }
+
+/// Shapes come from frames: lengths that do not fit, products that overflow and empty shapes
+/// with huge counts are typed errors or no-ops, never a panic, a wrap or a loop over the count
+/// (each case was a panic or a hang the fuzzer's `kernels` target found, or a public assert).
+#[test]
+fn untrusted_shapes_are_errors_not_panics() {
+    use vigil::kernels::attention::PrepareError;
+    use vigil::kernels::scores::{scale_q_kt, softmax_accumulate, ScoresError};
+    let big = usize::MAX / 2;
+    let mut out = [0f32; 4];
+    assert!(matches!(
+        scale_q_kt(&[0.0; 3], 4, &[0.0; 4], 1, 4, 1, 1.0, &mut out),
+        Err(ScoresError::TooShort { what: "q", .. })
+    ));
+    assert_eq!(
+        scale_q_kt(&[0.0; 8], 4, &[0.0; 4], 2, 4, big, 1.0, &mut out),
+        Err(ScoresError::Overflow)
+    );
+    // No keys: nothing to compute, however many queries (this once looped n_act times).
+    assert_eq!(scale_q_kt(&[], 0, &[], big, 0, 0, 1.0, &mut []), Ok(()));
+    assert_eq!(
+        softmax_accumulate(&mut [0.0; 3], 1.0, None, &mut [0.0; 2]),
+        Err(ScoresError::RowAndMap { row: 3, map: 2 })
+    );
+
+    let huge = Shape {
+        n_act: 1,
+        n_heads: 1,
+        n_kv_heads: big,
+        head_dim: 4,
+        n_vis: 4,
+    };
+    assert_eq!(
+        transpose_keys(huge, &[], &mut []),
+        Err(AttentionError::Overflow { what: "k" })
+    );
+    let empty = Shape { n_vis: 0, ..huge };
+    assert_eq!(transpose_keys(empty, &[], &mut []), Ok(()));
+    let prepare = vigil::kernels::attention::prepare_keys(
+        Shape {
+            n_heads: big,
+            ..empty
+        },
+        Heads::Mean,
+        &[],
+        Dtype::F32,
+        &[],
+        None,
+        &mut [],
+    );
+    assert!(prepare.is_ok(), "{prepare:?}");
+    let inputs = Inputs {
+        shape: Shape {
+            n_heads: big,
+            ..huge
+        },
+        q: &[],
+        kt: &[],
+        scale: 1.0,
+        heads: Heads::Mean,
+        lse: None,
+    };
+    assert_eq!(
+        targeted_attention(&inputs, &mut Scratch::new(1, 4), &mut [0.0; 4]),
+        Err(AttentionError::Overflow { what: "q" })
+    );
+    assert!(matches!(
+        vigil::kernels::attention::prepare_keys(
+            Shape {
+                n_heads: big,
+                ..huge
+            },
+            Heads::Mean,
+            &[],
+            Dtype::F32,
+            &[0; 4],
+            None,
+            &mut []
+        ),
+        Err(PrepareError::Shape(AttentionError::Overflow { .. }))
+    ));
+
+    assert!(mean_pool(&[], Dtype::F16, big, 4, 0..1, &mut [0.0; 4]).is_err());
+    let table = RopeTable::new(4, 10_000.0, 8).expect("table");
+    // No heads: nothing to rotate (this once split the rows into zero-sized chunks).
+    assert_eq!(
+        table.rotate(&mut [], 0, &[0, 1], RopeStyle::HalfSplit),
+        Ok(())
+    );
+    assert!(table
+        .rotate(&mut [0.0; 4], big, &[0, 1, 2, 3], RopeStyle::HalfSplit)
+        .is_err());
+    assert!(RopeTable::new(4, 10_000.0, usize::MAX).is_err());
+    let dec = libero_decoding(DeltaFrame::Base, 0.5);
+    assert!(decode_chunk(&[0.0; 7], usize::MAX / 4, &dec, &mut [0.0; 7]).is_err());
+}

@@ -52,6 +52,10 @@ pub enum AttentionError {
     Head { head: usize, n_heads: usize },
     #[error("scratch holds {got} scores, the shape needs {want}")]
     Scratch { got: usize, want: usize },
+    #[error(transparent)]
+    Scores(#[from] scores::ScoresError),
+    #[error("the size of {what} overflows")]
+    Overflow { what: &'static str },
 }
 
 /// Preallocated scores for the largest shape a sidecar serves.
@@ -66,6 +70,14 @@ impl Scratch {
             scores: vec![0.0; max_act * max_vis],
         }
     }
+}
+
+/// The number of elements of a buffer of `dims`: dims come from frames, so their product is
+/// checked rather than trusted not to overflow.
+fn elems(what: &'static str, dims: &[usize]) -> Result<usize, AttentionError> {
+    dims.iter()
+        .try_fold(1usize, |n, &d| n.checked_mul(d))
+        .ok_or(AttentionError::Overflow { what })
 }
 
 fn size(what: &'static str, got: usize, want: usize) -> Result<(), AttentionError> {
@@ -84,8 +96,13 @@ pub fn transpose_keys(shape: Shape, k: &[f32], kt: &mut [f32]) -> Result<(), Att
         n_vis,
         ..
     } = shape;
-    size("k", k.len(), n_vis * n_kv_heads * d)?;
-    size("kt", kt.len(), n_vis * n_kv_heads * d)?;
+    let n = elems("k", &[n_vis, n_kv_heads, d])?;
+    size("k", k.len(), n)?;
+    size("kt", kt.len(), n)?;
+    if n == 0 {
+        // Nothing to move; the loops below would still count n_kv_heads.
+        return Ok(());
+    }
     // Blocks of 16 head-dim rows: each key row is read in contiguous runs and the 16 output
     // rows it writes stay in cache as j advances.
     const B: usize = 16;
@@ -191,9 +208,14 @@ fn prepare_keys_body(
         return Err(PrepareError::HeadDim(d));
     }
     let es = dtype.size();
-    size("k", k.len(), n_vis * n_kv_heads * d * es)?;
-    size("kt", kt.len(), n_vis * n_kv_heads * d)?;
+    let n = elems("kt", &[n_vis, n_kv_heads, d])?;
+    size("k", k.len(), elems("k", &[n, es])?)?;
+    size("kt", kt.len(), n)?;
     size("positions", positions.len(), n_vis)?;
+    if n == 0 {
+        // Nothing to prepare; the loops below would still count the KV heads.
+        return Ok(());
+    }
     let mut tile = [0f32; J * MAX_HEAD_DIM];
     for j0 in (0..n_vis).step_by(J) {
         let jn = J.min(n_vis - j0);
@@ -259,11 +281,11 @@ pub fn targeted_attention(
             n_kv_heads,
         });
     }
-    size("q", q.len(), n_act * n_heads * d)?;
-    size("kt", kt.len(), n_vis * n_kv_heads * d)?;
+    size("q", q.len(), elems("q", &[n_act, n_heads, d])?)?;
+    size("kt", kt.len(), elems("kt", &[n_vis, n_kv_heads, d])?)?;
     size("map", map.len(), n_vis)?;
     if let Some(l) = lse {
-        size("lse", l.len(), n_act * n_heads)?;
+        size("lse", l.len(), elems("lse", &[n_act, n_heads])?)?;
     }
     if n_act == 0 || n_vis == 0 || d == 0 {
         return Err(AttentionError::Size {
@@ -272,7 +294,7 @@ pub fn targeted_attention(
             want: 1,
         });
     }
-    let need = n_act * n_vis;
+    let need = elems("scores", &[n_act, n_vis])?;
     if scratch.scores.len() < need {
         return Err(AttentionError::Scratch {
             got: scratch.scores.len(),
@@ -301,10 +323,10 @@ pub fn targeted_attention(
             n_vis,
             scale,
             scores,
-        );
+        )?;
         for (a, row) in scores.chunks_exact_mut(n_vis).enumerate() {
             let l = lse.map(|l| l[a * n_heads + h]);
-            share += f64::from(scores::softmax_accumulate(row, weight, l, map));
+            share += f64::from(scores::softmax_accumulate(row, weight, l, map)?);
         }
     }
     Ok(lse.map(|_| (share / (selected.len() * n_act) as f64) as f32))

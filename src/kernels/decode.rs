@@ -54,7 +54,7 @@ pub fn decode_chunk(
     out: &mut [f32],
 ) -> Result<(), DecodeError> {
     let d = check_block(dec)?;
-    if raw.len() != rows * d {
+    if rows.checked_mul(d) != Some(raw.len()) {
         return Err(DecodeError::Shape {
             got: raw.len(),
             rows,

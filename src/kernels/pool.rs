@@ -24,6 +24,12 @@ pub enum PoolError {
         dim: usize,
         dtype: Dtype,
     },
+    #[error("{n_tokens} × {dim} {dtype} values overflow")]
+    Overflow {
+        n_tokens: usize,
+        dim: usize,
+        dtype: Dtype,
+    },
     #[error("output holds {got} values, dim is {dim}")]
     Output { got: usize, dim: usize },
     #[error(transparent)]
@@ -39,7 +45,14 @@ pub fn mean_pool(
     range: Range<usize>,
     out: &mut [f32],
 ) -> Result<(), PoolError> {
-    let expected = n_tokens * dim * dtype.size();
+    let expected = n_tokens
+        .checked_mul(dim)
+        .and_then(|n| n.checked_mul(dtype.size()))
+        .ok_or(PoolError::Overflow {
+            n_tokens,
+            dim,
+            dtype,
+        })?;
     if data.len() != expected {
         return Err(PoolError::Size {
             got: data.len(),

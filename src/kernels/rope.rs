@@ -18,6 +18,11 @@ pub enum RopeError {
     Base,
     #[error("position {pos} is outside the table's 0..{max}")]
     Position { pos: i32, max: usize },
+    #[error("a table of {max_positions} positions × {head_dim} values overflows")]
+    TableSize {
+        max_positions: usize,
+        head_dim: usize,
+    },
     #[error("{got} values are not {rows} rows × {heads} heads × {head_dim}")]
     Shape {
         got: usize,
@@ -47,8 +52,14 @@ impl RopeTable {
             return Err(RopeError::Base);
         }
         let half = head_dim / 2;
-        let mut cos = vec![0f32; max_positions * half];
-        let mut sin = vec![0f32; max_positions * half];
+        let n = max_positions
+            .checked_mul(half)
+            .ok_or(RopeError::TableSize {
+                max_positions,
+                head_dim,
+            })?;
+        let mut cos = vec![0f32; n];
+        let mut sin = vec![0f32; n];
         for p in 0..max_positions {
             for i in 0..half {
                 let inv = f64::from(base).powf(-2.0 * i as f64 / head_dim as f64);
@@ -154,15 +165,21 @@ impl RopeTable {
     ) -> Result<(), RopeError> {
         let d = self.head_dim;
         let rows = positions.len();
-        if x.len() != rows * heads * d {
-            return Err(RopeError::Shape {
-                got: x.len(),
-                rows,
-                heads,
-                head_dim: d,
-            });
+        let shape = RopeError::Shape {
+            got: x.len(),
+            rows,
+            heads,
+            head_dim: d,
+        };
+        let row_len = heads.checked_mul(d).ok_or(shape.clone())?;
+        if rows.checked_mul(row_len) != Some(x.len()) {
+            return Err(shape);
         }
-        for (row, &pos) in x.chunks_exact_mut(heads * d).zip(positions) {
+        if row_len == 0 {
+            // No heads: nothing to rotate (and no zero-sized chunks to split rows into).
+            return Ok(());
+        }
+        for (row, &pos) in x.chunks_exact_mut(row_len).zip(positions) {
             for head in row.chunks_exact_mut(d) {
                 self.rotate_head(head, pos, style)?;
             }

@@ -15,8 +15,32 @@ const ROWS: usize = 4;
 const LANES: usize = 8;
 const COLS: usize = 16;
 
+/// Why a score kernel could not run: the caller's buffers do not fit the shape it gave.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum ScoresError {
+    #[error("{what} holds {got} values, the shape needs at least {want}")]
+    TooShort {
+        what: &'static str,
+        got: usize,
+        want: usize,
+    },
+    #[error("the score row holds {row} values, the map {map}")]
+    RowAndMap { row: usize, map: usize },
+    #[error("the shape's sizes overflow")]
+    Overflow,
+}
+
+fn at_least(what: &'static str, got: usize, want: Option<usize>) -> Result<(), ScoresError> {
+    let want = want.ok_or(ScoresError::Overflow)?;
+    if got < want {
+        return Err(ScoresError::TooShort { what, got, want });
+    }
+    Ok(())
+}
+
 /// `out` (n_act × n_vis, row-major) = scale · Q Kᵀ, Q row a at `q[a · q_row ..][.. d]`,
-/// `kt` = Kᵀ (d × n_vis, row-major). Panics only if the caller's shapes are inconsistent.
+/// `kt` = Kᵀ (d × n_vis, row-major). Buffers too short for the shape are an error: the shape
+/// is the caller's, but the slices' bounds are checked here once, not in the inner loop.
 #[allow(clippy::too_many_arguments)]
 pub fn scale_q_kt(
     q: &[f32],
@@ -27,15 +51,18 @@ pub fn scale_q_kt(
     n_vis: usize,
     scale: f32,
     out: &mut [f32],
-) {
-    assert!(
-        n_act == 0 || (n_act - 1) * q_row + d <= q.len(),
-        "q too short"
-    );
-    assert!(
-        kt.len() >= d * n_vis && out.len() >= n_act * n_vis,
-        "kt or out too short"
-    );
+) -> Result<(), ScoresError> {
+    let q_need = match n_act.checked_sub(1) {
+        None => Some(0),
+        Some(last) => last.checked_mul(q_row).and_then(|o| o.checked_add(d)),
+    };
+    at_least("q", q.len(), q_need)?;
+    at_least("kt", kt.len(), d.checked_mul(n_vis))?;
+    at_least("out", out.len(), n_act.checked_mul(n_vis))?;
+    if n_act == 0 || n_vis == 0 {
+        // Nothing to write: return before the loops, whose trip counts are the caller's.
+        return Ok(());
+    }
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
@@ -43,10 +70,11 @@ pub fn scale_q_kt(
             // SAFETY: the CPU supports AVX2 and FMA (checked just above), the only requirement
             // of calling a function compiled with those target features.
             unsafe { scores_avx2(q, q_row, kt, n_act, d, n_vis, scale, out) };
-            return;
+            return Ok(());
         }
     }
     body::<false>(q, q_row, kt, n_act, d, n_vis, scale, out);
+    Ok(())
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -151,19 +179,29 @@ fn body<const FMA: bool>(
 
 /// Softmax of one score row, folded into the map: `map += weight · softmax(row)`. With the
 /// row's log-sum-exp ℓ over the full key set, returns Σ_j exp(s_j − ℓ) (this row's vision
-/// share), else 0. Overwrites `row`.
-pub fn softmax_accumulate(row: &mut [f32], weight: f32, lse: Option<f32>, map: &mut [f32]) -> f32 {
-    assert_eq!(row.len(), map.len(), "row and map differ in length");
+/// share), else 0. Overwrites `row`. A row and map of different lengths are an error.
+pub fn softmax_accumulate(
+    row: &mut [f32],
+    weight: f32,
+    lse: Option<f32>,
+    map: &mut [f32],
+) -> Result<f32, ScoresError> {
+    if row.len() != map.len() {
+        return Err(ScoresError::RowAndMap {
+            row: row.len(),
+            map: map.len(),
+        });
+    }
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
         {
             // SAFETY: the CPU supports AVX2 and FMA (checked just above), the only requirement
             // of calling a function compiled with those target features.
-            return unsafe { softmax_avx2(row, weight, lse, map) };
+            return Ok(unsafe { softmax_avx2(row, weight, lse, map) });
         }
     }
-    softmax_body(row, weight, lse, map)
+    Ok(softmax_body(row, weight, lse, map))
 }
 
 #[cfg(target_arch = "x86_64")]
