@@ -79,7 +79,7 @@ fn seeds() -> Vec<(&'static str, String, Vec<u8>)> {
             if let Some(bad) = corrupt(&f, c) {
                 out.push((
                     "validate_frame",
-                    format!("{s}-{}", c.expected_kind()),
+                    format!("{s}-{}", format!("{c:?}").to_lowercase()),
                     harness::validate_input(signal, &bad.header, &bad.payload),
                 ));
             }

@@ -375,8 +375,8 @@ pub fn record_to_bytes(data: &[u8]) -> Vec<u8> {
 pub fn small_log(log: &[u8], chunk_size: u64, compression: Option<mcap::Compression>) -> Vec<u8> {
     struct Shrink {
         w: mcap::Writer<std::io::Cursor<Vec<u8>>>,
-        schemas: BTreeMap<String, u16>,
-        ids: BTreeMap<u16, u16>,
+        channels: BTreeMap<u16, Arc<mcap::Channel<'static>>>,
+        schemas: Vec<String>,
     }
     impl Visitor for Shrink {
         fn metadata(&mut self, name: &str, map: &BTreeMap<String, String>) -> Result<(), String> {
@@ -386,35 +386,36 @@ pub fn small_log(log: &[u8], chunk_size: u64, compression: Option<mcap::Compress
             };
             self.w.write_metadata(&m).map_err(|e| e.to_string())
         }
-        fn channel(&mut self, c: &ChannelInfo) -> Result<(), String> {
-            let schema = match self.schemas.get(&c.schema_name) {
-                Some(&id) => id,
-                None => {
-                    let id = self
-                        .w
-                        .add_schema(&c.schema_name, &c.schema_encoding, b"elided")
-                        .map_err(|e| e.to_string())?;
-                    self.schemas.insert(c.schema_name.clone(), id);
-                    id
-                }
-            };
-            let id = self
-                .w
-                .add_channel(schema, &c.topic, &c.message_encoding, &c.metadata)
-                .map_err(|e| e.to_string())?;
-            self.ids.insert(c.id, id);
-            Ok(())
-        }
         fn message(&mut self, c: &ChannelInfo, m: MessageMeta, data: &[u8]) -> Result<(), String> {
-            let header = mcap::records::MessageHeader {
-                channel_id: self.ids.get(&c.id).copied().unwrap_or_default(),
+            // Channels (and their schemas) are written with their first message.
+            let schemas = &mut self.schemas;
+            let channel = self.channels.entry(c.id).or_insert_with(|| {
+                let at = schemas.iter().position(|n| *n == c.schema_name);
+                let schema_id = 1 + at.unwrap_or_else(|| {
+                    schemas.push(c.schema_name.clone());
+                    schemas.len() - 1
+                }) as u16;
+                Arc::new(mcap::Channel {
+                    id: c.id,
+                    topic: c.topic.clone(),
+                    schema: Some(Arc::new(mcap::Schema {
+                        id: schema_id,
+                        name: c.schema_name.clone(),
+                        encoding: c.schema_encoding.clone(),
+                        data: std::borrow::Cow::Borrowed(b"elided"),
+                    })),
+                    message_encoding: c.message_encoding.clone(),
+                    metadata: c.metadata.clone(),
+                })
+            });
+            let message = mcap::Message {
+                channel: Arc::clone(channel),
                 sequence: m.sequence,
                 log_time: m.log_time,
                 publish_time: m.publish_time,
+                data: std::borrow::Cow::Borrowed(data),
             };
-            self.w
-                .write_to_known_channel(&header, data)
-                .map_err(|e| e.to_string())
+            self.w.write(&message).map_err(|e| e.to_string())
         }
     }
     let input = scratch("shrink");
@@ -428,8 +429,8 @@ pub fn small_log(log: &[u8], chunk_size: u64, compression: Option<mcap::Compress
         .expect("an in-memory writer");
     let mut v = Shrink {
         w,
-        schemas: BTreeMap::new(),
-        ids: BTreeMap::new(),
+        channels: BTreeMap::new(),
+        schemas: Vec::new(),
     };
     reader.read(&mut v).expect("rewrite the log");
     let _ = std::fs::remove_file(&input);
