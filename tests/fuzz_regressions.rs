@@ -2,7 +2,8 @@
 //! the fuzzer found (kept under `fuzz/regressions/<target>/` once fixed) and every committed
 //! seed (`fuzz/seeds/<target>/`) goes through the very code of the target (`fuzz/src/lib.rs`,
 //! included here by path), so a fixed crash cannot come back unnoticed even where no fuzzer is
-//! installed.
+//! installed. A global allocator recording the largest allocation turns the fuzzer's
+//! out-of-memory reports into failures here too.
 //!
 //! `cargo test --test fuzz_regressions -- --ignored write_seeds` rewrites the seeds from the
 //! example frames (after a contract change, say).
@@ -11,7 +12,9 @@
 #[allow(dead_code)]
 mod harness;
 
+use std::alloc::{GlobalAlloc, Layout, System};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use ipc_schemas::Signal;
 use vigil::examples::{corrupt, example, Corruption};
@@ -26,6 +29,48 @@ const TARGETS: [Target; 4] = [
     ("kernels", harness::kernels),
 ];
 
+/// Records the largest single allocation, so that an input the fuzzer reported out of memory
+/// (`-rss_limit_mb`) fails here too once it is kept as a regression case: replaying every
+/// input must never ask for more than [`MAX_ALLOCATION`] at once.
+struct Largest;
+
+static LARGEST: AtomicUsize = AtomicUsize::new(0);
+const MAX_ALLOCATION: usize = 64 << 20;
+
+// SAFETY: forwards every call unchanged to the system allocator; it only records sizes.
+unsafe impl GlobalAlloc for Largest {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        LARGEST.fetch_max(layout.size(), Ordering::Relaxed);
+        // SAFETY: same contract as ours, passed through.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        LARGEST.fetch_max(layout.size(), Ordering::Relaxed);
+        // SAFETY: same contract as ours, passed through.
+        unsafe { System.alloc_zeroed(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: same contract as ours, passed through.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        LARGEST.fetch_max(new_size, Ordering::Relaxed);
+        // SAFETY: same contract as ours, passed through.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Largest = Largest;
+
+fn assert_no_blow_up() {
+    let largest = LARGEST.load(Ordering::Relaxed);
+    assert!(
+        largest <= MAX_ALLOCATION,
+        "an input made one allocation of {largest} bytes"
+    );
+}
+
 fn fuzz_dir(kind: &str, target: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("fuzz")
@@ -38,6 +83,7 @@ fn fixed_crashes_stay_fixed() {
     for (name, target) in TARGETS {
         harness::replay(&fuzz_dir("regressions", name), target);
     }
+    assert_no_blow_up();
 }
 
 #[test]
@@ -46,6 +92,7 @@ fn seeds_run_clean() {
         let n = harness::replay(&fuzz_dir("seeds", name), target);
         assert!(n > 0, "no seeds for {name}");
     }
+    assert_no_blow_up();
 }
 
 /// The committed seeds are still the example frames of this contract: a seed that no longer

@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use ipc_schemas::{Signal, SCHEMA_VERSION};
-use mcap::sans_io::indexed_reader::{IndexedReadEvent, IndexedReader};
+use mcap::sans_io::indexed_reader::{IndexedReadEvent, IndexedReader, IndexedReaderOptions};
 use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use mcap::sans_io::summary_reader::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
 use mcap::{McapError, Summary};
@@ -25,6 +25,17 @@ use super::{meta, LOG_FORMAT};
 const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
 /// Largest record the reader accepts (a garbage length must not allocate gigabytes).
 const RECORD_LIMIT: usize = 1 << 30;
+/// LZ4 expands at most ~255×: no record, compressed or not, decodes to more than this many
+/// times the file's size.
+const MAX_EXPANSION: u64 = 256;
+
+/// The record length limit for a file of `size` bytes: lengths are read from the file itself,
+/// so a garbage length in a small file must not make the reader allocate (and zero) up to
+/// [`RECORD_LIMIT`], which a robot computer without overcommit cannot give.
+fn length_limit(size: u64) -> usize {
+    usize::try_from(size.saturating_mul(MAX_EXPANSION))
+        .map_or(RECORD_LIMIT, |l| l.min(RECORD_LIMIT))
+}
 
 /// Why a log could not be read.
 #[derive(Debug, thiserror::Error)]
@@ -99,6 +110,8 @@ pub struct ReadReport {
 pub struct LogReader {
     path: PathBuf,
     file: File,
+    /// The file's size when opened.
+    size: u64,
     summary: Option<Summary>,
     /// Why the summary was not usable, when it was not.
     pub summary_problem: Option<String>,
@@ -182,6 +195,7 @@ impl LogReader {
         Ok(LogReader {
             path: path.to_path_buf(),
             file,
+            size,
             summary,
             summary_problem,
         })
@@ -223,7 +237,12 @@ impl LogReader {
     fn record_at(&mut self, offset: u64, length: u64) -> Result<(u8, Vec<u8>), ReadError> {
         let len = usize::try_from(length)
             .ok()
-            .filter(|l| (9..=RECORD_LIMIT).contains(l))
+            .filter(|&l| (9..=RECORD_LIMIT).contains(&l))
+            .filter(|&l| {
+                offset
+                    .checked_add(l as u64)
+                    .is_some_and(|end| end <= self.size)
+            })
             .ok_or_else(|| {
                 self.mcap_err(McapError::RecordTooLarge {
                     opcode: 0,
@@ -278,7 +297,10 @@ impl LogReader {
             v.channel(&info).map_err(visit)?;
             channels.insert(id, info);
         }
-        let mut reader = IndexedReader::new(summary).map_err(|e| self.mcap_err(e))?;
+        let opts =
+            IndexedReaderOptions::default().with_record_length_limit(length_limit(self.size));
+        let mut reader =
+            IndexedReader::new_with_options(summary, opts).map_err(|e| self.mcap_err(e))?;
         let mut report = ReadReport {
             indexed: true,
             ..Default::default()
@@ -287,7 +309,7 @@ impl LogReader {
         while let Some(event) = reader.next_event() {
             match event.map_err(|e| self.mcap_err(e))? {
                 IndexedReadEvent::ReadChunkRequest { offset, length } => {
-                    if length > RECORD_LIMIT {
+                    if length as u64 > self.size {
                         return Err(self.mcap_err(McapError::ChunkTooLarge(length as u64)));
                     }
                     self.file
@@ -324,7 +346,7 @@ impl LogReader {
         self.file
             .seek(SeekFrom::Start(0))
             .map_err(|e| self.io_err(e))?;
-        let opts = LinearReaderOptions::default().with_record_length_limit(RECORD_LIMIT);
+        let opts = LinearReaderOptions::default().with_record_length_limit(length_limit(self.size));
         let mut reader = LinearReader::new_with_options(opts);
         let mut report = ReadReport::default();
         let mut schemas: HashMap<u16, Arc<mcap::Schema<'static>>> = HashMap::new();
@@ -426,7 +448,7 @@ fn attachment<'a>(
 fn read_summary(file: &mut File, size: u64) -> Result<Option<Summary>, McapError> {
     let opts = SummaryReaderOptions::default()
         .with_file_size(size)
-        .with_record_length_limit(RECORD_LIMIT);
+        .with_record_length_limit(length_limit(size));
     let mut reader = SummaryReader::new_with_options(opts);
     while let Some(event) = reader.next_event() {
         match event? {
