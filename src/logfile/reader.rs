@@ -342,21 +342,23 @@ impl LogReader {
     }
 
     fn read_linear(&mut self, v: &mut dyn Visitor) -> Result<ReadReport, ReadError> {
-        use mcap::records::Record;
         self.file
             .seek(SeekFrom::Start(0))
             .map_err(|e| self.io_err(e))?;
-        let opts = LinearReaderOptions::default().with_record_length_limit(length_limit(self.size));
+        // Chunks are handed over whole and their records read by a reader of their own (see
+        // `linear_chunk`): the mcap crate's in-chunk loop underflows when a record claims more
+        // bytes than its uncompressed chunk has left (a panic in debug builds, a misread
+        // after a wrap in release ones).
+        let opts = LinearReaderOptions::default()
+            .with_record_length_limit(length_limit(self.size))
+            .with_emit_chunks(true);
         let mut reader = LinearReader::new_with_options(opts);
-        let mut report = ReadReport::default();
-        let mut schemas: HashMap<u16, Arc<mcap::Schema<'static>>> = HashMap::new();
-        let mut channels: HashMap<u16, ChannelInfo> = HashMap::new();
-        let visit = |e: String| ReadError::Visitor(e);
+        let mut st = Linear::default();
         while let Some(event) = reader.next_event() {
             let event = match event {
                 Ok(e) => e,
                 Err(e) => {
-                    report.stopped = Some(e.to_string());
+                    st.report.stopped = Some(e.to_string());
                     break;
                 }
             };
@@ -369,67 +371,144 @@ impl LogReader {
                     reader.notify_read(got);
                 }
                 LinearReadEvent::Record { data, opcode } => {
-                    let record = match mcap::parse_record(opcode, data) {
-                        Ok(r) => r,
-                        Err(e) => {
-                            report.stopped = Some(e.to_string());
-                            break;
-                        }
-                    };
-                    match record {
-                        Record::Schema { header, data } => {
-                            let s = mcap::Schema {
-                                id: header.id,
-                                name: header.name,
-                                encoding: header.encoding,
-                                data: std::borrow::Cow::Owned(data.into_owned()),
-                            };
-                            schemas.insert(header.id, Arc::new(s));
-                        }
-                        Record::Channel(c) => {
-                            let ch = mcap::Channel {
-                                id: c.id,
-                                topic: c.topic,
-                                schema: schemas.get(&c.schema_id).cloned(),
-                                message_encoding: c.message_encoding,
-                                metadata: c.metadata,
-                            };
-                            let info = channel_info(&ch);
-                            check_contract(&self.path, &info)?;
-                            if let std::collections::hash_map::Entry::Vacant(slot) =
-                                channels.entry(info.id)
-                            {
-                                v.channel(&info).map_err(visit)?;
-                                slot.insert(info);
-                            }
-                        }
-                        Record::Message { header, data } => {
-                            let c = channels.get(&header.channel_id).ok_or(
-                                ReadError::UnknownChannel {
-                                    path: self.path.clone(),
-                                    id: header.channel_id,
-                                },
-                            )?;
-                            let m = MessageMeta {
-                                sequence: header.sequence,
-                                log_time: header.log_time,
-                                publish_time: header.publish_time,
-                            };
-                            v.message(c, m, &data).map_err(visit)?;
-                            report.messages += 1;
-                        }
-                        Record::Metadata(m) => v.metadata(&m.name, &m.metadata).map_err(visit)?,
-                        Record::Attachment { header, data, .. } => {
-                            v.attachment(&attachment(header, data)).map_err(visit)?;
-                        }
-                        Record::DataEnd(_) => break,
-                        _ => {}
+                    if !self.linear_record(&mut st, v, opcode, data, true)? {
+                        break;
                     }
                 }
             }
         }
-        Ok(report)
+        Ok(st.report)
     }
+
+    /// Reads the records of a chunk from memory: an uncompressed chunk's records as a stream
+    /// of records; a compressed chunk as itself, which mcap decompresses. Returns false where
+    /// reading stops.
+    fn linear_chunk(
+        &self,
+        st: &mut Linear,
+        v: &mut dyn Visitor,
+        body: &[u8],
+        compressed: bool,
+    ) -> Result<bool, ReadError> {
+        let whole;
+        let mut rest = if compressed {
+            whole = [&[0x06], &(body.len() as u64).to_le_bytes()[..], body].concat();
+            &whole[..]
+        } else {
+            body
+        };
+        let opts = LinearReaderOptions::default()
+            .with_record_length_limit(length_limit(self.size))
+            .with_skip_start_magic(true)
+            .with_skip_end_magic(true);
+        let mut reader = LinearReader::new_with_options(opts);
+        while let Some(event) = reader.next_event() {
+            match event {
+                Err(e) => {
+                    st.report.stopped = Some(e.to_string());
+                    return Ok(false);
+                }
+                Ok(LinearReadEvent::ReadRequest(n)) => {
+                    let n = n.min(rest.len());
+                    reader.insert(n)[..n].copy_from_slice(&rest[..n]);
+                    rest = &rest[n..];
+                    reader.notify_read(n);
+                }
+                Ok(LinearReadEvent::Record { data, opcode }) => {
+                    if !self.linear_record(st, v, opcode, data, false)? {
+                        return Ok(false);
+                    }
+                }
+            }
+        }
+        Ok(true)
+    }
+
+    /// Handles one record of a linear read; returns false where reading stops (the end of
+    /// the data section, or a record that does not parse).
+    fn linear_record(
+        &self,
+        st: &mut Linear,
+        v: &mut dyn Visitor,
+        opcode: u8,
+        data: &[u8],
+        top: bool,
+    ) -> Result<bool, ReadError> {
+        use mcap::records::Record;
+        let visit = |e: String| ReadError::Visitor(e);
+        let record = match mcap::parse_record(opcode, data) {
+            Ok(r) => r,
+            Err(e) => {
+                st.report.stopped = Some(e.to_string());
+                return Ok(false);
+            }
+        };
+        match record {
+            Record::Chunk { header, data } if top => {
+                return self.linear_chunk(st, v, &data, !header.compression.is_empty());
+            }
+            Record::Chunk { .. } => {
+                st.report.stopped = Some("a chunk inside a chunk".to_string());
+                return Ok(false);
+            }
+            Record::Schema { header, data } => {
+                let s = mcap::Schema {
+                    id: header.id,
+                    name: header.name,
+                    encoding: header.encoding,
+                    data: std::borrow::Cow::Owned(data.into_owned()),
+                };
+                st.schemas.insert(header.id, Arc::new(s));
+            }
+            Record::Channel(c) => {
+                let ch = mcap::Channel {
+                    id: c.id,
+                    topic: c.topic,
+                    schema: st.schemas.get(&c.schema_id).cloned(),
+                    message_encoding: c.message_encoding,
+                    metadata: c.metadata,
+                };
+                let info = channel_info(&ch);
+                check_contract(&self.path, &info)?;
+                if let std::collections::hash_map::Entry::Vacant(slot) = st.channels.entry(info.id)
+                {
+                    v.channel(&info).map_err(visit)?;
+                    slot.insert(info);
+                }
+            }
+            Record::Message { header, data } => {
+                let c = st
+                    .channels
+                    .get(&header.channel_id)
+                    .ok_or(ReadError::UnknownChannel {
+                        path: self.path.clone(),
+                        id: header.channel_id,
+                    })?;
+                let m = MessageMeta {
+                    sequence: header.sequence,
+                    log_time: header.log_time,
+                    publish_time: header.publish_time,
+                };
+                v.message(c, m, &data).map_err(visit)?;
+                st.report.messages += 1;
+            }
+            Record::Metadata(m) => v.metadata(&m.name, &m.metadata).map_err(visit)?,
+            Record::Attachment { header, data, .. } => {
+                v.attachment(&attachment(header, data)).map_err(visit)?;
+            }
+            Record::DataEnd(_) => return Ok(false),
+            _ => {}
+        }
+        Ok(true)
+    }
+}
+
+/// What a linear read has seen so far.
+#[derive(Default)]
+struct Linear {
+    report: ReadReport,
+    schemas: HashMap<u16, Arc<mcap::Schema<'static>>>,
+    channels: HashMap<u16, ChannelInfo>,
 }
 
 fn attachment<'a>(
