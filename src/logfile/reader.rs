@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use ipc_schemas::{Signal, SCHEMA_VERSION};
-use mcap::sans_io::indexed_reader::{IndexedReadEvent, IndexedReader};
+use mcap::sans_io::indexed_reader::{IndexedReadEvent, IndexedReader, IndexedReaderOptions};
 use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use mcap::sans_io::summary_reader::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
 use mcap::{McapError, Summary};
@@ -25,6 +25,17 @@ use super::{meta, LOG_FORMAT};
 const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
 /// Largest record the reader accepts (a garbage length must not allocate gigabytes).
 const RECORD_LIMIT: usize = 1 << 30;
+/// LZ4 expands at most ~255×: no record, compressed or not, decodes to more than this many
+/// times the file's size.
+const MAX_EXPANSION: u64 = 256;
+
+/// The record length limit for a file of `size` bytes: lengths are read from the file itself,
+/// so a garbage length in a small file must not make the reader allocate (and zero) up to
+/// [`RECORD_LIMIT`], which a robot computer without overcommit cannot give.
+fn length_limit(size: u64) -> usize {
+    usize::try_from(size.saturating_mul(MAX_EXPANSION))
+        .map_or(RECORD_LIMIT, |l| l.min(RECORD_LIMIT))
+}
 
 /// Why a log could not be read.
 #[derive(Debug, thiserror::Error)]
@@ -99,6 +110,8 @@ pub struct ReadReport {
 pub struct LogReader {
     path: PathBuf,
     file: File,
+    /// The file's size when opened.
+    size: u64,
     summary: Option<Summary>,
     /// Why the summary was not usable, when it was not.
     pub summary_problem: Option<String>,
@@ -182,6 +195,7 @@ impl LogReader {
         Ok(LogReader {
             path: path.to_path_buf(),
             file,
+            size,
             summary,
             summary_problem,
         })
@@ -223,7 +237,12 @@ impl LogReader {
     fn record_at(&mut self, offset: u64, length: u64) -> Result<(u8, Vec<u8>), ReadError> {
         let len = usize::try_from(length)
             .ok()
-            .filter(|l| (9..=RECORD_LIMIT).contains(l))
+            .filter(|&l| (9..=RECORD_LIMIT).contains(&l))
+            .filter(|&l| {
+                offset
+                    .checked_add(l as u64)
+                    .is_some_and(|end| end <= self.size)
+            })
             .ok_or_else(|| {
                 self.mcap_err(McapError::RecordTooLarge {
                     opcode: 0,
@@ -278,7 +297,10 @@ impl LogReader {
             v.channel(&info).map_err(visit)?;
             channels.insert(id, info);
         }
-        let mut reader = IndexedReader::new(summary).map_err(|e| self.mcap_err(e))?;
+        let opts =
+            IndexedReaderOptions::default().with_record_length_limit(length_limit(self.size));
+        let mut reader =
+            IndexedReader::new_with_options(summary, opts).map_err(|e| self.mcap_err(e))?;
         let mut report = ReadReport {
             indexed: true,
             ..Default::default()
@@ -287,7 +309,7 @@ impl LogReader {
         while let Some(event) = reader.next_event() {
             match event.map_err(|e| self.mcap_err(e))? {
                 IndexedReadEvent::ReadChunkRequest { offset, length } => {
-                    if length > RECORD_LIMIT {
+                    if length as u64 > self.size {
                         return Err(self.mcap_err(McapError::ChunkTooLarge(length as u64)));
                     }
                     self.file
@@ -320,21 +342,23 @@ impl LogReader {
     }
 
     fn read_linear(&mut self, v: &mut dyn Visitor) -> Result<ReadReport, ReadError> {
-        use mcap::records::Record;
         self.file
             .seek(SeekFrom::Start(0))
             .map_err(|e| self.io_err(e))?;
-        let opts = LinearReaderOptions::default().with_record_length_limit(RECORD_LIMIT);
+        // Chunks are handed over whole and their records read by a reader of their own (see
+        // `linear_chunk`): the mcap crate's in-chunk loop underflows when a record claims more
+        // bytes than its uncompressed chunk has left (a panic in debug builds, a misread
+        // after a wrap in release ones).
+        let opts = LinearReaderOptions::default()
+            .with_record_length_limit(length_limit(self.size))
+            .with_emit_chunks(true);
         let mut reader = LinearReader::new_with_options(opts);
-        let mut report = ReadReport::default();
-        let mut schemas: HashMap<u16, Arc<mcap::Schema<'static>>> = HashMap::new();
-        let mut channels: HashMap<u16, ChannelInfo> = HashMap::new();
-        let visit = |e: String| ReadError::Visitor(e);
+        let mut st = Linear::default();
         while let Some(event) = reader.next_event() {
             let event = match event {
                 Ok(e) => e,
                 Err(e) => {
-                    report.stopped = Some(e.to_string());
+                    st.report.stopped = Some(e.to_string());
                     break;
                 }
             };
@@ -347,67 +371,144 @@ impl LogReader {
                     reader.notify_read(got);
                 }
                 LinearReadEvent::Record { data, opcode } => {
-                    let record = match mcap::parse_record(opcode, data) {
-                        Ok(r) => r,
-                        Err(e) => {
-                            report.stopped = Some(e.to_string());
-                            break;
-                        }
-                    };
-                    match record {
-                        Record::Schema { header, data } => {
-                            let s = mcap::Schema {
-                                id: header.id,
-                                name: header.name,
-                                encoding: header.encoding,
-                                data: std::borrow::Cow::Owned(data.into_owned()),
-                            };
-                            schemas.insert(header.id, Arc::new(s));
-                        }
-                        Record::Channel(c) => {
-                            let ch = mcap::Channel {
-                                id: c.id,
-                                topic: c.topic,
-                                schema: schemas.get(&c.schema_id).cloned(),
-                                message_encoding: c.message_encoding,
-                                metadata: c.metadata,
-                            };
-                            let info = channel_info(&ch);
-                            check_contract(&self.path, &info)?;
-                            if let std::collections::hash_map::Entry::Vacant(slot) =
-                                channels.entry(info.id)
-                            {
-                                v.channel(&info).map_err(visit)?;
-                                slot.insert(info);
-                            }
-                        }
-                        Record::Message { header, data } => {
-                            let c = channels.get(&header.channel_id).ok_or(
-                                ReadError::UnknownChannel {
-                                    path: self.path.clone(),
-                                    id: header.channel_id,
-                                },
-                            )?;
-                            let m = MessageMeta {
-                                sequence: header.sequence,
-                                log_time: header.log_time,
-                                publish_time: header.publish_time,
-                            };
-                            v.message(c, m, &data).map_err(visit)?;
-                            report.messages += 1;
-                        }
-                        Record::Metadata(m) => v.metadata(&m.name, &m.metadata).map_err(visit)?,
-                        Record::Attachment { header, data, .. } => {
-                            v.attachment(&attachment(header, data)).map_err(visit)?;
-                        }
-                        Record::DataEnd(_) => break,
-                        _ => {}
+                    if !self.linear_record(&mut st, v, opcode, data, true)? {
+                        break;
                     }
                 }
             }
         }
-        Ok(report)
+        Ok(st.report)
     }
+
+    /// Reads the records of a chunk from memory: an uncompressed chunk's records as a stream
+    /// of records; a compressed chunk as itself, which mcap decompresses. Returns false where
+    /// reading stops.
+    fn linear_chunk(
+        &self,
+        st: &mut Linear,
+        v: &mut dyn Visitor,
+        body: &[u8],
+        compressed: bool,
+    ) -> Result<bool, ReadError> {
+        let whole;
+        let mut rest = if compressed {
+            whole = [&[0x06], &(body.len() as u64).to_le_bytes()[..], body].concat();
+            &whole[..]
+        } else {
+            body
+        };
+        let opts = LinearReaderOptions::default()
+            .with_record_length_limit(length_limit(self.size))
+            .with_skip_start_magic(true)
+            .with_skip_end_magic(true);
+        let mut reader = LinearReader::new_with_options(opts);
+        while let Some(event) = reader.next_event() {
+            match event {
+                Err(e) => {
+                    st.report.stopped = Some(e.to_string());
+                    return Ok(false);
+                }
+                Ok(LinearReadEvent::ReadRequest(n)) => {
+                    let n = n.min(rest.len());
+                    reader.insert(n)[..n].copy_from_slice(&rest[..n]);
+                    rest = &rest[n..];
+                    reader.notify_read(n);
+                }
+                Ok(LinearReadEvent::Record { data, opcode }) => {
+                    if !self.linear_record(st, v, opcode, data, false)? {
+                        return Ok(false);
+                    }
+                }
+            }
+        }
+        Ok(true)
+    }
+
+    /// Handles one record of a linear read; returns false where reading stops (the end of
+    /// the data section, or a record that does not parse).
+    fn linear_record(
+        &self,
+        st: &mut Linear,
+        v: &mut dyn Visitor,
+        opcode: u8,
+        data: &[u8],
+        top: bool,
+    ) -> Result<bool, ReadError> {
+        use mcap::records::Record;
+        let visit = |e: String| ReadError::Visitor(e);
+        let record = match mcap::parse_record(opcode, data) {
+            Ok(r) => r,
+            Err(e) => {
+                st.report.stopped = Some(e.to_string());
+                return Ok(false);
+            }
+        };
+        match record {
+            Record::Chunk { header, data } if top => {
+                return self.linear_chunk(st, v, &data, !header.compression.is_empty());
+            }
+            Record::Chunk { .. } => {
+                st.report.stopped = Some("a chunk inside a chunk".to_string());
+                return Ok(false);
+            }
+            Record::Schema { header, data } => {
+                let s = mcap::Schema {
+                    id: header.id,
+                    name: header.name,
+                    encoding: header.encoding,
+                    data: std::borrow::Cow::Owned(data.into_owned()),
+                };
+                st.schemas.insert(header.id, Arc::new(s));
+            }
+            Record::Channel(c) => {
+                let ch = mcap::Channel {
+                    id: c.id,
+                    topic: c.topic,
+                    schema: st.schemas.get(&c.schema_id).cloned(),
+                    message_encoding: c.message_encoding,
+                    metadata: c.metadata,
+                };
+                let info = channel_info(&ch);
+                check_contract(&self.path, &info)?;
+                if let std::collections::hash_map::Entry::Vacant(slot) = st.channels.entry(info.id)
+                {
+                    v.channel(&info).map_err(visit)?;
+                    slot.insert(info);
+                }
+            }
+            Record::Message { header, data } => {
+                let c = st
+                    .channels
+                    .get(&header.channel_id)
+                    .ok_or(ReadError::UnknownChannel {
+                        path: self.path.clone(),
+                        id: header.channel_id,
+                    })?;
+                let m = MessageMeta {
+                    sequence: header.sequence,
+                    log_time: header.log_time,
+                    publish_time: header.publish_time,
+                };
+                v.message(c, m, &data).map_err(visit)?;
+                st.report.messages += 1;
+            }
+            Record::Metadata(m) => v.metadata(&m.name, &m.metadata).map_err(visit)?,
+            Record::Attachment { header, data, .. } => {
+                v.attachment(&attachment(header, data)).map_err(visit)?;
+            }
+            Record::DataEnd(_) => return Ok(false),
+            _ => {}
+        }
+        Ok(true)
+    }
+}
+
+/// What a linear read has seen so far.
+#[derive(Default)]
+struct Linear {
+    report: ReadReport,
+    schemas: HashMap<u16, Arc<mcap::Schema<'static>>>,
+    channels: HashMap<u16, ChannelInfo>,
 }
 
 fn attachment<'a>(
@@ -426,7 +527,7 @@ fn attachment<'a>(
 fn read_summary(file: &mut File, size: u64) -> Result<Option<Summary>, McapError> {
     let opts = SummaryReaderOptions::default()
         .with_file_size(size)
-        .with_record_length_limit(RECORD_LIMIT);
+        .with_record_length_limit(length_limit(size));
     let mut reader = SummaryReader::new_with_options(opts);
     while let Some(event) = reader.next_event() {
         match event? {
