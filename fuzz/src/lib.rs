@@ -185,7 +185,9 @@ pub fn validate_frame(data: &[u8]) {
     )
     .expect("the recorder accepts what validation accepts");
     let mut msg = Vec::new();
-    codec().encode_frame(signal, header, &tensors, &mut msg);
+    codec()
+        .encode_frame(signal, header, &tensors, &mut msg)
+        .expect("a valid frame encodes");
     let back = codec()
         .decode_frame(signal, &msg)
         .expect("an encoded frame decodes");
@@ -293,6 +295,9 @@ fn record(config: u8, offers: &[Offer<'_>], out: &Path) -> Summary {
     let ropts = RecordOptions {
         tensors,
         window: 1 + u64::from((config >> 4) & 3),
+        // A small ring, so eviction is exercised too.
+        window_frames: 1 + usize::from(config >> 6) * 8,
+        window_bytes: 1 << 20,
         queue: offers.len() + 1,
         queue_bytes: u64::MAX / 2,
         flush_ns: 1_000_000_000,
