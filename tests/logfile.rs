@@ -449,3 +449,20 @@ fn rotated_files_each_explain_themselves() {
         assert_eq!(has.context, 1, "{} lacks the latched context", f.display());
     }
 }
+
+#[test]
+fn a_header_of_the_wrong_size_is_an_encode_error_not_an_empty_message() {
+    let codec = Codec::new().expect("codec");
+    let f = example(Signal::Action, Source::Base, 1);
+    for len in [0, f.header.len() - 1, f.header.len() + 8] {
+        let mut header = f.header.clone();
+        header.resize(len, 0);
+        let mut out = vec![7u8];
+        let r = codec.encode_frame(Signal::Action, &header, &Tensors::default(), &mut out);
+        assert!(
+            matches!(r, Err(vigil::logfile::codec::CodecError::HeaderSize { .. })),
+            "{len}: {r:?}"
+        );
+        assert_eq!(out, [7], "nothing appended for a {len}-byte header");
+    }
+}

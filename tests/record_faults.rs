@@ -335,3 +335,60 @@ fn the_queue_bound_in_bytes_drops_and_counts_what_does_not_fit() {
     let warned = v.stats.last().expect("stats").dropped_queue;
     assert!(warned >= 4, "the drops are in the log's own counters");
 }
+
+#[test]
+fn frames_waiting_when_sigterm_arrives_are_recorded() {
+    let env = Env::new("rec_term");
+    let out = out_dir(&env).join("term.mcap");
+    let mut rec = start_record(
+        &env,
+        &out,
+        &[
+            "--tensors",
+            "pooled",
+            "--expect",
+            "base/action",
+            "--stats-ms",
+            "0",
+        ],
+    );
+    let node = vigil::ipc::create_node("rec-term", &ipc_env(&env))
+        .expect("node")
+        .node;
+    let name = service_name(
+        &env.prefix,
+        "robot0",
+        Some(Source::Base),
+        Signal::Action,
+        None,
+    )
+    .expect("name");
+    let action = vigil::ipc::SignalPublisher::<ActionHeader>::open(&node, &name, 1 << 12)
+        .expect("publisher");
+    let f = example(Signal::Action, Source::Base, 1);
+    // Stopped, the recorder cannot take the frames: they wait in its subscriber buffer (8 deep)
+    // until the termination request is already pending when it runs again.
+    rec.signal("STOP");
+    for step in 0..8 {
+        assert_eq!(
+            send_step(&action, &f, 1, step),
+            1,
+            "the recorder is subscribed"
+        );
+    }
+    rec.signal("TERM");
+    rec.signal("CONT");
+    let summary = rec.wait_event("summary");
+    assert!(rec.wait().success(), "{}", rec.stderr_text());
+    assert_eq!(summary["record"]["received"], 8, "{summary}");
+    let mut v = Steps::default();
+    LogReader::open(&out)
+        .expect("open")
+        .read(&mut v)
+        .expect("read");
+    let steps: Vec<u64> = steps_of(&v, "/base/action", 1)
+        .into_iter()
+        .map(|(s, _)| s)
+        .collect();
+    assert_eq!(steps, (0..8).collect::<Vec<_>>());
+}
