@@ -322,23 +322,34 @@ impl LogReader {
                         .map_err(|e| self.mcap_err(e))?;
                 }
                 IndexedReadEvent::Message { header, data } => {
-                    let c = channels
-                        .get(&header.channel_id)
-                        .ok_or(ReadError::UnknownChannel {
-                            path: self.path.clone(),
-                            id: header.channel_id,
-                        })?;
-                    let m = MessageMeta {
-                        sequence: header.sequence,
-                        log_time: header.log_time,
-                        publish_time: header.publish_time,
-                    };
-                    v.message(c, m, data).map_err(visit)?;
+                    self.deliver(&channels, &header, data, v)?;
                     report.messages += 1;
                 }
             }
         }
         Ok(report)
+    }
+
+    /// Hands a message of a known channel to the visitor, whichever path read it.
+    fn deliver(
+        &self,
+        channels: &HashMap<u16, ChannelInfo>,
+        header: &mcap::records::MessageHeader,
+        data: &[u8],
+        v: &mut dyn Visitor,
+    ) -> Result<(), ReadError> {
+        let c = channels
+            .get(&header.channel_id)
+            .ok_or(ReadError::UnknownChannel {
+                path: self.path.clone(),
+                id: header.channel_id,
+            })?;
+        let m = MessageMeta {
+            sequence: header.sequence,
+            log_time: header.log_time,
+            publish_time: header.publish_time,
+        };
+        v.message(c, m, data).map_err(ReadError::Visitor)
     }
 
     fn read_linear(&mut self, v: &mut dyn Visitor) -> Result<ReadReport, ReadError> {
@@ -477,19 +488,7 @@ impl LogReader {
                 }
             }
             Record::Message { header, data } => {
-                let c = st
-                    .channels
-                    .get(&header.channel_id)
-                    .ok_or(ReadError::UnknownChannel {
-                        path: self.path.clone(),
-                        id: header.channel_id,
-                    })?;
-                let m = MessageMeta {
-                    sequence: header.sequence,
-                    log_time: header.log_time,
-                    publish_time: header.publish_time,
-                };
-                v.message(c, m, &data).map_err(visit)?;
+                self.deliver(&st.channels, &header, &data, v)?;
                 st.report.messages += 1;
             }
             Record::Metadata(m) => v.metadata(&m.name, &m.metadata).map_err(visit)?,
