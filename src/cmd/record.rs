@@ -22,7 +22,7 @@ use vigil::ipc::discover::ServiceInfo;
 use vigil::ipc::watch::{RoundEnd, Watch};
 use vigil::ipc::SignalPublisher;
 use vigil::ipc::{create_node, IpcEnv};
-use vigil::logfile::recorder::Counters;
+use vigil::logfile::recorder::{Counters, Summary};
 use vigil::logfile::recorder::{RecordOptions, Recorder, ServiceDesc, TensorPolicy};
 use vigil::logfile::writer::{LogWriter, WriterOptions};
 use vigil::logfile::{meta, LOG_FORMAT};
@@ -344,7 +344,8 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         recorder.set_receive_errors(watch.receive_errors());
         if let Some(p) = &stats {
             if Instant::now() >= next_stats {
-                publish_stats(p, recorder.counters(), data_in.get(), &mut interval_start);
+                let values = live_counters(recorder.counters(), data_in.get());
+                publish_stats(p, &values, &mut interval_start);
                 next_stats = Instant::now() + Duration::from_millis(a.stats_ms);
             }
         }
@@ -357,12 +358,8 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     recorder.set_receive_errors(watch.receive_errors());
     let summary = recorder.finish()?;
     if let Some(p) = &stats {
-        publish_stats(
-            p,
-            &final_counters(&summary),
-            data_in.get(),
-            &mut interval_start,
-        );
+        let values = final_counters(&summary, data_in.get());
+        publish_stats(p, &values, &mut interval_start);
     }
     let secs = started.elapsed().as_secs_f64();
     if a.json {
@@ -383,27 +380,41 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     Ok(())
 }
 
-/// The counters of a finished recording, to publish once more at exit.
-fn final_counters(s: &vigil::logfile::recorder::Summary) -> Counters {
-    let c = Counters::default();
-    let set = |a: &std::sync::atomic::AtomicU64, v| a.store(v, Ordering::Relaxed);
-    set(&c.received, s.received);
-    set(&c.dropped_queue, s.dropped_queue);
-    set(&c.receive_errors, s.receive_errors);
-    set(&c.flushed, s.written);
-    set(&c.rejected, s.rejected);
-    set(&c.steps_missed, s.steps_missed);
-    set(&c.triggers, s.triggers);
-    set(&c.write_errors, s.write_errors);
-    c
+/// The counters published on `stats`, as they stand.
+fn live_counters(c: &Counters, frames_in: u64) -> [(Counter, u64); 8] {
+    let get = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed);
+    [
+        (Counter::FramesIn, frames_in),
+        (Counter::FramesOut, get(&c.flushed)),
+        (Counter::Rejected, get(&c.rejected)),
+        (Counter::Dropped, get(&c.dropped_queue)),
+        (Counter::Triggers, get(&c.triggers)),
+        (Counter::WriteErrors, get(&c.write_errors)),
+        (Counter::ReceiveErrors, get(&c.receive_errors)),
+        (Counter::StepsMissed, get(&c.steps_missed)),
+    ]
+}
+
+/// The counters of a finished recording, published once more at exit (all of its messages
+/// are in the finished file).
+fn final_counters(s: &Summary, frames_in: u64) -> [(Counter, u64); 8] {
+    [
+        (Counter::FramesIn, frames_in),
+        (Counter::FramesOut, s.written),
+        (Counter::Rejected, s.rejected),
+        (Counter::Dropped, s.dropped_queue),
+        (Counter::Triggers, s.triggers),
+        (Counter::WriteErrors, s.write_errors),
+        (Counter::ReceiveErrors, s.receive_errors),
+        (Counter::StepsMissed, s.steps_missed),
+    ]
 }
 
 /// Publishes the recorder's counters as a `stats` frame without histograms. A failed send is
 /// logged: the counters are also in the file.
 fn publish_stats(
     p: &SignalPublisher<StatsHeader>,
-    c: &Counters,
-    frames_in: u64,
+    counters: &[(Counter, u64)],
     interval_start: &mut u64,
 ) {
     let now = monotonic_ns();
@@ -417,17 +428,7 @@ fn publish_stats(
     };
     h.common.t_capture_ns = now;
     h.common.t_publish_ns = now;
-    let get = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed);
-    for (counter, value) in [
-        (Counter::FramesIn, frames_in),
-        (Counter::FramesOut, get(&c.flushed)),
-        (Counter::Rejected, get(&c.rejected)),
-        (Counter::Dropped, get(&c.dropped_queue)),
-        (Counter::Triggers, get(&c.triggers)),
-        (Counter::WriteErrors, get(&c.write_errors)),
-        (Counter::ReceiveErrors, get(&c.receive_errors)),
-        (Counter::StepsMissed, get(&c.steps_missed)),
-    ] {
+    for &(counter, value) in counters {
         h.counters[counter as usize] = value;
     }
     *interval_start = now;
