@@ -392,3 +392,46 @@ fn frames_waiting_when_sigterm_arrives_are_recorded() {
         .collect();
     assert_eq!(steps, (0..8).collect::<Vec<_>>());
 }
+
+#[test]
+fn rejections_are_all_kept_and_the_lines_say_when_they_thin_out() {
+    let env = Env::new("rec_rejects");
+    let out = out_dir(&env).join("rejects.mcap");
+    let mut counters = RecorderCounters::open(&env);
+    let mut rec = start_record(
+        &env,
+        &out,
+        &["--expect", "base/hidden/8", "--stats-ms", "20"],
+    );
+    let mut send = env.spawn(&[
+        "ipc",
+        "send",
+        "--signal",
+        "hidden",
+        "--corrupt",
+        "zero-dim",
+        "--count",
+        "40",
+        "--interval-ms",
+        "5",
+        "--hold",
+    ]);
+    counters.wait_until(Counter::Rejected, 40);
+    send.signal("TERM");
+    assert!(send.wait().success());
+    let summary = stop_record(&mut rec);
+    assert_eq!(summary["record"]["rejected"], 40, "{summary}");
+    let stderr = rec.stderr_text();
+    let lines = stderr.matches("rejected a frame of").count();
+    assert_eq!(lines, 21, "20 one by one, then the 32nd: {stderr}");
+    assert!(
+        stderr.contains("further rejections are reported only at counts 32, 64"),
+        "{stderr}"
+    );
+    let mut v = Steps::default();
+    LogReader::open(&out)
+        .expect("open")
+        .read(&mut v)
+        .expect("read");
+    assert_eq!(v.stats.last().map(|s| s.rejected), Some(40));
+}
