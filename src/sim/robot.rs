@@ -6,61 +6,18 @@ use ipc_schemas::*;
 
 use super::signals::{Generator, TOOL_DOWN};
 use super::world::{Episode, World};
-use crate::kernels::geometry::sub;
+use crate::kernels::geometry::{cross, norm, quat_from_matrix, sub};
 
 pub(super) fn look_at_quat(eye: [f32; 3], target: [f32; 3]) -> [f32; 4] {
     let n = |v: [f32; 3]| {
-        let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+        let l = norm(v);
         [v[0] / l, v[1] / l, v[2] / l]
-    };
-    let cross = |a: [f32; 3], b: [f32; 3]| {
-        [
-            a[1] * b[2] - a[2] * b[1],
-            a[2] * b[0] - a[0] * b[2],
-            a[0] * b[1] - a[1] * b[0],
-        ]
     };
     let f = n(sub(target, eye));
     let r = n(cross(f, [0.0, 0.0, 1.0]));
     let d = cross(f, r);
-    // Columns r, d, f of R = T_base←cam rotation; to a quaternion (Shepperd).
-    let m = [[r[0], d[0], f[0]], [r[1], d[1], f[1]], [r[2], d[2], f[2]]];
-    let t = m[0][0] + m[1][1] + m[2][2];
-    let q = if t > 0.0 {
-        let s = (t + 1.0).sqrt() * 2.0;
-        [
-            (m[2][1] - m[1][2]) / s,
-            (m[0][2] - m[2][0]) / s,
-            (m[1][0] - m[0][1]) / s,
-            0.25 * s,
-        ]
-    } else if m[0][0] > m[1][1] && m[0][0] > m[2][2] {
-        let s = (1.0 + m[0][0] - m[1][1] - m[2][2]).sqrt() * 2.0;
-        [
-            0.25 * s,
-            (m[0][1] + m[1][0]) / s,
-            (m[0][2] + m[2][0]) / s,
-            (m[2][1] - m[1][2]) / s,
-        ]
-    } else if m[1][1] > m[2][2] {
-        let s = (1.0 + m[1][1] - m[0][0] - m[2][2]).sqrt() * 2.0;
-        [
-            (m[0][1] + m[1][0]) / s,
-            0.25 * s,
-            (m[1][2] + m[2][1]) / s,
-            (m[0][2] - m[2][0]) / s,
-        ]
-    } else {
-        let s = (1.0 + m[2][2] - m[0][0] - m[1][1]).sqrt() * 2.0;
-        [
-            (m[0][2] + m[2][0]) / s,
-            (m[1][2] + m[2][1]) / s,
-            0.25 * s,
-            (m[1][0] - m[0][1]) / s,
-        ]
-    };
-    let l = q.iter().map(|x| x * x).sum::<f32>().sqrt();
-    [q[0] / l, q[1] / l, q[2] / l, q[3] / l]
+    // Columns r, d, f of R = T_base←cam rotation.
+    quat_from_matrix([[r[0], d[0], f[0]], [r[1], d[1], f[1]], [r[2], d[2], f[2]]])
 }
 
 impl Generator {
