@@ -453,3 +453,21 @@ fn untrusted_shapes_are_errors_not_panics() {
     let dec = libero_decoding(DeltaFrame::Base, 0.5);
     assert!(decode_chunk(&[0.0; 7], usize::MAX / 4, &dec, &mut [0.0; 7]).is_err());
 }
+
+proptest::proptest! {
+    /// A rotation matrix built by rotating the basis with `q` gives `q` back (or −q, the same
+    /// rotation), whichever of Shepperd's four branches it takes.
+    #[test]
+    fn quat_from_matrix_inverts_rotation(x in -1.0f32..1.0, y in -1.0f32..1.0, z in -1.0f32..1.0, w in -1.0f32..1.0) {
+        use vigil::kernels::geometry::{quat_from_matrix, quat_rotate};
+        let l = (x * x + y * y + z * z + w * w).sqrt();
+        proptest::prop_assume!(l > 0.1);
+        let q = [x / l, y / l, z / l, w / l];
+        let cols = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]].map(|e| quat_rotate(q, e));
+        let m = [0, 1, 2].map(|r| [cols[0][r], cols[1][r], cols[2][r]]);
+        let back = quat_from_matrix(m);
+        let same = (0..4).all(|i| (back[i] - q[i]).abs() < 1e-4);
+        let flipped = (0..4).all(|i| (back[i] + q[i]).abs() < 1e-4);
+        proptest::prop_assert!(same || flipped, "{q:?} -> {back:?}");
+    }
+}
