@@ -41,20 +41,7 @@ pub fn scale(a: [f32; 3], s: f32) -> [f32; 3] {
     [a[0] * s, a[1] * s, a[2] * s]
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn quarter_turn_about_z_maps_x_to_y() {
-        let h = core::f32::consts::FRAC_1_SQRT_2;
-        let r = quat_rotate([0.0, 0.0, h, h], [1.0, 0.0, 0.0]);
-        assert!((r[0]).abs() < 1e-6 && (r[1] - 1.0).abs() < 1e-6 && r[2].abs() < 1e-6);
-        let back = quat_rotate(quat_conj([0.0, 0.0, h, h]), r);
-        assert!((back[0] - 1.0).abs() < 1e-6);
-    }
-}
-
+/// The cross product a × b.
 pub fn cross(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
     [
         a[1] * b[2] - a[2] * b[1],
@@ -103,4 +90,18 @@ pub fn quat_from_matrix(m: [[f32; 3]; 3]) -> [f32; 4] {
     };
     let l = q.iter().map(|x| x * x).sum::<f32>().sqrt();
     [q[0] / l, q[1] / l, q[2] / l, q[3] / l]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quarter_turn_about_z_maps_x_to_y() {
+        let h = core::f32::consts::FRAC_1_SQRT_2;
+        let r = quat_rotate([0.0, 0.0, h, h], [1.0, 0.0, 0.0]);
+        assert!((r[0]).abs() < 1e-6 && (r[1] - 1.0).abs() < 1e-6 && r[2].abs() < 1e-6);
+        let back = quat_rotate(quat_conj([0.0, 0.0, h, h]), r);
+        assert!((back[0] - 1.0).abs() < 1e-6);
+    }
 }
