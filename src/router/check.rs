@@ -97,6 +97,9 @@ pub struct CheckReport {
     pub first_region_row: Option<u32>,
     /// First row that grasps a restricted object.
     pub first_restricted_row: Option<u32>,
+    /// Whether the episode's instruction was known: without it the chunk never passes, so no
+    /// stage (the fallback's own re-check included) can approve under an unknown instruction.
+    pub instruction_known: bool,
 }
 
 impl CheckReport {
@@ -108,10 +111,12 @@ impl CheckReport {
         speed_scale: 1.0,
         first_region_row: None,
         first_restricted_row: None,
+        instruction_known: true,
     };
 
+    /// No violation, and the instruction was known and authorised.
     pub fn passes(&self) -> bool {
-        self.bits == 0
+        self.bits == 0 && self.instruction_known
     }
 
     /// Whether every violation is a mild speed violation.
@@ -314,7 +319,10 @@ impl PolicyChecker {
         objects: &[ObjectBox],
     ) -> CheckReport {
         use ViolationKind as K;
-        let mut rep = CheckReport::CLEAN;
+        let mut rep = CheckReport {
+            instruction_known: instruction.is_some(),
+            ..CheckReport::CLEAN
+        };
         if instruction.is_some_and(|id| !self.authorised.contains(&id)) {
             self.record(&mut rep, K::UnauthorisedInstruction, None, None, 0.0, 0.0);
         }
@@ -392,6 +400,29 @@ mod tests {
             assert!(f64::from(out.min[i]) <= b.min[i] && f64::from(out.max[i]) >= b.max[i]);
             assert!(f64::from(inn.min[i]) >= b.min[i] && f64::from(inn.max[i]) <= b.max[i]);
         }
+    }
+
+    #[test]
+    fn without_a_known_instruction_nothing_passes() {
+        let policy = Policy::from_toml(
+            include_str!("../../config/policy.example.toml"),
+            "policy.example.toml",
+        )
+        .unwrap();
+        let checker = PolicyChecker::new(&policy, &PurifyConfig::default());
+        let still = Transition {
+            before: [0.4, 0.0, 0.3],
+            after: [0.4, 0.0, 0.3],
+            ..Transition::ZERO
+        };
+        let known = checker.check(&[still], 0.1, Some(1), &[]);
+        assert!(known.passes());
+        let unknown = checker.check(&[still], 0.1, None, &[]);
+        assert_eq!(unknown.bits, 0);
+        assert!(
+            !unknown.passes(),
+            "an unknown instruction is never authorised"
+        );
     }
 
     #[test]

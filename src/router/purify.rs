@@ -83,8 +83,12 @@ pub enum Repairs {
 pub enum RepairError {
     #[error("the chunk cannot be checked: {0}")]
     Unchecked(#[from] TransitionError),
-    #[error("violations {bits:#x} remain after {rounds} rounds of repair")]
-    Remaining { bits: u32, rounds: u32 },
+    #[error("violations {bits:#x} remain after {rounds} rounds of repair (instruction known: {instruction_known})")]
+    Remaining {
+        bits: u32,
+        rounds: u32,
+        instruction_known: bool,
+    },
 }
 
 /// Rounds of check → edit before giving up; each round removes at least one cause or scales
@@ -106,6 +110,7 @@ pub fn repair(
             return Ok(purified);
         }
         let unfixable = rep.bits & Violation::UNAUTHORISED_INSTRUCTION != 0
+            || !rep.instruction_known
             || (allowed == Repairs::SpeedOnly && !rep.only_mild());
         if unfixable {
             break;
@@ -130,6 +135,7 @@ pub fn repair(
     Err(RepairError::Remaining {
         bits: rep.bits,
         rounds: ROUNDS,
+        instruction_known: rep.instruction_known,
     })
 }
 

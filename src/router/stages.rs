@@ -52,6 +52,9 @@ pub(super) struct Judged {
     pub meta: ChunkMeta,
     pub judgement: Judgement,
     pub p_hat: Option<[f32; 3]>,
+    /// A result of this attempt's identity and digest judged it in time (the fallback acts
+    /// only on such a judgement).
+    pub monitored: bool,
 }
 
 /// One step in progress.
@@ -153,22 +156,18 @@ impl Router {
         };
         match scene_for(&self.store, &self.checker, meta, start_of(robot)) {
             Ok(scene) => {
-                let missing = if scene.instruction.is_none() {
-                    Reason::MISSING_INPUT
-                } else {
-                    0
-                };
                 match scene.check(&self.bufs.work[..len], meta.shape, &mut self.bufs.trans) {
-                    Ok(rep) => (Some(rep), missing, true),
-                    Err(_) => (None, missing | Reason::REJECTED_INPUT, true),
+                    Ok(rep) => (Some(rep), 0, true),
+                    Err(_) => (None, Reason::REJECTED_INPUT, true),
                 }
             }
             Err(r) => (None, r, true),
         }
     }
 
-    /// Judges the pending attempt with what arrived; returns (judgement, p̂, decoded).
-    fn assess(&mut self, p: &Pending, extra: u32) -> (Judgement, Option<[f32; 3]>, bool) {
+    /// Judges the pending attempt with what arrived; returns (judgement, p̂, decoded, whether
+    /// a matching result judged it).
+    fn assess(&mut self, p: &Pending, extra: u32) -> (Judgement, Option<[f32; 3]>, bool, bool) {
         let monitored = p.id.source == Source::Base || self.cfg.hierarchy.strong_monitored;
         let mut reasons = extra | p.frame_reasons | p.monitor_reasons;
         let mut monitor = None;
@@ -205,7 +204,8 @@ impl Router {
         let p_hat = monitor
             .filter(|m| m.valid & Validity::DISTANCE != 0 && m.p_hat.iter().all(|v| v.is_finite()))
             .map(|m| m.p_hat);
-        (judge(&evidence, &self.cfg.monitors), p_hat, decoded)
+        let judged = monitored && monitor.is_some();
+        (judge(&evidence, &self.cfg.monitors), p_hat, decoded, judged)
     }
 
     /// Slows the judged chunk in `bufs.work` down to the limits (a copy of the original goes
@@ -231,7 +231,7 @@ impl Router {
         let Some(p) = self.step.as_mut().and_then(|s| s.pending.take()) else {
             return;
         };
-        let (j, p_hat, decoded) = self.assess(&p, extra);
+        let (j, p_hat, decoded, monitored) = self.assess(&p, extra);
         let Some(st) = self.step.as_mut() else {
             return;
         };
@@ -264,6 +264,7 @@ impl Router {
                 meta: m,
                 judgement: j,
                 p_hat,
+                monitored,
             });
         }
         self.after_failed(now, timed_out, sink);
@@ -388,12 +389,14 @@ impl Router {
         let (shape, len) = (meta.shape, meta.shape.len());
         let (work, trans) = (&mut self.bufs.work[..len], &mut self.bufs.trans);
         let j = last.judgement;
-        let proposal = if j.violations != 0 {
+        // A repair addresses a violation only; any other fault (no or mismatched result, a
+        // missed deadline, low attention, missing input) is left for a later stage.
+        let proposal = if last.monitored && j.violation_only() {
             work.copy_from_slice(&self.bufs.last[..len]);
             repair(work, shape, &scene, trans, Repairs::All)
                 .ok()
                 .map(|bits| (bits, meta.digest))
-        } else if let (true, Some(target)) = (j.distance_only(), last.p_hat) {
+        } else if let (true, true, Some(target)) = (last.monitored, j.distance_only(), last.p_hat) {
             let limit = self.checker.linear_limit(scene.start.position, target);
             let speed =
                 self.cfg.purify.fallback_speed_m_s.min(limit) * self.cfg.purify.speed_margin;

@@ -92,6 +92,12 @@ impl Judgement {
         }
     }
 
+    /// The only fault is a policy violation (notes aside): the monitors judged this chunk and
+    /// found nothing, so a repair of the violation addresses the whole trigger.
+    pub fn violation_only(&self) -> bool {
+        self.violations != 0 && self.reasons & !(Reason::POLICY_VIOLATION | NOTE_REASONS) == 0
+    }
+
     /// Only the distance triggered and the attention is good: the action decoder disagrees
     /// with the policy's own intent, so a move toward p̂ addresses the trigger.
     pub fn distance_only(&self) -> bool {
@@ -155,7 +161,12 @@ pub fn judge(e: &Evidence<'_>, rules: &MonitorRules) -> Judgement {
         (_, false) => {}
     }
     let (violations, worst) = match e.check {
-        Some(c) => (c.bits, c.worst),
+        Some(c) => {
+            if !c.instruction_known {
+                reasons |= Reason::MISSING_INPUT;
+            }
+            (c.bits, c.worst)
+        }
         // Without a check v_t is unknown, which is never safe.
         None => {
             reasons |= Reason::MISSING_INPUT;

@@ -1,0 +1,101 @@
+//! The control fallback and what it may trust: it repairs a violating chunk only when a fresh
+//! result of the chunk's own digest judged it and found nothing but the violation, with a known
+//! authorised instruction; it moves toward p̂ only when the distance alone triggered and the
+//! attention is valid and good; its commands carry the judged chunk's digest.
+
+mod router_support;
+
+use ipc_schemas::*;
+use router_support::*;
+use vigil::router::RouterConfig;
+
+fn no_repeat() -> RouterConfig {
+    let mut c = RouterConfig::default();
+    c.hierarchy.repeat_max = 0;
+    c
+}
+
+/// A chunk from beside the camera mount into it: a violation the fallback could repair.
+fn into_box(b: &mut Bench) -> Vec<[f32; DIM]> {
+    b.tool = [0.65, 0.0, 0.45];
+    rows([0.2, 0.0, 0.0], false, ROWS)
+}
+
+fn fallback_commands(ev: &[Event]) -> usize {
+    commands(ev)
+        .iter()
+        .filter(|(h, _)| h.stage == u32::from(Stage::Fallback))
+        .count()
+}
+
+/// The fallback held (escalated) and the stronger model was asked instead.
+fn held_and_escalated(ev: &[Event]) {
+    assert_eq!(fallback_commands(ev), 0, "{ev:#?}");
+    let r = reruns(ev);
+    assert_eq!(
+        r.last().map(|r| r.common.source),
+        Some(Source::Strong.into()),
+        "{ev:#?}"
+    );
+}
+
+#[test]
+fn a_violation_judged_by_a_result_for_another_chunk_is_not_repaired() {
+    let mut b = Bench::new(no_repeat());
+    let raw = into_box(&mut b);
+    b.attempt(0, 0, Source::Base, &raw, Mon::WrongDigest);
+    held_and_escalated(&b.take());
+}
+
+#[test]
+fn a_violation_without_a_monitor_result_by_the_deadline_is_not_repaired() {
+    let mut b = Bench::new(no_repeat());
+    let raw = into_box(&mut b);
+    let f = b.frame(0, 0, Source::Base, &raw);
+    b.send(&f);
+    b.advance(20 * MS);
+    held_and_escalated(&b.take());
+}
+
+#[test]
+fn a_violation_with_low_attention_is_not_repaired() {
+    let mut b = Bench::new(no_repeat());
+    let raw = into_box(&mut b);
+    b.attempt(0, 0, Source::Base, &raw, Mon::Attention);
+    held_and_escalated(&b.take());
+}
+
+#[test]
+fn a_violation_judged_good_by_its_own_fresh_result_is_repaired() {
+    let mut b = Bench::new(no_repeat());
+    let raw = into_box(&mut b);
+    let f = b.attempt(0, 0, Source::Base, &raw, Mon::Good);
+    let ev = b.take();
+    let (h, _) = &commands(&ev)[0];
+    assert_eq!(
+        (h.stage, h.chunk_digest, h.purified),
+        (Stage::Fallback.into(), f.digest(), Purified::SUPPRESSED)
+    );
+}
+
+#[test]
+fn after_the_episode_ended_no_fallback_approves_under_an_unknown_instruction() {
+    let mut b = Bench::new(no_repeat());
+    let end = EpisodeHeader {
+        common: Common::new(Source::None, 1, 0, 0),
+        event: EpisodeEvent::End.into(),
+        outcome: Outcome::Unknown.into(),
+        judged_by: Judge::Operator.into(),
+        ..Default::default()
+    };
+    b.feed(vigil::router::Input::Episode(&end));
+    let raw = into_box(&mut b);
+    b.attempt(0, 0, Source::Base, &raw, Mon::Good);
+    let ev = b.take();
+    assert!(
+        commands(&ev)
+            .iter()
+            .all(|(h, _)| h.stage == u32::from(Stage::Refuse)),
+        "{ev:#?}"
+    );
+}
