@@ -26,13 +26,14 @@ fn every_stage_deadline_expires_into_the_next_stage_and_finally_a_latched_stop()
     b.advance(MS);
     let r = reruns(&b.take());
     assert_eq!(r.len(), 1, "check timed out: a re-run");
-    b.advance(150 * MS);
+    // The controller keeps reporting, so the fallback can run (and hold).
+    b.advance_reporting(150 * MS);
     let r = reruns(&b.take());
     assert_eq!(
         r.iter().map(|r| r.common.source).collect::<Vec<_>>(),
         [Source::Strong.into()]
     );
-    b.advance(300 * MS);
+    b.advance_reporting(300 * MS);
     let ev = b.take();
     let d = only_decision(&ev);
     assert_eq!(
@@ -97,7 +98,7 @@ fn a_step_out_of_time_in_the_repeat_stage_ends_in_a_safe_stop_not_a_latch() {
         b.now() + 100 * MS,
         "capped by the step"
     );
-    b.advance(100 * MS);
+    b.advance_reporting(100 * MS);
     let ev = b.take();
     let (h, chunk) = &commands(&ev)[0];
     assert_eq!(h.stage, Stage::Refuse.into());

@@ -58,8 +58,9 @@ pub struct Counters {
     pub commands: u64,
     /// Safe stops (holds) commanded.
     pub holds: u64,
-    /// Safe stops that could not be commanded (no decoding block or robot state yet, or a
-    /// joint-space decoding block, which has no hold the router can compute).
+    /// Safe stops that could not be commanded (no decoding block, no robot state within
+    /// tolerance of now, or a joint-space decoding block, which has no hold the router can
+    /// compute).
     pub holds_unavailable: u64,
     pub latches: u64,
 }
@@ -164,10 +165,14 @@ impl Router {
                     Err(_) => self.counters.rejected += 1,
                 }
             }
-            Input::RobotState(h) => match validate_robot_state(h, &[], &any) {
-                Ok(()) => self.store.put_robot(h),
-                Err(_) => self.counters.rejected += 1,
-            },
+            Input::RobotState(h) => {
+                let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
+                let filed = validate_robot_state(h, &[], &any).is_ok()
+                    && self.store.put_robot(h, now, tolerance);
+                if !filed {
+                    self.counters.rejected += 1;
+                }
+            }
             Input::Episode(h) => match validate_episode(h, &[], &any) {
                 Ok(()) if h.event == u32::from(EpisodeEvent::Start) => {
                     self.store.episode = Some(super::store::EpisodeInfo {
@@ -292,8 +297,10 @@ impl Router {
         }
     }
 
-    /// Commands a hold where the tool is now; false when the router cannot (no decoding block
-    /// or robot state yet), leaving the controller's watchdog to stop at valid-until.
+    /// Commands a hold where the tool is now; false when the router cannot (no decoding block,
+    /// or no robot state recent enough to say where the tool and gripper are: a hold at a stale
+    /// pose would move back, or open a closed gripper), leaving the controller's watchdog to
+    /// stop at valid-until.
     pub(super) fn command_hold(&mut self, now: u64, sink: &mut dyn Sink) -> bool {
         let (episode, step) = match (&self.step, self.last_started) {
             (Some(s), _) => (s.episode, s.step),
@@ -308,7 +315,8 @@ impl Router {
             self.counters.holds_unavailable += 1;
             return false;
         };
-        let Some(robot) = self.store.latest_robot() else {
+        let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
+        let Some(robot) = self.store.current_robot(now, tolerance) else {
             self.counters.holds_unavailable += 1;
             return false;
         };

@@ -378,7 +378,8 @@ impl Router {
     /// hold.
     fn run_fallback(&mut self, now: u64, sink: &mut dyn Sink) {
         let last = self.step.as_ref().and_then(|s| s.last);
-        let robot = self.store.latest_robot().copied();
+        let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
+        let robot = self.store.current_robot(now, tolerance).copied();
         let (Some(last), Some(robot)) = (last, robot) else {
             return self.escalate(now, StageOutcome::Failed, sink);
         };

@@ -106,15 +106,19 @@ impl Store {
         slot(source).and_then(|i| self.contexts[i].as_ref())
     }
 
-    pub fn put_robot(&mut self, h: &RobotStateHeader) {
+    /// Files a robot state that arrived at `now`; false (nothing filed) when it claims a time
+    /// more than `tolerance_ns` in the future: such a state would otherwise be the nearest
+    /// match, or the newest, for ever.
+    pub fn put_robot(&mut self, h: &RobotStateHeader, now: u64, tolerance_ns: u64) -> bool {
+        if h.common.t_capture_ns > now.saturating_add(tolerance_ns) {
+            return false;
+        }
         self.robot[self.robot_next] = Some(*h);
         self.robot_next = (self.robot_next + 1) % ROBOT_RING;
-        let newer = self
-            .latest_robot
-            .is_none_or(|l| h.common.t_capture_ns >= l.common.t_capture_ns);
-        if newer {
-            self.latest_robot = Some(*h);
-        }
+        // The latest by arrival, not by its own timestamp: the controller's last word, which
+        // `current_robot` then refuses when it is not recent.
+        self.latest_robot = Some(*h);
+        true
     }
 
     /// The robot state nearest `t_capture_ns`, within `tolerance_ns`.
@@ -128,9 +132,13 @@ impl Store {
             .map(|(_, r)| r)
     }
 
-    /// The most recent robot state, for proposals made now (fallback, holds).
-    pub fn latest_robot(&self) -> Option<&RobotStateHeader> {
-        self.latest_robot.as_ref()
+    /// The robot state that arrived last, when it describes the robot within `tolerance_ns`
+    /// of `now`: the pose a proposal made now (fallback, hold) starts from. None when the
+    /// controller's last report is stale.
+    pub fn current_robot(&self, now: u64, tolerance_ns: u64) -> Option<&RobotStateHeader> {
+        self.latest_robot
+            .as_ref()
+            .filter(|r| r.common.t_capture_ns.abs_diff(now) <= tolerance_ns)
     }
 
     pub fn put_monitor(&mut self, h: &MonitorHeader) {

@@ -224,6 +224,19 @@ impl Bench {
         self.feed(Input::Tick);
     }
 
+    /// Moves the clock on in 10 ms steps, the controller reporting the tool at each (100 Hz),
+    /// ticking after each report.
+    pub fn advance_reporting(&mut self, ns: u64) {
+        let mut left = ns;
+        while left > 0 {
+            let dt = left.min(10 * MS);
+            self.clock.advance(dt);
+            left -= dt;
+            self.robot_state();
+            self.feed(Input::Tick);
+        }
+    }
+
     pub fn start_episode(&mut self, episode: u64, instruction_id: u64) {
         self.episode = episode;
         let h = EpisodeHeader {

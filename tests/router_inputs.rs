@@ -1,0 +1,130 @@
+//! Inputs that arrive on their own schedule: robot states (future, stale, at 1 kHz), episodes
+//! (start, end, revisited), and frames that must not open or supersede a step.
+
+mod router_support;
+
+use ipc_schemas::*;
+use router_support::*;
+use vigil::router::{Input, RouterConfig};
+
+fn no_repeat() -> RouterConfig {
+    let mut c = RouterConfig::default();
+    c.hierarchy.repeat_max = 0;
+    c
+}
+
+/// A robot state at `position` stamped `t_capture_ns` (a lie when it is not now).
+fn robot_state_at(b: &mut Bench, position: [f32; 3], t_capture_ns: u64) {
+    let mut common = Common::new(Source::None, 0, 0, 0);
+    common.t_capture_ns = t_capture_ns;
+    let h = RobotStateHeader {
+        common,
+        t_state_ns: t_capture_ns,
+        ee_pose: Pose {
+            position,
+            quat_xyzw: [0.0, 0.0, 0.0, 1.0],
+        },
+        gripper: 0.08,
+        ..Default::default()
+    };
+    b.feed(Input::RobotState(&h));
+}
+
+/// Where the executed rows of a delta command take the tool from `from`.
+fn end_x(h: &CommandHeader, chunk: &[f32], from: f32) -> f32 {
+    from + chunk
+        .chunks_exact(DIM)
+        .take(h.exec_horizon as usize)
+        .map(|r| r[0])
+        .sum::<f32>()
+}
+
+#[test]
+fn a_robot_state_from_the_future_is_rejected_and_never_becomes_the_pose() {
+    let mut b = Bench::new(no_repeat());
+    robot_state_at(&mut b, HOME, u64::MAX);
+    assert_eq!(b.router.counters().rejected, 1);
+    // The tool is really beside the camera mount; the chunk would enter it.
+    b.tool = [0.65, 0.0, 0.45];
+    b.attempt(
+        0,
+        0,
+        Source::Base,
+        &rows([0.2, 0.0, 0.0], false, ROWS),
+        Mon::Good,
+    );
+    let ev = b.take();
+    let (h, chunk) = &commands(&ev)[0];
+    assert_eq!(h.stage, u32::from(Stage::Fallback));
+    let x = end_x(h, chunk, 0.65);
+    assert!(
+        x < 0.70,
+        "repaired from the real pose, short of the box: {x}"
+    );
+}
+
+#[test]
+fn the_fallback_needs_a_robot_state_within_tolerance_of_now() {
+    let mut c = RouterConfig::default();
+    c.hierarchy.repeat_max = 1;
+    let mut b = Bench::new(c);
+    b.tool = [0.65, 0.0, 0.45];
+    b.attempt(
+        0,
+        0,
+        Source::Base,
+        &rows([0.2, 0.0, 0.0], false, ROWS),
+        Mon::Good,
+    );
+    // The re-run is lost; when the fallback runs the last robot state is 150 ms old.
+    b.advance(150 * MS);
+    let ev = b.take();
+    assert!(
+        commands(&ev)
+            .iter()
+            .all(|(h, _)| h.stage != u32::from(Stage::Fallback)),
+        "a proposal from a pose 150 ms old: {ev:#?}"
+    );
+    assert_eq!(
+        reruns(&ev).last().map(|r| r.common.source),
+        Some(Source::Strong.into())
+    );
+}
+
+#[test]
+fn a_stale_robot_state_that_arrives_last_is_not_the_current_pose() {
+    let mut b = Bench::new(no_repeat());
+    b.tool = [0.65, 0.0, 0.45];
+    let f = b.frame(0, 0, Source::Base, &rows([0.2, 0.0, 0.0], false, ROWS));
+    b.send(&f);
+    // Delivered late: a state from a second ago, at another pose.
+    let old = b.now() - 1_000 * MS;
+    robot_state_at(&mut b, HOME, old);
+    b.judge(&f, Mon::Good);
+    let ev = b.take();
+    assert!(
+        commands(&ev)
+            .iter()
+            .all(|(h, _)| h.stage != u32::from(Stage::Fallback)),
+        "{ev:#?}"
+    );
+}
+
+#[test]
+fn a_safe_stop_is_not_computed_from_a_stale_pose() {
+    let mut b = Bench::new(RouterConfig::default());
+    b.attempt(
+        0,
+        0,
+        Source::Base,
+        &rows([0.1, 0.0, 0.0], false, ROWS),
+        Mon::Attention,
+    );
+    // Nothing more arrives; the step runs out of time 600 ms after its last robot state.
+    b.advance(600 * MS);
+    let ev = b.take();
+    let d = only_decision(&ev);
+    assert_eq!((d.decision, d.commanded), (Decision::Refuse, false));
+    assert!(commands(&ev).is_empty(), "{ev:#?}");
+    assert_eq!(b.router.counters().holds_unavailable, 1);
+}
