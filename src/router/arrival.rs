@@ -16,10 +16,9 @@ use super::ending::CommandSpec;
 use super::machine::Router;
 use super::purify::Shape;
 use super::record::Trail;
-use super::stages::{fits, ChunkMeta, Pending, StepState};
+use super::stages::{ChunkMeta, Pending, StepState};
 use super::store::Identity;
 use super::Sink;
-use crate::kernels::decode::decode_chunk;
 
 impl Router {
     pub(super) fn is_new_step(&self, id: Identity) -> bool {
@@ -191,22 +190,10 @@ impl Router {
             return;
         };
         let valid_until_ns = self.valid_until(now, &meta);
-        let Some(ctx) = self.store.context(meta.id.source, meta.id.episode) else {
-            return;
-        };
-        let len = meta.shape.len();
-        let dec = &ctx.decoding;
-        if !fits(dec, &meta)
-            || decode_chunk(
-                &self.bufs.raw[..len],
-                meta.shape.rows,
-                dec,
-                &mut self.bufs.work[..len],
-            )
-            .is_err()
-        {
+        if self.decode_into_work(&meta).is_err() {
             return;
         }
+        let len = meta.shape.len();
         let header = CommandSpec::of(&meta, Source::Base, Stage::Check, valid_until_ns).header(now);
         if let Some(st) = self.step.as_mut() {
             st.shadow_commanded = true;

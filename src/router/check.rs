@@ -2,7 +2,7 @@
 //!
 //! Data flow: [`PolicyChecker::new`] compiles the policy once (boxes to f32, rounded so the
 //! compiled box is never more permissive than the file: forbidden, zone and restricted boxes
-//! outward, the workspace inward); [`PolicyChecker::check`] then walks the executed rows and
+//! outward, the workspace inward); [`PolicyChecker::check`] then walks every row and
 //! returns a [`CheckReport`] — violation bits, a few records each with a kind and a severity,
 //! and what a repair needs (the speed scale that would bring every row within its limit, the
 //! first row that leaves the workspace or touches a forbidden box, the first restricted grasp).
@@ -68,7 +68,7 @@ pub enum Severity {
 pub struct ViolationRecord {
     pub kind: ViolationKind,
     pub severity: Severity,
-    /// Executed row, when the violation belongs to one.
+    /// Row, when the violation belongs to one.
     pub row: Option<u32>,
     /// Index of the region in its policy list (forbidden, speed zone, restricted object).
     pub region: Option<u16>,
@@ -309,7 +309,7 @@ impl PolicyChecker {
         });
     }
 
-    /// Checks executed transitions of rows `dt_s` seconds long. `instruction` is the
+    /// Checks transitions of rows `dt_s` seconds long. `instruction` is the
     /// episode's instruction id when known; `objects` are `context`'s object boxes.
     pub fn check(
         &self,

@@ -55,14 +55,16 @@ pub struct Scene<'a> {
 }
 
 impl Scene<'_> {
-    /// Language-to-State and the policy check of the executed rows of `chunk`.
+    /// Language-to-State and the policy check of every row of `chunk`: the rows after the
+    /// executed horizon are commanded too (a controller may blend them in, or run on when no
+    /// new command comes), so they must be as safe as the executed ones.
     pub fn check(
         &self,
         chunk: &[f32],
         shape: Shape,
         trans: &mut [Transition],
     ) -> Result<CheckReport, TransitionError> {
-        let n = transitions(chunk, shape.exec, self.dec, &self.start, trans)?;
+        let n = transitions(chunk, shape.rows, self.dec, &self.start, trans)?;
         Ok(self
             .checker
             .check(&trans[..n], self.dt_s, self.instruction, self.objects))

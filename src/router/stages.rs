@@ -132,24 +132,34 @@ pub(super) fn fits(dec: &ActionDecoding, meta: &ChunkMeta) -> bool {
 }
 
 impl Router {
-    /// Decodes and checks the pending chunk into `bufs.work`; (report, reasons, decoded).
-    fn check_attempt(&mut self, meta: &ChunkMeta) -> (Option<CheckReport>, u32, bool) {
-        let Some(ctx) = self.store.context(meta.id.source, meta.id.episode) else {
-            return (None, Reason::MISSING_INPUT, false);
-        };
+    /// Decodes the chunk `meta` describes from `bufs.raw` into `bufs.work` with its source's
+    /// decoding block for its episode. Err(reason): `missing_input` without a block,
+    /// `rejected_input` when the block does not describe the chunk or a value decodes to
+    /// ±∞ or NaN (a wide un-normalisation range can overflow in any dim, checked or not).
+    pub(super) fn decode_into_work(&mut self, meta: &ChunkMeta) -> Result<(), u32> {
+        let ctx = self
+            .store
+            .context(meta.id.source, meta.id.episode)
+            .ok_or(Reason::MISSING_INPUT)?;
         let len = meta.shape.len();
         let dec = &ctx.decoding;
+        let out = &mut self.bufs.work[..len];
         let decoded = fits(dec, meta)
-            && decode_chunk(
-                &self.bufs.raw[..len],
-                meta.shape.rows,
-                dec,
-                &mut self.bufs.work[..len],
-            )
-            .is_ok();
-        if !decoded {
-            return (None, Reason::REJECTED_INPUT, false);
+            && decode_chunk(&self.bufs.raw[..len], meta.shape.rows, dec, out).is_ok()
+            && out.iter().all(|v| v.is_finite());
+        if decoded {
+            Ok(())
+        } else {
+            Err(Reason::REJECTED_INPUT)
         }
+    }
+
+    /// Decodes and checks the pending chunk into `bufs.work`; (report, reasons, decoded).
+    fn check_attempt(&mut self, meta: &ChunkMeta) -> (Option<CheckReport>, u32, bool) {
+        if let Err(r) = self.decode_into_work(meta) {
+            return (None, r, false);
+        }
+        let len = meta.shape.len();
         let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
         let Some(robot) = self.store.robot_at(meta.t_capture_ns, tolerance) else {
             return (None, Reason::MISSING_INPUT, true);
