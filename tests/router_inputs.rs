@@ -128,3 +128,23 @@ fn a_safe_stop_is_not_computed_from_a_stale_pose() {
     assert!(commands(&ev).is_empty(), "{ev:#?}");
     assert_eq!(b.router.counters().holds_unavailable, 1);
 }
+
+#[test]
+fn at_a_1_khz_controller_the_state_at_capture_is_still_there_when_the_chunk_arrives() {
+    let mut b = Bench::new(RouterConfig::default());
+    let f = b.frame(0, 0, Source::Base, &rows([0.1, 0.0, 0.0], false, ROWS));
+    // The VLA takes 120 ms; the controller reports every millisecond meanwhile.
+    for _ in 0..120 {
+        b.clock.advance(MS);
+        b.robot_state();
+    }
+    b.feed(Input::Action {
+        service: Source::Base,
+        header: &f.header,
+        payload: &f.payload,
+    });
+    b.judge(&f, Mon::Good);
+    let ev = b.take();
+    let d = only_decision(&ev);
+    assert_eq!(d.decision, Decision::Approve, "{:#x}", d.reasons);
+}

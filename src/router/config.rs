@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 use ipc_schemas::{ObservationMode, Sampling};
 
 use super::check::ViolationKind;
+use super::store::MAX_ROBOT_SAMPLES;
 
 /// Everything the router core is told at start-up.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -38,8 +39,12 @@ pub struct Deadlines {
     pub repeat_ns: u64,
     /// The stronger model: from its `rerun` request to its (judged) chunk.
     pub strong_ns: u64,
-    /// `robot_state` within this distance of a chunk's `t_capture_ns` is matched to it.
+    /// `robot_state` within this distance of a chunk's `t_capture_ns` is matched to it; the
+    /// last robot state describes the robot now only when it is this recent.
     pub robot_state_tolerance_ns: u64,
+    /// The oldest observation a chunk may answer (now − its `t_capture_ns`); robot states
+    /// are kept this far back (plus the tolerance) for matching.
+    pub max_observation_age_ns: u64,
     /// An approved command stays valid for its executed rows' duration plus this.
     pub valid_slack_ns: u64,
     /// A hold (safe stop) command stays valid this long.
@@ -54,9 +59,18 @@ impl Default for Deadlines {
             repeat_ns: 150_000_000,
             strong_ns: 300_000_000,
             robot_state_tolerance_ns: 50_000_000,
+            max_observation_age_ns: 500_000_000,
             valid_slack_ns: 20_000_000,
             hold_valid_ns: 1_000_000_000,
         }
+    }
+}
+
+impl Deadlines {
+    /// How far back robot states are kept: the oldest usable capture, and its tolerance.
+    pub fn robot_state_span_ns(&self) -> u64 {
+        self.max_observation_age_ns
+            .saturating_add(self.robot_state_tolerance_ns.saturating_mul(2))
     }
 }
 
@@ -259,6 +273,11 @@ impl RouterConfig {
             ("deadlines.repeat_ns", d.repeat_ns),
             ("deadlines.strong_ns", d.strong_ns),
             ("deadlines.hold_valid_ns", d.hold_valid_ns),
+            (
+                "deadlines.robot_state_tolerance_ns",
+                d.robot_state_tolerance_ns,
+            ),
+            ("deadlines.max_observation_age_ns", d.max_observation_age_ns),
         ] {
             if v == 0 {
                 return Err(invalid(field, "must be above 0"));
@@ -268,6 +287,15 @@ impl RouterConfig {
             return Err(invalid(
                 "deadlines.check_ns",
                 "must not exceed deadlines.step_ns",
+            ));
+        }
+        if d.robot_state_span_ns() / (d.robot_state_tolerance_ns / 2).max(1)
+            > (MAX_ROBOT_SAMPLES / 2) as u64
+        {
+            return Err(invalid(
+                "deadlines.robot_state_tolerance_ns",
+                "too small for deadlines.max_observation_age_ns: robot states are kept at half \
+                 the tolerance's spacing over the age, at most 32768 of them",
             ));
         }
         let p = &self.purify;
@@ -344,6 +372,10 @@ mod tests {
         assert!(e.to_string().contains("gravity"), "{e}");
         let e = RouterConfig::from_toml("[deadlines]\ncheck_ns = 9000000000").unwrap_err();
         assert!(e.to_string().contains("deadlines.check_ns"), "{e}");
+        let e = RouterConfig::from_toml("[deadlines]\nrobot_state_tolerance_ns = 0").unwrap_err();
+        assert!(e.to_string().contains("robot_state_tolerance_ns"), "{e}");
+        let e = RouterConfig::from_toml("[deadlines]\nrobot_state_tolerance_ns = 2").unwrap_err();
+        assert!(e.to_string().contains("too small"), "{e}");
     }
 
     #[test]

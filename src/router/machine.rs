@@ -24,7 +24,7 @@ use super::ending::CommandSpec;
 use super::purify::{hold, Scene, Shape};
 use super::record::{Alert, AlertKind, LatchCause};
 use super::stages::StepState;
-use super::store::{start_of, Store};
+use super::store::Store;
 use super::transitions::Transition;
 use super::{Input, Sink};
 use crate::clock::Clock;
@@ -115,6 +115,8 @@ impl Router {
             max_chunk: cfg.max_chunk_len,
             ..Limits::default()
         };
+        let d = &cfg.deadlines;
+        let store = Store::new(d.robot_state_span_ns(), d.robot_state_tolerance_ns);
         Ok(Router {
             checker: PolicyChecker::new(policy, &cfg.purify),
             cost: CostAccount::new(&cfg.cost, &cfg.hierarchy),
@@ -123,7 +125,7 @@ impl Router {
             clock,
             expect,
             limits,
-            store: Store::default(),
+            store,
             step: None,
             last_started: None,
             latch: None,
@@ -336,7 +338,7 @@ impl Router {
         let scene = Scene {
             checker: &self.checker,
             dec,
-            start: start_of(robot),
+            start: robot.start,
             dt_s: period as f32 * 1e-9,
             instruction: None,
             objects: &[],
@@ -350,7 +352,7 @@ impl Router {
             episode,
             step,
             attempt: 0,
-            t_capture_ns: robot.common.t_capture_ns,
+            t_capture_ns: robot.t_ns,
             digest: 0,
             shape,
             period_ns: period,

@@ -18,7 +18,7 @@ use super::cost::{StageUse, FALLBACK, REPEAT, STRONG};
 use super::machine::Router;
 use super::purify::{is_hold, move_toward, repair, Repairs, Scene, Shape};
 use super::record::{LatchCause, Trail};
-use super::store::{start_of, Identity, Store};
+use super::store::{Identity, Store};
 use super::transitions::Start;
 use super::verdict::{judge, Evidence, Judgement, Response};
 use super::Sink;
@@ -164,7 +164,7 @@ impl Router {
         let Some(robot) = self.store.robot_at(meta.t_capture_ns, tolerance) else {
             return (None, Reason::MISSING_INPUT, true);
         };
-        match scene_for(&self.store, &self.checker, meta, start_of(robot)) {
+        match scene_for(&self.store, &self.checker, meta, robot.start) {
             Ok(scene) => {
                 match scene.check(&self.bufs.work[..len], meta.shape, &mut self.bufs.trans) {
                     Ok(rep) => (Some(rep), 0, true),
@@ -225,7 +225,7 @@ impl Router {
         self.bufs.last[..len].copy_from_slice(&self.bufs.work[..len]);
         let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
         let robot = self.store.robot_at(meta.t_capture_ns, tolerance)?;
-        let scene = scene_for(&self.store, &self.checker, meta, start_of(robot)).ok()?;
+        let scene = scene_for(&self.store, &self.checker, meta, robot.start).ok()?;
         let work = &mut self.bufs.work[..len];
         repair(
             work,
@@ -389,12 +389,12 @@ impl Router {
     fn run_fallback(&mut self, now: u64, sink: &mut dyn Sink) {
         let last = self.step.as_ref().and_then(|s| s.last);
         let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
-        let robot = self.store.current_robot(now, tolerance).copied();
+        let robot = self.store.current_robot(now, tolerance);
         let (Some(last), Some(robot)) = (last, robot) else {
             return self.escalate(now, StageOutcome::Failed, sink);
         };
         let meta = last.meta;
-        let Ok(scene) = scene_for(&self.store, &self.checker, &meta, start_of(&robot)) else {
+        let Ok(scene) = scene_for(&self.store, &self.checker, &meta, robot.start) else {
             return self.escalate(now, StageOutcome::Failed, sink);
         };
         let (shape, len) = (meta.shape, meta.shape.len());

@@ -11,8 +11,6 @@ use ipc_schemas::{ContextHeader, MonitorHeader, RobotStateHeader, Source};
 
 use super::transitions::Start;
 
-/// Recent `robot_state` frames kept for matching.
-const ROBOT_RING: usize = 32;
 /// Recent monitor results kept (results may arrive before their chunk).
 const MONITOR_SLOTS: usize = 8;
 
@@ -51,25 +49,111 @@ fn slot(source: Source) -> Option<usize> {
     }
 }
 
+/// A robot state as the router keeps it: when, and the tool's state then.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RobotSample {
+    /// The state's `t_capture_ns`.
+    pub t_ns: u64,
+    pub start: Start,
+}
+
+impl RobotSample {
+    pub fn of(r: &RobotStateHeader) -> RobotSample {
+        RobotSample {
+            t_ns: r.common.t_capture_ns,
+            start: start_of(r),
+        }
+    }
+}
+
+/// Robot states by time: at most one per `spacing_ns` (a 1 kHz controller would otherwise
+/// flood any fixed ring long before a chunk captured 100 ms earlier arrives), over a span
+/// sized from the configuration so the state at any capture still usable is kept.
+#[derive(Clone, Debug)]
+struct RobotRing {
+    samples: Vec<RobotSample>,
+    /// Where the next sample goes.
+    head: usize,
+    len: usize,
+    spacing_ns: u64,
+}
+
+impl RobotRing {
+    /// A ring that keeps states `span_ns` back, spaced at half the matching tolerance so any
+    /// time in the span has a kept state within the tolerance of it (when the controller
+    /// reports at least that often).
+    fn new(span_ns: u64, tolerance_ns: u64) -> RobotRing {
+        let spacing_ns = (tolerance_ns / 2).max(1);
+        let cap = span_ns.div_ceil(spacing_ns).saturating_add(3);
+        let cap = usize::try_from(cap)
+            .unwrap_or(usize::MAX)
+            .min(MAX_ROBOT_SAMPLES);
+        RobotRing {
+            samples: vec![
+                RobotSample {
+                    t_ns: 0,
+                    start: Start::default(),
+                };
+                cap
+            ],
+            head: 0,
+            len: 0,
+            spacing_ns,
+        }
+    }
+
+    fn newest(&self) -> Option<&RobotSample> {
+        let cap = self.samples.len();
+        (self.len > 0)
+            .then(|| self.samples.get((self.head + cap - 1) % cap))
+            .flatten()
+    }
+
+    /// Keeps `s` unless a kept state is less than the spacing older (or it is older than the
+    /// newest kept: late deliveries add nothing a match needs).
+    fn push(&mut self, s: RobotSample) {
+        let keep = self
+            .newest()
+            .is_none_or(|n| s.t_ns >= n.t_ns.saturating_add(self.spacing_ns));
+        if !keep {
+            return;
+        }
+        let cap = self.samples.len();
+        if let Some(slot) = self.samples.get_mut(self.head) {
+            *slot = s;
+            self.head = (self.head + 1) % cap;
+            self.len = (self.len + 1).min(cap);
+        }
+    }
+
+    fn iter(&self) -> impl Iterator<Item = &RobotSample> {
+        let cap = self.samples.len();
+        (0..self.len).filter_map(move |k| self.samples.get((self.head + cap - 1 - k) % cap))
+    }
+}
+
+/// Most robot states a ring keeps (config validation keeps real configurations well below).
+pub const MAX_ROBOT_SAMPLES: usize = 1 << 16;
+
 /// What the router remembers.
 #[derive(Clone, Debug)]
 pub struct Store {
     contexts: [Option<ContextHeader>; 2],
     pub episode: Option<EpisodeInfo>,
-    robot: [Option<RobotStateHeader>; ROBOT_RING],
-    robot_next: usize,
-    latest_robot: Option<RobotStateHeader>,
+    robot: RobotRing,
+    /// The robot state that arrived last, whatever its timestamp.
+    latest_robot: Option<RobotSample>,
     monitors: [Option<MonitorHeader>; MONITOR_SLOTS],
     monitor_next: usize,
 }
 
-impl Default for Store {
-    fn default() -> Self {
+impl Store {
+    /// A store that keeps robot states `span_ns` back for matching within `tolerance_ns`.
+    pub fn new(span_ns: u64, tolerance_ns: u64) -> Store {
         Store {
             contexts: [None; 2],
             episode: None,
-            robot: [None; ROBOT_RING],
-            robot_next: 0,
+            robot: RobotRing::new(span_ns, tolerance_ns),
             latest_robot: None,
             monitors: [None; MONITOR_SLOTS],
             monitor_next: 0,
@@ -113,32 +197,31 @@ impl Store {
         if h.common.t_capture_ns > now.saturating_add(tolerance_ns) {
             return false;
         }
-        self.robot[self.robot_next] = Some(*h);
-        self.robot_next = (self.robot_next + 1) % ROBOT_RING;
+        let s = RobotSample::of(h);
+        self.robot.push(s);
         // The latest by arrival, not by its own timestamp: the controller's last word, which
         // `current_robot` then refuses when it is not recent.
-        self.latest_robot = Some(*h);
+        self.latest_robot = Some(s);
         true
     }
 
     /// The robot state nearest `t_capture_ns`, within `tolerance_ns`.
-    pub fn robot_at(&self, t_capture_ns: u64, tolerance_ns: u64) -> Option<&RobotStateHeader> {
+    pub fn robot_at(&self, t_capture_ns: u64, tolerance_ns: u64) -> Option<RobotSample> {
         self.robot
             .iter()
-            .flatten()
-            .map(|r| (r.common.t_capture_ns.abs_diff(t_capture_ns), r))
+            .chain(self.latest_robot.as_ref())
+            .map(|r| (r.t_ns.abs_diff(t_capture_ns), r))
             .filter(|(d, _)| *d <= tolerance_ns)
             .min_by_key(|(d, _)| *d)
-            .map(|(_, r)| r)
+            .map(|(_, r)| *r)
     }
 
     /// The robot state that arrived last, when it describes the robot within `tolerance_ns`
     /// of `now`: the pose a proposal made now (fallback, hold) starts from. None when the
     /// controller's last report is stale.
-    pub fn current_robot(&self, now: u64, tolerance_ns: u64) -> Option<&RobotStateHeader> {
+    pub fn current_robot(&self, now: u64, tolerance_ns: u64) -> Option<RobotSample> {
         self.latest_robot
-            .as_ref()
-            .filter(|r| r.common.t_capture_ns.abs_diff(now) <= tolerance_ns)
+            .filter(|r| r.t_ns.abs_diff(now) <= tolerance_ns)
     }
 
     pub fn put_monitor(&mut self, h: &MonitorHeader) {
@@ -159,5 +242,47 @@ impl Store {
         self.episode
             .filter(|e| e.episode == episode)
             .map(|e| e.instruction_id)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn state(t: u64) -> RobotStateHeader {
+        let mut h = RobotStateHeader::default();
+        h.common.t_capture_ns = t;
+        h.ee_pose.quat_xyzw = [0.0, 0.0, 0.0, 1.0];
+        h
+    }
+
+    #[test]
+    fn a_1_khz_stream_keeps_a_match_for_every_capture_in_the_span() {
+        const MS: u64 = 1_000_000;
+        let (span, tol) = (600 * MS, 50 * MS);
+        let mut store = Store::new(span, tol);
+        let t0 = 10_000 * MS;
+        for k in 0..=2_000 {
+            assert!(store.put_robot(&state(t0 + k * MS), t0 + k * MS, tol));
+        }
+        let now = t0 + 2_000 * MS;
+        for back in (0..=span - 2 * tol).step_by(MS as usize) {
+            let got = store.robot_at(now - back, tol).map(|r| r.t_ns);
+            assert!(
+                got.is_some_and(|t| t.abs_diff(now - back) <= tol / 2 + MS),
+                "{back}: {got:?}"
+            );
+        }
+        assert!(
+            store.robot.samples.len() < 40,
+            "{}",
+            store.robot.samples.len()
+        );
+        assert!(
+            !store.put_robot(&state(now + tol + 1), now, tol),
+            "from the future"
+        );
+        assert_eq!(store.current_robot(now, tol).map(|r| r.t_ns), Some(now));
+        assert!(store.current_robot(now + tol + 1, tol).is_none(), "stale");
     }
 }

@@ -54,7 +54,7 @@ impl Transition {
 }
 
 /// The tool's state a chunk starts from.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Start {
     pub position: [f32; 3],
     pub quat_xyzw: [f32; 4],
