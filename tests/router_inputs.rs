@@ -148,3 +148,77 @@ fn at_a_1_khz_controller_the_state_at_capture_is_still_there_when_the_chunk_arri
     let d = only_decision(&ev);
     assert_eq!(d.decision, Decision::Approve, "{:#x}", d.reasons);
 }
+
+fn end_episode(b: &mut Bench, episode: u64) {
+    let end = EpisodeHeader {
+        common: Common::new(Source::None, episode, 0, 0),
+        event: EpisodeEvent::End.into(),
+        outcome: Outcome::Unknown.into(),
+        judged_by: Judge::Operator.into(),
+        ..Default::default()
+    };
+    b.feed(Input::Episode(&end));
+}
+
+fn moving() -> Vec<[f32; DIM]> {
+    rows([0.1, 0.0, 0.0], false, ROWS)
+}
+
+#[test]
+fn a_step_revisited_after_another_episode_gets_no_second_decision() {
+    let mut b = Bench::new(RouterConfig::default());
+    b.attempt(5, 0, Source::Base, &moving(), Mon::Good);
+    b.start_episode(2, 1);
+    b.attempt(0, 0, Source::Base, &moving(), Mon::Good);
+    b.start_episode(1, 1);
+    b.attempt(5, 0, Source::Base, &moving(), Mon::Good);
+    b.attempt(4, 0, Source::Base, &moving(), Mon::Good);
+    let ev = b.take();
+    let d: Vec<_> = decisions(&ev).iter().map(|d| (d.episode, d.step)).collect();
+    assert_eq!(d, [(1, 5), (2, 0)], "{ev:#?}");
+    assert_eq!(commands(&ev).len(), 2);
+    b.attempt(6, 0, Source::Base, &moving(), Mon::Good);
+    assert_eq!(only_decision(&b.take()).step, 6, "later steps still begin");
+}
+
+#[test]
+fn only_the_started_episode_begins_steps() {
+    let mut b = Bench::new(RouterConfig::default());
+    // Episode 3 was never started.
+    b.episode = 3;
+    b.attempt(0, 0, Source::Base, &moving(), Mon::Good);
+    assert!(b.take().is_empty());
+    // Episode 1 ended.
+    b.episode = 1;
+    end_episode(&mut b, 1);
+    b.attempt(0, 0, Source::Base, &moving(), Mon::Good);
+    assert!(b.take().is_empty());
+    assert_eq!(b.router.counters().not_started, 2);
+}
+
+#[test]
+fn a_step_in_progress_ends_in_a_safe_stop_when_its_episode_ends_or_another_starts() {
+    let mut b = Bench::new(RouterConfig::default());
+    b.attempt(0, 0, Source::Base, &moving(), Mon::Attention);
+    b.take();
+    end_episode(&mut b, 1);
+    let ev = b.take();
+    let d = only_decision(&ev);
+    assert_eq!(
+        (d.step, d.decision, d.latched),
+        (0, Decision::Refuse, false)
+    );
+    assert_eq!(trail(&d).last().map(|t| t.1), Some(StageOutcome::Failed));
+    assert_eq!(commands(&ev)[0].0.stage, u32::from(Stage::Refuse), "a hold");
+
+    b.start_episode(2, 1);
+    b.attempt(0, 0, Source::Base, &moving(), Mon::Attention);
+    b.take();
+    b.start_episode(3, 1);
+    let d = only_decision(&b.take());
+    assert_eq!((d.episode, d.decision), (2, Decision::Refuse));
+    // A re-run answer of the ended step belongs to nobody.
+    b.episode = 2;
+    b.attempt(0, 1, Source::Base, &moving(), Mon::Good);
+    assert!(commands(&b.take()).is_empty());
+}

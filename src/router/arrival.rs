@@ -12,7 +12,7 @@ use ipc_schemas::validate::validate_action;
 use ipc_schemas::{ActionHeader, Expect, MonitorHeader, Reason, Source, Stage};
 
 use super::cost::StageUse;
-use super::ending::CommandSpec;
+use super::ending::{CommandSpec, EarlyEnd};
 use super::machine::Router;
 use super::purify::Shape;
 use super::record::Trail;
@@ -21,13 +21,6 @@ use super::store::Identity;
 use super::Sink;
 
 impl Router {
-    pub(super) fn is_new_step(&self, id: Identity) -> bool {
-        match self.last_started {
-            None => true,
-            Some((e, s)) => e != id.episode || id.step > s,
-        }
-    }
-
     fn pending_mut(&mut self, id: Identity) -> Option<&mut Pending> {
         self.step
             .as_mut()
@@ -66,11 +59,21 @@ impl Router {
             self.counters.rejected += 1;
         }
         let digest = chunk_digest(&h.common, payload);
-        if id.source == Source::Base && id.attempt == 0 && self.is_new_step(id) {
-            if self.step.is_some() {
-                self.counters.superseded += 1;
-                self.step_out_of_time(now, sink);
+        let in_progress = self
+            .step
+            .as_ref()
+            .is_some_and(|s| (s.episode, s.step) == (id.episode, id.step));
+        if id.source == Source::Base && id.attempt == 0 && !in_progress {
+            // A first chunk begins a step only once per step of the started episode (see
+            // `episodes.rs`).
+            if !self.store.episodes.admits(id.episode, id.step) {
+                self.counters.not_started += 1;
+                return;
             }
+            if self.step.is_some() {
+                self.end_early(now, EarlyEnd::Superseded, sink);
+            }
+            self.store.episodes.begin(id.episode, id.step);
             self.last_started = Some((id.episode, id.step));
             if let Some(cause) = self.latch {
                 return self.decide_latched(now, id, h.common.t_capture_ns, digest, cause, sink);

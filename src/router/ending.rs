@@ -1,5 +1,6 @@
 //! How a step ends: approved (a command, then the decision), shadow (the decision records what
-//! would have happened), out of time (a hold, not latched), refused under a latched stop, or
+//! would have happened), early — out of time, superseded or its episode over (a hold, not
+//! latched) —, refused under a latched stop, or
 //! refused at once because the stop was already latched. Every way out goes through `finish`,
 //! which accounts the step's cost and emits its only decision.
 
@@ -24,6 +25,17 @@ pub(super) struct Finish {
     commanded: bool,
     latched: bool,
     reasons: u32,
+}
+
+/// Why a step ends before a stage resolved it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum EarlyEnd {
+    /// Its deadline passed.
+    OutOfTime,
+    /// The next step began (counted as out of time as well).
+    Superseded,
+    /// Its episode ended, or another started.
+    EpisodeOver,
 }
 
 /// What a command says besides its chunk.
@@ -184,15 +196,28 @@ impl Router {
         self.finish(now, fin, sink);
     }
 
-    /// The step ran out of time (or the next step began): a safe stop, not latched.
-    pub(super) fn step_out_of_time(&mut self, now: u64, sink: &mut dyn Sink) {
+    /// The step ends before any stage resolved it: a safe stop (a hold), not latched.
+    pub(super) fn end_early(&mut self, now: u64, why: EarlyEnd, sink: &mut dyn Sink) {
         let Some(st) = self.step.as_mut() else {
             return;
         };
-        self.counters.step_timeouts += 1;
-        close(st, StageOutcome::TimedOut, now);
-        st.reasons |= Reason::DEADLINE_MISSED;
+        let (outcome, reason) = match why {
+            EarlyEnd::OutOfTime | EarlyEnd::Superseded => {
+                (StageOutcome::TimedOut, Reason::DEADLINE_MISSED)
+            }
+            EarlyEnd::EpisodeOver => (StageOutcome::Failed, Reason::MISSING_INPUT),
+        };
+        close(st, outcome, now);
+        st.reasons |= reason;
         let (shadow, shadow_commanded) = (st.shadow, st.shadow_commanded);
+        match why {
+            EarlyEnd::OutOfTime => self.counters.step_timeouts += 1,
+            EarlyEnd::Superseded => {
+                self.counters.step_timeouts += 1;
+                self.counters.superseded += 1;
+            }
+            EarlyEnd::EpisodeOver => self.counters.episode_ended += 1,
+        }
         let commanded = if shadow {
             shadow_commanded
         } else {

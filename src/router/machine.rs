@@ -14,13 +14,15 @@ use ipc_schemas::validate::{
     validate_context, validate_episode, validate_monitor, validate_operator, validate_robot_state,
 };
 use ipc_schemas::{
-    EpisodeEvent, Expect, Limits, OperatorCommand, Purified, Source, Stage, MAX_ACTION_DIM,
+    EpisodeEvent, EpisodeHeader, Expect, Limits, OperatorCommand, Purified, Source, Stage,
+    MAX_ACTION_DIM,
 };
 
 use super::check::PolicyChecker;
 use super::config::{ConfigError, RouterConfig};
 use super::cost::{CostAccount, CostReport};
-use super::ending::CommandSpec;
+use super::ending::{CommandSpec, EarlyEnd};
+use super::episodes::EpisodeInfo;
 use super::purify::{hold, Scene, Shape};
 use super::record::{Alert, AlertKind, LatchCause};
 use super::stages::StepState;
@@ -49,8 +51,13 @@ pub struct Counters {
     /// Valid frames that belong to no step in progress (late, duplicate, unrequested).
     pub ignored: u64,
     pub steps: u64,
+    /// Valid first chunks (base, attempt 0) that began no step: their episode is not the one
+    /// the operator started, or their step is not after the last one begun in it.
+    pub not_started: u64,
     /// Steps ended because the next step began.
     pub superseded: u64,
+    /// Steps ended because their episode ended or another started.
+    pub episode_ended: u64,
     /// Steps that ran out of time (superseded ones included).
     pub step_timeouts: u64,
     pub stage_timeouts: u64,
@@ -176,21 +183,7 @@ impl Router {
                 }
             }
             Input::Episode(h) => match validate_episode(h, &[], &any) {
-                Ok(()) if h.event == u32::from(EpisodeEvent::Start) => {
-                    self.store.episode = Some(super::store::EpisodeInfo {
-                        episode: h.common.episode,
-                        instruction_id: h.instruction_id,
-                    });
-                }
-                Ok(()) => {
-                    if self
-                        .store
-                        .episode
-                        .is_some_and(|e| e.episode == h.common.episode)
-                    {
-                        self.store.episode = None;
-                    }
-                }
+                Ok(()) => self.on_episode(now, h, sink),
                 Err(_) => self.counters.rejected += 1,
             },
             Input::Operator(h) => match validate_operator(h, &[], &any) {
@@ -241,13 +234,32 @@ impl Router {
             // that ran out are both past, and starting the next stage then would only ask for
             // answers nobody can wait for.
             if now >= st.deadline_ns {
-                self.step_out_of_time(now, sink);
+                self.end_early(now, EarlyEnd::OutOfTime, sink);
             } else if now >= st.stage_deadline_ns {
                 self.counters.stage_timeouts += 1;
                 self.stage_out_of_time(now, sink);
             } else {
                 return;
             }
+        }
+    }
+
+    /// A start makes its episode the only one whose steps may begin; an end closes it. Either
+    /// ends a step in progress: its instruction is gone or no longer the operator's.
+    fn on_episode(&mut self, now: u64, h: &EpisodeHeader, sink: &mut dyn Sink) {
+        let episode = h.common.episode;
+        if h.event == u32::from(EpisodeEvent::Start) {
+            if self.step.is_some() {
+                self.end_early(now, EarlyEnd::EpisodeOver, sink);
+            }
+            self.store.episodes.start(EpisodeInfo {
+                episode,
+                instruction_id: h.instruction_id,
+            });
+        } else if self.store.episodes.end(episode)
+            && self.step.as_ref().is_some_and(|s| s.episode == episode)
+        {
+            self.end_early(now, EarlyEnd::EpisodeOver, sink);
         }
     }
 

@@ -40,6 +40,7 @@ pub mod check;
 pub mod config;
 pub mod cost;
 mod ending;
+pub mod episodes;
 mod machine;
 pub mod purify;
 pub mod record;

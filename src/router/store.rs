@@ -1,5 +1,5 @@
 //! The router's memory of inputs that arrive on their own schedule: the latest `context` per
-//! source, the current episode, a ring of recent `robot_state` frames, and a few recent
+//! source, the episodes (see `episodes.rs`), recent `robot_state` frames by time, and a few recent
 //! monitor results. Fixed-size arrays, filled in place, so storing allocates nothing.
 //!
 //! Data flow: the state machine files every valid frame here and looks up what one attempt
@@ -9,6 +9,7 @@
 
 use ipc_schemas::{ContextHeader, MonitorHeader, RobotStateHeader, Source};
 
+use super::episodes::Episodes;
 use super::transitions::Start;
 
 /// Recent monitor results kept (results may arrive before their chunk).
@@ -32,13 +33,6 @@ impl Identity {
             source: Source::try_from(c.source).ok()?,
         })
     }
-}
-
-/// The episode the operator started.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct EpisodeInfo {
-    pub episode: u64,
-    pub instruction_id: u64,
 }
 
 fn slot(source: Source) -> Option<usize> {
@@ -139,7 +133,7 @@ pub const MAX_ROBOT_SAMPLES: usize = 1 << 16;
 #[derive(Clone, Debug)]
 pub struct Store {
     contexts: [Option<ContextHeader>; 2],
-    pub episode: Option<EpisodeInfo>,
+    pub episodes: Episodes,
     robot: RobotRing,
     /// The robot state that arrived last, whatever its timestamp.
     latest_robot: Option<RobotSample>,
@@ -152,7 +146,7 @@ impl Store {
     pub fn new(span_ns: u64, tolerance_ns: u64) -> Store {
         Store {
             contexts: [None; 2],
-            episode: None,
+            episodes: Episodes::default(),
             robot: RobotRing::new(span_ns, tolerance_ns),
             latest_robot: None,
             monitors: [None; MONITOR_SLOTS],
@@ -237,11 +231,9 @@ impl Store {
             .find(|m| Identity::of(&m.common) == Some(id))
     }
 
-    /// The instruction of `episode` when the operator started it.
+    /// The instruction of `episode` while it is the one the operator started.
     pub fn instruction(&self, episode: u64) -> Option<u64> {
-        self.episode
-            .filter(|e| e.episode == episode)
-            .map(|e| e.instruction_id)
+        self.episodes.instruction(episode)
     }
 }
 
