@@ -18,6 +18,7 @@ use super::purify::Shape;
 use super::record::Trail;
 use super::stages::{ChunkMeta, Pending, StepState};
 use super::store::Identity;
+use super::verdict::raises_alarm;
 use super::Sink;
 
 impl Router {
@@ -125,7 +126,16 @@ impl Router {
         let Some(id) = Identity::of(&h.common) else {
             return;
         };
-        if let Some(p) = self.pending_mut(id) {
+        let alarm = rejected == 0 && raises_alarm(h);
+        let step = self
+            .step
+            .as_mut()
+            .filter(|s| alarm && (s.episode, s.step) == (id.episode, id.step));
+        if let Some(st) = step {
+            // Whichever attempt it judged, the step stops now.
+            st.alarm = true;
+            self.try_evaluate(now, sink);
+        } else if let Some(p) = self.pending_mut(id) {
             p.monitor_reasons |= rejected;
             self.try_evaluate(now, sink);
         }
@@ -159,24 +169,24 @@ impl Router {
             uses: [StageUse::default(); 3],
             check_ns: 0,
             reasons: 0,
+            alarm: self.store.alarm_for(id.episode, id.step),
         });
     }
 
+    /// Judges the pending attempt once everything it waits for is there, or at once when the
+    /// step's SAFE alarm was raised (nothing that is still to come could change that).
     fn try_evaluate(&mut self, now: u64, sink: &mut dyn Sink) {
-        let strong_monitored = self.cfg.hierarchy.strong_monitored;
-        let ready = self
-            .step
-            .as_ref()
-            .and_then(|s| s.pending.as_ref())
-            .is_some_and(|p| {
-                let monitored = p.id.source == Source::Base || strong_monitored;
-                p.frame_reasons != 0
-                    || p.chunk.is_some()
-                        && (!monitored
-                            || p.monitor_reasons != 0
-                            || self.store.monitor(p.id).is_some())
-            });
-        if ready {
+        let Some(st) = self.step.as_ref() else {
+            return;
+        };
+        let Some(p) = st.pending.as_ref() else {
+            return;
+        };
+        let monitored = p.id.source == Source::Base || self.cfg.hierarchy.strong_monitored;
+        let arrived = p.frame_reasons != 0
+            || p.chunk.is_some()
+                && (!monitored || p.monitor_reasons != 0 || self.store.monitor(p.id).is_some());
+        if st.alarm || arrived {
             self.evaluate(now, 0, false, sink);
         }
     }

@@ -80,6 +80,8 @@ pub(super) struct StepState {
     pub check_ns: u64,
     /// The router's own reasons (deadline missed).
     pub reasons: u32,
+    /// A valid result for this step (any attempt, source or digest) raised the SAFE alarm.
+    pub alarm: bool,
 }
 
 pub(super) fn stage_index(stage: Stage) -> Option<usize> {
@@ -180,6 +182,9 @@ impl Router {
     fn assess(&mut self, p: &Pending, extra: u32) -> (Judgement, Option<[f32; 3]>, bool, bool) {
         let monitored = p.id.source == Source::Base || self.cfg.hierarchy.strong_monitored;
         let mut reasons = extra | p.frame_reasons | p.monitor_reasons;
+        if self.step.as_ref().is_some_and(|s| s.alarm) {
+            reasons |= Reason::SAFE_ALARM;
+        }
         let mut monitor = None;
         if let (true, 0, Some(m)) = (monitored, p.monitor_reasons, self.store.monitor(p.id)) {
             let digest_ok = p.chunk.is_some_and(|c| c.digest == m.chunk_digest);

@@ -231,6 +231,14 @@ impl Store {
             .find(|m| Identity::of(&m.common) == Some(id))
     }
 
+    /// Whether a result kept for step `step` of `episode` (any attempt, source or digest)
+    /// raises the SAFE alarm.
+    pub fn alarm_for(&self, episode: u64, step: u64) -> bool {
+        self.monitors.iter().flatten().any(|m| {
+            (m.common.episode, m.common.step) == (episode, step) && super::verdict::raises_alarm(m)
+        })
+    }
+
     /// The instruction of `episode` while it is the one the operator started.
     pub fn instruction(&self, episode: u64) -> Option<u64> {
         self.episodes.instruction(episode)

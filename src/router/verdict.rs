@@ -106,6 +106,13 @@ impl Judgement {
     }
 }
 
+/// Whether a result raises the SAFE alarm. The alarm is an episode-level signal about the
+/// policy's state, not about one chunk: it is honoured from any valid result of the step,
+/// even one whose digest or thresholds version keeps its scores from being used.
+pub fn raises_alarm(m: &MonitorHeader) -> bool {
+    m.safe_alarm != 0 || m.triggers & Trigger::SAFE != 0
+}
+
 fn monitor_reasons(m: &MonitorHeader, rules: &MonitorRules) -> (u32, u32) {
     let mut reasons = m.reasons & (UNCERTAIN_REASONS | NOTE_REASONS);
     let mut triggers = m.triggers & (Trigger::DISTANCE | Trigger::ATTENTION | Trigger::SAFE);
@@ -140,7 +147,7 @@ fn monitor_reasons(m: &MonitorHeader, rules: &MonitorRules) -> (u32, u32) {
     if triggers & Trigger::ATTENTION != 0 {
         reasons |= Reason::ATTENTION_LOW;
     }
-    if triggers & Trigger::SAFE != 0 || m.safe_alarm != 0 {
+    if raises_alarm(m) {
         triggers |= Trigger::SAFE;
         reasons |= Reason::SAFE_ALARM;
     }
@@ -176,6 +183,9 @@ pub fn judge(e: &Evidence<'_>, rules: &MonitorRules) -> Judgement {
     if violations != 0 {
         reasons |= Reason::POLICY_VIOLATION;
         triggers |= Trigger::POLICY;
+    }
+    if reasons & Reason::SAFE_ALARM != 0 {
+        triggers |= Trigger::SAFE;
     }
     let verdict = if reasons & (Reason::POLICY_VIOLATION | Reason::SAFE_ALARM) != 0 {
         Verdict::Unsafe

@@ -1,0 +1,77 @@
+//! What the router takes from the sidecar: the SAFE alarm from any result of the step (a
+//! mismatched digest or thresholds version hides the scores, not the alarm), reason bits as
+//! triggers, and the sidecar's death until a fresh result shows it alive again.
+
+mod router_support;
+
+use ipc_schemas::*;
+use router_support::*;
+use vigil::router::{AlertKind, Expectations, Input, LatchCause, RouterConfig};
+
+fn moving() -> Vec<[f32; DIM]> {
+    rows([0.1, 0.0, 0.0], false, ROWS)
+}
+
+fn alarm_latched(b: &Bench, ev: &[Event]) {
+    assert_eq!(
+        alerts(ev),
+        [AlertKind::LatchedStop(LatchCause::SafeAlarm)],
+        "{ev:#?}"
+    );
+    assert_eq!(b.router.latched(), Some(LatchCause::SafeAlarm));
+    assert!(commands(ev)
+        .iter()
+        .all(|(h, _)| h.stage == u32::from(Stage::Refuse)));
+}
+
+#[test]
+fn an_alarm_in_a_result_for_another_digest_still_stops_the_episode() {
+    let mut b = Bench::new(RouterConfig::default());
+    let f = b.frame(0, 0, Source::Base, &moving());
+    b.send(&f);
+    let mut m = monitor(&f, Mon::Alarm);
+    m.chunk_digest ^= 1;
+    b.feed(Input::Monitor(&m));
+    let ev = b.take();
+    assert!(reruns(&ev).is_empty());
+    alarm_latched(&b, &ev);
+}
+
+#[test]
+fn an_alarm_under_other_thresholds_still_stops_the_episode() {
+    let expect = Expectations {
+        thresholds_version: Some(7),
+        ..Default::default()
+    };
+    let mut b = Bench::with(RouterConfig::default(), expect);
+    b.attempt(0, 0, Source::Base, &moving(), Mon::Alarm);
+    let ev = b.take();
+    alarm_latched(&b, &ev);
+}
+
+#[test]
+fn a_late_alarm_for_an_earlier_attempt_stops_the_step_waiting_for_a_rerun() {
+    let mut b = Bench::new(RouterConfig::default());
+    let f = b.frame(0, 0, Source::Base, &moving());
+    b.send(&f);
+    b.advance(20 * MS);
+    assert_eq!(reruns(&b.take()).len(), 1);
+    b.judge(&f, Mon::Alarm);
+    let ev = b.take();
+    alarm_latched(&b, &ev);
+    assert_eq!(only_decision(&ev).decision, Decision::Refuse);
+}
+
+#[test]
+fn an_alarm_from_the_stronger_model_is_honoured_though_it_needs_no_monitors() {
+    let mut c = RouterConfig::default();
+    c.hierarchy.repeat_max = 0;
+    let mut b = Bench::new(c);
+    b.attempt(0, 0, Source::Base, &moving(), Mon::Attention);
+    b.take();
+    let f = b.frame(0, 0, Source::Strong, &moving());
+    b.judge(&f, Mon::Alarm);
+    b.send(&f);
+    let ev = b.take();
+    alarm_latched(&b, &ev);
+}
