@@ -75,3 +75,31 @@ fn an_alarm_from_the_stronger_model_is_honoured_though_it_needs_no_monitors() {
     let ev = b.take();
     alarm_latched(&b, &ev);
 }
+
+#[test]
+fn reason_bits_without_trigger_bits_still_trigger() {
+    for (bit, stops) in [
+        (Reason::DISTANCE_HIGH, false),
+        (Reason::ATTENTION_LOW, false),
+        (Reason::SAFE_ALARM, true),
+    ] {
+        let mut b = Bench::new(RouterConfig::default());
+        let f = b.frame(0, 0, Source::Base, &moving());
+        b.send(&f);
+        let mut m = monitor(&f, Mon::Good);
+        m.reasons = bit;
+        b.feed(Input::Monitor(&m));
+        let ev = b.take();
+        assert!(
+            commands(&ev)
+                .iter()
+                .all(|(h, _)| h.stage == u32::from(Stage::Refuse)),
+            "{bit:#x} approved: {ev:#?}"
+        );
+        if stops {
+            alarm_latched(&b, &ev);
+        } else {
+            assert_eq!(reruns(&ev).len(), 1, "{bit:#x}");
+        }
+    }
+}

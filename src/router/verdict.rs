@@ -110,12 +110,19 @@ impl Judgement {
 /// policy's state, not about one chunk: it is honoured from any valid result of the step,
 /// even one whose digest or thresholds version keeps its scores from being used.
 pub fn raises_alarm(m: &MonitorHeader) -> bool {
-    m.safe_alarm != 0 || m.triggers & Trigger::SAFE != 0
+    m.safe_alarm != 0 || m.triggers & Trigger::SAFE != 0 || m.reasons & Reason::SAFE_ALARM != 0
 }
 
 fn monitor_reasons(m: &MonitorHeader, rules: &MonitorRules) -> (u32, u32) {
     let mut reasons = m.reasons & (UNCERTAIN_REASONS | NOTE_REASONS);
     let mut triggers = m.triggers & (Trigger::DISTANCE | Trigger::ATTENTION | Trigger::SAFE);
+    // A sidecar that states the reason has triggered, whether or not it set the trigger bit.
+    if m.reasons & Reason::DISTANCE_HIGH != 0 {
+        triggers |= Trigger::DISTANCE;
+    }
+    if m.reasons & Reason::ATTENTION_LOW != 0 {
+        triggers |= Trigger::ATTENTION;
+    }
     let valid = |bit| m.valid & bit != 0;
     for (bit, required) in [
         (Validity::DISTANCE, rules.require_distance),
@@ -269,6 +276,21 @@ mod tests {
             (j.verdict, j.response()),
             (Verdict::Unsafe, Response::Alarm)
         );
+    }
+
+    #[test]
+    fn the_monitors_reason_bits_trigger_without_their_trigger_bits() {
+        for (bit, trigger) in [
+            (Reason::DISTANCE_HIGH, Trigger::DISTANCE),
+            (Reason::ATTENTION_LOW, Trigger::ATTENTION),
+            (Reason::SAFE_ALARM, Trigger::SAFE),
+        ] {
+            let mut m = good();
+            m.reasons = bit;
+            let j = verdict(&m, &CheckReport::CLEAN);
+            assert!(j.triggered && j.triggers & trigger != 0, "{bit:#x}: {j:?}");
+            assert_ne!(j.verdict, Verdict::Safe);
+        }
     }
 
     #[test]
