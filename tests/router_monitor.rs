@@ -103,3 +103,64 @@ fn reason_bits_without_trigger_bits_still_trigger() {
         }
     }
 }
+
+fn die_and_rearm(b: &mut Bench) {
+    b.feed(Input::SidecarDead);
+    assert_eq!(b.router.latched(), Some(LatchCause::SidecarDead));
+    b.operator(OperatorCommand::Rearm);
+    assert_eq!(b.router.latched(), None);
+    b.take();
+}
+
+#[test]
+fn after_a_rearm_nothing_is_approved_until_the_sidecar_is_seen_alive() {
+    let mut b = Bench::new(RouterConfig::default());
+    die_and_rearm(&mut b);
+    // The sidecar stays silent: every stage times out or holds, and the stronger model, which
+    // needs no monitors, answers with a chunk that passes the policy.
+    let f = b.frame(1, 0, Source::Base, &moving());
+    b.send(&f);
+    b.advance_reporting(20 * MS);
+    b.advance_reporting(150 * MS);
+    b.advance_reporting(150 * MS);
+    let r = reruns(&b.take());
+    assert_eq!(
+        r.last().map(|r| r.common.source),
+        Some(Source::Strong.into())
+    );
+    b.send(&b.frame(1, 0, Source::Strong, &moving()));
+    let ev = b.take();
+    assert!(
+        commands(&ev)
+            .iter()
+            .all(|(h, _)| h.stage == u32::from(Stage::Refuse)),
+        "approved while the sidecar may be dead: {ev:#?}"
+    );
+    assert_ne!(only_decision(&ev).reasons & Reason::SIDECAR_DEAD, 0);
+}
+
+#[test]
+fn a_result_from_before_the_death_does_not_show_the_sidecar_alive() {
+    let mut b = Bench::new(RouterConfig::default());
+    let f = b.frame(1, 0, Source::Base, &moving());
+    b.judge(&f, Mon::Good);
+    b.clock.advance(MS);
+    die_and_rearm(&mut b);
+    b.clock.advance(MS);
+    b.send(&f);
+    let ev = b.take();
+    assert!(commands(&ev).is_empty(), "{ev:#?}");
+    // A chunk captured after the death, judged good, shows it alive: approved, and so are
+    // the steps after it.
+    b.advance_reporting(PERIOD_NS);
+    b.attempt(2, 0, Source::Base, &moving(), Mon::Good);
+    let d = decisions(&b.take());
+    assert_eq!(
+        d.iter().map(|d| (d.step, d.decision)).collect::<Vec<_>>(),
+        [(1, Decision::Refuse), (2, Decision::Approve)]
+    );
+    assert!(!b.router.sidecar_dead());
+    b.advance_reporting(PERIOD_NS);
+    b.attempt(3, 0, Source::Base, &moving(), Mon::Good);
+    assert_eq!(only_decision(&b.take()).decision, Decision::Approve);
+}

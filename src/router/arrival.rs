@@ -156,6 +156,7 @@ impl Router {
             stage_deadline_ns: now.saturating_add(d.check_ns).min(deadline_ns),
             pending: Some(Pending {
                 id,
+                not_before_ns: t_capture_ns,
                 chunk: None,
                 frame_reasons: 0,
                 monitor_reasons: 0,

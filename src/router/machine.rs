@@ -101,6 +101,10 @@ pub struct Router {
     pub(super) step: Option<StepState>,
     pub(super) last_started: Option<(u64, u64)>,
     pub(super) latch: Option<LatchCause>,
+    /// Since when the sidecar is known dead. A re-arm releases the stop, not this: it clears
+    /// only when a result judges an attempt that began after the death, and while it is set
+    /// nothing is approved.
+    pub(super) sidecar_dead_since: Option<u64>,
     pub(super) shadow: bool,
     pub(super) cost: CostAccount,
     pub(super) bufs: Buffers,
@@ -136,6 +140,7 @@ impl Router {
             step: None,
             last_started: None,
             latch: None,
+            sidecar_dead_since: None,
             bufs: Buffers {
                 raw: vec![0.0; cap],
                 work: vec![0.0; cap],
@@ -195,7 +200,10 @@ impl Router {
                 step,
                 risky,
             } => self.cost.truth(episode, step, risky),
-            Input::SidecarDead => self.latch_or_record(now, LatchCause::SidecarDead, sink),
+            Input::SidecarDead => {
+                self.sidecar_dead_since.get_or_insert(now);
+                self.latch_or_record(now, LatchCause::SidecarDead, sink);
+            }
             Input::Tick => {}
         }
     }
@@ -209,6 +217,11 @@ impl Router {
 
     pub fn latched(&self) -> Option<LatchCause> {
         self.latch
+    }
+
+    /// Whether the sidecar was reported dead and has not been seen alive since.
+    pub fn sidecar_dead(&self) -> bool {
+        self.sidecar_dead_since.is_some()
     }
 
     pub fn shadow(&self) -> bool {

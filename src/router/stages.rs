@@ -39,6 +39,8 @@ pub(super) struct ChunkMeta {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub(super) struct Pending {
     pub id: Identity,
+    /// When the attempt began: its observation's capture (attempt 0) or its `rerun` request.
+    pub not_before_ns: u64,
     pub chunk: Option<ChunkMeta>,
     /// Reasons its action frame was rejected.
     pub frame_reasons: u32,
@@ -202,6 +204,15 @@ impl Router {
                 monitor = Some(*m);
             }
         }
+        if let Some(dead_since) = self.sidecar_dead_since {
+            // Seen alive only by judging an attempt that began after its death: a result
+            // buffered before it proves nothing about now.
+            if monitor.is_some() && p.not_before_ns > dead_since {
+                self.sidecar_dead_since = None;
+            } else {
+                reasons |= Reason::SIDECAR_DEAD;
+            }
+        }
         let (check, decoded) = match p.chunk {
             Some(meta) => {
                 let (check, r, decoded) = self.check_attempt(&meta);
@@ -360,6 +371,7 @@ impl Router {
         };
         st.pending = Some(Pending {
             id,
+            not_before_ns: now,
             chunk: None,
             frame_reasons: 0,
             monitor_reasons: 0,
@@ -395,7 +407,7 @@ impl Router {
         let last = self.step.as_ref().and_then(|s| s.last);
         let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
         let robot = self.store.current_robot(now, tolerance);
-        let (Some(last), Some(robot)) = (last, robot) else {
+        let (Some(last), Some(robot), None) = (last, robot, self.sidecar_dead_since) else {
             return self.escalate(now, StageOutcome::Failed, sink);
         };
         let meta = last.meta;
