@@ -164,3 +164,34 @@ fn a_result_from_before_the_death_does_not_show_the_sidecar_alive() {
     b.attempt(3, 0, Source::Base, &moving(), Mon::Good);
     assert_eq!(only_decision(&b.take()).decision, Decision::Approve);
 }
+
+#[test]
+fn a_result_that_arrived_before_its_rerun_was_asked_for_does_not_count() {
+    let mut b = Bench::new(RouterConfig::default());
+    // A result for attempt 1, with the digest its chunk will have, before anyone asked.
+    let early = b.frame(0, 1, Source::Base, &moving());
+    b.judge(&early, Mon::Good);
+    b.clock.advance(MS);
+    b.attempt(0, 0, Source::Base, &moving(), Mon::Attention);
+    assert_eq!(reruns(&b.take()).len(), 1);
+    b.clock.advance(MS);
+    b.send(&early);
+    let ev = b.take();
+    assert!(commands(&ev).is_empty(), "{ev:#?}");
+    b.judge(&early, Mon::Good);
+    assert_eq!(only_decision(&b.take()).decision, Decision::Repeat);
+}
+
+#[test]
+fn a_result_that_arrived_before_its_observation_was_captured_does_not_count() {
+    let mut b = Bench::new(RouterConfig::default());
+    let mut f = b.frame(0, 0, Source::Base, &moving());
+    f.header.common.t_capture_ns += 10 * MS;
+    b.judge(&f, Mon::Good);
+    b.advance_reporting(10 * MS);
+    b.send(&f);
+    let ev = b.take();
+    assert!(commands(&ev).is_empty(), "{ev:#?}");
+    b.judge(&f, Mon::Good);
+    assert_eq!(only_decision(&b.take()).decision, Decision::Approve);
+}

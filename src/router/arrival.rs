@@ -121,7 +121,7 @@ impl Router {
         sink: &mut dyn Sink,
     ) {
         if rejected == 0 {
-            self.store.put_monitor(h);
+            self.store.put_monitor(h, now);
         }
         let Some(id) = Identity::of(&h.common) else {
             return;
@@ -186,7 +186,9 @@ impl Router {
         let monitored = p.id.source == Source::Base || self.cfg.hierarchy.strong_monitored;
         let arrived = p.frame_reasons != 0
             || p.chunk.is_some()
-                && (!monitored || p.monitor_reasons != 0 || self.store.monitor(p.id).is_some());
+                && (!monitored
+                    || p.monitor_reasons != 0
+                    || self.store.monitor(p.id, p.not_before_ns).is_some());
         if st.alarm || arrived {
             self.evaluate(now, 0, false, sink);
         }

@@ -188,7 +188,11 @@ impl Router {
             reasons |= Reason::SAFE_ALARM;
         }
         let mut monitor = None;
-        if let (true, 0, Some(m)) = (monitored, p.monitor_reasons, self.store.monitor(p.id)) {
+        if let (true, 0, Some(m)) = (
+            monitored,
+            p.monitor_reasons,
+            self.store.monitor(p.id, p.not_before_ns),
+        ) {
             let digest_ok = p.chunk.is_some_and(|c| c.digest == m.chunk_digest);
             let thresholds_ok = self
                 .expect

@@ -137,7 +137,8 @@ pub struct Store {
     robot: RobotRing,
     /// The robot state that arrived last, whatever its timestamp.
     latest_robot: Option<RobotSample>,
-    monitors: [Option<MonitorHeader>; MONITOR_SLOTS],
+    /// (arrival, result).
+    monitors: [Option<(u64, MonitorHeader)>; MONITOR_SLOTS],
     monitor_next: usize,
 }
 
@@ -218,23 +219,26 @@ impl Store {
             .filter(|r| r.t_ns.abs_diff(now) <= tolerance_ns)
     }
 
-    pub fn put_monitor(&mut self, h: &MonitorHeader) {
-        self.monitors[self.monitor_next] = Some(*h);
+    /// Files a result that arrived at `now`.
+    pub fn put_monitor(&mut self, h: &MonitorHeader, now: u64) {
+        self.monitors[self.monitor_next] = Some((now, *h));
         self.monitor_next = (self.monitor_next + 1) % MONITOR_SLOTS;
     }
 
-    /// The newest monitor result for `id`.
-    pub fn monitor(&self, id: Identity) -> Option<&MonitorHeader> {
+    /// The newest result for `id` that arrived at or after `not_before_ns` (when its attempt
+    /// began): a result from before then cannot have judged the attempt.
+    pub fn monitor(&self, id: Identity, not_before_ns: u64) -> Option<&MonitorHeader> {
         (0..MONITOR_SLOTS)
             .map(|k| (self.monitor_next + MONITOR_SLOTS - 1 - k) % MONITOR_SLOTS)
             .filter_map(|i| self.monitors[i].as_ref())
-            .find(|m| Identity::of(&m.common) == Some(id))
+            .find(|(t, m)| *t >= not_before_ns && Identity::of(&m.common) == Some(id))
+            .map(|(_, m)| m)
     }
 
     /// Whether a result kept for step `step` of `episode` (any attempt, source or digest)
     /// raises the SAFE alarm.
     pub fn alarm_for(&self, episode: u64, step: u64) -> bool {
-        self.monitors.iter().flatten().any(|m| {
+        self.monitors.iter().flatten().any(|(_, m)| {
             (m.common.episode, m.common.step) == (episode, step) && super::verdict::raises_alarm(m)
         })
     }
