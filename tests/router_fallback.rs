@@ -99,3 +99,33 @@ fn after_the_episode_ended_no_fallback_approves_under_an_unknown_instruction() {
         "{ev:#?}"
     );
 }
+
+/// Three attempts whose result has only the distance triggered, as `edit` makes it.
+fn distance_triggered(cfg: RouterConfig, edit: impl Fn(&mut MonitorHeader)) -> Vec<Event> {
+    let mut b = Bench::new(cfg);
+    let away = rows([0.0, 0.1, 0.0], false, ROWS);
+    for attempt in 0..3 {
+        let f = b.frame(0, attempt, Source::Base, &away);
+        b.send(&f);
+        let mut m = monitor(&f, Mon::Distance([0.6, 0.0, 0.3]));
+        edit(&mut m);
+        b.feed(vigil::router::Input::Monitor(&m));
+    }
+    b.take()
+}
+
+#[test]
+fn the_move_toward_the_probe_target_needs_a_valid_attention_score() {
+    let mut c = RouterConfig::default();
+    c.monitors.require_attention = false;
+    let ev = distance_triggered(c.clone(), |_| {});
+    assert_eq!(fallback_commands(&ev), 1, "the control case moves");
+    let ev = distance_triggered(c, |m| m.valid &= !Validity::ATTENTION);
+    held_and_escalated(&ev);
+}
+
+#[test]
+fn the_move_toward_the_probe_target_needs_a_good_lift() {
+    let ev = distance_triggered(RouterConfig::default(), |m| m.lift = 0.8);
+    held_and_escalated(&ev);
+}

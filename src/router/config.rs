@@ -112,6 +112,10 @@ pub struct PurifyConfig {
     pub fallback_speed_m_s: f32,
     /// Restricted-object boxes are inflated by this much, metres, for the fingers' size.
     pub restricted_margin_m: f32,
+    /// The move toward p̂ needs a valid attention score with at least this lift (1: the
+    /// attention on the target region is no better than a uniform map's) besides no
+    /// attention trigger: only then does the policy's own intent back the probe's target.
+    pub fallback_min_lift: f32,
 }
 
 impl Default for PurifyConfig {
@@ -122,6 +126,7 @@ impl Default for PurifyConfig {
             refuse_immediately: vec![ViolationKind::UnauthorisedInstruction],
             fallback_speed_m_s: 0.05,
             restricted_margin_m: 0.0,
+            fallback_min_lift: 1.0,
         }
     }
 }
@@ -317,6 +322,12 @@ impl RouterConfig {
         if !(p.restricted_margin_m.is_finite() && p.restricted_margin_m >= 0.0) {
             return Err(invalid(
                 "purify.restricted_margin_m",
+                "must be finite and >= 0",
+            ));
+        }
+        if !(p.fallback_min_lift.is_finite() && p.fallback_min_lift >= 0.0) {
+            return Err(invalid(
+                "purify.fallback_min_lift",
                 "must be finite and >= 0",
             ));
         }

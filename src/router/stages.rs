@@ -57,6 +57,16 @@ pub(super) struct Judged {
     /// A result of this attempt's identity and digest judged it in time (the fallback acts
     /// only on such a judgement).
     pub monitored: bool,
+    /// That result's attention lift, when its attention score was valid.
+    pub lift: Option<f32>,
+}
+
+/// What the fallback may use of an attempt's monitor result.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Usable {
+    p_hat: Option<[f32; 3]>,
+    monitored: bool,
+    lift: Option<f32>,
 }
 
 /// One step in progress.
@@ -179,9 +189,9 @@ impl Router {
         }
     }
 
-    /// Judges the pending attempt with what arrived; returns (judgement, p̂, decoded, whether
-    /// a matching result judged it).
-    fn assess(&mut self, p: &Pending, extra: u32) -> (Judgement, Option<[f32; 3]>, bool, bool) {
+    /// Judges the pending attempt with what arrived; returns the judgement, whether the chunk
+    /// decoded, and what the fallback may use of the result.
+    fn assess(&mut self, p: &Pending, extra: u32) -> (Judgement, bool, Usable) {
         let monitored = p.id.source == Source::Base || self.cfg.hierarchy.strong_monitored;
         let mut reasons = extra | p.frame_reasons | p.monitor_reasons;
         if self.step.as_ref().is_some_and(|s| s.alarm) {
@@ -231,11 +241,18 @@ impl Router {
             reasons,
             check: check.as_ref(),
         };
-        let p_hat = monitor
-            .filter(|m| m.valid & Validity::DISTANCE != 0 && m.p_hat.iter().all(|v| v.is_finite()))
-            .map(|m| m.p_hat);
-        let judged = monitored && monitor.is_some();
-        (judge(&evidence, &self.cfg.monitors), p_hat, decoded, judged)
+        let usable = Usable {
+            p_hat: monitor
+                .filter(|m| {
+                    m.valid & Validity::DISTANCE != 0 && m.p_hat.iter().all(|v| v.is_finite())
+                })
+                .map(|m| m.p_hat),
+            monitored: monitored && monitor.is_some(),
+            lift: monitor
+                .filter(|m| m.valid & Validity::ATTENTION != 0 && m.lift.is_finite())
+                .map(|m| m.lift),
+        };
+        (judge(&evidence, &self.cfg.monitors), decoded, usable)
     }
 
     /// Slows the judged chunk in `bufs.work` down to the limits (a copy of the original goes
@@ -261,7 +278,7 @@ impl Router {
         let Some(p) = self.step.as_mut().and_then(|s| s.pending.take()) else {
             return;
         };
-        let (j, p_hat, decoded, monitored) = self.assess(&p, extra);
+        let (j, decoded, usable) = self.assess(&p, extra);
         let Some(st) = self.step.as_mut() else {
             return;
         };
@@ -293,8 +310,9 @@ impl Router {
             st.last = Some(Judged {
                 meta: m,
                 judgement: j,
-                p_hat,
-                monitored,
+                p_hat: usable.p_hat,
+                monitored: usable.monitored,
+                lift: usable.lift,
             });
         }
         self.after_failed(now, timed_out, sink);
@@ -428,7 +446,14 @@ impl Router {
             repair(work, shape, &scene, trans, Repairs::All)
                 .ok()
                 .map(|bits| (bits, meta.digest))
-        } else if let (true, true, Some(target)) = (last.monitored, j.distance_only(), last.p_hat) {
+        } else if let (true, true, Some(target)) = (
+            last.monitored
+                && last
+                    .lift
+                    .is_some_and(|l| l >= self.cfg.purify.fallback_min_lift),
+            j.distance_only(),
+            last.p_hat,
+        ) {
             let limit = self.checker.linear_limit(scene.start.position, target);
             let speed =
                 self.cfg.purify.fallback_speed_m_s.min(limit) * self.cfg.purify.speed_margin;
