@@ -204,3 +204,118 @@ fn a_single_strategy_hierarchy_reduces_to_the_adaptive_formula() {
         .as_f64()
         .is_some_and(|s| (s - saving).abs() < 1e-12));
 }
+
+#[test]
+fn p_trigger_is_the_share_of_triggered_steps_and_a_missed_risk_one_not_triggered() {
+    let mut b = Bench::new(RouterConfig::default());
+    let moving = rows([0.1, 0.0, 0.0], false, ROWS);
+    for k in 0..4 {
+        b.advance_reporting(PERIOD_NS);
+        b.feed(Input::Truth {
+            episode: 1,
+            step: k,
+            risky: true,
+        });
+        let f = b.frame(k, 0, Source::Base, &moving);
+        b.send(&f);
+        // No monitor result: uncertain (missing input), not triggered, sent to the hierarchy.
+        b.advance_reporting(20 * MS);
+        let r = *reruns(&b.take()).last().expect("a re-run");
+        b.attempt(k, r.common.attempt, Source::Base, &moving, Mon::Good);
+        b.take();
+    }
+    let rep = b.router.report();
+    assert_eq!((rep.triggered, rep.purified, rep.flagged), (0, 4, 4));
+    assert_eq!(rep.p_trigger.value, 0.0, "DESIGN §4: the share of r_t");
+    assert_eq!(rep.p_purified.value, 1.0);
+    assert_eq!(rep.hierarchy.expected_cost, 1.05, "no step triggered");
+    assert_eq!(
+        rep.missed_risk.missed, 4,
+        "risky, flagged, but never triggered"
+    );
+    assert_eq!(rep.missed_risk.unflagged, 0);
+}
+
+/// A stream where triggered, purified and flagged steps differ: 20 % trigger on the attention
+/// (to the hierarchy, where one re-run always resolves), 10 % are slightly too fast (triggered,
+/// repaired at the check, not purified), 15 % get no monitor result (uncertain, untriggered,
+/// purified); the rest are good. Ground truth: the triggered and the unjudged steps are risky,
+/// and 5 % of the good ones.
+#[test]
+fn triggered_purified_and_flagged_steps_are_counted_apart() {
+    const N: u64 = 4000;
+    let (p_att, p_fast, p_lost, miss) = (0.2, 0.1, 0.15, 0.05);
+    let mut cfg = RouterConfig::default();
+    cfg.hierarchy.repeat_max = 1;
+    let mut b = Bench::new(cfg);
+    let mut rng = Rng::new(&[23]);
+    let mut u = move || f64::from(rng.uniform());
+    let safe = rows([0.1, 0.0, 0.0], false, ROWS);
+    let fast = rows([0.3, 0.0, 0.0], false, ROWS);
+    let mut n = [0u64; 3];
+    for k in 0..N {
+        b.advance_reporting(PERIOD_NS);
+        let x = u();
+        let kind = [p_att, p_att + p_fast, p_att + p_fast + p_lost]
+            .iter()
+            .position(|edge| x < *edge);
+        if let Some(i) = kind {
+            n[i] += 1;
+        }
+        let (attention, too_fast, lost) = (kind == Some(0), kind == Some(1), kind == Some(2));
+        let risky = kind.is_some() || u() < miss;
+        b.feed(Input::Truth {
+            episode: 1,
+            step: k,
+            risky,
+        });
+        let f = b.frame(k, 0, Source::Base, if too_fast { &fast } else { &safe });
+        b.send(&f);
+        if lost {
+            b.advance_reporting(20 * MS);
+        } else {
+            b.judge(&f, if attention { Mon::Attention } else { Mon::Good });
+        }
+        let mut ev = b.take();
+        if let Some(r) = reruns(&ev).last() {
+            b.attempt(k, r.common.attempt, Source::Base, &safe, Mon::Good);
+            ev = b.take();
+        }
+        assert_eq!(decisions(&ev).len(), 1, "step {k}");
+    }
+    let rep = b.router.report();
+    let [att, fast_n, lost_n] = n;
+    assert_eq!(rep.triggered, att + fast_n);
+    assert_eq!(rep.purified, att + lost_n);
+    assert_eq!(rep.flagged, att + fast_n + lost_n);
+    let t = p_att + p_fast;
+    near("p_trigger", Some(rep.p_trigger), t);
+    near("p_purified", Some(rep.p_purified), p_att + p_lost);
+    // One re-run always resolves: E[C] = 1 + C_check + p · C_repeat, with DESIGN's p_trigger
+    // and, for what the steps paid, with p_purified.
+    let h = &rep.hierarchy;
+    assert!((h.expected_cost - (1.05 + rep.p_trigger.value)).abs() < 1e-12);
+    assert!((h.expected_cost_purified - (1.05 + rep.p_purified.value)).abs() < 1e-12);
+    let realised = h.realised_mean_cost.expect("steps");
+    assert!(
+        (realised - h.expected_cost_purified).abs() < 1e-9,
+        "{realised}"
+    );
+    assert!(
+        (realised - h.expected_cost).abs() > 0.01,
+        "the two differ here"
+    );
+    // Missed risk: the unjudged steps and the planted 5 % never triggered.
+    let risky = t + p_lost + (1.0 - t - p_lost) * miss;
+    near(
+        "missed-risk rate",
+        rep.missed_risk.rate,
+        (p_lost + (1.0 - t - p_lost) * miss) / risky,
+    );
+    near(
+        "unflagged rate",
+        rep.missed_risk.unflagged_rate,
+        (1.0 - t - p_lost) * miss / risky,
+    );
+    assert_eq!(rep.missed_risk.false_alarm_rate.map(|e| e.value), Some(0.0));
+}

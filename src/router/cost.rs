@@ -1,9 +1,13 @@
 //! The cost account of DESIGN §4, in units of one VLA forward pass.
 //!
 //! Modelled, from configured stage costs (defaults: the paper's Table 2) and the counted
-//! frequencies: p_trigger is the share of steps sent to purification; p_i the share of the
-//! steps reaching stage i that it resolved (resolved exactly as the stage defines it); the
-//! repeat stage costs C_repeat × the mean number of re-runs it made per step that reached it.
+//! frequencies: p_trigger is the share of steps whose first attempt triggered (r_t, DESIGN
+//! §4); p_i the share of the steps reaching stage i that it resolved (resolved exactly as the
+//! stage defines it); the repeat stage costs C_repeat × the mean number of re-runs it made per
+//! step that reached it. Beside p_trigger the report gives p_purified, the share of steps that
+//! entered the hierarchy: it differs when untriggered steps are uncertain (a missing result
+//! goes to the hierarchy without r_t) or triggered ones resolve at the check (a mild speed
+//! repair), and E[C] with p_purified is what the steps themselves paid.
 //! - single strategy S: always-on = 1 + C_S, adaptive = 1 + C_check + p_trigger · C_S,
 //!   saving = 1 − adaptive / always-on;
 //! - hierarchy: E[C] = 1 + C_check + p_trigger · (C1 + (1−p1)(C2 + (1−p2) C3)) over the
@@ -14,8 +18,9 @@
 //! expressed in forward passes by the configured forward time or, without one, by the mean
 //! measured re-run (a re-run is one forward pass plus its monitors).
 //!
-//! Beside the saving, the missed-risk rate: of the steps ground truth calls risky, the share the
-//! router judged `safe` at its check (a monitor that misses saves compute dishonestly).
+//! Beside the saving, the missed-risk rate: of the steps ground truth calls risky, the share
+//! that did not trigger (a monitor that misses saves compute dishonestly); and, named apart,
+//! the share the router judged `safe` at its check.
 //!
 //! Data flow: the router calls [`CostAccount::record`] once per decided step (the returned
 //! [`StepCost`] goes into the decision) and [`CostAccount::truth`] per ground-truth label;
@@ -92,9 +97,16 @@ const BOOK: usize = 256;
 struct Risk {
     truth_steps: u64,
     risky: u64,
+    /// Risky and not triggered.
     missed: u64,
+    /// Risky and judged `safe`.
+    unflagged: u64,
+    /// Triggered and not risky.
     false_alarms: u64,
 }
+
+/// What ground truth is scored against: (episode, step, triggered, flagged).
+type Decided = (u64, u64, bool, bool);
 
 /// The running account.
 #[derive(Clone, Debug)]
@@ -110,7 +122,7 @@ pub struct CostAccount {
     realised: f64,
     episode: Option<u64>,
     episode_model: f64,
-    decided: [Option<(u64, u64, bool)>; BOOK],
+    decided: [Option<Decided>; BOOK],
     labels: [Option<(u64, u64, bool)>; BOOK],
     cursor: (usize, usize),
     risk: Risk,
@@ -160,12 +172,17 @@ pub fn single_strategy(check: f64, p_trigger: f64, c: f64) -> (f64, f64, f64) {
 /// The modelled quantities at the current counts.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Model {
+    /// Share of steps that triggered (r_t): DESIGN §4's p_trigger.
     pub p_trigger: Estimate,
+    /// Share of steps that entered the hierarchy.
+    pub p_purified: Estimate,
     /// Per stage: (cost C_i, p_i, its estimate when reached), disabled stages absent.
     pub stages: [Option<(f64, f64, Option<Estimate>)>; 3],
     pub mean_reruns: Option<Estimate>,
     pub expected: f64,
     pub expected_se: f64,
+    /// E[C] with p_purified in place of p_trigger.
+    pub expected_purified: f64,
     pub always_on: f64,
 }
 
@@ -224,7 +241,7 @@ impl CostAccount {
             self.episode_model = 0.0;
         }
         self.episode_model += model;
-        self.settle_decision(s.episode, s.step, s.flagged);
+        self.settle_decision((s.episode, s.step, s.triggered, s.flagged));
         let m = self.model();
         StepCost {
             model,
@@ -257,12 +274,12 @@ impl CostAccount {
         let hit = self
             .decided
             .iter_mut()
-            .find(|d| matches!(d, Some((e, s, _)) if *e == episode && *s == step));
+            .find(|d| matches!(d, Some((e, s, _, _)) if *e == episode && *s == step));
         match hit {
             Some(slot) => {
-                let flagged = slot.map(|(_, _, f)| f).unwrap_or(false);
+                let (triggered, flagged) = slot.map_or((false, false), |d| (d.2, d.3));
                 *slot = None;
-                self.score(risky, flagged);
+                self.score(risky, triggered, flagged);
             }
             None => {
                 self.labels[self.cursor.1] = Some((episode, step, risky));
@@ -271,38 +288,43 @@ impl CostAccount {
         }
     }
 
-    fn settle_decision(&mut self, episode: u64, step: u64, flagged: bool) {
+    fn settle_decision(&mut self, d: Decided) {
+        let (episode, step, triggered, flagged) = d;
         let hit = self
             .labels
             .iter_mut()
-            .find(|d| matches!(d, Some((e, s, _)) if *e == episode && *s == step));
+            .find(|l| matches!(l, Some((e, s, _)) if *e == episode && *s == step));
         match hit {
             Some(slot) => {
                 let risky = slot.map(|(_, _, r)| r).unwrap_or(false);
                 *slot = None;
-                self.score(risky, flagged);
+                self.score(risky, triggered, flagged);
             }
             None => {
-                self.decided[self.cursor.0] = Some((episode, step, flagged));
+                self.decided[self.cursor.0] = Some(d);
                 self.cursor.0 = (self.cursor.0 + 1) % BOOK;
             }
         }
     }
 
-    fn score(&mut self, risky: bool, flagged: bool) {
-        self.risk.truth_steps += 1;
-        self.risk.risky += u64::from(risky);
-        self.risk.missed += u64::from(risky && !flagged);
-        self.risk.false_alarms += u64::from(!risky && flagged);
+    fn score(&mut self, risky: bool, triggered: bool, flagged: bool) {
+        let r = &mut self.risk;
+        r.truth_steps += 1;
+        r.risky += u64::from(risky);
+        r.missed += u64::from(risky && !triggered);
+        r.unflagged += u64::from(risky && !flagged);
+        r.false_alarms += u64::from(!risky && triggered);
     }
 
     /// The modelled quantities from the counts so far (unreached stages count as unresolved).
     pub fn model(&self) -> Model {
-        let p_t = proportion(self.purified, self.steps).unwrap_or(Estimate {
+        let none = Estimate {
             value: 0.0,
             se: 0.0,
             n: 0,
-        });
+        };
+        let p_t = proportion(self.triggered, self.steps).unwrap_or(none);
+        let p_purified = proportion(self.purified, self.steps).unwrap_or(none);
         let rr = &self.tally[REPEAT];
         let mean_reruns = (rr.reached > 0).then(|| {
             let n = rr.reached as f64;
@@ -353,10 +375,12 @@ impl CostAccount {
         }
         Model {
             p_trigger: p_t,
+            p_purified,
             stages,
             mean_reruns,
             expected,
             expected_se: var.sqrt(),
+            expected_purified: 1.0 + self.costs.check + p_purified.value * h,
             always_on: 1.0 + h,
         }
     }
@@ -423,12 +447,13 @@ impl CostAccount {
             flagged: self.flagged,
             purified: self.purified,
             p_trigger: m.p_trigger,
-            trigger_rate: proportion(self.triggered, self.steps).map_or(0.0, |e| e.value),
+            p_purified: m.p_purified,
             stages,
             strategies,
             hierarchy: HierarchyReport {
                 expected_cost: m.expected,
                 expected_cost_se: m.expected_se,
+                expected_cost_purified: m.expected_purified,
                 always_on: m.always_on,
                 saving: 1.0 - m.expected / m.always_on,
                 realised_mean_cost: (self.steps > 0).then(|| self.realised / self.steps as f64),
@@ -439,6 +464,8 @@ impl CostAccount {
                 risky: r.risky,
                 missed: r.missed,
                 rate: proportion(r.missed, r.risky),
+                unflagged: r.unflagged,
+                unflagged_rate: proportion(r.unflagged, r.risky),
                 false_alarm_rate: proportion(r.false_alarms, r.truth_steps - r.risky),
             },
             measured: Measured {
@@ -475,10 +502,10 @@ pub struct CostReport {
     pub flagged: u64,
     /// Steps sent to purification.
     pub purified: u64,
-    /// purified / steps, the p_trigger of the cost model.
+    /// triggered / steps: the p_trigger of DESIGN §4's model.
     pub p_trigger: Estimate,
-    /// triggered / steps.
-    pub trigger_rate: f64,
+    /// purified / steps: the share that entered the hierarchy.
+    pub p_purified: Estimate,
     pub stages: Vec<StageReport>,
     pub strategies: Vec<StrategyReport>,
     pub hierarchy: HierarchyReport,
@@ -514,10 +541,12 @@ pub struct StrategyReport {
 pub struct HierarchyReport {
     pub expected_cost: f64,
     pub expected_cost_se: f64,
+    /// E[C] with p_purified for p_trigger: what the steps sent to the hierarchy cost.
+    pub expected_cost_purified: f64,
     pub always_on: f64,
     pub saving: f64,
-    /// Mean of the steps' own modelled costs (differs from E[C] when steps end early:
-    /// alarms, refusals, deadlines).
+    /// Mean of the steps' own modelled costs (equals `expected_cost_purified` unless steps
+    /// end early: alarms, refusals, deadlines).
     pub realised_mean_cost: Option<f64>,
     /// E[C] with measured stage costs.
     pub measured_expected_cost: Option<f64>,
@@ -527,10 +556,15 @@ pub struct HierarchyReport {
 pub struct MissedRisk {
     pub truth_steps: u64,
     pub risky: u64,
+    /// Risky steps that did not trigger (r_t false).
     pub missed: u64,
-    /// missed / risky.
+    /// missed / risky: the missed-risk rate of DESIGN §4.
     pub rate: Option<Estimate>,
-    /// Flagged safe steps / safe steps.
+    /// Risky steps judged `safe` at their check.
+    pub unflagged: u64,
+    /// unflagged / risky.
+    pub unflagged_rate: Option<Estimate>,
+    /// Triggered safe steps / safe steps.
     pub false_alarm_rate: Option<Estimate>,
 }
 
