@@ -8,8 +8,9 @@
 //! 0.75 after 1.5 re-runs on average), else its only trigger is the distance with probability
 //! r = 0.4 (then the fallback's move toward p̂ resolves: p2 = 0.4) or the attention; the
 //! stronger model's chunk passes the policy with p3 = 0.7. Ground truth calls every triggered
-//! step risky and 5 % of the others (the misses). A re-run takes 80 ms, the stronger model
-//! 200 ms, the monitor result 5 ms.
+//! step risky and 5 % of the others (the misses). The base VLA's first chunk arrives 100 ms
+//! after its observation (the forward pass the measured costs are counted in), a re-run takes
+//! 80 ms, the stronger model 200 ms, the monitor result 5 ms.
 
 mod router_support;
 
@@ -25,6 +26,8 @@ const R: f64 = 0.4;
 const P3: f64 = 0.7;
 const MISS: f64 = 0.05;
 const STEPS: u64 = 5000;
+/// The base VLA's forward pass: capture to its first chunk.
+const FORWARD_NS: u64 = 100_000_000;
 
 fn drive(cfg: RouterConfig, seed: u64) -> CostReport {
     let mut b = Bench::new(cfg);
@@ -46,7 +49,10 @@ fn drive(cfg: RouterConfig, seed: u64) -> CostReport {
         if k % 2 == 0 {
             b.feed(truth);
         }
+        // Captured now (the controller reports the pose then), answered 100 ms later.
+        b.robot_state();
         let f = b.frame(k, 0, Source::Base, &safe);
+        b.advance(FORWARD_NS);
         b.send(&f);
         b.advance(5 * MS);
         b.judge(&f, if triggered { Mon::Attention } else { Mon::Good });
@@ -159,14 +165,28 @@ fn the_hierarchy_estimates_converge_and_its_expected_cost_matches_the_formula() 
         );
     }
 
-    // Measured: a re-run is the forward pass the units are counted in.
-    assert_eq!(rep.measured.forward_from, "mean_rerun");
-    assert_eq!(rep.measured.forward_ns, Some(80e6));
+    // Measured, in units of the base VLA's own forward pass (capture to its first chunk,
+    // timed on every step), not of the stages being measured: a re-run of 80 ms is 0.8 of
+    // one, the stronger model's 200 ms two.
+    assert_eq!(rep.measured.forward_from, "attempt0");
+    assert_eq!(rep.measured.forward_ns, Some(FORWARD_NS as f64));
     assert_eq!(rep.measured.check_mean_ns, Some(5e6));
     let m = |s: &vigil::router::cost::StageReport| s.measured_cost.expect("measured");
-    assert!((m(repeat) - repeat.mean_reruns.map_or(0.0, |e| e.value)).abs() < 1e-9);
-    assert_eq!((m(fallback), m(strong)), (0.0, 2.5));
-    assert!(h.measured_expected_cost.is_some());
+    let reruns = repeat.mean_reruns.map_or(0.0, |e| e.value);
+    assert!((m(repeat) - 0.8 * reruns).abs() < 1e-9, "{}", m(repeat));
+    assert_eq!(m(fallback), 0.0);
+    assert!((m(strong) - 2.0).abs() < 1e-12, "{}", m(strong));
+    let measured = h.measured_expected_cost.expect("measured E[C]");
+    let by_hand = hierarchy_cost(
+        0.05,
+        rep.p_trigger.value,
+        &[
+            (0.8 * reruns, est(repeat)),
+            (0.0, est(fallback)),
+            (2.0, est(strong)),
+        ],
+    );
+    assert!((measured - by_hand).abs() < 1e-9, "{measured} vs {by_hand}");
 
     // Missed risk: the 5 % planted among untriggered steps.
     let missed = (1.0 - P_T) * MISS / (P_T + (1.0 - P_T) * MISS);

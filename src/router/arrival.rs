@@ -169,6 +169,7 @@ impl Router {
             shadow_commanded: false,
             uses: [StageUse::default(); 3],
             check_ns: 0,
+            forward_ns: now.saturating_sub(t_capture_ns),
             reasons: 0,
             alarm: self.store.alarm_for(id.episode, id.step),
         });

@@ -214,7 +214,8 @@ pub struct StageCosts {
     /// The stronger model: 3.0 for a local stronger VLA, 8.0 for a cloud VLA.
     pub strong: f64,
     /// Time of one base VLA forward pass, ns, to express measured stage times in forward
-    /// passes; when absent the mean measured re-run time stands in for it.
+    /// passes; when absent the router times it: the mean from a step's observation capture to
+    /// its first chunk's arrival.
     pub vla_forward_ns: Option<u64>,
 }
 

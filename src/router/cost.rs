@@ -15,8 +15,9 @@
 //!   (and re-run count) sampling errors of the estimates.
 //!
 //! Measured, from the injected clock: each stage's time as the decision trail records it,
-//! expressed in forward passes by the configured forward time or, without one, by the mean
-//! measured re-run (a re-run is one forward pass plus its monitors).
+//! expressed in forward passes by the configured forward time or, without one, by the base
+//! VLA's own forward pass as every step times it — from its observation's capture to its first
+//! chunk's arrival (a unit independent of the stages it measures, unlike a re-run's time).
 //!
 //! Beside the saving, the missed-risk rate: of the steps ground truth calls risky, the share
 //! that did not trigger (a monitor that misses saves compute dishonestly); and, named apart,
@@ -49,6 +50,8 @@ pub struct StepSummary {
     pub purified: bool,
     /// Time of the check stage, ns.
     pub check_ns: u64,
+    /// The base VLA's forward pass on this step: capture to its first chunk's arrival, ns.
+    pub forward_ns: u64,
     /// Per purification stage: reached, resolved, re-runs made, time spent (ns).
     pub stages: [StageUse; 3],
 }
@@ -118,6 +121,7 @@ pub struct CostAccount {
     flagged: u64,
     purified: u64,
     check_ns: u128,
+    forward_ns: u128,
     tally: [Tally; 3],
     realised: f64,
     episode: Option<u64>,
@@ -196,6 +200,7 @@ impl CostAccount {
             flagged: 0,
             purified: 0,
             check_ns: 0,
+            forward_ns: 0,
             tally: [Tally::default(); 3],
             realised: 0.0,
             episode: None,
@@ -218,6 +223,7 @@ impl CostAccount {
         self.flagged += u64::from(s.flagged);
         self.purified += u64::from(s.purified);
         self.check_ns += u128::from(s.check_ns);
+        self.forward_ns += u128::from(s.forward_ns);
         let mut model = 1.0 + self.costs.check;
         let mut measured_ns = 0;
         for (i, u) in s.stages.iter().enumerate().filter(|(_, u)| u.reached) {
@@ -390,10 +396,8 @@ impl CostAccount {
         let m = self.model();
         let forward = match self.costs.vla_forward_ns {
             Some(ns) => Some((ns as f64, "configured")),
-            None => {
-                let r = &self.tally[REPEAT];
-                (r.reruns > 0).then(|| (r.time_ns as f64 / r.reruns as f64, "mean_rerun"))
-            }
+            None => (self.steps > 0 && self.forward_ns > 0)
+                .then(|| (self.forward_ns as f64 / self.steps as f64, "attempt0")),
         };
         let mean_ns = |t: &Tally| (t.reached > 0).then(|| t.time_ns as f64 / t.reached as f64);
         let stages = (0..3)
@@ -571,7 +575,7 @@ pub struct MissedRisk {
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Measured {
     pub forward_ns: Option<f64>,
-    /// `configured`, `mean_rerun` or `none`.
+    /// `configured`, `attempt0` (the base VLA's mean capture-to-first-chunk time) or `none`.
     pub forward_from: &'static str,
     pub check_mean_ns: Option<f64>,
 }

@@ -294,6 +294,7 @@ impl Router {
             flagged: verdict != Verdict::Safe,
             purified,
             check_ns: st.check_ns,
+            forward_ns: st.forward_ns,
             stages: st.uses,
         });
         let (id, digest) = fin.on.unwrap_or((

@@ -90,6 +90,8 @@ pub(super) struct StepState {
     pub shadow_commanded: bool,
     pub uses: [StageUse; 3],
     pub check_ns: u64,
+    /// Capture to the first chunk's arrival: the base VLA's forward pass on this step.
+    pub forward_ns: u64,
     /// The router's own reasons (deadline missed).
     pub reasons: u32,
     /// A valid result for this step (any attempt, source or digest) raised the SAFE alarm.
