@@ -546,7 +546,7 @@ fn operator_stop_and_a_dead_sidecar_latch() {
 
 #[test]
 fn joint_space_chunks_are_never_approved_and_get_no_invented_hold() {
-    let mut b = Bench::new(cfg());
+    let mut b = Bench::new(no_repeat());
     let mut c = context(1, Source::Base);
     c.decoding.action_space = ActionSpace::Joint.into();
     b.feed(vigil::router::Input::Context {
@@ -557,9 +557,9 @@ fn joint_space_chunks_are_never_approved_and_get_no_invented_hold() {
     f.header.action_space = ActionSpace::Joint.into();
     b.send(&f);
     b.judge(&f, Mon::Good);
-    // Through the repeat and the stronger model's deadlines to the latched stop.
-    b.advance(150 * MS);
-    b.advance(300 * MS);
+    // Through the stronger model's deadline to the latched stop; the controller reports
+    // all along, so only the joint space keeps the router from a hold.
+    b.advance_reporting(300 * MS);
     let ev = b.take();
     assert!(
         commands(&ev).is_empty(),

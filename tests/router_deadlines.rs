@@ -14,7 +14,8 @@ fn moving() -> Vec<[f32; DIM]> {
 
 #[test]
 fn every_stage_deadline_expires_into_the_next_stage_and_finally_a_latched_stop() {
-    let mut b = Bench::new(RouterConfig::default());
+    // A step budget long enough for every stage's own deadline to fire.
+    let mut b = Bench::new(short_step(1_000 * MS));
     let f = b.frame(0, 0, Source::Base, &moving());
     b.send(&f);
     assert_eq!(b.router.next_deadline_ns(), Some(b.now() + 20 * MS));
@@ -27,6 +28,13 @@ fn every_stage_deadline_expires_into_the_next_stage_and_finally_a_latched_stop()
     let r = reruns(&b.take());
     assert_eq!(r.len(), 1, "check timed out: a re-run");
     // The controller keeps reporting, so the fallback can run (and hold).
+    b.advance_reporting(150 * MS);
+    let r = reruns(&b.take());
+    assert_eq!(
+        r.iter().map(|r| r.common.attempt).collect::<Vec<_>>(),
+        [2],
+        "a lost re-run is asked for again"
+    );
     b.advance_reporting(150 * MS);
     let r = reruns(&b.take());
     assert_eq!(
@@ -47,7 +55,7 @@ fn every_stage_deadline_expires_into_the_next_stage_and_finally_a_latched_stop()
         ]
     );
     let elapsed: Vec<u64> = d.trail.as_slice().iter().map(|s| s.elapsed_ns).collect();
-    assert_eq!(elapsed, [20 * MS, 150 * MS, 0, 300 * MS, 0]);
+    assert_eq!(elapsed, [20 * MS, 300 * MS, 0, 300 * MS, 0]);
     assert_ne!(d.reasons & Reason::DEADLINE_MISSED, 0);
     assert_ne!(d.reasons & Reason::MISSING_INPUT, 0);
     assert_eq!((d.decision, d.latched), (Decision::Refuse, true));
@@ -55,7 +63,7 @@ fn every_stage_deadline_expires_into_the_next_stage_and_finally_a_latched_stop()
         alerts(&ev),
         [AlertKind::LatchedStop(LatchCause::Escalation)]
     );
-    assert_eq!(b.router.counters().stage_timeouts, 3);
+    assert_eq!(b.router.counters().stage_timeouts, 4);
 }
 
 #[test]
@@ -295,4 +303,36 @@ fn the_decision_carries_the_running_cost_account() {
         d[1].cost.expected
     );
     assert!((d[1].cost.saving - (1.0 - 1.55 / 2.0)).abs() < 1e-12);
+}
+
+#[test]
+fn a_lost_rerun_is_asked_for_again_while_reruns_and_the_step_budget_remain() {
+    let mut b = Bench::new(RouterConfig::default());
+    b.attempt(0, 0, Source::Base, &moving(), Mon::Attention);
+    assert_eq!(reruns(&b.take()).len(), 1);
+    // Attempt 1 never comes.
+    b.advance_reporting(150 * MS);
+    let r = reruns(&b.take());
+    assert_eq!(
+        r.iter()
+            .map(|r| (r.common.source, r.common.attempt))
+            .collect::<Vec<_>>(),
+        [(Source::Base.into(), 2)],
+        "the second re-run, not the next stage"
+    );
+    b.attempt(0, 2, Source::Base, &moving(), Mon::Good);
+    let d = only_decision(&b.take());
+    assert_eq!((d.decision, d.attempt), (Decision::Repeat, 2));
+    assert_eq!(
+        trail(&d),
+        [
+            (Stage::Check, StageOutcome::Escalated),
+            (Stage::Repeat, StageOutcome::Resolved)
+        ]
+    );
+    assert_eq!(
+        d.cost.model,
+        1.0 + 0.05 + 2.0,
+        "both re-runs were asked for"
+    );
 }

@@ -317,23 +317,25 @@ impl Router {
                 lift: usable.lift,
             });
         }
-        self.after_failed(now, timed_out, sink);
+        let outcome = if timed_out {
+            StageOutcome::TimedOut
+        } else {
+            StageOutcome::Escalated
+        };
+        self.after_failed(now, outcome, sink);
     }
 
-    /// The attempt did not resolve its stage: re-run again, or move on.
-    fn after_failed(&mut self, now: u64, timed_out: bool, sink: &mut dyn Sink) {
+    /// The attempt did not resolve its stage (or never came): in the repeat stage another
+    /// re-run while re-runs remain — the step's own deadline, checked first on every input,
+    /// bounds them — else the next stage, the current one ending with `outcome`.
+    fn after_failed(&mut self, now: u64, outcome: StageOutcome, sink: &mut dyn Sink) {
         let Some(st) = self.step.as_ref() else {
             return;
         };
-        if st.stage == Stage::Repeat && !timed_out && st.reruns < self.cfg.hierarchy.repeat_max {
+        if st.stage == Stage::Repeat && st.reruns < self.cfg.hierarchy.repeat_max {
             let next = st.reruns + 1;
             self.send_rerun(now, Source::Base, next, sink);
         } else {
-            let outcome = if timed_out {
-                StageOutcome::TimedOut
-            } else {
-                StageOutcome::Escalated
-            };
             self.escalate(now, outcome, sink);
         }
     }
@@ -482,8 +484,9 @@ impl Router {
                 self.evaluate(now, Reason::DEADLINE_MISSED, true, sink);
             }
             _ => {
+                // Nothing arrived: a lost re-run is asked for again like a failed one.
                 st.pending = None;
-                self.escalate(now, StageOutcome::TimedOut, sink);
+                self.after_failed(now, StageOutcome::TimedOut, sink);
             }
         }
     }
