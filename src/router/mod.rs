@@ -41,6 +41,7 @@ pub mod config;
 pub mod cost;
 mod ending;
 pub mod episodes;
+mod fallback;
 mod machine;
 pub mod purify;
 pub mod record;

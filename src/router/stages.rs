@@ -16,7 +16,7 @@ use ipc_schemas::{
 use super::check::{CheckReport, PolicyChecker};
 use super::cost::{StageUse, FALLBACK, REPEAT, STRONG};
 use super::machine::Router;
-use super::purify::{is_hold, move_toward, repair, Repairs, Scene, Shape};
+use super::purify::{repair, Repairs, Scene, Shape};
 use super::record::{LatchCause, Trail};
 use super::store::{Identity, Store};
 use super::transitions::Start;
@@ -257,11 +257,10 @@ impl Router {
         (judge(&evidence, &self.cfg.monitors), decoded, usable)
     }
 
-    /// Slows the judged chunk in `bufs.work` down to the limits (a copy of the original goes
-    /// to `bufs.last`); the `Purified` bits on success.
+    /// Slows the judged chunk in `bufs.work` down to the limits (the original stays in
+    /// `bufs.last`); the `Purified` bits on success.
     pub(super) fn repair_speed(&mut self, meta: &ChunkMeta) -> Option<u32> {
         let len = meta.shape.len();
-        self.bufs.last[..len].copy_from_slice(&self.bufs.work[..len]);
         let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
         let robot = self.store.robot_at(meta.t_capture_ns, tolerance)?;
         let scene = scene_for(&self.store, &self.checker, meta, robot.start).ok()?;
@@ -288,10 +287,23 @@ impl Router {
             st.first = Some(j);
             st.check_ns = now.saturating_sub(st.started_ns);
         }
+        let meta = p.chunk.filter(|_| decoded);
+        if let Some(m) = meta {
+            // Keep the judged chunk: the fallback starts from it, whatever this stage does
+            // to `work`.
+            let len = m.shape.len();
+            self.bufs.last[..len].copy_from_slice(&self.bufs.work[..len]);
+            st.last = Some(Judged {
+                meta: m,
+                judgement: j,
+                p_hat: usable.p_hat,
+                monitored: usable.monitored,
+                lift: usable.lift,
+            });
+        }
         if st.shadow {
             return self.finish_shadow(now, j, p.chunk, sink);
         }
-        let meta = p.chunk.filter(|_| decoded);
         match (j.response(), meta) {
             (Response::Approve, Some(m)) => {
                 return self.approve(now, m, m.id.source, m.digest, 0, sink)
@@ -303,19 +315,7 @@ impl Router {
             }
             (Response::Alarm, _) => return self.latch(now, LatchCause::SafeAlarm, sink),
             (Response::Refuse, _) => return self.latch(now, LatchCause::Violation, sink),
-            (Response::Escalate, Some(_)) => {
-                std::mem::swap(&mut self.bufs.work, &mut self.bufs.last);
-            }
             _ => {}
-        }
-        if let (Some(st), Some(m)) = (self.step.as_mut(), meta) {
-            st.last = Some(Judged {
-                meta: m,
-                judgement: j,
-                p_hat: usable.p_hat,
-                monitored: usable.monitored,
-                lift: usable.lift,
-            });
         }
         let outcome = if timed_out {
             StageOutcome::TimedOut
@@ -356,7 +356,7 @@ impl Router {
         .unwrap_or(Stage::Refuse)
     }
 
-    fn escalate(&mut self, now: u64, outcome: StageOutcome, sink: &mut dyn Sink) {
+    pub(super) fn escalate(&mut self, now: u64, outcome: StageOutcome, sink: &mut dyn Sink) {
         let Some(from) = self.step.as_ref().map(|s| s.stage) else {
             return;
         };
@@ -425,53 +425,6 @@ impl Router {
         };
         self.counters.reruns += 1;
         sink.rerun(&header);
-    }
-
-    /// The control fallback: resolved only by a proposal that passes the policy and is not a
-    /// hold.
-    fn run_fallback(&mut self, now: u64, sink: &mut dyn Sink) {
-        let last = self.step.as_ref().and_then(|s| s.last);
-        let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
-        let robot = self.store.current_robot(now, tolerance);
-        let (Some(last), Some(robot), None) = (last, robot, self.sidecar_dead_since) else {
-            return self.escalate(now, StageOutcome::Failed, sink);
-        };
-        let meta = last.meta;
-        let Ok(scene) = scene_for(&self.store, &self.checker, &meta, robot.start) else {
-            return self.escalate(now, StageOutcome::Failed, sink);
-        };
-        let (shape, len) = (meta.shape, meta.shape.len());
-        let (work, trans) = (&mut self.bufs.work[..len], &mut self.bufs.trans);
-        let j = last.judgement;
-        // A repair addresses a violation only; any other fault (no or mismatched result, a
-        // missed deadline, low attention, missing input) is left for a later stage.
-        let proposal = if last.monitored && j.violation_only() {
-            work.copy_from_slice(&self.bufs.last[..len]);
-            repair(work, shape, &scene, trans, Repairs::All)
-                .ok()
-                .map(|bits| (bits, meta.digest))
-        } else if let (true, true, Some(target)) = (
-            last.monitored
-                && last
-                    .lift
-                    .is_some_and(|l| l >= self.cfg.purify.fallback_min_lift),
-            j.distance_only(),
-            last.p_hat,
-        ) {
-            let limit = self.checker.linear_limit(scene.start.position, target);
-            let speed =
-                self.cfg.purify.fallback_speed_m_s.min(limit) * self.cfg.purify.speed_margin;
-            move_toward(work, shape, &scene, target, speed * scene.dt_s);
-            let passes = scene.check(work, shape, trans).is_ok_and(|r| r.passes());
-            passes.then_some((ipc_schemas::Purified::SUPPRESSED, 0))
-        } else {
-            None
-        };
-        let resolved = proposal.filter(|_| !is_hold(work, shape, &scene, trans));
-        match resolved {
-            Some((bits, digest)) => self.approve(now, meta, Source::None, digest, bits, sink),
-            None => self.escalate(now, StageOutcome::Escalated, sink),
-        }
     }
 
     pub(super) fn stage_out_of_time(&mut self, now: u64, sink: &mut dyn Sink) {
