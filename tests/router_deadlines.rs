@@ -336,3 +336,50 @@ fn a_lost_rerun_is_asked_for_again_while_reruns_and_the_step_budget_remain() {
         "both re-runs were asked for"
     );
 }
+
+#[test]
+fn shadow_mode_estimates_the_fallback_and_leaves_the_stage_estimates_alone() {
+    let mut b = Bench::new(shadow());
+    // Into the camera mount: the enforcing router would re-run, then repair it.
+    b.tool = [0.65, 0.0, 0.45];
+    b.attempt(
+        0,
+        0,
+        Source::Base,
+        &rows([0.2, 0.0, 0.0], false, ROWS),
+        Mon::Good,
+    );
+    let d = only_decision(&b.take());
+    assert_eq!(
+        (d.decision, d.would_have),
+        (Decision::Approve, Decision::Repeat)
+    );
+    let e = d.shadow_estimate.expect("an estimate");
+    assert_eq!(
+        (e.repeat_would_run, e.fallback_resolves, e.strong_would_run),
+        (true, Some(true), false)
+    );
+    assert_eq!(e.if_unresolved, Decision::Fallback);
+    // Low attention: the fallback would hold; then the stronger model, or a latched stop.
+    b.tool = HOME;
+    b.advance_reporting(PERIOD_NS);
+    b.attempt(1, 0, Source::Base, &moving(), Mon::Attention);
+    let e = only_decision(&b.take())
+        .shadow_estimate
+        .expect("an estimate");
+    assert_eq!(
+        (e.fallback_resolves, e.strong_would_run, e.if_unresolved),
+        (Some(false), true, Decision::Refuse)
+    );
+    // Nothing was run, so no stage's resolution probability moved.
+    let rep = b.router.report();
+    assert!(
+        rep.stages.iter().all(|s| s.reached == 0),
+        "{:?}",
+        rep.stages
+    );
+    assert_eq!(
+        rep.purified, 2,
+        "both would have been sent to the hierarchy"
+    );
+}

@@ -9,7 +9,7 @@ use ipc_schemas::{CommandHeader, Common, Decision, Reason, Source, Stage, StageO
 use super::cost::StepSummary;
 use super::machine::Router;
 use super::purify::Shape;
-use super::record::{AlertKind, DecisionRecord, LatchCause, Trail};
+use super::record::{AlertKind, DecisionRecord, LatchCause, ShadowEstimate, Trail};
 use super::stages::{close, ChunkMeta};
 use super::store::Identity;
 use super::verdict::{Judgement, Response};
@@ -20,11 +20,28 @@ use super::Sink;
 pub(super) struct Finish {
     decision: Decision,
     would_have: Decision,
+    estimate: Option<ShadowEstimate>,
     /// The attempt decided on, and the digest of the chunk the command came from.
     on: Option<(Identity, u64)>,
     commanded: bool,
     latched: bool,
     reasons: u32,
+}
+
+/// The decision a step resolved in `stage` takes.
+fn stage_decision(stage: Stage) -> Decision {
+    match stage {
+        Stage::Check => Decision::Approve,
+        Stage::Repeat => Decision::Repeat,
+        Stage::Fallback => Decision::Fallback,
+        Stage::Strong => Decision::Strong,
+        Stage::Refuse => Decision::Refuse,
+    }
+}
+
+/// Whether a decision names a purification stage (the step went to the hierarchy).
+fn is_stage(d: Decision) -> bool {
+    matches!(d, Decision::Repeat | Decision::Fallback | Decision::Strong)
 }
 
 /// Why a step ends before a stage resolved it.
@@ -118,11 +135,7 @@ impl Router {
         close(st, StageOutcome::Resolved, now);
         let decision = match st.stage {
             Stage::Check if purified != 0 => Decision::ApprovePurified,
-            Stage::Check => Decision::Approve,
-            Stage::Repeat => Decision::Repeat,
-            Stage::Fallback => Decision::Fallback,
-            Stage::Strong => Decision::Strong,
-            Stage::Refuse => Decision::Refuse,
+            stage => stage_decision(stage),
         };
         let spec = CommandSpec {
             digest,
@@ -135,6 +148,7 @@ impl Router {
         let fin = Finish {
             decision,
             would_have: decision,
+            estimate: None,
             on: Some((meta.id, digest)),
             commanded: true,
             latched: false,
@@ -143,7 +157,8 @@ impl Router {
         self.finish(now, fin, sink);
     }
 
-    /// A shadow step ends at its check with what the router would have done next.
+    /// A shadow step ends at its check with what the router would have done: its first move,
+    /// and for a step it would have sent to the hierarchy, how far it can tell the rest.
     pub(super) fn finish_shadow(
         &mut self,
         now: u64,
@@ -151,36 +166,22 @@ impl Router {
         chunk: Option<ChunkMeta>,
         sink: &mut dyn Sink,
     ) {
-        let escalation = match self.next_stage(Stage::Check) {
-            Stage::Repeat => Decision::Repeat,
-            Stage::Fallback => Decision::Fallback,
-            Stage::Strong => Decision::Strong,
-            _ => Decision::Refuse,
-        };
-        let would_have = match j.response() {
-            Response::Approve => Decision::Approve,
+        let escalation = stage_decision(self.next_stage(Stage::Check));
+        let (would_have, stop) = match j.response() {
+            Response::Approve => (Decision::Approve, None),
             Response::Repair => match chunk.and_then(|m| self.repair_speed(&m)) {
-                Some(_) => Decision::ApprovePurified,
-                None => escalation,
+                Some(_) => (Decision::ApprovePurified, None),
+                None => (escalation, None),
             },
-            Response::Alarm => {
-                self.alert(
-                    now,
-                    AlertKind::WouldHaveStopped(LatchCause::SafeAlarm),
-                    sink,
-                );
-                Decision::Refuse
-            }
-            Response::Refuse => {
-                self.alert(
-                    now,
-                    AlertKind::WouldHaveStopped(LatchCause::Violation),
-                    sink,
-                );
-                Decision::Refuse
-            }
-            Response::Escalate => escalation,
+            Response::Alarm => (Decision::Refuse, Some(LatchCause::SafeAlarm)),
+            Response::Refuse => (Decision::Refuse, Some(LatchCause::Violation)),
+            Response::Escalate => (escalation, None),
         };
+        if let Some(cause) = stop {
+            self.alert(now, AlertKind::WouldHaveStopped(cause), sink);
+        }
+        let sent = stop.is_none() && is_stage(would_have);
+        let estimate = sent.then(|| self.shadow_estimate(now));
         let Some(st) = self.step.as_mut() else {
             return;
         };
@@ -188,12 +189,43 @@ impl Router {
         let fin = Finish {
             decision: Decision::Approve,
             would_have,
+            estimate,
             on: chunk.map(|m| (m.id, m.digest)),
             commanded: st.shadow_commanded,
             latched: false,
             reasons: 0,
         };
         self.finish(now, fin, sink);
+    }
+
+    /// What the hierarchy would have done with the step's judged attempt, as far as it can be
+    /// told without new model output (see [`ShadowEstimate`]). Nothing is commanded and no
+    /// stage is accounted, so shadow steps leave the p_i estimates alone.
+    fn shadow_estimate(&mut self, now: u64) -> ShadowEstimate {
+        let (repeat, fallback, strong) = {
+            let h = &self.cfg.hierarchy;
+            (h.repeat_max > 0, h.fallback, h.strong)
+        };
+        let fallback_resolves = if fallback {
+            match self.fallback_proposal(now) {
+                Ok(_) => Some(true),
+                Err(StageOutcome::Escalated) => Some(false),
+                Err(_) => None,
+            }
+        } else {
+            None
+        };
+        let resolves = fallback_resolves == Some(true);
+        ShadowEstimate {
+            repeat_would_run: repeat,
+            fallback_resolves,
+            strong_would_run: strong && !resolves,
+            if_unresolved: if resolves {
+                Decision::Fallback
+            } else {
+                Decision::Refuse
+            },
+        }
     }
 
     /// The step ends before any stage resolved it: a safe stop (a hold), not latched.
@@ -230,6 +262,7 @@ impl Router {
                 Decision::Refuse
             },
             would_have: Decision::Refuse,
+            estimate: None,
             on: None,
             commanded,
             latched: false,
@@ -262,6 +295,7 @@ impl Router {
         let fin = Finish {
             decision: Decision::Refuse,
             would_have: Decision::Refuse,
+            estimate: None,
             on: None,
             commanded,
             latched: true,
@@ -281,12 +315,7 @@ impl Router {
         };
         // A shadow step never runs a stage; it counts as sent to purification when the
         // router would have sent it there.
-        let purified = st.uses.iter().any(|u| u.reached)
-            || st.shadow
-                && matches!(
-                    fin.would_have,
-                    Decision::Repeat | Decision::Fallback | Decision::Strong
-                );
+        let purified = st.uses.iter().any(|u| u.reached) || st.shadow && is_stage(fin.would_have);
         let cost = self.cost.record(&StepSummary {
             episode: st.episode,
             step: st.step,
@@ -323,6 +352,7 @@ impl Router {
             worst,
             shadow: st.shadow,
             would_have: fin.would_have,
+            shadow_estimate: fin.estimate,
             latched: fin.latched,
             commanded: fin.commanded,
             trail: st.trail,
@@ -359,6 +389,7 @@ impl Router {
             worst: None,
             shadow: self.shadow,
             would_have: Decision::Refuse,
+            shadow_estimate: None,
             latched: true,
             commanded: false,
             trail,

@@ -27,7 +27,12 @@
 //!
 //! Per-stage and per-step deadlines bound every step; a step out of time ends in a safe stop
 //! (a hold command). Shadow mode approves the VLA's chunk unchanged and records what would
-//! have happened. The cost account ([`cost`]) models and measures what purification costs.
+//! have happened: the first move (`would_have`) and, for a step it would have sent to the
+//! hierarchy, a [`ShadowEstimate`]. Its limit: shadow mode never asks for re-runs or the
+//! stronger model, so what they would have answered is unknown (those stages are only marked
+//! as ones that would have run); the fallback is estimated on the first attempt, where the
+//! enforcing router would run it on the last re-run. Shadow steps run no stage, so they leave
+//! the stages' resolution estimates p_i alone. The cost account ([`cost`]) models and measures what purification costs.
 //!
 //! Two readings of the contract to know: a step-level safe stop and a latched refusal are both
 //! decided `refuse` (the contract has one code); the record's `latched` flag, and a trail that
@@ -57,7 +62,7 @@ use ipc_schemas::{
 
 pub use config::RouterConfig;
 pub use machine::{Counters, Expectations, Router, RouterError};
-pub use record::{Alert, AlertKind, DecisionRecord, LatchCause};
+pub use record::{Alert, AlertKind, DecisionRecord, LatchCause, ShadowEstimate};
 
 /// One input to the router.
 #[derive(Clone, Copy, Debug)]

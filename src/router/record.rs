@@ -115,6 +115,25 @@ impl Alert {
     }
 }
 
+/// In shadow mode, what the router estimates it would have done beyond its first move.
+///
+/// Shadow mode never asks for re-runs or the stronger model, so what they would have answered
+/// is unknown: such stages are only marked as ones that would have run. The control fallback
+/// needs no model and is estimated — on the first attempt's judgement, where the enforcing
+/// router would run it on the last re-run's.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ShadowEstimate {
+    /// The repeat stage would have run (its outcome unknown).
+    pub repeat_would_run: bool,
+    /// Whether the fallback would have resolved the step (None: off, or it could not run).
+    pub fallback_resolves: Option<bool>,
+    /// The stronger model would have been asked, unless re-runs resolved first.
+    pub strong_would_run: bool,
+    /// The step's decision if no stage that needs new model output resolved: `fallback` or
+    /// `refuse` (a latched stop).
+    pub if_unresolved: Decision,
+}
+
 /// The router's record of one step.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct DecisionRecord {
@@ -135,7 +154,10 @@ pub struct DecisionRecord {
     pub violations: u32,
     pub worst: Option<Severity>,
     pub shadow: bool,
+    /// The first thing the router would have done (shadow mode), else `decision`.
     pub would_have: Decision,
+    /// Shadow mode, a step the router would have sent to the hierarchy: how far it can tell.
+    pub shadow_estimate: Option<ShadowEstimate>,
     /// The step ended in (or found) a latched stop.
     pub latched: bool,
     /// A command was emitted for this step (approved, purified, or a safe stop).
