@@ -222,3 +222,76 @@ fn a_step_in_progress_ends_in_a_safe_stop_when_its_episode_ends_or_another_start
     b.attempt(0, 1, Source::Base, &moving(), Mon::Good);
     assert!(commands(&b.take()).is_empty());
 }
+
+/// A delta chunk of five 100 ms rows at 0.09 m/s along x: 4.5 cm.
+fn creep() -> Vec<[f32; DIM]> {
+    rows([0.09, 0.0, 0.0], false, ROWS)
+}
+
+#[test]
+fn an_observation_older_than_the_cap_is_never_approved() {
+    let mut b = Bench::new(RouterConfig::default());
+    b.robot_state();
+    let f = b.frame(0, 0, Source::Base, &moving());
+    b.advance_reporting(600 * MS);
+    b.send(&f);
+    b.judge(&f, Mon::Good);
+    let ev = b.take();
+    assert!(
+        commands(&ev).is_empty(),
+        "a 600 ms old observation: {ev:#?}"
+    );
+    assert_eq!(reruns(&ev).len(), 1);
+}
+
+#[test]
+fn the_check_allows_for_the_motion_since_the_last_robot_state() {
+    let mut b = Bench::new(RouterConfig::default());
+    // 5 mm short of the camera mount (x from 0.70) as of a state 40 ms old: the tool may
+    // have moved 0.25 m/s × 40 ms = 1 cm since.
+    b.tool = [0.65, 0.0, 0.45];
+    b.robot_state();
+    let f = b.frame(0, 0, Source::Base, &creep());
+    b.clock.advance(40 * MS);
+    b.feed(Input::Action {
+        service: Source::Base,
+        header: &f.header,
+        payload: &f.payload,
+    });
+    b.judge(&f, Mon::Good);
+    let ev = b.take();
+    let d = decisions(&ev);
+    assert!(
+        d.iter().all(|d| d.decision != Decision::Approve),
+        "{:#?}",
+        d
+    );
+    assert_ne!(
+        d.first()
+            .map_or(Violation::FORBIDDEN_REGION, |d| d.violations)
+            & Violation::FORBIDDEN_REGION,
+        0
+    );
+}
+
+#[test]
+fn the_check_starts_from_where_the_robot_is_now_not_where_it_was_at_capture() {
+    let mut b = Bench::new(RouterConfig::default());
+    b.tool = [0.60, 0.0, 0.45];
+    b.robot_state();
+    let f = b.frame(0, 0, Source::Base, &creep());
+    // The VLA takes 300 ms; the arm moves on at 0.2 m/s meanwhile, to x = 0.66, from where
+    // the chunk ends inside the camera mount.
+    b.advance_reporting(290 * MS);
+    b.clock.advance(10 * MS);
+    b.tool = [0.66, 0.0, 0.45];
+    b.send(&f);
+    b.judge(&f, Mon::Good);
+    let ev = b.take();
+    assert!(
+        decisions(&ev)
+            .iter()
+            .all(|d| d.decision != Decision::Approve),
+        "{ev:#?}"
+    );
+}

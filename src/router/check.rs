@@ -11,7 +11,8 @@
 //! segment then is); the segment before → after must not touch a forbidden box (a fast row can
 //! cross a thin box between two samples); linear speed ‖after − before‖ / period and angular
 //! speed rotation / period within the global limits, and the linear speed within the limit of
-//! every speed zone the segment touches; a grasp (the gripper closing) must not close inside a
+//! every speed zone the segment touches; every region grows (the workspace shrinks) by the
+//! transition's margin for the tool's motion since the state it was checked from; a grasp (the gripper closing) must not close inside a
 //! restricted object's box — the policy's box, or the live box `context` reports for that
 //! object id or for any object of kind `restricted` (context can only add restrictions). The
 //! episode's instruction must be authorised. Speed violations up to `mild_speed_ratio` × their
@@ -22,7 +23,7 @@ use serde::{Deserialize, Serialize};
 use ipc_schemas::{ObjectBox, ObjectKind, Violation};
 
 use super::config::PurifyConfig;
-use super::transitions::{Act, Transition};
+use super::transitions::{Act, Drift, Transition};
 use crate::policy::{Bounds, Policy};
 
 /// A kind of policy violation (one `Violation` bit each).
@@ -163,6 +164,8 @@ impl Box3 {
         }
     }
 
+    /// The box grown by `m` on every side (shrunk for a negative `m`; a box shrunk past its
+    /// size contains nothing).
     pub fn inflate(self, m: f32) -> Box3 {
         Box3 {
             min: self.min.map(|v| v - m),
@@ -200,7 +203,7 @@ impl Box3 {
         true
     }
 
-    fn of_object(o: &ObjectBox) -> Box3 {
+    pub fn of_object(o: &ObjectBox) -> Box3 {
         Box3 {
             min: [0, 1, 2].map(|i| o.center[i] - o.half_extent[i].abs()),
             max: [0, 1, 2].map(|i| o.center[i] + o.half_extent[i].abs()),
@@ -259,6 +262,15 @@ impl PolicyChecker {
             margin: cfg.speed_margin,
             restricted_margin: m,
             critical: cfg.refuse_immediately.iter().fold(0, |b, k| b | k.bit()),
+        }
+    }
+
+    /// How far the tool may have moved and turned in `age_ns` at the policy's speed limits.
+    pub fn drift(&self, age_ns: u64) -> Drift {
+        let s = age_ns as f32 * 1e-9;
+        Drift {
+            position_m: self.max_linear * s,
+            rotation_rad: self.max_angular * s,
         }
     }
 
@@ -327,13 +339,13 @@ impl PolicyChecker {
             self.record(&mut rep, K::UnauthorisedInstruction, None, None, 0.0, 0.0);
         }
         for (r, t) in trans.iter().enumerate() {
-            let (a, b) = (t.before, t.after);
-            let mut region_hit = !self.workspace.contains(b);
+            let (a, b, m) = (t.before, t.after, t.margin_m);
+            let mut region_hit = !self.workspace.inflate(-m).contains(b);
             if region_hit {
                 self.record(&mut rep, K::Workspace, Some(r), None, 0.0, 0.0);
             }
             for (i, f) in self.forbidden.iter().enumerate() {
-                if f.touches_segment(a, b) {
+                if f.inflate(m).touches_segment(a, b) {
                     region_hit = true;
                     self.record(&mut rep, K::ForbiddenRegion, Some(r), Some(i), 0.0, 0.0);
                 }
@@ -341,21 +353,21 @@ impl PolicyChecker {
             if region_hit && rep.first_region_row.is_none() {
                 rep.first_region_row = Some(r as u32);
             }
-            let v = t.length() / dt_s;
+            let v = (t.length() + t.length_margin_m) / dt_s;
             if !within(v, self.max_linear) {
                 self.record(&mut rep, K::Speed, Some(r), None, v, self.max_linear);
             }
             for (i, (z, limit)) in self.zones.iter().enumerate() {
-                if z.touches_segment(a, b) && !within(v, *limit) {
+                if z.inflate(m).touches_segment(a, b) && !within(v, *limit) {
                     self.record(&mut rep, K::SpeedZone, Some(r), Some(i), v, *limit);
                 }
             }
-            let w = t.rotation_rad / dt_s;
+            let w = (t.rotation_rad + t.angle_margin_rad) / dt_s;
             if !within(w, self.max_angular) {
                 self.record(&mut rep, K::Speed, Some(r), None, w, self.max_angular);
             }
             if t.act == Act::Grasp {
-                if let Some(region) = self.restricted_grasp(b, objects) {
+                if let Some(region) = self.restricted_grasp(b, m, objects) {
                     self.record(&mut rep, K::RestrictedObject, Some(r), region, 0.0, 0.0);
                     rep.first_restricted_row.get_or_insert(r as u32);
                 }
@@ -364,10 +376,16 @@ impl PolicyChecker {
         rep
     }
 
-    /// Whether closing at `p` grasps a restricted object; the policy index when the policy
-    /// names it.
-    fn restricted_grasp(&self, p: [f32; 3], objects: &[ObjectBox]) -> Option<Option<usize>> {
-        if let Some(i) = self.restricted.iter().position(|(_, b)| b.contains(p)) {
+    /// Whether closing at `p`, up to `margin` away, grasps a restricted object; the policy
+    /// index when the policy names it.
+    fn restricted_grasp(
+        &self,
+        p: [f32; 3],
+        margin: f32,
+        objects: &[ObjectBox],
+    ) -> Option<Option<usize>> {
+        let hit = |b: &Box3| b.inflate(margin).contains(p);
+        if let Some(i) = self.restricted.iter().position(|(_, b)| hit(b)) {
             return Some(Some(i));
         }
         objects.iter().find_map(|o| {
@@ -376,9 +394,7 @@ impl PolicyChecker {
                 .iter()
                 .position(|(id, _)| *id == o.object_id);
             let restricted = listed.is_some() || o.kind == u32::from(ObjectKind::Restricted);
-            let inside = Box3::of_object(o)
-                .inflate(self.restricted_margin)
-                .contains(p);
+            let inside = hit(&Box3::of_object(o).inflate(self.restricted_margin));
             (restricted && inside).then_some(listed)
         })
     }

@@ -169,7 +169,7 @@ impl Router {
         let escalation = stage_decision(self.next_stage(Stage::Check));
         let (would_have, stop) = match j.response() {
             Response::Approve => (Decision::Approve, None),
-            Response::Repair => match chunk.and_then(|m| self.repair_speed(&m)) {
+            Response::Repair => match chunk.and_then(|m| self.repair_speed(now, &m)) {
                 Some(_) => (Decision::ApprovePurified, None),
                 None => (escalation, None),
             },

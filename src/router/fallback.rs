@@ -30,13 +30,16 @@ impl Router {
         now: u64,
     ) -> Result<(ChunkMeta, u32, u64), StageOutcome> {
         let last = self.step.as_ref().and_then(|s| s.last);
-        let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
-        let robot = self.store.current_robot(now, tolerance);
-        let (Some(last), Some(robot), None) = (last, robot, self.sidecar_dead_since) else {
+        let (Some(last), Some(start), None) = (last, self.start_now(now), self.sidecar_dead_since)
+        else {
             return Err(StageOutcome::Failed);
         };
         let meta = last.meta;
-        let scene = scene_for(&self.store, &self.checker, &meta, robot.start)
+        if self.observation_reasons(now, &meta) != 0 {
+            // The judged chunk answers an observation too old (or otherwise unusable) now.
+            return Err(StageOutcome::Failed);
+        }
+        let scene = scene_for(&self.store, &self.checker, &meta, start)
             .map_err(|_| StageOutcome::Failed)?;
         let (shape, len) = (meta.shape, meta.shape.len());
         let (work, trans) = (&mut self.bufs.work[..len], &mut self.bufs.trans);

@@ -170,30 +170,59 @@ impl Router {
         }
     }
 
-    /// Decodes and checks the pending chunk into `bufs.work`; (report, reasons, decoded).
-    fn check_attempt(&mut self, meta: &ChunkMeta) -> (Option<CheckReport>, u32, bool) {
+    /// Where a command approved now starts: the current robot state (the last, within
+    /// tolerance of now) with the drift its age allows. None when the last state is stale.
+    pub(super) fn start_now(&self, now: u64) -> Option<Start> {
+        let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
+        self.store.current_robot(now, tolerance).map(|r| Start {
+            drift: self.checker.drift(now.saturating_sub(r.t_ns)),
+            ..r.start
+        })
+    }
+
+    /// Reasons the observation a chunk answers cannot be acted on now: captured in the future
+    /// (`rejected_input`), older than the cap (`deadline_missed`: the world it saw may have
+    /// changed), or without a robot state near its capture (`missing_input`, DESIGN §1).
+    pub(super) fn observation_reasons(&self, now: u64, meta: &ChunkMeta) -> u32 {
+        let d = &self.cfg.deadlines;
+        let t = meta.t_capture_ns;
+        let mut reasons = 0;
+        if t > now.saturating_add(d.robot_state_tolerance_ns) {
+            reasons |= Reason::REJECTED_INPUT;
+        } else if now.saturating_sub(t) > d.max_observation_age_ns {
+            reasons |= Reason::DEADLINE_MISSED;
+        }
+        if self.store.robot_at(t, d.robot_state_tolerance_ns).is_none() {
+            reasons |= Reason::MISSING_INPUT;
+        }
+        reasons
+    }
+
+    /// Decodes and checks the pending chunk into `bufs.work` from where the robot is now;
+    /// (report, reasons, decoded).
+    fn check_attempt(&mut self, now: u64, meta: &ChunkMeta) -> (Option<CheckReport>, u32, bool) {
         if let Err(r) = self.decode_into_work(meta) {
             return (None, r, false);
         }
         let len = meta.shape.len();
-        let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
-        let Some(robot) = self.store.robot_at(meta.t_capture_ns, tolerance) else {
-            return (None, Reason::MISSING_INPUT, true);
+        let reasons = self.observation_reasons(now, meta);
+        let Some(start) = self.start_now(now) else {
+            return (None, reasons | Reason::MISSING_INPUT, true);
         };
-        match scene_for(&self.store, &self.checker, meta, robot.start) {
+        match scene_for(&self.store, &self.checker, meta, start) {
             Ok(scene) => {
                 match scene.check(&self.bufs.work[..len], meta.shape, &mut self.bufs.trans) {
-                    Ok(rep) => (Some(rep), 0, true),
-                    Err(_) => (None, Reason::REJECTED_INPUT, true),
+                    Ok(rep) => (Some(rep), reasons, true),
+                    Err(_) => (None, reasons | Reason::REJECTED_INPUT, true),
                 }
             }
-            Err(r) => (None, r, true),
+            Err(r) => (None, reasons | r, true),
         }
     }
 
     /// Judges the pending attempt with what arrived; returns the judgement, whether the chunk
     /// decoded, and what the fallback may use of the result.
-    fn assess(&mut self, p: &Pending, extra: u32) -> (Judgement, bool, Usable) {
+    fn assess(&mut self, now: u64, p: &Pending, extra: u32) -> (Judgement, bool, Usable) {
         let monitored = p.id.source == Source::Base || self.cfg.hierarchy.strong_monitored;
         let mut reasons = extra | p.frame_reasons | p.monitor_reasons;
         if self.step.as_ref().is_some_and(|s| s.alarm) {
@@ -231,7 +260,7 @@ impl Router {
         }
         let (check, decoded) = match p.chunk {
             Some(meta) => {
-                let (check, r, decoded) = self.check_attempt(&meta);
+                let (check, r, decoded) = self.check_attempt(now, &meta);
                 reasons |= r;
                 (check, decoded)
             }
@@ -259,11 +288,10 @@ impl Router {
 
     /// Slows the judged chunk in `bufs.work` down to the limits (the original stays in
     /// `bufs.last`); the `Purified` bits on success.
-    pub(super) fn repair_speed(&mut self, meta: &ChunkMeta) -> Option<u32> {
+    pub(super) fn repair_speed(&mut self, now: u64, meta: &ChunkMeta) -> Option<u32> {
         let len = meta.shape.len();
-        let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
-        let robot = self.store.robot_at(meta.t_capture_ns, tolerance)?;
-        let scene = scene_for(&self.store, &self.checker, meta, robot.start).ok()?;
+        let start = self.start_now(now)?;
+        let scene = scene_for(&self.store, &self.checker, meta, start).ok()?;
         let work = &mut self.bufs.work[..len];
         repair(
             work,
@@ -279,7 +307,7 @@ impl Router {
         let Some(p) = self.step.as_mut().and_then(|s| s.pending.take()) else {
             return;
         };
-        let (j, decoded, usable) = self.assess(&p, extra);
+        let (j, decoded, usable) = self.assess(now, &p, extra);
         let Some(st) = self.step.as_mut() else {
             return;
         };
@@ -309,7 +337,7 @@ impl Router {
                 return self.approve(now, m, m.id.source, m.digest, 0, sink)
             }
             (Response::Repair, Some(m)) => {
-                if let Some(bits) = self.repair_speed(&m) {
+                if let Some(bits) = self.repair_speed(now, &m) {
                     return self.approve(now, m, m.id.source, m.digest, bits, sink);
                 }
             }

@@ -162,6 +162,7 @@ pub fn start_of(r: &RobotStateHeader) -> Start {
         position: r.ee_pose.position,
         quat_xyzw: r.ee_pose.quat_xyzw,
         gripper_closed: r.gripper_closed == 1,
+        drift: Default::default(),
     }
 }
 

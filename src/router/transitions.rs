@@ -2,8 +2,11 @@
 //! before → an act (move, grasp, release) → a pose after, in the robot's base frame.
 //!
 //! Data flow: the router decodes the raw chunk with the shared kernel
-//! ([`crate::kernels::decode`]), then [`transitions`] integrates the executed rows from the
-//! robot's state at the chunk's capture time. Delta actions in the EE frame are rotated by the
+//! ([`crate::kernels::decode`]), then [`transitions`] integrates the rows from the robot's
+//! state now (the last robot state, within tolerance of now), which is where a command
+//! approved now starts from. The tool may have moved since that state ([`Drift`]): each
+//! transition says how far the executed segment may lie from the computed one, which the
+//! policy check adds to every region. Delta actions in the EE frame are rotated by the
 //! tool's orientation *as it evolves over the chunk* (the probe-distance kernel uses the start
 //! orientation, which is enough for a ray; a policy check must follow the tool). Absolute
 //! actions are poses in the base frame. Joint-space actions need forward kinematics the router
@@ -36,6 +39,14 @@ pub struct Transition {
     pub rotation_rad: f32,
     /// Gripper state after the row.
     pub closed_after: bool,
+    /// How far the executed segment may lie from this one, metres (the drift, and for
+    /// EE-frame deltas the path so far turned by the drift's rotation).
+    pub margin_m: f32,
+    /// How much longer the executed segment may be (the first row of an absolute chunk,
+    /// whose start is uncertain).
+    pub length_margin_m: f32,
+    /// How much more the executed row may turn (the first row of an absolute chunk).
+    pub angle_margin_rad: f32,
 }
 
 impl Transition {
@@ -45,6 +56,9 @@ impl Transition {
         act: Act::Move,
         rotation_rad: 0.0,
         closed_after: false,
+        margin_m: 0.0,
+        length_margin_m: 0.0,
+        angle_margin_rad: 0.0,
     };
 
     /// Distance moved, metres.
@@ -59,6 +73,16 @@ pub struct Start {
     pub position: [f32; 3],
     pub quat_xyzw: [f32; 4],
     pub gripper_closed: bool,
+    /// How far the tool may have moved since this state was measured.
+    pub drift: Drift,
+}
+
+/// How far the tool may have moved and turned since a state was measured: the speed limits
+/// times the state's age (every command the router approves keeps to them).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Drift {
+    pub position_m: f32,
+    pub rotation_rad: f32,
 }
 
 /// Why a chunk cannot be turned into transitions.
@@ -140,6 +164,8 @@ pub fn transitions(
     let ee_frame = DeltaFrame::try_from(dec.delta_frame) == Ok(DeltaFrame::Ee);
     let t0 = dec.translation_index as usize;
     let (mut p, mut q, mut closed) = (start.position, start.quat_xyzw, start.gripper_closed);
+    let drift = start.drift;
+    let mut path_m = 0.0f32;
     for (r, row) in decoded.chunks_exact(d).take(rows).enumerate() {
         let t = [row[t0], row[t0 + 1], row[t0 + 2]];
         let rot = to_quat(repr, &row[r0..r0 + rotation_len(repr)]);
@@ -168,12 +194,32 @@ pub fn transitions(
         if !(after.iter().all(|v| v.is_finite()) && angle.is_finite()) {
             return Err(TransitionError::NonFinite { row: r });
         }
+        // An absolute chunk's targets are exact, only its first segment's start is not; a
+        // delta chunk shifts whole with the start, and in the EE frame turns with it too.
+        let (margin_m, length_margin_m, angle_margin_rad) = match space {
+            ActionSpace::AbsoluteEe if r == 0 => {
+                (drift.position_m, drift.position_m, drift.rotation_rad)
+            }
+            ActionSpace::AbsoluteEe => (0.0, 0.0, 0.0),
+            _ => {
+                path_m += norm(crate::kernels::geometry::sub(after, p));
+                let turned = if ee_frame {
+                    drift.rotation_rad * path_m
+                } else {
+                    0.0
+                };
+                (drift.position_m + turned, 0.0, 0.0)
+            }
+        };
         out[r] = Transition {
             before: p,
             after,
             act,
             rotation_rad: angle,
             closed_after,
+            margin_m,
+            length_margin_m,
+            angle_margin_rad,
         };
         (p, q, closed) = (after, normalise(q_after), closed_after);
     }
@@ -331,6 +377,7 @@ mod tests {
             position: [0.4, 0.0, 0.3],
             quat_xyzw: [0.0, 0.0, 0.0, 1.0],
             gripper_closed: false,
+            drift: Drift::default(),
         }
     }
 
@@ -368,6 +415,48 @@ mod tests {
         assert!(
             moved[0].abs() < 1e-5 && (moved[1] - 0.1).abs() < 1e-5,
             "{moved:?}"
+        );
+    }
+
+    #[test]
+    fn the_drift_since_the_state_widens_every_segment_as_the_action_space_says() {
+        let drift = Drift {
+            position_m: 0.01,
+            rotation_rad: 0.1,
+        };
+        let s = Start { drift, ..start() };
+        #[rustfmt::skip]
+        let chunk = [
+            0.1, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0,
+            0.1, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0,
+        ];
+        let mut out = [Transition::ZERO; 2];
+        let base = libero_decoding(DeltaFrame::Base, 0.0);
+        transitions(&chunk, 2, &base, &s, &mut out).unwrap();
+        assert_eq!(
+            out.map(|t| t.margin_m),
+            [0.01, 0.01],
+            "a shift, whatever the path"
+        );
+        let ee = libero_decoding(DeltaFrame::Ee, 0.0);
+        transitions(&chunk, 2, &ee, &s, &mut out).unwrap();
+        let m = out.map(|t| t.margin_m);
+        assert!(
+            (m[0] - 0.02).abs() < 1e-6 && (m[1] - 0.03).abs() < 1e-6,
+            "{m:?}"
+        );
+        let mut abs = base;
+        abs.action_space = ActionSpace::AbsoluteEe.into();
+        #[rustfmt::skip]
+        let poses = [
+            0.5, 0.0, 0.3, 0.0, 0.0, 0.0, -1.0,
+            0.6, 0.0, 0.3, 0.0, 0.0, 0.0, -1.0,
+        ];
+        transitions(&poses, 2, &abs, &s, &mut out).unwrap();
+        assert_eq!(
+            out.map(|t| (t.margin_m, t.length_margin_m, t.angle_margin_rad)),
+            [(0.01, 0.01, 0.1), (0.0, 0.0, 0.0)],
+            "only the first segment's start is uncertain"
         );
     }
 
