@@ -465,30 +465,41 @@ fn a_result_for_another_chunk_never_approves() {
 
 #[test]
 fn rejected_frames_make_the_step_uncertain_never_approved() {
+    // A first chunk that fails validation begins no step.
     let mut b = Bench::new(cfg());
-    let mut f = b.frame(0, 0, Source::Base, &rows([0.1, 0.0, 0.0], false, ROWS));
+    let moving = rows([0.1, 0.0, 0.0], false, ROWS);
+    let mut f = b.frame(0, 0, Source::Base, &moving);
+    f.payload[..4].copy_from_slice(&f32::NAN.to_le_bytes());
+    b.send(&f);
+    b.judge(&f, Mon::Good);
+    assert!(b.take().is_empty());
+    assert_eq!(b.router.counters().rejected, 1);
+    // A rejected re-run answer closes its attempt at once: the next re-run is asked for.
+    b.attempt(1, 0, Source::Base, &moving, Mon::Attention);
+    assert_eq!(reruns(&b.take()).len(), 1);
+    let mut f = b.frame(1, 1, Source::Base, &moving);
     f.payload[..4].copy_from_slice(&f32::NAN.to_le_bytes());
     b.send(&f);
     b.judge(&f, Mon::Good);
     let ev = b.take();
     assert!(commands(&ev).is_empty());
-    assert_eq!(reruns(&ev).len(), 1);
-    assert_eq!(b.router.counters().rejected, 1);
+    assert_eq!(
+        reruns(&ev)
+            .iter()
+            .map(|r| r.common.attempt)
+            .collect::<Vec<_>>(),
+        [2]
+    );
 
     let mut b = Bench::new(cfg());
-    let f = b.attempt(
-        0,
-        0,
-        Source::Base,
-        &rows([0.1, 0.0, 0.0], false, ROWS),
-        Mon::Nan,
-    );
+    let f = b.attempt(0, 0, Source::Base, &moving, Mon::Nan);
     assert!(
         commands(&b.take()).is_empty(),
         "a NaN score is rejected: {:?}",
         f.id()
     );
 
+    // A re-run answer from another model closes its attempt as a model mismatch.
     let mut b = Bench::with(
         cfg(),
         Expectations {
@@ -496,19 +507,22 @@ fn rejected_frames_make_the_step_uncertain_never_approved() {
             ..Default::default()
         },
     );
-    b.attempt(
-        0,
-        0,
-        Source::Base,
-        &rows([0.1, 0.0, 0.0], false, ROWS),
-        Mon::Good,
-    );
-    b.advance(700 * MS);
+    let mut f = b.frame(0, 0, Source::Base, &moving);
+    f.header.common.model_id = 42;
+    b.send(&f);
+    b.judge(&f, Mon::Attention);
+    assert_eq!(reruns(&b.take()).len(), 1);
+    b.attempt(0, 1, Source::Base, &moving, Mon::Good);
     let ev = b.take();
-    assert!(commands(&ev)
-        .iter()
-        .all(|(h, _)| h.stage == u32::from(Stage::Refuse)));
-    assert_ne!(only_decision(&ev).reasons & Reason::MODEL_MISMATCH, 0);
+    assert!(commands(&ev).is_empty());
+    assert_eq!(
+        reruns(&ev)
+            .iter()
+            .map(|r| r.common.attempt)
+            .collect::<Vec<_>>(),
+        [2]
+    );
+    assert_eq!(b.router.counters().rejected, 1);
 }
 
 #[test]
@@ -574,6 +588,7 @@ fn a_chunk_on_another_sources_service_is_rejected() {
     let mut b = Bench::new(no_repeat());
     let moving = rows([0.1, 0.0, 0.0], false, ROWS);
     b.attempt(0, 0, Source::Base, &moving, Mon::Attention);
+    b.take();
     // The base VLA's service carries a chunk claiming to be the stronger model's answer.
     let f = b.frame(0, 0, Source::Strong, &moving);
     b.robot_state();
@@ -582,10 +597,15 @@ fn a_chunk_on_another_sources_service_is_rejected() {
         header: &f.header,
         payload: &f.payload,
     });
+    assert!(
+        b.take().is_empty(),
+        "a lie about its source closes nothing: the stronger model's attempt still waits"
+    );
+    assert_eq!(b.router.counters().rejected, 1);
+    b.advance_reporting(300 * MS);
     let ev = b.take();
     assert!(commands(&ev)
         .iter()
         .all(|(h, _)| h.stage == u32::from(Stage::Refuse)));
     assert_eq!(only_decision(&ev).decision, Decision::Refuse);
-    assert_eq!(b.router.counters().rejected, 1);
 }

@@ -295,3 +295,30 @@ fn the_check_starts_from_where_the_robot_is_now_not_where_it_was_at_capture() {
         "{ev:#?}"
     );
 }
+
+#[test]
+fn a_rejected_first_chunk_neither_begins_nor_supersedes_a_step() {
+    let mut b = Bench::new(RouterConfig::default());
+    b.attempt(0, 0, Source::Base, &moving(), Mon::Attention);
+    assert_eq!(reruns(&b.take()).len(), 1, "step 0 waits for its re-run");
+    // Step 1's first chunk, on the stronger model's service: a lie about its source.
+    let f = b.frame(1, 0, Source::Base, &moving());
+    b.robot_state();
+    b.feed(Input::Action {
+        service: Source::Strong,
+        header: &f.header,
+        payload: &f.payload,
+    });
+    // And one whose payload is not finite.
+    let mut bad = b.frame(1, 0, Source::Base, &moving());
+    bad.payload[..4].copy_from_slice(&f32::NAN.to_le_bytes());
+    b.send(&bad);
+    assert!(b.take().is_empty(), "step 0 is still in progress");
+    assert_eq!(b.router.counters().rejected, 2);
+    b.attempt(0, 1, Source::Base, &moving(), Mon::Good);
+    assert_eq!(only_decision(&b.take()).decision, Decision::Repeat);
+    // The genuine chunk of step 1 then begins it.
+    b.send(&f);
+    b.judge(&f, Mon::Good);
+    assert_eq!(only_decision(&b.take()).step, 1);
+}

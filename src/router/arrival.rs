@@ -1,7 +1,8 @@
 //! How attempts arrive: a step opens on the base VLA's attempt 0; each later frame is filed
 //! against the step's one pending attempt (same episode, step, attempt and source), or counted
 //! and ignored. Validation happens here, so a rejected frame still closes its attempt with the
-//! reason instead of leaving the step to wait for its deadline.
+//! reason instead of leaving the step to wait for its deadline — unless it came on another
+//! source's service (its identity is then a lie) — but only a valid frame begins a step.
 //!
 //! Data flow: `on_action` copies the chunk's raw values into the preallocated `bufs.raw` and
 //! records its shape and digest; `on_monitor` files the result in the store; either then
@@ -50,22 +51,26 @@ impl Router {
             source: Some(service),
             model_id,
         };
-        // A frame on one source's service claiming another's identity is rejected (by the
-        // validator's source check), and still closes the attempt it names.
         let valid = match service {
             Source::None => Err(Reason::REJECTED_INPUT),
             _ => validate_action(h, payload, &self.limits, &expect).map_err(|e| e.reason()),
         };
         if valid.is_err() {
             self.counters.rejected += 1;
+            // A frame on one source's service claiming another's identity speaks for nobody:
+            // it may not close the attempt it names, let alone begin a step.
+            if id.source != service {
+                return;
+            }
         }
         let digest = chunk_digest(&h.common, payload);
         let in_progress = self
             .step
             .as_ref()
             .is_some_and(|s| (s.episode, s.step) == (id.episode, id.step));
-        if id.source == Source::Base && id.attempt == 0 && !in_progress {
-            // A first chunk begins a step only once per step of the started episode (see
+        if valid.is_ok() && id.source == Source::Base && id.attempt == 0 && !in_progress {
+            // Only a valid first chunk begins a step (a rejected one would end the step in
+            // progress for nothing), and only once per step of the started episode (see
             // `episodes.rs`).
             if !self.store.episodes.admits(id.episode, id.step) {
                 self.counters.not_started += 1;
