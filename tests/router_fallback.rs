@@ -129,3 +129,69 @@ fn the_move_toward_the_probe_target_needs_a_good_lift() {
     let ev = distance_triggered(RouterConfig::default(), |m| m.lift = 0.8);
     held_and_escalated(&ev);
 }
+
+/// The rule: a command carries the digest of the model chunk it came from — unchanged
+/// (`purified` 0), or changed as its `purified` bits say (speed scaled, suppressed, or replaced
+/// by the fallback's move toward the p̂ that chunk's judgement gave) — and a safe-stop hold,
+/// which comes from no chunk, carries 0. The decision carries the same digest.
+#[test]
+fn every_command_carries_the_digest_of_the_chunk_it_came_from() {
+    let check = |ev: &[Event], digest: u64, purified: u32| {
+        let (h, _) = &commands(ev)[0];
+        assert_eq!((h.chunk_digest, h.purified), (digest, purified), "{h:?}");
+        assert_eq!(only_decision(ev).chunk_digest, digest);
+    };
+    // Unchanged.
+    let mut b = Bench::new(RouterConfig::default());
+    let f = b.attempt(
+        0,
+        0,
+        Source::Base,
+        &rows([0.1, 0.0, 0.0], false, ROWS),
+        Mon::Good,
+    );
+    check(&b.take(), f.digest(), 0);
+    // Slowed down.
+    let mut b = Bench::new(RouterConfig::default());
+    let f = b.attempt(
+        0,
+        0,
+        Source::Base,
+        &rows([0.4, 0.0, 0.0], false, ROWS),
+        Mon::Good,
+    );
+    check(&b.take(), f.digest(), Purified::SPEED_SCALED);
+    // Repaired by the fallback.
+    let mut b = Bench::new(no_repeat());
+    let raw = into_box(&mut b);
+    let f = b.attempt(0, 0, Source::Base, &raw, Mon::Good);
+    check(&b.take(), f.digest(), Purified::SUPPRESSED);
+    // Replaced by the move toward p̂ of the last judged attempt.
+    let mut b = Bench::new(RouterConfig::default());
+    let away = rows([0.0, 0.1, 0.0], false, ROWS);
+    let mut last = None;
+    for attempt in 0..3 {
+        last = Some(b.attempt(
+            0,
+            attempt,
+            Source::Base,
+            &away,
+            Mon::Distance([0.6, 0.0, 0.3]),
+        ));
+    }
+    let ev = b.take();
+    assert_eq!(commands(&ev)[0].0.common.attempt, 2);
+    check(&ev, last.expect("judged").digest(), Purified::SUPPRESSED);
+    // A safe stop.
+    let mut b = Bench::new(RouterConfig::default());
+    b.attempt(
+        0,
+        0,
+        Source::Base,
+        &rows([0.1, 0.0, 0.0], false, ROWS),
+        Mon::Alarm,
+    );
+    let ev = b.take();
+    let (h, _) = &commands(&ev)[0];
+    assert_eq!((h.stage, h.chunk_digest), (Stage::Refuse.into(), 0));
+}

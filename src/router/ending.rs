@@ -56,6 +56,14 @@ pub(super) enum EarlyEnd {
 }
 
 /// What a command says besides its chunk.
+///
+/// `chunk_digest` is the digest of the model chunk the command came from, and `purified` says
+/// whether and how it changed: the chunk approved as it is (`purified` 0); slowed down
+/// (`speed_scaled`), repaired (`suppressed`), or replaced by the fallback's move toward the p̂
+/// that chunk's judgement gave (`suppressed`) — always the digest of the judged chunk, so a
+/// log joins every command to the chunk and monitor result behind it. A safe-stop hold comes
+/// from no chunk: digest 0, `suppressed`, stage `refuse`. The step's decision carries the
+/// same digest.
 pub(super) struct CommandSpec {
     pub produced_by: Source,
     pub episode: u64,
@@ -119,12 +127,13 @@ impl Router {
     }
 
     /// Commands the chunk in `bufs.work` and ends the step with the stage's decision.
+    /// The command carries the digest of `meta`'s chunk, the one it came from, and `purified`
+    /// says how it was changed (see [`CommandSpec`]).
     pub(super) fn approve(
         &mut self,
         now: u64,
         meta: ChunkMeta,
         produced_by: Source,
-        digest: u64,
         purified: u32,
         sink: &mut dyn Sink,
     ) {
@@ -138,7 +147,6 @@ impl Router {
             stage => stage_decision(stage),
         };
         let spec = CommandSpec {
-            digest,
             purified,
             ..CommandSpec::of(&meta, produced_by, st.stage, valid_until_ns)
         };
@@ -149,7 +157,7 @@ impl Router {
             decision,
             would_have: decision,
             estimate: None,
-            on: Some((meta.id, digest)),
+            on: Some((meta.id, meta.digest)),
             commanded: true,
             latched: false,
             reasons: 0,

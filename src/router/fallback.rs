@@ -23,12 +23,10 @@ use super::Sink;
 
 impl Router {
     /// The fallback's proposal for the step's last judged attempt, written to `bufs.work`:
-    /// Ok((the judged chunk, `Purified` bits, digest)) when it resolves the step, else the
-    /// stage's outcome (`Escalated` for a hold, `Failed` when it could not run).
-    pub(super) fn fallback_proposal(
-        &mut self,
-        now: u64,
-    ) -> Result<(ChunkMeta, u32, u64), StageOutcome> {
+    /// Ok((the judged chunk, `Purified` bits)) when it resolves the step, else the stage's
+    /// outcome (`Escalated` for a hold, `Failed` when it could not run). Its command carries
+    /// the judged chunk's digest either way (see `CommandSpec`).
+    pub(super) fn fallback_proposal(&mut self, now: u64) -> Result<(ChunkMeta, u32), StageOutcome> {
         let last = self.step.as_ref().and_then(|s| s.last);
         let (Some(last), Some(start), None) = (last, self.start_now(now), self.sidecar_dead_since)
         else {
@@ -51,9 +49,7 @@ impl Router {
         // missed deadline, low attention, missing input) is left for a later stage.
         let proposal = if last.monitored && j.violation_only() {
             work.copy_from_slice(&self.bufs.last[..len]);
-            repair(work, shape, &scene, trans, Repairs::All)
-                .ok()
-                .map(|bits| (bits, meta.digest))
+            repair(work, shape, &scene, trans, Repairs::All).ok()
         } else if let (true, true, Some(target)) =
             (last.monitored && good_lift, j.distance_only(), last.p_hat)
         {
@@ -62,12 +58,12 @@ impl Router {
                 self.cfg.purify.fallback_speed_m_s.min(limit) * self.cfg.purify.speed_margin;
             move_toward(work, shape, &scene, target, speed * scene.dt_s);
             let passes = scene.check(work, shape, trans).is_ok_and(|r| r.passes());
-            passes.then_some((Purified::SUPPRESSED, 0))
+            passes.then_some(Purified::SUPPRESSED)
         } else {
             None
         };
         match proposal.filter(|_| !is_hold(work, shape, &scene, trans)) {
-            Some((bits, digest)) => Ok((meta, bits, digest)),
+            Some(bits) => Ok((meta, bits)),
             None => Err(StageOutcome::Escalated),
         }
     }
@@ -75,7 +71,7 @@ impl Router {
     /// Runs the fallback stage: commands a resolving proposal, or moves on.
     pub(super) fn run_fallback(&mut self, now: u64, sink: &mut dyn Sink) {
         match self.fallback_proposal(now) {
-            Ok((meta, bits, digest)) => self.approve(now, meta, Source::None, digest, bits, sink),
+            Ok((meta, bits)) => self.approve(now, meta, Source::None, bits, sink),
             Err(outcome) => self.escalate(now, outcome, sink),
         }
     }

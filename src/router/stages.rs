@@ -333,12 +333,10 @@ impl Router {
             return self.finish_shadow(now, j, p.chunk, sink);
         }
         match (j.response(), meta) {
-            (Response::Approve, Some(m)) => {
-                return self.approve(now, m, m.id.source, m.digest, 0, sink)
-            }
+            (Response::Approve, Some(m)) => return self.approve(now, m, m.id.source, 0, sink),
             (Response::Repair, Some(m)) => {
                 if let Some(bits) = self.repair_speed(now, &m) {
-                    return self.approve(now, m, m.id.source, m.digest, bits, sink);
+                    return self.approve(now, m, m.id.source, bits, sink);
                 }
             }
             (Response::Alarm, _) => return self.latch(now, LatchCause::SafeAlarm, sink),
