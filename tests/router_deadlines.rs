@@ -383,3 +383,72 @@ fn shadow_mode_estimates_the_fallback_and_leaves_the_stage_estimates_alone() {
         "both would have been sent to the hierarchy"
     );
 }
+
+#[test]
+fn a_tick_late_past_both_the_stage_and_the_step_deadline_sends_no_rerun() {
+    let mut b = Bench::new(RouterConfig::default());
+    b.send(&b.frame(0, 0, Source::Base, &moving()));
+    // The next input comes 700 ms later (a robot state: the router ticks on every input).
+    b.clock.advance(700 * MS);
+    b.robot_state();
+    let ev = b.take();
+    assert!(
+        reruns(&ev).is_empty(),
+        "nobody could wait for its answer: {ev:#?}"
+    );
+    let d = only_decision(&ev);
+    assert_eq!(trail(&d), [(Stage::Check, StageOutcome::TimedOut)]);
+    assert_eq!((d.decision, d.latched), (Decision::Refuse, false));
+}
+
+/// A monitored stronger model whose chunk (one that passes the policy) arrives without its
+/// monitor result, with `step_ns` for the step's budget.
+fn strong_chunk_without_result(step_ns: u64) -> Bench {
+    let mut c = short_step(step_ns);
+    c.hierarchy.repeat_max = 0;
+    c.hierarchy.strong_monitored = true;
+    let mut b = Bench::new(c);
+    b.attempt(0, 0, Source::Base, &moving(), Mon::Attention);
+    assert_eq!(
+        reruns(&b.take()).last().map(|r| r.common.source),
+        Some(Source::Strong.into())
+    );
+    b.advance_reporting(50 * MS);
+    b.send(&b.frame(0, 0, Source::Strong, &moving()));
+    assert!(b.take().is_empty(), "waits for the strong chunk's result");
+    b
+}
+
+#[test]
+fn a_monitored_strong_chunk_without_its_result_at_the_stage_deadline_is_not_approved() {
+    let mut b = strong_chunk_without_result(1_000 * MS);
+    b.advance_reporting(250 * MS);
+    let ev = b.take();
+    assert!(commands(&ev)
+        .iter()
+        .all(|(h, _)| h.stage == u32::from(Stage::Refuse)));
+    let d = only_decision(&ev);
+    assert_eq!(
+        trail(&d)[2..],
+        [
+            (Stage::Strong, StageOutcome::TimedOut),
+            (Stage::Refuse, StageOutcome::Resolved)
+        ]
+    );
+    assert!(d.latched);
+}
+
+#[test]
+fn a_monitored_strong_chunk_without_its_result_at_the_step_deadline_is_not_approved() {
+    let mut b = strong_chunk_without_result(200 * MS);
+    b.advance_reporting(150 * MS);
+    let ev = b.take();
+    let (h, _) = &commands(&ev)[0];
+    assert_eq!(h.stage, u32::from(Stage::Refuse), "a hold");
+    let d = only_decision(&ev);
+    assert_eq!(
+        trail(&d).last(),
+        Some(&(Stage::Strong, StageOutcome::TimedOut))
+    );
+    assert!(!d.latched);
+}
