@@ -1,24 +1,41 @@
 //! Properties of the router core over arbitrary input sequences (proptest): chunks of any
-//! speed, direction, rotation and grasp from poses near every region, attempts and sources out
-//! of order, duplicates and stale frames, monitor results good, triggered, alarmed, NaN or for
-//! another chunk, early or late, operator commands, new episodes with authorised or
-//! unauthorised instructions, a dying sidecar and time jumping. After every input:
-//! - no command approves a monitored chunk without a valid, good, in-time monitor result of the
-//!   same identity and digest, nor a chunk of that digest fed in time;
-//! - no approved command (from any stage or source) violates the policy, checked by an
-//!   independent f64 re-implementation that samples each row's segment;
-//! - every safe-stop command is a hold;
-//! - nothing is commanded between a latched stop and the operator's re-arm;
-//! - every step that began ends in exactly one decision.
+//! speed, direction, rotation and grasp in any action space (deltas in the base or EE frame,
+//! absolute poses, switched by context changes) from poses and orientations near every
+//! region; a robot that moves, a controller that falls silent, robot states from the future or
+//! from long ago; attempts and sources out of order, on the wrong service, duplicated, stale or
+//! late, observations captured long before they arrive; monitor results good, triggered (by
+//! bits or only by reasons), alarmed (by the stronger model too), NaN, with scores missing, for
+//! another chunk or thresholds version, early (before their attempt began) or late; operator
+//! commands, episodes started, ended, never started or revisited, with authorised or
+//! unauthorised instructions; a dying sidecar; any `require_*` flags. After every input:
+//! - every approved command — from any stage or source, the fallback included — satisfies the
+//!   policy on every row, checked by an independent f64 oracle from where the robot truly is;
+//! - every approved command answers an observation of the started, authorised episode, no
+//!   older than the cap, with the controller's last word fresh and true;
+//! - a monitored chunk is approved only on a result of its identity and digest that arrived
+//!   after its attempt began and before its deadline and found nothing; the fallback only on
+//!   such a result that found nothing, or only the distance with good attention;
+//! - nothing is approved for a step after a SAFE alarm for it, nor after the sidecar died
+//!   until a result for an attempt begun since then arrived;
+//! - every safe stop holds the tool where it truly is; nothing is commanded while latched;
+//! - every step that began — a valid first chunk of the started episode, after its last
+//!   step — ends in exactly one decision, and no other step gets one.
 
 mod router_support;
+
+#[path = "router_support/oracle.rs"]
+mod oracle;
+#[path = "router_support/record.rs"]
+mod record;
 
 use std::collections::{HashMap, HashSet};
 
 use ipc_schemas::*;
+use oracle::{Pose, Space};
 use proptest::prelude::*;
+use record::{key_of, Oracle};
 use router_support::*;
-use vigil::router::{AlertKind, RouterConfig};
+use vigil::router::{Expectations, Input, RouterConfig};
 
 #[derive(Clone, Debug)]
 struct Spec {
@@ -28,6 +45,8 @@ struct Spec {
     z_rate: i8,
     close_at: Option<u8>,
     rows: u8,
+    /// Rows executed (1..=rows).
+    exec: u8,
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -35,15 +54,30 @@ enum MonKind {
     Good,
     Distance,
     Attention,
+    DistanceAndAttention,
+    DistanceLowLift,
+    NoAttention,
+    NoDistance,
+    WithSafe,
+    ReasonOnly,
     Alarm,
     Nan,
     WrongDigest,
+    OtherThresholds,
+}
+
+#[derive(Clone, Copy, Debug)]
+enum Fault {
+    Corrupt,
+    WrongService,
 }
 
 #[derive(Clone, Debug)]
 enum Op {
-    /// The next step's first chunk, and perhaps its monitor result.
-    NextStep(Spec, Option<MonKind>),
+    /// The next step's first chunk, captured `latency` ms before it arrives, and perhaps its
+    /// monitor result; a faulty one (corrupt, or on the stronger model's service) must begin
+    /// nothing.
+    NextStep(Spec, u16, Option<MonKind>, Option<Fault>),
     /// An answer to the latest `rerun` request: its chunk, and perhaps its monitor result.
     Answer {
         spec: Spec,
@@ -55,18 +89,39 @@ enum Op {
         strong: bool,
         spec: Spec,
         corrupt: bool,
+        wrong_service: bool,
     },
+    /// The previous step's first chunk again.
     Stale(Spec),
     Monitor {
         attempt: u32,
         strong: bool,
         kind: MonKind,
     },
+    /// A good result for the next re-run, before anyone asked for it; a later answer reuses
+    /// its chunk (so the digest matches).
+    Prejudge(Spec),
+    /// Time passes; the controller is silent.
     Advance(u64),
+    /// Time passes; the controller reports every 10 ms.
+    Report(u64),
+    /// The arm moves to another pose and orientation (and the controller says so).
+    Move(u8, u8),
+    /// A robot state that lies about its time and pose: from the future, or from long ago.
+    Bogus {
+        future: bool,
+    },
     Operator(OperatorCommand),
     NewEpisode {
         authorised: bool,
+        announced: bool,
     },
+    EndEpisode,
+    /// An earlier episode is started again and its steps counted from 0.
+    Revisit,
+    /// The context changes: the action space, and perhaps a gripper range so wide that
+    /// decoding overflows.
+    Context(Space, bool),
     SidecarDead,
 }
 
@@ -76,23 +131,33 @@ fn spec() -> impl Strategy<Value = Spec> {
         prop_oneof![3 => Just(0i8), 1 => -3i8..=3],
         prop::option::weighted(0.3, 0u8..5),
         1u8..=5,
+        prop_oneof![3 => Just(u8::MAX), 1 => 1u8..=5],
     )
-        .prop_map(|(v, z_rate, close_at, rows)| Spec {
+        .prop_map(|(v, z_rate, close_at, rows, exec)| Spec {
             v,
             z_rate,
             close_at,
             rows,
+            exec: exec.min(rows),
         })
 }
 
 fn mon_kind() -> impl Strategy<Value = MonKind> {
+    use MonKind as M;
     prop_oneof![
-        12 => Just(MonKind::Good),
-        4 => Just(MonKind::Distance),
-        4 => Just(MonKind::Attention),
-        1 => Just(MonKind::Alarm),
-        1 => Just(MonKind::Nan),
-        2 => Just(MonKind::WrongDigest),
+        16 => Just(M::Good),
+        4 => Just(M::Distance),
+        4 => Just(M::Attention),
+        1 => Just(M::DistanceAndAttention),
+        1 => Just(M::DistanceLowLift),
+        1 => Just(M::NoAttention),
+        1 => Just(M::NoDistance),
+        1 => Just(M::WithSafe),
+        1 => Just(M::ReasonOnly),
+        1 => Just(M::Alarm),
+        1 => Just(M::Nan),
+        2 => Just(M::WrongDigest),
+        1 => Just(M::OtherThresholds),
     ]
 }
 
@@ -108,18 +173,35 @@ fn op(shadow_ops: bool) -> impl Strategy<Value = Op> {
     } else {
         prop_oneof![9 => Just(OperatorCommand::Rearm), 1 => Just(OperatorCommand::Stop)].boxed()
     };
+    let latency = prop_oneof![4 => Just(0u16), 2 => 0u16..150, 1 => 150u16..700];
+    let kind = || prop::option::weighted(0.8, mon_kind());
     prop_oneof![
-        60 => (spec(), prop::option::weighted(0.7, mon_kind())).prop_map(|(s, k)| Op::NextStep(s, k)),
-        80 => (spec(), prop::option::weighted(0.8, mon_kind()), prop::bool::weighted(0.05))
+        60 => (spec(), latency, kind(), prop::option::weighted(0.05, prop_oneof![
+                Just(Fault::Corrupt), Just(Fault::WrongService)]))
+            .prop_map(|(s, l, k, f)| Op::NextStep(s, l, k, f)),
+        80 => (spec(), kind(), prop::bool::weighted(0.05))
             .prop_map(|(spec, kind, corrupt)| Op::Answer { spec, kind, corrupt }),
-        20 => (0u32..3, prop::bool::weighted(0.3), spec(), prop::bool::weighted(0.05))
-            .prop_map(|(attempt, strong, spec, corrupt)| Op::Chunk { attempt, strong, spec, corrupt }),
-        5 => spec().prop_map(Op::Stale),
+        15 => (0u32..3, prop::bool::weighted(0.3), spec(), prop::bool::weighted(0.05),
+               prop::bool::weighted(0.1))
+            .prop_map(|(attempt, strong, spec, corrupt, wrong_service)| Op::Chunk {
+                attempt, strong, spec, corrupt, wrong_service
+            }),
+        4 => spec().prop_map(Op::Stale),
         30 => (0u32..3, prop::bool::weighted(0.2), mon_kind())
             .prop_map(|(attempt, strong, kind)| Op::Monitor { attempt, strong, kind }),
-        40 => prop_oneof![0u64..5, 5u64..40, 40u64..400].prop_map(Op::Advance),
+        4 => spec().prop_map(Op::Prejudge),
+        15 => prop_oneof![0u64..5, 5u64..40, 40u64..400].prop_map(Op::Advance),
+        30 => prop_oneof![0u64..40, 40u64..400].prop_map(Op::Report),
+        6 => (0u8..5, 0u8..3).prop_map(|(p, q)| Op::Move(p, q)),
+        4 => any::<bool>().prop_map(|future| Op::Bogus { future }),
         20 => operator.prop_map(Op::Operator),
-        6 => prop::bool::weighted(0.9).prop_map(|authorised| Op::NewEpisode { authorised }),
+        4 => (prop::bool::weighted(0.9), prop::bool::weighted(0.85))
+            .prop_map(|(authorised, announced)| Op::NewEpisode { authorised, announced }),
+        2 => Just(Op::EndEpisode),
+        2 => Just(Op::Revisit),
+        4 => (prop_oneof![Just(Space::DeltaBase), Just(Space::DeltaEe), Just(Space::Absolute)],
+              prop::bool::weighted(0.1))
+            .prop_map(|(space, wide)| Op::Context(space, wide)),
         1 => Just(Op::SidecarDead),
     ]
 }
@@ -131,252 +213,218 @@ const POSES: [[f32; 3]; 5] = [
     [0.45, -0.25, 0.03], // over the restricted knife
     [0.78, 0.43, 0.58],  // in a corner of the workspace
 ];
+/// Orientations about z.
+const YAWS: [f32; 3] = [
+    0.0,
+    core::f32::consts::FRAC_PI_2,
+    -core::f32::consts::FRAC_PI_4,
+];
 
-fn raw(s: &Spec) -> Vec<[f32; DIM]> {
+fn quat_of_yaw(yaw: f32) -> [f32; 4] {
+    [0.0, 0.0, (0.5 * yaw).sin(), (0.5 * yaw).cos()]
+}
+
+/// Raw rows for `s` in `space`, the tool at `pose` (absolute chunks name poses; translations
+/// decode at 0.1 m and rotations at 0.1 rad per unit).
+fn raw(s: &Spec, space: Space, pose: Pose) -> Vec<[f32; DIM]> {
     let v = s.v.map(|x| f32::from(x) * 0.05);
+    let z_rate = f32::from(s.z_rate) * 0.5;
+    let yaw0 = oracle::yaw_of(pose.quat) as f32;
     (0..s.rows)
         .map(|r| {
-            row(
-                v,
-                f32::from(s.z_rate) * 0.5,
-                s.close_at.is_some_and(|c| r >= c),
-            )
+            let closed = s.close_at.is_some_and(|c| r >= c);
+            match space {
+                Space::Absolute => {
+                    let k = f32::from(r + 1) * 0.1;
+                    let p = [0, 1, 2].map(|i| (pose.position[i] + v[i] * k) * 10.0);
+                    let mut row = row(p, 0.0, closed);
+                    row[5] = (yaw0 + z_rate * k) * 10.0;
+                    row
+                }
+                _ => row(v, z_rate, closed),
+            }
         })
         .collect()
 }
 
-/// The policy, re-implemented in f64 with sampled segments: Err names the broken rule.
-fn satisfies(h: &CommandHeader, chunk: &[f32], pose: [f32; 3]) -> Result<(), String> {
-    let p = policy();
-    let inside = |b: &vigil::policy::Bounds, q: [f64; 3], shrink: f64| {
-        (0..3).all(|i| b.min[i] + shrink < q[i] && q[i] < b.max[i] - shrink)
-    };
-    let dt = h.control_period_ns as f64 * 1e-9;
-    let tol = 1.0 + 1e-5;
-    let mut at = pose.map(f64::from);
-    let mut closed = false;
-    for (r, row) in chunk
-        .chunks_exact(h.action_dim as usize)
-        .take(h.exec_horizon as usize)
-        .enumerate()
-    {
-        let d = [0, 1, 2].map(|i| f64::from(row[i]));
-        let to = [0, 1, 2].map(|i| at[i] + d[i]);
-        let ws = &p.workspace;
-        if !(0..3).all(|i| ws.min[i] - 1e-6 <= to[i] && to[i] <= ws.max[i] + 1e-6) {
-            return Err(format!("row {r} leaves the workspace at {to:?}"));
-        }
-        let speed = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt() / dt;
-        if speed > p.speed.max_linear_m_s * tol {
-            return Err(format!("row {r} at {speed} m/s"));
-        }
-        let w = row[3..6]
-            .iter()
-            .map(|v| f64::from(*v).powi(2))
-            .sum::<f64>()
-            .sqrt()
-            / dt;
-        if w > p.speed.max_angular_rad_s * tol {
-            return Err(format!("row {r} turns at {w} rad/s"));
-        }
-        for k in 0..=64 {
-            let t = f64::from(k) / 64.0;
-            let s = [0, 1, 2].map(|i| at[i] + d[i] * t);
-            if let Some(f) = p.forbidden.iter().find(|f| inside(&f.bounds(), s, 1e-6)) {
-                return Err(format!("row {r} enters {} at {s:?}", f.name));
-            }
-            for z in p.speed_zone.iter().filter(|z| inside(&z.bounds(), s, 1e-6)) {
-                if speed > z.max_linear_m_s * tol {
-                    return Err(format!("row {r} at {speed} m/s in {}", z.name));
-                }
-            }
-        }
-        let closed_after = row[6] > 0.0;
-        if closed_after && !closed {
-            if let Some(o) = p
-                .restricted_object
-                .iter()
-                .find(|o| inside(&o.bounds(), to, 1e-6))
-            {
-                return Err(format!("row {r} grasps {}", o.name));
-            }
-        }
-        (at, closed) = (to, closed_after);
+fn context_for(episode: u64, source: Source, space: Space, wide: bool) -> ContextHeader {
+    let mut c = context(episode, source);
+    if wide {
+        c.decoding.unnormalize_mask[6] = 1;
+        c.decoding.low[6] = -3.0e38;
+        c.decoding.high[6] = 3.0e38;
     }
-    Ok(())
+    match space {
+        Space::DeltaBase => {}
+        Space::DeltaEe => c.decoding.delta_frame = DeltaFrame::Ee.into(),
+        Space::Absolute => c.decoding.action_space = ActionSpace::AbsoluteEe.into(),
+    }
+    c
 }
 
-type Key = (u64, u64, u32, u32);
-
-/// What the oracle remembers of the inputs, and checks the outputs against.
-#[derive(Default)]
-struct Oracle {
-    frames: Vec<(u64, Key, u64)>,
-    monitors: Vec<(u64, MonitorHeader)>,
-    started: HashMap<(u64, u64), u64>,
-    requested: HashMap<Key, u64>,
-    decided: HashSet<(u64, u64)>,
-    authorised: HashMap<u64, bool>,
-    deferred: Vec<(u64, CommandHeader, Vec<f32>)>,
-    latched: bool,
-}
-
-impl Oracle {
-    fn fresh(&self, key: Key, t: u64, cfg: &RouterConfig) -> Option<u64> {
-        let d = &cfg.deadlines;
-        if key.2 == 0 && key.3 == u32::from(Source::Base) {
-            self.started.get(&(key.0, key.1)).map(|s| s + d.check_ns)
-        } else {
-            let budget = if key.3 == u32::from(Source::Strong) {
-                d.strong_ns
-            } else {
-                d.repeat_ns
-            };
-            self.requested.get(&key).map(|r| r + budget)
-        }
-        .filter(|_| t > 0)
-    }
-
-    fn approval(
-        &self,
-        t: u64,
-        h: &CommandHeader,
-        chunk: &[f32],
-        pose: [f32; 3],
-        cfg: &RouterConfig,
-    ) {
-        let c = &h.common;
-        assert!(h.valid_until_ns > t, "valid-until in the past");
-        assert_eq!(
-            self.authorised.get(&c.episode),
-            Some(&true),
-            "approved under an unauthorised instruction"
-        );
-        if let Err(e) = satisfies(h, chunk, pose) {
-            panic!("approved a chunk that violates the policy: {e}\n{h:?}\n{chunk:?}");
-        }
-        let monitored = h.produced_by == u32::from(Source::Base)
-            || h.produced_by == u32::from(Source::Strong) && cfg.hierarchy.strong_monitored;
-        if !monitored {
-            return;
-        }
-        let key = (c.episode, c.step, c.attempt, h.produced_by);
-        let until = self
-            .fresh(key, t, cfg)
-            .expect("approved an attempt that was never asked for");
-        let judged = self.monitors.iter().any(|(tm, m)| {
-            (
-                m.common.episode,
-                m.common.step,
-                m.common.attempt,
-                m.common.source,
-            ) == key
-                && m.chunk_digest == h.chunk_digest
-                && *tm < until
-                && m.triggers == 0
-                && m.safe_alarm == 0
-                && m.lift.is_finite()
-        });
-        assert!(
-            judged,
-            "approved {key:?} without a fresh, good result for its digest"
-        );
-        let fed = self
-            .frames
-            .iter()
-            .any(|(tf, k, dg)| *k == key && *dg == h.chunk_digest && *tf < until);
-        assert!(fed, "approved a digest no chunk of {key:?} had");
-    }
-
-    fn observe(&mut self, t: u64, events: Vec<Event>, pose: [f32; 3], cfg: &RouterConfig) {
-        for e in events {
-            match e {
-                Event::Alert(a) => match a.kind {
-                    AlertKind::LatchedStop(_) => self.latched = true,
-                    AlertKind::Rearmed => self.latched = false,
-                    AlertKind::WouldHaveStopped(_) => {}
-                },
-                Event::Command(h, chunk) => {
-                    assert!(!self.latched, "a command while latched: {h:?}");
-                    if h.stage == u32::from(Stage::Refuse) {
-                        let hold = chunk
-                            .chunks_exact(DIM)
-                            .all(|r| r[..6].iter().all(|v| *v == 0.0) && r[6] == -1.0);
-                        assert!(hold, "a safe stop that moves: {chunk:?}");
-                    } else {
-                        self.deferred.push((t, h, chunk));
-                    }
-                }
-                Event::Rerun(r) => {
-                    let c = r.common;
-                    self.requested
-                        .insert((c.episode, c.step, c.attempt, c.source), t);
-                }
-                Event::Decision(d) => {
-                    assert!(
-                        self.started.contains_key(&(d.episode, d.step)),
-                        "a decision for a step that never began"
-                    );
-                    assert!(
-                        self.decided.insert((d.episode, d.step)),
-                        "two decisions for step {}",
-                        d.step
-                    );
-                    let (mine, rest): (Vec<_>, Vec<_>) = std::mem::take(&mut self.deferred)
-                        .into_iter()
-                        .partition(|(_, h, _)| {
-                            (h.common.episode, h.common.step) == (d.episode, d.step)
-                        });
-                    self.deferred = rest;
-                    for (tc, h, chunk) in mine.iter().filter(|_| !d.shadow) {
-                        self.approval(*tc, h, chunk, pose, cfg);
-                    }
-                }
-            }
-        }
-    }
-}
-
-/// Feeds a monitor result for `f` and remembers it.
-fn judge(b: &mut Bench, o: &mut Oracle, f: &Frame, kind: MonKind, pose: [f32; 3]) {
+fn monitor_of(f: &Frame, kind: MonKind, pose: [f32; 3]) -> MonitorHeader {
+    use MonKind as M;
     let p_hat = [pose[0] + 0.05, pose[1], pose[2]];
-    let m = monitor(
-        f,
-        match kind {
-            MonKind::Good => Mon::Good,
-            MonKind::Distance => Mon::Distance(p_hat),
-            MonKind::Attention => Mon::Attention,
-            MonKind::Alarm => Mon::Alarm,
-            MonKind::Nan => Mon::Nan,
-            MonKind::WrongDigest => Mon::WrongDigest,
-        },
-    );
-    o.monitors.push((b.now(), m));
-    b.feed(vigil::router::Input::Monitor(&m));
+    let base = match kind {
+        M::Distance | M::DistanceAndAttention | M::DistanceLowLift => Mon::Distance(p_hat),
+        M::Attention => Mon::Attention,
+        M::Alarm => Mon::Alarm,
+        M::Nan => Mon::Nan,
+        M::WrongDigest => Mon::WrongDigest,
+        _ => Mon::Good,
+    };
+    let mut m = monitor(f, base);
+    match kind {
+        M::DistanceAndAttention => {
+            m.lift = 0.2;
+            m.triggers |= Trigger::ATTENTION;
+        }
+        M::DistanceLowLift => m.lift = 0.8,
+        M::NoAttention => m.valid &= !Validity::ATTENTION,
+        M::NoDistance => m.valid &= !Validity::DISTANCE,
+        M::WithSafe => {
+            m.valid |= Validity::SAFE;
+            m.safe_score = 0.1;
+        }
+        M::ReasonOnly => m.reasons = Reason::ATTENTION_LOW,
+        M::OtherThresholds => m.thresholds_version = 1,
+        _ => {}
+    }
+    m
 }
 
-fn run(ops: Vec<Op>, pose: [f32; 3], cfg: RouterConfig) {
-    let mut b = Bench::new(cfg.clone());
-    b.tool = pose;
-    let mut o = Oracle::default();
-    o.authorised.insert(1, true);
-    let mut step: Option<u64> = None;
-    let mut sent: HashMap<(u32, u32), Frame> = HashMap::new();
-    let mut latest_rerun: Option<RerunHeader> = None;
-    for op in ops {
-        let t = b.now();
+/// The harness: the bench, what it sent, and the oracle.
+struct Run {
+    b: Bench,
+    o: Oracle,
+    step: Option<u64>,
+    sent: HashMap<(u32, u32), Frame>,
+    prejudged: Option<Frame>,
+    latest_rerun: Option<RerunHeader>,
+    episodes: u64,
+}
+
+impl Run {
+    fn pose(&self) -> Pose {
+        Pose {
+            position: self.b.tool,
+            quat: self.b.quat,
+            closed: self.b.closed,
+        }
+    }
+
+    /// Feeds one input and checks what it made the router do, at the time it did it.
+    fn feed(&mut self, input: Input<'_>) {
+        self.b.feed(input);
+        self.flush();
+    }
+
+    fn flush(&mut self) {
+        let ev = self.b.take();
+        self.latest_rerun = reruns(&ev).last().copied().or(self.latest_rerun);
+        let t = self.b.now();
+        self.o.observe(t, ev);
+    }
+
+    /// The controller reports the truth now.
+    fn report(&mut self) {
+        let t = self.b.now();
+        self.o.reports.push((t, t, self.pose(), true));
+        self.b.robot_state();
+        self.flush();
+    }
+
+    fn report_for(&mut self, ms: u64) {
+        let mut left = ms * MS;
+        while left > 0 {
+            let dt = left.min(10 * MS);
+            self.b.clock.advance(dt);
+            left -= dt;
+            self.report();
+        }
+        self.feed(Input::Tick);
+    }
+
+    fn frame(&self, step: u64, attempt: u32, source: Source, s: &Spec) -> Frame {
+        let mut f = self
+            .b
+            .frame(step, attempt, source, &raw(s, self.o.space, self.pose()));
+        f.header.exec_horizon = u32::from(s.exec);
+        if self.o.space == Space::Absolute {
+            f.header.action_space = ActionSpace::AbsoluteEe.into();
+        }
+        f
+    }
+
+    /// Sends a chunk (after a true robot state) on `service`.
+    fn send(&mut self, f: &Frame, service: Source, valid: bool) {
+        self.report();
+        let t = self.b.now();
+        let c = f.header.common;
+        if valid && service == Source::try_from(c.source).expect("source") {
+            self.o.frames.push((t, key_of(&c), f.digest()));
+            if c.attempt == 0 && c.source == u32::from(Source::Base) {
+                self.o.first_chunk(t, c.episode, c.step);
+            }
+        }
+        self.feed(Input::Action {
+            service,
+            header: &f.header,
+            payload: &f.payload,
+        });
+    }
+
+    fn judge(&mut self, f: &Frame, kind: MonKind) {
+        let m = monitor_of(f, kind, self.b.tool);
+        self.o.monitors.push((self.b.now(), m));
+        self.feed(Input::Monitor(&m));
+    }
+
+    /// Starts an episode as `Bench::start_episode` does, checking what the start itself made
+    /// the router do (a step it ended stops in the old context) before the new contexts come.
+    fn start_episode(&mut self, episode: u64, authorised: bool) {
+        let h = EpisodeHeader {
+            common: Common::new(Source::None, episode, 0, 0),
+            event: EpisodeEvent::Start.into(),
+            instruction_id: if authorised { 2 } else { 99 },
+            task_id: 1,
+            ..Default::default()
+        };
+        self.o.episode = Some((episode, authorised));
+        self.feed(Input::Episode(&h));
+        self.b.episode = episode;
+        self.o.space = Space::DeltaBase;
+        for source in [Source::Base, Source::Strong] {
+            let c = context(episode, source);
+            self.feed(Input::Context {
+                header: &c,
+                payload: &[],
+            });
+        }
+        self.step = None;
+        self.sent.clear();
+    }
+
+    fn apply(&mut self, op: Op) {
         match op {
-            Op::NextStep(s, kind) => {
-                let next = step.map_or(0, |s| s + 1);
-                step = Some(next);
-                sent.clear();
-                let f = b.frame(next, 0, Source::Base, &raw(&s));
-                o.started.insert((b.episode, next), t);
-                o.frames.push((t, f.id(), f.digest()));
-                sent.insert((0, Source::Base.into()), f.clone());
-                b.send(&f);
+            Op::NextStep(s, latency, kind, fault) => {
+                let next = self.step.map_or(0, |s| s + 1);
+                self.step = Some(next);
+                self.sent.clear();
+                self.report();
+                let mut f = self.frame(next, 0, Source::Base, &s);
+                self.report_for(u64::from(latency));
+                self.sent.insert((0, Source::Base.into()), f.clone());
+                match fault {
+                    None => self.send(&f, Source::Base, true),
+                    Some(Fault::Corrupt) => {
+                        f.payload[..4].copy_from_slice(&f32::NAN.to_le_bytes());
+                        self.send(&f, Source::Base, false);
+                    }
+                    Some(Fault::WrongService) => self.send(&f, Source::Strong, true),
+                }
                 if let Some(k) = kind {
-                    judge(&mut b, &mut o, &f, k, pose);
+                    self.judge(&f, k);
                 }
             }
             Op::Answer {
@@ -384,21 +432,28 @@ fn run(ops: Vec<Op>, pose: [f32; 3], cfg: RouterConfig) {
                 kind,
                 corrupt,
             } => {
-                let Some(r) = latest_rerun.filter(|r| Some(r.common.step) == step) else {
-                    continue;
+                let Some(r) = self
+                    .latest_rerun
+                    .filter(|r| Some(r.common.step) == self.step)
+                else {
+                    return;
                 };
                 let source = Source::try_from(r.common.source).expect("source");
-                let mut f = b.frame(r.common.step, r.common.attempt, source, &raw(&spec));
+                let early = self
+                    .prejudged
+                    .take()
+                    .filter(|f| key_of(&f.header.common) == key_of(&r.common));
+                let mut f = early
+                    .unwrap_or_else(|| self.frame(r.common.step, r.common.attempt, source, &spec));
                 if corrupt {
                     f.payload[..4].copy_from_slice(&f32::NAN.to_le_bytes());
-                } else {
-                    o.frames.push((t, f.id(), f.digest()));
                 }
-                sent.entry((r.common.attempt, r.common.source))
+                self.sent
+                    .entry((r.common.attempt, r.common.source))
                     .or_insert_with(|| f.clone());
-                b.send(&f);
+                self.send(&f, source, !corrupt);
                 if let Some(k) = kind {
-                    judge(&mut b, &mut o, &f, k, pose);
+                    self.judge(&f, k);
                 }
             }
             Op::Chunk {
@@ -406,76 +461,241 @@ fn run(ops: Vec<Op>, pose: [f32; 3], cfg: RouterConfig) {
                 strong,
                 spec,
                 corrupt,
+                wrong_service,
             } => {
-                let Some(s) = step else { continue };
+                let Some(s) = self.step else { return };
                 let source = if strong { Source::Strong } else { Source::Base };
-                let mut f = b.frame(s, attempt, source, &raw(&spec));
+                let mut f = self.frame(s, attempt, source, &spec);
                 if corrupt {
                     f.payload[..4].copy_from_slice(&f32::NAN.to_le_bytes());
-                } else {
-                    o.frames.push((t, f.id(), f.digest()));
                 }
-                sent.entry((attempt, source.into()))
+                let service = match (wrong_service, strong) {
+                    (false, _) => source,
+                    (true, true) => Source::Base,
+                    (true, false) => Source::Strong,
+                };
+                self.sent
+                    .entry((attempt, source.into()))
                     .or_insert_with(|| f.clone());
-                b.send(&f);
+                self.send(&f, service, !corrupt);
             }
             Op::Stale(spec) => {
-                let Some(s) = step.filter(|s| *s > 0) else {
-                    continue;
+                let Some(s) = self.step.filter(|s| *s > 0) else {
+                    return;
                 };
-                b.send(&b.frame(s - 1, 0, Source::Base, &raw(&spec)));
+                let f = self.frame(s - 1, 0, Source::Base, &spec);
+                self.send(&f, Source::Base, true);
             }
             Op::Monitor {
                 attempt,
                 strong,
                 kind,
             } => {
-                let Some(s) = step else { continue };
+                let Some(s) = self.step else { return };
                 let source = if strong { Source::Strong } else { Source::Base };
-                let f = match sent.get(&(attempt, source.into())) {
+                let f = match self.sent.get(&(attempt, source.into())) {
                     Some(f) => f.clone(),
-                    None => b.frame(s, attempt, source, &rows([0.0; 3], false, 1)),
+                    None => self.b.frame(s, attempt, source, &rows([0.0; 3], false, 1)),
                 };
-                judge(&mut b, &mut o, &f, kind, pose);
+                self.judge(&f, kind);
             }
-            Op::Advance(ms) => b.advance(ms * MS),
-            Op::Operator(c) => b.operator(c),
-            Op::NewEpisode { authorised } => {
-                let ep = b.episode + 1;
-                o.authorised.insert(ep, authorised);
-                b.start_episode(ep, if authorised { 2 } else { 99 });
-                step = None;
-                sent.clear();
+            Op::Prejudge(spec) => {
+                let Some(s) = self.step else { return };
+                let next = self
+                    .o
+                    .requested
+                    .keys()
+                    .filter(|k| (k.0, k.1, k.3) == (self.b.episode, s, Source::Base.into()))
+                    .map(|k| k.2)
+                    .max()
+                    .unwrap_or(0)
+                    + 1;
+                let f = self.frame(s, next, Source::Base, &spec);
+                self.judge(&f, MonKind::Good);
+                self.prejudged = Some(f);
             }
-            Op::SidecarDead => b.feed(vigil::router::Input::SidecarDead),
+            Op::Advance(ms) => {
+                self.b.clock.advance(ms * MS);
+                self.feed(Input::Tick);
+            }
+            Op::Report(ms) => self.report_for(ms),
+            Op::Move(p, q) => {
+                self.b.tool = POSES[usize::from(p) % POSES.len()];
+                self.b.quat = quat_of_yaw(YAWS[usize::from(q) % YAWS.len()]);
+                self.report();
+            }
+            Op::Bogus { future } => {
+                let now = self.b.now();
+                let at = if future {
+                    now.saturating_add(1_000 * MS)
+                } else {
+                    now.saturating_sub(1_000 * MS)
+                };
+                let lie = Pose {
+                    position: HOME,
+                    quat: [0.0, 0.0, 0.0, 1.0],
+                    closed: true,
+                };
+                let mut common = Common::new(Source::None, 0, 0, 0);
+                common.t_capture_ns = at;
+                let h = RobotStateHeader {
+                    common,
+                    t_state_ns: at,
+                    ee_pose: ipc_schemas::Pose {
+                        position: lie.position,
+                        quat_xyzw: lie.quat,
+                    },
+                    gripper_closed: 1,
+                    ..Default::default()
+                };
+                self.o.reports.push((now, at, lie, false));
+                self.feed(Input::RobotState(&h));
+            }
+            Op::Operator(c) => {
+                match c {
+                    OperatorCommand::ShadowOn => self.o.shadow = true,
+                    OperatorCommand::ShadowOff => self.o.shadow = false,
+                    _ => {}
+                }
+                let h = OperatorHeader {
+                    common: Common::new(Source::None, 0, 0, 0),
+                    command: c.into(),
+                    operator_id: 1,
+                };
+                self.feed(Input::Operator(&h));
+            }
+            Op::NewEpisode {
+                authorised,
+                announced,
+            } => {
+                self.episodes += 1;
+                let ep = 1 + self.episodes;
+                if announced {
+                    self.start_episode(ep, authorised);
+                } else {
+                    // The VLA moves on to an episode the operator never started.
+                    self.b.episode = ep;
+                    self.step = None;
+                    self.sent.clear();
+                }
+            }
+            Op::EndEpisode => {
+                let ep = self.b.episode;
+                let end = EpisodeHeader {
+                    common: Common::new(Source::None, ep, 0, 0),
+                    event: EpisodeEvent::End.into(),
+                    outcome: Outcome::Unknown.into(),
+                    judged_by: Judge::Operator.into(),
+                    ..Default::default()
+                };
+                if self.o.episode.is_some_and(|(e, _)| e == ep) {
+                    self.o.episode = None;
+                }
+                self.feed(Input::Episode(&end));
+            }
+            Op::Revisit => {
+                let ep = 1 + self.episodes / 2;
+                self.start_episode(ep, true);
+            }
+            Op::Context(space, wide) => {
+                self.o.space = space;
+                for source in [Source::Base, Source::Strong] {
+                    let c = context_for(self.b.episode, source, space, wide);
+                    self.feed(Input::Context {
+                        header: &c,
+                        payload: &[],
+                    });
+                }
+            }
+            Op::SidecarDead => {
+                self.o.dead_since.get_or_insert(self.b.now());
+                self.feed(Input::SidecarDead);
+            }
         }
-        let ev = b.take();
-        latest_rerun = reruns(&ev).last().copied().or(latest_rerun);
-        o.observe(b.now(), ev, pose, &cfg);
     }
-    b.advance(10_000 * MS);
-    let ev = b.take();
-    o.observe(b.now(), ev, pose, &cfg);
-    let open: Vec<_> = o
-        .started
-        .keys()
-        .filter(|k| !o.decided.contains(k))
-        .collect();
-    assert!(open.is_empty(), "steps without a decision: {open:?}");
-    assert!(o.deferred.is_empty(), "commands of no decided step");
 }
 
-fn configs() -> impl Strategy<Value = RouterConfig> {
-    (0u32..3, any::<bool>(), any::<bool>(), any::<bool>()).prop_map(
-        |(n, fallback, strong, monitored)| {
-            let mut c = RouterConfig::default();
-            c.hierarchy.repeat_max = n;
-            c.hierarchy.fallback = fallback;
-            c.hierarchy.strong = strong;
-            c.hierarchy.strong_monitored = monitored;
-            c
-        },
+/// Where a case starts: the tool's pose and yaw, and the action space.
+type Setup = ([f32; 3], f32, Space);
+
+fn setup() -> impl Strategy<Value = Setup> {
+    (
+        prop::sample::select(POSES.to_vec()),
+        prop::sample::select(YAWS.to_vec()),
+        prop_oneof![2 => Just(Space::DeltaBase), 1 => Just(Space::DeltaEe), 1 => Just(Space::Absolute)],
     )
+}
+
+fn run(ops: Vec<Op>, (pose, yaw, space): Setup, cfg: RouterConfig, thresholds: Option<u64>) {
+    let expect = Expectations {
+        thresholds_version: thresholds,
+        ..Default::default()
+    };
+    let mut b = Bench::with(cfg.clone(), expect);
+    b.tool = pose;
+    b.quat = quat_of_yaw(yaw);
+    let o = Oracle {
+        shadow: cfg.shadow,
+        cfg,
+        thresholds,
+        policy: policy(),
+        space: Space::DeltaBase,
+        frames: Vec::new(),
+        monitors: Vec::new(),
+        reports: Vec::new(),
+        episode: Some((1, true)),
+        last_step: HashMap::new(),
+        started: HashMap::new(),
+        requested: HashMap::new(),
+        decided: HashSet::new(),
+        approved: HashSet::new(),
+        latched: false,
+        dead_since: None,
+    };
+    let mut r = Run {
+        b,
+        o,
+        step: None,
+        sent: HashMap::new(),
+        prejudged: None,
+        latest_rerun: None,
+        episodes: 0,
+    };
+    r.apply(Op::Context(space, false));
+    for op in ops {
+        r.apply(op);
+    }
+    r.b.clock.advance(10_000 * MS);
+    r.feed(Input::Tick);
+    let open: Vec<_> =
+        r.o.started
+            .keys()
+            .filter(|k| !r.o.decided.contains(k))
+            .collect();
+    assert!(open.is_empty(), "steps without a decision: {open:?}");
+}
+
+fn configs() -> impl Strategy<Value = (RouterConfig, Option<u64>)> {
+    (
+        0u32..3,
+        prop::array::uniform3(any::<bool>()),
+        prop::array::uniform3(prop::bool::weighted(0.8)),
+        prop::bool::weighted(0.1),
+        prop::option::of(Just(0u64)),
+    )
+        .prop_map(
+            |(n, [fallback, strong, monitored], req, require_safe, th)| {
+                let mut c = RouterConfig::default();
+                c.hierarchy.repeat_max = n;
+                c.hierarchy.fallback = fallback;
+                c.hierarchy.strong = strong;
+                c.hierarchy.strong_monitored = monitored;
+                c.monitors.require_distance = req[0];
+                c.monitors.require_attention = req[1];
+                c.monitors.require_safe = require_safe && req[2];
+                (c, th)
+            },
+        )
 }
 
 proptest! {
@@ -484,18 +704,18 @@ proptest! {
     #[test]
     fn enforcing_router_never_approves_unjudged_or_violating_chunks(
         ops in prop::collection::vec(op(false), 1..80),
-        pose in prop::sample::select(POSES.to_vec()),
-        cfg in configs(),
+        setup in setup(),
+        (cfg, thresholds) in configs(),
     ) {
-        run(ops, pose, cfg);
+        run(ops, setup, cfg, thresholds);
     }
 
     #[test]
     fn with_shadow_mode_switched_at_random_the_structure_still_holds(
         ops in prop::collection::vec(op(true), 1..80),
-        pose in prop::sample::select(POSES.to_vec()),
-        cfg in configs(),
+        setup in setup(),
+        (cfg, thresholds) in configs(),
     ) {
-        run(ops, pose, cfg);
+        run(ops, setup, cfg, thresholds);
     }
 }

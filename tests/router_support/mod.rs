@@ -175,6 +175,8 @@ pub struct Bench {
     pub router: Router,
     pub out: Rec,
     pub tool: [f32; 3],
+    /// The tool's orientation, x, y, z, w.
+    pub quat: [f32; 4],
     pub closed: bool,
     pub episode: u64,
 }
@@ -202,6 +204,7 @@ impl Bench {
             router,
             out: Rec::default(),
             tool: HOME,
+            quat: [0.0, 0.0, 0.0, 1.0],
             closed: false,
             episode: 1,
         };
@@ -265,7 +268,7 @@ impl Bench {
             t_state_ns: self.now(),
             ee_pose: Pose {
                 position: self.tool,
-                quat_xyzw: [0.0, 0.0, 0.0, 1.0],
+                quat_xyzw: self.quat,
             },
             gripper: 0.08,
             gripper_closed: u32::from(self.closed),
