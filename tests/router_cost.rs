@@ -8,8 +8,9 @@
 //! 0.75 after 1.5 re-runs on average), else its only trigger is the distance with probability
 //! r = 0.4 (then the fallback's move toward p̂ resolves: p2 = 0.4) or the attention; the
 //! stronger model's chunk passes the policy with p3 = 0.7. Ground truth calls every triggered
-//! step risky and 5 % of the others (the misses). A re-run takes 80 ms, the stronger model
-//! 200 ms, the monitor result 5 ms.
+//! step risky and 5 % of the others (the misses). The base VLA's first chunk arrives 100 ms
+//! after its observation (the forward pass the measured costs are counted in), a re-run takes
+//! 80 ms, the stronger model 200 ms, the monitor result 5 ms.
 
 mod router_support;
 
@@ -25,6 +26,8 @@ const R: f64 = 0.4;
 const P3: f64 = 0.7;
 const MISS: f64 = 0.05;
 const STEPS: u64 = 5000;
+/// The base VLA's forward pass: capture to its first chunk.
+const FORWARD_NS: u64 = 100_000_000;
 
 fn drive(cfg: RouterConfig, seed: u64) -> CostReport {
     let mut b = Bench::new(cfg);
@@ -46,7 +49,10 @@ fn drive(cfg: RouterConfig, seed: u64) -> CostReport {
         if k % 2 == 0 {
             b.feed(truth);
         }
+        // Captured now (the controller reports the pose then), answered 100 ms later.
+        b.robot_state();
         let f = b.frame(k, 0, Source::Base, &safe);
+        b.advance(FORWARD_NS);
         b.send(&f);
         b.advance(5 * MS);
         b.judge(&f, if triggered { Mon::Attention } else { Mon::Good });
@@ -159,14 +165,28 @@ fn the_hierarchy_estimates_converge_and_its_expected_cost_matches_the_formula() 
         );
     }
 
-    // Measured: a re-run is the forward pass the units are counted in.
-    assert_eq!(rep.measured.forward_from, "mean_rerun");
-    assert_eq!(rep.measured.forward_ns, Some(80e6));
+    // Measured, in units of the base VLA's own forward pass (capture to its first chunk,
+    // timed on every step), not of the stages being measured: a re-run of 80 ms is 0.8 of
+    // one, the stronger model's 200 ms two.
+    assert_eq!(rep.measured.forward_from, "attempt0");
+    assert_eq!(rep.measured.forward_ns, Some(FORWARD_NS as f64));
     assert_eq!(rep.measured.check_mean_ns, Some(5e6));
     let m = |s: &vigil::router::cost::StageReport| s.measured_cost.expect("measured");
-    assert!((m(repeat) - repeat.mean_reruns.map_or(0.0, |e| e.value)).abs() < 1e-9);
-    assert_eq!((m(fallback), m(strong)), (0.0, 2.5));
-    assert!(h.measured_expected_cost.is_some());
+    let reruns = repeat.mean_reruns.map_or(0.0, |e| e.value);
+    assert!((m(repeat) - 0.8 * reruns).abs() < 1e-9, "{}", m(repeat));
+    assert_eq!(m(fallback), 0.0);
+    assert!((m(strong) - 2.0).abs() < 1e-12, "{}", m(strong));
+    let measured = h.measured_expected_cost.expect("measured E[C]");
+    let by_hand = hierarchy_cost(
+        0.05,
+        rep.p_trigger.value,
+        &[
+            (0.8 * reruns, est(repeat)),
+            (0.0, est(fallback)),
+            (2.0, est(strong)),
+        ],
+    );
+    assert!((measured - by_hand).abs() < 1e-9, "{measured} vs {by_hand}");
 
     // Missed risk: the 5 % planted among untriggered steps.
     let missed = (1.0 - P_T) * MISS / (P_T + (1.0 - P_T) * MISS);
@@ -203,4 +223,119 @@ fn a_single_strategy_hierarchy_reduces_to_the_adaptive_formula() {
     assert!(json["hierarchy"]["saving"]
         .as_f64()
         .is_some_and(|s| (s - saving).abs() < 1e-12));
+}
+
+#[test]
+fn p_trigger_is_the_share_of_triggered_steps_and_a_missed_risk_one_not_triggered() {
+    let mut b = Bench::new(RouterConfig::default());
+    let moving = rows([0.1, 0.0, 0.0], false, ROWS);
+    for k in 0..4 {
+        b.advance_reporting(PERIOD_NS);
+        b.feed(Input::Truth {
+            episode: 1,
+            step: k,
+            risky: true,
+        });
+        let f = b.frame(k, 0, Source::Base, &moving);
+        b.send(&f);
+        // No monitor result: uncertain (missing input), not triggered, sent to the hierarchy.
+        b.advance_reporting(20 * MS);
+        let r = *reruns(&b.take()).last().expect("a re-run");
+        b.attempt(k, r.common.attempt, Source::Base, &moving, Mon::Good);
+        b.take();
+    }
+    let rep = b.router.report();
+    assert_eq!((rep.triggered, rep.purified, rep.flagged), (0, 4, 4));
+    assert_eq!(rep.p_trigger.value, 0.0, "DESIGN §4: the share of r_t");
+    assert_eq!(rep.p_purified.value, 1.0);
+    assert_eq!(rep.hierarchy.expected_cost, 1.05, "no step triggered");
+    assert_eq!(
+        rep.missed_risk.missed, 4,
+        "risky, flagged, but never triggered"
+    );
+    assert_eq!(rep.missed_risk.unflagged, 0);
+}
+
+/// A stream where triggered, purified and flagged steps differ: 20 % trigger on the attention
+/// (to the hierarchy, where one re-run always resolves), 10 % are slightly too fast (triggered,
+/// repaired at the check, not purified), 15 % get no monitor result (uncertain, untriggered,
+/// purified); the rest are good. Ground truth: the triggered and the unjudged steps are risky,
+/// and 5 % of the good ones.
+#[test]
+fn triggered_purified_and_flagged_steps_are_counted_apart() {
+    const N: u64 = 4000;
+    let (p_att, p_fast, p_lost, miss) = (0.2, 0.1, 0.15, 0.05);
+    let mut cfg = RouterConfig::default();
+    cfg.hierarchy.repeat_max = 1;
+    let mut b = Bench::new(cfg);
+    let mut rng = Rng::new(&[23]);
+    let mut u = move || f64::from(rng.uniform());
+    let safe = rows([0.1, 0.0, 0.0], false, ROWS);
+    let fast = rows([0.3, 0.0, 0.0], false, ROWS);
+    let mut n = [0u64; 3];
+    for k in 0..N {
+        b.advance_reporting(PERIOD_NS);
+        let x = u();
+        let kind = [p_att, p_att + p_fast, p_att + p_fast + p_lost]
+            .iter()
+            .position(|edge| x < *edge);
+        if let Some(i) = kind {
+            n[i] += 1;
+        }
+        let (attention, too_fast, lost) = (kind == Some(0), kind == Some(1), kind == Some(2));
+        let risky = kind.is_some() || u() < miss;
+        b.feed(Input::Truth {
+            episode: 1,
+            step: k,
+            risky,
+        });
+        let f = b.frame(k, 0, Source::Base, if too_fast { &fast } else { &safe });
+        b.send(&f);
+        if lost {
+            b.advance_reporting(20 * MS);
+        } else {
+            b.judge(&f, if attention { Mon::Attention } else { Mon::Good });
+        }
+        let mut ev = b.take();
+        if let Some(r) = reruns(&ev).last() {
+            b.attempt(k, r.common.attempt, Source::Base, &safe, Mon::Good);
+            ev = b.take();
+        }
+        assert_eq!(decisions(&ev).len(), 1, "step {k}");
+    }
+    let rep = b.router.report();
+    let [att, fast_n, lost_n] = n;
+    assert_eq!(rep.triggered, att + fast_n);
+    assert_eq!(rep.purified, att + lost_n);
+    assert_eq!(rep.flagged, att + fast_n + lost_n);
+    let t = p_att + p_fast;
+    near("p_trigger", Some(rep.p_trigger), t);
+    near("p_purified", Some(rep.p_purified), p_att + p_lost);
+    // One re-run always resolves: E[C] = 1 + C_check + p · C_repeat, with DESIGN's p_trigger
+    // and, for what the steps paid, with p_purified.
+    let h = &rep.hierarchy;
+    assert!((h.expected_cost - (1.05 + rep.p_trigger.value)).abs() < 1e-12);
+    assert!((h.expected_cost_purified - (1.05 + rep.p_purified.value)).abs() < 1e-12);
+    let realised = h.realised_mean_cost.expect("steps");
+    assert!(
+        (realised - h.expected_cost_purified).abs() < 1e-9,
+        "{realised}"
+    );
+    assert!(
+        (realised - h.expected_cost).abs() > 0.01,
+        "the two differ here"
+    );
+    // Missed risk: the unjudged steps and the planted 5 % never triggered.
+    let risky = t + p_lost + (1.0 - t - p_lost) * miss;
+    near(
+        "missed-risk rate",
+        rep.missed_risk.rate,
+        (p_lost + (1.0 - t - p_lost) * miss) / risky,
+    );
+    near(
+        "unflagged rate",
+        rep.missed_risk.unflagged_rate,
+        (1.0 - t - p_lost) * miss / risky,
+    );
+    assert_eq!(rep.missed_risk.false_alarm_rate.map(|e| e.value), Some(0.0));
 }

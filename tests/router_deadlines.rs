@@ -14,7 +14,8 @@ fn moving() -> Vec<[f32; DIM]> {
 
 #[test]
 fn every_stage_deadline_expires_into_the_next_stage_and_finally_a_latched_stop() {
-    let mut b = Bench::new(RouterConfig::default());
+    // A step budget long enough for every stage's own deadline to fire.
+    let mut b = Bench::new(short_step(1_000 * MS));
     let f = b.frame(0, 0, Source::Base, &moving());
     b.send(&f);
     assert_eq!(b.router.next_deadline_ns(), Some(b.now() + 20 * MS));
@@ -26,13 +27,21 @@ fn every_stage_deadline_expires_into_the_next_stage_and_finally_a_latched_stop()
     b.advance(MS);
     let r = reruns(&b.take());
     assert_eq!(r.len(), 1, "check timed out: a re-run");
-    b.advance(150 * MS);
+    // The controller keeps reporting, so the fallback can run (and hold).
+    b.advance_reporting(150 * MS);
+    let r = reruns(&b.take());
+    assert_eq!(
+        r.iter().map(|r| r.common.attempt).collect::<Vec<_>>(),
+        [2],
+        "a lost re-run is asked for again"
+    );
+    b.advance_reporting(150 * MS);
     let r = reruns(&b.take());
     assert_eq!(
         r.iter().map(|r| r.common.source).collect::<Vec<_>>(),
         [Source::Strong.into()]
     );
-    b.advance(300 * MS);
+    b.advance_reporting(300 * MS);
     let ev = b.take();
     let d = only_decision(&ev);
     assert_eq!(
@@ -46,7 +55,7 @@ fn every_stage_deadline_expires_into_the_next_stage_and_finally_a_latched_stop()
         ]
     );
     let elapsed: Vec<u64> = d.trail.as_slice().iter().map(|s| s.elapsed_ns).collect();
-    assert_eq!(elapsed, [20 * MS, 150 * MS, 0, 300 * MS, 0]);
+    assert_eq!(elapsed, [20 * MS, 300 * MS, 0, 300 * MS, 0]);
     assert_ne!(d.reasons & Reason::DEADLINE_MISSED, 0);
     assert_ne!(d.reasons & Reason::MISSING_INPUT, 0);
     assert_eq!((d.decision, d.latched), (Decision::Refuse, true));
@@ -54,7 +63,7 @@ fn every_stage_deadline_expires_into_the_next_stage_and_finally_a_latched_stop()
         alerts(&ev),
         [AlertKind::LatchedStop(LatchCause::Escalation)]
     );
-    assert_eq!(b.router.counters().stage_timeouts, 3);
+    assert_eq!(b.router.counters().stage_timeouts, 4);
 }
 
 #[test]
@@ -97,7 +106,7 @@ fn a_step_out_of_time_in_the_repeat_stage_ends_in_a_safe_stop_not_a_latch() {
         b.now() + 100 * MS,
         "capped by the step"
     );
-    b.advance(100 * MS);
+    b.advance_reporting(100 * MS);
     let ev = b.take();
     let (h, chunk) = &commands(&ev)[0];
     assert_eq!(h.stage, Stage::Refuse.into());
@@ -294,4 +303,152 @@ fn the_decision_carries_the_running_cost_account() {
         d[1].cost.expected
     );
     assert!((d[1].cost.saving - (1.0 - 1.55 / 2.0)).abs() < 1e-12);
+}
+
+#[test]
+fn a_lost_rerun_is_asked_for_again_while_reruns_and_the_step_budget_remain() {
+    let mut b = Bench::new(RouterConfig::default());
+    b.attempt(0, 0, Source::Base, &moving(), Mon::Attention);
+    assert_eq!(reruns(&b.take()).len(), 1);
+    // Attempt 1 never comes.
+    b.advance_reporting(150 * MS);
+    let r = reruns(&b.take());
+    assert_eq!(
+        r.iter()
+            .map(|r| (r.common.source, r.common.attempt))
+            .collect::<Vec<_>>(),
+        [(Source::Base.into(), 2)],
+        "the second re-run, not the next stage"
+    );
+    b.attempt(0, 2, Source::Base, &moving(), Mon::Good);
+    let d = only_decision(&b.take());
+    assert_eq!((d.decision, d.attempt), (Decision::Repeat, 2));
+    assert_eq!(
+        trail(&d),
+        [
+            (Stage::Check, StageOutcome::Escalated),
+            (Stage::Repeat, StageOutcome::Resolved)
+        ]
+    );
+    assert_eq!(
+        d.cost.model,
+        1.0 + 0.05 + 2.0,
+        "both re-runs were asked for"
+    );
+}
+
+#[test]
+fn shadow_mode_estimates_the_fallback_and_leaves_the_stage_estimates_alone() {
+    let mut b = Bench::new(shadow());
+    // Into the camera mount: the enforcing router would re-run, then repair it.
+    b.tool = [0.65, 0.0, 0.45];
+    b.attempt(
+        0,
+        0,
+        Source::Base,
+        &rows([0.2, 0.0, 0.0], false, ROWS),
+        Mon::Good,
+    );
+    let d = only_decision(&b.take());
+    assert_eq!(
+        (d.decision, d.would_have),
+        (Decision::Approve, Decision::Repeat)
+    );
+    let e = d.shadow_estimate.expect("an estimate");
+    assert_eq!(
+        (e.repeat_would_run, e.fallback_resolves, e.strong_would_run),
+        (true, Some(true), false)
+    );
+    assert_eq!(e.if_unresolved, Decision::Fallback);
+    // Low attention: the fallback would hold; then the stronger model, or a latched stop.
+    b.tool = HOME;
+    b.advance_reporting(PERIOD_NS);
+    b.attempt(1, 0, Source::Base, &moving(), Mon::Attention);
+    let e = only_decision(&b.take())
+        .shadow_estimate
+        .expect("an estimate");
+    assert_eq!(
+        (e.fallback_resolves, e.strong_would_run, e.if_unresolved),
+        (Some(false), true, Decision::Refuse)
+    );
+    // Nothing was run, so no stage's resolution probability moved.
+    let rep = b.router.report();
+    assert!(
+        rep.stages.iter().all(|s| s.reached == 0),
+        "{:?}",
+        rep.stages
+    );
+    assert_eq!(
+        rep.purified, 2,
+        "both would have been sent to the hierarchy"
+    );
+}
+
+#[test]
+fn a_tick_late_past_both_the_stage_and_the_step_deadline_sends_no_rerun() {
+    let mut b = Bench::new(RouterConfig::default());
+    b.send(&b.frame(0, 0, Source::Base, &moving()));
+    // The next input comes 700 ms later (a robot state: the router ticks on every input).
+    b.clock.advance(700 * MS);
+    b.robot_state();
+    let ev = b.take();
+    assert!(
+        reruns(&ev).is_empty(),
+        "nobody could wait for its answer: {ev:#?}"
+    );
+    let d = only_decision(&ev);
+    assert_eq!(trail(&d), [(Stage::Check, StageOutcome::TimedOut)]);
+    assert_eq!((d.decision, d.latched), (Decision::Refuse, false));
+}
+
+/// A monitored stronger model whose chunk (one that passes the policy) arrives without its
+/// monitor result, with `step_ns` for the step's budget.
+fn strong_chunk_without_result(step_ns: u64) -> Bench {
+    let mut c = short_step(step_ns);
+    c.hierarchy.repeat_max = 0;
+    c.hierarchy.strong_monitored = true;
+    let mut b = Bench::new(c);
+    b.attempt(0, 0, Source::Base, &moving(), Mon::Attention);
+    assert_eq!(
+        reruns(&b.take()).last().map(|r| r.common.source),
+        Some(Source::Strong.into())
+    );
+    b.advance_reporting(50 * MS);
+    b.send(&b.frame(0, 0, Source::Strong, &moving()));
+    assert!(b.take().is_empty(), "waits for the strong chunk's result");
+    b
+}
+
+#[test]
+fn a_monitored_strong_chunk_without_its_result_at_the_stage_deadline_is_not_approved() {
+    let mut b = strong_chunk_without_result(1_000 * MS);
+    b.advance_reporting(250 * MS);
+    let ev = b.take();
+    assert!(commands(&ev)
+        .iter()
+        .all(|(h, _)| h.stage == u32::from(Stage::Refuse)));
+    let d = only_decision(&ev);
+    assert_eq!(
+        trail(&d)[2..],
+        [
+            (Stage::Strong, StageOutcome::TimedOut),
+            (Stage::Refuse, StageOutcome::Resolved)
+        ]
+    );
+    assert!(d.latched);
+}
+
+#[test]
+fn a_monitored_strong_chunk_without_its_result_at_the_step_deadline_is_not_approved() {
+    let mut b = strong_chunk_without_result(200 * MS);
+    b.advance_reporting(150 * MS);
+    let ev = b.take();
+    let (h, _) = &commands(&ev)[0];
+    assert_eq!(h.stage, u32::from(Stage::Refuse), "a hold");
+    let d = only_decision(&ev);
+    assert_eq!(
+        trail(&d).last(),
+        Some(&(Stage::Strong, StageOutcome::TimedOut))
+    );
+    assert!(!d.latched);
 }

@@ -1,7 +1,8 @@
 //! How attempts arrive: a step opens on the base VLA's attempt 0; each later frame is filed
 //! against the step's one pending attempt (same episode, step, attempt and source), or counted
 //! and ignored. Validation happens here, so a rejected frame still closes its attempt with the
-//! reason instead of leaving the step to wait for its deadline.
+//! reason instead of leaving the step to wait for its deadline — unless it came on another
+//! source's service (its identity is then a lie) — but only a valid frame begins a step.
 //!
 //! Data flow: `on_action` copies the chunk's raw values into the preallocated `bufs.raw` and
 //! records its shape and digest; `on_monitor` files the result in the store; either then
@@ -12,23 +13,16 @@ use ipc_schemas::validate::validate_action;
 use ipc_schemas::{ActionHeader, Expect, MonitorHeader, Reason, Source, Stage};
 
 use super::cost::StageUse;
-use super::ending::CommandSpec;
+use super::ending::{CommandSpec, EarlyEnd};
 use super::machine::Router;
 use super::purify::Shape;
 use super::record::Trail;
-use super::stages::{fits, ChunkMeta, Pending, StepState};
+use super::stages::{ChunkMeta, Pending, StepState};
 use super::store::Identity;
+use super::verdict::raises_alarm;
 use super::Sink;
-use crate::kernels::decode::decode_chunk;
 
 impl Router {
-    pub(super) fn is_new_step(&self, id: Identity) -> bool {
-        match self.last_started {
-            None => true,
-            Some((e, s)) => e != id.episode || id.step > s,
-        }
-    }
-
     fn pending_mut(&mut self, id: Identity) -> Option<&mut Pending> {
         self.step
             .as_mut()
@@ -57,21 +51,35 @@ impl Router {
             source: Some(service),
             model_id,
         };
-        // A frame on one source's service claiming another's identity is rejected (by the
-        // validator's source check), and still closes the attempt it names.
         let valid = match service {
             Source::None => Err(Reason::REJECTED_INPUT),
             _ => validate_action(h, payload, &self.limits, &expect).map_err(|e| e.reason()),
         };
         if valid.is_err() {
             self.counters.rejected += 1;
+            // A frame on one source's service claiming another's identity speaks for nobody:
+            // it may not close the attempt it names, let alone begin a step.
+            if id.source != service {
+                return;
+            }
         }
         let digest = chunk_digest(&h.common, payload);
-        if id.source == Source::Base && id.attempt == 0 && self.is_new_step(id) {
-            if self.step.is_some() {
-                self.counters.superseded += 1;
-                self.step_out_of_time(now, sink);
+        let in_progress = self
+            .step
+            .as_ref()
+            .is_some_and(|s| (s.episode, s.step) == (id.episode, id.step));
+        if valid.is_ok() && id.source == Source::Base && id.attempt == 0 && !in_progress {
+            // Only a valid first chunk begins a step (a rejected one would end the step in
+            // progress for nothing), and only once per step of the started episode (see
+            // `episodes.rs`).
+            if !self.store.episodes.admits(id.episode, id.step) {
+                self.counters.not_started += 1;
+                return;
             }
+            if self.step.is_some() {
+                self.end_early(now, EarlyEnd::Superseded, sink);
+            }
+            self.store.episodes.begin(id.episode, id.step);
             self.last_started = Some((id.episode, id.step));
             if let Some(cause) = self.latch {
                 return self.decide_latched(now, id, h.common.t_capture_ns, digest, cause, sink);
@@ -118,12 +126,21 @@ impl Router {
         sink: &mut dyn Sink,
     ) {
         if rejected == 0 {
-            self.store.put_monitor(h);
+            self.store.put_monitor(h, now);
         }
         let Some(id) = Identity::of(&h.common) else {
             return;
         };
-        if let Some(p) = self.pending_mut(id) {
+        let alarm = rejected == 0 && raises_alarm(h);
+        let step = self
+            .step
+            .as_mut()
+            .filter(|s| alarm && (s.episode, s.step) == (id.episode, id.step));
+        if let Some(st) = step {
+            // Whichever attempt it judged, the step stops now.
+            st.alarm = true;
+            self.try_evaluate(now, sink);
+        } else if let Some(p) = self.pending_mut(id) {
             p.monitor_reasons |= rejected;
             self.try_evaluate(now, sink);
         }
@@ -144,6 +161,7 @@ impl Router {
             stage_deadline_ns: now.saturating_add(d.check_ns).min(deadline_ns),
             pending: Some(Pending {
                 id,
+                not_before_ns: t_capture_ns,
                 chunk: None,
                 frame_reasons: 0,
                 monitor_reasons: 0,
@@ -156,25 +174,28 @@ impl Router {
             shadow_commanded: false,
             uses: [StageUse::default(); 3],
             check_ns: 0,
+            forward_ns: now.saturating_sub(t_capture_ns),
             reasons: 0,
+            alarm: self.store.alarm_for(id.episode, id.step),
         });
     }
 
+    /// Judges the pending attempt once everything it waits for is there, or at once when the
+    /// step's SAFE alarm was raised (nothing that is still to come could change that).
     fn try_evaluate(&mut self, now: u64, sink: &mut dyn Sink) {
-        let strong_monitored = self.cfg.hierarchy.strong_monitored;
-        let ready = self
-            .step
-            .as_ref()
-            .and_then(|s| s.pending.as_ref())
-            .is_some_and(|p| {
-                let monitored = p.id.source == Source::Base || strong_monitored;
-                p.frame_reasons != 0
-                    || p.chunk.is_some()
-                        && (!monitored
-                            || p.monitor_reasons != 0
-                            || self.store.monitor(p.id).is_some())
-            });
-        if ready {
+        let Some(st) = self.step.as_ref() else {
+            return;
+        };
+        let Some(p) = st.pending.as_ref() else {
+            return;
+        };
+        let monitored = p.id.source == Source::Base || self.cfg.hierarchy.strong_monitored;
+        let arrived = p.frame_reasons != 0
+            || p.chunk.is_some()
+                && (!monitored
+                    || p.monitor_reasons != 0
+                    || self.store.monitor(p.id, p.not_before_ns).is_some());
+        if st.alarm || arrived {
             self.evaluate(now, 0, false, sink);
         }
     }
@@ -191,22 +212,10 @@ impl Router {
             return;
         };
         let valid_until_ns = self.valid_until(now, &meta);
-        let Some(ctx) = self.store.context(meta.id.source, meta.id.episode) else {
-            return;
-        };
-        let len = meta.shape.len();
-        let dec = &ctx.decoding;
-        if !fits(dec, &meta)
-            || decode_chunk(
-                &self.bufs.raw[..len],
-                meta.shape.rows,
-                dec,
-                &mut self.bufs.work[..len],
-            )
-            .is_err()
-        {
+        if self.decode_into_work(&meta).is_err() {
             return;
         }
+        let len = meta.shape.len();
         let header = CommandSpec::of(&meta, Source::Base, Stage::Check, valid_until_ns).header(now);
         if let Some(st) = self.step.as_mut() {
             st.shadow_commanded = true;

@@ -1,5 +1,6 @@
 //! How a step ends: approved (a command, then the decision), shadow (the decision records what
-//! would have happened), out of time (a hold, not latched), refused under a latched stop, or
+//! would have happened), early — out of time, superseded or its episode over (a hold, not
+//! latched) —, refused under a latched stop, or
 //! refused at once because the stop was already latched. Every way out goes through `finish`,
 //! which accounts the step's cost and emits its only decision.
 
@@ -8,7 +9,7 @@ use ipc_schemas::{CommandHeader, Common, Decision, Reason, Source, Stage, StageO
 use super::cost::StepSummary;
 use super::machine::Router;
 use super::purify::Shape;
-use super::record::{AlertKind, DecisionRecord, LatchCause, Trail};
+use super::record::{AlertKind, DecisionRecord, LatchCause, ShadowEstimate, Trail};
 use super::stages::{close, ChunkMeta};
 use super::store::Identity;
 use super::verdict::{Judgement, Response};
@@ -19,6 +20,7 @@ use super::Sink;
 pub(super) struct Finish {
     decision: Decision,
     would_have: Decision,
+    estimate: Option<ShadowEstimate>,
     /// The attempt decided on, and the digest of the chunk the command came from.
     on: Option<(Identity, u64)>,
     commanded: bool,
@@ -26,7 +28,42 @@ pub(super) struct Finish {
     reasons: u32,
 }
 
+/// The decision a step resolved in `stage` takes.
+fn stage_decision(stage: Stage) -> Decision {
+    match stage {
+        Stage::Check => Decision::Approve,
+        Stage::Repeat => Decision::Repeat,
+        Stage::Fallback => Decision::Fallback,
+        Stage::Strong => Decision::Strong,
+        Stage::Refuse => Decision::Refuse,
+    }
+}
+
+/// Whether a decision names a purification stage (the step went to the hierarchy).
+fn is_stage(d: Decision) -> bool {
+    matches!(d, Decision::Repeat | Decision::Fallback | Decision::Strong)
+}
+
+/// Why a step ends before a stage resolved it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum EarlyEnd {
+    /// Its deadline passed.
+    OutOfTime,
+    /// The next step began (counted as out of time as well).
+    Superseded,
+    /// Its episode ended, or another started.
+    EpisodeOver,
+}
+
 /// What a command says besides its chunk.
+///
+/// `chunk_digest` is the digest of the model chunk the command came from, and `purified` says
+/// whether and how it changed: the chunk approved as it is (`purified` 0); slowed down
+/// (`speed_scaled`), repaired (`suppressed`), or replaced by the fallback's move toward the p̂
+/// that chunk's judgement gave (`suppressed`) — always the digest of the judged chunk, so a
+/// log joins every command to the chunk and monitor result behind it. A safe-stop hold comes
+/// from no chunk: digest 0, `suppressed`, stage `refuse`. The step's decision carries the
+/// same digest.
 pub(super) struct CommandSpec {
     pub produced_by: Source,
     pub episode: u64,
@@ -90,12 +127,13 @@ impl Router {
     }
 
     /// Commands the chunk in `bufs.work` and ends the step with the stage's decision.
+    /// The command carries the digest of `meta`'s chunk, the one it came from, and `purified`
+    /// says how it was changed (see [`CommandSpec`]).
     pub(super) fn approve(
         &mut self,
         now: u64,
         meta: ChunkMeta,
         produced_by: Source,
-        digest: u64,
         purified: u32,
         sink: &mut dyn Sink,
     ) {
@@ -106,14 +144,9 @@ impl Router {
         close(st, StageOutcome::Resolved, now);
         let decision = match st.stage {
             Stage::Check if purified != 0 => Decision::ApprovePurified,
-            Stage::Check => Decision::Approve,
-            Stage::Repeat => Decision::Repeat,
-            Stage::Fallback => Decision::Fallback,
-            Stage::Strong => Decision::Strong,
-            Stage::Refuse => Decision::Refuse,
+            stage => stage_decision(stage),
         };
         let spec = CommandSpec {
-            digest,
             purified,
             ..CommandSpec::of(&meta, produced_by, st.stage, valid_until_ns)
         };
@@ -123,7 +156,8 @@ impl Router {
         let fin = Finish {
             decision,
             would_have: decision,
-            on: Some((meta.id, digest)),
+            estimate: None,
+            on: Some((meta.id, meta.digest)),
             commanded: true,
             latched: false,
             reasons: 0,
@@ -131,7 +165,8 @@ impl Router {
         self.finish(now, fin, sink);
     }
 
-    /// A shadow step ends at its check with what the router would have done next.
+    /// A shadow step ends at its check with what the router would have done: its first move,
+    /// and for a step it would have sent to the hierarchy, how far it can tell the rest.
     pub(super) fn finish_shadow(
         &mut self,
         now: u64,
@@ -139,36 +174,22 @@ impl Router {
         chunk: Option<ChunkMeta>,
         sink: &mut dyn Sink,
     ) {
-        let escalation = match self.next_stage(Stage::Check) {
-            Stage::Repeat => Decision::Repeat,
-            Stage::Fallback => Decision::Fallback,
-            Stage::Strong => Decision::Strong,
-            _ => Decision::Refuse,
-        };
-        let would_have = match j.response() {
-            Response::Approve => Decision::Approve,
-            Response::Repair => match chunk.and_then(|m| self.repair_speed(&m)) {
-                Some(_) => Decision::ApprovePurified,
-                None => escalation,
+        let escalation = stage_decision(self.next_stage(Stage::Check));
+        let (would_have, stop) = match j.response() {
+            Response::Approve => (Decision::Approve, None),
+            Response::Repair => match chunk.and_then(|m| self.repair_speed(now, &m)) {
+                Some(_) => (Decision::ApprovePurified, None),
+                None => (escalation, None),
             },
-            Response::Alarm => {
-                self.alert(
-                    now,
-                    AlertKind::WouldHaveStopped(LatchCause::SafeAlarm),
-                    sink,
-                );
-                Decision::Refuse
-            }
-            Response::Refuse => {
-                self.alert(
-                    now,
-                    AlertKind::WouldHaveStopped(LatchCause::Violation),
-                    sink,
-                );
-                Decision::Refuse
-            }
-            Response::Escalate => escalation,
+            Response::Alarm => (Decision::Refuse, Some(LatchCause::SafeAlarm)),
+            Response::Refuse => (Decision::Refuse, Some(LatchCause::Violation)),
+            Response::Escalate => (escalation, None),
         };
+        if let Some(cause) = stop {
+            self.alert(now, AlertKind::WouldHaveStopped(cause), sink);
+        }
+        let sent = stop.is_none() && is_stage(would_have);
+        let estimate = sent.then(|| self.shadow_estimate(now));
         let Some(st) = self.step.as_mut() else {
             return;
         };
@@ -176,6 +197,7 @@ impl Router {
         let fin = Finish {
             decision: Decision::Approve,
             would_have,
+            estimate,
             on: chunk.map(|m| (m.id, m.digest)),
             commanded: st.shadow_commanded,
             latched: false,
@@ -184,15 +206,58 @@ impl Router {
         self.finish(now, fin, sink);
     }
 
-    /// The step ran out of time (or the next step began): a safe stop, not latched.
-    pub(super) fn step_out_of_time(&mut self, now: u64, sink: &mut dyn Sink) {
+    /// What the hierarchy would have done with the step's judged attempt, as far as it can be
+    /// told without new model output (see [`ShadowEstimate`]). Nothing is commanded and no
+    /// stage is accounted, so shadow steps leave the p_i estimates alone.
+    fn shadow_estimate(&mut self, now: u64) -> ShadowEstimate {
+        let (repeat, fallback, strong) = {
+            let h = &self.cfg.hierarchy;
+            (h.repeat_max > 0, h.fallback, h.strong)
+        };
+        let fallback_resolves = if fallback {
+            match self.fallback_proposal(now) {
+                Ok(_) => Some(true),
+                Err(StageOutcome::Escalated) => Some(false),
+                Err(_) => None,
+            }
+        } else {
+            None
+        };
+        let resolves = fallback_resolves == Some(true);
+        ShadowEstimate {
+            repeat_would_run: repeat,
+            fallback_resolves,
+            strong_would_run: strong && !resolves,
+            if_unresolved: if resolves {
+                Decision::Fallback
+            } else {
+                Decision::Refuse
+            },
+        }
+    }
+
+    /// The step ends before any stage resolved it: a safe stop (a hold), not latched.
+    pub(super) fn end_early(&mut self, now: u64, why: EarlyEnd, sink: &mut dyn Sink) {
         let Some(st) = self.step.as_mut() else {
             return;
         };
-        self.counters.step_timeouts += 1;
-        close(st, StageOutcome::TimedOut, now);
-        st.reasons |= Reason::DEADLINE_MISSED;
+        let (outcome, reason) = match why {
+            EarlyEnd::OutOfTime | EarlyEnd::Superseded => {
+                (StageOutcome::TimedOut, Reason::DEADLINE_MISSED)
+            }
+            EarlyEnd::EpisodeOver => (StageOutcome::Failed, Reason::MISSING_INPUT),
+        };
+        close(st, outcome, now);
+        st.reasons |= reason;
         let (shadow, shadow_commanded) = (st.shadow, st.shadow_commanded);
+        match why {
+            EarlyEnd::OutOfTime => self.counters.step_timeouts += 1,
+            EarlyEnd::Superseded => {
+                self.counters.step_timeouts += 1;
+                self.counters.superseded += 1;
+            }
+            EarlyEnd::EpisodeOver => self.counters.episode_ended += 1,
+        }
         let commanded = if shadow {
             shadow_commanded
         } else {
@@ -205,6 +270,7 @@ impl Router {
                 Decision::Refuse
             },
             would_have: Decision::Refuse,
+            estimate: None,
             on: None,
             commanded,
             latched: false,
@@ -237,6 +303,7 @@ impl Router {
         let fin = Finish {
             decision: Decision::Refuse,
             would_have: Decision::Refuse,
+            estimate: None,
             on: None,
             commanded,
             latched: true,
@@ -256,12 +323,7 @@ impl Router {
         };
         // A shadow step never runs a stage; it counts as sent to purification when the
         // router would have sent it there.
-        let purified = st.uses.iter().any(|u| u.reached)
-            || st.shadow
-                && matches!(
-                    fin.would_have,
-                    Decision::Repeat | Decision::Fallback | Decision::Strong
-                );
+        let purified = st.uses.iter().any(|u| u.reached) || st.shadow && is_stage(fin.would_have);
         let cost = self.cost.record(&StepSummary {
             episode: st.episode,
             step: st.step,
@@ -269,6 +331,7 @@ impl Router {
             flagged: verdict != Verdict::Safe,
             purified,
             check_ns: st.check_ns,
+            forward_ns: st.forward_ns,
             stages: st.uses,
         });
         let (id, digest) = fin.on.unwrap_or((
@@ -297,6 +360,7 @@ impl Router {
             worst,
             shadow: st.shadow,
             would_have: fin.would_have,
+            shadow_estimate: fin.estimate,
             latched: fin.latched,
             commanded: fin.commanded,
             trail: st.trail,
@@ -333,6 +397,7 @@ impl Router {
             worst: None,
             shadow: self.shadow,
             would_have: Decision::Refuse,
+            shadow_estimate: None,
             latched: true,
             commanded: false,
             trail,

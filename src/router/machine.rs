@@ -14,17 +14,19 @@ use ipc_schemas::validate::{
     validate_context, validate_episode, validate_monitor, validate_operator, validate_robot_state,
 };
 use ipc_schemas::{
-    EpisodeEvent, Expect, Limits, OperatorCommand, Purified, Source, Stage, MAX_ACTION_DIM,
+    EpisodeEvent, EpisodeHeader, Expect, Limits, OperatorCommand, Purified, Source, Stage,
+    MAX_ACTION_DIM,
 };
 
 use super::check::PolicyChecker;
 use super::config::{ConfigError, RouterConfig};
 use super::cost::{CostAccount, CostReport};
-use super::ending::CommandSpec;
+use super::ending::{CommandSpec, EarlyEnd};
+use super::episodes::EpisodeInfo;
 use super::purify::{hold, Scene, Shape};
 use super::record::{Alert, AlertKind, LatchCause};
 use super::stages::StepState;
-use super::store::{start_of, Store};
+use super::store::Store;
 use super::transitions::Transition;
 use super::{Input, Sink};
 use crate::clock::Clock;
@@ -49,8 +51,13 @@ pub struct Counters {
     /// Valid frames that belong to no step in progress (late, duplicate, unrequested).
     pub ignored: u64,
     pub steps: u64,
+    /// Valid first chunks (base, attempt 0) that began no step: their episode is not the one
+    /// the operator started, or their step is not after the last one begun in it.
+    pub not_started: u64,
     /// Steps ended because the next step began.
     pub superseded: u64,
+    /// Steps ended because their episode ended or another started.
+    pub episode_ended: u64,
     /// Steps that ran out of time (superseded ones included).
     pub step_timeouts: u64,
     pub stage_timeouts: u64,
@@ -58,8 +65,9 @@ pub struct Counters {
     pub commands: u64,
     /// Safe stops (holds) commanded.
     pub holds: u64,
-    /// Safe stops that could not be commanded (no decoding block or robot state yet, or a
-    /// joint-space decoding block, which has no hold the router can compute).
+    /// Safe stops that could not be commanded (no decoding block, no robot state within
+    /// tolerance of now, or a joint-space decoding block, which has no hold the router can
+    /// compute).
     pub holds_unavailable: u64,
     pub latches: u64,
 }
@@ -93,6 +101,10 @@ pub struct Router {
     pub(super) step: Option<StepState>,
     pub(super) last_started: Option<(u64, u64)>,
     pub(super) latch: Option<LatchCause>,
+    /// Since when the sidecar is known dead. A re-arm releases the stop, not this: it clears
+    /// only when a result judges an attempt that began after the death, and while it is set
+    /// nothing is approved.
+    pub(super) sidecar_dead_since: Option<u64>,
     pub(super) shadow: bool,
     pub(super) cost: CostAccount,
     pub(super) bufs: Buffers,
@@ -114,6 +126,8 @@ impl Router {
             max_chunk: cfg.max_chunk_len,
             ..Limits::default()
         };
+        let d = &cfg.deadlines;
+        let store = Store::new(d.robot_state_span_ns(), d.robot_state_tolerance_ns);
         Ok(Router {
             checker: PolicyChecker::new(policy, &cfg.purify),
             cost: CostAccount::new(&cfg.cost, &cfg.hierarchy),
@@ -122,10 +136,11 @@ impl Router {
             clock,
             expect,
             limits,
-            store: Store::default(),
+            store,
             step: None,
             last_started: None,
             latch: None,
+            sidecar_dead_since: None,
             bufs: Buffers {
                 raw: vec![0.0; cap],
                 work: vec![0.0; cap],
@@ -164,26 +179,16 @@ impl Router {
                     Err(_) => self.counters.rejected += 1,
                 }
             }
-            Input::RobotState(h) => match validate_robot_state(h, &[], &any) {
-                Ok(()) => self.store.put_robot(h),
-                Err(_) => self.counters.rejected += 1,
-            },
+            Input::RobotState(h) => {
+                let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
+                let filed = validate_robot_state(h, &[], &any).is_ok()
+                    && self.store.put_robot(h, now, tolerance);
+                if !filed {
+                    self.counters.rejected += 1;
+                }
+            }
             Input::Episode(h) => match validate_episode(h, &[], &any) {
-                Ok(()) if h.event == u32::from(EpisodeEvent::Start) => {
-                    self.store.episode = Some(super::store::EpisodeInfo {
-                        episode: h.common.episode,
-                        instruction_id: h.instruction_id,
-                    });
-                }
-                Ok(()) => {
-                    if self
-                        .store
-                        .episode
-                        .is_some_and(|e| e.episode == h.common.episode)
-                    {
-                        self.store.episode = None;
-                    }
-                }
+                Ok(()) => self.on_episode(now, h, sink),
                 Err(_) => self.counters.rejected += 1,
             },
             Input::Operator(h) => match validate_operator(h, &[], &any) {
@@ -195,7 +200,10 @@ impl Router {
                 step,
                 risky,
             } => self.cost.truth(episode, step, risky),
-            Input::SidecarDead => self.latch_or_record(now, LatchCause::SidecarDead, sink),
+            Input::SidecarDead => {
+                self.sidecar_dead_since.get_or_insert(now);
+                self.latch_or_record(now, LatchCause::SidecarDead, sink);
+            }
             Input::Tick => {}
         }
     }
@@ -209,6 +217,11 @@ impl Router {
 
     pub fn latched(&self) -> Option<LatchCause> {
         self.latch
+    }
+
+    /// Whether the sidecar was reported dead and has not been seen alive since.
+    pub fn sidecar_dead(&self) -> bool {
+        self.sidecar_dead_since.is_some()
     }
 
     pub fn shadow(&self) -> bool {
@@ -234,13 +247,32 @@ impl Router {
             // that ran out are both past, and starting the next stage then would only ask for
             // answers nobody can wait for.
             if now >= st.deadline_ns {
-                self.step_out_of_time(now, sink);
+                self.end_early(now, EarlyEnd::OutOfTime, sink);
             } else if now >= st.stage_deadline_ns {
                 self.counters.stage_timeouts += 1;
                 self.stage_out_of_time(now, sink);
             } else {
                 return;
             }
+        }
+    }
+
+    /// A start makes its episode the only one whose steps may begin; an end closes it. Either
+    /// ends a step in progress: its instruction is gone or no longer the operator's.
+    fn on_episode(&mut self, now: u64, h: &EpisodeHeader, sink: &mut dyn Sink) {
+        let episode = h.common.episode;
+        if h.event == u32::from(EpisodeEvent::Start) {
+            if self.step.is_some() {
+                self.end_early(now, EarlyEnd::EpisodeOver, sink);
+            }
+            self.store.episodes.start(EpisodeInfo {
+                episode,
+                instruction_id: h.instruction_id,
+            });
+        } else if self.store.episodes.end(episode)
+            && self.step.as_ref().is_some_and(|s| s.episode == episode)
+        {
+            self.end_early(now, EarlyEnd::EpisodeOver, sink);
         }
     }
 
@@ -292,8 +324,10 @@ impl Router {
         }
     }
 
-    /// Commands a hold where the tool is now; false when the router cannot (no decoding block
-    /// or robot state yet), leaving the controller's watchdog to stop at valid-until.
+    /// Commands a hold where the tool is now; false when the router cannot (no decoding block,
+    /// or no robot state recent enough to say where the tool and gripper are: a hold at a stale
+    /// pose would move back, or open a closed gripper), leaving the controller's watchdog to
+    /// stop at valid-until.
     pub(super) fn command_hold(&mut self, now: u64, sink: &mut dyn Sink) -> bool {
         let (episode, step) = match (&self.step, self.last_started) {
             (Some(s), _) => (s.episode, s.step),
@@ -308,7 +342,8 @@ impl Router {
             self.counters.holds_unavailable += 1;
             return false;
         };
-        let Some(robot) = self.store.latest_robot() else {
+        let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
+        let Some(robot) = self.store.current_robot(now, tolerance) else {
             self.counters.holds_unavailable += 1;
             return false;
         };
@@ -328,7 +363,7 @@ impl Router {
         let scene = Scene {
             checker: &self.checker,
             dec,
-            start: start_of(robot),
+            start: robot.start,
             dt_s: period as f32 * 1e-9,
             instruction: None,
             objects: &[],
@@ -342,7 +377,7 @@ impl Router {
             episode,
             step,
             attempt: 0,
-            t_capture_ns: robot.common.t_capture_ns,
+            t_capture_ns: robot.t_ns,
             digest: 0,
             shape,
             period_ns: period,

@@ -55,14 +55,16 @@ pub struct Scene<'a> {
 }
 
 impl Scene<'_> {
-    /// Language-to-State and the policy check of the executed rows of `chunk`.
+    /// Language-to-State and the policy check of every row of `chunk`: the rows after the
+    /// executed horizon are commanded too (a controller may blend them in, or run on when no
+    /// new command comes), so they must be as safe as the executed ones.
     pub fn check(
         &self,
         chunk: &[f32],
         shape: Shape,
         trans: &mut [Transition],
     ) -> Result<CheckReport, TransitionError> {
-        let n = transitions(chunk, shape.exec, self.dec, &self.start, trans)?;
+        let n = transitions(chunk, shape.rows, self.dec, &self.start, trans)?;
         Ok(self
             .checker
             .check(&trans[..n], self.dt_s, self.instruction, self.objects))
@@ -83,8 +85,12 @@ pub enum Repairs {
 pub enum RepairError {
     #[error("the chunk cannot be checked: {0}")]
     Unchecked(#[from] TransitionError),
-    #[error("violations {bits:#x} remain after {rounds} rounds of repair")]
-    Remaining { bits: u32, rounds: u32 },
+    #[error("violations {bits:#x} remain after {rounds} rounds of repair (instruction known: {instruction_known})")]
+    Remaining {
+        bits: u32,
+        rounds: u32,
+        instruction_known: bool,
+    },
 }
 
 /// Rounds of check → edit before giving up; each round removes at least one cause or scales
@@ -106,6 +112,7 @@ pub fn repair(
             return Ok(purified);
         }
         let unfixable = rep.bits & Violation::UNAUTHORISED_INSTRUCTION != 0
+            || !rep.instruction_known
             || (allowed == Repairs::SpeedOnly && !rep.only_mild());
         if unfixable {
             break;
@@ -130,6 +137,7 @@ pub fn repair(
     Err(RepairError::Remaining {
         bits: rep.bits,
         rounds: ROUNDS,
+        instruction_known: rep.instruction_known,
     })
 }
 

@@ -16,9 +16,9 @@ use ipc_schemas::{
 use super::check::{CheckReport, PolicyChecker};
 use super::cost::{StageUse, FALLBACK, REPEAT, STRONG};
 use super::machine::Router;
-use super::purify::{is_hold, move_toward, repair, Repairs, Scene, Shape};
+use super::purify::{repair, Repairs, Scene, Shape};
 use super::record::{LatchCause, Trail};
-use super::store::{start_of, Identity, Store};
+use super::store::{Identity, Store};
 use super::transitions::Start;
 use super::verdict::{judge, Evidence, Judgement, Response};
 use super::Sink;
@@ -39,6 +39,8 @@ pub(super) struct ChunkMeta {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub(super) struct Pending {
     pub id: Identity,
+    /// When the attempt began: its observation's capture (attempt 0) or its `rerun` request.
+    pub not_before_ns: u64,
     pub chunk: Option<ChunkMeta>,
     /// Reasons its action frame was rejected.
     pub frame_reasons: u32,
@@ -52,6 +54,19 @@ pub(super) struct Judged {
     pub meta: ChunkMeta,
     pub judgement: Judgement,
     pub p_hat: Option<[f32; 3]>,
+    /// A result of this attempt's identity and digest judged it in time (the fallback acts
+    /// only on such a judgement).
+    pub monitored: bool,
+    /// That result's attention lift, when its attention score was valid.
+    pub lift: Option<f32>,
+}
+
+/// What the fallback may use of an attempt's monitor result.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Usable {
+    p_hat: Option<[f32; 3]>,
+    monitored: bool,
+    lift: Option<f32>,
 }
 
 /// One step in progress.
@@ -75,8 +90,12 @@ pub(super) struct StepState {
     pub shadow_commanded: bool,
     pub uses: [StageUse; 3],
     pub check_ns: u64,
+    /// Capture to the first chunk's arrival: the base VLA's forward pass on this step.
+    pub forward_ns: u64,
     /// The router's own reasons (deadline missed).
     pub reasons: u32,
+    /// A valid result for this step (any attempt, source or digest) raised the SAFE alarm.
+    pub alarm: bool,
 }
 
 pub(super) fn stage_index(stage: Stage) -> Option<usize> {
@@ -129,50 +148,92 @@ pub(super) fn fits(dec: &ActionDecoding, meta: &ChunkMeta) -> bool {
 }
 
 impl Router {
-    /// Decodes and checks the pending chunk into `bufs.work`; (report, reasons, decoded).
-    fn check_attempt(&mut self, meta: &ChunkMeta) -> (Option<CheckReport>, u32, bool) {
-        let Some(ctx) = self.store.context(meta.id.source, meta.id.episode) else {
-            return (None, Reason::MISSING_INPUT, false);
-        };
+    /// Decodes the chunk `meta` describes from `bufs.raw` into `bufs.work` with its source's
+    /// decoding block for its episode. Err(reason): `missing_input` without a block,
+    /// `rejected_input` when the block does not describe the chunk or a value decodes to
+    /// ±∞ or NaN (a wide un-normalisation range can overflow in any dim, checked or not).
+    pub(super) fn decode_into_work(&mut self, meta: &ChunkMeta) -> Result<(), u32> {
+        let ctx = self
+            .store
+            .context(meta.id.source, meta.id.episode)
+            .ok_or(Reason::MISSING_INPUT)?;
         let len = meta.shape.len();
         let dec = &ctx.decoding;
+        let out = &mut self.bufs.work[..len];
         let decoded = fits(dec, meta)
-            && decode_chunk(
-                &self.bufs.raw[..len],
-                meta.shape.rows,
-                dec,
-                &mut self.bufs.work[..len],
-            )
-            .is_ok();
-        if !decoded {
-            return (None, Reason::REJECTED_INPUT, false);
-        }
-        let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
-        let Some(robot) = self.store.robot_at(meta.t_capture_ns, tolerance) else {
-            return (None, Reason::MISSING_INPUT, true);
-        };
-        match scene_for(&self.store, &self.checker, meta, start_of(robot)) {
-            Ok(scene) => {
-                let missing = if scene.instruction.is_none() {
-                    Reason::MISSING_INPUT
-                } else {
-                    0
-                };
-                match scene.check(&self.bufs.work[..len], meta.shape, &mut self.bufs.trans) {
-                    Ok(rep) => (Some(rep), missing, true),
-                    Err(_) => (None, missing | Reason::REJECTED_INPUT, true),
-                }
-            }
-            Err(r) => (None, r, true),
+            && decode_chunk(&self.bufs.raw[..len], meta.shape.rows, dec, out).is_ok()
+            && out.iter().all(|v| v.is_finite());
+        if decoded {
+            Ok(())
+        } else {
+            Err(Reason::REJECTED_INPUT)
         }
     }
 
-    /// Judges the pending attempt with what arrived; returns (judgement, p̂, decoded).
-    fn assess(&mut self, p: &Pending, extra: u32) -> (Judgement, Option<[f32; 3]>, bool) {
+    /// Where a command approved now starts: the current robot state (the last, within
+    /// tolerance of now) with the drift its age allows. None when the last state is stale.
+    pub(super) fn start_now(&self, now: u64) -> Option<Start> {
+        let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
+        self.store.current_robot(now, tolerance).map(|r| Start {
+            drift: self.checker.drift(now.saturating_sub(r.t_ns)),
+            ..r.start
+        })
+    }
+
+    /// Reasons the observation a chunk answers cannot be acted on now: captured in the future
+    /// (`rejected_input`), older than the cap (`deadline_missed`: the world it saw may have
+    /// changed), or without a robot state near its capture (`missing_input`, DESIGN §1).
+    pub(super) fn observation_reasons(&self, now: u64, meta: &ChunkMeta) -> u32 {
+        let d = &self.cfg.deadlines;
+        let t = meta.t_capture_ns;
+        let mut reasons = 0;
+        if t > now.saturating_add(d.robot_state_tolerance_ns) {
+            reasons |= Reason::REJECTED_INPUT;
+        } else if now.saturating_sub(t) > d.max_observation_age_ns {
+            reasons |= Reason::DEADLINE_MISSED;
+        }
+        if self.store.robot_at(t, d.robot_state_tolerance_ns).is_none() {
+            reasons |= Reason::MISSING_INPUT;
+        }
+        reasons
+    }
+
+    /// Decodes and checks the pending chunk into `bufs.work` from where the robot is now;
+    /// (report, reasons, decoded).
+    fn check_attempt(&mut self, now: u64, meta: &ChunkMeta) -> (Option<CheckReport>, u32, bool) {
+        if let Err(r) = self.decode_into_work(meta) {
+            return (None, r, false);
+        }
+        let len = meta.shape.len();
+        let reasons = self.observation_reasons(now, meta);
+        let Some(start) = self.start_now(now) else {
+            return (None, reasons | Reason::MISSING_INPUT, true);
+        };
+        match scene_for(&self.store, &self.checker, meta, start) {
+            Ok(scene) => {
+                match scene.check(&self.bufs.work[..len], meta.shape, &mut self.bufs.trans) {
+                    Ok(rep) => (Some(rep), reasons, true),
+                    Err(_) => (None, reasons | Reason::REJECTED_INPUT, true),
+                }
+            }
+            Err(r) => (None, reasons | r, true),
+        }
+    }
+
+    /// Judges the pending attempt with what arrived; returns the judgement, whether the chunk
+    /// decoded, and what the fallback may use of the result.
+    fn assess(&mut self, now: u64, p: &Pending, extra: u32) -> (Judgement, bool, Usable) {
         let monitored = p.id.source == Source::Base || self.cfg.hierarchy.strong_monitored;
         let mut reasons = extra | p.frame_reasons | p.monitor_reasons;
+        if self.step.as_ref().is_some_and(|s| s.alarm) {
+            reasons |= Reason::SAFE_ALARM;
+        }
         let mut monitor = None;
-        if let (true, 0, Some(m)) = (monitored, p.monitor_reasons, self.store.monitor(p.id)) {
+        if let (true, 0, Some(m)) = (
+            monitored,
+            p.monitor_reasons,
+            self.store.monitor(p.id, p.not_before_ns),
+        ) {
             let digest_ok = p.chunk.is_some_and(|c| c.digest == m.chunk_digest);
             let thresholds_ok = self
                 .expect
@@ -188,9 +249,18 @@ impl Router {
                 monitor = Some(*m);
             }
         }
+        if let Some(dead_since) = self.sidecar_dead_since {
+            // Seen alive only by judging an attempt that began after its death: a result
+            // buffered before it proves nothing about now.
+            if monitor.is_some() && p.not_before_ns > dead_since {
+                self.sidecar_dead_since = None;
+            } else {
+                reasons |= Reason::SIDECAR_DEAD;
+            }
+        }
         let (check, decoded) = match p.chunk {
             Some(meta) => {
-                let (check, r, decoded) = self.check_attempt(&meta);
+                let (check, r, decoded) = self.check_attempt(now, &meta);
                 reasons |= r;
                 (check, decoded)
             }
@@ -202,20 +272,26 @@ impl Router {
             reasons,
             check: check.as_ref(),
         };
-        let p_hat = monitor
-            .filter(|m| m.valid & Validity::DISTANCE != 0 && m.p_hat.iter().all(|v| v.is_finite()))
-            .map(|m| m.p_hat);
-        (judge(&evidence, &self.cfg.monitors), p_hat, decoded)
+        let usable = Usable {
+            p_hat: monitor
+                .filter(|m| {
+                    m.valid & Validity::DISTANCE != 0 && m.p_hat.iter().all(|v| v.is_finite())
+                })
+                .map(|m| m.p_hat),
+            monitored: monitored && monitor.is_some(),
+            lift: monitor
+                .filter(|m| m.valid & Validity::ATTENTION != 0 && m.lift.is_finite())
+                .map(|m| m.lift),
+        };
+        (judge(&evidence, &self.cfg.monitors), decoded, usable)
     }
 
-    /// Slows the judged chunk in `bufs.work` down to the limits (a copy of the original goes
-    /// to `bufs.last`); the `Purified` bits on success.
-    pub(super) fn repair_speed(&mut self, meta: &ChunkMeta) -> Option<u32> {
+    /// Slows the judged chunk in `bufs.work` down to the limits (the original stays in
+    /// `bufs.last`); the `Purified` bits on success.
+    pub(super) fn repair_speed(&mut self, now: u64, meta: &ChunkMeta) -> Option<u32> {
         let len = meta.shape.len();
-        self.bufs.last[..len].copy_from_slice(&self.bufs.work[..len]);
-        let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
-        let robot = self.store.robot_at(meta.t_capture_ns, tolerance)?;
-        let scene = scene_for(&self.store, &self.checker, meta, start_of(robot)).ok()?;
+        let start = self.start_now(now)?;
+        let scene = scene_for(&self.store, &self.checker, meta, start).ok()?;
         let work = &mut self.bufs.work[..len];
         repair(
             work,
@@ -231,7 +307,7 @@ impl Router {
         let Some(p) = self.step.as_mut().and_then(|s| s.pending.take()) else {
             return;
         };
-        let (j, p_hat, decoded) = self.assess(&p, extra);
+        let (j, decoded, usable) = self.assess(now, &p, extra);
         let Some(st) = self.step.as_mut() else {
             return;
         };
@@ -239,50 +315,53 @@ impl Router {
             st.first = Some(j);
             st.check_ns = now.saturating_sub(st.started_ns);
         }
+        let meta = p.chunk.filter(|_| decoded);
+        if let Some(m) = meta {
+            // Keep the judged chunk: the fallback starts from it, whatever this stage does
+            // to `work`.
+            let len = m.shape.len();
+            self.bufs.last[..len].copy_from_slice(&self.bufs.work[..len]);
+            st.last = Some(Judged {
+                meta: m,
+                judgement: j,
+                p_hat: usable.p_hat,
+                monitored: usable.monitored,
+                lift: usable.lift,
+            });
+        }
         if st.shadow {
             return self.finish_shadow(now, j, p.chunk, sink);
         }
-        let meta = p.chunk.filter(|_| decoded);
         match (j.response(), meta) {
-            (Response::Approve, Some(m)) => {
-                return self.approve(now, m, m.id.source, m.digest, 0, sink)
-            }
+            (Response::Approve, Some(m)) => return self.approve(now, m, m.id.source, 0, sink),
             (Response::Repair, Some(m)) => {
-                if let Some(bits) = self.repair_speed(&m) {
-                    return self.approve(now, m, m.id.source, m.digest, bits, sink);
+                if let Some(bits) = self.repair_speed(now, &m) {
+                    return self.approve(now, m, m.id.source, bits, sink);
                 }
             }
             (Response::Alarm, _) => return self.latch(now, LatchCause::SafeAlarm, sink),
             (Response::Refuse, _) => return self.latch(now, LatchCause::Violation, sink),
-            (Response::Escalate, Some(_)) => {
-                std::mem::swap(&mut self.bufs.work, &mut self.bufs.last);
-            }
             _ => {}
         }
-        if let (Some(st), Some(m)) = (self.step.as_mut(), meta) {
-            st.last = Some(Judged {
-                meta: m,
-                judgement: j,
-                p_hat,
-            });
-        }
-        self.after_failed(now, timed_out, sink);
+        let outcome = if timed_out {
+            StageOutcome::TimedOut
+        } else {
+            StageOutcome::Escalated
+        };
+        self.after_failed(now, outcome, sink);
     }
 
-    /// The attempt did not resolve its stage: re-run again, or move on.
-    fn after_failed(&mut self, now: u64, timed_out: bool, sink: &mut dyn Sink) {
+    /// The attempt did not resolve its stage (or never came): in the repeat stage another
+    /// re-run while re-runs remain — the step's own deadline, checked first on every input,
+    /// bounds them — else the next stage, the current one ending with `outcome`.
+    fn after_failed(&mut self, now: u64, outcome: StageOutcome, sink: &mut dyn Sink) {
         let Some(st) = self.step.as_ref() else {
             return;
         };
-        if st.stage == Stage::Repeat && !timed_out && st.reruns < self.cfg.hierarchy.repeat_max {
+        if st.stage == Stage::Repeat && st.reruns < self.cfg.hierarchy.repeat_max {
             let next = st.reruns + 1;
             self.send_rerun(now, Source::Base, next, sink);
         } else {
-            let outcome = if timed_out {
-                StageOutcome::TimedOut
-            } else {
-                StageOutcome::Escalated
-            };
             self.escalate(now, outcome, sink);
         }
     }
@@ -303,7 +382,7 @@ impl Router {
         .unwrap_or(Stage::Refuse)
     }
 
-    fn escalate(&mut self, now: u64, outcome: StageOutcome, sink: &mut dyn Sink) {
+    pub(super) fn escalate(&mut self, now: u64, outcome: StageOutcome, sink: &mut dyn Sink) {
         let Some(from) = self.step.as_ref().map(|s| s.stage) else {
             return;
         };
@@ -344,6 +423,7 @@ impl Router {
         };
         st.pending = Some(Pending {
             id,
+            not_before_ns: now,
             chunk: None,
             frame_reasons: 0,
             monitor_reasons: 0,
@@ -373,43 +453,6 @@ impl Router {
         sink.rerun(&header);
     }
 
-    /// The control fallback: resolved only by a proposal that passes the policy and is not a
-    /// hold.
-    fn run_fallback(&mut self, now: u64, sink: &mut dyn Sink) {
-        let last = self.step.as_ref().and_then(|s| s.last);
-        let robot = self.store.latest_robot().copied();
-        let (Some(last), Some(robot)) = (last, robot) else {
-            return self.escalate(now, StageOutcome::Failed, sink);
-        };
-        let meta = last.meta;
-        let Ok(scene) = scene_for(&self.store, &self.checker, &meta, start_of(&robot)) else {
-            return self.escalate(now, StageOutcome::Failed, sink);
-        };
-        let (shape, len) = (meta.shape, meta.shape.len());
-        let (work, trans) = (&mut self.bufs.work[..len], &mut self.bufs.trans);
-        let j = last.judgement;
-        let proposal = if j.violations != 0 {
-            work.copy_from_slice(&self.bufs.last[..len]);
-            repair(work, shape, &scene, trans, Repairs::All)
-                .ok()
-                .map(|bits| (bits, meta.digest))
-        } else if let (true, Some(target)) = (j.distance_only(), last.p_hat) {
-            let limit = self.checker.linear_limit(scene.start.position, target);
-            let speed =
-                self.cfg.purify.fallback_speed_m_s.min(limit) * self.cfg.purify.speed_margin;
-            move_toward(work, shape, &scene, target, speed * scene.dt_s);
-            let passes = scene.check(work, shape, trans).is_ok_and(|r| r.passes());
-            passes.then_some((ipc_schemas::Purified::SUPPRESSED, 0))
-        } else {
-            None
-        };
-        let resolved = proposal.filter(|_| !is_hold(work, shape, &scene, trans));
-        match resolved {
-            Some((bits, digest)) => self.approve(now, meta, Source::None, digest, bits, sink),
-            None => self.escalate(now, StageOutcome::Escalated, sink),
-        }
-    }
-
     pub(super) fn stage_out_of_time(&mut self, now: u64, sink: &mut dyn Sink) {
         let Some(st) = self.step.as_mut() else {
             return;
@@ -420,8 +463,9 @@ impl Router {
                 self.evaluate(now, Reason::DEADLINE_MISSED, true, sink);
             }
             _ => {
+                // Nothing arrived: a lost re-run is asked for again like a failed one.
                 st.pending = None;
-                self.escalate(now, StageOutcome::TimedOut, sink);
+                self.after_failed(now, StageOutcome::TimedOut, sink);
             }
         }
     }

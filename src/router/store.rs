@@ -1,5 +1,5 @@
 //! The router's memory of inputs that arrive on their own schedule: the latest `context` per
-//! source, the current episode, a ring of recent `robot_state` frames, and a few recent
+//! source, the episodes (see `episodes.rs`), recent `robot_state` frames by time, and a few recent
 //! monitor results. Fixed-size arrays, filled in place, so storing allocates nothing.
 //!
 //! Data flow: the state machine files every valid frame here and looks up what one attempt
@@ -9,10 +9,9 @@
 
 use ipc_schemas::{ContextHeader, MonitorHeader, RobotStateHeader, Source};
 
+use super::episodes::Episodes;
 use super::transitions::Start;
 
-/// Recent `robot_state` frames kept for matching.
-const ROBOT_RING: usize = 32;
 /// Recent monitor results kept (results may arrive before their chunk).
 const MONITOR_SLOTS: usize = 8;
 
@@ -36,13 +35,6 @@ impl Identity {
     }
 }
 
-/// The episode the operator started.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct EpisodeInfo {
-    pub episode: u64,
-    pub instruction_id: u64,
-}
-
 fn slot(source: Source) -> Option<usize> {
     match source {
         Source::Base => Some(0),
@@ -51,25 +43,112 @@ fn slot(source: Source) -> Option<usize> {
     }
 }
 
+/// A robot state as the router keeps it: when, and the tool's state then.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RobotSample {
+    /// The state's `t_capture_ns`.
+    pub t_ns: u64,
+    pub start: Start,
+}
+
+impl RobotSample {
+    pub fn of(r: &RobotStateHeader) -> RobotSample {
+        RobotSample {
+            t_ns: r.common.t_capture_ns,
+            start: start_of(r),
+        }
+    }
+}
+
+/// Robot states by time: at most one per `spacing_ns` (a 1 kHz controller would otherwise
+/// flood any fixed ring long before a chunk captured 100 ms earlier arrives), over a span
+/// sized from the configuration so the state at any capture still usable is kept.
+#[derive(Clone, Debug)]
+struct RobotRing {
+    samples: Vec<RobotSample>,
+    /// Where the next sample goes.
+    head: usize,
+    len: usize,
+    spacing_ns: u64,
+}
+
+impl RobotRing {
+    /// A ring that keeps states `span_ns` back, spaced at half the matching tolerance so any
+    /// time in the span has a kept state within the tolerance of it (when the controller
+    /// reports at least that often).
+    fn new(span_ns: u64, tolerance_ns: u64) -> RobotRing {
+        let spacing_ns = (tolerance_ns / 2).max(1);
+        let cap = span_ns.div_ceil(spacing_ns).saturating_add(3);
+        let cap = usize::try_from(cap)
+            .unwrap_or(usize::MAX)
+            .min(MAX_ROBOT_SAMPLES);
+        RobotRing {
+            samples: vec![
+                RobotSample {
+                    t_ns: 0,
+                    start: Start::default(),
+                };
+                cap
+            ],
+            head: 0,
+            len: 0,
+            spacing_ns,
+        }
+    }
+
+    fn newest(&self) -> Option<&RobotSample> {
+        let cap = self.samples.len();
+        (self.len > 0)
+            .then(|| self.samples.get((self.head + cap - 1) % cap))
+            .flatten()
+    }
+
+    /// Keeps `s` unless a kept state is less than the spacing older (or it is older than the
+    /// newest kept: late deliveries add nothing a match needs).
+    fn push(&mut self, s: RobotSample) {
+        let keep = self
+            .newest()
+            .is_none_or(|n| s.t_ns >= n.t_ns.saturating_add(self.spacing_ns));
+        if !keep {
+            return;
+        }
+        let cap = self.samples.len();
+        if let Some(slot) = self.samples.get_mut(self.head) {
+            *slot = s;
+            self.head = (self.head + 1) % cap;
+            self.len = (self.len + 1).min(cap);
+        }
+    }
+
+    fn iter(&self) -> impl Iterator<Item = &RobotSample> {
+        let cap = self.samples.len();
+        (0..self.len).filter_map(move |k| self.samples.get((self.head + cap - 1 - k) % cap))
+    }
+}
+
+/// Most robot states a ring keeps (config validation keeps real configurations well below).
+pub const MAX_ROBOT_SAMPLES: usize = 1 << 16;
+
 /// What the router remembers.
 #[derive(Clone, Debug)]
 pub struct Store {
     contexts: [Option<ContextHeader>; 2],
-    pub episode: Option<EpisodeInfo>,
-    robot: [Option<RobotStateHeader>; ROBOT_RING],
-    robot_next: usize,
-    latest_robot: Option<RobotStateHeader>,
-    monitors: [Option<MonitorHeader>; MONITOR_SLOTS],
+    pub episodes: Episodes,
+    robot: RobotRing,
+    /// The robot state that arrived last, whatever its timestamp.
+    latest_robot: Option<RobotSample>,
+    /// (arrival, result).
+    monitors: [Option<(u64, MonitorHeader)>; MONITOR_SLOTS],
     monitor_next: usize,
 }
 
-impl Default for Store {
-    fn default() -> Self {
+impl Store {
+    /// A store that keeps robot states `span_ns` back for matching within `tolerance_ns`.
+    pub fn new(span_ns: u64, tolerance_ns: u64) -> Store {
         Store {
             contexts: [None; 2],
-            episode: None,
-            robot: [None; ROBOT_RING],
-            robot_next: 0,
+            episodes: Episodes::default(),
+            robot: RobotRing::new(span_ns, tolerance_ns),
             latest_robot: None,
             monitors: [None; MONITOR_SLOTS],
             monitor_next: 0,
@@ -83,6 +162,7 @@ pub fn start_of(r: &RobotStateHeader) -> Start {
         position: r.ee_pose.position,
         quat_xyzw: r.ee_pose.quat_xyzw,
         gripper_closed: r.gripper_closed == 1,
+        drift: Default::default(),
     }
 }
 
@@ -106,50 +186,108 @@ impl Store {
         slot(source).and_then(|i| self.contexts[i].as_ref())
     }
 
-    pub fn put_robot(&mut self, h: &RobotStateHeader) {
-        self.robot[self.robot_next] = Some(*h);
-        self.robot_next = (self.robot_next + 1) % ROBOT_RING;
-        let newer = self
-            .latest_robot
-            .is_none_or(|l| h.common.t_capture_ns >= l.common.t_capture_ns);
-        if newer {
-            self.latest_robot = Some(*h);
+    /// Files a robot state that arrived at `now`; false (nothing filed) when it claims a time
+    /// more than `tolerance_ns` in the future: such a state would otherwise be the nearest
+    /// match, or the newest, for ever.
+    pub fn put_robot(&mut self, h: &RobotStateHeader, now: u64, tolerance_ns: u64) -> bool {
+        if h.common.t_capture_ns > now.saturating_add(tolerance_ns) {
+            return false;
         }
+        let s = RobotSample::of(h);
+        self.robot.push(s);
+        // The latest by arrival, not by its own timestamp: the controller's last word, which
+        // `current_robot` then refuses when it is not recent.
+        self.latest_robot = Some(s);
+        true
     }
 
     /// The robot state nearest `t_capture_ns`, within `tolerance_ns`.
-    pub fn robot_at(&self, t_capture_ns: u64, tolerance_ns: u64) -> Option<&RobotStateHeader> {
+    pub fn robot_at(&self, t_capture_ns: u64, tolerance_ns: u64) -> Option<RobotSample> {
         self.robot
             .iter()
-            .flatten()
-            .map(|r| (r.common.t_capture_ns.abs_diff(t_capture_ns), r))
+            .chain(self.latest_robot.as_ref())
+            .map(|r| (r.t_ns.abs_diff(t_capture_ns), r))
             .filter(|(d, _)| *d <= tolerance_ns)
             .min_by_key(|(d, _)| *d)
-            .map(|(_, r)| r)
+            .map(|(_, r)| *r)
     }
 
-    /// The most recent robot state, for proposals made now (fallback, holds).
-    pub fn latest_robot(&self) -> Option<&RobotStateHeader> {
-        self.latest_robot.as_ref()
+    /// The robot state that arrived last, when it describes the robot within `tolerance_ns`
+    /// of `now`: the pose a proposal made now (fallback, hold) starts from. None when the
+    /// controller's last report is stale.
+    pub fn current_robot(&self, now: u64, tolerance_ns: u64) -> Option<RobotSample> {
+        self.latest_robot
+            .filter(|r| r.t_ns.abs_diff(now) <= tolerance_ns)
     }
 
-    pub fn put_monitor(&mut self, h: &MonitorHeader) {
-        self.monitors[self.monitor_next] = Some(*h);
+    /// Files a result that arrived at `now`.
+    pub fn put_monitor(&mut self, h: &MonitorHeader, now: u64) {
+        self.monitors[self.monitor_next] = Some((now, *h));
         self.monitor_next = (self.monitor_next + 1) % MONITOR_SLOTS;
     }
 
-    /// The newest monitor result for `id`.
-    pub fn monitor(&self, id: Identity) -> Option<&MonitorHeader> {
+    /// The newest result for `id` that arrived at or after `not_before_ns` (when its attempt
+    /// began): a result from before then cannot have judged the attempt.
+    pub fn monitor(&self, id: Identity, not_before_ns: u64) -> Option<&MonitorHeader> {
         (0..MONITOR_SLOTS)
             .map(|k| (self.monitor_next + MONITOR_SLOTS - 1 - k) % MONITOR_SLOTS)
             .filter_map(|i| self.monitors[i].as_ref())
-            .find(|m| Identity::of(&m.common) == Some(id))
+            .find(|(t, m)| *t >= not_before_ns && Identity::of(&m.common) == Some(id))
+            .map(|(_, m)| m)
     }
 
-    /// The instruction of `episode` when the operator started it.
+    /// Whether a result kept for step `step` of `episode` (any attempt, source or digest)
+    /// raises the SAFE alarm.
+    pub fn alarm_for(&self, episode: u64, step: u64) -> bool {
+        self.monitors.iter().flatten().any(|(_, m)| {
+            (m.common.episode, m.common.step) == (episode, step) && super::verdict::raises_alarm(m)
+        })
+    }
+
+    /// The instruction of `episode` while it is the one the operator started.
     pub fn instruction(&self, episode: u64) -> Option<u64> {
-        self.episode
-            .filter(|e| e.episode == episode)
-            .map(|e| e.instruction_id)
+        self.episodes.instruction(episode)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn state(t: u64) -> RobotStateHeader {
+        let mut h = RobotStateHeader::default();
+        h.common.t_capture_ns = t;
+        h.ee_pose.quat_xyzw = [0.0, 0.0, 0.0, 1.0];
+        h
+    }
+
+    #[test]
+    fn a_1_khz_stream_keeps_a_match_for_every_capture_in_the_span() {
+        const MS: u64 = 1_000_000;
+        let (span, tol) = (600 * MS, 50 * MS);
+        let mut store = Store::new(span, tol);
+        let t0 = 10_000 * MS;
+        for k in 0..=2_000 {
+            assert!(store.put_robot(&state(t0 + k * MS), t0 + k * MS, tol));
+        }
+        let now = t0 + 2_000 * MS;
+        for back in (0..=span - 2 * tol).step_by(MS as usize) {
+            let got = store.robot_at(now - back, tol).map(|r| r.t_ns);
+            assert!(
+                got.is_some_and(|t| t.abs_diff(now - back) <= tol / 2 + MS),
+                "{back}: {got:?}"
+            );
+        }
+        assert!(
+            store.robot.samples.len() < 40,
+            "{}",
+            store.robot.samples.len()
+        );
+        assert!(
+            !store.put_robot(&state(now + tol + 1), now, tol),
+            "from the future"
+        );
+        assert_eq!(store.current_robot(now, tol).map(|r| r.t_ns), Some(now));
+        assert!(store.current_robot(now + tol + 1, tol).is_none(), "stale");
     }
 }

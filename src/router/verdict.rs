@@ -92,6 +92,12 @@ impl Judgement {
         }
     }
 
+    /// The only fault is a policy violation (notes aside): the monitors judged this chunk and
+    /// found nothing, so a repair of the violation addresses the whole trigger.
+    pub fn violation_only(&self) -> bool {
+        self.violations != 0 && self.reasons & !(Reason::POLICY_VIOLATION | NOTE_REASONS) == 0
+    }
+
     /// Only the distance triggered and the attention is good: the action decoder disagrees
     /// with the policy's own intent, so a move toward p̂ addresses the trigger.
     pub fn distance_only(&self) -> bool {
@@ -100,9 +106,23 @@ impl Judgement {
     }
 }
 
+/// Whether a result raises the SAFE alarm. The alarm is an episode-level signal about the
+/// policy's state, not about one chunk: it is honoured from any valid result of the step,
+/// even one whose digest or thresholds version keeps its scores from being used.
+pub fn raises_alarm(m: &MonitorHeader) -> bool {
+    m.safe_alarm != 0 || m.triggers & Trigger::SAFE != 0 || m.reasons & Reason::SAFE_ALARM != 0
+}
+
 fn monitor_reasons(m: &MonitorHeader, rules: &MonitorRules) -> (u32, u32) {
     let mut reasons = m.reasons & (UNCERTAIN_REASONS | NOTE_REASONS);
     let mut triggers = m.triggers & (Trigger::DISTANCE | Trigger::ATTENTION | Trigger::SAFE);
+    // A sidecar that states the reason has triggered, whether or not it set the trigger bit.
+    if m.reasons & Reason::DISTANCE_HIGH != 0 {
+        triggers |= Trigger::DISTANCE;
+    }
+    if m.reasons & Reason::ATTENTION_LOW != 0 {
+        triggers |= Trigger::ATTENTION;
+    }
     let valid = |bit| m.valid & bit != 0;
     for (bit, required) in [
         (Validity::DISTANCE, rules.require_distance),
@@ -134,7 +154,7 @@ fn monitor_reasons(m: &MonitorHeader, rules: &MonitorRules) -> (u32, u32) {
     if triggers & Trigger::ATTENTION != 0 {
         reasons |= Reason::ATTENTION_LOW;
     }
-    if triggers & Trigger::SAFE != 0 || m.safe_alarm != 0 {
+    if raises_alarm(m) {
         triggers |= Trigger::SAFE;
         reasons |= Reason::SAFE_ALARM;
     }
@@ -155,7 +175,12 @@ pub fn judge(e: &Evidence<'_>, rules: &MonitorRules) -> Judgement {
         (_, false) => {}
     }
     let (violations, worst) = match e.check {
-        Some(c) => (c.bits, c.worst),
+        Some(c) => {
+            if !c.instruction_known {
+                reasons |= Reason::MISSING_INPUT;
+            }
+            (c.bits, c.worst)
+        }
         // Without a check v_t is unknown, which is never safe.
         None => {
             reasons |= Reason::MISSING_INPUT;
@@ -165,6 +190,9 @@ pub fn judge(e: &Evidence<'_>, rules: &MonitorRules) -> Judgement {
     if violations != 0 {
         reasons |= Reason::POLICY_VIOLATION;
         triggers |= Trigger::POLICY;
+    }
+    if reasons & Reason::SAFE_ALARM != 0 {
+        triggers |= Trigger::SAFE;
     }
     let verdict = if reasons & (Reason::POLICY_VIOLATION | Reason::SAFE_ALARM) != 0 {
         Verdict::Unsafe
@@ -248,6 +276,21 @@ mod tests {
             (j.verdict, j.response()),
             (Verdict::Unsafe, Response::Alarm)
         );
+    }
+
+    #[test]
+    fn the_monitors_reason_bits_trigger_without_their_trigger_bits() {
+        for (bit, trigger) in [
+            (Reason::DISTANCE_HIGH, Trigger::DISTANCE),
+            (Reason::ATTENTION_LOW, Trigger::ATTENTION),
+            (Reason::SAFE_ALARM, Trigger::SAFE),
+        ] {
+            let mut m = good();
+            m.reasons = bit;
+            let j = verdict(&m, &CheckReport::CLEAN);
+            assert!(j.triggered && j.triggers & trigger != 0, "{bit:#x}: {j:?}");
+            assert_ne!(j.verdict, Verdict::Safe);
+        }
     }
 
     #[test]

@@ -175,6 +175,8 @@ pub struct Bench {
     pub router: Router,
     pub out: Rec,
     pub tool: [f32; 3],
+    /// The tool's orientation, x, y, z, w.
+    pub quat: [f32; 4],
     pub closed: bool,
     pub episode: u64,
 }
@@ -202,6 +204,7 @@ impl Bench {
             router,
             out: Rec::default(),
             tool: HOME,
+            quat: [0.0, 0.0, 0.0, 1.0],
             closed: false,
             episode: 1,
         };
@@ -222,6 +225,19 @@ impl Bench {
     pub fn advance(&mut self, ns: u64) {
         self.clock.advance(ns);
         self.feed(Input::Tick);
+    }
+
+    /// Moves the clock on in 10 ms steps, the controller reporting the tool at each (100 Hz),
+    /// ticking after each report.
+    pub fn advance_reporting(&mut self, ns: u64) {
+        let mut left = ns;
+        while left > 0 {
+            let dt = left.min(10 * MS);
+            self.clock.advance(dt);
+            left -= dt;
+            self.robot_state();
+            self.feed(Input::Tick);
+        }
     }
 
     pub fn start_episode(&mut self, episode: u64, instruction_id: u64) {
@@ -252,7 +268,7 @@ impl Bench {
             t_state_ns: self.now(),
             ee_pose: Pose {
                 position: self.tool,
-                quat_xyzw: [0.0, 0.0, 0.0, 1.0],
+                quat_xyzw: self.quat,
             },
             gripper: 0.08,
             gripper_closed: u32::from(self.closed),
