@@ -15,7 +15,7 @@
 use ipc_schemas::{ActionDecoding, ActionSpace, DeltaFrame, RotationRepr};
 
 use crate::kernels::decode::gripper_closes;
-use crate::kernels::geometry::{add, norm, quat_conj, quat_rotate};
+use crate::kernels::geometry::{add, cross, norm, quat_conj, quat_from_matrix, quat_rotate};
 
 /// What a transition does to the gripper.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -268,6 +268,8 @@ fn axis_angle(v: [f32; 3]) -> [f32; 4] {
 }
 
 /// Unit quaternion of a rotation in representation `repr` (`v` holds its values).
+///
+/// `v` must hold [`rotation_len`]`(repr)` values, as the layout checked by [`layout`] gives.
 pub fn to_quat(repr: RotationRepr, v: &[f32]) -> [f32; 4] {
     match repr {
         RotationRepr::AxisAngle => normalise(axis_angle([v[0], v[1], v[2]])),
@@ -293,55 +295,19 @@ fn rot6d_quat(v: &[f32]) -> [f32; 4] {
     let a2 = [v[3], v[4], v[5]];
     let k = crate::kernels::geometry::dot(b1, a2);
     let b2 = unit([a2[0] - k * b1[0], a2[1] - k * b1[1], a2[2] - k * b1[2]]);
-    let b3 = [
-        b1[1] * b2[2] - b1[2] * b2[1],
-        b1[2] * b2[0] - b1[0] * b2[2],
-        b1[0] * b2[1] - b1[1] * b2[0],
-    ];
+    let b3 = cross(b1, b2);
     // m[row][col] with columns b1, b2, b3.
     let m = [
         [b1[0], b2[0], b3[0]],
         [b1[1], b2[1], b3[1]],
         [b1[2], b2[2], b3[2]],
     ];
-    let t = m[0][0] + m[1][1] + m[2][2];
-    let q = if t > 0.0 {
-        let s = (t + 1.0).sqrt() * 2.0;
-        [
-            (m[2][1] - m[1][2]) / s,
-            (m[0][2] - m[2][0]) / s,
-            (m[1][0] - m[0][1]) / s,
-            0.25 * s,
-        ]
-    } else if m[0][0] > m[1][1] && m[0][0] > m[2][2] {
-        let s = (1.0 + m[0][0] - m[1][1] - m[2][2]).sqrt() * 2.0;
-        [
-            0.25 * s,
-            (m[0][1] + m[1][0]) / s,
-            (m[0][2] + m[2][0]) / s,
-            (m[2][1] - m[1][2]) / s,
-        ]
-    } else if m[1][1] > m[2][2] {
-        let s = (1.0 + m[1][1] - m[0][0] - m[2][2]).sqrt() * 2.0;
-        [
-            (m[0][1] + m[1][0]) / s,
-            0.25 * s,
-            (m[1][2] + m[2][1]) / s,
-            (m[0][2] - m[2][0]) / s,
-        ]
-    } else {
-        let s = (1.0 + m[2][2] - m[0][0] - m[1][1]).sqrt() * 2.0;
-        [
-            (m[0][2] + m[2][0]) / s,
-            (m[1][2] + m[2][1]) / s,
-            0.25 * s,
-            (m[1][0] - m[0][1]) / s,
-        ]
-    };
-    normalise(q)
+    normalise(quat_from_matrix(m))
 }
 
 /// Writes the orientation `q` in representation `repr` into `out` (for absolute holds).
+///
+/// `out` must hold [`rotation_len`]`(repr)` values.
 pub fn from_quat(repr: RotationRepr, q: [f32; 4], out: &mut [f32]) {
     let [x, y, z, w] = q;
     match repr {
