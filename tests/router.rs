@@ -15,13 +15,7 @@ fn cfg() -> RouterConfig {
 #[test]
 fn a_safe_chunk_is_approved_unchanged_with_its_digest_and_valid_until() {
     let mut b = Bench::new(cfg());
-    let f = b.attempt(
-        0,
-        0,
-        Source::Base,
-        &rows([0.1, 0.0, 0.0], false, ROWS),
-        Mon::Good,
-    );
+    let f = b.first(&rows([0.1, 0.0, 0.0], false, ROWS), Mon::Good);
     let ev = b.take();
     let cmds = commands(&ev);
     assert_eq!(cmds.len(), 1);
@@ -50,13 +44,7 @@ fn a_safe_chunk_is_approved_unchanged_with_its_digest_and_valid_until() {
 #[test]
 fn a_mild_speed_violation_is_slowed_to_the_limit_and_approved() {
     let mut b = Bench::new(cfg());
-    b.attempt(
-        0,
-        0,
-        Source::Base,
-        &rows([0.3, 0.4, 0.0], false, ROWS),
-        Mon::Good,
-    );
+    b.first(&rows([0.3, 0.4, 0.0], false, ROWS), Mon::Good);
     let ev = b.take();
     let d = only_decision(&ev);
     assert_eq!(d.decision, Decision::ApprovePurified);
@@ -80,13 +68,7 @@ fn a_mild_speed_violation_is_slowed_to_the_limit_and_approved() {
 fn a_speed_zone_limit_is_enforced_inside_the_zone() {
     let mut b = Bench::new(cfg());
     b.tool = [0.3, 0.35, 0.2];
-    b.attempt(
-        0,
-        0,
-        Source::Base,
-        &rows([0.1, 0.0, 0.0], false, ROWS),
-        Mon::Good,
-    );
+    b.first(&rows([0.1, 0.0, 0.0], false, ROWS), Mon::Good);
     let ev = b.take();
     let d = only_decision(&ev);
     assert_eq!(
@@ -100,13 +82,7 @@ fn a_speed_zone_limit_is_enforced_inside_the_zone() {
 #[test]
 fn a_severe_speed_violation_goes_to_the_hierarchy() {
     let mut b = Bench::new(cfg());
-    b.attempt(
-        0,
-        0,
-        Source::Base,
-        &rows([1.0, 0.0, 0.0], false, ROWS),
-        Mon::Good,
-    );
+    b.first(&rows([1.0, 0.0, 0.0], false, ROWS), Mon::Good);
     let ev = b.take();
     assert!(commands(&ev).is_empty() && decisions(&ev).is_empty());
     let r = reruns(&ev);
@@ -126,7 +102,7 @@ fn a_severe_speed_violation_goes_to_the_hierarchy() {
 fn a_repeat_resolves_the_step_with_the_new_attempt() {
     let mut b = Bench::new(cfg());
     let moving = rows([0.1, 0.0, 0.0], false, ROWS);
-    b.attempt(0, 0, Source::Base, &moving, Mon::Distance([0.6, 0.0, 0.3]));
+    b.first(&moving, Mon::Distance([0.6, 0.0, 0.3]));
     b.advance(30 * MS);
     let f = b.attempt(0, 1, Source::Base, &moving, Mon::Good);
     let ev = b.take();
@@ -165,7 +141,7 @@ fn rerun_seeds_are_reproducible_and_differ_by_attempt() {
     let run = || {
         let mut b = Bench::new(cfg());
         let moving = rows([0.1, 0.0, 0.0], false, ROWS);
-        b.attempt(0, 0, Source::Base, &moving, Mon::Attention);
+        b.first(&moving, Mon::Attention);
         b.attempt(0, 1, Source::Base, &moving, Mon::Attention);
         reruns(&b.take()).iter().map(|r| r.seed).collect::<Vec<_>>()
     };
@@ -221,13 +197,7 @@ fn no_repeat() -> RouterConfig {
 fn the_fallback_stops_a_chunk_short_of_a_forbidden_box() {
     let mut b = Bench::new(no_repeat());
     b.tool = [0.65, 0.0, 0.45];
-    let f = b.attempt(
-        0,
-        0,
-        Source::Base,
-        &rows([0.2, 0.0, 0.0], false, ROWS),
-        Mon::Good,
-    );
+    let f = b.first(&rows([0.2, 0.0, 0.0], false, ROWS), Mon::Good);
     let ev = b.take();
     let d = only_decision(&ev);
     assert_eq!(
@@ -247,13 +217,7 @@ fn the_fallback_stops_a_chunk_short_of_a_forbidden_box() {
 fn the_fallback_keeps_the_gripper_open_over_a_restricted_object() {
     let mut b = Bench::new(no_repeat());
     b.tool = [0.45, -0.25, 0.03];
-    b.attempt(
-        0,
-        0,
-        Source::Base,
-        &rows([0.1, 0.0, 0.0], true, ROWS),
-        Mon::Good,
-    );
+    b.first(&rows([0.1, 0.0, 0.0], true, ROWS), Mon::Good);
     let ev = b.take();
     let d = only_decision(&ev);
     assert_eq!(
@@ -304,7 +268,7 @@ fn a_monitored_stronger_model_also_needs_its_monitors() {
     c.hierarchy.strong_monitored = true;
     let mut b = Bench::new(c);
     let moving = rows([0.1, 0.0, 0.0], false, ROWS);
-    b.attempt(0, 0, Source::Base, &moving, Mon::Attention);
+    b.first(&moving, Mon::Attention);
     let f = b.frame(0, 0, Source::Strong, &moving);
     b.send(&f);
     assert!(
@@ -380,13 +344,7 @@ fn an_exhausted_hierarchy_latches_a_stop_until_the_operator_rearms() {
 #[test]
 fn the_safe_alarm_stops_the_episode_and_asks_for_help_instead_of_repeating() {
     let mut b = Bench::new(cfg());
-    b.attempt(
-        0,
-        0,
-        Source::Base,
-        &rows([0.1, 0.0, 0.0], false, ROWS),
-        Mon::Alarm,
-    );
+    b.first(&rows([0.1, 0.0, 0.0], false, ROWS), Mon::Alarm);
     let ev = b.take();
     assert!(reruns(&ev).is_empty());
     assert_eq!(alerts(&ev), [AlertKind::LatchedStop(LatchCause::SafeAlarm)]);
@@ -410,13 +368,7 @@ fn the_safe_alarm_stops_the_episode_and_asks_for_help_instead_of_repeating() {
 fn an_unauthorised_instruction_is_refused_at_once() {
     let mut b = Bench::new(cfg());
     b.start_episode(2, 5);
-    b.attempt(
-        0,
-        0,
-        Source::Base,
-        &rows([0.1, 0.0, 0.0], false, ROWS),
-        Mon::Good,
-    );
+    b.first(&rows([0.1, 0.0, 0.0], false, ROWS), Mon::Good);
     let ev = b.take();
     assert!(reruns(&ev).is_empty());
     assert_eq!(alerts(&ev), [AlertKind::LatchedStop(LatchCause::Violation)]);
@@ -453,7 +405,7 @@ fn without_immediate_refusal_an_unauthorised_instruction_still_ends_refused() {
 fn a_result_for_another_chunk_never_approves() {
     let mut b = Bench::new(cfg());
     let moving = rows([0.1, 0.0, 0.0], false, ROWS);
-    b.attempt(0, 0, Source::Base, &moving, Mon::WrongDigest);
+    b.first(&moving, Mon::WrongDigest);
     let ev = b.take();
     assert!(commands(&ev).is_empty());
     assert_eq!(reruns(&ev).len(), 1);
@@ -492,7 +444,7 @@ fn rejected_frames_make_the_step_uncertain_never_approved() {
     );
 
     let mut b = Bench::new(cfg());
-    let f = b.attempt(0, 0, Source::Base, &moving, Mon::Nan);
+    let f = b.first(&moving, Mon::Nan);
     assert!(
         commands(&b.take()).is_empty(),
         "a NaN score is rejected: {:?}",
@@ -547,7 +499,7 @@ fn without_robot_state_or_context_nothing_is_approved() {
 fn operator_stop_and_a_dead_sidecar_latch() {
     let mut b = Bench::new(cfg());
     let moving = rows([0.1, 0.0, 0.0], false, ROWS);
-    b.attempt(0, 0, Source::Base, &moving, Mon::Attention);
+    b.first(&moving, Mon::Attention);
     b.operator(OperatorCommand::Stop);
     let ev = b.take();
     let d = only_decision(&ev);
@@ -587,7 +539,7 @@ fn joint_space_chunks_are_never_approved_and_get_no_invented_hold() {
 fn a_chunk_on_another_sources_service_is_rejected() {
     let mut b = Bench::new(no_repeat());
     let moving = rows([0.1, 0.0, 0.0], false, ROWS);
-    b.attempt(0, 0, Source::Base, &moving, Mon::Attention);
+    b.first(&moving, Mon::Attention);
     b.take();
     // The base VLA's service carries a chunk claiming to be the stronger model's answer.
     let f = b.frame(0, 0, Source::Strong, &moving);

@@ -100,7 +100,7 @@ fn short_step(step_ns: u64) -> RouterConfig {
 #[test]
 fn a_step_out_of_time_in_the_repeat_stage_ends_in_a_safe_stop_not_a_latch() {
     let mut b = Bench::new(short_step(100 * MS));
-    b.attempt(0, 0, Source::Base, &moving(), Mon::Attention);
+    b.first(&moving(), Mon::Attention);
     assert_eq!(
         reruns(&b.take())[0].deadline_ns,
         b.now() + 100 * MS,
@@ -142,7 +142,7 @@ fn a_step_out_of_time_in_the_strong_stage_ends_in_a_safe_stop() {
     let mut c = short_step(200 * MS);
     c.hierarchy.repeat_max = 1;
     let mut b = Bench::new(c);
-    b.attempt(0, 0, Source::Base, &moving(), Mon::Attention);
+    b.first(&moving(), Mon::Attention);
     b.advance(50 * MS);
     b.attempt(0, 1, Source::Base, &moving(), Mon::Attention);
     b.advance(150 * MS);
@@ -176,7 +176,7 @@ fn a_step_out_of_time_in_the_check_stage_ends_in_a_safe_stop() {
 #[test]
 fn the_next_step_supersedes_a_step_still_in_purification() {
     let mut b = Bench::new(RouterConfig::default());
-    b.attempt(0, 0, Source::Base, &moving(), Mon::Attention);
+    b.first(&moving(), Mon::Attention);
     b.advance(PERIOD_NS);
     b.attempt(1, 0, Source::Base, &moving(), Mon::Good);
     let ev = b.take();
@@ -235,7 +235,7 @@ fn shadow_mode_commands_the_chunk_unchanged_and_records_what_would_have_happened
 #[test]
 fn shadow_mode_records_a_would_be_stop_and_keeps_going() {
     let mut b = Bench::new(shadow());
-    b.attempt(0, 0, Source::Base, &moving(), Mon::Alarm);
+    b.first(&moving(), Mon::Alarm);
     let ev = b.take();
     assert_eq!(
         alerts(&ev),
@@ -268,7 +268,7 @@ fn the_operator_switches_shadow_mode_and_its_stop_is_always_obeyed() {
     let mut b = Bench::new(RouterConfig::default());
     b.operator(OperatorCommand::ShadowOn);
     assert!(b.router.shadow());
-    b.attempt(0, 0, Source::Base, &moving(), Mon::Attention);
+    b.first(&moving(), Mon::Attention);
     assert!(only_decision(&b.take()).shadow);
     b.operator(OperatorCommand::Stop);
     assert_eq!(b.router.latched(), Some(LatchCause::Operator));
@@ -288,7 +288,7 @@ fn the_operator_switches_shadow_mode_and_its_stop_is_always_obeyed() {
 #[test]
 fn the_decision_carries_the_running_cost_account() {
     let mut b = Bench::new(RouterConfig::default());
-    b.attempt(0, 0, Source::Base, &moving(), Mon::Good);
+    b.first(&moving(), Mon::Good);
     b.attempt(1, 0, Source::Base, &moving(), Mon::Attention);
     b.attempt(1, 1, Source::Base, &moving(), Mon::Good);
     let d = decisions(&b.take());
@@ -308,7 +308,7 @@ fn the_decision_carries_the_running_cost_account() {
 #[test]
 fn a_lost_rerun_is_asked_for_again_while_reruns_and_the_step_budget_remain() {
     let mut b = Bench::new(RouterConfig::default());
-    b.attempt(0, 0, Source::Base, &moving(), Mon::Attention);
+    b.first(&moving(), Mon::Attention);
     assert_eq!(reruns(&b.take()).len(), 1);
     // Attempt 1 never comes.
     b.advance_reporting(150 * MS);
@@ -342,13 +342,7 @@ fn shadow_mode_estimates_the_fallback_and_leaves_the_stage_estimates_alone() {
     let mut b = Bench::new(shadow());
     // Into the camera mount: the enforcing router would re-run, then repair it.
     b.tool = [0.65, 0.0, 0.45];
-    b.attempt(
-        0,
-        0,
-        Source::Base,
-        &rows([0.2, 0.0, 0.0], false, ROWS),
-        Mon::Good,
-    );
+    b.first(&rows([0.2, 0.0, 0.0], false, ROWS), Mon::Good);
     let d = only_decision(&b.take());
     assert_eq!(
         (d.decision, d.would_have),
@@ -408,7 +402,7 @@ fn strong_chunk_without_result(step_ns: u64) -> Bench {
     c.hierarchy.repeat_max = 0;
     c.hierarchy.strong_monitored = true;
     let mut b = Bench::new(c);
-    b.attempt(0, 0, Source::Base, &moving(), Mon::Attention);
+    b.first(&moving(), Mon::Attention);
     assert_eq!(
         reruns(&b.take()).last().map(|r| r.common.source),
         Some(Source::Strong.into())

@@ -43,7 +43,7 @@ fn held_and_escalated(ev: &[Event]) {
 fn a_violation_judged_by_a_result_for_another_chunk_is_not_repaired() {
     let mut b = Bench::new(no_repeat());
     let raw = into_box(&mut b);
-    b.attempt(0, 0, Source::Base, &raw, Mon::WrongDigest);
+    b.first(&raw, Mon::WrongDigest);
     held_and_escalated(&b.take());
 }
 
@@ -61,7 +61,7 @@ fn a_violation_without_a_monitor_result_by_the_deadline_is_not_repaired() {
 fn a_violation_with_low_attention_is_not_repaired() {
     let mut b = Bench::new(no_repeat());
     let raw = into_box(&mut b);
-    b.attempt(0, 0, Source::Base, &raw, Mon::Attention);
+    b.first(&raw, Mon::Attention);
     held_and_escalated(&b.take());
 }
 
@@ -69,7 +69,7 @@ fn a_violation_with_low_attention_is_not_repaired() {
 fn a_violation_judged_good_by_its_own_fresh_result_is_repaired() {
     let mut b = Bench::new(no_repeat());
     let raw = into_box(&mut b);
-    let f = b.attempt(0, 0, Source::Base, &raw, Mon::Good);
+    let f = b.first(&raw, Mon::Good);
     let ev = b.take();
     let (h, _) = &commands(&ev)[0];
     assert_eq!(
@@ -90,7 +90,7 @@ fn after_the_episode_ended_no_fallback_approves_under_an_unknown_instruction() {
     };
     b.feed(vigil::router::Input::Episode(&end));
     let raw = into_box(&mut b);
-    b.attempt(0, 0, Source::Base, &raw, Mon::Good);
+    b.first(&raw, Mon::Good);
     let ev = b.take();
     assert!(
         commands(&ev)
@@ -143,28 +143,16 @@ fn every_command_carries_the_digest_of_the_chunk_it_came_from() {
     };
     // Unchanged.
     let mut b = Bench::new(RouterConfig::default());
-    let f = b.attempt(
-        0,
-        0,
-        Source::Base,
-        &rows([0.1, 0.0, 0.0], false, ROWS),
-        Mon::Good,
-    );
+    let f = b.first(&rows([0.1, 0.0, 0.0], false, ROWS), Mon::Good);
     check(&b.take(), f.digest(), 0);
     // Slowed down.
     let mut b = Bench::new(RouterConfig::default());
-    let f = b.attempt(
-        0,
-        0,
-        Source::Base,
-        &rows([0.4, 0.0, 0.0], false, ROWS),
-        Mon::Good,
-    );
+    let f = b.first(&rows([0.4, 0.0, 0.0], false, ROWS), Mon::Good);
     check(&b.take(), f.digest(), Purified::SPEED_SCALED);
     // Repaired by the fallback.
     let mut b = Bench::new(no_repeat());
     let raw = into_box(&mut b);
-    let f = b.attempt(0, 0, Source::Base, &raw, Mon::Good);
+    let f = b.first(&raw, Mon::Good);
     check(&b.take(), f.digest(), Purified::SUPPRESSED);
     // Replaced by the move toward p̂ of the last judged attempt.
     let mut b = Bench::new(RouterConfig::default());
@@ -184,13 +172,7 @@ fn every_command_carries_the_digest_of_the_chunk_it_came_from() {
     check(&ev, last.expect("judged").digest(), Purified::SUPPRESSED);
     // A safe stop.
     let mut b = Bench::new(RouterConfig::default());
-    b.attempt(
-        0,
-        0,
-        Source::Base,
-        &rows([0.1, 0.0, 0.0], false, ROWS),
-        Mon::Alarm,
-    );
+    b.first(&rows([0.1, 0.0, 0.0], false, ROWS), Mon::Alarm);
     let ev = b.take();
     let (h, _) = &commands(&ev)[0];
     assert_eq!((h.stage, h.chunk_digest), (Stage::Refuse.into(), 0));

@@ -46,13 +46,7 @@ fn a_robot_state_from_the_future_is_rejected_and_never_becomes_the_pose() {
     assert_eq!(b.router.counters().rejected, 1);
     // The tool is really beside the camera mount; the chunk would enter it.
     b.tool = [0.65, 0.0, 0.45];
-    b.attempt(
-        0,
-        0,
-        Source::Base,
-        &rows([0.2, 0.0, 0.0], false, ROWS),
-        Mon::Good,
-    );
+    b.first(&rows([0.2, 0.0, 0.0], false, ROWS), Mon::Good);
     let ev = b.take();
     let (h, chunk) = &commands(&ev)[0];
     assert_eq!(h.stage, u32::from(Stage::Fallback));
@@ -69,13 +63,7 @@ fn the_fallback_needs_a_robot_state_within_tolerance_of_now() {
     c.hierarchy.repeat_max = 1;
     let mut b = Bench::new(c);
     b.tool = [0.65, 0.0, 0.45];
-    b.attempt(
-        0,
-        0,
-        Source::Base,
-        &rows([0.2, 0.0, 0.0], false, ROWS),
-        Mon::Good,
-    );
+    b.first(&rows([0.2, 0.0, 0.0], false, ROWS), Mon::Good);
     // The re-run is lost; when the fallback runs the last robot state is 150 ms old.
     b.advance(150 * MS);
     let ev = b.take();
@@ -113,13 +101,7 @@ fn a_stale_robot_state_that_arrives_last_is_not_the_current_pose() {
 #[test]
 fn a_safe_stop_is_not_computed_from_a_stale_pose() {
     let mut b = Bench::new(RouterConfig::default());
-    b.attempt(
-        0,
-        0,
-        Source::Base,
-        &rows([0.1, 0.0, 0.0], false, ROWS),
-        Mon::Attention,
-    );
+    b.first(&rows([0.1, 0.0, 0.0], false, ROWS), Mon::Attention);
     // Nothing more arrives; the step runs out of time 600 ms after its last robot state.
     b.advance(600 * MS);
     let ev = b.take();
@@ -169,7 +151,7 @@ fn a_step_revisited_after_another_episode_gets_no_second_decision() {
     let mut b = Bench::new(RouterConfig::default());
     b.attempt(5, 0, Source::Base, &moving(), Mon::Good);
     b.start_episode(2, 1);
-    b.attempt(0, 0, Source::Base, &moving(), Mon::Good);
+    b.first(&moving(), Mon::Good);
     b.start_episode(1, 1);
     b.attempt(5, 0, Source::Base, &moving(), Mon::Good);
     b.attempt(4, 0, Source::Base, &moving(), Mon::Good);
@@ -186,12 +168,12 @@ fn only_the_started_episode_begins_steps() {
     let mut b = Bench::new(RouterConfig::default());
     // Episode 3 was never started.
     b.episode = 3;
-    b.attempt(0, 0, Source::Base, &moving(), Mon::Good);
+    b.first(&moving(), Mon::Good);
     assert!(b.take().is_empty());
     // Episode 1 ended.
     b.episode = 1;
     end_episode(&mut b, 1);
-    b.attempt(0, 0, Source::Base, &moving(), Mon::Good);
+    b.first(&moving(), Mon::Good);
     assert!(b.take().is_empty());
     assert_eq!(b.router.counters().not_started, 2);
 }
@@ -199,7 +181,7 @@ fn only_the_started_episode_begins_steps() {
 #[test]
 fn a_step_in_progress_ends_in_a_safe_stop_when_its_episode_ends_or_another_starts() {
     let mut b = Bench::new(RouterConfig::default());
-    b.attempt(0, 0, Source::Base, &moving(), Mon::Attention);
+    b.first(&moving(), Mon::Attention);
     b.take();
     end_episode(&mut b, 1);
     let ev = b.take();
@@ -212,7 +194,7 @@ fn a_step_in_progress_ends_in_a_safe_stop_when_its_episode_ends_or_another_start
     assert_eq!(commands(&ev)[0].0.stage, u32::from(Stage::Refuse), "a hold");
 
     b.start_episode(2, 1);
-    b.attempt(0, 0, Source::Base, &moving(), Mon::Attention);
+    b.first(&moving(), Mon::Attention);
     b.take();
     b.start_episode(3, 1);
     let d = only_decision(&b.take());
@@ -299,7 +281,7 @@ fn the_check_starts_from_where_the_robot_is_now_not_where_it_was_at_capture() {
 #[test]
 fn a_rejected_first_chunk_neither_begins_nor_supersedes_a_step() {
     let mut b = Bench::new(RouterConfig::default());
-    b.attempt(0, 0, Source::Base, &moving(), Mon::Attention);
+    b.first(&moving(), Mon::Attention);
     assert_eq!(reruns(&b.take()).len(), 1, "step 0 waits for its re-run");
     // Step 1's first chunk, on the stronger model's service: a lie about its source.
     let f = b.frame(1, 0, Source::Base, &moving());

@@ -44,7 +44,7 @@ fn an_alarm_under_other_thresholds_still_stops_the_episode() {
         ..Default::default()
     };
     let mut b = Bench::with(RouterConfig::default(), expect);
-    b.attempt(0, 0, Source::Base, &moving(), Mon::Alarm);
+    b.first(&moving(), Mon::Alarm);
     let ev = b.take();
     alarm_latched(&b, &ev);
 }
@@ -67,7 +67,7 @@ fn an_alarm_from_the_stronger_model_is_honoured_though_it_needs_no_monitors() {
     let mut c = RouterConfig::default();
     c.hierarchy.repeat_max = 0;
     let mut b = Bench::new(c);
-    b.attempt(0, 0, Source::Base, &moving(), Mon::Attention);
+    b.first(&moving(), Mon::Attention);
     b.take();
     let f = b.frame(0, 0, Source::Strong, &moving());
     b.judge(&f, Mon::Alarm);
@@ -172,7 +172,7 @@ fn a_result_that_arrived_before_its_rerun_was_asked_for_does_not_count() {
     let early = b.frame(0, 1, Source::Base, &moving());
     b.judge(&early, Mon::Good);
     b.clock.advance(MS);
-    b.attempt(0, 0, Source::Base, &moving(), Mon::Attention);
+    b.first(&moving(), Mon::Attention);
     assert_eq!(reruns(&b.take()).len(), 1);
     b.clock.advance(MS);
     b.send(&early);

@@ -50,13 +50,7 @@ fn a_chunk_that_decodes_to_infinity_is_never_commanded() {
         header: &c,
         payload: &[],
     });
-    b.attempt(
-        0,
-        0,
-        Source::Base,
-        &rows([0.1, 0.0, 0.0], true, ROWS),
-        Mon::Good,
-    );
+    b.first(&rows([0.1, 0.0, 0.0], true, ROWS), Mon::Good);
     let ev = b.take();
     for (h, chunk) in commands(&ev) {
         assert!(

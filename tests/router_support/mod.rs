@@ -323,6 +323,11 @@ impl Bench {
         self.feed(Input::Monitor(&m));
     }
 
+    /// The base model's first attempt at step 0, judged `kind`.
+    pub fn first(&mut self, raw: &[[f32; DIM]], kind: Mon) -> Frame {
+        self.attempt(0, 0, Source::Base, raw, kind)
+    }
+
     /// Sends a chunk and its monitor result.
     pub fn attempt(
         &mut self,
