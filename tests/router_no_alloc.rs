@@ -1,6 +1,8 @@
-//! The router core allocates nothing per step once built: 400 steady-state steps through the
-//! check (approve and speed repair), the repeat stage and the control fallback, counted with a
-//! counting global allocator. Frames are built before counting starts; the sink only counts.
+//! The router core allocates nothing per step once built: 400 steady-state steps through every
+//! path — the check (approve and speed repair), the repeat stage, the control fallback, the
+//! stronger model, an exhausted hierarchy's latched stop and the operator's re-arm, a step out
+//! of time, shadow mode switched on and off — counted with a counting global allocator. Frames
+//! are built before counting starts; the sink only counts.
 
 mod router_support;
 
@@ -23,11 +25,15 @@ struct Counts {
     reruns: u64,
     decisions: u64,
     approved: [u64; 7],
+    alerts: u64,
+    /// Commands by path (step mod 8).
+    by_path: [u64; 8],
 }
 
 impl Sink for Counts {
-    fn command(&mut self, _: &CommandHeader, _: &[f32]) {
+    fn command(&mut self, h: &CommandHeader, _: &[f32]) {
         self.commands += 1;
+        self.by_path[(h.common.step % 8) as usize] += 1;
     }
     fn rerun(&mut self, _: &RerunHeader) {
         self.reruns += 1;
@@ -36,19 +42,21 @@ impl Sink for Counts {
         self.decisions += 1;
         self.approved[u32::from(d.decision) as usize] += 1;
     }
-    fn alert(&mut self, _: &Alert) {}
+    fn alert(&mut self, _: &Alert) {
+        self.alerts += 1;
+    }
 }
 
 enum Owned {
     Robot(RobotStateHeader),
     Action(Frame),
     Monitor(MonitorHeader),
+    Operator(OperatorHeader),
+    Tick,
 }
 
-/// The inputs of step `k` at `t`, cycling through four paths.
-fn schedule(b: &mut Bench, k: u64, t: u64, out: &mut Vec<(u64, Owned)>) {
-    b.clock.set(t);
-    let robot = RobotStateHeader {
+fn robot_at(t: u64) -> Owned {
+    Owned::Robot(RobotStateHeader {
         common: Common {
             t_capture_ns: t,
             ..Common::new(Source::None, 0, 0, 0)
@@ -58,24 +66,71 @@ fn schedule(b: &mut Bench, k: u64, t: u64, out: &mut Vec<(u64, Owned)>) {
             quat_xyzw: [0.0, 0.0, 0.0, 1.0],
         },
         ..Default::default()
-    };
-    out.push((t, Owned::Robot(robot)));
+    })
+}
+
+fn operator(command: OperatorCommand) -> Owned {
+    Owned::Operator(OperatorHeader {
+        common: Common::new(Source::None, 0, 0, 0),
+        command: command.into(),
+        operator_id: 1,
+    })
+}
+
+/// The inputs of step `k` at `t`, cycling through eight paths.
+fn schedule(b: &mut Bench, k: u64, t: u64, out: &mut Vec<(u64, Owned)>) {
+    b.clock.set(t);
+    out.push((t, robot_at(t)));
     let safe = rows([0.1, 0.0, 0.0], false, ROWS);
     let p_hat = [HOME[0] + 0.05, HOME[1], HOME[2]];
     let fast = rows([0.4, 0.0, 0.0], false, ROWS);
-    let plan: Vec<(&[[f32; DIM]], Mon)> = match k % 4 {
-        0 => vec![(&safe, Mon::Good)],
-        1 => vec![(&fast, Mon::Good)],
-        2 => vec![(&safe, Mon::Attention), (&safe, Mon::Good)],
-        _ => vec![(&safe, Mon::Distance(p_hat)); 3],
+    let too_fast = rows([1.0, 0.0, 0.0], false, ROWS);
+    let shadow = k % 8 == 7;
+    if shadow {
+        out.push((t, operator(OperatorCommand::ShadowOn)));
+    }
+    let plan: Vec<(&[[f32; DIM]], Option<Mon>)> = match k % 8 {
+        0 => vec![(&safe, Some(Mon::Good))],
+        1 => vec![(&fast, Some(Mon::Good))],
+        2 => vec![(&safe, Some(Mon::Attention)), (&safe, Some(Mon::Good))],
+        3 => vec![(&safe, Some(Mon::Distance(p_hat))); 3],
+        // Holds escalate to the stronger model, which resolves (4) or is refused (5).
+        4 | 5 => vec![(&safe, Some(Mon::Attention)); 3],
+        // No result: the step runs out of time.
+        6 => vec![(&safe, None)],
+        _ => vec![(&safe, Some(Mon::Attention))],
     };
+    let mut at = t;
     for (attempt, (raw, kind)) in plan.iter().enumerate() {
-        let at = t + attempt as u64 * 10 * MS;
+        at = t + attempt as u64 * 10 * MS;
         b.clock.set(at);
         let f = b.frame(k, attempt as u32, Source::Base, raw);
-        let m = monitor(&f, *kind);
-        out.push((at, Owned::Action(f)));
-        out.push((at, Owned::Monitor(m)));
+        if let Some(kind) = kind {
+            out.push((at, Owned::Action(f.clone())));
+            out.push((at, Owned::Monitor(monitor(&f, *kind))));
+        } else {
+            out.push((at, Owned::Action(f)));
+        }
+    }
+    at += 10 * MS;
+    match k % 8 {
+        4 | 5 => {
+            b.clock.set(at);
+            let raw = if k % 8 == 4 { &safe } else { &too_fast };
+            out.push((at, Owned::Action(b.frame(k, 0, Source::Strong, raw))));
+            if k % 8 == 5 {
+                out.push((at + 10 * MS, operator(OperatorCommand::Rearm)));
+            }
+        }
+        6 => {
+            // The controller reports just before the deadline (every input checks deadlines
+            // first), so the safe stop has a pose to hold.
+            let end = t + RouterConfig::default().deadlines.step_ns;
+            out.push((end - MS, robot_at(end - MS)));
+            out.push((end, Owned::Tick));
+        }
+        7 => out.push((at, operator(OperatorCommand::ShadowOff))),
+        _ => {}
     }
 }
 
@@ -117,14 +172,16 @@ fn steady_state_steps_do_not_allocate() {
         ..Default::default()
     };
     router.handle(Input::Episode(&episode), &mut sink);
-    let ctx = context(1, Source::Base);
-    router.handle(
-        Input::Context {
-            header: &ctx,
-            payload: &[],
-        },
-        &mut sink,
-    );
+    for source in [Source::Base, Source::Strong] {
+        let ctx = context(1, source);
+        router.handle(
+            Input::Context {
+                header: &ctx,
+                payload: &[],
+            },
+            &mut sink,
+        );
+    }
 
     let feed = |inputs: &[(u64, Owned)], router: &mut Router, sink: &mut Counts| {
         for (t, input) in inputs {
@@ -132,11 +189,13 @@ fn steady_state_steps_do_not_allocate() {
             let input = match input {
                 Owned::Robot(h) => Input::RobotState(h),
                 Owned::Action(f) => Input::Action {
-                    service: Source::Base,
+                    service: Source::try_from(f.header.common.source).expect("source"),
                     header: &f.header,
                     payload: &f.payload,
                 },
                 Owned::Monitor(m) => Input::Monitor(m),
+                Owned::Operator(h) => Input::Operator(h),
+                Owned::Tick => Input::Tick,
             };
             router.handle(input, sink);
         }
@@ -150,16 +209,25 @@ fn steady_state_steps_do_not_allocate() {
 
     assert_eq!(sink.decisions - before, counted);
     let by = |d: Decision| sink.approved[u32::from(d) as usize];
-    assert_eq!(
-        by(Decision::Approve)
-            + by(Decision::ApprovePurified)
-            + by(Decision::Repeat)
-            + by(Decision::Fallback),
-        warm + counted
-    );
-    assert!(
-        by(Decision::ApprovePurified) > 0 && by(Decision::Repeat) > 0 && by(Decision::Fallback) > 0
-    );
-    assert!(sink.reruns > 0 && sink.commands == warm + counted);
+    for d in [
+        Decision::Approve,
+        Decision::ApprovePurified,
+        Decision::Repeat,
+        Decision::Fallback,
+        Decision::Strong,
+        Decision::Refuse,
+    ] {
+        // Every path ran in the counted stretch too (shadow steps are decided by what the VLA
+        // sent, so they count among the approvals).
+        assert!(
+            by(d) >= (warm + counted) / 8,
+            "{d:?}: {} of {:?}",
+            by(d),
+            sink.approved
+        );
+    }
+    assert!(sink.reruns > 0, "re-runs asked for");
+    assert_eq!(sink.commands, warm + counted, "{:?}", sink.by_path);
+    assert!(sink.alerts >= 2 * (warm + counted) / 8, "stops and re-arms");
     assert_eq!(allocs, 0, "heap allocations over {counted} steps");
 }
