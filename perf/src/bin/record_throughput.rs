@@ -188,6 +188,9 @@ fn main() {
                 &tag,
                 "--tensors",
                 "all",
+                // No live counters: the recorder would receive (and count) its own `stats`.
+                "--stats-ms",
+                "0",
                 "--json",
                 "--out",
             ])
