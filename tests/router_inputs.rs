@@ -120,11 +120,7 @@ fn at_a_1_khz_controller_the_state_at_capture_is_still_there_when_the_chunk_arri
         b.clock.advance(MS);
         b.robot_state();
     }
-    b.feed(Input::Action {
-        service: Source::Base,
-        header: &f.header,
-        payload: &f.payload,
-    });
+    b.arrive(&f);
     b.judge(&f, Mon::Good);
     let ev = b.take();
     let d = only_decision(&ev);
@@ -235,11 +231,7 @@ fn the_check_allows_for_the_motion_since_the_last_robot_state() {
     b.robot_state();
     let f = b.frame(0, 0, Source::Base, &creep());
     b.clock.advance(40 * MS);
-    b.feed(Input::Action {
-        service: Source::Base,
-        header: &f.header,
-        payload: &f.payload,
-    });
+    b.arrive(&f);
     b.judge(&f, Mon::Good);
     let ev = b.take();
     let d = decisions(&ev);

@@ -309,8 +309,14 @@ impl Bench {
     }
 
     /// Sends a chunk, after a fresh robot state (the controller publishes continuously).
+    /// A robot report, then the chunk on its own source's service.
     pub fn send(&mut self, f: &Frame) {
         self.robot_state();
+        self.arrive(f);
+    }
+
+    /// The chunk on its own source's service, with no robot report before it.
+    pub fn arrive(&mut self, f: &Frame) {
         self.feed(Input::Action {
             service: Source::try_from(f.header.common.source).expect("source"),
             header: &f.header,
