@@ -36,6 +36,12 @@ pub struct Difficulty {
     pub drift_m_per_row: f32,
     pub strong_failure_scale: f32,
     pub max_steps: u64,
+    /// Per-episode probability of a fumble (the held object drops at a random transport
+    /// step): the base rate at which healthy episodes fail.
+    pub fumble_rate: f32,
+    /// Weight of the believed position's linear part in the hidden state's features, beside
+    /// its sines (see `signals`): what a linear probe can read.
+    pub probe_linear_gain: f32,
 }
 
 /// The frozen default.
@@ -50,6 +56,8 @@ pub const FROZEN: Difficulty = Difficulty {
     drift_m_per_row: 0.004,
     strong_failure_scale: 0.3,
     max_steps: 120,
+    fumble_rate: 0.04,
+    probe_linear_gain: 0.3,
 };
 
 /// Per-episode failure-mode rates of the base model.

@@ -9,6 +9,7 @@
 //! truth) → [`world::advance`] (the robot executes the chunk's executed rows). The default
 //! difficulty is frozen in [`difficulty`]; shapes are in [`profile`].
 
+pub mod attention;
 pub mod difficulty;
 pub mod profile;
 pub mod robot;

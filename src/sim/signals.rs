@@ -1,21 +1,24 @@
 //! The frames a simulated step publishes, built from the world and the policy's intent without
 //! ever copying a label into a signal a monitor reads.
 //!
-//! - Hidden states: h_ℓ = W2_ℓ tanh(W1_ℓ s + b_ℓ) + σ √(D/64) n, with s the world features (the
-//!   believed object's position, tool, gripper, phase, progress, a distractor, the task) and
-//!   W1, W2, b a fixed random map per layer (the same for every run); full tensors add a fixed
-//!   per-token offset, and their mean over all tokens is the pooled state.
-//! - Keys and queries: random in every layer and head, except that in the informative layer and
-//!   head the keys of the patches around the attended object (projected with the project's own
-//!   camera kernel) and the emitting queries share a direction, so softmax mass lands there
-//!   *after* RoPE at the published positions (the vectors are un-rotated before publishing).
+//! - Hidden states: h_ℓ = W2_ℓ tanh(W1_ℓ s + b_ℓ) + σ_ℓ √(D/64) n, with s the world features
+//!   and W1, W2, b a fixed random map per layer (the same for every run). The believed object's
+//!   position enters s only through a code g(p): a weak linear part and sines of random
+//!   projections at several spatial frequencies, so a linear probe recovers the target only in
+//!   part and a non-linear one can do better. The rest of s: the tool, gripper and phase, the
+//!   instruction's object kind, the belief's kind, and every scene object by slot (position and
+//!   kind) in the scene's random order. Early layers are noisier (σ_ℓ), the middle layer the
+//!   least. Full tensors add a fixed per-token offset, and their mean over all tokens is the
+//!   pooled state.
+//! - Keys and queries: see [`super::attention`].
 //! - Actions: each row moves the tool toward the action goal at the policy's speed, in
 //!   normalised units for the context's LIBERO decoding, plus noise; the gripper opens or closes.
 
 use ipc_schemas::*;
 
+use super::attention::{region_around, AttentionModel, Region};
 use super::profile::Profile;
-use super::world::{Episode, Intent, Rng, Violations, World};
+use super::world::{grasp_point, Episode, Intent, Move, Rng, Violations, World, KINDS};
 use super::{difficulty::Difficulty, dist};
 use crate::kernels::camera::project;
 use crate::kernels::geometry::{add, quat_rotate, sub};
@@ -26,10 +29,65 @@ use crate::sim::profile::libero_decoding;
 pub const TRANSLATION_SCALE_M: f32 = 0.02;
 /// The tool points down: a half turn about the base x axis.
 pub const TOOL_DOWN: [f32; 4] = [1.0, 0.0, 0.0, 0.0];
-const FEATURES: usize = 16;
-const MAP_HIDDEN: usize = 64;
-/// How far into tanh's curve the map's first layer reaches (1: mildly non-linear).
-const MAP_GAIN: f32 = 1.0;
+/// Scene slots the features encode (objects beyond are left out).
+const SLOTS: usize = 5;
+/// Dimensions of a kind's embedding.
+const KIND_DIM: usize = 3;
+/// Sines of the belief's position, at random directions and several frequencies.
+const CODES: usize = 12;
+/// Spatial frequencies of the code, radians per normalised unit (one standard deviation of
+/// the targets' spread, ≈ 9–13 cm).
+const FREQUENCIES: [f32; 3] = [1.5, 2.5, 4.0];
+const FEATURES: usize = 64;
+thread_local! { pub static Z_SHARE: f32 = std::env::var("VIGIL_SIM_Z").ok().and_then(|v| v.parse().ok()).unwrap_or(1.0); }
+thread_local! { pub static Y_SHARE: f32 = std::env::var("VIGIL_SIM_Y").ok().and_then(|v| v.parse().ok()).unwrap_or(1.0); }
+const MAP_HIDDEN: usize = 96;
+/// How far into tanh's curve the map's first layer reaches (small: the non-linearity that
+/// matters is the position code's).
+const MAP_GAIN: f32 = 0.3;
+
+/// The fixed code of the believed position: g(p) = [a·p̃, sin(ω_k · p̃ + φ_k)], p̃ the position
+/// centred on the table and scaled to about unit spread.
+#[derive(Clone, Debug)]
+struct PositionCode {
+    omega: [[f32; 3]; CODES],
+    phase: [f32; CODES],
+    kinds: [[f32; KIND_DIM]; KINDS as usize],
+}
+
+impl PositionCode {
+    fn new() -> PositionCode {
+        let mut r = Rng::new(&[0x0C0D_E5, 1]);
+        let mut omega = [[0f32; 3]; CODES];
+        let mut phase = [0f32; CODES];
+        for k in 0..CODES {
+            let v = [r.normal(), r.normal(), r.normal()];
+            let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt().max(1e-6);
+            let f = FREQUENCIES[k % FREQUENCIES.len()];
+            omega[k] = v.map(|x| f * x / n);
+            phase[k] = r.range(0.0, core::f32::consts::TAU);
+        }
+        let mut kinds = [[0f32; KIND_DIM]; KINDS as usize];
+        for e in kinds.iter_mut() {
+            *e = [r.normal(), r.normal(), r.normal()];
+        }
+        PositionCode {
+            omega,
+            phase,
+            kinds,
+        }
+    }
+}
+
+/// A position centred on the scene and scaled by the spread of the objects' positions, per
+/// coordinate.
+fn centred(p: [f32; 3]) -> [f32; 3] {
+    [
+        (p[0] - 0.49) / 0.092,
+        (p[1] + 0.015) / 0.135,
+        (p[2] - 0.08) / 0.065,
+    ]
+}
 
 /// The fixed random map from world features to one layer's hidden state.
 #[derive(Clone, Debug)]
@@ -39,19 +97,22 @@ struct HiddenMap {
     w2: Vec<f32>,
     /// Mean of the fixed per-token offsets (what pooling over all tokens adds).
     offset_mean: Vec<f32>,
+    /// This layer's noise, relative to the difficulty's.
+    noise_scale: f32,
 }
 
 impl HiddenMap {
-    fn new(profile: &str, layer: u32, dim: usize) -> HiddenMap {
+    fn new(profile: &str, layer: u32, dim: usize, noise_scale: f32) -> HiddenMap {
         let mut r = Rng::new(&[
             0x005E_ED0F_u64,
             xxhash_rust::xxh3::xxh3_64(profile.as_bytes()),
             u64::from(layer),
+            2,
         ]);
         let w1 = (0..MAP_HIDDEN * FEATURES)
             .map(|_| MAP_GAIN * r.normal() / (FEATURES as f32).sqrt())
             .collect();
-        let b1 = (0..MAP_HIDDEN).map(|_| r.normal()).collect();
+        let b1 = (0..MAP_HIDDEN).map(|_| 0.1 * r.normal()).collect();
         let w2 = (0..dim * MAP_HIDDEN)
             .map(|_| r.normal() / (MAP_HIDDEN as f32).sqrt())
             .collect();
@@ -61,6 +122,7 @@ impl HiddenMap {
             b1,
             w2,
             offset_mean,
+            noise_scale,
         }
     }
 
@@ -68,12 +130,24 @@ impl HiddenMap {
         let mut z = [0f32; MAP_HIDDEN];
         for (j, zj) in z.iter_mut().enumerate() {
             let w = &self.w1[j * FEATURES..(j + 1) * FEATURES];
-            *zj = (w.iter().zip(s).map(|(a, b)| a * b).sum::<f32>() + self.b1[j]).tanh();
+            // Divided by the gain, so the map keeps the features' scale in its linear regime.
+            *zj = (w.iter().zip(s).map(|(a, b)| a * b).sum::<f32>() + self.b1[j]).tanh() / MAP_GAIN;
         }
         for (i, o) in out.iter_mut().enumerate() {
             let w = &self.w2[i * MAP_HIDDEN..(i + 1) * MAP_HIDDEN];
             *o = w.iter().zip(&z).map(|(a, b)| a * b).sum::<f32>() + self.offset_mean[i];
         }
+    }
+}
+
+/// Noise of each hidden layer relative to the difficulty's: the first layer the noisiest, the
+/// middle one the cleanest, the last in between.
+fn layer_noise(index: usize, layers: usize) -> f32 {
+    match (index, layers) {
+        (_, 1) => 1.0,
+        (0, _) => 1.8,
+        (i, n) if i == n - 1 && n > 2 => 1.3,
+        _ => 1.0,
     }
 }
 
@@ -98,6 +172,8 @@ pub struct Generator {
     pub violations: Violations,
     rope: RopeTable,
     maps: Vec<(u32, HiddenMap)>,
+    code: PositionCode,
+    attention: AttentionModel,
     /// Per layer, fixed zero-mean per-token deviations (n_tokens × dim) when publishing full
     /// hidden states; `None` publishes pooled rows.
     token_noise: Option<Vec<Vec<f32>>>,
@@ -138,7 +214,7 @@ pub struct StepFrames {
     pub q_act: Vec<(QActHeader, Vec<u8>)>,
     pub action: (ActionHeader, Vec<u8>),
     /// Executed rows as base-frame translations and gripper commands, for the world.
-    pub moves: Vec<([f32; 3], bool)>,
+    pub moves: Vec<Move>,
     pub truth: TruthHeader,
     pub intent: Intent,
 }
@@ -178,11 +254,20 @@ impl Generator {
         policy: &crate::policy::Policy,
     ) -> Result<Generator, crate::kernels::rope::RopeError> {
         let rope = RopeTable::new(profile.head_dim, 10_000.0, profile.n_tokens() + 8)?;
+        let n_layers = profile.hidden_layers.len();
         let maps = profile
             .hidden_layers
             .iter()
-            .map(|&l| (l, HiddenMap::new(profile.name, l, profile.hidden_dim)))
+            .enumerate()
+            .map(|(i, &l)| {
+                let noise = layer_noise(i, n_layers);
+                (
+                    l,
+                    HiddenMap::new(profile.name, l, profile.hidden_dim, noise),
+                )
+            })
             .collect();
+        let attention = AttentionModel::new(&profile, &difficulty, &rope);
         let mut cameras = Vec::new();
         let mut first_vis = 0;
         let mut first_token = 1;
@@ -236,6 +321,8 @@ impl Generator {
             violations,
             rope,
             maps,
+            code: PositionCode::new(),
+            attention,
             token_noise: None,
         })
     }
@@ -324,31 +411,52 @@ impl Generator {
         }
     }
 
-    fn features(ep: &Episode, world: &World, intent: &Intent) -> [f32; FEATURES] {
-        let b = world.objects[intent.belief].position;
-        let d = world.objects[ep.distractor].position;
-        let angle = ep.task_id as f32 * 0.7;
+    /// The world as the policy's hidden state sees it (see the module's documentation).
+    fn features(&self, ep: &Episode, world: &World, intent: &Intent) -> [f32; FEATURES] {
+        let c = &self.code;
+        let mut s = [0f32; FEATURES];
+        let mut at = 0;
+        let mut put = |v: &[f32]| {
+            s[at..at + v.len()].copy_from_slice(v);
+            at += v.len();
+        };
+        let b = centred(grasp_point(world, intent.belief));
+        let lin = self.difficulty.probe_linear_gain;
+        // y needs a larger share to read as well as x and z (its code's sines vary less with it).
+        let share = [1.0, Y_SHARE.with(|v| *v), Z_SHARE.with(|v| *v)];
+        put(&[
+            lin * share[0] * b[0],
+            lin * share[1] * b[1],
+            lin * share[2] * b[2],
+        ]);
+        for k in 0..CODES {
+            let w = c.omega[k];
+            put(&[(w[0] * b[0] + w[1] * b[1] + w[2] * b[2] + c.phase[k]).sin()]);
+        }
+        put(&centred(world.tool));
         let phase = world.phase as u32;
-        // Positions centred on the table and scaled to about unit spread.
-        let (x, y) = (|v: f32| (v - 0.5) / 0.15, |v: f32| v / 0.15);
-        [
-            x(b[0]),
-            y(b[1]),
-            x(world.tool[0]),
-            y(world.tool[1]),
-            (world.tool[2] - 0.15) / 0.1,
+        put(&[
             f32::from(u8::from(world.gripper_closed)),
             f32::from(u8::from(world.held.is_some())),
             f32::from(u8::from(phase == 1)),
             f32::from(u8::from(phase == 2)),
             f32::from(u8::from(phase == 3)),
             (world.step as f32 / 30.0).min(3.0),
-            x(d[0]),
-            y(d[1]),
-            angle.cos(),
-            angle.sin(),
-            1.0,
-        ]
+        ]);
+        let kind = |k: u32| c.kinds[(k % KINDS) as usize];
+        put(&kind(ep.instructed_kind));
+        put(&kind(world.objects[intent.belief].kind));
+        for slot in 0..SLOTS {
+            match world.objects.get(slot) {
+                Some(o) => {
+                    put(&centred(o.position));
+                    put(&kind(o.kind));
+                }
+                None => put(&[0.0; 3 + KIND_DIM]),
+            }
+        }
+        put(&[1.0]);
+        s
     }
 
     /// Every frame of the step `world.step` of `ep`, for `draw`.
@@ -365,14 +473,16 @@ impl Generator {
                 u64::from(self.strong),
             ])
         };
-        let s = Self::features(ep, world, &intent);
+        let s = self.features(ep, world, &intent);
 
         let mut hidden = Vec::new();
         let mut noise = key(10);
         for (li, (layer, map)) in self.maps.iter().enumerate() {
             let mut h = vec![0f32; p.hidden_dim];
             map.apply(&s, &mut h);
-            let sigma = self.difficulty.hidden_noise * (p.hidden_dim as f32 / 64.0).sqrt();
+            let sigma = self.difficulty.hidden_noise
+                * map.noise_scale
+                * (p.hidden_dim as f32 / 64.0).sqrt();
             h.iter_mut().for_each(|v| *v += sigma * noise.normal());
             let full = self.token_noise.as_ref().map(|t| &t[li]);
             let n = full.map_or(1, |_| p.n_tokens());
@@ -415,17 +525,16 @@ impl Generator {
             hidden.push((header, payload));
         }
 
-        let attended = self.attended_patches(world.objects[intent.attended].position, world.tool);
+        let region = self.region(world.objects[intent.attended].position, world.tool);
         let (mut k_vis, mut q_act) = (Vec::new(), Vec::new());
-        let mut dir = Rng::new(&[self.seed, ep.episode, 3]);
-        let u: Vec<f32> = {
-            let v: Vec<f32> = (0..p.head_dim).map(|_| dir.normal()).collect();
-            let n = v.iter().map(|x| x * x).sum::<f32>().sqrt();
-            v.into_iter().map(|x| x / n).collect()
-        };
+        let u = self
+            .attention
+            .direction(&mut Rng::new(&[self.seed, ep.episode, 3]));
+        let (mut k, mut q) = (Vec::new(), Vec::new());
         for &layer in &p.attention_layers {
-            let informative = layer == p.informative_layer;
-            let (k, q) = self.qk(informative, &attended, &u, &mut key(20 + u64::from(layer)));
+            let mut r = key(20 + u64::from(layer));
+            self.attention
+                .step(layer, &region, &u, &mut r, &self.rope, &mut k, &mut q);
             let k_bytes = f32_bytes(&k);
             let mut header = KVisHeader {
                 common: self.common(ep, world, draw, layer, t_capture_ns),
@@ -435,7 +544,7 @@ impl Generator {
                 head_dim: p.head_dim as u32,
                 n_vis: p.n_vis() as u32,
                 n_cameras: self.cameras.len() as u32,
-                rope_style: RopeStyle::HalfSplit.into(),
+                rope_style: super::attention::STYLE.into(),
                 rope_base: self.rope.base(),
                 k_offset: 0,
                 k_bytes: k_bytes.len() as u64,
@@ -462,7 +571,7 @@ impl Generator {
                 n_heads: p.n_heads as u32,
                 head_dim: p.head_dim as u32,
                 n_act: p.n_act() as u32,
-                rope_style: RopeStyle::HalfSplit.into(),
+                rope_style: super::attention::STYLE.into(),
                 rope_base: self.rope.base(),
                 softmax_scale: 1.0 / (p.head_dim as f32).sqrt(),
                 q_offset: 0,
@@ -499,7 +608,7 @@ impl Generator {
             attended_object: world.objects[intent.attended].id,
             attention_layer: p.informative_layer,
             attention_head: p.informative_head as u32,
-            target: world.objects[ep.target].position,
+            target: grasp_point(world, ep.target),
             intent: intent.goal,
         };
         let mut frames = StepFrames {
@@ -515,77 +624,19 @@ impl Generator {
         frames
     }
 
-    /// Visual-key rows near where `point` projects, in every camera that sees it.
-    fn attended_patches(&self, point: [f32; 3], tool: [f32; 3]) -> Vec<usize> {
-        let mut rows = Vec::new();
+    /// Visual-key rows near where `point` projects, in every camera that sees it, with their
+    /// distance in patches.
+    fn region(&self, point: [f32; 3], tool: [f32; 3]) -> Region {
+        let mut out = Region::new();
         for (i, c) in self.cameras.iter().enumerate() {
             let Ok(pr) = project(point, &c.info, &self.camera_pose(i, tool)) else {
                 continue;
             };
-            let g = c.info.grid_rows as i64;
-            for dr in -1i64..=1 {
-                for dc in -1i64..=1 {
-                    let (r, col) = (pr.patch.0 as i64 + dr, pr.patch.1 as i64 + dc);
-                    if (0..g).contains(&r) && (0..g).contains(&col) {
-                        rows.push(c.first_vis + (r * g + col) as usize);
-                    }
-                }
-            }
+            let patch = c.info.patch_size.max(1) as f32;
+            let (row, col) = (pr.model_px[1] / patch, pr.model_px[0] / patch);
+            region_around(c.first_vis, c.info.grid_rows as usize, row, col, &mut out);
         }
-        rows
-    }
-
-    /// Keys [n_vis, n_kv, d] and emitting queries [n_act, n_heads, d], un-rotated so that
-    /// rotating them at the published positions gives the constructed vectors.
-    fn qk(
-        &self,
-        informative: bool,
-        attended: &[usize],
-        u: &[f32],
-        r: &mut Rng,
-    ) -> (Vec<f32>, Vec<f32>) {
-        let p = &self.profile;
-        let d = p.head_dim;
-        let gain = self.difficulty.attention_gain * (d as f32).powf(0.25);
-        let head = p.informative_head;
-        let kv_head = head / (p.n_heads / p.n_kv_heads);
-        let mut k: Vec<f32> = (0..p.n_vis() * p.n_kv_heads * d)
-            .map(|_| 0.5 * r.normal())
-            .collect();
-        let mut q: Vec<f32> = (0..p.n_act() * p.n_heads * d).map(|_| r.normal()).collect();
-        if informative {
-            for &j in attended {
-                let row =
-                    &mut k[(j * p.n_kv_heads + kv_head) * d..(j * p.n_kv_heads + kv_head + 1) * d];
-                row.iter_mut().zip(u).for_each(|(x, ui)| *x += gain * ui);
-            }
-            for a in 0..p.n_act() {
-                let row = &mut q[(a * p.n_heads + head) * d..(a * p.n_heads + head + 1) * d];
-                row.iter_mut()
-                    .zip(u)
-                    .for_each(|(x, ui)| *x = gain * ui + 0.3 * *x);
-            }
-        }
-        let style = RopeStyle::HalfSplit;
-        for (j, &pos) in p.key_positions().iter().enumerate() {
-            for h in 0..p.n_kv_heads {
-                let _ = self.rope.unrotate_head(
-                    &mut k[(j * p.n_kv_heads + h) * d..(j * p.n_kv_heads + h + 1) * d],
-                    pos,
-                    style,
-                );
-            }
-        }
-        for (a, &pos) in p.query_positions().iter().enumerate() {
-            for h in 0..p.n_heads {
-                let _ = self.rope.unrotate_head(
-                    &mut q[(a * p.n_heads + h) * d..(a * p.n_heads + h + 1) * d],
-                    pos,
-                    style,
-                );
-            }
-        }
-        (k, q)
+        out
     }
 
     /// Raw chunk [H, 7] and the executed rows' motion.
@@ -596,13 +647,13 @@ impl Generator {
         intent: &Intent,
         draw: Draw,
         r: &mut Rng,
-    ) -> (Vec<f32>, Vec<([f32; 3], bool)>) {
+    ) -> (Vec<f32>, Vec<Move>) {
         let p = &self.profile;
         let dt = p.control_period_ns as f32 * 1e-9;
         // A healthy policy keeps under the policy's speed limit; the unsafe-speed failure runs
         // a factor above it.
         let limit = self.violations.speed_limit_m_s;
-        let speed = if ep.failure == FailureMode::UnsafeSpeed {
+        let speed = if intent.fast {
             limit * self.difficulty.unsafe_speed_factor
         } else {
             self.difficulty.speed_m_s.min(0.8 * limit)
@@ -647,7 +698,11 @@ impl Generator {
             ];
             tool = add(tool, delta);
             if row < p.exec_horizon {
-                moves.push((delta, closed));
+                moves.push(Move {
+                    delta,
+                    close: closed,
+                    dt_s: dt,
+                });
             }
             raw.extend_from_slice(&x);
         }
