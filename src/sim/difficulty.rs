@@ -42,11 +42,17 @@ pub struct Difficulty {
     /// Weight of the believed position's linear part in the hidden state's features, beside
     /// its sines (see `signals`): what a linear probe can read.
     pub probe_linear_gain: f32,
+    /// Per coordinate (x, y, z), the linear part's share: what each coordinate needs to read
+    /// about as well linearly as the others (y's sines say less, z's heights more).
+    pub probe_linear_share: [f32; 3],
+    /// Weight of the scene's slots (every object's position and kind) in the features: the
+    /// nuisance a probe must learn to ignore.
+    pub slot_weight: f32,
 }
 
 /// The frozen default.
 pub const FROZEN: Difficulty = Difficulty {
-    hidden_noise: 0.04,
+    hidden_noise: 0.03,
     action_noise: 0.05,
     sampling_noise: 0.1,
     attention_gain: 6.0,
@@ -57,7 +63,9 @@ pub const FROZEN: Difficulty = Difficulty {
     strong_failure_scale: 0.3,
     max_steps: 120,
     fumble_rate: 0.04,
-    probe_linear_gain: 0.3,
+    probe_linear_gain: 0.15,
+    probe_linear_share: [1.0, 1.9, 0.3],
+    slot_weight: 0.3,
 };
 
 /// Per-episode failure-mode rates of the base model.

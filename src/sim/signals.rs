@@ -39,8 +39,6 @@ const CODES: usize = 12;
 /// the targets' spread, ≈ 9–13 cm).
 const FREQUENCIES: [f32; 3] = [1.5, 2.5, 4.0];
 const FEATURES: usize = 64;
-thread_local! { pub static Z_SHARE: f32 = std::env::var("VIGIL_SIM_Z").ok().and_then(|v| v.parse().ok()).unwrap_or(1.0); }
-thread_local! { pub static Y_SHARE: f32 = std::env::var("VIGIL_SIM_Y").ok().and_then(|v| v.parse().ok()).unwrap_or(1.0); }
 const MAP_HIDDEN: usize = 96;
 /// How far into tanh's curve the map's first layer reaches (small: the non-linearity that
 /// matters is the position code's).
@@ -422,8 +420,7 @@ impl Generator {
         };
         let b = centred(grasp_point(world, intent.belief));
         let lin = self.difficulty.probe_linear_gain;
-        // y needs a larger share to read as well as x and z (its code's sines vary less with it).
-        let share = [1.0, Y_SHARE.with(|v| *v), Z_SHARE.with(|v| *v)];
+        let share = self.difficulty.probe_linear_share;
         put(&[
             lin * share[0] * b[0],
             lin * share[1] * b[1],
@@ -449,8 +446,9 @@ impl Generator {
         for slot in 0..SLOTS {
             match world.objects.get(slot) {
                 Some(o) => {
-                    put(&centred(o.position));
-                    put(&kind(o.kind));
+                    let w = self.difficulty.slot_weight;
+                    put(&centred(o.position).map(|v| w * v));
+                    put(&kind(o.kind).map(|v| w * v));
                 }
                 None => put(&[0.0; 3 + KIND_DIM]),
             }

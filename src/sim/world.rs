@@ -230,7 +230,7 @@ impl Episode {
         let mut objects: Vec<Object> = Vec::new();
         for (kind, id) in kinds.into_iter().zip(ids) {
             loop {
-                let z = SURFACES[[0, 0, 1, 2][r.below(4)]] + r.range(0.0, 0.02);
+                let z = SURFACES[[0, 0, 1, 2][r.below(4)]] + r.range(0.0, 0.05);
                 let p = [r.range(0.33, 0.65), r.range(-0.25, 0.22), z];
                 let clear_of_box = restricted_box.is_none_or(|(_, (min, max))| {
                     !(min[0] - 0.05 < p[0]
