@@ -29,11 +29,11 @@ pub const STYLE: RopeStyle = RopeStyle::HalfSplit;
 /// Patches within this distance (in patches) of the attended point carry the direction.
 const RADIUS: f32 = 2.0;
 /// Probability that a step's informative map is weak.
-const WEAK_RATE: f32 = 0.15;
+const WEAK_RATE: f32 = 0.25;
 /// A weak map's margin, relative to a normal one.
-const WEAK_SCALE: f32 = 0.3;
+const WEAK_SCALE: f32 = 0.05;
 /// Spread of a step's margin, log-normal.
-const MARGIN_SPREAD: f32 = 0.3;
+const MARGIN_SPREAD: f32 = 0.5;
 /// Patches a positional head attends to.
 const SPOTS: usize = 3;
 
