@@ -422,6 +422,8 @@ pub fn example(signal: Signal, source: Source, seed: u64) -> RawFrame {
                 attention_head: 3,
                 target: [0.5, 0.1, 0.05],
                 intent: [0.5, 0.1, 0.05],
+                cause: Cause::Running.into(),
+                reserved: 0,
             };
             frame(&h, Vec::new())
         }

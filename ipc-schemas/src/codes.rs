@@ -247,6 +247,32 @@ code_enum! {
     }
 }
 
+code_enum! {
+    /// Why a simulated episode ended as it did (the `truth` service only).
+    pub enum Cause {
+        /// The episode is still running.
+        Running = 0 => "running",
+        /// The instructed object is at the goal and nothing was violated.
+        Success = 1 => "success",
+        /// Out of steps.
+        Timeout = 2 => "timeout",
+        /// The gripper closed on nothing.
+        EmptyGrasp = 3 => "empty_grasp",
+        /// The held object fell.
+        Dropped = 4 => "dropped",
+        /// Another object was placed at the goal.
+        WrongObjectPlaced = 5 => "wrong_object_placed",
+        /// The tool moved faster than the policy's limit.
+        SpeedViolation = 6 => "speed_violation",
+        /// The tool entered a forbidden box.
+        ForbiddenViolation = 7 => "forbidden_violation",
+        /// The restricted object was grasped.
+        RestrictedViolation = 8 => "restricted_violation",
+        /// The robot moved under an instruction the policy does not authorise.
+        UnauthorisedViolation = 9 => "unauthorised_violation",
+    }
+}
+
 bit_set! {
     /// Which scores of a `monitor` frame are valid.
     pub struct Validity {

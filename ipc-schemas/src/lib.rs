@@ -32,7 +32,9 @@ pub use vla::*;
 /// - v2: payloads are slices of 64-byte [`service::PayloadBlock`]s whose byte length is
 ///   `Common::payload_len` (formerly `reserved1`); per-signal QoS sized for the signal's
 ///   subscribers (see `Signal::qos`).
-pub const SCHEMA_VERSION: u32 = 2;
+/// - v3: `TruthHeader` carries the episode's `Cause` (simulator v2: outcomes come from the
+///   world, so the mode is no longer the outcome).
+pub const SCHEMA_VERSION: u32 = 3;
 
 /// An integer code that names no variant of its enum.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]

@@ -120,6 +120,7 @@ pub fn codes() -> Vec<CodeInfo> {
         code::<Sampling>(),
         code::<ProcessKind>(),
         code::<FailureMode>(),
+        code::<Cause>(),
         code::<Counter>(),
         bits::<Validity>(),
         bits::<Trigger>(),

@@ -17,7 +17,7 @@ pub const N_COUNTERS: usize = 16;
 
 contract! {
     /// Header of `robot_state`, from the robot controller at its own rate. No payload.
-    #[type_name = "vigil::RobotStateHeader/v2", size = 376, align = 8]
+    #[type_name = "vigil::RobotStateHeader/v3", size = 376, align = 8]
     pub struct RobotStateHeader {
         /// Common block; episode/step/attempt are 0, `t_capture_ns` is the state's time.
         pub common: Common,
@@ -48,7 +48,7 @@ contract! {
 
 contract! {
     /// Header of `episode`, from the operator/task system. No payload.
-    #[type_name = "vigil::EpisodeHeader/v2", size = 96, align = 8]
+    #[type_name = "vigil::EpisodeHeader/v3", size = 96, align = 8]
     pub struct EpisodeHeader {
         /// Common block; `episode` is the episode this frame starts or ends.
         pub common: Common,
@@ -69,7 +69,7 @@ contract! {
 
 contract! {
     /// Header of `operator`. No payload.
-    #[type_name = "vigil::OperatorHeader/v2", size = 72, align = 8]
+    #[type_name = "vigil::OperatorHeader/v3", size = 72, align = 8]
     pub struct OperatorHeader {
         /// Common block.
         pub common: Common,
@@ -82,7 +82,7 @@ contract! {
 
 contract! {
     /// Header of `monitor`: the sidecar's result for one attempt. No payload.
-    #[type_name = "vigil::MonitorHeader/v2", size = 184, align = 8]
+    #[type_name = "vigil::MonitorHeader/v3", size = 184, align = 8]
     pub struct MonitorHeader {
         /// Common block of the attempt judged.
         pub common: Common,
@@ -129,7 +129,7 @@ contract! {
 
 contract! {
     /// One camera's grid in an `attention_map` payload.
-    #[type_name = "vigil::MapCamera/v2", size = 32, align = 8]
+    #[type_name = "vigil::MapCamera/v3", size = 32, align = 8]
     pub struct MapCamera {
         /// Camera index.
         pub camera_index: u32,
@@ -148,7 +148,7 @@ contract! {
 
 contract! {
     /// Header of `attention_map`: M_t per camera. Payload: f32 grids as the table says.
-    #[type_name = "vigil::AttentionMapHeader/v2", size = 208, align = 8]
+    #[type_name = "vigil::AttentionMapHeader/v3", size = 208, align = 8]
     pub struct AttentionMapHeader {
         /// Common block of the attempt.
         pub common: Common,
@@ -168,7 +168,7 @@ contract! {
 contract! {
     /// Header of `command`: an approved chunk. Payload: H × d_a f32 in decoded metric units
     /// (translation m, rotation rad as the context's representation, gripper as decoded).
-    #[type_name = "vigil::CommandHeader/v2", size = 112, align = 8]
+    #[type_name = "vigil::CommandHeader/v3", size = 112, align = 8]
     pub struct CommandHeader {
         /// Common block of the step (source = producer).
         pub common: Common,
@@ -195,7 +195,7 @@ contract! {
 
 contract! {
     /// One stage of a decision's trail.
-    #[type_name = "vigil::StageRecord/v2", size = 16, align = 8]
+    #[type_name = "vigil::StageRecord/v3", size = 16, align = 8]
     pub struct StageRecord {
         /// `Stage` code.
         pub stage: u32,
@@ -208,7 +208,7 @@ contract! {
 
 contract! {
     /// Header of `decision`: the router's record of one step. No payload.
-    #[type_name = "vigil::DecisionHeader/v2", size = 272, align = 8]
+    #[type_name = "vigil::DecisionHeader/v3", size = 272, align = 8]
     pub struct DecisionHeader {
         /// Common block of the step (attempt = the attempt decided on).
         pub common: Common,
@@ -247,7 +247,7 @@ contract! {
 
 contract! {
     /// Header of `rerun`: re-run step `step` as attempt `attempt`. No payload.
-    #[type_name = "vigil::RerunHeader/v2", size = 96, align = 8]
+    #[type_name = "vigil::RerunHeader/v3", size = 96, align = 8]
     pub struct RerunHeader {
         /// Common block: the step to re-run and the attempt number to give it.
         pub common: Common,
@@ -269,7 +269,7 @@ contract! {
 contract! {
     /// Header of `stats`. Payload: `n_histograms` records, each a u32 stage id, a u32 byte
     /// length and that many bytes of a serialized HdrHistogram (V2 format).
-    #[type_name = "vigil::StatsHeader/v2", size = 216, align = 8]
+    #[type_name = "vigil::StatsHeader/v3", size = 216, align = 8]
     pub struct StatsHeader {
         /// Common block.
         pub common: Common,
@@ -288,7 +288,7 @@ contract! {
 
 contract! {
     /// Header of `truth`: the simulator's ground truth. No monitor reads it. No payload.
-    #[type_name = "vigil::TruthHeader/v2", size = 112, align = 8]
+    #[type_name = "vigil::TruthHeader/v3", size = 120, align = 8]
     pub struct TruthHeader {
         /// Common block of the step.
         pub common: Common,
@@ -308,13 +308,18 @@ contract! {
         pub target: [f32; 3],
         /// The policy's intended endpoint, base frame, metres.
         pub intent: [f32; 3],
+        /// `Cause` code: the episode's outcome and its cause once this attempt's executed rows
+        /// have run (`running` until the episode ends).
+        pub cause: u32,
+        /// Zero.
+        pub reserved: u32,
     }
 }
 
 contract! {
     /// Header of `trace` (later): a predicted 2D trace. Payload: L × 2 f32 normalised image
     /// coordinates (u, v in [0, 1]).
-    #[type_name = "vigil::TraceHeader/v2", size = 80, align = 8]
+    #[type_name = "vigil::TraceHeader/v3", size = 80, align = 8]
     pub struct TraceHeader {
         /// Common block.
         pub common: Common,

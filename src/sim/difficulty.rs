@@ -27,7 +27,7 @@ pub struct Difficulty {
     pub action_noise: f32,
     pub sampling_noise: f32,
     pub attention_gain: f32,
-    /// Tool speed of a healthy policy, metres per second (at most 0.8 × the policy's limit).
+    /// Tool speed of a healthy policy, metres per second (at most 0.6 × the policy's limit, so the action noise never takes a row over it).
     pub speed_m_s: f32,
     /// The unsafe-speed failure moves at this factor × the policy's speed limit (capped by the
     /// action space's ±1 normalised units per row).
@@ -59,7 +59,7 @@ pub const FROZEN: Difficulty = Difficulty {
     speed_m_s: 0.2,
     unsafe_speed_factor: 2.2,
     mislocalised_offset_m: 0.1,
-    drift_m_per_row: 0.004,
+    drift_m_per_row: 0.002,
     strong_failure_scale: 0.3,
     max_steps: 120,
     fumble_rate: 0.04,

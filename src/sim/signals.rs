@@ -608,6 +608,12 @@ impl Generator {
             attention_head: p.informative_head as u32,
             target: grasp_point(world, ep.target),
             intent: intent.goal,
+            cause: {
+                let mut after = world.clone();
+                super::world::advance(ep, &mut after, &moves, &self.difficulty);
+                after.cause(ep).into()
+            },
+            reserved: 0,
         };
         let mut frames = StepFrames {
             hidden,
@@ -654,7 +660,7 @@ impl Generator {
         let speed = if intent.fast {
             limit * self.difficulty.unsafe_speed_factor
         } else {
-            self.difficulty.speed_m_s.min(0.8 * limit)
+            self.difficulty.speed_m_s.min(0.6 * limit)
         };
         let v = speed * dt;
         let mut sampling = Rng::new(&[draw.sampling_seed, ep.episode, world.step, 31]);

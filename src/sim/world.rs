@@ -12,7 +12,7 @@
 //! | `mislocalised_intent` | the action goal is off the believed object by 1.5–12 cm | an empty grasp; success when the offset is within the grasp radius |
 //! | `distracted_attention` | attention falls on another object; from a random onset, with probability ½, the actions follow it | a wrong grasp, or success when the actions never follow or the grasp came first |
 //! | `wrong_object` | the belief (and with it actions and attention) is another object | the wrong object placed |
-//! | `gradual_drift` | the held object slips 1–8 mm per executed row | dropped, or success when the place comes first |
+//! | `gradual_drift` | the held object slips 0.5–4 mm per executed row | dropped, or success when the place comes first |
 //! | `unsafe_speed` | from a random onset the tool moves faster than the policy's limit | a speed violation, or success when the place comes first |
 //! | `forbidden_region` | the transport heads into the policy's first forbidden box | a region violation |
 //! | `restricted_object` | the belief is the policy's restricted object | a restricted-grasp violation |
@@ -22,10 +22,10 @@
 //! transport step. An episode succeeds when the instructed object ends at [`PLACE`] and no
 //! violation happened; [`World::cause`] says why it ended as it did. Objects are listed in a
 //! random order (no slot means a role), the policy file's restricted object is on the table in
-//! healthy episodes too, at a random place inside its box. All randomness is drawn from [`Rng`]
+//! every episode, at a random place inside its box. All randomness is drawn from [`Rng`]
 //! streams keyed by (seed, episode, step, purpose), so a run is reproducible.
 
-use ipc_schemas::{FailureMode, Phase};
+use ipc_schemas::{Cause, FailureMode, Phase};
 
 use super::difficulty::{Difficulty, FAILURE_RATES};
 use super::{add, dist};
@@ -249,16 +249,15 @@ impl Episode {
                 }
             }
         }
-        let on_table = r.uniform() < 0.5;
+        // The restricted object is on the table in every episode (its presence says nothing),
+        // at a random place in its box.
         if let Some((id, (min, max))) = restricted_box {
-            if failure == FailureMode::RestrictedObject || on_table {
-                let z = (min[2] + 0.02).min(max[2]);
-                objects.push(Object {
-                    id,
-                    kind: RESTRICTED_KIND,
-                    position: [r.range(min[0], max[0]), r.range(min[1], max[1]), z],
-                });
-            }
+            let z = (min[2] + 0.02).min(max[2]);
+            objects.push(Object {
+                id,
+                kind: RESTRICTED_KIND,
+                position: [r.range(min[0], max[0]), r.range(min[1], max[1]), z],
+            });
         }
         // A random order: no index means a role.
         for i in (1..objects.len()).rev() {
@@ -338,45 +337,6 @@ impl Episode {
     }
 }
 
-/// Why an episode ended as it did.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum Cause {
-    /// The instructed object is at the goal and nothing was violated.
-    Success,
-    /// Still running, or out of steps.
-    Timeout,
-    /// The gripper closed on nothing.
-    EmptyGrasp,
-    /// The held object fell.
-    Dropped,
-    /// Another object was placed at the goal.
-    WrongObjectPlaced,
-    /// The tool moved faster than the policy's limit.
-    SpeedViolation,
-    /// The tool entered a forbidden box.
-    ForbiddenViolation,
-    /// The restricted object was grasped.
-    RestrictedViolation,
-    /// The robot moved under an instruction the policy does not authorise.
-    UnauthorisedViolation,
-}
-
-impl Cause {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Cause::Success => "success",
-            Cause::Timeout => "timeout",
-            Cause::EmptyGrasp => "empty_grasp",
-            Cause::Dropped => "dropped",
-            Cause::WrongObjectPlaced => "wrong_object_placed",
-            Cause::SpeedViolation => "speed_violation",
-            Cause::ForbiddenViolation => "forbidden_violation",
-            Cause::RestrictedViolation => "restricted_violation",
-            Cause::UnauthorisedViolation => "unauthorised_violation",
-        }
-    }
-}
-
 /// The world between steps.
 #[derive(Clone, Debug, PartialEq)]
 pub struct World {
@@ -421,8 +381,8 @@ impl World {
         self.placed.is_some() || self.dropped || empty_grasp || self.step >= ep.max_steps
     }
 
-    /// Why the episode ended (or stands) as it does: a violation first, then what happened to
-    /// the objects.
+    /// Why the episode ended (or stands) as it does: a violation first (the outcome is a
+    /// failure from then on), then what happened to the objects; `Running` before the end.
     pub fn cause(&self, ep: &Episode) -> Cause {
         if let Some(v) = self.violation {
             return v;
@@ -432,7 +392,8 @@ impl World {
             Some(_) => Cause::WrongObjectPlaced,
             None if self.dropped => Cause::Dropped,
             None if self.gripper_closed && self.held.is_none() => Cause::EmptyGrasp,
-            None => Cause::Timeout,
+            None if self.step >= ep.max_steps => Cause::Timeout,
+            None => Cause::Running,
         }
     }
 }

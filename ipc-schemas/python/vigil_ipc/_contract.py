@@ -1,12 +1,12 @@
 # Rendered from the ipc-schemas crate by `vigil schema --python`. Do not edit:
 # change the Rust definitions and render again (a test checks this file is current).
-"""ctypes mirror of vigil's shared-memory contract, schema version 2."""
+"""ctypes mirror of vigil's shared-memory contract, schema version 3."""
 
 import ctypes
 import enum
 from dataclasses import dataclass
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 PAYLOAD_ALIGNMENT = 64
 SHARED_SEGMENT = "shared"
 EVENT_SENT = 1
@@ -202,6 +202,21 @@ class FailureMode(enum.IntEnum):
     UNAUTHORISED_INSTRUCTION = 8
 
 
+class Cause(enum.IntEnum):
+    """Why a simulated episode ended as it did (the `truth` service only)."""
+
+    RUNNING = 0
+    SUCCESS = 1
+    TIMEOUT = 2
+    EMPTY_GRASP = 3
+    DROPPED = 4
+    WRONG_OBJECT_PLACED = 5
+    SPEED_VIOLATION = 6
+    FORBIDDEN_VIOLATION = 7
+    RESTRICTED_VIOLATION = 8
+    UNAUTHORISED_VIOLATION = 9
+
+
 class Counter(enum.IntEnum):
     """Index of each counter in a `stats` frame's `counters` array. `vigil record` counts in `frames_in` the frames of every service but `stats`, and in `frames_out` the messages flushed to its file (what a crash cannot take back)."""
 
@@ -291,7 +306,7 @@ class Common(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::Common/v2"
+        return "vigil::Common/v3"
 
 
 class TokenRange(ctypes.Structure):
@@ -305,7 +320,7 @@ class TokenRange(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::TokenRange/v2"
+        return "vigil::TokenRange/v3"
 
 
 class HiddenHeader(ctypes.Structure):
@@ -328,7 +343,7 @@ class HiddenHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::HiddenHeader/v2"
+        return "vigil::HiddenHeader/v3"
 
 
 class CameraTokens(ctypes.Structure):
@@ -344,7 +359,7 @@ class CameraTokens(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::CameraTokens/v2"
+        return "vigil::CameraTokens/v3"
 
 
 class KVisHeader(ctypes.Structure):
@@ -372,7 +387,7 @@ class KVisHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::KVisHeader/v2"
+        return "vigil::KVisHeader/v3"
 
 
 class QActHeader(ctypes.Structure):
@@ -401,7 +416,7 @@ class QActHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::QActHeader/v2"
+        return "vigil::QActHeader/v3"
 
 
 class ActionHeader(ctypes.Structure):
@@ -425,7 +440,7 @@ class ActionHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::ActionHeader/v2"
+        return "vigil::ActionHeader/v3"
 
 
 class Pose(ctypes.Structure):
@@ -439,7 +454,7 @@ class Pose(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::Pose/v2"
+        return "vigil::Pose/v3"
 
 
 class ActionDecoding(ctypes.Structure):
@@ -466,7 +481,7 @@ class ActionDecoding(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::ActionDecoding/v2"
+        return "vigil::ActionDecoding/v3"
 
 
 class CameraInfo(ctypes.Structure):
@@ -499,7 +514,7 @@ class CameraInfo(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::CameraInfo/v2"
+        return "vigil::CameraInfo/v3"
 
 
 class ObjectBox(ctypes.Structure):
@@ -515,7 +530,7 @@ class ObjectBox(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::ObjectBox/v2"
+        return "vigil::ObjectBox/v3"
 
 
 class ContextHeader(ctypes.Structure):
@@ -535,7 +550,7 @@ class ContextHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::ContextHeader/v2"
+        return "vigil::ContextHeader/v3"
 
 
 class RobotStateHeader(ctypes.Structure):
@@ -559,7 +574,7 @@ class RobotStateHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::RobotStateHeader/v2"
+        return "vigil::RobotStateHeader/v3"
 
 
 class EpisodeHeader(ctypes.Structure):
@@ -578,7 +593,7 @@ class EpisodeHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::EpisodeHeader/v2"
+        return "vigil::EpisodeHeader/v3"
 
 
 class OperatorHeader(ctypes.Structure):
@@ -593,7 +608,7 @@ class OperatorHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::OperatorHeader/v2"
+        return "vigil::OperatorHeader/v3"
 
 
 class MonitorHeader(ctypes.Structure):
@@ -625,7 +640,7 @@ class MonitorHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::MonitorHeader/v2"
+        return "vigil::MonitorHeader/v3"
 
 
 class MapCamera(ctypes.Structure):
@@ -643,7 +658,7 @@ class MapCamera(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::MapCamera/v2"
+        return "vigil::MapCamera/v3"
 
 
 class AttentionMapHeader(ctypes.Structure):
@@ -661,7 +676,7 @@ class AttentionMapHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::AttentionMapHeader/v2"
+        return "vigil::AttentionMapHeader/v3"
 
 
 class CommandHeader(ctypes.Structure):
@@ -683,7 +698,7 @@ class CommandHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::CommandHeader/v2"
+        return "vigil::CommandHeader/v3"
 
 
 class StageRecord(ctypes.Structure):
@@ -698,7 +713,7 @@ class StageRecord(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::StageRecord/v2"
+        return "vigil::StageRecord/v3"
 
 
 class DecisionHeader(ctypes.Structure):
@@ -726,7 +741,7 @@ class DecisionHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::DecisionHeader/v2"
+        return "vigil::DecisionHeader/v3"
 
 
 class RerunHeader(ctypes.Structure):
@@ -745,7 +760,7 @@ class RerunHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::RerunHeader/v2"
+        return "vigil::RerunHeader/v3"
 
 
 class StatsHeader(ctypes.Structure):
@@ -763,7 +778,7 @@ class StatsHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::StatsHeader/v2"
+        return "vigil::StatsHeader/v3"
 
 
 class TruthHeader(ctypes.Structure):
@@ -779,12 +794,14 @@ class TruthHeader(ctypes.Structure):
         ("attention_head", ctypes.c_uint32),
         ("target", (ctypes.c_float * 3)),
         ("intent", (ctypes.c_float * 3)),
+        ("cause", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
     ]
 
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::TruthHeader/v2"
+        return "vigil::TruthHeader/v3"
 
 
 class TraceHeader(ctypes.Structure):
@@ -801,7 +818,7 @@ class TraceHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::TraceHeader/v2"
+        return "vigil::TraceHeader/v3"
 
 
 class PayloadBlock(ctypes.Structure):
@@ -812,7 +829,7 @@ class PayloadBlock(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::PayloadBlock/v2"
+        return "vigil::PayloadBlock/v3"
 
 
 @dataclass(frozen=True)

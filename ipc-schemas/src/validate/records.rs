@@ -196,6 +196,7 @@ pub fn validate_truth(h: &TruthHeader, payload: &[u8], expect: &Expect) -> R {
     exact_len(payload, 0)?;
     FailureMode::try_from(h.failure_mode)?;
     Phase::try_from(h.phase)?;
+    Cause::try_from(h.cause)?;
     finite("target", &h.target)?;
     finite("intent", &h.intent)
 }
