@@ -5,15 +5,22 @@
 //! scored on others, R² per coordinate.
 //!
 //! The frozen difficulty puts the linear probe's R² on the best layer inside [0.80, 0.90] for
-//! every coordinate, leaves the first layer worse, and the curve over the hidden noise falls.
-//! The non-linear probe's headroom (PCA + MLP ≥ 0.97) is measured in Python with scikit-learn
-//! (`tools/python/tests/test_sim_probe.py`), on the rows `dump` writes.
+//! every coordinate (2000 training episodes), leaves the first layer worse, lets a non-linear
+//! probe reach ≥ 0.97 with enough episodes (a fixed-seed MLP in `common/mlp.rs`; scikit-learn's
+//! PCA + MLP on the rows `dump` writes agrees, see `src/sim/difficulty.rs`), and the curve over
+//! the hidden noise falls on every coordinate.
 
+#[path = "common/mlp.rs"]
+mod mlp;
+#[path = "common/sim.rs"]
+mod simkit;
 #[path = "common/stats.rs"]
 mod stats;
 
+use simkit::generator;
+use std::sync::OnceLock;
+
 use ipc_schemas::Phase;
-use vigil::policy::Policy;
 use vigil::sim::difficulty::{Difficulty, FROZEN};
 use vigil::sim::profile::Profile;
 use vigil::sim::run_episode;
@@ -21,25 +28,6 @@ use vigil::sim::signals::Generator;
 use vigil::sim::world::{success, Episode, Rng};
 
 type Rows = Vec<(Vec<f64>, [f64; 3])>;
-
-fn policy() -> Policy {
-    Policy::load(std::path::Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/config/policy.example.toml"
-    )))
-    .expect("example policy")
-}
-
-fn generator(profile: &str, d: Difficulty, seed: u64) -> Generator {
-    Generator::new(
-        Profile::by_name(profile).expect("profile"),
-        d,
-        seed,
-        false,
-        &policy(),
-    )
-    .expect("generator")
-}
 
 /// Features wider than this are reduced by a fixed Gaussian random projection (it keeps the
 /// low-rank signal and the ridge's answer, and keeps the fit cheap).
@@ -62,11 +50,7 @@ fn dataset(gen: &Generator, episodes: std::ops::Range<u64>, li: usize) -> Rows {
             if w.phase != Phase::Approach {
                 return;
             }
-            let h: Vec<f32> = f.hidden[li]
-                .1
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect();
+            let h = simkit::floats(&f.hidden[li].1);
             let x: Vec<f64> = match &projection {
                 Some(p) => p
                     .chunks_exact(dim)
@@ -84,68 +68,110 @@ fn dataset(gen: &Generator, episodes: std::ops::Range<u64>, li: usize) -> Rows {
     rows
 }
 
-/// Ridge R² per coordinate on held-out episodes, layer `li` of `profile`.
-fn linear_r2(profile: &str, d: Difficulty, li: usize, episodes: u64) -> [f64; 3] {
+/// Training episodes (seed 11, episodes 0..TRAIN) and held-out ones (from 100 000) of the
+/// band tests: the band holds at this count; smaller training sets read lower (≈ 0.08 at 300).
+const TRAIN: u64 = 2000;
+const TEST: u64 = 1000;
+
+/// Standardised (train, test) rows of layer `li` of `profile`.
+fn rows(profile: &str, d: Difficulty, li: usize, train: u64, test: u64) -> (Rows, Rows) {
     let gen = generator(profile, d, 11);
-    let mut train = dataset(&gen, 0..episodes, li);
-    let mut test = dataset(&gen, 100_000..100_000 + episodes / 2, li);
-    assert!(
-        train.len() > 300 && test.len() > 100,
-        "{} / {} rows",
-        train.len(),
-        test.len()
-    );
-    stats::standardise(&mut train, &mut test);
-    stats::r2(&stats::ridge(&train, 1e-3), &test)
+    let mut tr = dataset(&gen, 0..train, li);
+    let mut te = dataset(&gen, 100_000..100_000 + test, li);
+    assert!(tr.len() > 300 && te.len() > 100, "{} / {} rows", tr.len(), te.len());
+    stats::standardise(&mut tr, &mut te);
+    (tr, te)
+}
+
+/// Ridge R² per coordinate on held-out episodes.
+fn linear_r2((train, test): &(Rows, Rows)) -> [f64; 3] {
+    stats::r2(&stats::ridge(train, 1e-3), test)
+}
+
+/// The rows of the band tests, layer `li` of `tiny` at the frozen difficulty, built once.
+fn frozen_rows(li: usize) -> &'static (Rows, Rows) {
+    static ROWS: [OnceLock<(Rows, Rows)>; 2] = [OnceLock::new(), OnceLock::new()];
+    ROWS[li].get_or_init(|| rows("tiny", FROZEN, li, TRAIN, TEST))
 }
 
 fn fmt(r: [f64; 3]) -> String {
     format!("x {:.3} y {:.3} z {:.3}", r[0], r[1], r[2])
 }
 
+fn mean(r: [f64; 3]) -> f64 {
+    r.iter().sum::<f64>() / 3.0
+}
+
 #[test]
 fn a_linear_probe_reads_the_target_only_in_part_on_the_best_layer() {
-    let best = linear_r2("tiny", FROZEN, 1, 240);
-    for (k, r) in best.iter().enumerate() {
+    // tiny publishes two layers: the first (noisier) and the middle one.
+    let r: Vec<[f64; 3]> = (0..2).map(|li| linear_r2(frozen_rows(li))).collect();
+    eprintln!("linear R², first and middle layer: {}", r.iter().map(|r| fmt(*r)).collect::<Vec<_>>().join(" | "));
+    for (k, v) in r[1].iter().enumerate() {
         assert!(
-            (0.80..=0.90).contains(r),
-            "coordinate {k}: linear R² {r:.3} outside [0.80, 0.90] ({})",
-            fmt(best)
+            (0.80..=0.90).contains(v),
+            "coordinate {k}: linear R² {v:.3} outside [0.80, 0.90] ({})",
+            fmt(r[1])
         );
     }
-    let first = linear_r2("tiny", FROZEN, 0, 240);
-    let mean = |r: [f64; 3]| r.iter().sum::<f64>() / 3.0;
     assert!(
-        mean(first) < mean(best) - 0.03,
-        "the first layer is noisier: {} vs {}",
-        fmt(first),
-        fmt(best)
+        mean(r[0]) < mean(r[1]) - 0.03,
+        "the first layer is noisier: {} | {}",
+        fmt(r[0]),
+        fmt(r[1])
     );
+}
+
+/// A non-linear probe (a fixed-seed MLP, one tanh layer of 64) on the middle layer, with
+/// enough episodes: 6000 training episodes, every fourth approach step (labels are per episode,
+/// so more episodes matter more than more steps). Measured: linear 0.879 / 0.892 / 0.862, MLP
+/// 0.973 / 0.969 / 0.983 (17 k rows); with 10 000 episodes every sixth step, MLP 0.980 / 0.977 /
+/// 0.989.
+#[test]
+fn a_non_linear_probe_reads_it_nearly_all_with_enough_episodes() {
+    let (train, test) = rows("tiny", FROZEN, 1, 6000, TEST);
+    let train: Rows = train.into_iter().step_by(4).collect();
+    let linear = linear_r2(&(train.clone(), test.clone()));
+    let net = mlp::Mlp::fit(&train, 64, 40, 7).r2(&test);
+    eprintln!("{} rows: linear {} | MLP(64) {}", train.len(), fmt(linear), fmt(net));
+    for k in 0..3 {
+        assert!(
+            net[k] > 0.95 && net[k] > linear[k] + 0.05,
+            "coordinate {k}: MLP {} vs linear {}",
+            fmt(net),
+            fmt(linear)
+        );
+    }
+    assert!(mean(net) >= 0.97, "MLP {}", fmt(net));
 }
 
 #[test]
 fn the_probe_curve_falls_with_the_hidden_noise() {
     let at = |noise: f32| {
-        let r = linear_r2(
-            "tiny",
-            Difficulty {
-                hidden_noise: noise,
-                ..FROZEN
-            },
-            1,
-            160,
-        );
-        r.iter().sum::<f64>() / 3.0
+        let d = Difficulty {
+            hidden_noise: noise,
+            ..FROZEN
+        };
+        linear_r2(&rows("tiny", d, 1, 500, 250))
     };
-    let (low, frozen, high) = (
-        at(0.0),
-        at(FROZEN.hidden_noise),
-        at(4.0 * FROZEN.hidden_noise),
-    );
+    let (low, frozen, high) = (at(0.0), at(FROZEN.hidden_noise), at(4.0 * FROZEN.hidden_noise));
+    eprintln!("σ 0: {} | frozen: {} | 4×: {}", fmt(low), fmt(frozen), fmt(high));
     assert!(
-        low > frozen + 0.02 && frozen > high + 0.05,
-        "R² at σ 0 {low:.3}, frozen {frozen:.3}, 4× {high:.3}"
+        mean(low) > mean(frozen) + 0.03 && mean(frozen) > mean(high) + 0.08,
+        "σ 0 {} | frozen {} | 4× {}",
+        fmt(low),
+        fmt(frozen),
+        fmt(high)
     );
+    for k in 0..3 {
+        assert!(
+            low[k] > frozen[k] + 0.01 && frozen[k] > high[k] + 0.03,
+            "coordinate {k}: σ 0 {} | frozen {} | 4× {}",
+            fmt(low),
+            fmt(frozen),
+            fmt(high)
+        );
+    }
 }
 
 /// The curves behind the frozen values, every profile and layer:
@@ -169,7 +195,7 @@ fn probe_curves() {
                 };
                 println!(
                     "{profile} layer {layer} hidden_noise {noise:.3}: linear R² {}",
-                    fmt(linear_r2(profile, d, li, 300))
+                    fmt(linear_r2(&rows(profile, d, li, 300, 150)))
                 );
             }
         }
