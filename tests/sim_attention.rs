@@ -1,34 +1,22 @@
 //! What vigil's attention monitor can find in the simulator's frames, measured with vigil's own
-//! kernels: the informative head's lift on the instructed object's patches, healthy vs
-//! distracted steps, and what skipping RoPE or the wrong style does to it.
+//! kernels: the informative head's lift on the instructed object's patches (Ω: the 3 × 3
+//! patches around where it projects), healthy vs distracted steps, what skipping RoPE, the
+//! wrong style or the wrong positions does to it, and that other heads are not uniform.
 
+#[path = "common/sim.rs"]
+mod simkit;
 #[path = "common/stats.rs"]
 mod stats;
 
 use ipc_schemas::*;
 use vigil::kernels::attention::{prepare_keys, targeted_attention, Heads, Inputs, Scratch, Shape};
 use vigil::kernels::rope::RopeTable;
-use vigil::policy::Policy;
 use vigil::sim::difficulty::FROZEN;
-use vigil::sim::profile::Profile;
-use vigil::sim::run_episode;
-use vigil::sim::signals::{Generator, StepFrames};
-use vigil::sim::world::{grasp_point, Episode};
+use vigil::sim::signals::{Draw, Generator, StepFrames};
+use vigil::sim::world::{advance, grasp_point, Episode, World};
 
 fn generator(profile: &str, seed: u64) -> Generator {
-    let policy = Policy::load(std::path::Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/config/policy.example.toml"
-    )))
-    .expect("example policy");
-    Generator::new(
-        Profile::by_name(profile).expect("profile"),
-        FROZEN,
-        seed,
-        false,
-        &policy,
-    )
-    .expect("generator")
+    simkit::generator(profile, FROZEN, seed)
 }
 
 /// How the monitor treats RoPE.
@@ -37,23 +25,26 @@ enum Rope {
     AsPublished,
     Skipped,
     WrongStyle,
+    /// The queries placed right after the visual tokens, as if there were no prompt (keys as
+    /// published).
+    WrongPositions,
 }
 
-fn floats(b: &[u8]) -> Vec<f32> {
-    b.chunks_exact(4)
-        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-        .collect()
-}
+const ROPES: [Rope; 4] = [
+    Rope::AsPublished,
+    Rope::Skipped,
+    Rope::WrongStyle,
+    Rope::WrongPositions,
+];
 
-/// M_t of the informative layer and head.
-fn map(gen: &Generator, f: &StepFrames, rope: Rope) -> Vec<f32> {
+/// M_t of `head` in the informative layer.
+fn map(gen: &Generator, f: &StepFrames, rope: Rope, head: usize) -> Vec<f32> {
     let p = &gen.profile;
     let li = p
         .attention_layers
         .iter()
         .position(|&l| l == p.informative_layer)
         .expect("informative layer");
-    let head = p.informative_head;
     let shape = Shape {
         n_act: p.n_act(),
         n_heads: p.n_heads,
@@ -61,7 +52,7 @@ fn map(gen: &Generator, f: &StepFrames, rope: Rope) -> Vec<f32> {
         head_dim: p.head_dim,
         n_vis: p.n_vis(),
     };
-    let table = RopeTable::new(p.head_dim, 10_000.0, p.n_tokens() + 8).expect("table");
+    let table = RopeTable::new(p.head_dim, 10_000.0, p.positions()).expect("table");
     let style = match rope {
         Rope::WrongStyle => RopeStyle::Interleaved,
         _ => RopeStyle::HalfSplit,
@@ -73,10 +64,17 @@ fn map(gen: &Generator, f: &StepFrames, rope: Rope) -> Vec<f32> {
             .map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]))
             .collect()
     };
-    let (kpos, qpos) = (
-        ints(&kp[kh.pos_offset as usize..]),
-        ints(&qp[qh.pos_offset as usize..]),
-    );
+    let (kpos, qpos) = match rope {
+        Rope::WrongPositions => {
+            let after_vis = 1 + p.n_vis() as i32;
+            let q: Vec<i32> = (after_vis..after_vis + p.n_act() as i32).collect();
+            (ints(&kp[kh.pos_offset as usize..]), q)
+        }
+        _ => (
+            ints(&kp[kh.pos_offset as usize..]),
+            ints(&qp[qh.pos_offset as usize..]),
+        ),
+    };
     let mut kt = vec![0f32; p.n_vis() * p.n_kv_heads * p.head_dim];
     let with = (rope != Rope::Skipped).then_some((&table, style));
     prepare_keys(
@@ -89,7 +87,7 @@ fn map(gen: &Generator, f: &StepFrames, rope: Rope) -> Vec<f32> {
         &mut kt,
     )
     .expect("keys");
-    let mut q = floats(&qp[..qh.q_bytes as usize]);
+    let mut q = simkit::floats(&qp[..qh.q_bytes as usize]);
     if rope != Rope::Skipped {
         table
             .rotate(&mut q, p.n_heads, &qpos, style)
@@ -126,60 +124,119 @@ fn omega(gen: &Generator, point: [f32; 3], tool: [f32; 3]) -> Vec<usize> {
     rows
 }
 
-/// Lifts on the instructed object's Ω of healthy and of distracted-attention steps.
-fn lifts(profile: &str, episodes: u64, rope: Rope) -> (Vec<f64>, Vec<f64>) {
+/// Per RoPE treatment (in [`ROPES`] order), the informative head's lifts on the instructed
+/// object's Ω over the first `steps` approach steps of healthy and of distracted episodes.
+struct Lifts {
+    healthy: [Vec<f64>; 4],
+    distracted: [Vec<f64>; 4],
+    /// The largest share of one patch in another head's map, × n_vis, per healthy step.
+    other_head_peak: Vec<f64>,
+}
+
+fn lifts(profile: &str, episodes: u64, steps: u64) -> Lifts {
     let gen = generator(profile, 21);
-    let (mut healthy, mut distracted) = (Vec::new(), Vec::new());
+    let p = &gen.profile;
+    let other = (p.informative_head + 1) % p.n_heads;
+    let mut out = Lifts {
+        healthy: Default::default(),
+        distracted: Default::default(),
+        other_head_peak: Vec::new(),
+    };
     for e in 0..episodes {
         let ep = Episode::draw(21, e, false, &gen.difficulty, &gen.violations);
-        let out = match ep.failure {
-            FailureMode::None => &mut healthy,
-            FailureMode::DistractedAttention => &mut distracted,
+        let healthy = match ep.failure {
+            FailureMode::None => true,
+            FailureMode::DistractedAttention => false,
             _ => continue,
         };
-        let mut steps = 0;
-        run_episode(&gen, &ep, |w, f| {
-            steps += 1;
-            if steps > 6 || w.held.is_some() {
-                return;
+        let mut w = World::start(&ep);
+        while w.step < steps && w.held.is_none() && !w.done(&ep) {
+            let f = gen.step(&ep, &w, Draw::FIRST, 0);
+            let o = omega(&gen, grasp_point(&w, ep.target), w.tool);
+            if !o.is_empty() {
+                for (i, rope) in ROPES.into_iter().enumerate() {
+                    let m = map(&gen, &f, rope, p.informative_head);
+                    let mass: f32 = o.iter().map(|&j| m[j]).sum();
+                    let lift = f64::from(mass) / (o.len() as f64 / m.len() as f64);
+                    let set = if healthy { &mut out.healthy } else { &mut out.distracted };
+                    set[i].push(lift);
+                }
+                if healthy {
+                    let m = map(&gen, &f, Rope::AsPublished, other);
+                    let peak = m.iter().copied().fold(0.0, f32::max);
+                    out.other_head_peak.push(f64::from(peak) * m.len() as f64);
+                }
             }
-            let o = omega(&gen, grasp_point(w, ep.target), w.tool);
-            if o.is_empty() {
-                return;
-            }
-            let m = map(&gen, f, rope);
-            let mass: f32 = o.iter().map(|&j| m[j]).sum();
-            out.push(f64::from(mass) / (o.len() as f64 / m.len() as f64));
-        });
+            advance(&ep, &mut w, &f.moves, &gen.difficulty);
+        }
     }
-    (healthy, distracted)
+    out
 }
 
 fn mean(v: &[f64]) -> f64 {
     v.iter().sum::<f64>() / v.len().max(1) as f64
 }
 
-/// The figures behind the frozen attention: `cargo test --release --test sim_attention --
-/// --ignored --nocapture`.
+fn median(v: &[f64]) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    s.get(s.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+fn report(profile: &str, l: &Lifts) -> String {
+    let h = &l.healthy[0];
+    let d = &l.distracted[0];
+    format!(
+        "{profile}: lift healthy median {:.2} mean {:.2} (n {}), distracted median {:.2} mean {:.2} (n {}), step AUC {:.3}; \
+         healthy mean with RoPE skipped {:.2}, wrong style {:.2}, wrong positions {:.2}; \
+         another head's peak {:.1} × uniform",
+        median(h),
+        mean(h),
+        h.len(),
+        median(d),
+        mean(d),
+        d.len(),
+        stats::auc(h, d),
+        mean(&l.healthy[1]),
+        mean(&l.healthy[2]),
+        mean(&l.healthy[3]),
+        median(&l.other_head_peak),
+    )
+}
+
+/// Episodes and approach steps per episode of the tests, per profile (the larger profiles cost
+/// more per step).
+fn sample(profile: &str) -> (u64, u64) {
+    match profile {
+        "tiny" => (400, 8),
+        "openvla" => (160, 4),
+        _ => (100, 3),
+    }
+}
+
+/// The informative map is informative but noisy, and RoPE as published matters: skipping it,
+/// the wrong style or the wrong positions divides the healthy lift by at least the stated
+/// factor (on `tiny` the 4 × 4 grid caps any lift at 16 / 9).
 #[test]
-#[ignore]
-fn attention_figures() {
-    let profiles = std::env::var("VIGIL_SIM_PROFILES").unwrap_or_else(|_| "tiny,openvla".into());
-    for profile in profiles.split(',') {
-        let n = if profile == "tiny" { 600 } else { 90 };
-        let (h, d) = lifts(profile, n, Rope::AsPublished);
-        let (hs, _) = lifts(profile, n / 3, Rope::Skipped);
-        let (hw, _) = lifts(profile, n / 3, Rope::WrongStyle);
-        println!(
-            "{profile}: lift healthy mean {:.2} (n {}), distracted {:.2} (n {}), AUC {:.3}; \
-             RoPE skipped {:.2}, wrong style {:.2}",
-            mean(&h),
-            h.len(),
-            mean(&d),
-            d.len(),
-            stats::auc(&h, &d),
-            mean(&hs),
-            mean(&hw)
-        );
+fn attention_overlaps_between_healthy_and_distracted_and_needs_rope_on_every_profile() {
+    for (profile, auc_range, rope_factor) in [
+        ("tiny", 0.55..0.85, 1.15),
+        ("openvla", 0.70..0.92, 3.0),
+        ("pi0", 0.70..0.92, 3.0),
+    ] {
+        let (episodes, steps) = sample(profile);
+        let l = lifts(profile, episodes, steps);
+        eprintln!("{}", report(profile, &l));
+        let auc = stats::auc(&l.healthy[0], &l.distracted[0]);
+        assert!(auc_range.contains(&auc), "{profile}: step AUC {auc:.3}");
+        let published = mean(&l.healthy[0]);
+        for (i, rope) in ROPES.into_iter().enumerate().skip(1) {
+            let broken = mean(&l.healthy[i]);
+            assert!(
+                published > rope_factor * broken,
+                "{profile}: {rope:?} lift {broken:.2} vs {published:.2} as published"
+            );
+        }
+        assert!(median(&l.other_head_peak) > 2.0, "{profile}: another head is near uniform");
     }
 }

@@ -10,8 +10,9 @@
 //! - the keys of the patches around where the attended object projects carry `u` with a
 //!   Gaussian fall-off over patch distance (σ one patch, radius two), so the mass spreads
 //!   over neighbours;
-//! - the margin varies from step to step (log-normal), and on some steps the map is weak,
-//!   so healthy and distracted maps overlap.
+//! - the margin varies from step to step (log-normal), and on some steps the map is weak;
+//!   a distracted policy still glances at the instructed object on some steps
+//!   ([`GLANCE_RATE`]), so healthy and distracted maps overlap step by step.
 //!
 //! Every other query head attends to a few fixed patches of its own (positional heads), not
 //! uniformly. What is fixed for a run — every key of every layer except the informative KV
@@ -21,7 +22,7 @@
 use super::difficulty::Difficulty;
 use super::profile::Profile;
 use super::world::Rng;
-use crate::kernels::rope::RopeTable;
+use crate::kernels::rope::{RopeError, RopeTable};
 use ipc_schemas::RopeStyle;
 
 /// The RoPE style the simulator publishes.
@@ -36,6 +37,8 @@ const WEAK_SCALE: f32 = 0.05;
 const MARGIN_SPREAD: f32 = 0.5;
 /// Patches a positional head attends to.
 const SPOTS: usize = 3;
+/// Probability that a distracted policy's step attends to the instructed object after all.
+pub const GLANCE_RATE: f32 = 0.3;
 
 /// Fixed per-run tensors of one attention layer, already un-rotated for publishing.
 #[derive(Clone, Debug)]
@@ -69,7 +72,8 @@ pub struct AttentionModel {
 pub type Region = Vec<(usize, f32)>;
 
 impl AttentionModel {
-    pub fn new(p: &Profile, diff: &Difficulty, rope: &RopeTable) -> AttentionModel {
+    /// Fails when `rope` does not cover the profile's positions.
+    pub fn new(p: &Profile, diff: &Difficulty, rope: &RopeTable) -> Result<AttentionModel, RopeError> {
         let (n_vis, n_act, n_heads, n_kv, d) =
             (p.n_vis(), p.n_act(), p.n_heads, p.n_kv_heads, p.head_dim);
         let key_positions = p.key_positions();
@@ -111,16 +115,16 @@ impl AttentionModel {
             }
             for (j, &pos) in key_positions.iter().enumerate() {
                 for h in 0..n_kv {
-                    let _ = rope.unrotate_head(
-                        &mut k[(j * n_kv + h) * d..(j * n_kv + h + 1) * d],
-                        pos,
-                        STYLE,
-                    );
+                    rope.unrotate_head(&mut k[(j * n_kv + h) * d..(j * n_kv + h + 1) * d], pos, STYLE)?;
                 }
             }
             layers.push(LayerBase { layer, k, q });
         }
-        AttentionModel {
+        // Every query position must be in the table too (`step` relies on it).
+        for &pos in &query_positions {
+            rope.unrotate_head(&mut vec![0.0; d], pos, STYLE)?;
+        }
+        Ok(AttentionModel {
             layers,
             informative_k,
             informative_layer: p.informative_layer,
@@ -133,7 +137,7 @@ impl AttentionModel {
             margin,
             key_positions,
             query_positions,
-        }
+        })
     }
 
     /// The episode's informative direction: a unit vector on the fastest quarter of the RoPE
@@ -187,7 +191,8 @@ impl AttentionModel {
             }
             for (j, &pos) in self.key_positions.iter().enumerate() {
                 let row = &mut rows[j * d..(j + 1) * d];
-                let _ = rope.unrotate_head(row, pos, STYLE);
+                let unrotated = rope.unrotate_head(row, pos, STYLE);
+                debug_assert!(unrotated.is_ok(), "positions are checked in new");
                 let at = (j * n_kv + self.kv_head) * d;
                 k_out[at..at + d].copy_from_slice(row);
             }
@@ -201,11 +206,12 @@ impl AttentionModel {
         }
         for (a, &pos) in self.query_positions.iter().enumerate() {
             for h in 0..n_heads {
-                let _ = rope.unrotate_head(
+                let unrotated = rope.unrotate_head(
                     &mut q_out[(a * n_heads + h) * d..(a * n_heads + h + 1) * d],
                     pos,
                     STYLE,
                 );
+                debug_assert!(unrotated.is_ok(), "positions are checked in new");
             }
         }
     }

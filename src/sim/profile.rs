@@ -183,6 +183,12 @@ impl Profile {
         (1..=self.n_vis() as i32).collect()
     }
 
+    /// Positions a RoPE table must cover: every key's and every query's.
+    pub fn positions(&self) -> usize {
+        let last_query = self.query_positions().last().map_or(0, |&p| p.max(0) as usize);
+        (last_query + 1).max(self.n_vis() + 1)
+    }
+
     /// Position ids of the emitting queries.
     pub fn query_positions(&self) -> Vec<i32> {
         let first = (1 + self.n_vis() + self.prompt_tokens) as i32;

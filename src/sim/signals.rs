@@ -251,7 +251,7 @@ impl Generator {
         strong: bool,
         policy: &crate::policy::Policy,
     ) -> Result<Generator, crate::kernels::rope::RopeError> {
-        let rope = RopeTable::new(profile.head_dim, 10_000.0, profile.n_tokens() + 8)?;
+        let rope = RopeTable::new(profile.head_dim, 10_000.0, profile.positions())?;
         let n_layers = profile.hidden_layers.len();
         let maps = profile
             .hidden_layers
@@ -265,7 +265,7 @@ impl Generator {
                 )
             })
             .collect();
-        let attention = AttentionModel::new(&profile, &difficulty, &rope);
+        let attention = AttentionModel::new(&profile, &difficulty, &rope)?;
         let mut cameras = Vec::new();
         let mut first_vis = 0;
         let mut first_token = 1;
@@ -523,7 +523,11 @@ impl Generator {
             hidden.push((header, payload));
         }
 
-        let region = self.region(world.objects[intent.attended].position, world.tool);
+        // A distracted policy still glances at the instructed object on some steps.
+        let glance = ep.failure == FailureMode::DistractedAttention
+            && key(40).uniform() < super::attention::GLANCE_RATE;
+        let looked_at = if glance { ep.target } else { intent.attended };
+        let region = self.region(world.objects[looked_at].position, world.tool);
         let (mut k_vis, mut q_act) = (Vec::new(), Vec::new());
         let u = self
             .attention
@@ -603,7 +607,7 @@ impl Generator {
             failure_mode: ep.failure.into(),
             phase: world.phase.into(),
             target_object: world.objects[ep.target].id,
-            attended_object: world.objects[intent.attended].id,
+            attended_object: world.objects[looked_at].id,
             attention_layer: p.informative_layer,
             attention_head: p.informative_head as u32,
             target: grasp_point(world, ep.target),
