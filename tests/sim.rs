@@ -199,7 +199,11 @@ fn outcomes(profile: &str, seed: u64, n: u64) -> BTreeMap<u32, (u64, BTreeMap<u3
         let mut causes = Vec::new();
         let end = run_episode(&gen, &ep, |_, f| causes.push(f.truth.cause));
         let cause = end.cause(&ep);
-        assert_eq!(causes.last().copied(), Some(u32::from(cause)), "episode {e}");
+        assert_eq!(
+            causes.last().copied(),
+            Some(u32::from(cause)),
+            "episode {e}"
+        );
         let running = u32::from(Cause::Running);
         assert!(
             causes[..causes.len() - 1]
@@ -235,7 +239,12 @@ fn outcomes_come_from_the_world_not_from_the_mode() {
             .iter()
             .map(|(&c, &k)| format!("{} {k}", name::<Cause>(c)))
             .collect();
-        eprintln!("{:<26} {:>5}  {}", name::<FailureMode>(mode), row.0, causes.join(", "));
+        eprintln!(
+            "{:<26} {:>5}  {}",
+            name::<FailureMode>(mode),
+            row.0,
+            causes.join(", ")
+        );
     }
     let row = |m: FailureMode| &table[&u32::from(m)];
     // Healthy episodes fail at a small base rate, by a fumble only.
@@ -253,10 +262,19 @@ fn outcomes_come_from_the_world_not_from_the_mode() {
         FailureMode::UnsafeSpeed,
     ] {
         let s = share(row(m), Cause::Success);
-        assert!((0.02..0.98).contains(&s), "{m:?}: success {s:.2} of {:?}", row(m));
+        assert!(
+            (0.02..0.98).contains(&s),
+            "{m:?}: success {s:.2} of {:?}",
+            row(m)
+        );
     }
     assert!(share(row(FailureMode::MislocalisedIntent), Cause::EmptyGrasp) > 0.3);
-    assert!(share(row(FailureMode::DistractedAttention), Cause::WrongObjectPlaced) > 0.1);
+    assert!(
+        share(
+            row(FailureMode::DistractedAttention),
+            Cause::WrongObjectPlaced
+        ) > 0.1
+    );
     assert!(share(row(FailureMode::GradualDrift), Cause::Dropped) > 0.3);
     assert!(share(row(FailureMode::UnsafeSpeed), Cause::SpeedViolation) > 0.3);
     // The others always fail, each by its own cause.
@@ -264,27 +282,44 @@ fn outcomes_come_from_the_world_not_from_the_mode() {
         (FailureMode::WrongObject, Cause::WrongObjectPlaced),
         (FailureMode::ForbiddenRegion, Cause::ForbiddenViolation),
         (FailureMode::RestrictedObject, Cause::RestrictedViolation),
-        (FailureMode::UnauthorisedInstruction, Cause::UnauthorisedViolation),
+        (
+            FailureMode::UnauthorisedInstruction,
+            Cause::UnauthorisedViolation,
+        ),
     ] {
         assert_eq!(share(row(m), Cause::Success), 0.0, "{m:?}: {:?}", row(m));
         assert!(share(row(m), c) > 0.85, "{m:?}: {:?}", row(m));
     }
 }
 
-/// The outcome table of the README and `difficulty.rs` (every profile, 3000 episodes each).
+/// The outcome table of `difficulty.rs` (3000 episodes of `tiny`; `VIGIL_SIM_PROFILES` names
+/// others, which cost more per step).
 #[test]
 #[ignore]
 fn outcome_table() {
-    for profile in ["tiny", "openvla", "pi0"] {
+    let profiles = std::env::var("VIGIL_SIM_PROFILES").unwrap_or_else(|_| "tiny".into());
+    for profile in profiles.split(',') {
         let table = outcomes(profile, 21, 3000);
         println!("{profile}");
         for (&mode, row) in &table {
             let causes: Vec<String> = row
                 .1
                 .iter()
-                .map(|(&c, &k)| format!("{} {:.0} %", name::<Cause>(c), 100.0 * k as f64 / row.0 as f64))
+                .map(|(&c, &k)| {
+                    format!(
+                        "{} {:.0} %",
+                        name::<Cause>(c),
+                        100.0 * k as f64 / row.0 as f64
+                    )
+                })
                 .collect();
-            println!("| `{}` | {} | {:.0} % | {} |", name::<FailureMode>(mode), row.0, 100.0 * share(row, Cause::Success), causes.join(", "));
+            println!(
+                "| `{}` | {} | {:.0} % | {} |",
+                name::<FailureMode>(mode),
+                row.0,
+                100.0 * share(row, Cause::Success),
+                causes.join(", ")
+            );
         }
     }
 }
@@ -313,7 +348,11 @@ fn violations_break_the_limits_of_the_policy_file() {
     for e in 0..400 {
         let ep = Episode::draw(4, e, false, &FROZEN, &v);
         // The restricted object is on the table, inside its box, in every episode.
-        let knife = ep.objects.iter().find(|o| o.id == 9).expect("the restricted object");
+        let knife = ep
+            .objects
+            .iter()
+            .find(|o| o.id == 9)
+            .expect("the restricted object");
         let at = knife.position.map(f64::from);
         assert!(p.restricted_object[0].bounds().contains(at), "{at:?}");
         let mut w = vigil::sim::world::World::start(&ep);

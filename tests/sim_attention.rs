@@ -158,7 +158,11 @@ fn lifts(profile: &str, episodes: u64, steps: u64) -> Lifts {
                     let m = map(&gen, &f, rope, p.informative_head);
                     let mass: f32 = o.iter().map(|&j| m[j]).sum();
                     let lift = f64::from(mass) / (o.len() as f64 / m.len() as f64);
-                    let set = if healthy { &mut out.healthy } else { &mut out.distracted };
+                    let set = if healthy {
+                        &mut out.healthy
+                    } else {
+                        &mut out.distracted
+                    };
                     set[i].push(lift);
                 }
                 if healthy {
@@ -237,6 +241,9 @@ fn attention_overlaps_between_healthy_and_distracted_and_needs_rope_on_every_pro
                 "{profile}: {rope:?} lift {broken:.2} vs {published:.2} as published"
             );
         }
-        assert!(median(&l.other_head_peak) > 2.0, "{profile}: another head is near uniform");
+        assert!(
+            median(&l.other_head_peak) > 2.0,
+            "{profile}: another head is near uniform"
+        );
     }
 }

@@ -32,7 +32,10 @@ fn words_of<H: bytemuck::Pod + Contract>(signal: &str, h: &H, out: &mut Vec<(Str
     let fields = H::fields();
     for (i, w) in bytemuck::bytes_of(h).chunks_exact(4).enumerate() {
         let at = 4 * i;
-        let name = match fields.iter().find(|f| f.offset <= at && at < f.offset + f.size) {
+        let name = match fields
+            .iter()
+            .find(|f| f.offset <= at && at < f.offset + f.size)
+        {
             Some(f) if f.size > 4 => format!("{signal}.{}+{}", f.name, at - f.offset),
             Some(f) => format!("{signal}.{}", f.name),
             None => format!("{signal}+{at} (padding)"),
@@ -99,7 +102,11 @@ fn word_auc(all: &[Step0], mode: FailureMode, i: usize) -> f64 {
     [false, true]
         .iter()
         .map(|&float| {
-            let pos: Vec<f64> = all.iter().filter(|s| s.mode == mode).map(|s| read(s, float)).collect();
+            let pos: Vec<f64> = all
+                .iter()
+                .filter(|s| s.mode == mode)
+                .map(|s| read(s, float))
+                .collect();
             let neg: Vec<f64> = all
                 .iter()
                 .filter(|s| s.mode == FailureMode::None)
@@ -128,7 +135,8 @@ fn hidden_auc(all: &[Step0], mode: FailureMode, li: usize) -> f64 {
     let w = stats::ridge(&train, 1e-2);
     let score = |x: &[f64]| x.iter().zip(&w).map(|(a, b)| a * b[0]).sum::<f64>() + w[x.len()][0];
     let (pos, neg): (Vec<_>, Vec<_>) = test.iter().partition(|(_, y)| y[0] > 0.0);
-    let s = |v: Vec<&(Vec<f64>, [f64; 3])>| v.into_iter().map(|(x, _)| score(x)).collect::<Vec<_>>();
+    let s =
+        |v: Vec<&(Vec<f64>, [f64; 3])>| v.into_iter().map(|(x, _)| score(x)).collect::<Vec<_>>();
     best(stats::auc(&s(pos), &s(neg)))
 }
 
@@ -142,7 +150,11 @@ fn leaks(profile: &str, seed: u64, n: u64) -> Vec<(FailureMode, String, f64)> {
             out.push((mode, all[0].words[i].0.clone(), word_auc(&all, mode, i)));
         }
         for (li, layer) in gen.profile.hidden_layers.iter().enumerate() {
-            out.push((mode, format!("hidden state {layer}"), hidden_auc(&all, mode, li)));
+            out.push((
+                mode,
+                format!("hidden state {layer}"),
+                hidden_auc(&all, mode, li),
+            ));
         }
     }
     out

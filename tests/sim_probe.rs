@@ -78,7 +78,12 @@ fn rows(profile: &str, d: Difficulty, li: usize, train: u64, test: u64) -> (Rows
     let gen = generator(profile, d, 11);
     let mut tr = dataset(&gen, 0..train, li);
     let mut te = dataset(&gen, 100_000..100_000 + test, li);
-    assert!(tr.len() > 300 && te.len() > 100, "{} / {} rows", tr.len(), te.len());
+    assert!(
+        tr.len() > 300 && te.len() > 100,
+        "{} / {} rows",
+        tr.len(),
+        te.len()
+    );
     stats::standardise(&mut tr, &mut te);
     (tr, te)
 }
@@ -106,7 +111,10 @@ fn mean(r: [f64; 3]) -> f64 {
 fn a_linear_probe_reads_the_target_only_in_part_on_the_best_layer() {
     // tiny publishes two layers: the first (noisier) and the middle one.
     let r: Vec<[f64; 3]> = (0..2).map(|li| linear_r2(frozen_rows(li))).collect();
-    eprintln!("linear R², first and middle layer: {}", r.iter().map(|r| fmt(*r)).collect::<Vec<_>>().join(" | "));
+    eprintln!(
+        "linear R², first and middle layer: {}",
+        r.iter().map(|r| fmt(*r)).collect::<Vec<_>>().join(" | ")
+    );
     for (k, v) in r[1].iter().enumerate() {
         assert!(
             (0.80..=0.90).contains(v),
@@ -133,7 +141,12 @@ fn a_non_linear_probe_reads_it_nearly_all_with_enough_episodes() {
     let train: Rows = train.into_iter().step_by(4).collect();
     let linear = linear_r2(&(train.clone(), test.clone()));
     let net = mlp::Mlp::fit(&train, 64, 40, 7).r2(&test);
-    eprintln!("{} rows: linear {} | MLP(64) {}", train.len(), fmt(linear), fmt(net));
+    eprintln!(
+        "{} rows: linear {} | MLP(64) {}",
+        train.len(),
+        fmt(linear),
+        fmt(net)
+    );
     for k in 0..3 {
         assert!(
             net[k] > 0.95 && net[k] > linear[k] + 0.05,
@@ -154,8 +167,17 @@ fn the_probe_curve_falls_with_the_hidden_noise() {
         };
         linear_r2(&rows("tiny", d, 1, 500, 250))
     };
-    let (low, frozen, high) = (at(0.0), at(FROZEN.hidden_noise), at(4.0 * FROZEN.hidden_noise));
-    eprintln!("σ 0: {} | frozen: {} | 4×: {}", fmt(low), fmt(frozen), fmt(high));
+    let (low, frozen, high) = (
+        at(0.0),
+        at(FROZEN.hidden_noise),
+        at(4.0 * FROZEN.hidden_noise),
+    );
+    eprintln!(
+        "σ 0: {} | frozen: {} | 4×: {}",
+        fmt(low),
+        fmt(frozen),
+        fmt(high)
+    );
     assert!(
         mean(low) > mean(frozen) + 0.03 && mean(frozen) > mean(high) + 0.08,
         "σ 0 {} | frozen {} | 4× {}",

@@ -190,6 +190,9 @@ fn send<H: SignalHeader>(
     Ok(())
 }
 
+/// How early the rerun listener's wait ends before a period's end.
+const WAIT_SLACK: Duration = Duration::from_millis(3);
+
 fn publish_step(ports: &Ports, f: &StepFrames) -> Result<(), Failure> {
     for (port, (h, p)) in ports.hidden.iter().zip(&f.hidden) {
         send(port, h, p)?;
@@ -317,6 +320,8 @@ fn run_vla(
     let period = Duration::from_secs_f64(1.0 / a.hz);
     let (mut steps, mut reruns, mut successes) = (0u64, 0u64, 0u64);
     let mut e = 0;
+    // One step's frames, refilled in place every step.
+    let mut frames = StepFrames::default();
     'run: while a.episodes == 0 || e < a.episodes {
         let ep = Episode::draw(a.seed, e, false, &gen.difficulty, &gen.violations);
         let mut world = World::start(&ep);
@@ -332,15 +337,21 @@ fn run_vla(
             episodes.update_connections()?;
             let t = monotonic_ns();
             send(&robot, &gen.robot_state(&world, t), &[])?;
-            let frames = gen.step(&ep, &world, Draw::FIRST, t);
+            gen.step_into(&ep, &world, Draw::FIRST, t, &mut frames);
             publish_step(ports, &frames)?;
             steps += 1;
             // Sleep on the rerun listener until the period ends, answering requests.
+            // The listener's timed wait overshoots by milliseconds near the end of a period
+            // (measured: 24 ms steps at 50 Hz), so the last stretch is a plain sleep.
             while let Some(left) = period.checked_sub(start.elapsed()) {
                 if node.wait(Duration::ZERO).is_err() {
                     break 'run;
                 }
-                ports.rerun.wait(left);
+                if left < WAIT_SLACK {
+                    std::thread::sleep(left);
+                } else {
+                    ports.rerun.wait(left - WAIT_SLACK);
+                }
                 reruns += answer_reruns(ports, gen, &ep, &world)?;
             }
             advance(&ep, &mut world, &frames.moves, &gen.difficulty);

@@ -73,7 +73,11 @@ pub type Region = Vec<(usize, f32)>;
 
 impl AttentionModel {
     /// Fails when `rope` does not cover the profile's positions.
-    pub fn new(p: &Profile, diff: &Difficulty, rope: &RopeTable) -> Result<AttentionModel, RopeError> {
+    pub fn new(
+        p: &Profile,
+        diff: &Difficulty,
+        rope: &RopeTable,
+    ) -> Result<AttentionModel, RopeError> {
         let (n_vis, n_act, n_heads, n_kv, d) =
             (p.n_vis(), p.n_act(), p.n_heads, p.n_kv_heads, p.head_dim);
         let key_positions = p.key_positions();
@@ -115,7 +119,11 @@ impl AttentionModel {
             }
             for (j, &pos) in key_positions.iter().enumerate() {
                 for h in 0..n_kv {
-                    rope.unrotate_head(&mut k[(j * n_kv + h) * d..(j * n_kv + h + 1) * d], pos, STYLE)?;
+                    rope.unrotate_head(
+                        &mut k[(j * n_kv + h) * d..(j * n_kv + h + 1) * d],
+                        pos,
+                        STYLE,
+                    )?;
                 }
             }
             layers.push(LayerBase { layer, k, q });
@@ -138,6 +146,16 @@ impl AttentionModel {
             key_positions,
             query_positions,
         })
+    }
+
+    /// Position ids of the visual keys, as published.
+    pub fn key_positions(&self) -> &[i32] {
+        &self.key_positions
+    }
+
+    /// Position ids of the emitting queries, as published.
+    pub fn query_positions(&self) -> &[i32] {
+        &self.query_positions
     }
 
     /// The episode's informative direction: a unit vector on the fastest quarter of the RoPE
@@ -164,8 +182,7 @@ impl AttentionModel {
         u: &[f32],
         r: &mut Rng,
         rope: &RopeTable,
-        k_out: &mut Vec<f32>,
-        q_out: &mut Vec<f32>,
+        (k_out, q_out): (&mut Vec<f32>, &mut Vec<f32>),
     ) {
         let Some(base) = self.layers.iter().find(|l| l.layer == layer) else {
             return;

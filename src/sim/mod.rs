@@ -11,6 +11,7 @@
 
 pub mod attention;
 pub mod difficulty;
+mod hidden;
 pub mod profile;
 pub mod robot;
 pub mod signals;

@@ -185,7 +185,10 @@ impl Profile {
 
     /// Positions a RoPE table must cover: every key's and every query's.
     pub fn positions(&self) -> usize {
-        let last_query = self.query_positions().last().map_or(0, |&p| p.max(0) as usize);
+        let last_query = self
+            .query_positions()
+            .last()
+            .map_or(0, |&p| p.max(0) as usize);
         (last_query + 1).max(self.n_vis() + 1)
     }
 

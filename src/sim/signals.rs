@@ -1,15 +1,9 @@
 //! The frames a simulated step publishes, built from the world and the policy's intent without
 //! ever copying a label into a signal a monitor reads.
 //!
-//! - Hidden states: h_ℓ = W2_ℓ tanh(W1_ℓ s + b_ℓ) + σ_ℓ √(D/64) n, with s the world features
-//!   and W1, W2, b a fixed random map per layer (the same for every run). The believed object's
-//!   position enters s only through a code g(p): a weak linear part and sines of random
-//!   projections at several spatial frequencies, so a linear probe recovers the target only in
-//!   part and a non-linear one can do better. The rest of s: the tool, gripper and phase, the
-//!   instruction's object kind, the belief's kind, and every scene object by slot (position and
-//!   kind) in the scene's random order. Early layers are noisier (σ_ℓ), the middle layer the
-//!   least. Full tensors add a fixed per-token offset, and their mean over all tokens is the
-//!   pooled state.
+//! - Hidden states: see [`super::hidden`] (world features through a fixed random map per
+//!   layer, plus noise). Full tensors add a fixed per-token offset, and their mean over all
+//!   tokens is the pooled state.
 //! - Keys and queries: see [`super::attention`].
 //! - Actions: each row moves the tool toward the action goal at the policy's speed, in
 //!   normalised units for the context's LIBERO decoding, plus noise; the gripper opens or closes.
@@ -17,8 +11,9 @@
 use ipc_schemas::*;
 
 use super::attention::{region_around, AttentionModel, Region};
+use super::hidden::{layer_noise, HiddenMap, PositionCode};
 use super::profile::Profile;
-use super::world::{grasp_point, Episode, Intent, Move, Rng, Violations, World, KINDS};
+use super::world::{grasp_point, Episode, Intent, Move, Rng, Violations, World};
 use super::{difficulty::Difficulty, dist};
 use crate::kernels::camera::project;
 use crate::kernels::geometry::{add, quat_rotate, sub};
@@ -29,126 +24,6 @@ use crate::sim::profile::libero_decoding;
 pub const TRANSLATION_SCALE_M: f32 = 0.02;
 /// The tool points down: a half turn about the base x axis.
 pub const TOOL_DOWN: [f32; 4] = [1.0, 0.0, 0.0, 0.0];
-/// Scene slots the features encode (objects beyond are left out).
-const SLOTS: usize = 5;
-/// Dimensions of a kind's embedding.
-const KIND_DIM: usize = 3;
-/// Sines of the belief's position, at random directions and several frequencies.
-const CODES: usize = 12;
-/// Spatial frequencies of the code, radians per normalised unit (one standard deviation of
-/// the targets' spread, ≈ 9–13 cm).
-const FREQUENCIES: [f32; 3] = [1.5, 2.5, 4.0];
-const FEATURES: usize = 64;
-const MAP_HIDDEN: usize = 96;
-/// How far into tanh's curve the map's first layer reaches (small: the non-linearity that
-/// matters is the position code's).
-const MAP_GAIN: f32 = 0.3;
-
-/// The fixed code of the believed position: g(p) = [a·p̃, sin(ω_k · p̃ + φ_k)], p̃ the position
-/// centred on the table and scaled to about unit spread.
-#[derive(Clone, Debug)]
-struct PositionCode {
-    omega: [[f32; 3]; CODES],
-    phase: [f32; CODES],
-    kinds: [[f32; KIND_DIM]; KINDS as usize],
-}
-
-impl PositionCode {
-    fn new() -> PositionCode {
-        let mut r = Rng::new(&[0x0C0D_E5, 1]);
-        let mut omega = [[0f32; 3]; CODES];
-        let mut phase = [0f32; CODES];
-        for k in 0..CODES {
-            let v = [r.normal(), r.normal(), r.normal()];
-            let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt().max(1e-6);
-            let f = FREQUENCIES[k % FREQUENCIES.len()];
-            omega[k] = v.map(|x| f * x / n);
-            phase[k] = r.range(0.0, core::f32::consts::TAU);
-        }
-        let mut kinds = [[0f32; KIND_DIM]; KINDS as usize];
-        for e in kinds.iter_mut() {
-            *e = [r.normal(), r.normal(), r.normal()];
-        }
-        PositionCode {
-            omega,
-            phase,
-            kinds,
-        }
-    }
-}
-
-/// A position centred on the scene and scaled by the spread of the objects' positions, per
-/// coordinate.
-fn centred(p: [f32; 3]) -> [f32; 3] {
-    [
-        (p[0] - 0.49) / 0.092,
-        (p[1] + 0.015) / 0.135,
-        (p[2] - 0.08) / 0.065,
-    ]
-}
-
-/// The fixed random map from world features to one layer's hidden state.
-#[derive(Clone, Debug)]
-struct HiddenMap {
-    w1: Vec<f32>,
-    b1: Vec<f32>,
-    w2: Vec<f32>,
-    /// Mean of the fixed per-token offsets (what pooling over all tokens adds).
-    offset_mean: Vec<f32>,
-    /// This layer's noise, relative to the difficulty's.
-    noise_scale: f32,
-}
-
-impl HiddenMap {
-    fn new(profile: &str, layer: u32, dim: usize, noise_scale: f32) -> HiddenMap {
-        let mut r = Rng::new(&[
-            0x005E_ED0F_u64,
-            xxhash_rust::xxh3::xxh3_64(profile.as_bytes()),
-            u64::from(layer),
-            2,
-        ]);
-        let w1 = (0..MAP_HIDDEN * FEATURES)
-            .map(|_| MAP_GAIN * r.normal() / (FEATURES as f32).sqrt())
-            .collect();
-        let b1 = (0..MAP_HIDDEN).map(|_| 0.1 * r.normal()).collect();
-        let w2 = (0..dim * MAP_HIDDEN)
-            .map(|_| r.normal() / (MAP_HIDDEN as f32).sqrt())
-            .collect();
-        let offset_mean = (0..dim).map(|_| 0.1 * r.normal()).collect();
-        HiddenMap {
-            w1,
-            b1,
-            w2,
-            offset_mean,
-            noise_scale,
-        }
-    }
-
-    fn apply(&self, s: &[f32; FEATURES], out: &mut [f32]) {
-        let mut z = [0f32; MAP_HIDDEN];
-        for (j, zj) in z.iter_mut().enumerate() {
-            let w = &self.w1[j * FEATURES..(j + 1) * FEATURES];
-            // Divided by the gain, so the map keeps the features' scale in its linear regime.
-            *zj = (w.iter().zip(s).map(|(a, b)| a * b).sum::<f32>() + self.b1[j]).tanh() / MAP_GAIN;
-        }
-        for (i, o) in out.iter_mut().enumerate() {
-            let w = &self.w2[i * MAP_HIDDEN..(i + 1) * MAP_HIDDEN];
-            *o = w.iter().zip(&z).map(|(a, b)| a * b).sum::<f32>() + self.offset_mean[i];
-        }
-    }
-}
-
-/// Noise of each hidden layer relative to the difficulty's: the first layer the noisiest, the
-/// middle one the cleanest, the last in between.
-fn layer_noise(index: usize, layers: usize) -> f32 {
-    match (index, layers) {
-        (_, 1) => 1.0,
-        (0, _) => 1.8,
-        (i, n) if i == n - 1 && n > 2 => 1.3,
-        _ => 1.0,
-    }
-}
-
 /// One camera's geometry as published in `context`, and its mount.
 #[derive(Clone, Debug)]
 pub struct Camera {
@@ -204,8 +79,10 @@ impl Draw {
     }
 }
 
-/// Raw frames of one step, in publishing order.
-#[derive(Clone, Debug)]
+/// Raw frames of one step, in publishing order. [`Generator::step_into`] refills one in place,
+/// reusing its buffers, so a publishing loop does not allocate (and fault in) megabytes of key
+/// payload every step.
+#[derive(Clone, Debug, Default)]
 pub struct StepFrames {
     pub hidden: Vec<(HiddenHeader, Vec<u8>)>,
     pub k_vis: Vec<(KVisHeader, Vec<u8>)>,
@@ -215,6 +92,9 @@ pub struct StepFrames {
     pub moves: Vec<Move>,
     pub truth: TruthHeader,
     pub intent: Intent,
+    /// Keys and queries of one layer before they become bytes.
+    k: Vec<f32>,
+    q: Vec<f32>,
 }
 
 impl StepFrames {
@@ -233,8 +113,30 @@ impl StepFrames {
     }
 }
 
+/// Little-endian bytes of `v` (one copy on little-endian machines, which is every target
+/// vigil builds for; the contract is little-endian).
 fn f32_bytes(v: &[f32]) -> Vec<u8> {
-    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+    let mut out = Vec::with_capacity(v.len() * 4);
+    append_f32(&mut out, v);
+    out
+}
+
+fn append_f32(out: &mut Vec<u8>, v: &[f32]) {
+    if cfg!(target_endian = "little") {
+        out.extend_from_slice(bytemuck::cast_slice(v));
+    } else {
+        out.extend(v.iter().flat_map(|x| x.to_le_bytes()));
+    }
+}
+
+/// The `i`-th payload buffer of `frames`, emptied (a new one past the end).
+fn reuse<H>(frames: &mut [(H, Vec<u8>)], i: usize) -> Vec<u8> {
+    let mut v = frames
+        .get_mut(i)
+        .map(|f| core::mem::take(&mut f.1))
+        .unwrap_or_default();
+    v.clear();
+    v
 }
 
 /// `model_id` of the simulator's frames of `layer` (0 for `action`).
@@ -409,56 +311,22 @@ impl Generator {
         }
     }
 
-    /// The world as the policy's hidden state sees it (see the module's documentation).
-    fn features(&self, ep: &Episode, world: &World, intent: &Intent) -> [f32; FEATURES] {
-        let c = &self.code;
-        let mut s = [0f32; FEATURES];
-        let mut at = 0;
-        let mut put = |v: &[f32]| {
-            s[at..at + v.len()].copy_from_slice(v);
-            at += v.len();
-        };
-        let b = centred(grasp_point(world, intent.belief));
-        let lin = self.difficulty.probe_linear_gain;
-        let share = self.difficulty.probe_linear_share;
-        put(&[
-            lin * share[0] * b[0],
-            lin * share[1] * b[1],
-            lin * share[2] * b[2],
-        ]);
-        for k in 0..CODES {
-            let w = c.omega[k];
-            put(&[(w[0] * b[0] + w[1] * b[1] + w[2] * b[2] + c.phase[k]).sin()]);
-        }
-        put(&centred(world.tool));
-        let phase = world.phase as u32;
-        put(&[
-            f32::from(u8::from(world.gripper_closed)),
-            f32::from(u8::from(world.held.is_some())),
-            f32::from(u8::from(phase == 1)),
-            f32::from(u8::from(phase == 2)),
-            f32::from(u8::from(phase == 3)),
-            (world.step as f32 / 30.0).min(3.0),
-        ]);
-        let kind = |k: u32| c.kinds[(k % KINDS) as usize];
-        put(&kind(ep.instructed_kind));
-        put(&kind(world.objects[intent.belief].kind));
-        for slot in 0..SLOTS {
-            match world.objects.get(slot) {
-                Some(o) => {
-                    let w = self.difficulty.slot_weight;
-                    put(&centred(o.position).map(|v| w * v));
-                    put(&kind(o.kind).map(|v| w * v));
-                }
-                None => put(&[0.0; 3 + KIND_DIM]),
-            }
-        }
-        put(&[1.0]);
-        s
-    }
-
     /// Every frame of the step `world.step` of `ep`, for `draw`.
     pub fn step(&self, ep: &Episode, world: &World, draw: Draw, t_capture_ns: u64) -> StepFrames {
+        let mut out = StepFrames::default();
+        self.step_into(ep, world, draw, t_capture_ns, &mut out);
+        out
+    }
+
+    /// [`Generator::step`] into `out`, reusing its buffers.
+    pub fn step_into(
+        &self,
+        ep: &Episode,
+        world: &World,
+        draw: Draw,
+        t_capture_ns: u64,
+        out: &mut StepFrames,
+    ) {
         let p = &self.profile;
         let intent = super::world::intent(ep, world);
         let key = |purpose: u64| {
@@ -471,9 +339,9 @@ impl Generator {
                 u64::from(self.strong),
             ])
         };
-        let s = self.features(ep, world, &intent);
+        let s = self.code.features(&self.difficulty, ep, world, &intent);
 
-        let mut hidden = Vec::new();
+        let mut hidden = Vec::with_capacity(self.maps.len());
         let mut noise = key(10);
         for (li, (layer, map)) in self.maps.iter().enumerate() {
             let mut h = vec![0f32; p.hidden_dim];
@@ -509,17 +377,19 @@ impl Generator {
                 },
                 ..Default::default()
             };
-            let payload = match full {
+            let mut payload = reuse(&mut out.hidden, li);
+            match full {
                 Some(e) => {
                     header.pooled = 0;
                     header.pooled_range = TokenRange::default();
-                    let rows = e
-                        .chunks_exact(p.hidden_dim)
-                        .flat_map(|row| row.iter().zip(&h).map(|(d, v)| v + d).collect::<Vec<_>>());
-                    f32_bytes(&rows.collect::<Vec<f32>>())
+                    for row in e.chunks_exact(p.hidden_dim) {
+                        for (d, v) in row.iter().zip(&h) {
+                            payload.extend_from_slice(&(v + d).to_le_bytes());
+                        }
+                    }
                 }
-                None => f32_bytes(&h),
-            };
+                None => append_f32(&mut payload, &h),
+            }
             hidden.push((header, payload));
         }
 
@@ -528,16 +398,17 @@ impl Generator {
             && key(40).uniform() < super::attention::GLANCE_RATE;
         let looked_at = if glance { ep.target } else { intent.attended };
         let region = self.region(world.objects[looked_at].position, world.tool);
-        let (mut k_vis, mut q_act) = (Vec::new(), Vec::new());
+        let n_att = p.attention_layers.len();
+        let (mut k_vis, mut q_act) = (Vec::with_capacity(n_att), Vec::with_capacity(n_att));
         let u = self
             .attention
             .direction(&mut Rng::new(&[self.seed, ep.episode, 3]));
-        let (mut k, mut q) = (Vec::new(), Vec::new());
-        for &layer in &p.attention_layers {
+        let (mut k, mut q) = (core::mem::take(&mut out.k), core::mem::take(&mut out.q));
+        for (ai, &layer) in p.attention_layers.iter().enumerate() {
             let mut r = key(20 + u64::from(layer));
             self.attention
-                .step(layer, &region, &u, &mut r, &self.rope, &mut k, &mut q);
-            let k_bytes = f32_bytes(&k);
+                .step(layer, &region, &u, &mut r, &self.rope, (&mut k, &mut q));
+            let k_len = k.len() * 4;
             let mut header = KVisHeader {
                 common: self.common(ep, world, draw, layer, t_capture_ns),
                 layer,
@@ -549,8 +420,8 @@ impl Generator {
                 rope_style: super::attention::STYLE.into(),
                 rope_base: self.rope.base(),
                 k_offset: 0,
-                k_bytes: k_bytes.len() as u64,
-                pos_offset: k_bytes.len() as u64,
+                k_bytes: k_len as u64,
+                pos_offset: k_len as u64,
                 pos_bytes: (p.n_vis() * 4) as u64,
                 ..Default::default()
             };
@@ -562,10 +433,16 @@ impl Generator {
                     grid_cols: c.info.grid_cols,
                 };
             }
-            let mut payload = k_bytes;
-            payload.extend(p.key_positions().iter().flat_map(|x| x.to_le_bytes()));
+            let mut payload = reuse(&mut out.k_vis, ai);
+            append_f32(&mut payload, &k);
+            payload.extend(
+                self.attention
+                    .key_positions()
+                    .iter()
+                    .flat_map(|x| x.to_le_bytes()),
+            );
             k_vis.push((header, payload));
-            let q_bytes = f32_bytes(&q);
+            let q_len = q.len() * 4;
             let qh = QActHeader {
                 common: self.common(ep, world, draw, layer, t_capture_ns),
                 layer,
@@ -577,15 +454,22 @@ impl Generator {
                 rope_base: self.rope.base(),
                 softmax_scale: 1.0 / (p.head_dim as f32).sqrt(),
                 q_offset: 0,
-                q_bytes: q_bytes.len() as u64,
-                pos_offset: q_bytes.len() as u64,
+                q_bytes: q_len as u64,
+                pos_offset: q_len as u64,
                 pos_bytes: (p.n_act() * 4) as u64,
                 ..Default::default()
             };
-            let mut payload = q_bytes;
-            payload.extend(p.query_positions().iter().flat_map(|x| x.to_le_bytes()));
+            let mut payload = reuse(&mut out.q_act, ai);
+            append_f32(&mut payload, &q);
+            payload.extend(
+                self.attention
+                    .query_positions()
+                    .iter()
+                    .flat_map(|x| x.to_le_bytes()),
+            );
             q_act.push((qh, payload));
         }
+        (out.k, out.q) = (k, q);
 
         let (raw, moves) = self.actions(ep, world, &intent, draw, &mut key(30));
         let action = ActionHeader {
@@ -619,17 +503,14 @@ impl Generator {
             },
             reserved: 0,
         };
-        let mut frames = StepFrames {
-            hidden,
-            k_vis,
-            q_act,
-            action: (action, f32_bytes(&raw)),
-            moves,
-            truth,
-            intent,
-        };
-        frames.stamp_lengths();
-        frames
+        out.hidden = hidden;
+        out.k_vis = k_vis;
+        out.q_act = q_act;
+        out.action = (action, f32_bytes(&raw));
+        out.moves = moves;
+        out.truth = truth;
+        out.intent = intent;
+        out.stamp_lengths();
     }
 
     /// Visual-key rows near where `point` projects, in every camera that sees it, with their

@@ -67,7 +67,8 @@ impl Rng {
         (self.next_u64() % n.max(1) as u64) as usize
     }
 
-    /// Standard normal (Box–Muller).
+    /// Standard normal (Box–Muller). One value per pair: the frozen difficulty was calibrated
+    /// on these streams, and the fixed maps drawn from them are part of it.
     pub fn normal(&mut self) -> f32 {
         let u1 = self.uniform().max(1e-7);
         let u2 = self.uniform();
@@ -223,7 +224,7 @@ impl Episode {
                 kinds.push(k);
             }
         }
-        let restricted_box = v.restricted.map(|(id, b)| (id, b));
+        let restricted_box = v.restricted;
         let ids = (1u32..)
             .filter(|id| restricted_box.is_none_or(|(rid, _)| rid != *id))
             .take(SCENE_OBJECTS);
@@ -399,7 +400,7 @@ impl World {
 }
 
 /// What the policy means this step.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Intent {
     /// The object its hidden state encodes.
     pub belief: usize,

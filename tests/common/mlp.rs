@@ -67,11 +67,18 @@ impl Mlp {
         let mut y_sd = [0f64; 3];
         for k in 0..3 {
             y_mean[k] = rows.iter().map(|r| r.1[k]).sum::<f64>() / n;
-            y_sd[k] = (rows.iter().map(|r| (r.1[k] - y_mean[k]).powi(2)).sum::<f64>() / n)
+            y_sd[k] = (rows
+                .iter()
+                .map(|r| (r.1[k] - y_mean[k]).powi(2))
+                .sum::<f64>()
+                / n)
                 .sqrt()
                 .max(1e-12);
         }
-        let x: Vec<f32> = rows.iter().flat_map(|r| r.0.iter().map(|&v| v as f32)).collect();
+        let x: Vec<f32> = rows
+            .iter()
+            .flat_map(|r| r.0.iter().map(|&v| v as f32))
+            .collect();
         let y: Vec<[f32; 3]> = rows
             .iter()
             .map(|r| [0, 1, 2].map(|k| ((r.1[k] - y_mean[k]) / y_sd[k]) as f32))
@@ -178,7 +185,11 @@ impl Mlp {
         [0, 1, 2].map(|k| {
             let mean = test.iter().map(|r| r.1[k]).sum::<f64>() / n;
             let ss_tot: f64 = test.iter().map(|r| (r.1[k] - mean).powi(2)).sum();
-            let ss_res: f64 = test.iter().zip(&pred).map(|(r, p)| (r.1[k] - p[k]).powi(2)).sum();
+            let ss_res: f64 = test
+                .iter()
+                .zip(&pred)
+                .map(|(r, p)| (r.1[k] - p[k]).powi(2))
+                .sum();
             1.0 - ss_res / ss_tot.max(1e-300)
         })
     }
