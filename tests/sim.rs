@@ -7,7 +7,7 @@
 use ipc_schemas::validate::*;
 use ipc_schemas::*;
 use vigil::policy::Policy;
-use vigil::sim::difficulty::{Difficulty, FAILURE_RATES, FROZEN};
+use vigil::sim::difficulty::{FAILURE_RATES, FROZEN};
 use vigil::sim::profile::Profile;
 use vigil::sim::run_episode;
 use vigil::sim::signals::{Draw, Generator};
@@ -15,24 +15,10 @@ use vigil::sim::world::{success, Episode, Violations};
 
 use std::collections::BTreeMap;
 
-fn policy() -> Policy {
-    Policy::load(std::path::Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/config/policy.example.toml"
-    )))
-    .expect("example policy")
-}
+#[path = "common/sim.rs"]
+mod simkit;
 
-fn generator(profile: &str, d: Difficulty, seed: u64) -> Generator {
-    Generator::new(
-        Profile::by_name(profile).expect("profile"),
-        d,
-        seed,
-        false,
-        &policy(),
-    )
-    .expect("generator")
-}
+use simkit::{generator, policy};
 
 fn violations() -> Violations {
     Violations::from_policy(&policy())
