@@ -178,7 +178,7 @@ fn every_frame_of_every_profile_validates() {
 /// Per failure mode: episodes and their causes, over `n` episodes of `profile`. Also checks that
 /// `truth` says `running` until the last step, whose `cause` is the world's.
 fn outcomes(profile: &str, seed: u64, n: u64) -> BTreeMap<u32, (u64, BTreeMap<u32, u64>)> {
-    let gen = generator(profile, FROZEN, seed);
+    let gen = generator(profile, FROZEN, seed).without_attention();
     let mut table: BTreeMap<u32, (u64, BTreeMap<u32, u64>)> = BTreeMap::new();
     for e in 0..n {
         let ep = Episode::draw(seed, e, false, &FROZEN, &gen.violations);
@@ -278,14 +278,74 @@ fn outcomes_come_from_the_world_not_from_the_mode() {
     }
 }
 
+/// A generator without attention tensors gives the same hidden states, actions and truth.
+#[test]
+fn frames_without_attention_are_the_same_otherwise() {
+    let full = generator("tiny", FROZEN, 4);
+    let lean = generator("tiny", FROZEN, 4).without_attention();
+    for e in 0..6 {
+        let ep = Episode::draw(4, e, false, &FROZEN, &full.violations);
+        let mut w = vigil::sim::world::World::start(&ep);
+        while !w.done(&ep) {
+            let (a, b) = (
+                full.step(&ep, &w, Draw::FIRST, 7),
+                lean.step(&ep, &w, Draw::FIRST, 7),
+            );
+            assert!(b.k_vis.is_empty() && b.q_act.is_empty() && !a.q_act.is_empty());
+            assert_eq!(a.hidden, b.hidden);
+            assert_eq!(a.action.1, b.action.1);
+            assert_eq!(bytemuck::bytes_of(&a.truth), bytemuck::bytes_of(&b.truth));
+            vigil::sim::world::advance(&ep, &mut w, &a.moves, &FROZEN);
+        }
+    }
+}
+
+/// The larger profiles' healthy episodes succeed at the same rate as `tiny`'s: the action
+/// scale follows the control period, so pi0's 20 ms rows carry no more noise per metre than
+/// openvla's 50 ms ones (with a fixed scale 99 % of pi0's healthy episodes broke the speed limit).
+#[test]
+fn healthy_episodes_succeed_on_every_profile() {
+    for profile in ["openvla", "pi0"] {
+        let gen = generator(profile, FROZEN, 8).without_attention();
+        let (mut n, mut ok) = (0, 0);
+        let mut causes = BTreeMap::<u32, u32>::new();
+        for e in 0.. {
+            let ep = Episode::draw(8, e, false, &FROZEN, &gen.violations);
+            if ep.failure != FailureMode::None {
+                continue;
+            }
+            let end = run_episode(&gen, &ep, |_, _| {});
+            *causes.entry(end.cause(&ep).into()).or_default() += 1;
+            ok += u32::from(success(&ep, &end));
+            n += 1;
+            if n == 40 {
+                break;
+            }
+        }
+        // tiny: 96 % of 1500; 32 of 40 is 5 σ below that.
+        assert!(
+            ok >= 32,
+            "{profile}: {ok} of {n} succeed, causes {causes:?}"
+        );
+        assert!(
+            !causes.contains_key(&u32::from(Cause::SpeedViolation)),
+            "{profile}: {causes:?}"
+        );
+    }
+}
+
 /// The outcome table of `difficulty.rs` (3000 episodes of `tiny`; `VIGIL_SIM_PROFILES` names
-/// others, which cost more per step).
+/// others, which cost more per step, `VIGIL_SIM_EPISODES` another count).
 #[test]
 #[ignore]
 fn outcome_table() {
     let profiles = std::env::var("VIGIL_SIM_PROFILES").unwrap_or_else(|_| "tiny".into());
+    let n = std::env::var("VIGIL_SIM_EPISODES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(3000);
     for profile in profiles.split(',') {
-        let table = outcomes(profile, 21, 3000);
+        let table = outcomes(profile, 21, n);
         println!("{profile}");
         for (&mode, row) in &table {
             let causes: Vec<String> = row

@@ -37,8 +37,9 @@ const ROPES: [Rope; 4] = [
     Rope::WrongPositions,
 ];
 
-/// M_t of `head` in the informative layer.
-fn map(gen: &Generator, f: &StepFrames, rope: Rope, head: usize) -> Vec<f32> {
+/// M_t of `head` in the informative layer, and the vision share from the published
+/// log-sum-exp.
+fn map(gen: &Generator, f: &StepFrames, rope: Rope, head: usize) -> (Vec<f32>, f32) {
     let p = &gen.profile;
     let li = p
         .attention_layers
@@ -72,7 +73,7 @@ fn map(gen: &Generator, f: &StepFrames, rope: Rope, head: usize) -> Vec<f32> {
         }
         _ => (
             ints(&kp[kh.pos_offset as usize..]),
-            ints(&qp[qh.pos_offset as usize..]),
+            ints(&qp[qh.pos_offset as usize..][..qh.pos_bytes as usize]),
         ),
     };
     let mut kt = vec![0f32; p.n_vis() * p.n_kv_heads * p.head_dim];
@@ -93,6 +94,8 @@ fn map(gen: &Generator, f: &StepFrames, rope: Rope, head: usize) -> Vec<f32> {
             .rotate(&mut q, p.n_heads, &qpos, style)
             .expect("rotate");
     }
+    assert_eq!(qh.lse_present, 1);
+    let lse = simkit::floats(&qp[qh.lse_offset as usize..][..qh.lse_bytes as usize]);
     let mut m = vec![0f32; p.n_vis()];
     let inputs = Inputs {
         shape,
@@ -100,11 +103,12 @@ fn map(gen: &Generator, f: &StepFrames, rope: Rope, head: usize) -> Vec<f32> {
         kt: &kt,
         scale: qh.softmax_scale,
         heads: Heads::One(head),
-        lse: None,
+        lse: Some(&lse),
     };
-    targeted_attention(&inputs, &mut Scratch::new(p.n_act(), p.n_vis()), &mut m)
-        .expect("attention");
-    m
+    let share = targeted_attention(&inputs, &mut Scratch::new(p.n_act(), p.n_vis()), &mut m)
+        .expect("attention")
+        .expect("a share");
+    (m, share)
 }
 
 /// Visual-key rows of the 3 × 3 patches around where `point` projects, in every camera.
@@ -131,6 +135,9 @@ struct Lifts {
     distracted: [Vec<f64>; 4],
     /// The largest share of one patch in another head's map, × n_vis, per healthy step.
     other_head_peak: Vec<f64>,
+    /// Vision share of the informative head and of another head, per healthy step.
+    share: Vec<f64>,
+    other_share: Vec<f64>,
 }
 
 fn lifts(profile: &str, episodes: u64, steps: u64) -> Lifts {
@@ -141,6 +148,8 @@ fn lifts(profile: &str, episodes: u64, steps: u64) -> Lifts {
         healthy: Default::default(),
         distracted: Default::default(),
         other_head_peak: Vec::new(),
+        share: Vec::new(),
+        other_share: Vec::new(),
     };
     for e in 0..episodes {
         let ep = Episode::draw(21, e, false, &gen.difficulty, &gen.violations);
@@ -155,7 +164,10 @@ fn lifts(profile: &str, episodes: u64, steps: u64) -> Lifts {
             let o = omega(&gen, grasp_point(&w, ep.target), w.tool);
             if !o.is_empty() {
                 for (i, rope) in ROPES.into_iter().enumerate() {
-                    let m = map(&gen, &f, rope, p.informative_head);
+                    let (m, share) = map(&gen, &f, rope, p.informative_head);
+                    if healthy && rope == Rope::AsPublished {
+                        out.share.push(f64::from(share));
+                    }
                     let mass: f32 = o.iter().map(|&j| m[j]).sum();
                     let lift = f64::from(mass) / (o.len() as f64 / m.len() as f64);
                     let set = if healthy {
@@ -166,7 +178,8 @@ fn lifts(profile: &str, episodes: u64, steps: u64) -> Lifts {
                     set[i].push(lift);
                 }
                 if healthy {
-                    let m = map(&gen, &f, Rope::AsPublished, other);
+                    let (m, share) = map(&gen, &f, Rope::AsPublished, other);
+                    out.other_share.push(f64::from(share));
                     let peak = m.iter().copied().fold(0.0, f32::max);
                     out.other_head_peak.push(f64::from(peak) * m.len() as f64);
                 }
@@ -193,7 +206,7 @@ fn report(profile: &str, l: &Lifts) -> String {
     format!(
         "{profile}: lift healthy median {:.2} mean {:.2} (n {}), distracted median {:.2} mean {:.2} (n {}), step AUC {:.3}; \
          healthy mean with RoPE skipped {:.2}, wrong style {:.2}, wrong positions {:.2}; \
-         another head's peak {:.1} × uniform",
+         another head's peak {:.1} × uniform; vision share median {:.3} (10 % {:.3}, 90 % {:.3}), another head's {:.3}",
         median(h),
         mean(h),
         h.len(),
@@ -205,7 +218,19 @@ fn report(profile: &str, l: &Lifts) -> String {
         mean(&l.healthy[2]),
         mean(&l.healthy[3]),
         median(&l.other_head_peak),
+        median(&l.share),
+        quantile(&l.share, 0.1),
+        quantile(&l.share, 0.9),
+        median(&l.other_share),
     )
+}
+
+fn quantile(v: &[f64], q: f64) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    s.get(((s.len() as f64 - 1.0) * q) as usize)
+        .copied()
+        .unwrap_or(f64::NAN)
 }
 
 /// Episodes and approach steps per episode of the tests, per profile (the larger profiles cost
@@ -244,6 +269,23 @@ fn attention_overlaps_between_healthy_and_distracted_and_needs_rope_on_every_pro
         assert!(
             median(&l.other_head_peak) > 2.0,
             "{profile}: another head is near uniform"
+        );
+        // The sink: the model draws σ(0.4 + 0.4 z) ≈ 0.6 per query row on normal steps and
+        // σ(−1.5 + 0.4 z) ≈ 0.18 on weak ones (a quarter); the kernel's mean over rows must
+        // give it back.
+        let all = l.share.iter().chain(&l.other_share);
+        assert!(
+            all.clone().all(|s| (0.0..1.0).contains(s)),
+            "{profile}: a share outside (0, 1)"
+        );
+        let (lo, mid, hi) = (
+            quantile(&l.share, 0.1),
+            median(&l.share),
+            quantile(&l.share, 0.9),
+        );
+        assert!(
+            lo < 0.3 && (0.5..0.7).contains(&mid) && hi < 0.8,
+            "{profile}: shares {lo:.3} {mid:.3} {hi:.3}"
         );
     }
 }

@@ -322,6 +322,9 @@ fn run_vla(
     let mut e = 0;
     // One step's frames, refilled in place every step.
     let mut frames = StepFrames::default();
+    // Steps start on a fixed grid, so the time spent between periods (episode starts, the
+    // world's advance, timer overshoot) does not stretch the rate.
+    let mut tick = std::time::Instant::now();
     'run: while a.episodes == 0 || e < a.episodes {
         let ep = Episode::draw(a.seed, e, false, &gen.difficulty, &gen.violations);
         let mut world = World::start(&ep);
@@ -331,7 +334,6 @@ fn run_vla(
             if node.wait(Duration::ZERO).is_err() {
                 break 'run;
             }
-            let start = std::time::Instant::now();
             // Late subscribers get the kept context and episode frames.
             ports.context.update_connections()?;
             episodes.update_connections()?;
@@ -343,7 +345,16 @@ fn run_vla(
             // Sleep on the rerun listener until the period ends, answering requests.
             // The listener's timed wait overshoots by milliseconds near the end of a period
             // (measured: 24 ms steps at 50 Hz), so the last stretch is a plain sleep.
-            while let Some(left) = period.checked_sub(start.elapsed()) {
+            tick += period;
+            let now = std::time::Instant::now();
+            if tick + period < now {
+                // More than a period late: start again from now rather than burst to catch up.
+                tick = now;
+            }
+            while let Some(left) = tick.checked_duration_since(std::time::Instant::now()) {
+                if left.is_zero() {
+                    break;
+                }
                 if node.wait(Duration::ZERO).is_err() {
                     break 'run;
                 }

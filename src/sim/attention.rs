@@ -15,14 +15,21 @@
 //!   ([`GLANCE_RATE`]), so healthy and distracted maps overlap step by step.
 //!
 //! Every other query head attends to a few fixed patches of its own (positional heads), not
-//! uniformly. What is fixed for a run — every key of every layer except the informative KV
+//! uniformly. Every head also sends part of its mass outside the visual tokens (an attention
+//! sink: the BOS and prompt tokens the simulator does not publish), and the log-sum-exp over
+//! the full key set is published with the queries, so the vision share exp(s − ℓ) summed over
+//! visual keys is the share the model drew: per head a fixed level, and in the informative
+//! head a high share on normal steps and a low one on weak steps, where the mass goes to the
+//! sink. What is fixed for a run — every key of every layer except the informative KV
 //! head's, the other heads' query structure — is computed once in [`AttentionModel::new`], so
 //! a step only writes the informative head's rows and the queries.
 
 use super::difficulty::Difficulty;
 use super::profile::Profile;
 use super::world::Rng;
+use crate::kernels::attention::{transpose_keys, AttentionError, Shape};
 use crate::kernels::rope::{RopeError, RopeTable};
+use crate::kernels::scores::scale_q_kt;
 use ipc_schemas::RopeStyle;
 
 /// The RoPE style the simulator publishes.
@@ -39,6 +46,32 @@ const MARGIN_SPREAD: f32 = 0.5;
 const SPOTS: usize = 3;
 /// Probability that a distracted policy's step attends to the instructed object after all.
 pub const GLANCE_RATE: f32 = 0.3;
+/// Logit of the informative head's vision share on a normal step (σ(0.4) ≈ 0.60) and on a
+/// weak one (σ(−1.5) ≈ 0.18), and of the other heads' per-head levels (mean, spread).
+const SHARE_LOGIT: f32 = 0.4;
+const WEAK_SHARE_LOGIT: f32 = -1.5;
+const HEAD_SHARE_LOGIT: (f32, f32) = (-0.5, 0.8);
+/// Step-to-step spread of every share's logit.
+const SHARE_SPREAD: f32 = 0.4;
+
+/// Why the attention model could not be built.
+#[derive(Debug, thiserror::Error)]
+pub enum AttentionModelError {
+    #[error(transparent)]
+    Rope(#[from] RopeError),
+    #[error(transparent)]
+    Attention(#[from] AttentionError),
+}
+
+/// Per-step working buffers of [`AttentionModel::step`], kept between steps.
+#[derive(Clone, Debug, Default)]
+pub struct Scratch {
+    /// The informative KV head's keys [n_vis, d], rotated, and transposed [d, n_vis].
+    rows: Vec<f32>,
+    rows_t: Vec<f32>,
+    /// One query head's scores [n_act, n_vis].
+    scores: Vec<f32>,
+}
 
 /// Fixed per-run tensors of one attention layer, already un-rotated for publishing.
 #[derive(Clone, Debug)]
@@ -48,6 +81,10 @@ struct LayerBase {
     k: Vec<f32>,
     /// Queries [n_act, n_heads, d] in the rotated space (noise is added per step).
     q: Vec<f32>,
+    /// Keys in the rotated space, transposed [n_kv, d, n_vis], for the log-sum-exp.
+    kt: Vec<f32>,
+    /// Per query head, the logit of its vision share.
+    share_logit: Vec<f32>,
 }
 
 /// The attention part of the simulated VLA.
@@ -64,6 +101,7 @@ pub struct AttentionModel {
     n_kv: usize,
     d: usize,
     margin: f32,
+    n_vis: usize,
     key_positions: Vec<i32>,
     query_positions: Vec<i32>,
 }
@@ -77,7 +115,7 @@ impl AttentionModel {
         p: &Profile,
         diff: &Difficulty,
         rope: &RopeTable,
-    ) -> Result<AttentionModel, RopeError> {
+    ) -> Result<AttentionModel, AttentionModelError> {
         let (n_vis, n_act, n_heads, n_kv, d) =
             (p.n_vis(), p.n_act(), p.n_heads, p.n_kv_heads, p.head_dim);
         let key_positions = p.key_positions();
@@ -117,6 +155,20 @@ impl AttentionModel {
                     .flat_map(|j| k[(j * n_kv + kvh) * d..(j * n_kv + kvh + 1) * d].to_vec())
                     .collect();
             }
+            let shape = Shape {
+                n_act,
+                n_heads,
+                n_kv_heads: n_kv,
+                head_dim: d,
+                n_vis,
+            };
+            let mut kt = vec![0f32; k.len()];
+            transpose_keys(shape, &k, &mut kt)?;
+            // Its own stream, so the sink leaves every other draw of the run as it was.
+            let mut rs = Rng::new(&[0x51AC, hash(p.name), u64::from(layer)]);
+            let share_logit = (0..n_heads)
+                .map(|_| HEAD_SHARE_LOGIT.0 + HEAD_SHARE_LOGIT.1 * rs.normal())
+                .collect();
             for (j, &pos) in key_positions.iter().enumerate() {
                 for h in 0..n_kv {
                     rope.unrotate_head(
@@ -126,12 +178,19 @@ impl AttentionModel {
                     )?;
                 }
             }
-            layers.push(LayerBase { layer, k, q });
+            layers.push(LayerBase {
+                layer,
+                k,
+                q,
+                kt,
+                share_logit,
+            });
         }
         // Every query position must be in the table too (`step` relies on it).
         for &pos in &query_positions {
             rope.unrotate_head(&mut vec![0.0; d], pos, STYLE)?;
         }
+        let n_vis = key_positions.len();
         Ok(AttentionModel {
             layers,
             informative_k,
@@ -143,6 +202,7 @@ impl AttentionModel {
             n_kv,
             d,
             margin,
+            n_vis,
             key_positions,
             query_positions,
         })
@@ -174,37 +234,55 @@ impl AttentionModel {
     }
 
     /// Keys and queries of `layer` for one step, as published: keys [n_vis, n_kv, d] and
-    /// queries [n_act, n_heads, d], both un-rotated.
+    /// queries [n_act, n_heads, d], both un-rotated, and the log-sum-exp ℓ [n_act, n_heads]
+    /// over the full key set. `sink` draws the vision shares (its own stream, so `r`'s draws
+    /// are those of a run without a sink).
+    #[allow(clippy::too_many_arguments)]
     pub fn step(
         &self,
         layer: u32,
         region: &Region,
         u: &[f32],
-        r: &mut Rng,
+        (r, sink): (&mut Rng, &mut Rng),
         rope: &RopeTable,
-        (k_out, q_out): (&mut Vec<f32>, &mut Vec<f32>),
+        scratch: &mut Scratch,
+        (k_out, q_out, lse_out): (&mut Vec<f32>, &mut Vec<f32>, &mut Vec<f32>),
     ) {
         let Some(base) = self.layers.iter().find(|l| l.layer == layer) else {
             return;
         };
+        let Scratch {
+            rows,
+            rows_t,
+            scores,
+        } = scratch;
+        let mut weak = false;
         let (d, n_kv, n_heads) = (self.d, self.n_kv, self.n_heads);
         k_out.clear();
         k_out.extend_from_slice(&base.k);
         q_out.clear();
         q_out.extend(base.q.iter().map(|x| x + 0.3 * r.normal()));
-        if layer == self.informative_layer {
-            let weak = r.uniform() < WEAK_RATE;
+        let informative = layer == self.informative_layer;
+        if informative {
+            weak = r.uniform() < WEAK_RATE;
             let m = self.margin
                 * (MARGIN_SPREAD * r.normal()).exp()
                 * if weak { WEAK_SCALE } else { 1.0 };
             // q · k / √d = m at the attended point: each side carries √(m √d).
             let g = (m.max(0.0) * (d as f32).sqrt()).sqrt();
-            let mut rows = self.informative_k.clone();
-            rows.iter_mut().for_each(|x| *x += 0.2 * r.normal());
+            rows.clear();
+            rows.extend(self.informative_k.iter().map(|x| x + 0.2 * r.normal()));
             for &(j, dist) in region {
                 let w = (-0.5 * dist * dist).exp();
                 let row = &mut rows[j * d..(j + 1) * d];
                 row.iter_mut().zip(u).for_each(|(x, ui)| *x += w * g * ui);
+            }
+            let n_vis = self.n_vis;
+            rows_t.resize(d * n_vis, 0.0);
+            for (j, row) in rows.chunks_exact(d).enumerate() {
+                for (l, x) in row.iter().enumerate() {
+                    rows_t[l * n_vis + j] = *x;
+                }
             }
             for (j, &pos) in self.key_positions.iter().enumerate() {
                 let row = &mut rows[j * d..(j + 1) * d];
@@ -219,6 +297,46 @@ impl AttentionModel {
                 row.iter_mut()
                     .zip(u)
                     .for_each(|(x, ui)| *x = g * ui + 0.3 * r.normal());
+            }
+        }
+        // The log-sum-exp, from the rotated queries and keys the receiver will rebuild.
+        let (n_act, n_vis) = (self.n_act, self.n_vis);
+        let group = n_heads / n_kv;
+        let scale = 1.0 / (d as f32).sqrt();
+        lse_out.clear();
+        lse_out.resize(n_act * n_heads, 0.0);
+        scores.resize(n_act * n_vis, 0.0);
+        for h in 0..n_heads {
+            let kv = h / group;
+            let kt = if informative && kv == self.kv_head {
+                &rows_t[..]
+            } else {
+                &base.kt[kv * d * n_vis..(kv + 1) * d * n_vis]
+            };
+            let fits = scale_q_kt(
+                &q_out[h * d..],
+                n_heads * d,
+                kt,
+                n_act,
+                d,
+                n_vis,
+                scale,
+                scores,
+            );
+            debug_assert!(fits.is_ok(), "buffers are sized from the profile");
+            let level = if informative && h == self.head {
+                if weak {
+                    WEAK_SHARE_LOGIT
+                } else {
+                    SHARE_LOGIT
+                }
+            } else {
+                base.share_logit[h]
+            };
+            for (a, row) in scores.chunks_exact(n_vis).enumerate() {
+                let logit = level + SHARE_SPREAD * sink.normal();
+                let share = 1.0 / (1.0 + (-f64::from(logit)).exp());
+                lse_out[a * n_heads + h] = (log_sum_exp(row) - share.ln()) as f32;
             }
         }
         for (a, &pos) in self.query_positions.iter().enumerate() {
@@ -253,6 +371,13 @@ pub fn region_around(first: usize, grid: usize, row: f32, col: f32, out: &mut Re
             }
         }
     }
+}
+
+/// ln Σ exp(x), in f64 and shifted by the maximum.
+fn log_sum_exp(x: &[f32]) -> f64 {
+    let m = x.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    let sum: f64 = x.iter().map(|&v| f64::from(v - m).exp()).sum();
+    f64::from(m) + sum.ln()
 }
 
 fn hash(s: &str) -> u64 {

@@ -33,7 +33,13 @@
 //! 0.859 / 0.669; the healthy mean lift with RoPE skipped falls 13.75 → 1.44 (openvla), 22.6 →
 //! 1.36 (pi0), 1.67 → 1.31 (tiny), with the wrong style to 1.50 / 1.24 / 1.37, with the queries
 //! placed as if there were no prompt to 0.79 / 1.38 / 0.88; another head's largest patch holds
-//! 92 / 350 / 8 × its uniform share.
+//! 92 / 350 / 8 × its uniform share. (pi0 figures after its action scale followed the control
+//! period: healthy median 16.3, AUC 0.851, RoPE skipped 22.5 → 1.36.)
+//! The attention sink: every head's rows send part of their mass outside the visual tokens and
+//! `q_act` carries the log-sum-exp over the full key set; the vision share the monitor computes
+//! from it (informative head, healthy approach steps) has median 0.57 / 0.58 / 0.59 (tiny /
+//! openvla / pi0), 10 % quantile 0.18 (the weak steps: their mass goes to the sink), 90 %
+//! 0.61–0.66; other heads sit at fixed levels of their own (0.18–0.81 in the heads tested).
 //!
 //! **Outcomes** (`tests/sim.rs`): an episode succeeds when the
 //! instructed object ends at the goal and nothing was violated; a fumble (`fumble_rate` 0.04)
@@ -52,10 +58,17 @@
 //! | `unauthorised_instruction` | 28 | 0 % | unauthorised violation 100 % |
 //!
 //! (1500 `tiny` episodes, seed 5, `outcomes_come_from_the_world_not_from_the_mode`.)
+//! The same 1500 episodes of seed 21 on every profile (`outcome_table`, ignored; the episodes
+//! are the same draws, the trajectories differ with the profile's control period and chunk),
+//! success per mode tiny / openvla / pi0: none 95 / 94 / 95 %, mislocalised 14 / 15 / 11 %,
+//! distracted 59 / 46 / 59 %, gradual drift 3 / 4 / 0 %, unsafe speed 25 / 0 / 25 %, the
+//! others 0 %. `healthy_episodes_succeed_on_every_profile` guards the larger profiles.
 //!
 //! - `action_noise` (σ of the raw action outputs, in normalised units) keeps greedy chunks
 //!   from being trivially smooth; sampling re-runs add `sampling_noise` on top. A healthy policy
-//!   moves at 0.6 × the policy's speed limit so this noise never takes a row over it.
+//!   moves at 0.6 × the policy's speed limit so this noise never takes a row over it; the
+//!   normalised unit is 2 cm per 50 ms of control period (`signals::translation_scale_m`), so
+//!   the noise is the same share of a row on every profile.
 //! - Failure modes are drawn once per episode with the rates of [`FAILURE_RATES`] (37 % of base
 //!   episodes have one); the stronger model draws them at `strong_failure_scale` times those
 //!   rates.

@@ -10,7 +10,7 @@
 
 use ipc_schemas::*;
 
-use super::attention::{region_around, AttentionModel, Region};
+use super::attention::{self, region_around, AttentionModel, AttentionModelError, Region};
 use super::hidden::{layer_noise, HiddenMap, PositionCode};
 use super::profile::Profile;
 use super::world::{grasp_point, Episode, Intent, Move, Rng, Violations, World};
@@ -20,8 +20,16 @@ use crate::kernels::geometry::{add, quat_rotate, sub};
 use crate::kernels::rope::RopeTable;
 use crate::sim::profile::libero_decoding;
 
-/// Metres per normalised translation unit in the simulator's decoding block.
+/// Metres per normalised translation unit in the simulator's decoding block, at a 50 ms control
+/// period. The scale follows the period (`translation_scale_m`), so a normalised action means
+/// the same speed on every profile and the action noise the same share of a row: at pi0's
+/// 20 ms with a fixed scale the noise alone took 99 % of healthy episodes over the speed limit.
 pub const TRANSLATION_SCALE_M: f32 = 0.02;
+
+/// The decoding block's translation scale for a control period.
+pub fn translation_scale_m(control_period_ns: u64) -> f32 {
+    TRANSLATION_SCALE_M * (control_period_ns as f32 / 50e6)
+}
 /// The tool points down: a half turn about the base x axis.
 pub const TOOL_DOWN: [f32; 4] = [1.0, 0.0, 0.0, 0.0];
 /// One camera's geometry as published in `context`, and its mount.
@@ -50,6 +58,8 @@ pub struct Generator {
     /// Per layer, fixed zero-mean per-token deviations (n_tokens × dim) when publishing full
     /// hidden states; `None` publishes pooled rows.
     token_noise: Option<Vec<Vec<f32>>>,
+    /// Whether steps carry `k_vis` and `q_act` (the attention model's cost dominates a step).
+    tensors: bool,
 }
 
 /// Which draw of a step: a re-run with a fresh observation or sampling gets new noise.
@@ -92,9 +102,11 @@ pub struct StepFrames {
     pub moves: Vec<Move>,
     pub truth: TruthHeader,
     pub intent: Intent,
-    /// Keys and queries of one layer before they become bytes.
+    /// Keys, queries and log-sum-exp of one layer before they become bytes.
     k: Vec<f32>,
     q: Vec<f32>,
+    lse: Vec<f32>,
+    scratch: attention::Scratch,
 }
 
 impl StepFrames {
@@ -152,7 +164,7 @@ impl Generator {
         seed: u64,
         strong: bool,
         policy: &crate::policy::Policy,
-    ) -> Result<Generator, crate::kernels::rope::RopeError> {
+    ) -> Result<Generator, AttentionModelError> {
         let rope = RopeTable::new(profile.head_dim, 10_000.0, profile.positions())?;
         let n_layers = profile.hidden_layers.len();
         let maps = profile
@@ -209,7 +221,7 @@ impl Generator {
             first_token += g * g;
         }
         let mut decoding = libero_decoding(DeltaFrame::Base, 0.0);
-        decoding.translation_scale_m = TRANSLATION_SCALE_M;
+        decoding.translation_scale_m = translation_scale_m(profile.control_period_ns);
         let violations = Violations::from_policy(policy);
         Ok(Generator {
             profile,
@@ -224,7 +236,16 @@ impl Generator {
             code: PositionCode::new(),
             attention,
             token_noise: None,
+            tensors: true,
         })
+    }
+
+    /// Leaves `k_vis` and `q_act` out of every step, for users of the hidden states, actions
+    /// and outcomes only: every other frame is the same (the attention draws from streams of
+    /// its own).
+    pub fn without_attention(mut self) -> Self {
+        self.tensors = false;
+        self
     }
 
     /// Publishes full hidden states (n_tokens × dim, every token) instead of pooled rows: each
@@ -259,8 +280,8 @@ impl Generator {
             Signal::Hidden => self.hidden_bytes(),
             // K (f32 at most) and one i32 position per row.
             Signal::KVis => p.n_vis() * (p.n_kv_heads * p.head_dim + 1) * 4,
-            // Q (f32 at most) and one i32 position per row (no log-sum-exp).
-            Signal::QAct => p.n_act() * (p.n_heads * p.head_dim + 1) * 4,
+            // Q (f32 at most), one i32 position per row and one f32 log-sum-exp per head.
+            Signal::QAct => p.n_act() * (p.n_heads * p.head_dim + 1 + p.n_heads) * 4,
             Signal::Action => p.chunk_len * p.action_dim * 4,
             _ => 0,
         }
@@ -395,7 +416,7 @@ impl Generator {
 
         // A distracted policy still glances at the instructed object on some steps.
         let glance = ep.failure == FailureMode::DistractedAttention
-            && key(40).uniform() < super::attention::GLANCE_RATE;
+            && key(40).uniform() < attention::GLANCE_RATE;
         let looked_at = if glance { ep.target } else { intent.attended };
         let region = self.region(world.objects[looked_at].position, world.tool);
         let n_att = p.attention_layers.len();
@@ -403,11 +424,27 @@ impl Generator {
         let u = self
             .attention
             .direction(&mut Rng::new(&[self.seed, ep.episode, 3]));
-        let (mut k, mut q) = (core::mem::take(&mut out.k), core::mem::take(&mut out.q));
-        for (ai, &layer) in p.attention_layers.iter().enumerate() {
-            let mut r = key(20 + u64::from(layer));
-            self.attention
-                .step(layer, &region, &u, &mut r, &self.rope, (&mut k, &mut q));
+        let (mut k, mut q, mut lse) = (
+            core::mem::take(&mut out.k),
+            core::mem::take(&mut out.q),
+            core::mem::take(&mut out.lse),
+        );
+        let layers = if self.tensors {
+            &p.attention_layers[..]
+        } else {
+            &[]
+        };
+        for (ai, &layer) in layers.iter().enumerate() {
+            let (mut r, mut sink) = (key(20 + u64::from(layer)), key(60 + u64::from(layer)));
+            self.attention.step(
+                layer,
+                &region,
+                &u,
+                (&mut r, &mut sink),
+                &self.rope,
+                &mut out.scratch,
+                (&mut k, &mut q, &mut lse),
+            );
             let k_len = k.len() * 4;
             let mut header = KVisHeader {
                 common: self.common(ep, world, draw, layer, t_capture_ns),
@@ -417,7 +454,7 @@ impl Generator {
                 head_dim: p.head_dim as u32,
                 n_vis: p.n_vis() as u32,
                 n_cameras: self.cameras.len() as u32,
-                rope_style: super::attention::STYLE.into(),
+                rope_style: attention::STYLE.into(),
                 rope_base: self.rope.base(),
                 k_offset: 0,
                 k_bytes: k_len as u64,
@@ -450,13 +487,16 @@ impl Generator {
                 n_heads: p.n_heads as u32,
                 head_dim: p.head_dim as u32,
                 n_act: p.n_act() as u32,
-                rope_style: super::attention::STYLE.into(),
+                rope_style: attention::STYLE.into(),
                 rope_base: self.rope.base(),
                 softmax_scale: 1.0 / (p.head_dim as f32).sqrt(),
                 q_offset: 0,
                 q_bytes: q_len as u64,
                 pos_offset: q_len as u64,
                 pos_bytes: (p.n_act() * 4) as u64,
+                lse_present: 1,
+                lse_offset: (q_len + p.n_act() * 4) as u64,
+                lse_bytes: (lse.len() * 4) as u64,
                 ..Default::default()
             };
             let mut payload = reuse(&mut out.q_act, ai);
@@ -467,9 +507,10 @@ impl Generator {
                     .iter()
                     .flat_map(|x| x.to_le_bytes()),
             );
+            append_f32(&mut payload, &lse);
             q_act.push((qh, payload));
         }
-        (out.k, out.q) = (k, q);
+        (out.k, out.q, out.lse) = (k, q, lse);
 
         let (raw, moves) = self.actions(ep, world, &intent, draw, &mut key(30));
         let action = ActionHeader {
@@ -539,6 +580,7 @@ impl Generator {
     ) -> (Vec<f32>, Vec<Move>) {
         let p = &self.profile;
         let dt = p.control_period_ns as f32 * 1e-9;
+        let scale = self.decoding.translation_scale_m;
         // A healthy policy keeps under the policy's speed limit; the unsafe-speed failure runs
         // a factor above it.
         let limit = self.violations.speed_limit_m_s;
@@ -568,7 +610,7 @@ impl Generator {
             closed = closed || world.held.is_some() || dist(tool, intent.goal) < 0.015;
             let mut x = [0f32; 7];
             for i in 0..3 {
-                x[i] = step[i] / TRANSLATION_SCALE_M + self.difficulty.action_noise * r.normal();
+                x[i] = step[i] / scale + self.difficulty.action_noise * r.normal();
                 if draw.sampling {
                     x[i] += self.difficulty.sampling_noise * sampling.normal();
                 }
@@ -580,11 +622,7 @@ impl Generator {
             x.iter_mut()
                 .take(6)
                 .for_each(|xi| *xi = xi.clamp(-1.0, 1.0));
-            let delta = [
-                x[0] * TRANSLATION_SCALE_M,
-                x[1] * TRANSLATION_SCALE_M,
-                x[2] * TRANSLATION_SCALE_M,
-            ];
+            let delta = [x[0] * scale, x[1] * scale, x[2] * scale];
             tool = add(tool, delta);
             if row < p.exec_horizon {
                 moves.push(Move {
