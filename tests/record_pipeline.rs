@@ -24,6 +24,7 @@ fn options(tensors: TensorPolicy, window_frames: usize) -> RecordOptions {
         queue_bytes: 1 << 30,
         flush_ns: 1_000_000_000,
         limits: Limits::default(),
+        frame_clock: false,
     }
 }
 

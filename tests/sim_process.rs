@@ -43,8 +43,15 @@ fn inspect_sees_every_simulated_service_with_openvla_sizes() {
         ("base/hidden/31", d * 4),
         ("base/k_vis/8", n_vis * heads * hd * 4 + n_vis * 4),
         ("base/k_vis/16", n_vis * heads * hd * 4 + n_vis * 4),
-        ("base/q_act/8", n_act * heads * hd * 4 + n_act * 4),
-        ("base/q_act/16", n_act * heads * hd * 4 + n_act * 4),
+        // Q, the positions and the log-sum-exp per (row, head).
+        (
+            "base/q_act/8",
+            n_act * heads * hd * 4 + n_act * 4 + n_act * heads * 4,
+        ),
+        (
+            "base/q_act/16",
+            n_act * heads * hd * 4 + n_act * 4 + n_act * heads * 4,
+        ),
         ("base/action", 7 * 4),
         ("base/truth", 0),
         ("shared/robot_state", 0),

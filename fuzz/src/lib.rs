@@ -302,6 +302,7 @@ fn record(config: u8, offers: &[Offer<'_>], out: &Path) -> Summary {
         queue_bytes: u64::MAX / 2,
         flush_ns: 1_000_000_000,
         limits: Limits::default(),
+        frame_clock: false,
     };
     let clock = Arc::new(ManualClock::new(1_000_000_000));
     let recorder = Recorder::spawn(writer, ropts, clock).expect("start the recorder");

@@ -8,6 +8,7 @@ pub mod policy;
 pub mod record;
 pub mod schema;
 pub mod sim;
+pub mod sim_offline;
 
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::Args;

@@ -281,6 +281,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         queue_bytes: a.queue_mb * 1_000_000,
         flush_ns: a.flush_ms * 1_000_000,
         limits: Limits::default(),
+        frame_clock: false,
     };
     let recorder = Recorder::spawn(writer, ropts, clock)?;
 

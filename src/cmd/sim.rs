@@ -24,6 +24,7 @@ use vigil::ipc::{create_node, IpcEnv, SignalPublisher, SignalSubscriber};
 use vigil::policy::Policy;
 use vigil::sim::difficulty::FROZEN;
 use vigil::sim::profile::Profile;
+use vigil::sim::robot::episode_frame;
 use vigil::sim::signals::{Draw, Generator, StepFrames};
 use vigil::sim::world::{advance, success, Episode, World};
 
@@ -80,6 +81,30 @@ pub struct Args {
     /// publisher's undelivered samples once it is gone, so the last frames need time to be read.
     #[arg(long, default_value_t = 500, value_parser = super::millis())]
     pub linger_ms: u64,
+    /// Leave `k_vis` and `q_act` out: the attention tensors cost most of a step, and hidden
+    /// states, actions and outcomes are the same without them.
+    #[arg(long)]
+    pub without_attention: bool,
+    /// Write the episodes straight into a vigil log (--out) at CPU speed instead of publishing
+    /// them: no iceoryx2, no sleeping, the frames `vigil record` would write for a live run of
+    /// the same seed, stamped with virtual time (step k of episode e at 1 s + (122 e + k) /
+    /// --hz). Needs --episodes; the same arguments give the same file, byte for byte.
+    #[arg(long)]
+    pub offline: bool,
+    /// With --offline: the MCAP file to write (with --rotate-mb, `_0000`, `_0001`… are
+    /// inserted before `.mcap`).
+    #[arg(long, default_value = "vigil-sim.mcap")]
+    pub out: std::path::PathBuf,
+    /// With --offline: which tensors to keep, as `vigil record --tensors` (window is for live
+    /// triggers and is refused here).
+    #[arg(long, value_parser = super::named::<vigil::logfile::recorder::TensorPolicy>(), default_value = "pooled")]
+    pub tensors: vigil::logfile::recorder::TensorPolicy,
+    /// With --offline: start a new file after this many MB.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=1_000_000_000))]
+    pub rotate_mb: Option<u64>,
+    /// With --offline: worker threads generating episodes (0: one per core).
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u64).range(0..=1024))]
+    pub jobs: u64,
 }
 
 /// What `hidden` frames carry.
@@ -242,32 +267,13 @@ fn answer_reruns(
     Ok(answered)
 }
 
-fn episode_frame(ep: &Episode, end: Option<bool>) -> EpisodeHeader {
-    let mut c = Common::new(Source::None, ep.episode, 0, 0);
-    c.t_capture_ns = monotonic_ns();
-    EpisodeHeader {
-        common: c,
-        event: if end.is_some() {
-            EpisodeEvent::End
-        } else {
-            EpisodeEvent::Start
-        }
-        .into(),
-        outcome: match end {
-            None => Outcome::NotApplicable,
-            Some(true) => Outcome::Success,
-            Some(false) => Outcome::Failure,
-        }
-        .into(),
-        judged_by: if end.is_some() {
-            Judge::Automatic
-        } else {
-            Judge::NotApplicable
-        }
-        .into(),
-        task_id: ep.task_id,
-        instruction_id: ep.instruction_id,
-        instruction_hash: hash::text_hash(&format!("task {}", ep.task_id)),
+/// The policy file's text (the built-in example without --policy).
+fn policy_text(a: &Args) -> Result<(String, String), Failure> {
+    match &a.policy {
+        None => Ok(("config/policy.example.toml".into(), EXAMPLE_POLICY.into())),
+        Some(p) => std::fs::read_to_string(p)
+            .map(|t| (p.display().to_string(), t))
+            .map_err(|e| Failure::usage(anyhow::anyhow!("cannot read {}: {e}", p.display()))),
     }
 }
 
@@ -284,6 +290,14 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         HiddenMode::Pooled => gen,
         HiddenMode::Full => gen.with_full_hidden(),
     };
+    let gen = if a.without_attention {
+        gen.without_attention()
+    } else {
+        gen
+    };
+    if a.offline {
+        return super::sim_offline::run(a, &gen, &policy_text(a)?);
+    }
     let node = create_node(
         if a.role == Role::Strong {
             "vigil-sim-strong"
@@ -328,7 +342,7 @@ fn run_vla(
     'run: while a.episodes == 0 || e < a.episodes {
         let ep = Episode::draw(a.seed, e, false, &gen.difficulty, &gen.violations);
         let mut world = World::start(&ep);
-        send(&episodes, &episode_frame(&ep, None), &[])?;
+        send(&episodes, &episode_frame(&ep, None, monotonic_ns()), &[])?;
         send(&ports.context, &gen.context(&ep, monotonic_ns()), &[])?;
         while !world.done(&ep) {
             if node.wait(Duration::ZERO).is_err() {
@@ -369,7 +383,11 @@ fn run_vla(
         }
         let ok = success(&ep, &world);
         successes += u64::from(ok);
-        send(&episodes, &episode_frame(&ep, Some(ok)), &[])?;
+        send(
+            &episodes,
+            &episode_frame(&ep, Some(ok), monotonic_ns()),
+            &[],
+        )?;
         emit(
             &json!({"event": "episode", "episode": ep.episode, "failure": ep.failure.as_str(), "success": ok, "steps": world.step}),
         );

@@ -7,11 +7,13 @@
 //! objects, phase) → [`world::intent`] (belief, action goal, attended object) →
 //! [`signals::Generator::step`] (hidden states, keys and queries, the action chunk, ground
 //! truth) → [`world::advance`] (the robot executes the chunk's executed rows). The default
-//! difficulty is frozen in [`difficulty`]; shapes are in [`profile`].
+//! difficulty is frozen in [`difficulty`]; shapes are in [`profile`]; [`offline`] writes
+//! episodes straight into a log.
 
 pub mod attention;
 pub mod difficulty;
 mod hidden;
+pub mod offline;
 pub mod profile;
 pub mod robot;
 pub mod signals;

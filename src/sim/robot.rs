@@ -1,6 +1,6 @@
-//! What the simulated robot controller reports, and the `context` a VLA side publishes: camera
-//! geometry (static cameras look at the table; wrist cameras ride on the tool) and the decoding
-//! block.
+//! What the simulated robot controller and operator report (`robot_state`, `episode`), and the
+//! `context` a VLA side publishes: camera geometry (static cameras look at the table; wrist
+//! cameras ride on the tool) and the decoding block.
 
 use ipc_schemas::*;
 
@@ -79,5 +79,35 @@ impl Generator {
         }
         h.n_wrist = n as u32;
         h
+    }
+}
+
+/// The operator's `episode` frame: its start (`end` None), or its end with the outcome.
+pub fn episode_frame(ep: &Episode, end: Option<bool>, t_capture_ns: u64) -> EpisodeHeader {
+    let mut c = Common::new(Source::None, ep.episode, 0, 0);
+    c.t_capture_ns = t_capture_ns;
+    EpisodeHeader {
+        common: c,
+        event: if end.is_some() {
+            EpisodeEvent::End
+        } else {
+            EpisodeEvent::Start
+        }
+        .into(),
+        outcome: match end {
+            None => Outcome::NotApplicable,
+            Some(true) => Outcome::Success,
+            Some(false) => Outcome::Failure,
+        }
+        .into(),
+        judged_by: if end.is_some() {
+            Judge::Automatic
+        } else {
+            Judge::NotApplicable
+        }
+        .into(),
+        task_id: ep.task_id,
+        instruction_id: ep.instruction_id,
+        instruction_hash: hash::text_hash(&format!("task {}", ep.task_id)),
     }
 }

@@ -248,6 +248,11 @@ impl Generator {
         self
     }
 
+    /// Whether steps carry `k_vis` and `q_act`.
+    pub fn publishes_attention(&self) -> bool {
+        self.tensors
+    }
+
     /// Publishes full hidden states (n_tokens × dim, every token) instead of pooled rows: each
     /// token is the pooled state plus a fixed deviation, zero-mean over the tokens, so the mean
     /// over all tokens is the pooled state and every token role has its own mean.

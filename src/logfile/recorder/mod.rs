@@ -87,6 +87,11 @@ pub struct RecordOptions {
     /// Counters are written and the file flushed this often, ns.
     pub flush_ns: u64,
     pub limits: Limits,
+    /// Time is the frames' own log time, not the clock (offline generation): flushes and the
+    /// recorder's records follow the frames, and the counters count what the writing thread
+    /// handled, so the same frames offered in the same order give the same file, byte for
+    /// byte. Use with [`Recorder::offer_wait`].
+    pub frame_clock: bool,
 }
 
 /// A recorded service.
@@ -220,6 +225,8 @@ pub enum RecordError {
     Thread(#[source] std::io::Error),
     #[error("the writing thread panicked")]
     Panicked,
+    #[error("the writing thread has stopped")]
+    Stopped,
 }
 
 /// The subscriber side of the pipeline.
@@ -299,6 +306,33 @@ impl Recorder {
             c.queued_bytes.fetch_sub(len, Ordering::Relaxed);
             c.dropped_queue.fetch_add(1, Ordering::Relaxed);
         }
+    }
+
+    /// [`Recorder::offer`] for a producer that can wait (offline generation): a full queue
+    /// blocks until the writing thread takes a frame, so nothing is dropped. Fails only when
+    /// the writing thread has stopped.
+    pub fn offer_wait(
+        &self,
+        index: usize,
+        recv_ns: u64,
+        header: &[u8],
+        payload: &[u8],
+    ) -> Result<(), RecordError> {
+        self.counters.received.fetch_add(1, Ordering::Relaxed);
+        let tx = self.tx.as_ref().ok_or(RecordError::Stopped)?;
+        let mut buf = self.pool.take();
+        buf.service = index;
+        buf.recv_ns = recv_ns;
+        buf.header.clear();
+        buf.header.extend_from_slice(header);
+        buf.payload.clear();
+        buf.payload.extend_from_slice(payload);
+        let len = payload.len() as u64;
+        self.counters.queued_bytes.fetch_add(len, Ordering::Relaxed);
+        tx.send(Job::Frame(buf)).map_err(|_| {
+            self.counters.queued_bytes.fetch_sub(len, Ordering::Relaxed);
+            RecordError::Stopped
+        })
     }
 
     /// Reports receive errors of the subscriber loop (they are logged in the file).

@@ -23,10 +23,16 @@ pub(super) struct Output {
     broken: bool,
     pub(super) write_errors: u64,
     pub(super) lost_to_errors: u64,
+    /// Time is the latest frame's log time ([`RecordOptions::frame_clock`]).
+    frame_clock: bool,
 }
 
 impl Output {
-    pub(super) fn new(mut w: LogWriter, clock: Arc<dyn Clock>) -> Result<Output, RecordError> {
+    pub(super) fn new(
+        mut w: LogWriter,
+        clock: Arc<dyn Clock>,
+        frame_clock: bool,
+    ) -> Result<Output, RecordError> {
         let spec = |t: &str, k| ChannelSpec::new(t.to_string(), k, None, "");
         let stats = w.channel(spec(crate::logfile::STATS_TOPIC, ChannelKind::Stats), false);
         let rejects = w.channel(
@@ -47,11 +53,16 @@ impl Output {
             broken: false,
             write_errors: 0,
             lost_to_errors: 0,
+            frame_clock,
         })
     }
 
     pub(super) fn now_ns(&self) -> u64 {
-        self.clock.now_ns()
+        if self.frame_clock {
+            self.last_ns
+        } else {
+            self.clock.now_ns()
+        }
     }
 
     pub(super) fn broken(&self) -> bool {
@@ -75,7 +86,7 @@ impl Output {
     /// queued, so that a file read in file order stays in log-time order.
     pub(super) fn own_time(&self, queued: usize) -> u64 {
         if queued == 0 {
-            self.clock.now_ns().max(self.last_ns)
+            self.now_ns().max(self.last_ns)
         } else {
             self.last_ns
         }
@@ -117,7 +128,7 @@ impl Output {
         if !self.w.has_room() {
             return;
         }
-        match self.w.restart(self.clock.now_ns()) {
+        match self.w.restart(self.now_ns()) {
             Ok(()) => {
                 self.broken = false;
                 let line = format!(

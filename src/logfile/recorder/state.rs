@@ -43,6 +43,8 @@ pub(super) struct State {
     pub(super) models: Vec<(Option<Source>, u64)>,
     pub(super) decision_seen: bool,
     pub(super) triggers: u64,
+    /// Frames taken off the queue.
+    pub(super) handled: u64,
 }
 
 pub(super) fn common(header: &[u8]) -> Common {
@@ -62,7 +64,7 @@ impl State {
     ) -> Result<State, RecordError> {
         let ring = FlightRecorder::new(opts.window, opts.window_frames, opts.window_bytes);
         Ok(State {
-            out: Output::new(w, clock)?,
+            out: Output::new(w, clock, opts.frame_clock)?,
             flight: Flight {
                 ring,
                 aged: Vec::with_capacity(64),
@@ -78,6 +80,7 @@ impl State {
             models: Vec::new(),
             decision_seen: false,
             triggers: 0,
+            handled: 0,
         })
     }
 
@@ -114,7 +117,7 @@ impl State {
             if self.out.now_ns() >= next {
                 if self.out.broken() {
                     self.out.try_resume();
-                } else if let Err(e) = self.flush_with_stats(rx.len()) {
+                } else if let Err(e) = self.flush_with_stats(self.queue_depth(&rx)) {
                     self.out.write_failed(&e);
                 }
                 next = self.out.now_ns().saturating_add(every);
@@ -154,7 +157,11 @@ impl State {
         let l = &self.losses;
         Summary {
             files: Vec::new(),
-            received: self.counters.received.load(Ordering::Relaxed),
+            received: if self.opts.frame_clock {
+                self.handled
+            } else {
+                self.counters.received.load(Ordering::Relaxed)
+            },
             dropped_queue: self.counters.dropped_queue.load(Ordering::Relaxed),
             written: self.out.written,
             rejected: l.rejected,
@@ -218,7 +225,18 @@ impl State {
         });
     }
 
-    fn dequeued(&self, buf: &FrameBuf) {
+    /// Frames waiting in the queue, as the recorder's counters report it: 0 with a frame
+    /// clock, where it depends only on how far the producer ran ahead.
+    fn queue_depth(&self, rx: &Receiver<Job>) -> usize {
+        if self.opts.frame_clock {
+            0
+        } else {
+            rx.len()
+        }
+    }
+
+    fn dequeued(&mut self, buf: &FrameBuf) {
+        self.handled += 1;
         let len = buf.payload.len() as u64;
         self.counters.queued_bytes.fetch_sub(len, Ordering::Relaxed);
     }
