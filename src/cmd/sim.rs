@@ -10,6 +10,8 @@
 //! executes the first attempt's executed rows (there is no router yet to send commands).
 //! With `--role strong` it publishes only the `strong` source's signals, on request: it follows
 //! `episode` and `robot_state` to know the scene and the tool, and answers `rerun` requests.
+//! With `--offline` nothing is published: the episodes go straight into a log
+//! (`sim_offline`).
 
 use core::time::Duration;
 
