@@ -1,6 +1,7 @@
-//! `vigil sim` as a process: `vigil inspect` sees every service at the openvla shapes, re-run
-//! requests are answered with the right semantics, the stronger model answers on its own
-//! source, and bad arguments are refused.
+//! `vigil sim` as a process: `vigil inspect` sees every service at the openvla shapes (and no
+//! attention services with `--without-attention`), re-run requests are answered with the
+//! right semantics, the stronger model answers on its own source, and bad arguments are
+//! refused.
 
 mod common;
 
@@ -68,6 +69,43 @@ fn inspect_sees_every_simulated_service_with_openvla_sizes() {
     assert_eq!(find("base/k_vis/16")["last_header"]["n_cameras"], 1);
 }
 
+/// `--without-attention` offers no `k_vis`/`q_act` services and publishes everything else.
+#[test]
+fn without_attention_offers_no_attention_services() {
+    let env = Env::new("sim_noatt");
+    let mut sim = env.spawn(&[
+        "sim",
+        "--profile",
+        "tiny",
+        "--hz",
+        "20",
+        "--without-attention",
+    ]);
+    sim.wait_event("ready");
+    let mut inspect = env.spawn(&["inspect", "--duration", "2", "--json"]);
+    let summary = inspect.wait_event("summary");
+    assert!(inspect.wait().success(), "{}", inspect.stderr_text());
+    sim.signal("TERM");
+    assert!(sim.wait().success(), "{}", sim.stderr_text());
+    let names: Vec<&str> = summary["services"]
+        .as_array()
+        .expect("services")
+        .iter()
+        .filter_map(|s| s["name"].as_str())
+        .collect();
+    let has = |n: &str| names.iter().any(|x| x.ends_with(n));
+    assert!(
+        has("/base/hidden/1") && has("/base/action") && has("/base/truth"),
+        "{names:?}"
+    );
+    assert!(
+        !names
+            .iter()
+            .any(|x| x.contains("/k_vis/") || x.contains("/q_act/")),
+        "{names:?}"
+    );
+}
+
 /// Waits for the next `action` frame, or None.
 fn next_action(sub: &SignalSubscriber<ActionHeader>) -> Option<(ActionHeader, Vec<u8>)> {
     let deadline = std::time::Instant::now() + common::HANG_GUARD;
@@ -90,6 +128,26 @@ fn rerun(common: Common, observation: ObservationMode) -> RerunHeader {
     }
 }
 
+/// Sends a re-run request for `c` and returns its answer, or None when the sim moved on to
+/// a later step first (a request that arrives after its step ended is ignored, by design).
+fn ask(
+    reruns: &SignalPublisher<RerunHeader>,
+    actions: &SignalSubscriber<ActionHeader>,
+    c: Common,
+    observation: ObservationMode,
+) -> Option<(ActionHeader, Vec<u8>)> {
+    reruns.send(&rerun(c, observation), &[]).expect("send");
+    loop {
+        let (h, p) = next_action(actions).expect("an action");
+        if h.common.step > c.step || h.common.episode != c.episode {
+            return None;
+        }
+        if (h.common.step, h.common.attempt) == (c.step, c.attempt) {
+            return Some((h, p));
+        }
+    }
+}
+
 #[test]
 fn reruns_are_answered_with_their_semantics() {
     let env = Env::new("sim_rerun");
@@ -102,29 +160,32 @@ fn reruns_are_answered_with_their_semantics() {
     let actions =
         SignalSubscriber::<ActionHeader>::open(&node, &base(Signal::Action)).expect("sub");
     let reruns = SignalPublisher::<RerunHeader>::open(&node, &base(Signal::Rerun), 0).expect("pub");
-    let (first, payload) = next_action(&actions).expect("a first attempt");
-    assert_eq!(first.common.attempt, 0);
-    let mut c = first.common;
-    c.attempt = 1;
-    reruns
-        .send(&rerun(c, ObservationMode::Same), &[])
-        .expect("send");
-    let (again, same) = next_action(&actions).expect("attempt 1");
-    assert_eq!(
-        (again.common.step, again.common.attempt),
-        (first.common.step, 1)
-    );
-    assert_eq!(
-        same, payload,
-        "same observation + greedy reproduces the chunk bit for bit"
-    );
-    c.attempt = 2;
-    reruns
-        .send(&rerun(c, ObservationMode::Fresh), &[])
-        .expect("send");
-    let (fresh, other) = next_action(&actions).expect("attempt 2");
-    assert_eq!(fresh.common.attempt, 2);
-    assert_ne!(other, payload, "a fresh observation draws a new chunk");
+    // On a loaded machine a request can miss its step's period: try on later steps, without
+    // any assumption about time.
+    let mut answered = false;
+    for _ in 0..20 {
+        let (first, payload) = next_action(&actions).expect("a first attempt");
+        if first.common.attempt != 0 {
+            continue;
+        }
+        let mut c = first.common;
+        c.attempt = 1;
+        let Some((_, same)) = ask(&reruns, &actions, c, ObservationMode::Same) else {
+            continue;
+        };
+        assert_eq!(
+            same, payload,
+            "same observation + greedy reproduces the chunk bit for bit"
+        );
+        c.attempt = 2;
+        let Some((_, other)) = ask(&reruns, &actions, c, ObservationMode::Fresh) else {
+            continue;
+        };
+        assert_ne!(other, payload, "a fresh observation draws a new chunk");
+        answered = true;
+        break;
+    }
+    assert!(answered, "no step had both re-runs answered in 20 tries");
     sim.signal("INT");
     assert!(sim.wait().success());
 }

@@ -158,7 +158,13 @@ fn open_ports(a: &Args, node: &Node<ipc::Service>, gen: &Generator) -> Result<Po
         let (n, max) = open(Signal::Hidden, Some(l))?;
         ports.hidden.push(SignalPublisher::open(node, &n, max)?);
     }
-    for &l in &p.attention_layers {
+    // Without attention there are no k_vis/q_act services to offer.
+    let layers: &[u32] = if gen.publishes_attention() {
+        &p.attention_layers
+    } else {
+        &[]
+    };
+    for &l in layers {
         let (k, k_max) = open(Signal::KVis, Some(l))?;
         ports.k_vis.push(SignalPublisher::open(node, &k, k_max)?);
         let (q, q_max) = open(Signal::QAct, Some(l))?;
