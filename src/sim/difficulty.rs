@@ -3,6 +3,11 @@
 //! test measures and prints (`cargo test --release --test <file> -- --nocapture`); the machine
 //! was a 2-core Intel Xeon VM with AVX-512.
 //!
+//! **Probe on `openvla`, not yet in band** (measured once, not tested: `vigil sim --offline
+//! --without-attention --episodes 600`, seed 1, `vigil_tools.dataset`, ridge, every fifth
+//! episode held out, 12 274 approach steps): layer 8 R² x / y / z 0.843 / 0.921 / 0.785, layer
+//! 16 0.879 / 0.961 / 0.824 — y is above 0.90 at D = 4096.
+//!
 //! **Probe** (`tests/sim_probe.rs`; `tiny`, seed 11, approach steps of successful episodes,
 //! label = tool position at the first gripper close, features standardised, held-out
 //! episodes). `hidden_noise` σ 0.03 (scaled by √(D/64)), the linear part of the position code
