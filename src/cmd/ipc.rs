@@ -159,6 +159,8 @@ fn send(a: &SendArgs) -> Result<(), Failure> {
         return Ok(());
     }
     let mut sent = 0u64;
+    // Set when a termination request ended the rounds, so --hold does not wait for another.
+    let mut stopped = false;
     'rounds: for round in 0..a.count {
         let mut variants: Vec<Option<Corruption>> = a.corrupt.iter().copied().map(Some).collect();
         if variants.is_empty() || a.then_valid {
@@ -170,6 +172,7 @@ fn send(a: &SendArgs) -> Result<(), Failure> {
                 && a.interval_ms > 0
                 && node.wait(Duration::from_millis(a.interval_ms)).is_err()
             {
+                stopped = true;
                 break 'rounds;
             }
             for (t, p) in targets.iter().zip(&publishers) {
@@ -194,10 +197,11 @@ fn send(a: &SendArgs) -> Result<(), Failure> {
             && a.interval_ms > 0
             && node.wait(Duration::from_millis(a.interval_ms)).is_err()
         {
+            stopped = true;
             break 'rounds;
         }
     }
-    if a.hold {
+    if a.hold && !stopped {
         // iceoryx2 hands kept history (`context`, `episode`) to a late subscriber only when the
         // publisher updates its connections, which sending does; an idle publisher must do it.
         while node.wait(Duration::from_millis(50)).is_ok() {
