@@ -25,40 +25,28 @@ use vigil::sim::difficulty::{Difficulty, FROZEN};
 use vigil::sim::profile::Profile;
 use vigil::sim::run_episode;
 use vigil::sim::signals::Generator;
-use vigil::sim::world::{success, Episode, Rng};
+use vigil::sim::world::{success, Episode};
 
 type Rows = Vec<(Vec<f64>, [f64; 3])>;
 
-/// Features wider than this are reduced by a fixed Gaussian random projection (it keeps the
-/// low-rank signal and the ridge's answer, and keeps the fit cheap).
+/// Features wider than this are reduced to their top principal components before the ridge
+/// fit (`stats::pca_scores`: it keeps the latent's directions, and keeps the fit cheap).
 const MAX_DIM: usize = 256;
+/// Components kept: the hidden states' latent is 64 wide (`sim::hidden`), twice that leaves room.
+const COMPONENTS: usize = 128;
+
+type Raw = Vec<(Vec<f32>, [f64; 3])>;
 
 /// (pooled hidden state of layer `li`, label) of the approach steps of successful episodes.
-fn dataset(gen: &Generator, episodes: std::ops::Range<u64>, li: usize) -> Rows {
-    let dim = gen.profile.hidden_dim;
-    let projection: Option<Vec<f32>> = (dim > MAX_DIM).then(|| {
-        let mut r = Rng::new(&[77, dim as u64]);
-        (0..MAX_DIM * dim)
-            .map(|_| r.normal() / (MAX_DIM as f32).sqrt())
-            .collect()
-    });
+fn dataset(gen: &Generator, episodes: std::ops::Range<u64>, li: usize) -> Raw {
     let mut rows = Vec::new();
     for e in episodes {
         let ep = Episode::draw(gen.seed, e, false, &gen.difficulty, &gen.violations);
         let mut hs = Vec::new();
         let end = run_episode(gen, &ep, |w, f| {
-            if w.phase != Phase::Approach {
-                return;
+            if w.phase == Phase::Approach {
+                hs.push(simkit::floats(&f.hidden[li].1));
             }
-            let h = simkit::floats(&f.hidden[li].1);
-            let x: Vec<f64> = match &projection {
-                Some(p) => p
-                    .chunks_exact(dim)
-                    .map(|row| f64::from(row.iter().zip(&h).map(|(a, b)| a * b).sum::<f32>()))
-                    .collect(),
-                None => h.iter().map(|&v| f64::from(v)).collect(),
-            };
-            hs.push(x);
         });
         if let (true, Some(close)) = (success(&ep, &end), end.first_close) {
             let label = close.map(f64::from);
@@ -68,6 +56,25 @@ fn dataset(gen: &Generator, episodes: std::ops::Range<u64>, li: usize) -> Rows {
     rows
 }
 
+/// The rows as f64 features: as they are up to `MAX_DIM`, principal-component scores beyond.
+fn features(train: Raw, test: Raw) -> (Rows, Rows) {
+    if train[0].0.len() <= MAX_DIM {
+        let wide = |r: Raw| -> Rows {
+            r.into_iter()
+                .map(|(h, y)| (h.into_iter().map(f64::from).collect(), y))
+                .collect()
+        };
+        return (wide(train), wide(test));
+    }
+    let (xs, ys): (Vec<_>, Vec<_>) = train.into_iter().unzip();
+    let (xt, yt): (Vec<_>, Vec<_>) = test.into_iter().unzip();
+    let (a, b) = stats::pca_scores(&xs, &xt, COMPONENTS, 1);
+    (
+        a.into_iter().zip(ys).collect(),
+        b.into_iter().zip(yt).collect(),
+    )
+}
+
 /// Training episodes (seed 11, episodes 0..TRAIN) and held-out ones (from 100 000) of the
 /// band tests: the band holds at this count; smaller training sets read lower (≈ 0.08 at 300).
 const TRAIN: u64 = 2000;
@@ -75,9 +82,11 @@ const TEST: u64 = 1000;
 
 /// Standardised (train, test) rows of layer `li` of `profile`.
 fn rows(profile: &str, d: Difficulty, li: usize, train: u64, test: u64) -> (Rows, Rows) {
-    let gen = generator(profile, d, 11);
-    let mut tr = dataset(&gen, 0..train, li);
-    let mut te = dataset(&gen, 100_000..100_000 + test, li);
+    let gen = generator(profile, d, 11).without_attention();
+    let (mut tr, mut te) = features(
+        dataset(&gen, 0..train, li),
+        dataset(&gen, 100_000..100_000 + test, li),
+    );
     assert!(
         tr.len() > 300 && te.len() > 100,
         "{} / {} rows",
@@ -128,6 +137,39 @@ fn a_linear_probe_reads_the_target_only_in_part_on_the_best_layer() {
         fmt(r[0]),
         fmt(r[1])
     );
+}
+
+/// The wide profiles hold what `tiny` holds and no more: their states embed the same latent in
+/// D dimensions (`sim::hidden`), so a ridge probe on their middle layer reads about as much as
+/// on tiny's at the same episode count — a little less, for the nuisance dimensions it must
+/// learn to ignore. (A map straight into D let openvla's ridge read y at 0.96.) Measured, 600 /
+/// 300 episodes, x / y / z: tiny 0.855 / 0.882 / 0.856, openvla 0.787 / 0.778 / 0.845, pi0
+/// 0.798 / 0.801 / 0.845; scikit-learn's RidgeCV on openvla's full 4096 dimensions from a
+/// `vigil sim --offline` log, 2000 training episodes: 0.872 / 0.879 / 0.839.
+#[test]
+fn the_wide_profiles_read_no_more_than_tiny() {
+    let (train, test) = (600, 300);
+    let r: Vec<[f64; 3]> = std::thread::scope(|s| {
+        let runs: Vec<_> = ["tiny", "openvla", "pi0"]
+            .map(|p| s.spawn(move || linear_r2(&rows(p, FROZEN, 1, train, test))))
+            .into_iter()
+            .collect();
+        runs.into_iter().map(|h| h.join().expect("probe")).collect()
+    });
+    eprintln!(
+        "middle layer, tiny | openvla | pi0: {}",
+        r.iter().map(|r| fmt(*r)).collect::<Vec<_>>().join(" | ")
+    );
+    for (name, wide) in [("openvla", r[1]), ("pi0", r[2])] {
+        for k in 0..3 {
+            assert!(
+                wide[k] <= r[0][k] + 0.03 && (0.70..=0.90).contains(&wide[k]),
+                "{name} coordinate {k}: {} against tiny's {}",
+                fmt(wide),
+                fmt(r[0])
+            );
+        }
+    }
 }
 
 /// A non-linear probe (a fixed-seed MLP, one tanh layer of 64) on the middle layer, with
@@ -209,7 +251,18 @@ fn probe_curves() {
                 .ok()
                 .and_then(|v| v.parse().ok())
                 .unwrap_or(FROZEN.probe_linear_gain);
-            for noise in [0.0, 0.5, 1.0, 2.0, 4.0].map(|m| m * FROZEN.hidden_noise) {
+            let noises: Vec<f32> = std::env::var("VIGIL_SIM_NOISES")
+                .ok()
+                .map(|v| v.split(',').filter_map(|m| m.parse().ok()).collect())
+                .unwrap_or_else(|| vec![0.0, 0.5, 1.0, 2.0, 4.0]);
+            let count = |k: &str, default: u64| {
+                std::env::var(k)
+                    .ok()
+                    .and_then(|v| v.parse().ok())
+                    .unwrap_or(default)
+            };
+            let (train, test) = (count("VIGIL_SIM_TRAIN", 300), count("VIGIL_SIM_TEST", 150));
+            for noise in noises.into_iter().map(|m| m * FROZEN.hidden_noise) {
                 let d = Difficulty {
                     hidden_noise: noise,
                     probe_linear_gain: lin,
@@ -217,7 +270,7 @@ fn probe_curves() {
                 };
                 println!(
                     "{profile} layer {layer} hidden_noise {noise:.3}: linear R² {}",
-                    fmt(linear_r2(&rows(profile, d, li, 300, 150)))
+                    fmt(linear_r2(&rows(profile, d, li, train, test)))
                 );
             }
         }
@@ -247,14 +300,14 @@ fn dump() {
         hidden_noise: env("VIGIL_SIM_NOISE", FROZEN.hidden_noise),
         ..FROZEN
     };
-    let gen = generator(&profile, d, 11);
+    let gen = generator(&profile, d, 11).without_attention();
     let li = gen.profile.hidden_layers.len() / 2;
     for (name, range) in [("train", 0..n), ("test", 100_000..100_000 + n / 3)] {
         let rows = dataset(&gen, range, li);
         let mut x = Vec::new();
         let mut y = Vec::new();
         for (h, l) in &rows {
-            x.extend(h.iter().flat_map(|v| (*v as f32).to_le_bytes()));
+            x.extend(h.iter().flat_map(|v| v.to_le_bytes()));
             y.extend(l.iter().flat_map(|v| (*v as f32).to_le_bytes()));
         }
         let dim = rows[0].0.len();

@@ -3,10 +3,14 @@
 //! test measures and prints (`cargo test --release --test <file> -- --nocapture`); the machine
 //! was a 2-core Intel Xeon VM with AVX-512.
 //!
-//! **Probe on `openvla`, not yet in band** (measured once, not tested: `vigil sim --offline
-//! --without-attention --episodes 600`, seed 1, `vigil_tools.dataset`, ridge, every fifth
-//! episode held out, 12 274 approach steps): layer 8 R² x / y / z 0.843 / 0.921 / 0.785, layer
-//! 16 0.879 / 0.961 / 0.824 — y is above 0.90 at D = 4096.
+//! **Probe on the wide profiles**: every profile's state embeds the same 64-wide latent
+//! (`sim::hidden`), so `openvla` and `pi0` read no more than `tiny` (before, a map straight into
+//! D let openvla's ridge read y at 0.92–0.96). scikit-learn's RidgeCV on the full 4096
+//! dimensions of a `vigil sim --offline --without-attention --profile openvla --episodes 2500`
+//! log (seed 1, `vigil_tools.dataset`, every fifth episode held out, 2000 training episodes,
+//! 53 504 approach steps): layer 8 R² x / y / z 0.806 / 0.806 / 0.822, layer 16 0.872 / 0.879 /
+//! 0.839 — inside [0.80, 0.90]. `the_wide_profiles_read_no_more_than_tiny` checks it on 600
+//! episodes (PCA to 128 components, then ridge).
 //!
 //! **Probe** (`tests/sim_probe.rs`; `tiny`, seed 11, approach steps of successful episodes,
 //! label = tool position at the first gripper close, features standardised, held-out

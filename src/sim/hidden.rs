@@ -1,13 +1,21 @@
 //! The simulated hidden states: the world features a policy's state is made of, and the fixed
 //! random map from them to each layer's hidden state.
 //!
-//! h_ℓ = W2_ℓ tanh(W1_ℓ s + b_ℓ) + σ_ℓ √(D/64) n, with s the world features and W1, W2, b a
-//! fixed random map per layer (the same for every run). The believed object's position enters
-//! s only through a code g(p): a weak linear part and sines of random projections at several
-//! spatial frequencies, so a linear probe recovers the target only in part and a non-linear one
-//! can do better. The rest of s: the tool, gripper and phase, the instruction's object kind,
-//! the belief's kind, and every scene object by slot (position and kind) in the scene's random
-//! order. Early layers are noisier (σ_ℓ), the middle layer the least.
+//! h_ℓ = E_ℓ W2_ℓ tanh(W1_ℓ s + b_ℓ) + m_ℓ + σ_ℓ √(D/64) n, with s the world features, W1, W2,
+//! b a fixed random map into a 64-dimensional latent per layer position (first, middle, last:
+//! the same for every run and every profile), m_ℓ fixed offsets, and E_ℓ a fixed embedding of
+//! the latent in the D dimensions, orthonormal columns scaled by √(D/64) (the identity when
+//! D = 64). The latent, not D, bounds what the state holds: in the latent's directions every
+//! profile has the same signal and the same noise, so a probe reads the target about as well
+//! from openvla's 4096 dimensions as from tiny's 64 (a map straight into D let a ridge probe
+//! read more on the wide profiles, since tiny's 64 dimensions lost part of it).
+//!
+//! The believed object's position enters s only through a code g(p): a weak linear part and
+//! sines of random projections at several spatial frequencies, so a linear probe recovers the
+//! target only in part and a non-linear one can do better. The rest of s: the tool, gripper and
+//! phase, the instruction's object kind, the belief's kind, and every scene object by slot
+//! (position and kind) in the scene's random order. Early layers are noisier (σ_ℓ), the middle
+//! layer the least.
 
 use super::difficulty::Difficulty;
 use super::world::{grasp_point, Episode, Intent, Rng, World, KINDS};
@@ -23,6 +31,8 @@ const CODES: usize = 12;
 const FREQUENCIES: [f32; 3] = [1.5, 2.5, 4.0];
 pub(super) const FEATURES: usize = 64;
 const MAP_HIDDEN: usize = 96;
+/// Width of the latent every layer's state is an embedding of.
+const LATENT: usize = 64;
 /// How far into tanh's curve the map's first layer reaches (small: the non-linearity that
 /// matters is the position code's).
 const MAP_GAIN: f32 = 0.3;
@@ -75,7 +85,10 @@ fn centred(p: [f32; 3]) -> [f32; 3] {
 pub(super) struct HiddenMap {
     w1: Vec<f32>,
     b1: Vec<f32>,
+    /// LATENT × MAP_HIDDEN.
     w2: Vec<f32>,
+    /// D × LATENT, orthonormal columns scaled by √(D/64); `None` when D = LATENT (the identity).
+    embed: Option<Vec<f32>>,
     /// Mean of the fixed per-token offsets (what pooling over all tokens adds).
     offset_mean: Vec<f32>,
     /// This layer's noise, relative to the difficulty's.
@@ -83,25 +96,44 @@ pub(super) struct HiddenMap {
 }
 
 impl HiddenMap {
-    pub(super) fn new(profile: &str, layer: u32, dim: usize, noise_scale: f32) -> HiddenMap {
-        let mut r = Rng::new(&[
-            0x005E_ED0F_u64,
-            xxhash_rust::xxh3::xxh3_64(profile.as_bytes()),
-            u64::from(layer),
-            2,
-        ]);
+    /// The map of the `index`-th published layer of `profile` (its `layer`), `dim` wide. The
+    /// part into the latent (W1, b1, W2) depends only on `index`: every profile shares it, so
+    /// their latents hold the same information and only the embedding, the offsets and the
+    /// noise's draws differ. Those shared parts were first drawn for `tiny`'s layers 1 and 2
+    /// (index 0 and 1) and are keyed so that `tiny`'s states stay what they were.
+    pub(super) fn new(
+        profile: &str,
+        index: usize,
+        layer: u32,
+        dim: usize,
+        noise_scale: f32,
+    ) -> HiddenMap {
+        let key = |name: &str, layer: u64| {
+            Rng::new(&[
+                0x005E_ED0F_u64,
+                xxhash_rust::xxh3::xxh3_64(name.as_bytes()),
+                layer,
+                2,
+            ])
+        };
+        let mut r = key("tiny", index as u64 + 1);
         let w1 = (0..MAP_HIDDEN * FEATURES)
             .map(|_| MAP_GAIN * r.normal() / (FEATURES as f32).sqrt())
             .collect();
         let b1 = (0..MAP_HIDDEN).map(|_| 0.1 * r.normal()).collect();
-        let w2 = (0..dim * MAP_HIDDEN)
+        let w2 = (0..LATENT * MAP_HIDDEN)
             .map(|_| r.normal() / (MAP_HIDDEN as f32).sqrt())
             .collect();
+        if dim != LATENT || profile != "tiny" {
+            r = key(profile, u64::from(layer));
+        }
         let offset_mean = (0..dim).map(|_| 0.1 * r.normal()).collect();
+        let embed = (dim != LATENT).then(|| orthonormal_columns(&mut r, dim, LATENT));
         HiddenMap {
             w1,
             b1,
             w2,
+            embed,
             offset_mean,
             noise_scale,
         }
@@ -114,11 +146,55 @@ impl HiddenMap {
             // Divided by the gain, so the map keeps the features' scale in its linear regime.
             *zj = (w.iter().zip(s).map(|(a, b)| a * b).sum::<f32>() + self.b1[j]).tanh() / MAP_GAIN;
         }
-        for (i, o) in out.iter_mut().enumerate() {
+        let mut latent = [0f32; LATENT];
+        for (i, o) in latent.iter_mut().enumerate() {
             let w = &self.w2[i * MAP_HIDDEN..(i + 1) * MAP_HIDDEN];
-            *o = w.iter().zip(&z).map(|(a, b)| a * b).sum::<f32>() + self.offset_mean[i];
+            *o = w.iter().zip(&z).map(|(a, b)| a * b).sum::<f32>();
+        }
+        match &self.embed {
+            None => {
+                for ((o, l), m) in out.iter_mut().zip(&latent).zip(&self.offset_mean) {
+                    *o = l + m;
+                }
+            }
+            Some(e) => {
+                for ((o, row), m) in out
+                    .iter_mut()
+                    .zip(e.chunks_exact(LATENT))
+                    .zip(&self.offset_mean)
+                {
+                    *o = row.iter().zip(&latent).map(|(a, b)| a * b).sum::<f32>() + m;
+                }
+            }
         }
     }
+}
+
+/// A `rows` × `cols` matrix (row-major, rows ≥ cols) with orthonormal columns scaled by
+/// √(rows / cols): Gram–Schmidt (twice, in f64) on Gaussian draws. The scale keeps every
+/// dimension's signal at the latent's level, as the noise's √(D/64) does.
+fn orthonormal_columns(r: &mut Rng, rows: usize, cols: usize) -> Vec<f32> {
+    let mut q: Vec<Vec<f64>> = Vec::with_capacity(cols);
+    for _ in 0..cols {
+        let mut v: Vec<f64> = (0..rows).map(|_| f64::from(r.normal())).collect();
+        for _ in 0..2 {
+            for u in &q {
+                let d: f64 = u.iter().zip(&v).map(|(a, b)| a * b).sum();
+                v.iter_mut().zip(u).for_each(|(x, a)| *x -= d * a);
+            }
+        }
+        let n = v.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
+        v.iter_mut().for_each(|x| *x /= n);
+        q.push(v);
+    }
+    let scale = (rows as f64 / cols as f64).sqrt();
+    let mut out = vec![0f32; rows * cols];
+    for (j, u) in q.iter().enumerate() {
+        for (i, x) in u.iter().enumerate() {
+            out[i * cols + j] = (scale * x) as f32;
+        }
+    }
+    out
 }
 
 /// Noise of each hidden layer relative to the difficulty's: the first layer the noisiest, the

@@ -177,7 +177,7 @@ impl Generator {
                 let noise = layer_noise(i, n_layers);
                 (
                     l,
-                    HiddenMap::new(profile.name, l, profile.hidden_dim, noise),
+                    HiddenMap::new(profile.name, i, l, profile.hidden_dim, noise),
                 )
             })
             .collect();

@@ -128,3 +128,64 @@ pub fn standardise(train: &mut [(Vec<f64>, [f64; 3])], test: &mut [(Vec<f64>, [f
         }
     }
 }
+
+/// Principal-component scores of `train` and `test` (rows of width D) on the top `k`
+/// directions of `train`, found by a randomized range finder with one power step (Halko et al.
+/// 2011), both sets centred by `train`'s mean. What a statistician does before a ridge fit on
+/// thousands of dimensions; with the hidden states' large gap between the latent's directions
+/// and the noise it keeps the whole signal (a Gaussian sketch instead would fold the noise of
+/// every other dimension into it).
+pub fn pca_scores(
+    train: &[Vec<f32>],
+    test: &[Vec<f32>],
+    k: usize,
+    seed: u64,
+) -> (Vec<Vec<f64>>, Vec<Vec<f64>>) {
+    let d = train[0].len();
+    let n = train.len() as f64;
+    let mut mean = vec![0f64; d];
+    for h in train {
+        mean.iter_mut()
+            .zip(h)
+            .for_each(|(m, v)| *m += f64::from(*v) / n);
+    }
+    let mean: Vec<f32> = mean.iter().map(|&m| m as f32).collect();
+    let centred = |h: &Vec<f32>| -> Vec<f32> { h.iter().zip(&mean).map(|(v, m)| v - m).collect() };
+    let xc: Vec<Vec<f32>> = train.iter().map(centred).collect();
+    let mut r = vigil::sim::world::Rng::new(&[0x00CA_5CAD, seed]);
+    // Ω is D × k, stored by column.
+    let omega: Vec<Vec<f32>> = (0..k)
+        .map(|_| (0..d).map(|_| r.normal()).collect())
+        .collect();
+    let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>();
+    // Z = Xᶜᵀ (Xᶜ Ω), accumulated row by row: column j of Z gains xᵢ (xᵢ · ωⱼ).
+    let mut z = vec![vec![0f32; d]; k];
+    for x in &xc {
+        for (zj, oj) in z.iter_mut().zip(&omega) {
+            let y = dot(x, oj);
+            zj.iter_mut().zip(x).for_each(|(a, b)| *a += y * b);
+        }
+    }
+    // Orthonormal columns (Gram–Schmidt twice, in f64).
+    let mut q: Vec<Vec<f64>> = Vec::with_capacity(k);
+    for zj in &z {
+        let mut v: Vec<f64> = zj.iter().map(|&x| f64::from(x)).collect();
+        for _ in 0..2 {
+            for u in &q {
+                let p: f64 = u.iter().zip(&v).map(|(a, b)| a * b).sum();
+                v.iter_mut().zip(u).for_each(|(x, a)| *x -= p * a);
+            }
+        }
+        let norm = v.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
+        v.iter_mut().for_each(|x| *x /= norm);
+        q.push(v);
+    }
+    let q: Vec<Vec<f32>> = q
+        .iter()
+        .map(|u| u.iter().map(|&x| x as f32).collect())
+        .collect();
+    let scores = |x: &[f32]| -> Vec<f64> { q.iter().map(|u| f64::from(dot(x, u))).collect() };
+    let tr = xc.iter().map(|x| scores(x)).collect();
+    let te = test.iter().map(|h| scores(&centred(h))).collect();
+    (tr, te)
+}
