@@ -9,8 +9,9 @@
 //! dimensions of a `vigil sim --offline --without-attention --profile openvla --episodes 2500`
 //! log (seed 1, `vigil_tools.dataset`, every fifth episode held out, 2000 training episodes,
 //! 53 504 approach steps): layer 8 R² x / y / z 0.806 / 0.806 / 0.822, layer 16 0.872 / 0.879 /
-//! 0.839 — inside [0.80, 0.90]. `the_wide_profiles_read_no_more_than_tiny` checks it on 600
-//! episodes (PCA to 128 components, then ridge).
+//! 0.839 — inside [0.80, 0.90]; on the same layer-16 rows PCA(64) + MLP(256, 256) reads 0.971 /
+//! 0.954 / 0.980 (RMSE 3.2 cm against ridge's 6.0 cm). `the_wide_profiles_read_no_more_than_tiny`
+//! checks the wide profiles on 600 episodes (PCA to 128 components, then ridge).
 //!
 //! **Probe** (`tests/sim_probe.rs`; `tiny`, seed 11, approach steps of successful episodes,
 //! label = tool position at the first gripper close, features standardised, held-out
