@@ -10,4 +10,4 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install --quiet --upgrade pip
 .venv/bin/python -m pip install --quiet -r tools/python/requirements.txt
-.venv/bin/python -m pip install --quiet --no-deps -e ipc-schemas/python -e tools/python
+.venv/bin/python -m pip install --quiet --no-deps -e ipc-schemas/python -e tools/python -e monitor-models

@@ -12,4 +12,4 @@ cargo clippy --workspace --all-targets -- -D warnings
 cargo build --workspace
 cargo test --workspace
 
-VIGIL_BIN="$PWD/target/debug/vigil" .venv/bin/python -m pytest -q tools/python/tests
+VIGIL_BIN="$PWD/target/debug/vigil" .venv/bin/python -m pytest -q tools/python/tests monitor-models/tests

@@ -24,12 +24,11 @@ import re
 from dataclasses import dataclass, field
 
 import numpy as np
-from mcap.reader import NonSeekingReader, make_reader
-from mcap_protobuf.decoder import DecoderFactory
+from mcap.reader import make_reader
 
 import vigil_ipc as ipc
 
-from .log import check_channel, tensor
+from .log import _records, check_channel, tensor
 
 
 class DatasetError(ValueError):
@@ -73,6 +72,8 @@ class Episode:
     reruns: int = 0
     #: Steps without a robot state within the tolerance (their `tool` is NaN).
     unmatched_state: int = 0
+    #: The hidden frames' `model_id` (checkpoint, layer and pooling hashed, DESIGN §2).
+    model_id: int = 0
 
 
 def recombine(roles, tokens):
@@ -99,29 +100,30 @@ class _Builder:
         self.rows = {}
         self.truth = {}
         self.reruns = 0
+        self.model_ids = set()
 
 
 def _messages(files, topics):
     for path in files:
         with open(path, "rb") as f:
-            reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            try:
-                summary = reader.get_summary()
-            except Exception:
-                summary = None
-            if summary is not None and summary.chunk_indexes:
-                it = reader.iter_decoded_messages(topics=topics, log_time_order=True)
-            else:
-                f.seek(0)
-                it = NonSeekingReader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
-                    topics=topics, log_time_order=False
-                )
+            _, _, it = _records(f, topics)
             checked = set()
             for schema, channel, message, decoded in it:
                 if channel.topic not in checked:
                     check_channel(channel.topic, channel.metadata)
                     checked.add(channel.topic)
                 yield channel.topic, decoded
+
+
+def run_metadata(files) -> dict:
+    """The `vigil.run` metadata record of the first of `files` (how the run was recorded: the
+    sim's profile and seed, `--meta` values); {} when the file has none or no summary."""
+    with open(files[0], "rb") as f:
+        try:
+            records = list(make_reader(f).iter_metadata())
+        except Exception:  # no summary (a killed writer's file): metadata is not indexed
+            return {}
+    return next((dict(m.metadata) for m in records if m.name == "vigil.run"), {})
 
 
 TRUTH_FIELDS = ("failure_mode", "phase", "target_object", "attended_object", "target", "intent", "cause")
@@ -181,6 +183,7 @@ def episodes(files, layer, tokens=None, source="base", tolerance_ns=50_000_000, 
                     )
                 rng = (roles[0].start, roles[0].end)
             b.rows[c.step] = (recombine(roles, rng), c.t_capture_ns)
+            b.model_ids.add(int(c.model_id))
         else:
             t = {k: getattr(m.header, k) for k in TRUTH_FIELDS}
             t["target"], t["intent"] = tuple(t["target"]), tuple(t["intent"])
@@ -205,6 +208,9 @@ def _state_at(states, t, tolerance_ns):
 def _finish(b, end, states, tolerance_ns):
     if not b.rows:
         return None
+    if len(b.model_ids) > 1:
+        ids = ", ".join(f"{m:#018x}" for m in sorted(b.model_ids))
+        raise DatasetError(f"episode {b.episode}: its hidden frames carry several model_ids ({ids})")
     steps = np.array(sorted(b.rows), dtype=np.uint64)
     lo = min(t for _, t in b.rows.values()) - tolerance_ns
     near = [s for s in states if s[0] >= lo]
@@ -229,6 +235,7 @@ def _finish(b, end, states, tolerance_ns):
         truth=truth,
         reruns=b.reruns,
         unmatched_state=sum(r[1] is None for r in rows),
+        model_id=b.model_ids.pop(),
     )
 
 

@@ -1,0 +1,102 @@
+"""`python -m vigil_train probe` on logs written by `vigil sim --offline`: the exported ONNX
+gives the fitted pipeline's outputs, the manifest describes the file it sits beside, one seed
+reproduces the same bytes, and logs that cannot give a probe exit 2 saying why."""
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+
+import vigil_ipc as ipc
+from vigil_train import TrainError, probe
+
+REPO = Path(__file__).resolve().parents[2]
+VIGIL = os.environ.get("VIGIL_BIN", str(REPO / "target" / "debug" / "vigil"))
+FAST = ["--components", "32", "--hidden", "64", "--max-iter", "40"]
+
+
+def offline(out, episodes, seed=3):
+    cmd = [VIGIL, "sim", "--offline", "--profile", "tiny", "--seed", str(seed), "--out", str(out),
+           "--episodes", str(episodes), "--without-attention"]
+    subprocess.run(cmd, check=True, capture_output=True, timeout=600)
+    return out
+
+
+def train(*args):
+    return subprocess.run([sys.executable, "-m", "vigil_train", "probe", *map(str, args)],
+                          capture_output=True, text=True, timeout=900)
+
+
+@pytest.fixture(scope="module")
+def log(tmp_path_factory):
+    return offline(tmp_path_factory.mktemp("probe") / "sim.mcap", 160)
+
+
+def test_the_exported_graph_gives_the_fitted_pipelines_outputs(log, tmp_path):
+    rows = probe.collect([log], layer=2)
+    assert rows.profile == "tiny" and rows.model_id == ipc.model_id("vigil-sim-tiny", 2, "mean")
+    fitted, metrics, xte = probe.fit(rows, components=32, hidden=(64,), max_iter=40)
+    path = str(tmp_path / "probe.onnx")
+    probe.save(probe.graph(fitted, rows.x.shape[1]), path)
+    s = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
+    got = np.concatenate([s.run(["target"], {"hidden_pooled": r[None]})[0] for r in xte[:200]])
+    want = fitted.predict(xte[:200])
+    assert np.abs(got - want).max() <= 1e-5, np.abs(got - want).max()
+    # The held-out metrics are of whole episodes, and the baseline reads the target in part.
+    assert metrics["held_out"]["episodes"] >= 2 and metrics["train"]["episodes"] > metrics["held_out"]["episodes"]
+    assert 0.5 < metrics["ridge"]["r2_mean"] < 1.0, metrics
+
+
+def test_the_manifest_describes_the_model_beside_it(log, tmp_path):
+    out = tmp_path / "m"
+    r = train("--log", log, "--layer", 2, "--out", out, *FAST)
+    assert r.returncode == 0, r.stderr
+    m = json.loads((out / "probe.json").read_text())
+    assert m["schema"] == "vigil.model/1" and m["kind"] == "probe" and m["layer"] == 2
+    assert m["model_id"] == f"{ipc.model_id('vigil-sim-tiny', 2, 'mean'):016x}"
+    data = (out / m["onnx"]).read_bytes()
+    assert hashlib.sha256(data).hexdigest() == m["onnx_sha256"]
+    assert m["data"]["logs"][0]["sha256"] == hashlib.sha256(Path(log).read_bytes()).hexdigest()
+    g = onnx.load_from_string(data).graph
+    dims = lambda v: [d.dim_value for d in v.type.tensor_type.shape.dim]  # noqa: E731
+    assert [(i.name, dims(i)) for i in g.input] == [(i["name"], i["shape"]) for i in m["inputs"]]
+    assert [(o.name, dims(o)) for o in g.output] == [(o["name"], o["shape"]) for o in m["outputs"]]
+    assert m["inputs"][0]["shape"] == [1, 64]
+    assert m["export_check_max_abs_m"] <= 1e-5
+    assert set(m["metrics"]) >= {"mlp", "ridge", "held_out", "train"}
+    assert m["data"]["successful"] >= probe.MIN_EPISODES and m["data"]["episodes"] == 160
+
+
+def test_one_seed_reproduces_the_same_files(log, tmp_path):
+    for name in ("a", "b"):
+        r = train("--log", log, "--layer", 2, "--out", tmp_path / name, "--seed", 5, *FAST)
+        assert r.returncode == 0, r.stderr
+    for f in ("probe.json", "probe.onnx"):
+        assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
+    other = train("--log", log, "--layer", 2, "--out", tmp_path / "c", "--seed", 6, *FAST)
+    assert other.returncode == 0, other.stderr
+    assert (tmp_path / "a" / "probe.onnx").read_bytes() != (tmp_path / "c" / "probe.onnx").read_bytes()
+
+
+def test_logs_that_cannot_give_a_probe_exit_2_saying_why(log, tmp_path):
+    few = offline(tmp_path / "few.mcap", 6)
+    cases = [
+        (["--log", few, "--layer", 2], "at least 20 successful episodes"),
+        (["--log", log, "--layer", 7], "/base/hidden_pooled/7"),
+        (["--log", tmp_path / "absent.mcap", "--layer", 2], "no log at"),
+        (["--log", log, "--layer", 2, "--components", 65], "more than the 64 features"),
+        (["--log", log, "--layer", 2, "--tokens", "5:2"], "START < END"),
+    ]
+    for args, says in cases:
+        r = train(*args, "--out", tmp_path / "never")
+        assert r.returncode == 2 and says in r.stderr, (args, r.returncode, r.stderr)
+    assert not (tmp_path / "never" / "probe.onnx").exists()
+    with pytest.raises(TrainError):
+        probe.split(5, 0.9, 0)

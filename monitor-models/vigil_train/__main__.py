@@ -1,0 +1,67 @@
+"""`python -m vigil_train probe --log LOG... --layer L --out DIR`: train a head from vigil logs.
+
+Exit codes: 0 done, 2 the logs or options cannot give a model (the message says what is
+missing), 1 anything unexpected.
+"""
+
+import argparse
+import json
+import sys
+
+from vigil_tools.dataset import DatasetError
+
+from . import TrainError, probe
+
+
+def _tokens(text):
+    try:
+        a, b = (int(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not START:END") from None
+    if not 0 <= a < b:
+        raise argparse.ArgumentTypeError(f"{text!r}: need 0 <= START < END")
+    return (a, b)
+
+
+def _ints(text):
+    try:
+        return tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of sizes") from None
+
+
+def parser():
+    p = argparse.ArgumentParser(prog="vigil_train", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    pr = sub.add_parser("probe", help="the hidden-state 3D target probe (PCA + MLP), DESIGN §3.1")
+    pr.add_argument("--log", action="append", required=True, help="a log file, rotated set or directory (repeatable)")
+    pr.add_argument("--layer", type=int, required=True, help="hidden layer to read (hidden_pooled/<layer>)")
+    pr.add_argument("--out", required=True, help="model directory: probe.onnx and probe.json are written there")
+    pr.add_argument("--tokens", type=_tokens, help="token range START:END to pool over (default: the logged range)")
+    pr.add_argument("--source", default="base", help="the VLA source the features come from")
+    pr.add_argument("--components", type=int, default=64, help="PCA components")
+    pr.add_argument("--hidden", type=_ints, default=(256, 256), help="MLP hidden sizes, comma-separated")
+    pr.add_argument("--holdout", type=float, default=0.2, help="share of episodes held out for the metrics")
+    pr.add_argument("--seed", type=int, default=0)
+    pr.add_argument("--max-iter", type=int, default=200, help="MLP training epochs at most")
+    pr.add_argument("--no-baseline", action="store_true", help="skip the ridge linear probe")
+    return p
+
+
+def main(argv=None):
+    args = parser().parse_args(argv)
+    try:
+        if args.command == "probe":
+            m = probe.train(
+                args.log, args.layer, args.out, args.tokens, args.source, args.components, args.hidden,
+                args.holdout, args.seed, args.max_iter, not args.no_baseline,
+            )
+    except (TrainError, DatasetError, FileNotFoundError) as e:
+        print(f"vigil_train: error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps({"model": m["kind"], "out": args.out, "metrics": m["metrics"]}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
