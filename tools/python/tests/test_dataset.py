@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import vigil_ipc as ipc
-from vigil_tools.dataset import DatasetError, episodes, grasp_target, log_files
+from vigil_tools.dataset import DatasetError, episodes, grasp_target, log_files, run_metadata
 
 from conftest import VIGIL
 
@@ -41,6 +41,9 @@ def test_episodes_stream_from_one_file_and_from_a_rotated_set(tmp_path):
     assert e.features.dtype == np.float32 and e.features.shape[0] == len(e.steps)
     assert e.unmatched_state == 0 and not np.isnan(e.tool).any()
     assert e.truth["failure_mode"].shape == e.steps.shape
+    # What a trainer writes into its manifest: the frames' model_id and the run's profile.
+    assert all(ep.model_id == ipc.model_id("vigil-sim-tiny", 1, "mean") for ep in a)
+    assert run_metadata(files)["profile"] == "tiny" and run_metadata([str(one)])["seed"] == "3"
     # Outcomes from the end records agree with the simulator's truth.
     for ep in a:
         assert ep.success == (int(ep.truth["cause"][-1]) == ipc.Cause.SUCCESS)
