@@ -1,4 +1,4 @@
-"""`python -m vigil_train probe --log LOG... --layer L --out DIR`: train a head from vigil logs.
+"""`python -m vigil_train probe|safe --log LOG... --layer L --out DIR`: train a head from vigil logs.
 
 Exit codes: 0 done, 2 the logs or options cannot give a model (the message says what is
 missing), 1 anything unexpected.
@@ -10,7 +10,7 @@ import sys
 
 from vigil_tools.dataset import DatasetError
 
-from . import TrainError, probe
+from . import TrainError, probe, safe
 
 
 def _tokens(text):
@@ -45,6 +45,17 @@ def parser():
     pr.add_argument("--seed", type=int, default=0)
     pr.add_argument("--max-iter", type=int, default=200, help="MLP training epochs at most")
     pr.add_argument("--no-baseline", action="store_true", help="skip the ridge linear probe")
+    sf = sub.add_parser("safe", help="the SAFE failure score's MLP head, with SAFE's seen/unseen protocol, DESIGN §3.3")
+    sf.add_argument("--log", action="append", required=True, help="a log file, rotated set or directory (repeatable)")
+    sf.add_argument("--layer", type=int, required=True, help="hidden layer to read (hidden_pooled/<layer>)")
+    sf.add_argument("--out", required=True, help="model directory: safe_mlp.onnx and safe_mlp.json are written there")
+    sf.add_argument("--tokens", type=_tokens, help="token range START:END to pool over (default: the logged range)")
+    sf.add_argument("--source", default="base", help="the VLA source the features come from")
+    sf.add_argument("--hidden", type=int, default=256, help="MLP hidden size")
+    sf.add_argument("--epochs", type=int, default=10, help="passes over the training episodes")
+    sf.add_argument("--seeds", type=_ints, default=(0, 1, 2), help="seeds of the protocol's task splits, comma-separated")
+    sf.add_argument("--seed", type=int, default=0, help="seed of the exported head's fit")
+    sf.add_argument("--components", type=int, default=0, help="whitened PCA components before the MLP (0: standardised features, as SAFE)")
     return p
 
 
@@ -56,10 +67,16 @@ def main(argv=None):
                 args.log, args.layer, args.out, args.tokens, args.source, args.components, args.hidden,
                 args.holdout, args.seed, args.max_iter, not args.no_baseline,
             )
+        else:
+            m = safe.train(
+                args.log, args.layer, args.out, args.tokens, args.source, args.seeds, args.epochs, args.hidden,
+                args.seed, args.components,
+            )
     except (TrainError, DatasetError, FileNotFoundError) as e:
         print(f"vigil_train: error: {e}", file=sys.stderr)
         return 2
-    print(json.dumps({"model": m["kind"], "out": args.out, "metrics": m["metrics"]}))
+    metrics = m["metrics"].get("summary", m["metrics"])
+    print(json.dumps({"model": m["kind"], "out": args.out, "metrics": metrics}))
     return 0
 
 
