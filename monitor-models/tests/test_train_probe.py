@@ -4,34 +4,26 @@ reproduces the same bytes, and logs that cannot give a probe exit 2 saying why."
 
 import hashlib
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import onnx
 import onnxruntime as ort
 import pytest
+import simlog
 
 import vigil_ipc as ipc
 from vigil_train import TrainError, probe
 
-REPO = Path(__file__).resolve().parents[2]
-VIGIL = os.environ.get("VIGIL_BIN", str(REPO / "target" / "debug" / "vigil"))
 FAST = ["--components", "32", "--hidden", "64", "--max-iter", "40"]
 
 
-def offline(out, episodes, seed=3):
-    cmd = [VIGIL, "sim", "--offline", "--profile", "tiny", "--seed", str(seed), "--out", str(out),
-           "--episodes", str(episodes), "--without-attention"]
-    subprocess.run(cmd, check=True, capture_output=True, timeout=600)
-    return out
+def offline(out, episodes):
+    return simlog.offline(out, episodes, seed=3)
 
 
 def train(*args):
-    return subprocess.run([sys.executable, "-m", "vigil_train", "probe", *map(str, args)],
-                          capture_output=True, text=True, timeout=900)
+    return simlog.train("probe", *args)
 
 
 @pytest.fixture(scope="module")

@@ -3,33 +3,24 @@ cuts each task at its shortest rollout, the exported per-step graph gives the he
 seed reproduces the same files, and logs without enough failures exit 2 saying so."""
 
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
 import pytest
+import simlog
 
 from vigil_train import TrainError, safe
 from vigil_train.onnx_graph import save
 
-REPO = Path(__file__).resolve().parents[2]
-VIGIL = os.environ.get("VIGIL_BIN", str(REPO / "target" / "debug" / "vigil"))
 FAST = ["--epochs", "2", "--hidden", "32", "--seeds", "0,1"]
 
 
-def offline(out, episodes, seed=8):
-    cmd = [VIGIL, "sim", "--offline", "--profile", "tiny", "--seed", str(seed), "--out", str(out),
-           "--episodes", str(episodes), "--without-attention"]
-    subprocess.run(cmd, check=True, capture_output=True, timeout=600)
-    return out
+def offline(out, episodes):
+    return simlog.offline(out, episodes, seed=8)
 
 
 def train(*args):
-    return subprocess.run([sys.executable, "-m", "vigil_train", "safe", *map(str, args)],
-                          capture_output=True, text=True, timeout=900)
+    return simlog.train("safe", *args)
 
 
 @pytest.fixture(scope="module")

@@ -30,15 +30,20 @@ def _ints(text):
         raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of sizes") from None
 
 
+def _data_args(p, writes):
+    """The options every head shares: where the features come from and where the model goes."""
+    p.add_argument("--log", action="append", required=True, help="a log file, rotated set or directory (repeatable)")
+    p.add_argument("--layer", type=int, required=True, help="hidden layer to read (hidden_pooled/<layer>)")
+    p.add_argument("--out", required=True, help=f"model directory: {writes} are written there")
+    p.add_argument("--tokens", type=_tokens, help="token range START:END to pool over (default: the logged range)")
+    p.add_argument("--source", default="base", help="the VLA source the features come from")
+
+
 def parser():
     p = argparse.ArgumentParser(prog="vigil_train", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
     pr = sub.add_parser("probe", help="the hidden-state 3D target probe (PCA + MLP), DESIGN §3.1")
-    pr.add_argument("--log", action="append", required=True, help="a log file, rotated set or directory (repeatable)")
-    pr.add_argument("--layer", type=int, required=True, help="hidden layer to read (hidden_pooled/<layer>)")
-    pr.add_argument("--out", required=True, help="model directory: probe.onnx and probe.json are written there")
-    pr.add_argument("--tokens", type=_tokens, help="token range START:END to pool over (default: the logged range)")
-    pr.add_argument("--source", default="base", help="the VLA source the features come from")
+    _data_args(pr, "probe.onnx and probe.json")
     pr.add_argument("--components", type=int, default=64, help="PCA components")
     pr.add_argument("--hidden", type=_ints, default=(256, 256), help="MLP hidden sizes, comma-separated")
     pr.add_argument("--holdout", type=float, default=0.2, help="share of episodes held out for the metrics")
@@ -46,11 +51,7 @@ def parser():
     pr.add_argument("--max-iter", type=int, default=200, help="MLP training epochs at most")
     pr.add_argument("--no-baseline", action="store_true", help="skip the ridge linear probe")
     sf = sub.add_parser("safe", help="the SAFE failure score's MLP head, with SAFE's seen/unseen protocol, DESIGN §3.3")
-    sf.add_argument("--log", action="append", required=True, help="a log file, rotated set or directory (repeatable)")
-    sf.add_argument("--layer", type=int, required=True, help="hidden layer to read (hidden_pooled/<layer>)")
-    sf.add_argument("--out", required=True, help="model directory: safe_mlp.onnx and safe_mlp.json are written there")
-    sf.add_argument("--tokens", type=_tokens, help="token range START:END to pool over (default: the logged range)")
-    sf.add_argument("--source", default="base", help="the VLA source the features come from")
+    _data_args(sf, "safe_mlp.onnx and safe_mlp.json")
     sf.add_argument("--hidden", type=int, default=256, help="MLP hidden size")
     sf.add_argument("--epochs", type=int, default=10, help="passes over the training episodes")
     sf.add_argument("--seeds", type=_ints, default=(0, 1, 2), help="seeds of the protocol's task splits, comma-separated")

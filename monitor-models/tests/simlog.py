@@ -1,0 +1,23 @@
+"""What the trainer's tests share: the `vigil` binary, offline simulator logs, the trainer's CLI."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+VIGIL = os.environ.get("VIGIL_BIN", str(REPO / "target" / "debug" / "vigil"))
+
+
+def offline(out, episodes, seed):
+    """A `tiny` log of `episodes` episodes written by `vigil sim --offline` (no attention tensors)."""
+    cmd = [VIGIL, "sim", "--offline", "--profile", "tiny", "--seed", str(seed), "--out", str(out),
+           "--episodes", str(episodes), "--without-attention"]
+    subprocess.run(cmd, check=True, capture_output=True, timeout=600)
+    return out
+
+
+def train(head, *args):
+    """`python -m vigil_train <head> ARGS…`, its output captured."""
+    return subprocess.run([sys.executable, "-m", "vigil_train", head, *map(str, args)],
+                          capture_output=True, text=True, timeout=900)
