@@ -146,12 +146,13 @@ def loss_and_grads(mlp, x, failed, weight=1.0, weight_decay=0.0, projected=False
 
 def train_mlp(feats, failed, hidden=256, n_layers=2, epochs=60, lr=1e-3, weight_decay=1e-4, seed=0, components=0):
     """SAFE's MLP head on standardised features, or on `components` whitened PCA scores (0: none)."""
-    x_all = np.concatenate(feats).astype(np.float64)
-    mean, sd = x_all.mean(0), x_all.std(0) + 1e-6
+    x_all = np.concatenate(feats)  # float32: at openvla's width a float64 copy is gigabytes
+    mean, sd = x_all.mean(0, dtype=np.float64), x_all.std(0, dtype=np.float64) + 1e-6
     projection = None
     if components:
         pca = PCA(n_components=components, whiten=True, svd_solver="randomized", random_state=seed).fit(x_all)
-        mean, projection = pca.mean_, (pca.components_ / np.sqrt(pca.explained_variance_)[:, None]).T
+        mean = pca.mean_.astype(np.float64)
+        projection = (pca.components_ / np.sqrt(pca.explained_variance_)[:, None]).T.astype(np.float64)
     rng = np.random.default_rng(seed)
     dims = [components or x_all.shape[1]] + [hidden] * (n_layers - 1) + [1]
     layers = [
