@@ -2,6 +2,7 @@
 gives the fitted pipeline's outputs, the manifest describes the file it sits beside, one seed
 reproduces the same bytes, and logs that cannot give a probe exit 2 saying why."""
 
+import functools
 import hashlib
 import json
 from pathlib import Path
@@ -18,12 +19,8 @@ from vigil_train import TrainError, probe
 FAST = ["--components", "32", "--hidden", "64", "--max-iter", "40"]
 
 
-def offline(out, episodes):
-    return simlog.offline(out, episodes, seed=3)
-
-
-def train(*args):
-    return simlog.train("probe", *args)
+offline = functools.partial(simlog.offline, seed=3)
+train = functools.partial(simlog.train, "probe")
 
 
 @pytest.fixture(scope="module")

@@ -2,6 +2,7 @@
 cuts each task at its shortest rollout, the exported per-step graph gives the head's outputs, one
 seed reproduces the same files, and logs without enough failures exit 2 saying so."""
 
+import functools
 import json
 
 import numpy as np
@@ -15,12 +16,8 @@ from vigil_train.onnx_graph import save
 FAST = ["--epochs", "2", "--hidden", "32", "--seeds", "0,1"]
 
 
-def offline(out, episodes):
-    return simlog.offline(out, episodes, seed=8)
-
-
-def train(*args):
-    return simlog.train("safe", *args)
+offline = functools.partial(simlog.offline, seed=8)
+train = functools.partial(simlog.train, "safe")
 
 
 @pytest.fixture(scope="module")

@@ -20,6 +20,7 @@ alarm, as a fraction of the episode) of the failures that alarm. Baseline: the M
 distance of each step's features (PCA 32, whitened) to the training successes, running max.
 """
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,7 +29,8 @@ from sklearn.metrics import average_precision_score, roc_auc_score
 
 from vigil_tools.dataset import episodes, log_files, run_metadata
 
-from . import TrainError
+from . import TrainError, manifest
+from .onnx_graph import Graph, save
 
 INPUT, OUTPUT = "hidden_pooled", "p_fail"
 MIN_PER_CLASS = 5
@@ -247,8 +249,6 @@ def summary(runs):
 
 
 def graph(mlp: Mlp):
-    from .onnx_graph import Graph
-
     g = Graph()
     dim = mlp.dim
     z = g.op("Sub", INPUT, g.const("input.mean", mlp.mean[None]))
@@ -266,11 +266,6 @@ def graph(mlp: Mlp):
 def train(logs, layer, out, tokens=None, source="base", seeds=(0, 1, 2), epochs=10, hidden=256, seed=0, components=0):
     """Runs the protocol (metrics over `seeds`), then fits the exported head on every episode of
     the logs (seed `seed`); writes `out/safe_mlp.onnx` and `out/safe_mlp.json`."""
-    import os
-
-    from . import manifest
-    from .onnx_graph import save
-
     data = collect(logs, layer, tokens, source)
     runs, _ = protocol(data, seeds=seeds, epochs=epochs, hidden=hidden, components=components)
     head = train_mlp(data.features, data.failed, hidden=hidden, epochs=epochs, seed=seed, components=components)
