@@ -13,6 +13,7 @@
 pub mod clock;
 pub mod diag;
 pub mod examples;
+pub mod heads;
 pub mod inspect;
 pub mod ipc;
 pub mod kernels;

@@ -45,6 +45,9 @@ enum Command {
     /// MCAP logs: inspect one, or recover a damaged one.
     #[command(subcommand)]
     Log(cmd::log::LogCommand),
+    /// Learned monitor heads (ONNX): check a model directory, score features with it.
+    #[command(subcommand)]
+    Heads(cmd::heads::HeadsCommand),
 }
 
 /// A failure with the exit code it maps to.
@@ -90,6 +93,7 @@ fn main() -> ExitCode {
         Command::Demo(args) => cmd::demo::run(&args),
         Command::Record(args) => cmd::record::run(&args),
         Command::Log(c) => cmd::log::run(c),
+        Command::Heads(c) => cmd::heads::run(c),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -39,7 +39,7 @@ fn every_stage_deadline_expires_into_the_next_stage_and_finally_a_latched_stop()
     let r = reruns(&b.take());
     assert_eq!(
         r.iter().map(|r| r.common.source).collect::<Vec<_>>(),
-        [Source::Strong.into()]
+        [u32::from(Source::Strong)]
     );
     b.advance_reporting(300 * MS);
     let ev = b.take();
@@ -109,7 +109,7 @@ fn a_step_out_of_time_in_the_repeat_stage_ends_in_a_safe_stop_not_a_latch() {
     b.advance_reporting(100 * MS);
     let ev = b.take();
     let (h, chunk) = &commands(&ev)[0];
-    assert_eq!(h.stage, Stage::Refuse.into());
+    assert_eq!(h.stage, u32::from(Stage::Refuse));
     assert!(
         chunk
             .chunks_exact(DIM)

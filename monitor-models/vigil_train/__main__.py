@@ -50,9 +50,12 @@ def parser():
     pr.add_argument("--seed", type=int, default=0)
     pr.add_argument("--max-iter", type=int, default=200, help="MLP training epochs at most")
     pr.add_argument("--no-baseline", action="store_true", help="skip the ridge linear probe")
-    sf = sub.add_parser("safe", help="the SAFE failure score's MLP head, with SAFE's seen/unseen protocol, DESIGN §3.3")
-    _data_args(sf, "safe_mlp.onnx and safe_mlp.json")
-    sf.add_argument("--hidden", type=int, default=256, help="MLP hidden size")
+    sf = sub.add_parser("safe", help="a SAFE failure-score head (MLP or LSTM), with SAFE's seen/unseen protocol, DESIGN §3.3")
+    _data_args(sf, "safe_<head>.onnx and safe_<head>.json")
+    sf.add_argument("--head", choices=sorted(safe.HEADS), default="mlp", help="mlp: per-step p summed over the episode; lstm: streaming over the episode")
+    sf.add_argument("--hidden", type=int, default=256, help="hidden size (MLP layers, LSTM state)")
+    sf.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
+    sf.add_argument("--batch", type=int, default=16, help="LSTM: episodes per update (the MLP updates per episode)")
     sf.add_argument("--epochs", type=int, default=10, help="passes over the training episodes")
     sf.add_argument("--seeds", type=_ints, default=(0, 1, 2), help="seeds of the protocol's task splits, comma-separated")
     sf.add_argument("--seed", type=int, default=0, help="seed of the exported head's fit")
@@ -69,10 +72,10 @@ def main(argv=None):
                 args.holdout, args.seed, args.max_iter, not args.no_baseline,
             )
         else:
-            m = safe.train(
-                args.log, args.layer, args.out, args.tokens, args.source, args.seeds, args.epochs, args.hidden,
-                args.seed, args.components,
-            )
+            options = dict(hidden=args.hidden, epochs=args.epochs, components=args.components, lr=args.lr)
+            if args.head == "lstm":
+                options["batch_size"] = args.batch
+            m = safe.train(args.log, args.layer, args.out, args.tokens, args.source, args.head, args.seeds, args.seed, **options)
     except (TrainError, DatasetError, FileNotFoundError) as e:
         print(f"vigil_train: error: {e}", file=sys.stderr)
         return 2

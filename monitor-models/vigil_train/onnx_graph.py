@@ -3,7 +3,7 @@ layers and an affine output, all in float32 with fixed input and output names an
 
 Written by hand rather than through a converter so the graph holds exactly the operators the
 Rust side's two backends (tract and ONNX Runtime) both run — Sub, MatMul, Add, Mul, Relu,
-Tanh, Sigmoid — and so a user can read it in Netron. Opset 17, IR version 8.
+Tanh, Sigmoid, Reshape, LSTM — and so a user can read it in Netron. Opset 17, IR version 8.
 """
 
 import numpy as np
@@ -25,10 +25,19 @@ class Graph:
         self.inits.append(numpy_helper.from_array(np.asarray(array, dtype=np.float32), name))
         return name
 
-    def op(self, kind, *inputs, name=None):
+    def ints(self, name, values):
+        """An int64 initialiser (shapes, axes)."""
+        self.inits.append(numpy_helper.from_array(np.asarray(values, dtype=np.int64), name))
+        return name
+
+    def node(self, kind, inputs, outputs, **attrs):
+        """A node with several (or optional, "") inputs and outputs."""
         self.n += 1
-        out = name or f"t{self.n}"
-        self.nodes.append(helper.make_node(kind, list(inputs), [out], name=f"{kind.lower()}_{self.n}"))
+        self.nodes.append(helper.make_node(kind, inputs, outputs, name=f"{kind.lower()}_{self.n}", **attrs))
+
+    def op(self, kind, *inputs, name=None):
+        out = name or f"t{self.n + 1}"
+        self.node(kind, list(inputs), [out])
         return out
 
     def dense(self, x, w, b, activation, prefix, name=None):

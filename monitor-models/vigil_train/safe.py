@@ -1,5 +1,6 @@
-"""The SAFE failure score's MLP head (DESIGN §3.3, after SAFE's `failure_prob/model/indep.py`)
-and SAFE's evaluation protocol, with a training-free baseline beside it.
+"""The SAFE failure score's heads (DESIGN §3.3) — the MLP here, after SAFE's
+`failure_prob/model/indep.py`, the LSTM in `lstm.py` — and SAFE's evaluation protocol, with a
+training-free baseline beside them.
 
 Data flow: `collect` keeps every episode with an outcome as (features [T, D], failed, task);
 `protocol` repeats, over seeds, a random split of the *tasks* into seen (~70 %) and unseen, trains
@@ -10,10 +11,10 @@ episode: the mean over its steps of s_t for a success (pushed down) and of w_t �
 failure (pushed up, early steps weighted more: w_t = 5 e^{−3 t/T} + 1, normalised to mean 1),
 the classes weighted by their inverse frequency. Trained here by full-batch-per-episode Adam in
 numpy, so no deep-learning framework is needed; exported as the per-step graph (`hidden_pooled`
-[1, D] → `p_fail` [1, 1]) — the caller sums.
+[1, D] → `p_fail` [1, 1]) — the caller sums. (The LSTM's score is its per-step p_t itself.)
 
 Metrics (SAFE's): for each evaluated task, its shortest evaluated rollout's length T_min; each
-episode's score is max_{t < T_min} s_t; ROC-AUC and PR-AUC (average precision) of failure (and,
+episode's score is max_{t < T_min} s_t (the head's score at step t); ROC-AUC and PR-AUC (average precision) of failure (and,
 beside them, the ROC-AUC of the max over the whole episode, `roc_auc_full`); and
 the mean detection time (first step over the threshold that lets 5 % of the evaluated successes
 alarm, as a fraction of the episode) of the failures that alarm. Baseline: the Mahalanobis
@@ -29,7 +30,8 @@ from sklearn.metrics import average_precision_score, roc_auc_score
 
 from vigil_tools.dataset import episodes, log_files, run_metadata
 
-from . import TrainError, manifest
+from . import TrainError, lstm, manifest
+from .nn import Adam, InputMap, class_weights, fit_input_map, sigmoid, time_weights
 from .onnx_graph import Graph, save
 
 INPUT, OUTPUT = "hidden_pooled", "p_fail"
@@ -71,41 +73,10 @@ def collect(logs, layer, tokens=None, source="base") -> Data:
     return Data(feats, failed, np.array(task), files, ids.pop(), ",".join(sorted(profiles)) or None)
 
 
-def time_weights(T):
-    w = 5.0 * np.exp(-3.0 * np.arange(T) / T) + 1.0
-    return w / w.mean()
-
-
-class Adam:
-    def __init__(self, params, lr):
-        self.lr, self.t = lr, 0
-        self.m = [np.zeros_like(p) for p in params]
-        self.v = [np.zeros_like(p) for p in params]
-
-    def step(self, params, grads, b1=0.9, b2=0.999):
-        self.t += 1
-        for p, g, m, v in zip(params, grads, self.m, self.v):
-            m *= b1
-            m += (1 - b1) * g
-            v *= b2
-            v += (1 - b2) * g * g
-            p -= self.lr * (m / (1 - b1**self.t)) / (np.sqrt(v / (1 - b2**self.t)) + 1e-8)
-
-
 @dataclass
 class Mlp:
-    mean: np.ndarray
-    sd: np.ndarray
+    inputs: InputMap
     layers: list  # [(W, b)], ReLU between, sigmoid after the last
-    #: [D, k]: whitened PCA scores instead of standardised features (wide features), or None.
-    projection: np.ndarray | None = None
-
-    @property
-    def dim(self):
-        return len(self.mean)
-
-    def inputs(self, x):
-        return (x - self.mean) @ self.projection if self.projection is not None else (x - self.mean) / self.sd
 
     def logits(self, x, keep=False, projected=False):
         """The last layer's output per row of `x` (features, or `inputs(x)` when `projected`)."""
@@ -119,7 +90,7 @@ class Mlp:
         return (h[:, 0], acts) if keep else h[:, 0]
 
     def p(self, x):
-        return 1.0 / (1.0 + np.exp(-self.logits(x)))
+        return sigmoid(self.logits(x))
 
     def score(self, x):
         """s_t: the running sum of p over the episode's steps."""
@@ -148,28 +119,21 @@ def loss_and_grads(mlp, x, failed, weight=1.0, weight_decay=0.0, projected=False
 
 def train_mlp(feats, failed, hidden=256, n_layers=2, epochs=60, lr=1e-3, weight_decay=1e-4, seed=0, components=0):
     """SAFE's MLP head on standardised features, or on `components` whitened PCA scores (0: none)."""
-    x_all = np.concatenate(feats)  # float32: at openvla's width a float64 copy is gigabytes
-    mean, sd = x_all.mean(0, dtype=np.float64), x_all.std(0, dtype=np.float64) + 1e-6
-    projection = None
-    if components:
-        pca = PCA(n_components=components, whiten=True, svd_solver="randomized", random_state=seed).fit(x_all)
-        mean = pca.mean_.astype(np.float64)
-        projection = (pca.components_ / np.sqrt(pca.explained_variance_)[:, None]).T.astype(np.float64)
+    inputs = fit_input_map(feats, components, seed)
     rng = np.random.default_rng(seed)
-    dims = [components or x_all.shape[1]] + [hidden] * (n_layers - 1) + [1]
+    dims = [inputs.width] + [hidden] * (n_layers - 1) + [1]
     layers = [
         (rng.normal(0, np.sqrt(2.0 / a), (a, b)), np.zeros(b)) for a, b in zip(dims[:-1], dims[1:])
     ]
-    mlp = Mlp(mean, sd, layers, projection)
+    mlp = Mlp(inputs, layers)
     params = [p for wb in layers for p in wb]
     opt = Adam(params, lr)
-    n_fail, n_ok = failed.sum(), (~failed).sum()
-    class_w = {True: len(failed) / (2.0 * n_fail), False: len(failed) / (2.0 * n_ok)}
-    inputs = [mlp.inputs(f.astype(np.float64)) for f in feats]  # once: the input map is fixed
+    class_w = class_weights(failed)
+    xs = [inputs(f.astype(np.float64)) for f in feats]  # once: the input map is fixed
     for _ in range(epochs):
         for e in rng.permutation(len(feats)):
             f = bool(failed[e])
-            _, grads = loss_and_grads(mlp, inputs[e], f, class_w[f], weight_decay, projected=True)
+            _, grads = loss_and_grads(mlp, xs[e], f, class_w[f], weight_decay, projected=True)
             opt.step(params, grads)
     return mlp
 
@@ -203,9 +167,10 @@ def mahalanobis(train_ok, feats, components=32, seed=0):
     return [np.maximum.accumulate(np.linalg.norm(pca.transform(x), axis=1)) for x in feats]
 
 
-def protocol(data: Data, seeds=(0, 1, 2), unseen_share=0.3, val_share=0.2, **mlp_options):
-    """SAFE's evaluation over random seen/unseen task splits; returns per-seed metrics and their
-    mean and standard deviation, for the MLP and the baseline."""
+def protocol(data: Data, head="mlp", seeds=(0, 1, 2), unseen_share=0.3, val_share=0.2, **options):
+    """SAFE's evaluation over random seen/unseen task splits: per seed, the head (`HEADS[head]`,
+    fitted with `options`) and the baseline scored on held-out seen-task episodes and on every
+    episode of the unseen tasks."""
     tasks = np.unique(data.task)
     if len(tasks) < 3:
         raise TrainError(f"the protocol splits tasks into seen and unseen: the logs have {len(tasks)} task(s)")
@@ -219,24 +184,24 @@ def protocol(data: Data, seeds=(0, 1, 2), unseen_share=0.3, val_share=0.2, **mlp
         f_train = data.failed[train]
         if f_train.sum() < 2 or (~f_train).sum() < 2:
             raise TrainError(f"seed {seed}: the seen tasks' training episodes hold {int(f_train.sum())} failures")
-        mlp = train_mlp([data.features[e] for e in train], f_train, seed=seed, **mlp_options)
+        model = HEADS[head].fit([data.features[e] for e in train], f_train, seed=seed, **options)
         ok = np.concatenate([data.features[e] for e in train if not data.failed[e]])
         run = {"seed": seed, "unseen_tasks": sorted(int(t) for t in unseen)}
         for name, idx in (("seen", sorted(val)), ("unseen", np.flatnonzero([t in unseen for t in data.task]))):
             fe, fl, tk = [data.features[e] for e in idx], data.failed[idx], data.task[idx]
             run[name] = {
-                "mlp": metrics([mlp.score(x) for x in fe], fl, tk),
+                head: metrics([model.score(x) for x in fe], fl, tk),
                 "mahalanobis": metrics(mahalanobis(ok, fe, seed=seed), fl, tk),
             }
-        runs.append((run, mlp))
-    return [r for r, _ in runs], runs[-1][1]
+        runs.append(run)
+    return runs
 
 
 def summary(runs):
     """Mean and standard deviation over seeds of each split's, head's and metric's value."""
     out = {}
     for split in ("seen", "unseen"):
-        for head in ("mlp", "mahalanobis"):
+        for head in runs[0][split]:
             for k in ("roc_auc", "roc_auc_full", "pr_auc"):
                 v = [r[split][head][k] for r in runs if r[split][head] is not None]
                 if v:
@@ -250,12 +215,8 @@ def summary(runs):
 
 def graph(mlp: Mlp):
     g = Graph()
-    dim = mlp.dim
-    z = g.op("Sub", INPUT, g.const("input.mean", mlp.mean[None]))
-    if mlp.projection is None:
-        z = g.op("Mul", z, g.const("input.inv_sd", (1.0 / mlp.sd)[None]))
-    else:
-        z = g.op("MatMul", z, g.const("pca.projection", mlp.projection))
+    dim = mlp.inputs.dim
+    z = mlp.inputs.nodes(g, INPUT)
     for i, (w, b) in enumerate(mlp.layers):
         last = i == len(mlp.layers) - 1
         z = g.dense(z, w, b, "logistic" if last else "relu", f"mlp.{i}", name=OUTPUT if last else None)
@@ -263,36 +224,76 @@ def graph(mlp: Mlp):
     return g.model([(INPUT, (1, dim))], [(OUTPUT, (1, 1))], doc)
 
 
-def train(logs, layer, out, tokens=None, source="base", seeds=(0, 1, 2), epochs=10, hidden=256, seed=0, components=0):
+@dataclass(frozen=True)
+class Head:
+    fit: object  # (feats, failed, seed=, hidden=, epochs=, components=, lr=) -> model with .score(x)
+    graph: object  # model -> onnx.ModelProto
+    loss: str
+    output: str  # how the caller turns p_fail into the episode's score
+
+
+HEADS = {
+    "mlp": Head(
+        train_mlp, graph,
+        "SAFE indep: mean s_t for successes, mean -w_t s_t for failures, w_t = 5 exp(-3 t/T) + 1, inverse-frequency class weights",
+        "accumulate: the episode's score is the running sum of p_fail over its steps",
+    ),
+    "lstm": Head(
+        lstm.train_lstm, lstm.graph,
+        "SAFE lstm (cumsum off): per-step BCE, failure positive, failures' steps weighted w_t = 5 exp(-3 t/T) + 1, mean per episode, inverse-frequency class weights",
+        "stream: p_fail is the episode's score at this step; feed h_out, c_out back as h, c; zeros at an episode's first step",
+    ),
+}
+
+
+def _io(model, kind):
+    """The manifest's inputs and outputs of a head's exported graph."""
+    feature = {"name": INPUT, "shape": [1, model.inputs.dim], "dtype": "float32", "what": "mean of the layer's hidden state over the token range"}
+    p = {"name": OUTPUT, "shape": [1, 1], "dtype": "float32", "what": "per-step failure probability"}
+    if kind == "mlp":
+        return [feature], [p]
+    st = lambda n, w: {"name": n, "shape": [1, 1, model.hidden], "dtype": "float32", "what": w}  # noqa: E731
+    return (
+        [feature, st(lstm.STATE[0], "LSTM hidden state after the previous step (zeros first)"), st(lstm.STATE[1], "LSTM cell state after the previous step (zeros first)")],
+        [p, st(lstm.STATE_OUT[0], "hidden state after this step"), st(lstm.STATE_OUT[1], "cell state after this step")],
+    )
+
+
+def train(logs, layer, out, tokens=None, source="base", head="mlp", seeds=(0, 1, 2), seed=0, **options):
     """Runs the protocol (metrics over `seeds`), then fits the exported head on every episode of
-    the logs (seed `seed`); writes `out/safe_mlp.onnx` and `out/safe_mlp.json`."""
+    the logs (seed `seed`); writes `out/safe_<head>.onnx` and `out/safe_<head>.json`.
+    `options`: the head's `hidden`, `epochs`, `components`, `lr` (and the LSTM's `batch_size`)."""
     data = collect(logs, layer, tokens, source)
-    runs, _ = protocol(data, seeds=seeds, epochs=epochs, hidden=hidden, components=components)
-    head = train_mlp(data.features, data.failed, hidden=hidden, epochs=epochs, seed=seed, components=components)
-    dim = head.dim
+    spec = HEADS[head]
+    runs = protocol(data, head, seeds=seeds, **options)
+    model = spec.fit(data.features, data.failed, seed=seed, **options)
+    inputs, outputs = _io(model, head)
     os.makedirs(out, exist_ok=True)
-    path = os.path.join(out, "safe_mlp.onnx")
-    save(graph(head), path)
+    name = f"safe_{head}"
+    path = os.path.join(out, f"{name}.onnx")
+    save(spec.graph(model), path)
     m = {
         "schema": manifest.SCHEMA,
-        "kind": "safe_mlp",
-        "onnx": "safe_mlp.onnx",
+        "kind": name,
+        "onnx": f"{name}.onnx",
         "onnx_sha256": manifest.sha256_file(path),
         "profile": data.profile,
         "model_id": manifest.model_id_text(data.model_id),
         "source": source,
         "layer": layer,
         "tokens": list(tokens) if tokens else None,
-        "inputs": [{"name": INPUT, "shape": [1, dim], "dtype": "float32", "what": "mean of the layer's hidden state over the token range"}],
-        "outputs": [{"name": OUTPUT, "shape": [1, 1], "dtype": "float32", "what": "per-step failure probability"}],
+        "inputs": inputs,
+        "outputs": outputs,
         "normalisation": {
             "input": "none outside the graph: standardisation (or whitened PCA with components) is its first nodes",
-            "output": "accumulate: the episode's score is the running sum of p_fail over its steps",
+            "output": spec.output,
         },
-        "training": {"hidden": [hidden], "epochs": epochs, "seed": seed, "components": components, "loss": "SAFE indep: mean s_t for successes, mean -w_t s_t for failures, w_t = 5 exp(-3 t/T) + 1, inverse-frequency class weights", "episodes": "every episode of the logs"},
+        "training": {**options, "seed": seed, "loss": spec.loss, "episodes": "every episode of the logs"},
         "data": {**manifest.data_record(data.files), "episodes": len(data.features), "failed": int(data.failed.sum()), "tasks": sorted(int(t) for t in np.unique(data.task))},
         "metrics": {"protocol": "random seen/unseen task splits (30 % unseen), 20 % of the seen tasks' episodes held out", "summary": summary(runs), "runs": runs},
         "versions": manifest.versions(),
     }
-    manifest.write(os.path.join(out, "safe_mlp.json"), m)
+    if head == "lstm":
+        m["state"] = {"inputs": list(lstm.STATE), "outputs": list(lstm.STATE_OUT), "initial": "zeros"}
+    manifest.write(os.path.join(out, f"{name}.json"), m)
     return m

@@ -1,6 +1,7 @@
 //! Subcommand implementations of the `vigil` binary.
 
 pub mod demo;
+pub mod heads;
 pub mod inspect;
 pub mod ipc;
 pub mod log;

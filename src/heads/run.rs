@@ -1,0 +1,310 @@
+//! One head loaded for inference: its validated manifest, an `ort` session on the process's
+//! backend, and the input tensors it reuses every call.
+//!
+//! [`Head::load`] reads `<kind>.json`, loads the ONNX file it names, and refuses the pair unless
+//! the file's SHA-256, input and output names and shapes match the manifest. A call copies one
+//! step's pooled features into the preallocated input tensor, runs the graph and copies the
+//! first output into a preallocated buffer; a streaming head (the SAFE LSTM) also copies its new
+//! state into the state inputs, so the next call continues the episode and [`Head::reset`] starts
+//! a new one. What the backend itself allocates per call is measured in `perf/` (heads bench).
+
+use std::path::{Path, PathBuf};
+
+use ort::session::{Session, SessionInputValue};
+use ort::value::{Tensor, ValueType};
+
+use super::backend::{self, Backend, BackendError};
+use super::manifest::{Manifest, ManifestError};
+
+/// Why a head could not be loaded or run.
+#[derive(Debug, thiserror::Error)]
+pub enum HeadError {
+    #[error(transparent)]
+    Manifest(#[from] ManifestError),
+    #[error(transparent)]
+    Backend(#[from] BackendError),
+    #[error("{p}: {source}", p = .path.display())]
+    ReadOnnx {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{p}: {backend} cannot load the graph: {detail}", p = .path.display())]
+    Session {
+        path: PathBuf,
+        backend: &'static str,
+        detail: String,
+    },
+    #[error("{p}: {detail}", p = .path.display())]
+    Interface { path: PathBuf, detail: String },
+    #[error("{kind}: {got} features, the head reads {want}")]
+    Dims {
+        kind: String,
+        got: usize,
+        want: usize,
+    },
+    #[error("{kind}: feature {index} is {value}: a head scores finite features only")]
+    NonFinite {
+        kind: String,
+        index: usize,
+        value: f32,
+    },
+    #[error("{kind}: the {backend} run failed: {detail}")]
+    Run {
+        kind: String,
+        backend: &'static str,
+        detail: String,
+    },
+}
+
+/// A loaded head, ready to score one step per call.
+pub struct Head {
+    manifest: Manifest,
+    model_id: u64,
+    path: PathBuf,
+    backend: &'static str,
+    session: Session,
+    /// The features input, then (streaming heads) the state inputs, in the graph's order.
+    inputs: Vec<Tensor<f32>>,
+    /// For each state input, the index of the output that feeds it.
+    state_from: Vec<usize>,
+    out: Vec<f32>,
+}
+
+impl Head {
+    /// Loads the head whose manifest is `manifest_path` on `backend`.
+    pub fn load(manifest_path: &Path, backend: &Backend) -> Result<Head, HeadError> {
+        let env = backend::init(backend)?;
+        let (manifest, model_id) = Manifest::read(manifest_path)?;
+        let onnx_path = manifest_path
+            .parent()
+            .unwrap_or(Path::new("."))
+            .join(&manifest.onnx);
+        let bytes = std::fs::read(&onnx_path).map_err(|source| HeadError::ReadOnnx {
+            path: onnx_path.clone(),
+            source,
+        })?;
+        let session_error = |detail: String| HeadError::Session {
+            path: onnx_path.clone(),
+            backend: backend.name(),
+            detail,
+        };
+        let mut builder = Session::builder(env).map_err(|e| session_error(e.to_string()))?;
+        if matches!(backend, Backend::OnnxRuntime(_)) {
+            // One thread inside each node: the heads are small, and the VLA owns the other cores.
+            builder = builder
+                .with_intra_threads(1)
+                .map_err(|e| session_error(e.to_string()))?;
+        }
+        let session = builder
+            .commit_from_memory(&bytes)
+            .map_err(|e| session_error(e.to_string()))?;
+        let ports = |outlets: &[ort::value::Outlet]| -> Vec<(String, Vec<i64>)> {
+            outlets
+                .iter()
+                .map(|o| {
+                    let shape = match o.dtype() {
+                        ValueType::Tensor { shape, .. } => shape.to_vec(),
+                        _ => Vec::new(),
+                    };
+                    (o.name().to_string(), shape)
+                })
+                .collect()
+        };
+        let (ins, outs) = (ports(session.inputs()), ports(session.outputs()));
+        manifest.check_onnx(manifest_path, &onnx_path, &bytes, &ins, &outs)?;
+        let interface = |detail: String| HeadError::Interface {
+            path: manifest_path.to_path_buf(),
+            detail,
+        };
+        let state_from = state_outputs(&manifest).map_err(interface)?;
+        let mut inputs = Vec::with_capacity(manifest.inputs.len());
+        for p in &manifest.inputs {
+            let dims: Vec<usize> = p
+                .shape
+                .iter()
+                .map(|&d| {
+                    usize::try_from(d).map_err(|_| {
+                        format!(
+                            "input {:?} has the dynamic shape {:?}: heads take fixed shapes",
+                            p.name, p.shape
+                        )
+                    })
+                })
+                .collect::<Result<_, _>>()
+                .map_err(interface)?;
+            let n = dims.iter().product();
+            let t = Tensor::from_array((dims, vec![0.0f32; n]))
+                .map_err(|e| session_error(e.to_string()))?;
+            inputs.push(t);
+        }
+        let width = manifest.outputs[0].shape.iter().product::<i64>().max(0) as usize;
+        let head = Head {
+            model_id,
+            path: manifest_path.to_path_buf(),
+            backend: backend.name(),
+            session,
+            inputs,
+            state_from,
+            out: vec![0.0; width],
+            manifest,
+        };
+        Ok(head)
+    }
+
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    pub fn kind(&self) -> &str {
+        &self.manifest.kind
+    }
+
+    /// Features per call (the pooled hidden state's width).
+    pub fn dim(&self) -> usize {
+        self.inputs[0].shape().iter().product::<i64>() as usize
+    }
+
+    /// The `model_id` the head was trained on.
+    pub fn model_id(&self) -> u64 {
+        self.model_id
+    }
+
+    /// Refuses frames whose `model_id` is not the head's.
+    pub fn check_model_id(&self, frames: u64) -> Result<(), HeadError> {
+        Ok(self
+            .manifest
+            .check_model_id(&self.path, self.model_id, frames)?)
+    }
+
+    /// Whether the head carries state from step to step (call [`Head::reset`] per episode).
+    pub fn streaming(&self) -> bool {
+        !self.state_from.is_empty()
+    }
+
+    /// Starts a new episode: the state goes back to zeros.
+    pub fn reset(&mut self) {
+        for t in &mut self.inputs[1..] {
+            t.extract_tensor_mut().1.fill(0.0);
+        }
+    }
+
+    /// Scores one step: returns the first output (the probe's target in metres, a SAFE head's
+    /// p_fail). Non-finite or wrongly sized features are refused before the graph runs, and the
+    /// state stays as it was.
+    pub fn run(&mut self, features: &[f32]) -> Result<&[f32], HeadError> {
+        let kind = || self.manifest.kind.clone();
+        if features.len() != self.dim() {
+            return Err(HeadError::Dims {
+                kind: kind(),
+                got: features.len(),
+                want: self.dim(),
+            });
+        }
+        if let Some((index, &value)) = features.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            return Err(HeadError::NonFinite {
+                kind: kind(),
+                index,
+                value,
+            });
+        }
+        self.inputs[0]
+            .extract_tensor_mut()
+            .1
+            .copy_from_slice(features);
+        let Head {
+            session,
+            inputs,
+            state_from,
+            out,
+            backend,
+            manifest,
+            ..
+        } = self;
+        let run_error = |detail: String| HeadError::Run {
+            kind: manifest.kind.clone(),
+            backend,
+            detail,
+        };
+        let values: [SessionInputValue<'_>; 3] =
+            std::array::from_fn(|i| SessionInputValue::from(&inputs[i.min(inputs.len() - 1)]));
+        let outputs = session
+            .run(&values[..inputs.len()])
+            .map_err(|e| run_error(e.to_string()))?;
+        let read = |i: usize| -> Result<&[f32], HeadError> {
+            let name = &manifest.outputs[i].name;
+            let v = outputs
+                .get(name)
+                .ok_or_else(|| run_error(format!("no output {name:?}")))?;
+            v.try_extract_tensor::<f32>()
+                .map(|(_, data)| data)
+                .map_err(|e| run_error(e.to_string()))
+        };
+        let first = read(0)?;
+        if first.len() != out.len() {
+            return Err(run_error(format!(
+                "output of {} values, expected {}",
+                first.len(),
+                out.len()
+            )));
+        }
+        out.copy_from_slice(first);
+        for (k, &from) in state_from.iter().enumerate() {
+            let new = read(from)?;
+            let slot = inputs[1 + k].extract_tensor_mut().1;
+            if new.len() != slot.len() {
+                return Err(run_error(format!(
+                    "state output of {} values, expected {}",
+                    new.len(),
+                    slot.len()
+                )));
+            }
+            slot.copy_from_slice(new);
+        }
+        Ok(&self.out)
+    }
+}
+
+/// For a streaming manifest, which output feeds each state input (inputs after the first);
+/// without `state`, the head must have one input.
+fn state_outputs(m: &Manifest) -> Result<Vec<usize>, String> {
+    let Some(state) = &m.state else {
+        return if m.inputs.len() == 1 {
+            Ok(Vec::new())
+        } else {
+            Err(format!(
+                "{} inputs and no `state`: only a streaming head has more than one",
+                m.inputs.len()
+            ))
+        };
+    };
+    if state.inputs.len() != state.outputs.len() || state.initial != "zeros" {
+        return Err("`state` needs as many outputs as inputs and `initial` \"zeros\"".into());
+    }
+    let names: Vec<&str> = m.inputs[1..].iter().map(|p| p.name.as_str()).collect();
+    if names != state.inputs.iter().map(String::as_str).collect::<Vec<_>>() || names.len() > 2 {
+        return Err(format!(
+            "`state.inputs` {:?} must be the inputs after the features, {names:?} (two at most)",
+            state.inputs
+        ));
+    }
+    state
+        .outputs
+        .iter()
+        .zip(&m.inputs[1..])
+        .map(|(o, input)| {
+            let i = m
+                .outputs
+                .iter()
+                .position(|p| &p.name == o)
+                .filter(|&i| i > 0)
+                .ok_or_else(|| format!("state output {o:?} is not an output after the score"))?;
+            if m.outputs[i].shape != input.shape {
+                return Err(format!(
+                    "state output {o:?} has shape {:?}, input {:?} {:?}",
+                    m.outputs[i].shape, input.name, input.shape
+                ));
+            }
+            Ok(i)
+        })
+        .collect()
+}
