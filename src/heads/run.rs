@@ -10,6 +10,7 @@
 
 use std::path::{Path, PathBuf};
 
+use ort::session::builder::GraphOptimizationLevel;
 use ort::session::{Session, SessionInputValue};
 use ort::value::{Tensor, ValueType};
 
@@ -88,7 +89,14 @@ impl Head {
             backend: backend.name(),
             detail,
         };
-        let mut builder = Session::builder(env).map_err(|e| session_error(e.to_string()))?;
+        // Optimised graphs: tract otherwise interprets the plain typed graph, ~80× slower and
+        // thousands of allocations per call on these heads (measured, perf/README.md).
+        let mut builder = Session::builder(env)
+            .and_then(|b| {
+                b.with_optimization_level(GraphOptimizationLevel::Level3)
+                    .map_err(Into::into)
+            })
+            .map_err(|e| session_error(e.to_string()))?;
         if matches!(backend, Backend::OnnxRuntime(_)) {
             // One thread inside each node: the heads are small, and the VLA owns the other cores.
             builder = builder
