@@ -9,7 +9,8 @@ scripts/setup.sh
 
 cargo fmt --all -- --check
 cargo clippy --workspace --all-targets -- -D warnings
-cargo build --workspace
+# `cargo test` also builds the binaries (target/debug/vigil, which the Python tests use); a
+# separate `cargo build` would compile tract a second time under the other feature set.
 cargo test --workspace
 
 VIGIL_BIN="$PWD/target/debug/vigil" .venv/bin/python -m pytest -q tools/python/tests monitor-models/tests

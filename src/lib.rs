@@ -13,6 +13,7 @@
 pub mod clock;
 pub mod diag;
 pub mod examples;
+#[cfg(feature = "heads")]
 pub mod heads;
 pub mod inspect;
 pub mod ipc;

@@ -46,6 +46,7 @@ enum Command {
     #[command(subcommand)]
     Log(cmd::log::LogCommand),
     /// Learned monitor heads (ONNX): check a model directory, score features with it.
+    #[cfg(feature = "heads")]
     #[command(subcommand)]
     Heads(cmd::heads::HeadsCommand),
 }
@@ -93,6 +94,7 @@ fn main() -> ExitCode {
         Command::Demo(args) => cmd::demo::run(&args),
         Command::Record(args) => cmd::record::run(&args),
         Command::Log(c) => cmd::log::run(c),
+        #[cfg(feature = "heads")]
         Command::Heads(c) => cmd::heads::run(c),
     };
     match result {

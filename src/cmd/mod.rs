@@ -1,6 +1,7 @@
 //! Subcommand implementations of the `vigil` binary.
 
 pub mod demo;
+#[cfg(feature = "heads")]
 pub mod heads;
 pub mod inspect;
 pub mod ipc;
