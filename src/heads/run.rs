@@ -233,6 +233,8 @@ impl Head {
             backend,
             detail,
         };
+        // A fixed array of views (no Vec per call); a head has at most three inputs (features
+        // and two state tensors, checked at load), and only the first `inputs.len()` are passed.
         let values: [SessionInputValue<'_>; 3] =
             std::array::from_fn(|i| SessionInputValue::from(&inputs[i.min(inputs.len() - 1)]));
         let outputs = session
@@ -247,26 +249,25 @@ impl Head {
                 .map(|(_, data)| data)
                 .map_err(|e| run_error(e.to_string()))
         };
-        let first = read(0)?;
-        if first.len() != out.len() {
-            return Err(run_error(format!(
-                "output of {} values, expected {}",
-                first.len(),
-                out.len()
-            )));
-        }
-        out.copy_from_slice(first);
-        for (k, &from) in state_from.iter().enumerate() {
-            let new = read(from)?;
-            let slot = inputs[1 + k].extract_tensor_mut().1;
-            if new.len() != slot.len() {
+        // A backend that returns another size than the graph declares is an error, not a panic.
+        let copy = |dst: &mut [f32], src: &[f32], what: &str| {
+            if dst.len() != src.len() {
                 return Err(run_error(format!(
-                    "state output of {} values, expected {}",
-                    new.len(),
-                    slot.len()
+                    "{what} of {} values, expected {}",
+                    src.len(),
+                    dst.len()
                 )));
             }
-            slot.copy_from_slice(new);
+            dst.copy_from_slice(src);
+            Ok(())
+        };
+        copy(out, read(0)?, "output")?;
+        for (k, &from) in state_from.iter().enumerate() {
+            copy(
+                inputs[1 + k].extract_tensor_mut().1,
+                read(from)?,
+                "state output",
+            )?;
         }
         Ok(&self.out)
     }
