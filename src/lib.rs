@@ -10,6 +10,7 @@
 //! inspect` ([`inspect`]), the injected clock ([`clock`]) and stderr diagnostics ([`diag`]).
 //! The `vigil` binary is a thin set of subcommands around them.
 
+pub mod attnsel;
 pub mod clock;
 pub mod diag;
 pub mod examples;

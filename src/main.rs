@@ -45,6 +45,8 @@ enum Command {
     /// MCAP logs: inspect one, or recover a damaged one.
     #[command(subcommand)]
     Log(cmd::log::LogCommand),
+    /// Choose the attention monitor's layer and head from logged rollouts (attention.toml).
+    AttnSelect(cmd::attn_select::Args),
     /// Learned monitor heads (ONNX): check a model directory, score features with it.
     #[cfg(feature = "heads")]
     #[command(subcommand)]
@@ -94,6 +96,7 @@ fn main() -> ExitCode {
         Command::Demo(args) => cmd::demo::run(&args),
         Command::Record(args) => cmd::record::run(&args),
         Command::Log(c) => cmd::log::run(c),
+        Command::AttnSelect(args) => cmd::attn_select::run(&args),
         #[cfg(feature = "heads")]
         Command::Heads(c) => cmd::heads::run(c),
     };

@@ -1,5 +1,7 @@
 """`python -m vigil_train probe|safe --log LOG... --layer L --out DIR`: train a head from vigil logs.
 
+`python -m vigil_train card DIR` writes DIR/MODEL_CARD.md from the files in DIR.
+
 Exit codes: 0 done, 2 the logs or options cannot give a model (the message says what is
 missing), 1 anything unexpected.
 """
@@ -10,7 +12,7 @@ import sys
 
 from vigil_tools.dataset import DatasetError
 
-from . import TrainError, probe, safe
+from . import TrainError, card, probe, safe
 
 
 def _tokens(text):
@@ -60,11 +62,20 @@ def parser():
     sf.add_argument("--seeds", type=_ints, default=(0, 1, 2), help="seeds of the protocol's task splits, comma-separated")
     sf.add_argument("--seed", type=int, default=0, help="seed of the exported head's fit")
     sf.add_argument("--components", type=int, default=0, help="whitened PCA components before the MLP (0: standardised features, as SAFE)")
+    cd = sub.add_parser("card", help="write DIR/MODEL_CARD.md from DIR's manifests, attention.toml and recipe.json")
+    cd.add_argument("dir", help="a model directory")
     return p
 
 
 def main(argv=None):
     args = parser().parse_args(argv)
+    if args.command == "card":
+        try:
+            print(json.dumps({"card": str(card.write(args.dir))}))
+        except (OSError, KeyError, ValueError) as e:
+            print(f"vigil_train: error: {args.dir}: cannot write a card: {e!r}", file=sys.stderr)
+            return 2
+        return 0
     try:
         if args.command == "probe":
             m = probe.train(

@@ -1,5 +1,6 @@
 //! Subcommand implementations of the `vigil` binary.
 
+pub mod attn_select;
 pub mod demo;
 #[cfg(feature = "heads")]
 pub mod heads;
@@ -81,7 +82,7 @@ pub struct LiveArgs {
     pub source: Source,
 }
 
-fn parse_source(s: &str) -> Result<Source, String> {
+pub(crate) fn parse_source(s: &str) -> Result<Source, String> {
     match Source::from_name(s) {
         Some(src @ (Source::Base | Source::Strong)) => Ok(src),
         _ => Err(format!("unknown source {s:?}: expected base or strong")),

@@ -77,6 +77,11 @@ impl RopeTable {
         })
     }
 
+    /// Positions 0..max_positions are tabulated.
+    pub fn max_positions(&self) -> usize {
+        self.max_positions
+    }
+
     pub fn head_dim(&self) -> usize {
         self.head_dim
     }

@@ -1,0 +1,113 @@
+"""Model cards: a model directory's manifests, `attention.toml` and data recipe, in words.
+
+`python -m vigil_train card DIR` reads every `<kind>.json` manifest in DIR, `attention.toml`
+when present and `recipe.json` (what `scripts/models.sh` ran to make the directory), and writes
+DIR/MODEL_CARD.md. Every figure in the card is copied from those files, never recomputed, so a
+card cannot disagree with the models beside it.
+"""
+
+import json
+import tomllib
+from pathlib import Path
+
+KINDS = ("probe", "safe_mlp", "safe_lstm")
+
+
+def _f(v, digits=3):
+    return "-" if v is None else f"{v:.{digits}f}"
+
+
+def _ms(s):
+    return "-" if not s else f"{s['mean']:.3f} ± {s['sd']:.3f}"
+
+
+def _probe(m):
+    met = m["metrics"]
+    rows = [
+        "| model | R² x / y / z | RMSE | median error |",
+        "|---|---|---|---|",
+    ]
+    for name in ("mlp", "ridge"):
+        s = met.get(name)
+        if s:
+            r2 = " / ".join(f"{v:.3f}" for v in s["r2"])
+            label = "PCA + MLP" if name == "mlp" else "ridge (linear baseline)"
+            rows.append(f"| {label} | {r2} | {100 * s['rmse_m']:.1f} cm | {100 * s['median_error_m']:.1f} cm |")
+    held = met["held_out"]
+    return [
+        f"Layer {m['layer']}; trained on {met['train']['episodes']} successful episodes, scored on "
+        f"{held['episodes']} held-out episodes ({held['rows']} approach steps).",
+        "",
+        *rows,
+    ]
+
+
+def _safe(m, head):
+    s = m["metrics"]["summary"]
+    seeds = len(m["metrics"]["runs"])
+    rows = [
+        f"| split | {head} early ROC-AUC | {head} PR-AUC | Mahalanobis early ROC-AUC |",
+        "|---|---|---|---|",
+    ]
+    for split in ("seen", "unseen"):
+        h, b = s.get(split, {}).get(head, {}), s.get(split, {}).get("mahalanobis", {})
+        rows.append(f"| {split} | {_ms(h.get('roc_auc'))} | {_ms(h.get('pr_auc'))} | {_ms(b.get('roc_auc'))} |")
+    d = m["data"]
+    return [
+        f"Layer {m['layer']}; {d['episodes']} episodes ({d['failed']} failed) over {d['tasks']} tasks; "
+        f"SAFE's protocol over {seeds} seeds ({m['metrics']['protocol']}); mean ± sd over seeds.",
+        "",
+        *rows,
+    ]
+
+
+def _attention(a):
+    r = a["selection"]["ranking"]
+    rows = ["| rank | layer | head | mass ± se | lift |", "|---|---|---|---|---|"]
+    for i, c in enumerate(r[:4]):
+        rows.append(f"| {i + 1} | {c['layer']} | {c['head']} | {c['mass']:.4f} ± {c['mass_se']:.4f} | {c['lift']:.2f} |")
+    return [
+        f"Layer {a['layer']}, head {a['head']}, region radius {a['radius_patches']} patches: "
+        f"{a['selection']['episodes']} successful episodes scored, margin "
+        f"{a['selection']['margin_se']:.1f} standard errors over the runner-up "
+        f"(of {len(r)} candidates).",
+        "",
+        *rows,
+    ]
+
+
+def write(directory):
+    d = Path(directory)
+    recipe = json.loads((d / "recipe.json").read_text()) if (d / "recipe.json").exists() else None
+    out = [f"# Model card: `{d.name}`", ""]
+    if recipe:
+        out += [
+            f"Profile `{recipe['profile']}` of vigil's simulator at its frozen difficulty "
+            f"(`src/sim/difficulty.rs`); made by `{recipe['command']}` on {recipe['machine']}.",
+            "",
+            "Data:",
+            "",
+        ]
+        out += [f"- `{c}`" for c in recipe["data"]]
+        out += [""]
+    manifests = {k: json.loads((d / f"{k}.json").read_text()) for k in KINDS if (d / f"{k}.json").exists()}
+    if manifests:
+        first = next(iter(manifests.values()))
+        out += [f"Frames' `model_id` (hidden states): `{first['model_id']}`.", ""]
+    if "probe" in manifests:
+        out += ["## Probe (`probe.onnx`)", "", *_probe(manifests["probe"]), ""]
+    for kind, head in (("safe_mlp", "mlp"), ("safe_lstm", "lstm")):
+        if kind in manifests:
+            out += [f"## SAFE {head.upper()} (`{kind}.onnx`)", "", *_safe(manifests[kind], head), ""]
+    if (d / "attention.toml").exists():
+        a = tomllib.loads((d / "attention.toml").read_text())
+        out += ["## Attention layer and head (`attention.toml`)", "", *_attention(a), ""]
+    out += [
+        "## Limits",
+        "",
+        "Simulated data only: these heads know the simulator's fixed random map from world to hidden",
+        "state, not a real VLA's. Train on your own robot's logs before relying on them.",
+        "",
+    ]
+    (d / "MODEL_CARD.md").write_text("\n".join(out))
+    return d / "MODEL_CARD.md"
