@@ -50,9 +50,10 @@ fn maps(layer: u32, patch: usize, peak: f32) -> HeadMaps {
 
 /// A controller's state: it knows no episode (`common.episode` stays 0).
 fn robot(closed: bool) -> RobotStateHeader {
-    let mut h = RobotStateHeader::default();
-    h.gripper_closed = u32::from(closed);
-    h
+    RobotStateHeader {
+        gripper_closed: u32::from(closed),
+        ..Default::default()
+    }
 }
 
 fn start(episode: u64) -> EpisodeHeader {

@@ -1,0 +1,59 @@
+//! The shipped defaults under `monitor-models/<profile>/` (made by `scripts/models.sh`): every
+//! head loads on tract and passes its manifest's checks, carries the `model_id` of the
+//! simulator's frames of its layer, and scores a step with a finite output (a probability for
+//! the SAFE heads); `attention.toml` names the profile's informative layer and head for the right
+//! model; the model card is there. A profile without a directory is skipped by name, but
+//! `tiny` must exist.
+
+#![cfg(feature = "heads")]
+
+use std::path::PathBuf;
+
+use vigil::attnsel::choice::AttentionChoice;
+use vigil::heads::{Backend, ModelDir};
+use vigil::sim::profile::Profile;
+use vigil::sim::signals::sim_model_id;
+
+fn dir(profile: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("monitor-models")
+        .join(profile)
+}
+
+#[test]
+fn shipped_defaults_load_and_match_their_profiles() {
+    assert!(dir("tiny").join("probe.json").exists(), "tiny's defaults are shipped");
+    for name in ["tiny", "openvla", "pi0"] {
+        let d = dir(name);
+        if !d.join("probe.json").exists() {
+            eprintln!("{name}: no shipped defaults");
+            continue;
+        }
+        let profile = Profile::by_name(name).expect("profile");
+        let mut models = ModelDir::load(&d, &Backend::Tract).expect("defaults load on tract");
+        let kinds: Vec<&str> = models.heads.iter().map(|h| h.kind()).collect();
+        assert_eq!(kinds, ["probe", "safe_mlp", "safe_lstm"], "{name}");
+        for head in &mut models.heads {
+            let layer = head.manifest().layer;
+            assert_eq!(head.model_id(), sim_model_id(name, layer), "{name} {}", head.kind());
+            assert_eq!(head.dim(), profile.hidden_dim, "{name} {}", head.kind());
+            // A plausible input: small values around zero, like standardised features.
+            let x: Vec<f32> = (0..head.dim())
+                .map(|i| ((i * 37 % 17) as f32 - 8.0) * 0.05)
+                .collect();
+            let out = head.run(&x).expect("a step").to_vec();
+            assert!(out.iter().all(|v| v.is_finite()), "{name} {}: {out:?}", head.kind());
+            if head.kind() != "probe" {
+                assert!((0.0..=1.0).contains(&out[0]), "{name} {}: {out:?}", head.kind());
+            }
+        }
+        let a = AttentionChoice::load(&d.join("attention.toml")).expect("attention.toml");
+        assert_eq!(
+            (a.layer, a.head as usize),
+            (profile.informative_layer, profile.informative_head),
+            "{name}"
+        );
+        assert_eq!(a.model_id(), sim_model_id(name, a.layer), "{name}");
+        assert!(d.join("MODEL_CARD.md").exists(), "{name}");
+    }
+}
