@@ -5,7 +5,9 @@
 //! ([`ipc`]: nodes, typed and type-erased ports, discovery, the watch loop) brings frames in
 //! place; the monitor kernels ([`kernels`]) are pure functions over their payloads; the MCAP
 //! log ([`logfile`]: codec, writer, recorder, reader) records them; the simulator ([`sim`])
-//! plays the VLA, robot and operator for tests and demos. Beside them: the policy file
+//! plays the VLA, robot and operator for tests and demos; the learned heads ([`heads`]) run
+//! through `ort`, and [`attnsel`] picks the attention monitor's layer and head from logs.
+//! Beside them: the policy file
 //! ([`policy`]), example and corrupted frames ([`examples`]), per-service tallies for `vigil
 //! inspect` ([`inspect`]), the injected clock ([`clock`]) and stderr diagnostics ([`diag`]).
 //! The `vigil` binary is a thin set of subcommands around them.

@@ -22,7 +22,10 @@ fn dir(profile: &str) -> PathBuf {
 
 #[test]
 fn shipped_defaults_load_and_match_their_profiles() {
-    assert!(dir("tiny").join("probe.json").exists(), "tiny's defaults are shipped");
+    assert!(
+        dir("tiny").join("probe.json").exists(),
+        "tiny's defaults are shipped"
+    );
     for name in ["tiny", "openvla", "pi0"] {
         let d = dir(name);
         if !d.join("probe.json").exists() {
@@ -35,16 +38,29 @@ fn shipped_defaults_load_and_match_their_profiles() {
         assert_eq!(kinds, ["probe", "safe_mlp", "safe_lstm"], "{name}");
         for head in &mut models.heads {
             let layer = head.manifest().layer;
-            assert_eq!(head.model_id(), sim_model_id(name, layer), "{name} {}", head.kind());
+            assert_eq!(
+                head.model_id(),
+                sim_model_id(name, layer),
+                "{name} {}",
+                head.kind()
+            );
             assert_eq!(head.dim(), profile.hidden_dim, "{name} {}", head.kind());
             // A plausible input: small values around zero, like standardised features.
             let x: Vec<f32> = (0..head.dim())
                 .map(|i| ((i * 37 % 17) as f32 - 8.0) * 0.05)
                 .collect();
             let out = head.run(&x).expect("a step").to_vec();
-            assert!(out.iter().all(|v| v.is_finite()), "{name} {}: {out:?}", head.kind());
+            assert!(
+                out.iter().all(|v| v.is_finite()),
+                "{name} {}: {out:?}",
+                head.kind()
+            );
             if head.kind() != "probe" {
-                assert!((0.0..=1.0).contains(&out[0]), "{name} {}: {out:?}", head.kind());
+                assert!(
+                    (0.0..=1.0).contains(&out[0]),
+                    "{name} {}: {out:?}",
+                    head.kind()
+                );
             }
         }
         let a = AttentionChoice::load(&d.join("attention.toml")).expect("attention.toml");

@@ -9,10 +9,12 @@ REPO = Path(__file__).resolve().parents[2]
 VIGIL = os.environ.get("VIGIL_BIN", str(REPO / "target" / "debug" / "vigil"))
 
 
-def offline(out, episodes, seed):
-    """A `tiny` log of `episodes` episodes written by `vigil sim --offline` (no attention tensors)."""
+def offline(out, episodes, seed, attention=False):
+    """A `tiny` log of `episodes` episodes written by `vigil sim --offline` (attention tensors
+    only when asked)."""
     cmd = [VIGIL, "sim", "--offline", "--profile", "tiny", "--seed", str(seed), "--out", str(out),
-           "--episodes", str(episodes), "--without-attention"]
+           "--episodes", str(episodes)]
+    cmd += ["--tensors", "all"] if attention else ["--without-attention"]
     subprocess.run(cmd, check=True, capture_output=True, timeout=600)
     return out
 

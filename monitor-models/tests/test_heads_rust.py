@@ -122,3 +122,27 @@ def test_frames_of_another_model_bad_features_and_a_missing_runtime_are_refused(
     assert r.returncode == 2 and "cannot load ONNX Runtime" in r.stderr, r.stderr
     r = vigil("check", out, "--backend", "onnxruntime", "--ort-lib", ORT_LIB.parent / "libonnxruntime_providers_shared.so")
     assert r.returncode == 2 and "is not ONNX Runtime" in r.stderr, r.stderr
+
+
+def test_the_model_card_copies_the_manifests_and_the_attention_choice(models, tmp_path):
+    out, _, _ = models
+    d = tmp_path / "card"
+    shutil.copytree(out, d)
+    log = simlog.offline(tmp_path / "val.mcap", 12, seed=9, attention=True)
+    r = subprocess.run([simlog.VIGIL, "attn-select", str(log), "--out", str(d / "attention.toml")],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    r = simlog.train("card", d)
+    assert r.returncode == 0, r.stderr
+    text = (d / "MODEL_CARD.md").read_text()
+    probe = json.loads((d / "probe.json").read_text())
+    r2 = " / ".join(f"{v:.3f}" for v in probe["metrics"]["mlp"]["r2"])
+    assert r2 in text
+    assert f"`{probe['model_id']}`" in text
+    lstm = json.loads((d / "safe_lstm.json").read_text())["metrics"]["summary"]["unseen"]["lstm"]["roc_auc"]
+    assert f"{lstm['mean']:.3f} ± {lstm['sd']:.3f}" in text
+    assert "## Attention layer and head" in text and "Layer 2, head 1" in text
+    # A directory it cannot describe is exit 2, not a traceback.
+    (d / "probe.json").write_text("{}")
+    r = simlog.train("card", d)
+    assert r.returncode == 2 and "cannot write a card" in r.stderr, r.stderr

@@ -53,8 +53,9 @@ def _safe(m, head):
         h, b = s.get(split, {}).get(head, {}), s.get(split, {}).get("mahalanobis", {})
         rows.append(f"| {split} | {_ms(h.get('roc_auc'))} | {_ms(h.get('pr_auc'))} | {_ms(b.get('roc_auc'))} |")
     d = m["data"]
+    tasks = len(d["tasks"]) if isinstance(d["tasks"], list) else d["tasks"]
     return [
-        f"Layer {m['layer']}; {d['episodes']} episodes ({d['failed']} failed) over {d['tasks']} tasks; "
+        f"Layer {m['layer']}; {d['episodes']} episodes ({d['failed']} failed) over {tasks} tasks; "
         f"SAFE's protocol over {seeds} seeds ({m['metrics']['protocol']}); mean ± sd over seeds.",
         "",
         *rows,

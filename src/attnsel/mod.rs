@@ -255,6 +255,9 @@ impl Selector {
     /// episode's scores and forgets the episode.
     pub fn episode(&mut self, h: &EpisodeHeader) {
         if h.event == EpisodeEvent::Start as u32 {
+            // A fresh start: logs of several runs reuse episode ids, and a log cut short
+            // leaves its last episode open.
+            self.episodes.insert(h.common.episode, Episode::default());
             self.current = Some(h.common.episode);
             return;
         }

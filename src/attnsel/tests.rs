@@ -254,3 +254,17 @@ fn maps_are_the_softmax_of_the_rotated_scores() {
         )
         .is_err());
 }
+
+#[test]
+fn a_start_opens_a_fresh_episode_when_logs_reuse_ids() {
+    let mut s = Selector::new(Config::default());
+    s.context(&context());
+    // A first log cut short after its episode 1 closed the gripper: no end record.
+    s.episode(&start(1));
+    s.maps(1, 0, maps(3, 0, 0.9));
+    s.robot_state(&robot(true));
+    // The next log starts its own episode 1.
+    episode(&mut s, 1, Outcome::Success, 0.5);
+    let r = s.finish().expect("ranking");
+    assert_eq!((r.candidates[0].head, r.candidates[0].steps), (1, 5));
+}
