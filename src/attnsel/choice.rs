@@ -41,40 +41,9 @@ pub struct Selection {
     pub margin_se: f32,
     /// The logs read.
     pub logs: Vec<String>,
-    pub counts: CountsRecord,
+    pub counts: Counts,
     /// Every candidate, best first.
     pub ranking: Vec<Candidate>,
-}
-
-/// [`Counts`] as written (a plain table; TOML has no u64 beyond i64, which counts never reach).
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct CountsRecord {
-    pub layer_steps: u64,
-    pub episodes_ended: u64,
-    pub successful: u64,
-    pub scored: u64,
-    pub no_close: u64,
-    pub steps_not_visible: u64,
-    pub steps_dropped: u64,
-    pub no_context: u64,
-    pub camera_mismatches: u64,
-}
-
-impl From<&Counts> for CountsRecord {
-    fn from(c: &Counts) -> Self {
-        CountsRecord {
-            layer_steps: c.layer_steps,
-            episodes_ended: c.episodes_ended,
-            successful: c.successful,
-            scored: c.scored,
-            no_close: c.no_close,
-            steps_not_visible: c.steps_not_visible,
-            steps_dropped: c.steps_dropped,
-            no_context: c.no_context,
-            camera_mismatches: c.camera_mismatches,
-        }
-    }
 }
 
 /// Why `attention.toml` could not be read or written.
@@ -126,7 +95,7 @@ impl AttentionChoice {
                     f32::MAX
                 },
                 logs: logs.iter().map(|p| p.display().to_string()).collect(),
-                counts: CountsRecord::from(&r.counts),
+                counts: r.counts.clone(),
                 ranking: r.candidates.clone(),
             },
         })

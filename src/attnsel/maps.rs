@@ -205,9 +205,9 @@ impl MapBuilder {
             } else {
                 Some(values("lse", lse)?)
             };
-            let Some((_, scratch)) = self.scratch.as_mut() else {
-                return Err(MapError::NotFinite);
-            };
+            let (_, scratch) = self
+                .scratch
+                .get_or_insert_with(|| (need, Scratch::new(shape.n_act, shape.n_vis)));
             let mut maps = vec![0f32; shape.n_heads * shape.n_vis];
             let mut shares = lse.as_ref().map(|_| vec![0f32; shape.n_heads]);
             for (h, map) in maps.chunks_exact_mut(shape.n_vis.max(1)).enumerate() {

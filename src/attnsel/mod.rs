@@ -46,8 +46,9 @@ impl Default for Config {
     }
 }
 
-/// What the selection saw and skipped.
-#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize)]
+/// What the selection saw and skipped (also written to `attention.toml`).
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Counts {
     /// Layer-steps whose maps were built.
     pub layer_steps: u64,
