@@ -5,6 +5,9 @@
 #
 #   scripts/models.sh tiny|openvla|pi0
 #
+# The curve of the metrics against the simulator's noise (noise_curve.json) is
+# scripts/noise_curve.sh, run last; VIGIL_CURVE=0 skips it.
+#
 # Needs the Python environment of scripts/setup.sh. Data goes to $VIGIL_DATA (default
 # /tmp/vigil-models/<profile>; openvla's training log is ~9 GB); the binary is $VIGIL_BIN
 # (default: target/release/vigil, built here). Same profile and vigil: the same heads, byte for
@@ -13,15 +16,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 profile=${1:?usage: scripts/models.sh tiny|openvla|pi0}
-# episodes for training and for attention validation, sim seed, probe layer, SAFE layer,
-# extra SAFE options (wide profiles get whitened PCA first: numpy training on 4096 raw
-# features is slow).
-case $profile in
-  tiny)    train=3000 val=40 seed=4 probe_layer=2  safe_layer=2  safe_opts=() ;;
-  openvla) train=2500 val=12 seed=1 probe_layer=8  safe_layer=16 safe_opts=(--components 128) ;;
-  pi0)     train=2500 val=8  seed=1 probe_layer=12 safe_layer=12 safe_opts=(--components 128) ;;
-  *) echo "unknown profile $profile: expected tiny, openvla or pi0" >&2; exit 2 ;;
-esac
+source scripts/lib/profile.sh
 
 data=${VIGIL_DATA:-/tmp/vigil-models/$profile}
 out=monitor-models/$profile
@@ -55,3 +50,6 @@ recipe = {
 open(path, "w").write(json.dumps(recipe, indent=2) + "\n")
 EOF
 "$py" -m vigil_train card "$out"
+if [[ ${VIGIL_CURVE:-1} != 0 ]]; then
+  VIGIL_BIN=$VIGIL_BIN VIGIL_DATA=$data scripts/noise_curve.sh "$profile"
+fi

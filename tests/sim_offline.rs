@@ -25,12 +25,18 @@ type Frames = BTreeMap<String, Vec<(Vec<u8>, Vec<(String, Vec<u8>)>)>>;
 struct Collect {
     codec: Codec,
     frames: Frames,
+    metadata: BTreeMap<String, String>,
 }
 
 /// Bytes of `Common::t_capture_ns` and `t_publish_ns` in every header.
 const TIMES: core::ops::Range<usize> = 40..56;
 
 impl Visitor for Collect {
+    fn metadata(&mut self, _: &str, map: &BTreeMap<String, String>) -> Result<(), String> {
+        self.metadata.extend(map.clone());
+        Ok(())
+    }
+
     fn message(&mut self, c: &ChannelInfo, _: MessageMeta, data: &[u8]) -> Result<(), String> {
         let Some(signal) = c.signal else {
             return Ok(());
@@ -56,16 +62,21 @@ impl Visitor for Collect {
     }
 }
 
-fn frames(path: &Path) -> Frames {
+fn collect(path: &Path) -> Collect {
     let mut v = Collect {
         codec: Codec::new().expect("codec"),
         frames: BTreeMap::new(),
+        metadata: BTreeMap::new(),
     };
     LogReader::open(path)
         .expect("open")
         .read(&mut v)
         .expect("read");
-    v.frames
+    v
+}
+
+fn frames(path: &Path) -> Frames {
+    collect(path).frames
 }
 
 fn offline(env: &Env, out: &Path, args: &[&str]) -> Value {
@@ -198,6 +209,54 @@ fn offline_runs_are_reproducible_byte_for_byte_whatever_the_workers() {
 }
 
 #[test]
+fn the_hidden_noise_scale_changes_the_hidden_states_and_nothing_else() {
+    let env = Env::new("sim_off_noise");
+    let dir = out_dir(&env);
+    let args = ["--profile", "tiny", "--episodes", "8", "--seed", "4"];
+    let run = |name: &str, extra: &[&str]| {
+        let path = dir.join(name);
+        offline(&env, &path, &[&args[..], extra].concat());
+        path
+    };
+    let frozen = run("frozen.mcap", &[]);
+    let one = run("one.mcap", &["--hidden-noise-scale", "1"]);
+    assert!(
+        std::fs::read(&frozen).expect("frozen") == std::fs::read(&one).expect("one"),
+        "scale 1 is the frozen difficulty, byte for byte"
+    );
+    let (a, b) = (
+        collect(&frozen),
+        collect(&run("loud.mcap", &["--hidden-noise-scale", "3"])),
+    );
+    assert!(!a.metadata.contains_key("hidden_noise_scale"));
+    assert_eq!(
+        b.metadata.get("hidden_noise_scale").map(String::as_str),
+        Some("3")
+    );
+    assert_eq!(
+        a.frames.keys().collect::<Vec<_>>(),
+        b.frames.keys().collect::<Vec<_>>()
+    );
+    let mut hidden = 0;
+    for (topic, frames) in &a.frames {
+        if topic.contains("/hidden") {
+            hidden += 1;
+            assert_eq!(frames.len(), b.frames[topic].len(), "{topic}");
+            assert!(
+                frames != &b.frames[topic],
+                "{topic}: the noise changed nothing"
+            );
+        } else {
+            assert!(
+                frames == &b.frames[topic],
+                "{topic} changed with the hidden noise"
+            );
+        }
+    }
+    assert!(hidden > 0, "no hidden topic in {:?}", a.frames.keys());
+}
+
+#[test]
 fn offline_refuses_what_it_cannot_do_with_exit_code_2() {
     let env = Env::new("sim_off_usage");
     let out = out_dir(&env).join("x.mcap");
@@ -220,6 +279,27 @@ fn offline_refuses_what_it_cannot_do_with_exit_code_2() {
             "base VLA",
         ),
         (vec!["--profile", "huge", "--episodes", "2"], "huge"),
+        (
+            vec![
+                "--profile",
+                "tiny",
+                "--episodes",
+                "2",
+                "--hidden-noise-scale",
+                "NaN",
+            ],
+            "between 0 and 100",
+        ),
+        (
+            vec![
+                "--profile",
+                "tiny",
+                "--episodes",
+                "2",
+                "--hidden-noise-scale=-1",
+            ],
+            "between 0 and 100",
+        ),
     ] {
         let mut all = vec!["sim", "--offline", "--out", &out];
         all.extend(args.iter());

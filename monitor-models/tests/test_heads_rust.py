@@ -142,6 +142,19 @@ def test_the_model_card_copies_the_manifests_and_the_attention_choice(models, tm
     lstm = json.loads((d / "safe_lstm.json").read_text())["metrics"]["summary"]["unseen"]["lstm"]["roc_auc"]
     assert f"{lstm['mean']:.3f} ± {lstm['sd']:.3f}" in text
     assert "## Attention layer and head" in text and "Layer 2, head 1" in text
+    # The noise curve gathers each point's held-out metrics; the card shows them per scale.
+    r = simlog.train("curve", d, f"1={out}", f"2.5={out}", "--command", "test", "--data", "vigil sim S")
+    assert r.returncode == 0, r.stderr
+    c = json.loads((d / "noise_curve.json").read_text())
+    assert [p["hidden_noise_scale"] for p in c["points"]] == [1.0, 2.5]
+    assert c["points"][1]["probe"]["mlp"]["r2"] == probe["metrics"]["mlp"]["r2"]
+    assert simlog.train("card", d).returncode == 0
+    text = (d / "MODEL_CARD.md").read_text()
+    assert "## Against the simulator's noise" in text and f"| 2.5 | {r2} |" in text, text
+    r = simlog.train("curve", d, "loud", "--command", "test", "--data", "x")
+    assert r.returncode == 2 and "is not SCALE=DIR" in r.stderr, r.stderr
+    r = simlog.train("curve", d, f"1={tmp_path}", "--command", "test", "--data", "x")
+    assert r.returncode == 2 and "cannot gather the curve" in r.stderr, r.stderr
     # A directory it cannot describe is exit 2, not a traceback.
     (d / "probe.json").write_text("{}")
     r = simlog.train("card", d)

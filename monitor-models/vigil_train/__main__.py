@@ -1,6 +1,8 @@
 """`python -m vigil_train probe|safe --log LOG... --layer L --out DIR`: train a head from vigil logs.
 
-`python -m vigil_train card DIR` writes DIR/MODEL_CARD.md from the files in DIR.
+`python -m vigil_train card DIR` writes DIR/MODEL_CARD.md from the files in DIR;
+`python -m vigil_train curve DIR SCALE=POINT_DIR...` gathers the metrics of heads trained at
+several simulator noise levels into DIR/noise_curve.json (scripts/noise_curve.sh).
 
 Exit codes: 0 done, 2 the logs or options cannot give a model (the message says what is
 missing), 1 anything unexpected.
@@ -41,6 +43,17 @@ def _data_args(p, writes):
     p.add_argument("--source", default="base", help="the VLA source the features come from")
 
 
+def _point(text):
+    scale, sep, d = text.partition("=")
+    try:
+        value = float(scale)
+    except ValueError:
+        value = None
+    if not sep or value is None or not d:
+        raise argparse.ArgumentTypeError(f"{text!r} is not SCALE=DIR")
+    return (value, d)
+
+
 def parser():
     p = argparse.ArgumentParser(prog="vigil_train", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -64,6 +77,11 @@ def parser():
     sf.add_argument("--components", type=int, default=0, help="whitened PCA components before the MLP (0: standardised features, as SAFE)")
     cd = sub.add_parser("card", help="write DIR/MODEL_CARD.md from DIR's manifests, attention.toml and recipe.json")
     cd.add_argument("dir", help="a model directory")
+    cv = sub.add_parser("curve", help="gather heads trained at several noise scales into DIR/noise_curve.json")
+    cv.add_argument("dir", help="the model directory the curve belongs to")
+    cv.add_argument("points", nargs="+", type=_point, help="SCALE=DIR: a noise scale and the directory of the heads trained at it")
+    cv.add_argument("--command", dest="command_line", required=True, help="what made the points (written to the curve)")
+    cv.add_argument("--data", required=True, help="the data command of a point, S standing for the scale")
     return p
 
 
@@ -74,6 +92,13 @@ def main(argv=None):
             print(json.dumps({"card": str(card.write(args.dir))}))
         except (OSError, KeyError, ValueError) as e:
             print(f"vigil_train: error: {args.dir}: cannot write a card: {e!r}", file=sys.stderr)
+            return 2
+        return 0
+    if args.command == "curve":
+        try:
+            print(json.dumps({"curve": str(card.curve(args.dir, args.command_line, args.data, args.points))}))
+        except (OSError, KeyError, ValueError) as e:
+            print(f"vigil_train: error: cannot gather the curve: {e!r}", file=sys.stderr)
             return 2
         return 0
     try:

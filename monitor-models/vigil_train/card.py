@@ -2,7 +2,8 @@
 
 `python -m vigil_train card DIR` reads every `<kind>.json` manifest in DIR, `attention.toml`
 when present and `recipe.json` (what `scripts/models.sh` ran to make the directory), and writes
-DIR/MODEL_CARD.md. Every figure in the card is copied from those files, never recomputed, so a
+DIR/MODEL_CARD.md (with `noise_curve.json`, from `scripts/noise_curve.sh`, the curve against the
+simulator's noise). Every figure in the card is copied from those files, never recomputed, so a
 card cannot disagree with the models beside it.
 """
 
@@ -77,6 +78,62 @@ def _attention(a):
     ]
 
 
+def _curve(c):
+    rows = [
+        "| noise × frozen | probe MLP R² x / y / z | MLP RMSE | ridge R² x / y / z | ridge RMSE "
+        "| SAFE MLP unseen early ROC-AUC | Mahalanobis unseen early ROC-AUC |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for p in c["points"]:
+        cells = [f"{p['hidden_noise_scale']:g}"]
+        for name in ("mlp", "ridge"):
+            m = p["probe"].get(name)
+            cells += [" / ".join(f"{v:.3f}" for v in m["r2"]), f"{100 * m['rmse_m']:.1f} cm"] if m else ["-", "-"]
+        unseen = p["safe_mlp"].get("unseen") or {}
+        cells += [_ms(unseen.get("mlp", {}).get("roc_auc")), _ms(unseen.get("mahalanobis", {}).get("roc_auc"))]
+        rows.append("| " + " | ".join(cells) + " |")
+    first = c["points"][0]
+    return [
+        f"Made by `{c['command']}`: per point, `{c['data']}`, then the probe (layer {c['probe_layer']}, "
+        f"{first['probe']['train']['episodes']} training episodes at the first point) and the SAFE MLP "
+        f"(layer {c['safe_layer']}, {first['safe_data']} episodes) trained again with this directory's "
+        "options. The scale multiplies the hidden states' noise σ (`src/sim/difficulty.rs`); the "
+        "scene, outcome and action draws are the same at every point. Fewer episodes than the heads "
+        "above, so compare a point with this table's frozen-level (1) row.",
+        "",
+        *rows,
+    ]
+
+
+def curve(directory, command, data, points):
+    """Gathers the held-out metrics of the heads trained at each noise scale (`points`: pairs of
+    scale and the directory holding that point's probe.json and safe_mlp.json) into
+    DIR/noise_curve.json."""
+    rows = []
+    for scale, d in points:
+        probe = json.loads((Path(d) / "probe.json").read_text())
+        safe = json.loads((Path(d) / "safe_mlp.json").read_text())
+        s = safe["metrics"]["summary"]
+        rows.append({
+            "hidden_noise_scale": scale,
+            "probe": {k: probe["metrics"].get(k) for k in ("mlp", "ridge", "train", "held_out")},
+            "safe_mlp": {split: s.get(split) for split in ("seen", "unseen")},
+            "safe_data": safe["data"]["episodes"],
+            "safe_failed": safe["data"]["failed"],
+        })
+    out = {
+        "schema": 1,
+        "command": command,
+        "data": data,
+        "probe_layer": probe["layer"],
+        "safe_layer": safe["layer"],
+        "points": rows,
+    }
+    path = Path(directory) / "noise_curve.json"
+    path.write_text(json.dumps(out, indent=2) + "\n")
+    return path
+
+
 def write(directory):
     d = Path(directory)
     recipe = json.loads((d / "recipe.json").read_text()) if (d / "recipe.json").exists() else None
@@ -103,6 +160,9 @@ def write(directory):
     if (d / "attention.toml").exists():
         a = tomllib.loads((d / "attention.toml").read_text())
         out += ["## Attention layer and head (`attention.toml`)", "", *_attention(a), ""]
+    if (d / "noise_curve.json").exists():
+        c = json.loads((d / "noise_curve.json").read_text())
+        out += ["## Against the simulator's noise (`noise_curve.json`)", "", *_curve(c), ""]
     out += [
         "## Limits",
         "",

@@ -24,7 +24,7 @@ use vigil::diag::Level;
 use vigil::ipc::tap::AnyPublisher;
 use vigil::ipc::{create_node, IpcEnv, SignalPublisher, SignalSubscriber};
 use vigil::policy::Policy;
-use vigil::sim::difficulty::FROZEN;
+use vigil::sim::difficulty::{Difficulty, FROZEN};
 use vigil::sim::profile::Profile;
 use vigil::sim::robot::episode_frame;
 use vigil::sim::signals::{Draw, Generator, StepFrames};
@@ -107,6 +107,21 @@ pub struct Args {
     /// With --offline: worker threads generating episodes (0: one per core).
     #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u64).range(0..=1024))]
     pub jobs: u64,
+    /// Off the frozen difficulty, for noise-curve studies only: multiply the hidden states'
+    /// noise σ by this (1: the frozen level). The monitors' heads read hidden states, so this
+    /// is the noise their curves are drawn against; actions, attention and outcomes keep the
+    /// frozen draws. Written to an offline log's metadata when not 1.
+    #[arg(long, default_value_t = 1.0, value_parser = noise_scale)]
+    pub hidden_noise_scale: f32,
+}
+
+/// A finite factor between 0 and 100.
+fn noise_scale(s: &str) -> Result<f32, String> {
+    let v: f32 = s.parse().map_err(|_| format!("{s:?} is not a number"))?;
+    if !(v.is_finite() && (0.0..=100.0).contains(&v)) {
+        return Err(format!("{s} must be between 0 and 100"));
+    }
+    Ok(v)
 }
 
 /// What `hidden` frames carry.
@@ -292,7 +307,21 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         None => Policy::from_toml(EXAMPLE_POLICY, "config/policy.example.toml"),
     }
     .map_err(Failure::usage)?;
-    let gen = Generator::new(profile, FROZEN, a.seed, a.role == Role::Strong, &policy)
+    let difficulty = Difficulty {
+        hidden_noise: FROZEN.hidden_noise * a.hidden_noise_scale,
+        ..FROZEN
+    };
+    if a.hidden_noise_scale != 1.0 {
+        vigil::diag!(
+            Level::Warn,
+            "vigil-sim",
+            "off the frozen difficulty: hidden-state noise σ {} ({} × the frozen {})",
+            difficulty.hidden_noise,
+            a.hidden_noise_scale,
+            FROZEN.hidden_noise
+        );
+    }
+    let gen = Generator::new(profile, difficulty, a.seed, a.role == Role::Strong, &policy)
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     let gen = match a.hidden {
         HiddenMode::Pooled => gen,

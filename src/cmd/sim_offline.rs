@@ -46,6 +46,9 @@ fn run_meta(a: &Args, gen: &Generator, policy: &(String, String)) -> BTreeMap<St
     put("hz", a.hz.to_string());
     put("hidden", format!("{:?}", a.hidden).to_lowercase());
     put("attention", (!a.without_attention).to_string());
+    if a.hidden_noise_scale != 1.0 {
+        put("hidden_noise_scale", a.hidden_noise_scale.to_string());
+    }
     put("policy_file", policy.0.clone());
     put(
         "policy_xxh3",
