@@ -24,6 +24,7 @@ pub mod kernels;
 pub mod logfile;
 pub mod policy;
 pub mod router;
+pub mod sidecar;
 pub mod sim;
 
 pub use ipc_schemas as schemas;

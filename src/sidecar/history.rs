@@ -1,0 +1,150 @@
+//! Which attempt's features advance an episode's SAFE state (DESIGN §3.3). The SAFE heads keep
+//! history — the LSTM its (h, c), the MLP its running sum of p — and a step may be tried several
+//! times (re-runs, the stronger model), so each attempt is scored from the state *before* its
+//! step and only one attempt per step is committed into the history: the base-VLA attempt the
+//! router approved; when the step's command came from another stage or source, the step's last
+//! base-VLA attempt; with no router at all, attempt 0, and the result says so
+//! (`features_fallback`).
+//!
+//! Data flow: [`History::begin`] gives the state to score an attempt from (settling the step
+//! before it if no decision came), [`History::record`] keeps the state that attempt would lead
+//! to, and [`History::decided`] — on the router's `decision` for the step — commits the chosen
+//! one. A new episode starts from the initial state. States are copied with `clone_from`, so a
+//! state type that owns buffers reuses them: nothing allocates per step after warm-up.
+
+/// Attempts per step whose next state is kept; later attempts are scored but cannot be
+/// committed (the router's hierarchy uses a handful).
+pub const MAX_ATTEMPTS: usize = 8;
+
+/// How the state before a step was settled.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Settled {
+    /// The router named the attempt (or the step is the episode's first).
+    Decided,
+    /// No decision came before the next step: attempt 0 (no router seen yet) or the step's
+    /// last base attempt (a router was seen, its decision is missing).
+    Fallback,
+    /// No base attempt of the step was kept: the history skipped the step.
+    Skipped,
+}
+
+/// What the router decided for a step, as far as the history needs it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Choice {
+    /// The base VLA's attempt `n` was approved.
+    Base(u32),
+    /// The command came from another stage or source.
+    Other,
+}
+
+/// One episode's SAFE history over states `S`.
+pub struct History<S> {
+    initial: S,
+    committed: S,
+    episode: Option<u64>,
+    /// The newest step begun.
+    newest: u64,
+    /// Whether the newest step still waits for its decision.
+    pending: bool,
+    /// Kept next states of the pending step's base attempts, by slot; `None` = free.
+    kept: [Option<u32>; MAX_ATTEMPTS],
+    states: Vec<S>,
+    router_seen: bool,
+    settled: Settled,
+}
+
+impl<S: Clone> History<S> {
+    pub fn new(initial: S) -> History<S> {
+        History {
+            committed: initial.clone(),
+            states: (0..MAX_ATTEMPTS).map(|_| initial.clone()).collect(),
+            initial,
+            episode: None,
+            newest: 0,
+            pending: false,
+            kept: [None; MAX_ATTEMPTS],
+            router_seen: false,
+            settled: Settled::Decided,
+        }
+    }
+
+    /// The state to score an attempt of (`episode`, `step`) from, and how the step before it
+    /// was settled. A step older than the newest (a stray frame), or an attempt after its
+    /// step's decision, is scored from the history as it stands and changes nothing.
+    pub fn begin(&mut self, episode: u64, step: u64) -> (&S, Settled) {
+        if self.episode != Some(episode) {
+            self.committed.clone_from(&self.initial);
+            self.episode = Some(episode);
+            self.newest = step;
+            self.pending = true;
+            self.kept = [None; MAX_ATTEMPTS];
+            self.settled = Settled::Decided;
+        } else if step > self.newest {
+            if self.pending {
+                self.settle(None);
+            }
+            self.newest = step;
+            self.pending = true;
+        }
+        (&self.committed, self.settled)
+    }
+
+    fn is_pending(&self, episode: u64, step: u64) -> bool {
+        self.pending && self.episode == Some(episode) && self.newest == step
+    }
+
+    /// Keeps the state base attempt `attempt` of the pending step leads to.
+    pub fn record(&mut self, episode: u64, step: u64, attempt: u32, next: &S) {
+        if !self.is_pending(episode, step) {
+            return;
+        }
+        let slot = self
+            .kept
+            .iter()
+            .position(|k| *k == Some(attempt))
+            .or_else(|| self.kept.iter().position(Option::is_none));
+        if let Some(i) = slot {
+            self.kept[i] = Some(attempt);
+            self.states[i].clone_from(next);
+        }
+    }
+
+    /// The router's decision for (`episode`, `step`): commits the attempt the rule names. A
+    /// decision for another step than the pending one changes nothing.
+    pub fn decided(&mut self, episode: u64, step: u64, choice: Choice) {
+        self.router_seen = true;
+        if self.is_pending(episode, step) {
+            self.settle(Some(choice));
+            self.pending = false;
+        }
+    }
+
+    fn settle(&mut self, choice: Option<Choice>) {
+        let by_attempt =
+            |want: u32, kept: &[Option<u32>]| kept.iter().position(|k| *k == Some(want));
+        let last_base = self
+            .kept
+            .iter()
+            .enumerate()
+            .filter_map(|(i, k)| k.map(|a| (a, i)))
+            .max()
+            .map(|(_, i)| i);
+        let (slot, how) = match choice {
+            Some(Choice::Base(a)) => (by_attempt(a, &self.kept).or(last_base), Settled::Decided),
+            Some(Choice::Other) => (last_base, Settled::Decided),
+            None if self.router_seen => (last_base, Settled::Fallback),
+            None => (by_attempt(0, &self.kept), Settled::Fallback),
+        };
+        match slot {
+            Some(i) => {
+                self.committed.clone_from(&self.states[i]);
+                self.settled = how;
+            }
+            None => self.settled = Settled::Skipped,
+        }
+        self.kept = [None; MAX_ATTEMPTS];
+    }
+}
+
+#[cfg(test)]
+mod tests;

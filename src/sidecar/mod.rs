@@ -1,0 +1,9 @@
+//! The sidecar (DESIGN §1–3): it subscribes to a robot's signals, joins each attempt's frames,
+//! runs the monitor kernels and heads on them and publishes one `monitor` result per attempt.
+//! Built so far, pure and allocation-free after start-up: the join buffer ([`join`]), which
+//! decides which attempt a frame belongs to and when an attempt is complete, late or evicted,
+//! and the SAFE history ([`history`]), which decides which attempt of each step advances the
+//! episode's recurrent state.
+
+pub mod history;
+pub mod join;
