@@ -2,7 +2,8 @@
 //! head loads on tract and passes its manifest's checks, carries the `model_id` of the
 //! simulator's frames of its layer, and scores a step with a finite output (a probability for
 //! the SAFE heads); `attention.toml` names the profile's informative layer and head for the right
-//! model; the model card is there. A profile without a directory is skipped by name, but
+//! model; the model card is there, and the curve against the simulator's noise
+//! (`noise_curve.json`, when shipped) holds the frozen level and reads worse at more noise. A profile without a directory is skipped by name, but
 //! `tiny` must exist.
 
 #![cfg(feature = "heads")]
@@ -71,5 +72,29 @@ fn shipped_defaults_load_and_match_their_profiles() {
         );
         assert_eq!(a.model_id(), sim_model_id(name, a.layer), "{name}");
         assert!(d.join("MODEL_CARD.md").exists(), "{name}");
+        noise_curve(name, &d.join("noise_curve.json"));
     }
+}
+
+/// The curve's points are in increasing noise, include the frozen level (1), and the probe
+/// reads less at the loudest point than at the quietest.
+fn noise_curve(name: &str, path: &std::path::Path) {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        eprintln!("{name}: no noise curve");
+        return;
+    };
+    let c: serde_json::Value = serde_json::from_str(&text).expect("noise_curve.json is JSON");
+    let points = c["points"].as_array().expect("points");
+    let scales: Vec<f64> = points
+        .iter()
+        .map(|p| p["hidden_noise_scale"].as_f64().expect("scale"))
+        .collect();
+    assert!(scales.windows(2).all(|w| w[0] < w[1]), "{name}: {scales:?}");
+    assert!(scales.contains(&1.0), "{name}: {scales:?}");
+    let r2 = |p: &serde_json::Value| p["probe"]["mlp"]["r2_mean"].as_f64().expect("r2_mean");
+    let (quiet, loud) = (r2(&points[0]), r2(&points[points.len() - 1]));
+    assert!(
+        quiet > loud,
+        "{name}: R² {quiet} at the least noise, {loud} at the most"
+    );
 }

@@ -25,18 +25,12 @@ type Frames = BTreeMap<String, Vec<(Vec<u8>, Vec<(String, Vec<u8>)>)>>;
 struct Collect {
     codec: Codec,
     frames: Frames,
-    metadata: BTreeMap<String, String>,
 }
 
 /// Bytes of `Common::t_capture_ns` and `t_publish_ns` in every header.
 const TIMES: core::ops::Range<usize> = 40..56;
 
 impl Visitor for Collect {
-    fn metadata(&mut self, _: &str, map: &BTreeMap<String, String>) -> Result<(), String> {
-        self.metadata.extend(map.clone());
-        Ok(())
-    }
-
     fn message(&mut self, c: &ChannelInfo, _: MessageMeta, data: &[u8]) -> Result<(), String> {
         let Some(signal) = c.signal else {
             return Ok(());
@@ -62,21 +56,47 @@ impl Visitor for Collect {
     }
 }
 
-fn collect(path: &Path) -> Collect {
+fn frames(path: &Path) -> Frames {
     let mut v = Collect {
         codec: Codec::new().expect("codec"),
         frames: BTreeMap::new(),
-        metadata: BTreeMap::new(),
     };
     LogReader::open(path)
         .expect("open")
         .read(&mut v)
         .expect("read");
-    v
+    v.frames
 }
 
-fn frames(path: &Path) -> Frames {
-    collect(path).frames
+/// Every message's bytes per topic, and the metadata records' entries.
+#[derive(Default)]
+struct Raw {
+    messages: BTreeMap<String, Vec<Vec<u8>>>,
+    metadata: BTreeMap<String, String>,
+}
+
+impl Visitor for Raw {
+    fn metadata(&mut self, _: &str, map: &BTreeMap<String, String>) -> Result<(), String> {
+        self.metadata.extend(map.clone());
+        Ok(())
+    }
+
+    fn message(&mut self, c: &ChannelInfo, _: MessageMeta, data: &[u8]) -> Result<(), String> {
+        self.messages
+            .entry(c.topic.clone())
+            .or_default()
+            .push(data.to_vec());
+        Ok(())
+    }
+}
+
+fn raw(path: &Path) -> Raw {
+    let mut v = Raw::default();
+    LogReader::open(path)
+        .expect("open")
+        .read(&mut v)
+        .expect("read");
+    v
 }
 
 fn offline(env: &Env, out: &Path, args: &[&str]) -> Value {
@@ -224,9 +244,10 @@ fn the_hidden_noise_scale_changes_the_hidden_states_and_nothing_else() {
         std::fs::read(&frozen).expect("frozen") == std::fs::read(&one).expect("one"),
         "scale 1 is the frozen difficulty, byte for byte"
     );
+    // Offline timestamps are virtual, so every other message is the same bytes.
     let (a, b) = (
-        collect(&frozen),
-        collect(&run("loud.mcap", &["--hidden-noise-scale", "3"])),
+        raw(&frozen),
+        raw(&run("loud.mcap", &["--hidden-noise-scale", "3"])),
     );
     assert!(!a.metadata.contains_key("hidden_noise_scale"));
     assert_eq!(
@@ -234,26 +255,21 @@ fn the_hidden_noise_scale_changes_the_hidden_states_and_nothing_else() {
         Some("3")
     );
     assert_eq!(
-        a.frames.keys().collect::<Vec<_>>(),
-        b.frames.keys().collect::<Vec<_>>()
+        a.messages.keys().collect::<Vec<_>>(),
+        b.messages.keys().collect::<Vec<_>>()
     );
     let mut hidden = 0;
-    for (topic, frames) in &a.frames {
+    for (topic, messages) in &a.messages {
+        let other = &b.messages[topic];
+        assert_eq!(messages.len(), other.len(), "{topic}");
         if topic.contains("/hidden") {
             hidden += 1;
-            assert_eq!(frames.len(), b.frames[topic].len(), "{topic}");
-            assert!(
-                frames != &b.frames[topic],
-                "{topic}: the noise changed nothing"
-            );
-        } else {
-            assert!(
-                frames == &b.frames[topic],
-                "{topic} changed with the hidden noise"
-            );
+            assert!(messages != other, "{topic}: the noise changed nothing");
+        } else if !topic.starts_with("/vigil/") {
+            assert!(messages == other, "{topic} changed with the hidden noise");
         }
     }
-    assert!(hidden > 0, "no hidden topic in {:?}", a.frames.keys());
+    assert!(hidden > 0, "no hidden topic in {:?}", a.messages.keys());
 }
 
 #[test]
