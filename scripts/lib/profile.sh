@@ -8,7 +8,7 @@ case $profile in
            curve_episodes=1500 curve_scales="0 0.5 1 2 4" ;;
   openvla) train=2500 val=24 seed=1 probe_layer=8  safe_layer=16 safe_opts=(--components 128)
            curve_episodes=600  curve_scales="0 1 3" ;;
-  pi0)     train=2500 val=8  seed=1 probe_layer=12 safe_layer=12 safe_opts=(--components 128)
+  pi0)     train=2500 val=24 seed=1 probe_layer=12 safe_layer=12 safe_opts=(--components 128)
            curve_episodes=600  curve_scales="0 1 3" ;;
   *) echo "unknown profile $profile: expected tiny, openvla or pi0" >&2; exit 2 ;;
 esac
