@@ -2,8 +2,10 @@
 //! runs the monitor kernels and heads on them and publishes one `monitor` result per attempt.
 //! Built so far, pure and allocation-free after start-up: the join buffer ([`join`]), which
 //! decides which attempt a frame belongs to and when an attempt is complete, late or evicted,
-//! and the SAFE history ([`history`]), which decides which attempt of each step advances the
-//! episode's recurrent state.
+//! the SAFE history ([`history`]), which decides which attempt of each step advances the
+//! episode's recurrent state, and the result ([`result`]): validity, triggers and reasons from
+//! what an attempt gave, so that nothing missing or broken reads as `safe`.
 
 pub mod history;
 pub mod join;
+pub mod result;

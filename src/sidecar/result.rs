@@ -1,0 +1,154 @@
+//! One attempt's `monitor` result (DESIGN §2, §3) from what its frames gave: the scores that
+//! could be computed, the reasons collected on the way, the parts that never came. This is
+//! where "never `safe` by accident" is decided on the sidecar's side: a score is marked valid
+//! only when it was computed and is a number (d_t may be +∞, "moving away"), a computed score
+//! that is not one is `rejected_input`, every missing part is `missing_input`, and a trigger is set from the thresholds in force — so a result
+//! the router would read as clean has every required score valid and under its threshold.
+//!
+//! Data flow: the sidecar fills a [`Partial`] in the attempt's join slot as frames arrive, then
+//! [`finish`] writes the header fields in place when the attempt completes or expires.
+
+use ipc_schemas::{MonitorHeader, Phase, Reason, Trigger, Validity};
+
+/// The thresholds a result is judged against, and the version the result carries.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Thresholds {
+    /// Carried in every result (`thresholds_version`), so the router can refuse results
+    /// judged against thresholds it does not know.
+    pub version: u64,
+    /// τ_p while approaching (distance from p̂ to the motion ray), metres.
+    pub probe_approach_m: f32,
+    /// τ_p when the executed chunk closes the gripper (distance to the closing point), metres.
+    pub probe_close_m: f32,
+    /// τ_a: a lift below this triggers.
+    pub min_lift: f32,
+    /// The SAFE score at or above which the alarm latches.
+    pub safe_alarm: f32,
+}
+
+/// The attention monitor's scores for one attempt.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AttentionScores {
+    pub c_t: f32,
+    pub lift: f32,
+    pub entropy: f32,
+    /// Camera index, row, column of M_t's largest entry.
+    pub peak: (u32, u32, u32),
+    /// Vision share of the full-row mass, when the VLA published the log-sum-exp.
+    pub vision_share: Option<f32>,
+}
+
+/// What one attempt's frames gave so far.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Partial {
+    /// The judged chunk's digest, once `action` arrived.
+    pub digest: Option<u64>,
+    pub p_hat: Option<[f32; 3]>,
+    /// d_t and the phase it was measured in.
+    pub distance: Option<(Phase, f32)>,
+    pub attention: Option<AttentionScores>,
+    /// SAFE score s_t after this attempt, and whether the episode's alarm is latched.
+    pub safe: Option<(f32, bool)>,
+    /// The attempt whose features the SAFE state consumed.
+    pub features_attempt: u32,
+    /// Reasons met on the way (rejected frames, model mismatch, target not visible, features
+    /// fallback…).
+    pub reasons: u32,
+    /// Compute time of probe, attention, SAFE and the whole attempt, ns.
+    pub compute_ns: [u64; 4],
+}
+
+impl Partial {
+    pub fn clear(&mut self) {
+        *self = Partial::default();
+    }
+}
+
+/// How the attempt ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Ending {
+    /// Parts (join bits) that never arrived.
+    pub missing: u32,
+    /// Closed by its deadline (or evicted) rather than complete.
+    pub deadline: bool,
+}
+
+/// Writes the result fields of `out` (everything but the common block) from `p`.
+pub fn finish(p: &Partial, end: Ending, th: &Thresholds, out: &mut MonitorHeader) {
+    let mut valid = 0;
+    let mut triggers = 0;
+    let mut reasons = p.reasons;
+    if end.missing != 0 {
+        reasons |= Reason::MISSING_INPUT;
+    }
+    if end.deadline {
+        reasons |= Reason::DEADLINE_MISSED;
+    }
+    out.chunk_digest = p.digest.unwrap_or(0);
+    out.thresholds_version = th.version;
+    out.p_hat = p.p_hat.unwrap_or([f32::NAN; 3]);
+    (out.phase, out.d_t) = (0, f32::NAN);
+    // A score that was computed but is not a number (or a negative distance) is a fault, not
+    // an absence: the attempt is never clean.
+    let broken = p.distance.is_some_and(|(_, d)| d.is_nan() || d < 0.0)
+        || p.attention
+            .is_some_and(|a| !(a.lift.is_finite() && a.c_t.is_finite()))
+        || p.safe.is_some_and(|(s, _)| !s.is_finite());
+    if broken {
+        reasons |= Reason::REJECTED_INPUT;
+    }
+    if let Some((phase, d)) = p.distance.filter(|(_, d)| !d.is_nan() && *d >= 0.0) {
+        valid |= Validity::DISTANCE;
+        out.phase = phase as u32;
+        out.d_t = d;
+        let tau = match phase {
+            Phase::Grasp => th.probe_close_m,
+            _ => th.probe_approach_m,
+        };
+        if d == f32::INFINITY {
+            reasons |= Reason::MOVING_AWAY;
+        }
+        if d > tau {
+            triggers |= Trigger::DISTANCE;
+            reasons |= Reason::DISTANCE_HIGH;
+        }
+    }
+    (out.c_t, out.lift, out.attn_entropy, out.vision_share) =
+        (f32::NAN, f32::NAN, f32::NAN, f32::NAN);
+    (out.peak_camera, out.peak_row, out.peak_col) = (0, 0, 0);
+    if let Some(a) = p
+        .attention
+        .filter(|a| a.lift.is_finite() && a.c_t.is_finite())
+    {
+        valid |= Validity::ATTENTION;
+        (out.c_t, out.lift, out.attn_entropy) = (a.c_t, a.lift, a.entropy);
+        (out.peak_camera, out.peak_row, out.peak_col) = a.peak;
+        if let Some(share) = a.vision_share.filter(|s| s.is_finite()) {
+            valid |= Validity::VISION_SHARE;
+            out.vision_share = share;
+        }
+        if a.lift < th.min_lift {
+            triggers |= Trigger::ATTENTION;
+            reasons |= Reason::ATTENTION_LOW;
+        }
+    }
+    (out.safe_score, out.safe_alarm) = (f32::NAN, 0);
+    if let Some((s, latched)) = p.safe.filter(|(s, _)| s.is_finite()) {
+        valid |= Validity::SAFE;
+        out.safe_score = s;
+        if latched || s >= th.safe_alarm {
+            out.safe_alarm = 1;
+            triggers |= Trigger::SAFE;
+            reasons |= Reason::SAFE_ALARM;
+        }
+    }
+    out.features_attempt = p.features_attempt;
+    out.valid = valid;
+    out.triggers = triggers;
+    out.reasons = reasons;
+    out.compute_ns = p.compute_ns;
+}
+
+#[cfg(test)]
+mod tests;
