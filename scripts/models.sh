@@ -32,7 +32,7 @@ gen_val=(sim --offline --profile "$profile" --episodes "$val" --seed "$((seed + 
 "$VIGIL_BIN" "${gen_train[@]}" > /dev/null
 "$VIGIL_BIN" "${gen_val[@]}" > /dev/null
 
-"$py" -m vigil_train probe --log "$data/train.mcap" --layer "$probe_layer" --out "$out"
+"$py" -m vigil_train probe --log "$data/train.mcap" --layer "$probe_layer" --out "$out" --seeds 1,2
 "$py" -m vigil_train safe --log "$data/train.mcap" --layer "$safe_layer" --out "$out" --head mlp "${safe_opts[@]}"
 "$py" -m vigil_train safe --log "$data/train.mcap" --layer "$safe_layer" --out "$out" --head lstm "${safe_opts[@]}"
 "$VIGIL_BIN" attn-select "$data/val.mcap" --out "$out/attention.toml"

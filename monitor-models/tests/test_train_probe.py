@@ -74,6 +74,23 @@ def test_one_seed_reproduces_the_same_files(log, tmp_path):
     assert (tmp_path / "a" / "probe.onnx").read_bytes() != (tmp_path / "c" / "probe.onnx").read_bytes()
 
 
+def test_more_seeds_give_the_spread_and_leave_the_exported_probe_alone(log, tmp_path):
+    r = train("--log", log, "--layer", 2, "--out", tmp_path / "one", "--seed", 5, *FAST)
+    assert r.returncode == 0, r.stderr
+    r = train("--log", log, "--layer", 2, "--out", tmp_path / "three", "--seed", 5, "--seeds", "5,6,7", *FAST)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "one" / "probe.onnx").read_bytes() == (tmp_path / "three" / "probe.onnx").read_bytes()
+    one = json.loads((tmp_path / "one" / "probe.json").read_text())["metrics"]
+    three = json.loads((tmp_path / "three" / "probe.json").read_text())["metrics"]
+    sp = three.pop("spread")
+    assert three == one and sp["seeds"] == [5, 6, 7]
+    rows = probe.collect([log], layer=2)
+    r2 = [one["mlp"]["r2_mean"]] + [probe.fit(rows, 32, (64,), 0.2, s, 40)[1]["mlp"]["r2_mean"] for s in (6, 7)]
+    assert sp["mlp"]["r2_mean"]["mean"] == pytest.approx(np.mean(r2), abs=1e-6)
+    assert sp["mlp"]["r2_mean"]["sd"] == pytest.approx(np.std(r2, ddof=1), abs=1e-6) and sp["mlp"]["r2_mean"]["sd"] > 0
+    assert len(sp["ridge"]["r2"]["mean"]) == 3
+
+
 def test_logs_that_cannot_give_a_probe_exit_2_saying_why(log, tmp_path):
     few = offline(tmp_path / "few.mcap", 6)
     cases = [

@@ -62,7 +62,8 @@ def parser():
     pr.add_argument("--components", type=int, default=64, help="PCA components")
     pr.add_argument("--hidden", type=_ints, default=(256, 256), help="MLP hidden sizes, comma-separated")
     pr.add_argument("--holdout", type=float, default=0.2, help="share of episodes held out for the metrics")
-    pr.add_argument("--seed", type=int, default=0)
+    pr.add_argument("--seed", type=int, default=0, help="seed of the exported probe's split and fit")
+    pr.add_argument("--seeds", type=_ints, default=(), help="more seeds to repeat the split and fit with, for the metrics' spread (comma-separated)")
     pr.add_argument("--max-iter", type=int, default=200, help="MLP training epochs at most")
     pr.add_argument("--no-baseline", action="store_true", help="skip the ridge linear probe")
     sf = sub.add_parser("safe", help="a SAFE failure-score head (MLP or LSTM), with SAFE's seen/unseen protocol, DESIGN §3.3")
@@ -105,7 +106,7 @@ def main(argv=None):
         if args.command == "probe":
             m = probe.train(
                 args.log, args.layer, args.out, args.tokens, args.source, args.components, args.hidden,
-                args.holdout, args.seed, args.max_iter, not args.no_baseline,
+                args.holdout, args.seed, args.max_iter, not args.no_baseline, args.seeds,
             )
         else:
             options = dict(hidden=args.hidden, epochs=args.epochs, components=args.components, lr=args.lr)

@@ -34,6 +34,18 @@ def _probe(m):
             r2 = " / ".join(f"{v:.3f}" for v in s["r2"])
             label = "PCA + MLP" if name == "mlp" else "ridge (linear baseline)"
             rows.append(f"| {label} | {r2} | {100 * s['rmse_m']:.1f} cm | {100 * s['median_error_m']:.1f} cm |")
+    sp = met.get("spread")
+    if sp:
+        for name in ("mlp", "ridge"):
+            s = sp.get(name)
+            if s:
+                r2 = " / ".join(f"{m:.3f} ± {d:.3f}" for m, d in zip(s["r2"]["mean"], s["r2"]["sd"]))
+                label = "PCA + MLP" if name == "mlp" else "ridge"
+                rows.append(
+                    f"| {label}, mean ± sd over seeds {', '.join(map(str, sp['seeds']))} | {r2} | "
+                    f"{100 * s['rmse_m']['mean']:.1f} ± {100 * s['rmse_m']['sd']:.1f} cm | "
+                    f"{100 * s['median_error_m']['mean']:.1f} ± {100 * s['median_error_m']['sd']:.1f} cm |"
+                )
     held = met["held_out"]
     return [
         f"Layer {m['layer']}; trained on {met['train']['episodes']} successful episodes, scored on "

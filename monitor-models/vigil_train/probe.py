@@ -190,11 +190,38 @@ def export_check(path, probe, x, n=64):
     return float(np.abs(got - probe.predict(rows)).max())
 
 
+def spread(runs):
+    """Mean and standard deviation over seeds of each model's scores (`runs`: seed → metrics)."""
+    out = {"seeds": sorted(runs)}
+    for model in ("mlp", "ridge"):
+        got = [m[model] for m in runs.values() if model in m]
+        if not got:
+            continue
+        out[model] = {}
+        for key in ("r2_mean", "rmse_m", "median_error_m"):
+            v = np.array([g[key] for g in got])
+            out[model][key] = {"mean": round(float(v.mean()), 6), "sd": round(float(v.std(ddof=1)) if len(v) > 1 else 0.0, 6)}
+        r2 = np.array([g["r2"] for g in got])
+        out[model]["r2"] = {
+            "mean": [round(float(v), 6) for v in r2.mean(0)],
+            "sd": [round(float(v), 6) for v in (r2.std(0, ddof=1) if len(got) > 1 else np.zeros(3))],
+        }
+    return out
+
+
 def train(logs, layer, out, tokens=None, source="base", components=64, hidden=(256, 256), holdout=0.2, seed=0,
-          max_iter=200, baseline=True):
-    """Collects, fits and exports; returns the manifest written to `out/probe.json`."""
+          max_iter=200, baseline=True, seeds=()):
+    """Collects, fits and exports; returns the manifest written to `out/probe.json`. The exported
+    probe is `seed`'s fit; with `seeds`, the split and the fit are repeated for each of them and
+    the metrics' spread over `seed` and `seeds` is reported beside."""
     rows = collect(logs, layer, tokens, source)
     probe, metrics, xte = fit(rows, components, hidden, holdout, seed, max_iter, baseline)
+    if seeds:
+        runs = {seed: metrics}
+        for s in seeds:
+            if s not in runs:
+                runs[s] = fit(rows, components, hidden, holdout, s, max_iter, baseline)[1]
+        metrics = {**metrics, "spread": spread(runs)}
     dim = rows.x.shape[1]
     os.makedirs(out, exist_ok=True)
     onnx_path = os.path.join(out, "probe.onnx")
