@@ -176,7 +176,7 @@ impl<S> Join<S> {
             return true;
         }
         let q = &self.sequences[key.source as usize % 3];
-        q.episode == Some(key.episode) && key.step + STEP_WINDOW <= q.newest
+        q.episode == Some(key.episode) && key.step.saturating_add(STEP_WINDOW) <= q.newest
     }
 
     fn note_step(&mut self, key: Key) {
@@ -194,15 +194,15 @@ impl<S> Join<S> {
             let gap = key.step - q.newest;
             if base {
                 // Steps between the newest and this one have opened nothing (yet).
-                self.counters.holes += gap - 1;
+                self.counters.holes = self.counters.holes.saturating_add(gap - 1);
             }
             q.seen = if gap >= 64 { 0 } else { q.seen << gap };
             q.seen |= 1;
             q.newest = key.step;
         } else {
-            let back = q.newest - key.step;
-            let bit = 1u64 << back;
-            if q.seen & bit == 0 {
+            // Within the window (`is_late` refused older steps), so the shift fits.
+            let bit = 1u64.checked_shl((q.newest - key.step) as u32).unwrap_or(0);
+            if bit != 0 && q.seen & bit == 0 {
                 q.seen |= bit;
                 if base {
                     self.counters.holes = self.counters.holes.saturating_sub(1);

@@ -95,6 +95,12 @@ fn holes_count_steps_that_never_opened_and_a_late_step_takes_its_hole_back() {
         j.close(i, Closed::Complete);
     }
     assert_eq!(j.file(key(2, 0), 0, 1, 100, 0), Filed::Late);
+    // Steps from outside are any u64: the largest opens, and the window arithmetic holds.
+    assert!(matches!(
+        j.file(key(u64::MAX, 0), 0, 1, 100, 0),
+        Filed::Opened(_)
+    ));
+    assert_eq!(j.file(key(u64::MAX - 70, 0), 0, 1, 100, 0), Filed::Late);
 }
 
 #[derive(Clone, Debug)]
