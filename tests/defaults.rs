@@ -3,8 +3,8 @@
 //! simulator's frames of its layer, and scores a step with a finite output (a probability for
 //! the SAFE heads); `attention.toml` names the profile's informative layer and head for the right
 //! model; the model card is there, and the curve against the simulator's noise
-//! (`noise_curve.json`, when shipped) holds the frozen level and reads worse at more noise. A profile without a directory is skipped by name, but
-//! `tiny` must exist.
+//! (`noise_curve.json`) holds the frozen level and reads worse at more noise.
+//! Every profile's directory must be there.
 
 #![cfg(feature = "heads")]
 
@@ -23,16 +23,12 @@ fn dir(profile: &str) -> PathBuf {
 
 #[test]
 fn shipped_defaults_load_and_match_their_profiles() {
-    assert!(
-        dir("tiny").join("probe.json").exists(),
-        "tiny's defaults are shipped"
-    );
     for name in ["tiny", "openvla", "pi0"] {
         let d = dir(name);
-        if !d.join("probe.json").exists() {
-            eprintln!("{name}: no shipped defaults");
-            continue;
-        }
+        assert!(
+            d.join("probe.json").exists(),
+            "{name}'s defaults are shipped"
+        );
         let profile = Profile::by_name(name).expect("profile");
         let mut models = ModelDir::load(&d, &Backend::Tract).expect("defaults load on tract");
         let kinds: Vec<&str> = models.heads.iter().map(|h| h.kind()).collect();
@@ -79,10 +75,8 @@ fn shipped_defaults_load_and_match_their_profiles() {
 /// The curve's points are in increasing noise, include the frozen level (1), and the probe
 /// reads less at the loudest point than at the quietest.
 fn noise_curve(name: &str, path: &std::path::Path) {
-    let Ok(text) = std::fs::read_to_string(path) else {
-        eprintln!("{name}: no noise curve");
-        return;
-    };
+    let text =
+        std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{name}: {}: {e}", path.display()));
     let c: serde_json::Value = serde_json::from_str(&text).expect("noise_curve.json is JSON");
     let points = c["points"].as_array().expect("points");
     let scales: Vec<f64> = points

@@ -49,11 +49,7 @@ pub struct Args {
 }
 
 fn radius(s: &str) -> Result<f32, String> {
-    let v: f32 = s.parse().map_err(|_| format!("{s:?} is not a number"))?;
-    if !(v.is_finite() && (0.0..=64.0).contains(&v)) {
-        return Err(format!("{s} must be between 0 and 64 patches"));
-    }
-    Ok(v)
+    super::bounded_f32(s, 0.0, 64.0, " patches")
 }
 
 /// Largest number of steps kept waiting for their other half (keys or queries).

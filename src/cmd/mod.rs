@@ -44,6 +44,15 @@ pub fn hz(s: &str) -> Result<f64, String> {
 
 pub const MIN_HZ: f64 = 1e-3;
 
+/// A finite `f32` flag value in `lo..=hi`; `unit` ends the error message (" patches", "").
+pub fn bounded_f32(s: &str, lo: f32, hi: f32, unit: &str) -> Result<f32, String> {
+    let v: f32 = s.parse().map_err(|_| format!("{s:?} is not a number"))?;
+    if !(v.is_finite() && (lo..=hi).contains(&v)) {
+        return Err(format!("{s} must be between {lo} and {hi}{unit}"));
+    }
+    Ok(v)
+}
+
 /// Milliseconds of a pause or timeout flag: at most an hour.
 pub fn millis() -> clap::builder::RangedU64ValueParser<u64> {
     clap::builder::RangedU64ValueParser::new().range(0..=3_600_000)

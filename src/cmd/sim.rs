@@ -117,11 +117,7 @@ pub struct Args {
 
 /// A finite factor between 0 and 100.
 fn noise_scale(s: &str) -> Result<f32, String> {
-    let v: f32 = s.parse().map_err(|_| format!("{s:?} is not a number"))?;
-    if !(v.is_finite() && (0.0..=100.0).contains(&v)) {
-        return Err(format!("{s} must be between 0 and 100"));
-    }
-    Ok(v)
+    super::bounded_f32(s, 0.0, 100.0, "")
 }
 
 /// What `hidden` frames carry.
