@@ -53,6 +53,13 @@ impl Clock for ManualClock {
     }
 }
 
+/// A shared clock: the owner moves a `ManualClock` while a monitor reads it.
+impl<C: Clock + ?Sized> Clock for std::sync::Arc<C> {
+    fn now_ns(&self) -> u64 {
+        (**self).now_ns()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

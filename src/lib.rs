@@ -26,6 +26,7 @@ pub mod policy;
 pub mod router;
 pub mod sidecar;
 pub mod sim;
+pub mod timering;
 
 pub use ipc_schemas as schemas;
 

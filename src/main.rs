@@ -47,6 +47,12 @@ enum Command {
     Log(cmd::log::LogCommand),
     /// Choose the attention monitor's layer and head from logged rollouts (attention.toml).
     AttnSelect(cmd::attn_select::Args),
+    /// Thresholds for a model directory from clean simulated episodes, and detection rates.
+    #[cfg(feature = "heads")]
+    Calibrate(cmd::calibrate::Args),
+    /// The monitors: join each attempt's frames, score them, publish `monitor` results.
+    #[cfg(feature = "heads")]
+    Sidecar(cmd::sidecar::Args),
     /// Learned monitor heads (ONNX): check a model directory, score features with it.
     #[cfg(feature = "heads")]
     #[command(subcommand)]
@@ -97,6 +103,10 @@ fn main() -> ExitCode {
         Command::Record(args) => cmd::record::run(&args),
         Command::Log(c) => cmd::log::run(c),
         Command::AttnSelect(args) => cmd::attn_select::run(&args),
+        #[cfg(feature = "heads")]
+        Command::Sidecar(args) => cmd::sidecar::run(&args),
+        #[cfg(feature = "heads")]
+        Command::Calibrate(args) => cmd::calibrate::run(&args),
         #[cfg(feature = "heads")]
         Command::Heads(c) => cmd::heads::run(c),
     };

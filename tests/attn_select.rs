@@ -111,6 +111,13 @@ fn finds_the_designated_head(test: &str, profile: &str, episodes: &str) {
     assert_eq!(t.designated.len(), 1, "{:?}", t.designated);
     let designated = *t.designated.first().expect("truth");
     assert_eq!((choice.layer, choice.head), designated, "{summary}");
+    let n_heads = vigil::sim::profile::Profile::by_name(profile)
+        .map(|p| p.n_heads as u32)
+        .ok();
+    assert_eq!(
+        choice.n_heads, n_heads,
+        "the layer's query heads, for the sidecar's GQA lookup"
+    );
     assert_eq!(summary["layer"], choice.layer);
     assert_eq!(summary["head"], choice.head);
     // The model_id is the chosen layer's queries'.

@@ -6,7 +6,8 @@
 use ipc_schemas::*;
 use proptest::prelude::*;
 use vigil::kernels::attention::{
-    targeted_attention, transpose_keys, AttentionError, Heads, Inputs, Scratch, Shape,
+    one_head, prepare_keys, targeted_attention, transpose_keys, AttentionError, Heads, Inputs,
+    Scratch, Shape,
 };
 use vigil::kernels::camera::{consistency, project, region_by_radius, CameraMap, NotVisible};
 use vigil::kernels::decode::{chunk_motion, decode_chunk, probe_distance, Motion};
@@ -146,6 +147,18 @@ proptest! {
         let want = naive_attention(n_act, n_heads, n_kv, d, n_vis, &q, &k, scale, &[last]);
         for (m, w) in map.iter().zip(&want) {
             prop_assert!((*m as f64 - w).abs() < 1e-5);
+        }
+        // The sidecar's way: only the selected head's KV block (compact) and its own queries.
+        let h = (seed as usize) % n_heads;
+        let k_bytes: Vec<u8> = k.iter().flat_map(|x| x.to_le_bytes()).collect();
+        let mut kt_one = vec![0f32; d * n_vis];
+        prepare_keys(shape, Heads::One(h), &k_bytes, Dtype::F32, &kpos, None, &mut kt_one).expect("compact keys");
+        let q_one: Vec<f32> = (0..n_act).flat_map(|a| q[(a * n_heads + h) * d..][..d].to_vec()).collect();
+        let inputs = Inputs { shape: one_head(shape), q: &q_one, kt: &kt_one, scale, heads: Heads::One(0), lse: None };
+        targeted_attention(&inputs, &mut scratch, &mut map).expect("compact head");
+        let want = naive_attention(n_act, n_heads, n_kv, d, n_vis, &q, &k, scale, &[h]);
+        for (m, w) in map.iter().zip(&want) {
+            prop_assert!((*m as f64 - w).abs() < 1e-5, "compact head {h}: {m} vs {w}");
         }
     }
 
@@ -395,7 +408,7 @@ fn untrusted_shapes_are_errors_not_panics() {
     );
     let empty = Shape { n_vis: 0, ..huge };
     assert_eq!(transpose_keys(empty, &[], &mut []), Ok(()));
-    let prepare = vigil::kernels::attention::prepare_keys(
+    let prepare = prepare_keys(
         Shape {
             n_heads: big,
             ..empty
@@ -424,7 +437,7 @@ fn untrusted_shapes_are_errors_not_panics() {
         Err(AttentionError::Overflow { what: "q" })
     );
     assert!(matches!(
-        vigil::kernels::attention::prepare_keys(
+        prepare_keys(
             Shape {
                 n_heads: big,
                 ..huge

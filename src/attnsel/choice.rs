@@ -26,6 +26,10 @@ pub struct AttentionChoice {
     pub radius_patches: f32,
     /// The chosen layer's `q_act` model_id, 16 hex digits.
     pub model_id: String,
+    /// The layer's query heads, so the sidecar knows the head's KV head (GQA) when `k_vis`
+    /// arrives before `q_act`; files written before it existed lack it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub n_heads: Option<u32>,
     pub selection: Selection,
 }
 
@@ -84,6 +88,7 @@ impl AttentionChoice {
             head: best.head,
             radius_patches,
             model_id: format!("{:016x}", r.model_id),
+            n_heads: (r.n_heads > 0).then_some(r.n_heads),
             selection: Selection {
                 statistic: "mean over successful episodes of the mean attention mass on the \
                             target region over approach steps"
@@ -140,7 +145,7 @@ impl AttentionChoice {
     /// Writes `path` (through a temporary file, so a reader never sees half a file).
     pub fn save(&self, path: &Path) -> Result<(), ChoiceError> {
         let text = format!(
-            "# Written by `vigil attn-select`; the sidecar reads layer, head, radius_patches and\n\
+            "# Written by `vigil attn-select`; the sidecar reads layer, head, n_heads, radius_patches and\n\
              # model_id. The selection table is the evidence.\n{}",
             toml::to_string(self)?
         );

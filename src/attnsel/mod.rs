@@ -98,6 +98,8 @@ pub struct Ranking {
     pub margin_se: f32,
     /// The chosen layer's `q_act` model_id.
     pub model_id: u64,
+    /// The chosen layer's query heads (its `q_act` frames' `n_heads`).
+    pub n_heads: u32,
     pub counts: Counts,
 }
 
@@ -160,6 +162,7 @@ pub struct Selector {
     current: Option<u64>,
     totals: BTreeMap<(u32, u32), Totals>,
     model_ids: BTreeMap<u32, BTreeSet<u64>>,
+    n_heads: BTreeMap<u32, u32>,
     counts: Counts,
 }
 
@@ -172,6 +175,7 @@ impl Selector {
             current: None,
             totals: BTreeMap::new(),
             model_ids: BTreeMap::new(),
+            n_heads: BTreeMap::new(),
             counts: Counts::default(),
         }
     }
@@ -231,6 +235,7 @@ impl Selector {
             .entry(maps.layer)
             .or_default()
             .insert(maps.model_id);
+        self.n_heads.insert(maps.layer, maps.n_heads as u32);
         let ep = self.episodes.entry(episode).or_default();
         if ep.closed {
             return;
@@ -371,6 +376,7 @@ impl Selector {
             candidates,
             margin_se,
             model_id,
+            n_heads: self.n_heads.get(&layer).copied().unwrap_or(0),
             counts: self.counts,
         })
     }

@@ -77,12 +77,16 @@ pub fn run(c: HeadsCommand) -> Result<(), Failure> {
 }
 
 fn backend(a: &RuntimeArgs) -> Result<Backend, Failure> {
-    Ok(match a.backend {
+    backend_of(a.backend, a.ort_lib.as_deref())
+}
+
+/// The backend `name` names; ONNX Runtime from `lib`, else $ORT_DYLIB_PATH (missing: exit 2).
+pub fn backend_of(name: BackendName, lib: Option<&std::path::Path>) -> Result<Backend, Failure> {
+    Ok(match name {
         BackendName::Tract => Backend::Tract,
         BackendName::Onnxruntime => {
-            let lib = a
-                .ort_lib
-                .clone()
+            let lib = lib
+                .map(PathBuf::from)
                 .or_else(|| std::env::var_os("ORT_DYLIB_PATH").map(PathBuf::from))
                 .ok_or_else(|| {
                     Failure::usage(anyhow::anyhow!(

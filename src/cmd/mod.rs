@@ -1,6 +1,8 @@
 //! Subcommand implementations of the `vigil` binary.
 
 pub mod attn_select;
+#[cfg(feature = "heads")]
+pub mod calibrate;
 pub mod demo;
 #[cfg(feature = "heads")]
 pub mod heads;
@@ -10,6 +12,8 @@ pub mod log;
 pub mod policy;
 pub mod record;
 pub mod schema;
+#[cfg(feature = "heads")]
+pub mod sidecar;
 pub mod sim;
 pub mod sim_offline;
 

@@ -189,6 +189,48 @@ impl Head {
         !self.state_from.is_empty()
     }
 
+    /// Values of the state a streaming head carries from call to call (its state inputs in
+    /// order, flattened); 0 for a stateless head.
+    pub fn state_len(&self) -> usize {
+        self.inputs[1..]
+            .iter()
+            .map(|t| t.extract_tensor().1.len())
+            .sum()
+    }
+
+    /// Sets the state the next call starts from (`state_len` values, as [`Head::state_into`]
+    /// wrote them): a caller that keeps several candidate histories — the sidecar scoring
+    /// re-runs of a step — restores the one it scores from.
+    pub fn set_state(&mut self, from: &[f32]) -> Result<(), HeadError> {
+        if from.len() != self.state_len() {
+            return Err(HeadError::Dims {
+                kind: self.manifest.kind.clone(),
+                got: from.len(),
+                want: self.state_len(),
+            });
+        }
+        let mut at = 0;
+        for t in &mut self.inputs[1..] {
+            let dst = t.extract_tensor_mut().1;
+            dst.copy_from_slice(&from[at..at + dst.len()]);
+            at += dst.len();
+        }
+        Ok(())
+    }
+
+    /// Writes the state the last call left (what the next call would start from) into the
+    /// first `state_len` values of `to`.
+    pub fn state_into(&self, to: &mut [f32]) {
+        let mut at = 0;
+        for t in &self.inputs[1..] {
+            let src = t.extract_tensor().1;
+            if let Some(dst) = to.get_mut(at..at + src.len()) {
+                dst.copy_from_slice(src);
+            }
+            at += src.len();
+        }
+    }
+
     /// Starts a new episode: the state goes back to zeros.
     pub fn reset(&mut self) {
         for t in &mut self.inputs[1..] {

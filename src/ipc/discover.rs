@@ -109,3 +109,23 @@ pub fn nodes(config: &Config) -> Result<Vec<NodeRow>, DiscoverError> {
     })?;
     Ok(rows)
 }
+
+/// Removes the resources of every dead node under `config` (a SIGKILLed process leaves its
+/// ports connected); returns how many were cleaned. The listeners of the services their
+/// publishers fed then receive the notifier-dead event, which is how a subscriber learns
+/// that its publisher died.
+pub fn reap_dead_nodes(config: &Config) -> Result<usize, DiscoverError> {
+    let mut dead = Vec::new();
+    Node::<ipc::Service>::list(config, |state| {
+        if let NodeState::Dead(v) = state {
+            dead.push(v);
+        }
+        CallbackProgression::Continue
+    })?;
+    let n = dead.len();
+    for v in dead {
+        // Another process may be cleaning the same node; either way it goes.
+        let _ = v.try_remove_stale_resources();
+    }
+    Ok(n)
+}

@@ -138,7 +138,8 @@ pub enum PrepareError {
 /// to f32, rotate each key at its position (unless `rope` is None: already rotated), and write
 /// it transposed into `kt` [n_kv_heads, head_dim, n_vis], sixteen keys at a time. Only the KV
 /// heads that `heads` reads are prepared (one, once a head is selected); the rest of `kt` is
-/// left as it was. Compiled for the baseline target and with AVX2 + FMA, chosen at run time.
+/// left as it was. With one head selected, `kt` may instead hold just that head's KV block
+/// [head_dim, n_vis] (see [`one_head`]). Compiled for the baseline target and with AVX2 + FMA, chosen at run time.
 pub fn prepare_keys(
     shape: Shape,
     heads: Heads,
@@ -210,7 +211,12 @@ fn prepare_keys_body(
     let es = dtype.size();
     let n = elems("kt", &[n_vis, n_kv_heads, d])?;
     size("k", k.len(), elems("k", &[n, es])?)?;
-    size("kt", kt.len(), n)?;
+    // One head's KV block alone ([head_dim, n_vis], at the start of `kt`): what a sidecar keeps
+    // per attempt, a thirty-second of OpenVLA's full key set.
+    let compact = matches!(heads, Heads::One(_)) && kt.len() == d * n_vis;
+    if !compact {
+        size("kt", kt.len(), n)?;
+    }
     size("positions", positions.len(), n_vis)?;
     if n == 0 {
         // Nothing to prepare; the loops below would still count the KV heads.
@@ -229,7 +235,8 @@ fn prepare_keys_body(
                     table.rotate_head(head, positions[j], style)?;
                 }
             }
-            let block = &mut kt[kv * d * n_vis..(kv + 1) * d * n_vis];
+            let at = if compact { 0 } else { kv * d * n_vis };
+            let block = &mut kt[at..at + d * n_vis];
             for l in 0..d {
                 let dst = &mut block[l * n_vis + j0..l * n_vis + j0 + jn];
                 for (jj, o) in dst.iter_mut().enumerate() {
@@ -330,4 +337,15 @@ pub fn targeted_attention(
         }
     }
     Ok(lse.map(|_| (share / (selected.len() * n_act) as f64) as f32))
+}
+
+/// The shape [`targeted_attention`] sees for one selected query head of `shape` when the
+/// caller kept only that head: its queries [n_act, head_dim], its KV block prepared compact by
+/// [`prepare_keys`] and its log-sum-exp [n_act]; pass `Heads::One(0)`.
+pub fn one_head(shape: Shape) -> Shape {
+    Shape {
+        n_heads: 1,
+        n_kv_heads: 1,
+        ..shape
+    }
 }

@@ -11,6 +11,7 @@ use ipc_schemas::{ContextHeader, MonitorHeader, RobotStateHeader, Source};
 
 use super::episodes::Episodes;
 use super::transitions::Start;
+use crate::timering::{TimeRing, Timed};
 
 /// Recent monitor results kept (results may arrive before their chunk).
 const MONITOR_SLOTS: usize = 8;
@@ -60,83 +61,21 @@ impl RobotSample {
     }
 }
 
-/// Robot states by time: at most one per `spacing_ns` (a 1 kHz controller would otherwise
-/// flood any fixed ring long before a chunk captured 100 ms earlier arrives), over a span
-/// sized from the configuration so the state at any capture still usable is kept.
-#[derive(Clone, Debug)]
-struct RobotRing {
-    samples: Vec<RobotSample>,
-    /// Where the next sample goes.
-    head: usize,
-    len: usize,
-    spacing_ns: u64,
-}
-
-impl RobotRing {
-    /// A ring that keeps states `span_ns` back, spaced at half the matching tolerance so any
-    /// time in the span has a kept state within the tolerance of it (when the controller
-    /// reports at least that often).
-    fn new(span_ns: u64, tolerance_ns: u64) -> RobotRing {
-        let spacing_ns = (tolerance_ns / 2).max(1);
-        let cap = span_ns.div_ceil(spacing_ns).saturating_add(3);
-        let cap = usize::try_from(cap)
-            .unwrap_or(usize::MAX)
-            .min(MAX_ROBOT_SAMPLES);
-        RobotRing {
-            samples: vec![
-                RobotSample {
-                    t_ns: 0,
-                    start: Start::default(),
-                };
-                cap
-            ],
-            head: 0,
-            len: 0,
-            spacing_ns,
-        }
-    }
-
-    fn newest(&self) -> Option<&RobotSample> {
-        let cap = self.samples.len();
-        (self.len > 0)
-            .then(|| self.samples.get((self.head + cap - 1) % cap))
-            .flatten()
-    }
-
-    /// Keeps `s` unless a kept state is less than the spacing older (or it is older than the
-    /// newest kept: late deliveries add nothing a match needs).
-    fn push(&mut self, s: RobotSample) {
-        let keep = self
-            .newest()
-            .is_none_or(|n| s.t_ns >= n.t_ns.saturating_add(self.spacing_ns));
-        if !keep {
-            return;
-        }
-        let cap = self.samples.len();
-        if let Some(slot) = self.samples.get_mut(self.head) {
-            *slot = s;
-            self.head = (self.head + 1) % cap;
-            self.len = (self.len + 1).min(cap);
-        }
-    }
-
-    fn iter(&self) -> impl Iterator<Item = &RobotSample> {
-        let cap = self.samples.len();
-        (0..self.len).filter_map(move |k| self.samples.get((self.head + cap - 1 - k) % cap))
-    }
-}
-
 /// Most robot states a ring keeps (config validation keeps real configurations well below).
-pub const MAX_ROBOT_SAMPLES: usize = 1 << 16;
+pub const MAX_ROBOT_SAMPLES: usize = crate::timering::MAX_SAMPLES;
+
+impl Timed for RobotSample {
+    fn t_ns(&self) -> u64 {
+        self.t_ns
+    }
+}
 
 /// What the router remembers.
 #[derive(Clone, Debug)]
 pub struct Store {
     contexts: [Option<ContextHeader>; 2],
     pub episodes: Episodes,
-    robot: RobotRing,
-    /// The robot state that arrived last, whatever its timestamp.
-    latest_robot: Option<RobotSample>,
+    robot: TimeRing<RobotSample>,
     /// (arrival, result).
     monitors: [Option<(u64, MonitorHeader)>; MONITOR_SLOTS],
     monitor_next: usize,
@@ -148,8 +87,14 @@ impl Store {
         Store {
             contexts: [None; 2],
             episodes: Episodes::default(),
-            robot: RobotRing::new(span_ns, tolerance_ns),
-            latest_robot: None,
+            robot: TimeRing::new(
+                span_ns,
+                tolerance_ns,
+                RobotSample {
+                    t_ns: 0,
+                    start: Start::default(),
+                },
+            ),
             monitors: [None; MONITOR_SLOTS],
             monitor_next: 0,
         }
@@ -190,34 +135,19 @@ impl Store {
     /// more than `tolerance_ns` in the future: such a state would otherwise be the nearest
     /// match, or the newest, for ever.
     pub fn put_robot(&mut self, h: &RobotStateHeader, now: u64, tolerance_ns: u64) -> bool {
-        if h.common.t_capture_ns > now.saturating_add(tolerance_ns) {
-            return false;
-        }
-        let s = RobotSample::of(h);
-        self.robot.push(s);
-        // The latest by arrival, not by its own timestamp: the controller's last word, which
-        // `current_robot` then refuses when it is not recent.
-        self.latest_robot = Some(s);
-        true
+        self.robot.push(RobotSample::of(h), now, tolerance_ns)
     }
 
     /// The robot state nearest `t_capture_ns`, within `tolerance_ns`.
     pub fn robot_at(&self, t_capture_ns: u64, tolerance_ns: u64) -> Option<RobotSample> {
-        self.robot
-            .iter()
-            .chain(self.latest_robot.as_ref())
-            .map(|r| (r.t_ns.abs_diff(t_capture_ns), r))
-            .filter(|(d, _)| *d <= tolerance_ns)
-            .min_by_key(|(d, _)| *d)
-            .map(|(_, r)| *r)
+        self.robot.at(t_capture_ns, tolerance_ns)
     }
 
     /// The robot state that arrived last, when it describes the robot within `tolerance_ns`
     /// of `now`: the pose a proposal made now (fallback, hold) starts from. None when the
     /// controller's last report is stale.
     pub fn current_robot(&self, now: u64, tolerance_ns: u64) -> Option<RobotSample> {
-        self.latest_robot
-            .filter(|r| r.t_ns.abs_diff(now) <= tolerance_ns)
+        self.robot.current(now, tolerance_ns)
     }
 
     /// Files a result that arrived at `now`.
@@ -254,40 +184,29 @@ impl Store {
 mod tests {
     use super::*;
 
-    fn state(t: u64) -> RobotStateHeader {
-        let mut h = RobotStateHeader::default();
-        h.common.t_capture_ns = t;
-        h.ee_pose.quat_xyzw = [0.0, 0.0, 0.0, 1.0];
-        h
-    }
-
     #[test]
-    fn a_1_khz_stream_keeps_a_match_for_every_capture_in_the_span() {
+    fn robot_states_are_matched_by_capture_time_and_future_ones_refused() {
         const MS: u64 = 1_000_000;
-        let (span, tol) = (600 * MS, 50 * MS);
-        let mut store = Store::new(span, tol);
-        let t0 = 10_000 * MS;
-        for k in 0..=2_000 {
-            assert!(store.put_robot(&state(t0 + k * MS), t0 + k * MS, tol));
+        let tol = 50 * MS;
+        let mut store = Store::new(600 * MS, tol);
+        let mut h = RobotStateHeader::default();
+        h.ee_pose.quat_xyzw = [0.0, 0.0, 0.0, 1.0];
+        for k in 0..100 {
+            h.common.t_capture_ns = 10_000 * MS + k * 10 * MS;
+            h.ee_pose.position = [k as f32, 0.0, 0.0];
+            assert!(store.put_robot(&h, h.common.t_capture_ns, tol));
         }
-        let now = t0 + 2_000 * MS;
-        for back in (0..=span - 2 * tol).step_by(MS as usize) {
-            let got = store.robot_at(now - back, tol).map(|r| r.t_ns);
-            assert!(
-                got.is_some_and(|t| t.abs_diff(now - back) <= tol / 2 + MS),
-                "{back}: {got:?}"
-            );
-        }
+        let now = h.common.t_capture_ns;
+        let got = store.robot_at(now - 300 * MS, tol).map(|r| r.t_ns);
         assert!(
-            store.robot.samples.len() < 40,
-            "{}",
-            store.robot.samples.len()
+            got.is_some_and(|t| t.abs_diff(now - 300 * MS) <= tol / 2),
+            "{got:?}"
         );
-        assert!(
-            !store.put_robot(&state(now + tol + 1), now, tol),
-            "from the future"
+        assert_eq!(
+            store.current_robot(now, tol).map(|r| r.start.position[0]),
+            Some(99.0)
         );
-        assert_eq!(store.current_robot(now, tol).map(|r| r.t_ns), Some(now));
-        assert!(store.current_robot(now + tol + 1, tol).is_none(), "stale");
+        h.common.t_capture_ns = now + tol + 1;
+        assert!(!store.put_robot(&h, now, tol), "from the future");
     }
 }

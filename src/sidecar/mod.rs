@@ -6,6 +6,15 @@
 //! episode's recurrent state, and the result ([`result`]): validity, triggers and reasons from
 //! what an attempt gave, so that nothing missing or broken reads as `safe`.
 
+pub mod attend;
+pub mod calibrate;
 pub mod history;
 pub mod join;
+pub mod latency;
+#[cfg(feature = "heads")]
+pub mod models;
+#[cfg(feature = "heads")]
+pub mod monitor;
 pub mod result;
+#[cfg(feature = "heads")]
+pub mod simrun;

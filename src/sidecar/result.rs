@@ -102,9 +102,11 @@ pub fn finish(p: &Partial, end: Ending, th: &Thresholds, out: &mut MonitorHeader
         valid |= Validity::DISTANCE;
         out.phase = phase as u32;
         out.d_t = d;
+        // While the object is held the probe's grasp target is behind: d_t is reported only.
         let tau = match phase {
             Phase::Grasp => th.probe_close_m,
-            _ => th.probe_approach_m,
+            Phase::Transport => f32::INFINITY,
+            Phase::Approach => th.probe_approach_m,
         };
         if d == f32::INFINITY {
             reasons |= Reason::MOVING_AWAY;

@@ -134,7 +134,10 @@ fn score(typical: f32) -> impl Strategy<Value = f32> {
 
 fn partial() -> impl Strategy<Value = (Partial, Ending)> {
     (
-        prop::option::of((prop::bool::ANY, score(0.2))),
+        prop::option::of((
+            prop::sample::select(vec![Phase::Approach, Phase::Grasp, Phase::Transport]),
+            score(0.2),
+        )),
         prop::option::of((score(1.0), score(4.0), prop::option::of(score(1.0)))),
         prop::option::of((score(1.0), prop::bool::ANY)),
         prop::sample::select(vec![
@@ -151,8 +154,7 @@ fn partial() -> impl Strategy<Value = (Partial, Ending)> {
             let p = Partial {
                 digest: Some(1),
                 p_hat: Some([0.0; 3]),
-                distance: d
-                    .map(|(grasp, d)| (if grasp { Phase::Grasp } else { Phase::Approach }, d)),
+                distance: d,
                 attention: a.map(|(c_t, lift, share)| AttentionScores {
                     c_t,
                     lift,
@@ -176,7 +178,12 @@ proptest! {
     fn a_result_is_safe_only_when_everything_was_there_and_good((p, end) in partial()) {
         let m = result(&p, end);
         let good_distance = p.distance.is_some_and(|(phase, d)| {
-            d >= 0.0 && d <= if phase == Phase::Grasp { TH.probe_close_m } else { TH.probe_approach_m }
+            d >= 0.0 && d <= match phase {
+                Phase::Grasp => TH.probe_close_m,
+                // Holding the object: reported, never judged.
+                Phase::Transport => f32::INFINITY,
+                Phase::Approach => TH.probe_approach_m,
+            }
         });
         let good_attention = p.attention.is_some_and(|a| a.c_t.is_finite() && a.lift.is_finite() && a.lift >= TH.min_lift);
         let no_alarm = p.safe.is_none_or(|(s, latched)| !latched && s.is_finite() && s < TH.safe_alarm);

@@ -1,0 +1,267 @@
+//! What the sidecar judges with: the heads of a model directory (probe, one SAFE head),
+//! its `attention.toml`, and a thresholds file — each tied to the `model_id` of the frames it
+//! was made for (DESIGN §2: a mismatch gives `model_mismatch`, never a score).
+//!
+//! Data flow: [`Models::load`] reads the directory once at start-up through the heads module,
+//! keeps the heads of the configured source, picks the SAFE head (the streaming LSTM unless the
+//! MLP is asked for), and [`ThresholdsFile::load`] reads and checks the thresholds against the
+//! probe (or SAFE head) they were calibrated for. The monitor then reads the layers, token
+//! ranges and `model_id`s from here to decide which frames it needs.
+
+use std::path::{Path, PathBuf};
+
+use ipc_schemas::Source;
+use serde::{Deserialize, Serialize};
+
+use super::result::Thresholds;
+use crate::attnsel::choice::{AttentionChoice, ChoiceError};
+use crate::heads::{Backend, Head, ModelDir, ModelDirError};
+
+/// Which SAFE head scores (a directory may hold both).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum SafeHead {
+    /// The streaming LSTM (SAFE's stronger head on every shipped profile).
+    #[default]
+    Lstm,
+    /// The per-step MLP, its p_fail summed over the episode.
+    Mlp,
+    /// No SAFE score.
+    None,
+}
+
+/// A head and the frames it reads.
+pub struct HeadModel {
+    pub head: Head,
+    pub layer: u32,
+    pub model_id: u64,
+    /// Token range its features are pooled over; None = every token.
+    pub tokens: Option<[u32; 2]>,
+}
+
+/// The attention monitor's layer and head.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AttentionModel {
+    pub layer: u32,
+    pub head: usize,
+    /// The layer's query heads, when `attention.toml` states them.
+    pub n_heads: Option<u32>,
+    pub radius_patches: f32,
+    pub model_id: u64,
+}
+
+/// How the SAFE head's per-step output becomes the episode's score.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Accumulate {
+    /// The streaming head's output is the score.
+    Stream,
+    /// The MLP's p_fail, summed over the episode.
+    Sum,
+}
+
+/// Everything one source is judged with.
+pub struct Models {
+    pub dir: PathBuf,
+    pub source: Source,
+    pub probe: Option<HeadModel>,
+    pub safe: Option<(HeadModel, Accumulate)>,
+    pub attention: Option<AttentionModel>,
+}
+
+/// Why a model directory cannot be used by the sidecar.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelsError {
+    #[error(transparent)]
+    Dir(#[from] ModelDirError),
+    #[error(transparent)]
+    Attention(#[from] ChoiceError),
+    #[error("{dir}: {kind} is for source {found:?}, the sidecar judges {want:?}", dir = .dir.display())]
+    Source {
+        dir: PathBuf,
+        kind: String,
+        found: String,
+        want: &'static str,
+    },
+    #[error("{dir}: no {kind} head (found: {found})", dir = .dir.display())]
+    NoHead {
+        dir: PathBuf,
+        kind: &'static str,
+        found: String,
+    },
+    #[error("{dir}: nothing to monitor (no probe, no SAFE head, no attention.toml)", dir = .dir.display())]
+    Nothing { dir: PathBuf },
+}
+
+impl Models {
+    /// Loads `dir`'s heads for `source` on `backend`, with `safe` choosing the SAFE head.
+    pub fn load(
+        dir: &Path,
+        backend: &Backend,
+        source: Source,
+        safe: SafeHead,
+    ) -> Result<Models, ModelsError> {
+        let all = ModelDir::load(dir, backend)?;
+        let found: Vec<String> = all.heads.iter().map(|h| h.kind().to_string()).collect();
+        let found = found.join(", ");
+        let mut probe = None;
+        let mut safe_head = None;
+        for head in all.heads {
+            if head.manifest().source != source.as_str() {
+                return Err(ModelsError::Source {
+                    dir: dir.to_path_buf(),
+                    kind: head.kind().to_string(),
+                    found: head.manifest().source.clone(),
+                    want: source.as_str(),
+                });
+            }
+            let model = |head: Head| HeadModel {
+                layer: head.manifest().layer,
+                model_id: head.model_id(),
+                tokens: head.manifest().tokens,
+                head,
+            };
+            match (head.kind(), safe) {
+                ("probe", _) => probe = Some(model(head)),
+                ("safe_lstm", SafeHead::Lstm) => {
+                    safe_head = Some((model(head), Accumulate::Stream))
+                }
+                ("safe_mlp", SafeHead::Mlp) => safe_head = Some((model(head), Accumulate::Sum)),
+                _ => {}
+            }
+        }
+        if safe != SafeHead::None && safe_head.is_none() {
+            return Err(ModelsError::NoHead {
+                dir: dir.to_path_buf(),
+                kind: match safe {
+                    SafeHead::Mlp => "safe_mlp",
+                    _ => "safe_lstm",
+                },
+                found,
+            });
+        }
+        let toml = dir.join("attention.toml");
+        let attention = if toml.exists() {
+            let c = AttentionChoice::load(&toml)?;
+            Some(AttentionModel {
+                layer: c.layer,
+                head: c.head as usize,
+                n_heads: c.n_heads,
+                radius_patches: c.radius_patches,
+                model_id: c.model_id(),
+            })
+        } else {
+            None
+        };
+        if probe.is_none() && safe_head.is_none() && attention.is_none() {
+            return Err(ModelsError::Nothing {
+                dir: dir.to_path_buf(),
+            });
+        }
+        Ok(Models {
+            dir: dir.to_path_buf(),
+            source,
+            probe,
+            safe: safe_head,
+            attention,
+        })
+    }
+
+    /// The `model_id` the thresholds must name: the probe's, else the SAFE head's, else the
+    /// attention layer's.
+    pub fn calibrated_for(&self) -> u64 {
+        self.probe
+            .as_ref()
+            .or(self.safe.as_ref().map(|(m, _)| m))
+            .map(|m| m.model_id)
+            .or(self.attention.map(|a| a.model_id))
+            .unwrap_or(0)
+    }
+}
+
+/// Schema of a thresholds file; bump on an incompatible change.
+pub const THRESHOLDS_SCHEMA: u32 = 1;
+
+/// A thresholds file (TOML): the thresholds, the `model_id` they were calibrated for, and how
+/// they were made.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct ThresholdsFile {
+    pub schema: u32,
+    pub profile: Option<String>,
+    /// The probe's hidden-frame `model_id` (16 hex digits).
+    pub model_id: String,
+    pub thresholds: Thresholds,
+    /// How they were made (data, statistic, quantiles), for people.
+    #[serde(default)]
+    pub recipe: Option<toml::Table>,
+}
+
+/// Why a thresholds file was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum ThresholdsError {
+    #[error("{path}: {source}", path = .path.display())]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: {source}", path = .path.display())]
+    Parse {
+        path: PathBuf,
+        source: toml::de::Error,
+    },
+    #[error("{path}: schema {found}, this vigil reads {THRESHOLDS_SCHEMA}", path = .path.display())]
+    Schema { path: PathBuf, found: u32 },
+    #[error("{path}: calibrated for model_id {file}, the models are {models:016x}", path = .path.display())]
+    ModelMismatch {
+        path: PathBuf,
+        file: String,
+        models: u64,
+    },
+    #[error("{path}: {field} = {value} must be a finite number ≥ 0", path = .path.display())]
+    Value {
+        path: PathBuf,
+        field: &'static str,
+        value: f32,
+    },
+}
+
+impl ThresholdsFile {
+    /// Reads `path` and checks it against the models it will judge with.
+    pub fn load(path: &Path, models: &Models) -> Result<ThresholdsFile, ThresholdsError> {
+        let p = || path.to_path_buf();
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| ThresholdsError::Read { path: p(), source })?;
+        let f: ThresholdsFile =
+            toml::from_str(&text).map_err(|source| ThresholdsError::Parse { path: p(), source })?;
+        if f.schema != THRESHOLDS_SCHEMA {
+            return Err(ThresholdsError::Schema {
+                path: p(),
+                found: f.schema,
+            });
+        }
+        let want = models.calibrated_for();
+        if u64::from_str_radix(&f.model_id, 16).ok() != Some(want) || f.model_id.len() != 16 {
+            return Err(ThresholdsError::ModelMismatch {
+                path: p(),
+                file: f.model_id,
+                models: want,
+            });
+        }
+        let t = &f.thresholds;
+        for (field, value) in [
+            ("probe_approach_m", t.probe_approach_m),
+            ("probe_close_m", t.probe_close_m),
+            ("min_lift", t.min_lift),
+            ("safe_alarm", t.safe_alarm),
+        ] {
+            if !(value.is_finite() && value >= 0.0) {
+                return Err(ThresholdsError::Value {
+                    path: p(),
+                    field,
+                    value,
+                });
+            }
+        }
+        Ok(f)
+    }
+}

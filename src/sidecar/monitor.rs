@@ -1,0 +1,725 @@
+//! One source's monitors over its frames, without iceoryx2: the sidecar process feeds every
+//! received frame here, in place, and publishes what comes out; tests and replay feed the
+//! simulator's frames directly.
+//!
+//! Data flow, per frame ([`Monitor::frame`]): identity checks (source, schema) → the join
+//! ([`super::join`]) finds or opens the attempt's slot → validation against the limits and the
+//! loaded `model_id` → the part's own work, as soon as it arrives: `hidden` is pooled and fed
+//! to the probe (p̂) and the SAFE head (scored from the history's state, [`super::history`]);
+//! `k_vis` and `q_act` fill the attention slot ([`super::attend`]); `action` gives the digest
+//! and, decoded with `context` and the `robot_state` nearest its capture time, the chunk's
+//! motion. Whatever has all its inputs then runs — d_t once p̂ and the motion are in, M_t once
+//! keys and queries are, c_t once M_t and p̂ are — and a complete attempt is finished
+//! ([`super::result::finish`]) and handed to the [`Sink`] at once. [`Monitor::poll`] finishes
+//! attempts whose deadline passed. `context`, `robot_state` and `decision` frames update what
+//! the attempts are judged with. Buffers are sized at start-up from [`Settings`].
+
+use ipc_schemas::validate::*;
+use ipc_schemas::*;
+
+use super::attend::{Attender, SlotAttention};
+use super::history::{Choice, History, Settled};
+use super::join::{Closed, Filed, Join, JoinCounters, Key};
+use super::models::{Accumulate, Models};
+use super::result::{finish, Ending, Partial, Thresholds};
+use crate::clock::Clock;
+use crate::kernels::convert::to_f32;
+use crate::kernels::decode::{chunk_motion, decode_chunk, probe_distance, Motion};
+use crate::kernels::geometry::{norm, sub};
+use crate::kernels::pool::mean_pool;
+use crate::timering::TimeRing;
+
+mod counters;
+mod scores;
+
+pub use counters::Counters;
+
+/// The join's parts (bit numbers).
+pub mod part {
+    /// `hidden` of the probe's layer (and of the SAFE head's, when they share it).
+    pub const PROBE: u8 = 0;
+    /// `hidden` of the SAFE head's layer, when it is another than the probe's.
+    pub const SAFE: u8 = 1;
+    pub const K_VIS: u8 = 2;
+    pub const Q_ACT: u8 = 3;
+    pub const ACTION: u8 = 4;
+}
+
+/// How the monitor is sized and timed.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Settings {
+    /// Frames above these are rejected; buffers are sized for them.
+    pub limits: Limits,
+    /// Attempts open at once.
+    pub slots: usize,
+    /// An attempt's deadline after its first frame; None: the control period of the source's
+    /// latest action chunk.
+    pub deadline_ns: Option<u64>,
+    /// The deadline before any action chunk was seen.
+    pub initial_deadline_ns: u64,
+    /// `robot_state` matches an attempt within this of its capture time.
+    pub robot_tolerance_ns: u64,
+    /// How far back robot states are kept.
+    pub robot_span_ns: u64,
+}
+
+impl Default for Settings {
+    /// OpenVLA and π0 shapes with room; 8 attempts; 50 ms robot-state tolerance over 2 s.
+    fn default() -> Self {
+        Settings {
+            limits: Limits {
+                max_vis: 1024,
+                max_head_dim: 256,
+                max_act: 64,
+                max_chunk: 64,
+                max_dim: 8192,
+                ..Limits::default()
+            },
+            slots: 8,
+            deadline_ns: None,
+            initial_deadline_ns: 100_000_000,
+            robot_tolerance_ns: 50_000_000,
+            robot_span_ns: 2_000_000_000,
+        }
+    }
+}
+
+/// One attempt's state in its join slot.
+pub struct Slot {
+    pub partial: Partial,
+    /// The identity and capture time of the attempt's first frame.
+    common: Common,
+    attention: SlotAttention,
+    /// The executed rows' motion, the tool position it starts from, and whether the gripper
+    /// was already closed then (transport: the probe's grasp target is behind).
+    motion: Option<(Motion, [f32; 3], bool)>,
+    /// Whether c_t was tried (it is not retried after a failure).
+    scored: bool,
+    /// Arrival of the attempt's latest part.
+    last_arrival_ns: u64,
+}
+
+/// M_t of a finished attempt.
+#[derive(Clone, Copy, Debug)]
+pub struct MapView<'a> {
+    pub layer: u32,
+    pub head: u32,
+    pub cameras: &'a [CameraTokens],
+    /// All cameras' visual keys, as the K block orders them.
+    pub map: &'a [f32],
+}
+
+/// When a finished attempt's frames came.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Timing {
+    pub opened_ns: u64,
+    pub last_arrival_ns: u64,
+    pub finished_ns: u64,
+}
+
+/// Where finished attempts go: the process publishes them, tests collect them.
+pub trait Sink {
+    fn result(&mut self, result: &MonitorHeader, map: Option<MapView<'_>>, how: Closed, t: Timing);
+}
+
+/// The frames the monitor reads.
+#[derive(Clone, Copy, Debug)]
+pub enum Frame<'a> {
+    Hidden(&'a HiddenHeader, &'a [u8]),
+    KVis(&'a KVisHeader, &'a [u8]),
+    QAct(&'a QActHeader, &'a [u8]),
+    Action(&'a ActionHeader, &'a [u8]),
+    Context(&'a ContextHeader, &'a [u8]),
+    RobotState(&'a RobotStateHeader, &'a [u8]),
+    Decision(&'a DecisionHeader, &'a [u8]),
+}
+
+/// One source's monitors.
+pub struct Monitor<C: Clock> {
+    models: Models,
+    th: Thresholds,
+    settings: Settings,
+    clock: C,
+    join: Join<Slot>,
+    /// SAFE states: the head's state, then the running sum, then the latched alarm (0 / 1).
+    history: History<Vec<f32>>,
+    next_state: Vec<f32>,
+    attender: Option<Attender>,
+    context: Option<ContextHeader>,
+    robot: TimeRing<RobotStateHeader>,
+    pooled: Vec<f32>,
+    raw: Vec<f32>,
+    decoded: Vec<f32>,
+    masks: Vec<u8>,
+    required: u32,
+    control_period_ns: Option<u64>,
+    result: MonitorHeader,
+    pub counters: Counters,
+}
+
+/// Frames whose identity cannot be trusted are not attributed to any attempt.
+fn own_identity(c: &Common, source: Source) -> Result<Key, &'static str> {
+    if c.schema_version != SCHEMA_VERSION {
+        return Err("schema_version");
+    }
+    match Source::try_from(c.source) {
+        Ok(s) if s == source => Ok(Key {
+            episode: c.episode,
+            step: c.step,
+            attempt: c.attempt,
+            source: s,
+        }),
+        Ok(_) => Err("wrong_source"),
+        Err(_) => Err("unknown_code"),
+    }
+}
+
+fn dist(a: [f32; 3], b: [f32; 3]) -> f32 {
+    norm(sub(a, b))
+}
+
+fn f32s(bytes: &[u8], out: &mut [f32]) {
+    for (o, b) in out.iter_mut().zip(bytes.chunks_exact(4)) {
+        *o = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+    }
+}
+
+impl<C: Clock> Monitor<C> {
+    /// A monitor judging with `models` against `th`, sized by `settings`.
+    pub fn new(models: Models, th: Thresholds, settings: Settings, clock: C) -> Monitor<C> {
+        let l = settings.limits;
+        let mut required = 1 << part::ACTION;
+        if models.probe.is_some() {
+            required |= 1 << part::PROBE;
+        }
+        if let Some((safe, _)) = &models.safe {
+            let shared = models.probe.as_ref().is_some_and(|p| p.layer == safe.layer);
+            required |= 1 << if shared { part::PROBE } else { part::SAFE };
+        }
+        if models.attention.is_some() {
+            required |= (1 << part::K_VIS) | (1 << part::Q_ACT);
+        }
+        let state_len = models.safe.as_ref().map_or(0, |(m, _)| m.head.state_len());
+        let attender = models
+            .attention
+            .map(|a| Attender::new(a.head, a.n_heads.map(|n| n as usize), &l));
+        let blank_common = Common::default();
+        Monitor {
+            join: Join::new(settings.slots, || Slot {
+                partial: Partial::default(),
+                common: blank_common,
+                attention: SlotAttention::new(&l),
+                motion: None,
+                scored: false,
+                last_arrival_ns: 0,
+            }),
+            history: History::new(vec![0.0; state_len + 2]),
+            next_state: vec![0.0; state_len + 2],
+            attender,
+            context: None,
+            robot: TimeRing::new(
+                settings.robot_span_ns,
+                settings.robot_tolerance_ns,
+                RobotStateHeader::default(),
+            ),
+            pooled: vec![0.0; l.max_dim as usize],
+            raw: vec![0.0; l.max_chunk as usize * MAX_ACTION_DIM],
+            decoded: vec![0.0; l.max_chunk as usize * MAX_ACTION_DIM],
+            masks: vec![0; l.max_vis as usize],
+            required,
+            control_period_ns: None,
+            result: MonitorHeader::default(),
+            counters: Counters::default(),
+            models,
+            th,
+            settings,
+            clock,
+        }
+    }
+
+    pub fn source(&self) -> Source {
+        self.models.source
+    }
+
+    /// The join parts every attempt needs (bits of [`part`]).
+    pub fn required(&self) -> u32 {
+        self.required
+    }
+
+    pub fn join_counters(&self) -> JoinCounters {
+        self.join.counters
+    }
+
+    /// Open attempts' earliest deadline: when [`Monitor::poll`] must run at the latest.
+    pub fn next_deadline(&self) -> Option<u64> {
+        self.join.next_deadline()
+    }
+
+    /// Files one frame; a completed attempt is handed to `sink` before this returns.
+    pub fn frame(&mut self, f: Frame<'_>, sink: &mut dyn Sink) {
+        self.counters.frames += 1;
+        match f {
+            Frame::Hidden(h, p) => self.hidden(h, p, sink),
+            Frame::KVis(h, p) => self.k_vis(h, p, sink),
+            Frame::QAct(h, p) => self.q_act(h, p, sink),
+            Frame::Action(h, p) => self.action(h, p, sink),
+            Frame::Context(h, p) => {
+                let expect = Expect {
+                    source: Some(self.source()),
+                    model_id: None,
+                };
+                match validate_context(h, p, &self.settings.limits, &expect) {
+                    Ok(_) if h.common.source == self.source() as u32 => self.context = Some(*h),
+                    Ok(_) => self.counters.reject("wrong_source"),
+                    Err(e) => self.counters.reject(e.kind()),
+                }
+            }
+            Frame::RobotState(h, p) => {
+                let expect = Expect {
+                    source: None,
+                    model_id: None,
+                };
+                match validate_robot_state(h, p, &expect) {
+                    Ok(()) => {
+                        let now = self.clock.now_ns();
+                        if !self.robot.push(*h, now, self.settings.robot_tolerance_ns) {
+                            self.counters.reject("robot_state_from_the_future");
+                        }
+                    }
+                    Err(e) => self.counters.reject(e.kind()),
+                }
+            }
+            Frame::Decision(h, p) => {
+                let expect = Expect {
+                    source: None,
+                    model_id: None,
+                };
+                match validate_decision(h, p, &expect) {
+                    Ok(()) => self.decided(h),
+                    Err(e) => self.counters.reject(e.kind()),
+                }
+            }
+        }
+    }
+
+    /// The router's decision for a step tells the SAFE history which attempt it approved.
+    fn decided(&mut self, h: &DecisionHeader) {
+        let base = h.common.source == Source::Base as u32;
+        let choice = match Decision::try_from(h.decision) {
+            Ok(Decision::Approve | Decision::ApprovePurified) if base => {
+                Choice::Base(h.common.attempt)
+            }
+            // A repeat is not final: the step's decision comes with its last attempt.
+            Ok(Decision::Repeat) => return,
+            _ => Choice::Other,
+        };
+        self.history
+            .decided(h.common.episode, h.common.step, choice);
+    }
+
+    /// Finishes every attempt whose deadline has passed (with what it has).
+    pub fn poll(&mut self, sink: &mut dyn Sink) {
+        let now = self.clock.now_ns();
+        while let Some(i) = self.join.expired(now) {
+            self.publish(i, Closed::Expired, sink);
+        }
+    }
+
+    /// Finishes every open attempt now (at exit).
+    pub fn flush(&mut self, sink: &mut dyn Sink) {
+        for i in 0..self.join.capacity() {
+            if self.join.key(i).is_some() {
+                self.publish(i, Closed::Expired, sink);
+            }
+        }
+    }
+
+    fn deadline_ns(&self) -> u64 {
+        self.settings
+            .deadline_ns
+            .or(self.control_period_ns)
+            .unwrap_or(self.settings.initial_deadline_ns)
+    }
+
+    /// The slot of `c`'s attempt for `part`, opening it (evicting the oldest when full);
+    /// None when the frame is not to be used (foreign identity, duplicate, late).
+    fn slot(&mut self, c: &Common, part: u8, sink: &mut dyn Sink) -> Option<usize> {
+        let key = match own_identity(c, self.source()) {
+            Ok(k) => k,
+            Err(kind) => {
+                self.counters.reject(kind);
+                return None;
+            }
+        };
+        let now = self.clock.now_ns();
+        let deadline = now.saturating_add(self.deadline_ns());
+        for _ in 0..2 {
+            match self.join.file(key, part, self.required, deadline, now) {
+                Filed::Opened(i) => {
+                    let s = self.join.state_mut(i);
+                    s.partial.clear();
+                    s.partial.features_attempt = c.attempt;
+                    s.common = Common {
+                        model_id: 0,
+                        t_publish_ns: 0,
+                        payload_len: 0,
+                        ..*c
+                    };
+                    s.attention.clear();
+                    (s.motion, s.scored, s.last_arrival_ns) = (None, false, now);
+                    return Some(i);
+                }
+                Filed::Joined(i) => {
+                    self.join.state_mut(i).last_arrival_ns = now;
+                    return Some(i);
+                }
+                Filed::Duplicate(_) | Filed::Late => return None,
+                Filed::Full(oldest) => self.publish(oldest, Closed::Evicted, sink),
+            }
+        }
+        None
+    }
+
+    fn rejected(&mut self, i: usize, e: &FrameError) {
+        self.counters.reject(e.kind());
+        self.join.state_mut(i).partial.reasons |= e.reason();
+    }
+
+    fn fault(&mut self, i: usize, kind: &'static str, reason: u32) {
+        self.counters.reject(kind);
+        self.join.state_mut(i).partial.reasons |= reason;
+    }
+
+    fn expect(&self, model_id: u64) -> Expect {
+        Expect {
+            source: Some(self.source()),
+            model_id: Some(model_id),
+        }
+    }
+
+    fn hidden(&mut self, h: &HiddenHeader, payload: &[u8], sink: &mut dyn Sink) {
+        let probe = self.models.probe.as_ref().filter(|m| m.layer == h.layer);
+        let safe = self
+            .models
+            .safe
+            .as_ref()
+            .filter(|(m, _)| m.layer == h.layer);
+        let (want_id, part) = match (probe, safe) {
+            (Some(p), _) => (p.model_id, part::PROBE),
+            (None, Some((s, _))) => (s.model_id, part::SAFE),
+            (None, None) => {
+                self.counters.unused += 1;
+                return;
+            }
+        };
+        let (run_probe, run_safe) = (probe.is_some(), safe.is_some());
+        let Some(i) = self.slot(&h.common, part, sink) else {
+            return;
+        };
+        let t0 = self.clock.now_ns();
+        let dtype = match validate_hidden(h, payload, &self.settings.limits, &self.expect(want_id))
+        {
+            Ok(d) => d,
+            Err(e) => return self.rejected_then(i, &e, sink),
+        };
+        if run_probe {
+            self.run_probe(i, h, payload, dtype);
+        }
+        let t1 = self.clock.now_ns();
+        if run_safe {
+            self.run_safe(i, h, payload, dtype);
+        }
+        let t2 = self.clock.now_ns();
+        let p = &mut self.join.state_mut(i).partial;
+        p.compute_ns[0] += t1 - t0;
+        p.compute_ns[2] += t2 - t1;
+        p.compute_ns[3] += t2 - t0;
+        self.advance(i, sink);
+    }
+
+    fn rejected_then(&mut self, i: usize, e: &FrameError, sink: &mut dyn Sink) {
+        self.rejected(i, e);
+        self.advance(i, sink);
+    }
+
+    /// Pools `h`'s payload over `tokens` (None: every token) into `self.pooled`; the dim.
+    fn pool(
+        &mut self,
+        h: &HiddenHeader,
+        payload: &[u8],
+        dtype: Dtype,
+        tokens: Option<[u32; 2]>,
+    ) -> Result<usize, &'static str> {
+        let (n, d) = (h.n_tokens as usize, h.dim as usize);
+        let out = self.pooled.get_mut(..d).ok_or("above_limit")?;
+        if h.pooled == 1 {
+            // Pooled on the VLA side: only over the range the head was trained on.
+            let r = h.pooled_range;
+            let ok = match tokens {
+                Some([a, b]) => (r.start, r.end) == (a, b),
+                None => {
+                    let all = h.visual.end.max(h.text.end).max(h.action.end);
+                    r.start == 0 && r.end >= all
+                }
+            };
+            if !ok {
+                return Err("pooled_range");
+            }
+            to_f32(payload, dtype, out).map_err(|_| "pool")?;
+        } else {
+            let range = tokens.map_or(0..n, |[a, b]| a as usize..b as usize);
+            mean_pool(payload, dtype, n, d, range, out).map_err(|_| "pool")?;
+        }
+        Ok(d)
+    }
+
+    fn run_probe(&mut self, i: usize, h: &HiddenHeader, payload: &[u8], dtype: Dtype) {
+        let tokens = self.models.probe.as_ref().and_then(|m| m.tokens);
+        let d = match self.pool(h, payload, dtype, tokens) {
+            Ok(d) => d,
+            Err(kind) => return self.fault(i, kind, Reason::REJECTED_INPUT),
+        };
+        let Some(m) = self.models.probe.as_mut() else {
+            return;
+        };
+        let p_hat = match m.head.run(&self.pooled[..d]) {
+            Ok([x, y, z, ..]) => [*x, *y, *z],
+            _ => return self.fault(i, "probe", Reason::REJECTED_INPUT),
+        };
+        if !p_hat.iter().all(|v| v.is_finite()) {
+            return self.fault(i, "probe_not_finite", Reason::REJECTED_INPUT);
+        }
+        self.join.state_mut(i).partial.p_hat = Some(p_hat);
+    }
+
+    fn run_safe(&mut self, i: usize, h: &HiddenHeader, payload: &[u8], dtype: Dtype) {
+        // One pooling serves both heads when they read the same layer and tokens.
+        let shares = match (&self.models.probe, &self.models.safe) {
+            (Some(p), Some((s, _))) => p.layer == s.layer && p.tokens == s.tokens,
+            _ => false,
+        };
+        let tokens = self.models.safe.as_ref().and_then(|(m, _)| m.tokens);
+        let d = if shares && self.join.state(i).partial.p_hat.is_some() {
+            h.dim as usize
+        } else {
+            match self.pool(h, payload, dtype, tokens) {
+                Ok(d) => d,
+                Err(kind) => return self.fault(i, kind, Reason::REJECTED_INPUT),
+            }
+        };
+        let c = self.join.state(i).common;
+        let Some((m, acc)) = self.models.safe.as_mut() else {
+            return;
+        };
+        let n = m.head.state_len();
+        let (state, settled) = self.history.begin(c.episode, c.step);
+        let (sum, latched) = (state[n], state[n + 1] != 0.0);
+        let scored = m
+            .head
+            .set_state(&state[..n])
+            .and_then(|()| m.head.run(&self.pooled[..d]).map(|o| o.first().copied()));
+        let p_fail = match scored {
+            Ok(Some(p)) if p.is_finite() => p,
+            _ => return self.fault(i, "safe", Reason::REJECTED_INPUT),
+        };
+        let score = match acc {
+            Accumulate::Stream => p_fail,
+            Accumulate::Sum => sum + p_fail,
+        };
+        m.head.state_into(&mut self.next_state[..n]);
+        self.next_state[n] = score;
+        self.next_state[n + 1] = f32::from(u8::from(latched || score >= self.th.safe_alarm));
+        if c.source == Source::Base as u32 {
+            self.history
+                .record(c.episode, c.step, c.attempt, &self.next_state);
+        }
+        let p = &mut self.join.state_mut(i).partial;
+        p.safe = Some((score, latched));
+        if settled != Settled::Decided {
+            p.reasons |= Reason::FEATURES_FALLBACK;
+        }
+    }
+
+    fn k_vis(&mut self, h: &KVisHeader, payload: &[u8], sink: &mut dyn Sink) {
+        let Some(a) = self.models.attention.filter(|a| a.layer == h.layer) else {
+            self.counters.unused += 1;
+            return;
+        };
+        let Some(i) = self.slot(&h.common, part::K_VIS, sink) else {
+            return;
+        };
+        let t0 = self.clock.now_ns();
+        let secs = match validate_k_vis(h, payload, &self.settings.limits, &self.expect(a.model_id))
+        {
+            Ok(s) => s,
+            Err(e) => return self.rejected_then(i, &e, sink),
+        };
+        let Some(att) = self.attender.as_mut() else {
+            return;
+        };
+        if att
+            .keys(&mut self.join.state_mut(i).attention, h, secs)
+            .is_err()
+        {
+            self.fault(i, "keys", Reason::REJECTED_INPUT);
+        }
+        self.attention_time(i, t0);
+        self.advance(i, sink);
+    }
+
+    fn q_act(&mut self, h: &QActHeader, payload: &[u8], sink: &mut dyn Sink) {
+        let Some(a) = self.models.attention.filter(|a| a.layer == h.layer) else {
+            self.counters.unused += 1;
+            return;
+        };
+        let Some(i) = self.slot(&h.common, part::Q_ACT, sink) else {
+            return;
+        };
+        let t0 = self.clock.now_ns();
+        let secs = match validate_q_act(h, payload, &self.settings.limits, &self.expect(a.model_id))
+        {
+            Ok(s) => s,
+            Err(e) => return self.rejected_then(i, &e, sink),
+        };
+        let Some(att) = self.attender.as_mut() else {
+            return;
+        };
+        if att
+            .queries(&mut self.join.state_mut(i).attention, h, secs)
+            .is_err()
+        {
+            self.fault(i, "queries", Reason::REJECTED_INPUT);
+        }
+        self.attention_time(i, t0);
+        self.advance(i, sink);
+    }
+
+    fn attention_time(&mut self, i: usize, t0: u64) {
+        let dt = self.clock.now_ns() - t0;
+        let p = &mut self.join.state_mut(i).partial;
+        p.compute_ns[1] += dt;
+        p.compute_ns[3] += dt;
+    }
+
+    fn action(&mut self, h: &ActionHeader, payload: &[u8], sink: &mut dyn Sink) {
+        let Some(i) = self.slot(&h.common, part::ACTION, sink) else {
+            return;
+        };
+        let t0 = self.clock.now_ns();
+        let expect = Expect {
+            source: Some(self.source()),
+            model_id: None,
+        };
+        let [actions, _] = match validate_action(h, payload, &self.settings.limits, &expect) {
+            Ok(s) => s,
+            Err(e) => return self.rejected_then(i, &e, sink),
+        };
+        self.join.state_mut(i).partial.digest = Some(hash::chunk_digest(&h.common, payload));
+        self.control_period_ns = Some(h.control_period_ns);
+        self.motion(i, h, actions);
+        let dt = self.clock.now_ns() - t0;
+        let p = &mut self.join.state_mut(i).partial;
+        p.compute_ns[0] += dt;
+        p.compute_ns[3] += dt;
+        self.advance(i, sink);
+    }
+
+    /// Decodes the chunk with the episode's context and finds its motion from the tool pose
+    /// at the attempt's capture time.
+    fn motion(&mut self, i: usize, h: &ActionHeader, actions: &[u8]) {
+        let c = self.join.state(i).common;
+        let Some(ctx) = self.context.filter(|x| x.common.episode == c.episode) else {
+            return self.fault(i, "no_context", Reason::MISSING_INPUT);
+        };
+        let tol = self.settings.robot_tolerance_ns;
+        let Some(robot) = self.robot.at(c.t_capture_ns, tol) else {
+            return self.fault(i, "no_robot_state", Reason::MISSING_INPUT);
+        };
+        let n = (h.chunk_len * h.action_dim) as usize;
+        let (raw, decoded) = (&mut self.raw[..n], &mut self.decoded[..n]);
+        f32s(actions, raw);
+        let motion =
+            decode_chunk(raw, h.chunk_len as usize, &ctx.decoding, decoded).and_then(|()| {
+                chunk_motion(
+                    decoded,
+                    h.exec_horizon as usize,
+                    &ctx.decoding,
+                    robot.ee_pose.quat_xyzw,
+                )
+            });
+        match motion {
+            Ok(m) => {
+                let holding = robot.gripper_closed == 1;
+                self.join.state_mut(i).motion = Some((m, robot.ee_pose.position, holding));
+            }
+            Err(_) => self.fault(i, "decode", Reason::REJECTED_INPUT),
+        }
+    }
+
+    /// Runs whatever the attempt now has the inputs for, and finishes it when complete.
+    fn advance(&mut self, i: usize, sink: &mut dyn Sink) {
+        let s = self.join.state_mut(i);
+        if s.partial.distance.is_none() {
+            s.partial.distance = match (s.partial.p_hat, s.motion) {
+                // Holding the object: d_t is only reported (p̂ to the tool), never a trigger.
+                (Some(p), Some((_, tool, true))) => Some((Phase::Transport, dist(p, tool))),
+                (Some(p), Some((m, tool, false))) => Some(probe_distance(p, tool, &m)),
+                _ => None,
+            };
+        }
+        if s.attention.ready() {
+            let t0 = self.clock.now_ns();
+            let built = match self.attender.as_mut() {
+                Some(a) => a.map(&mut self.join.state_mut(i).attention).is_ok(),
+                None => true,
+            };
+            if !built {
+                self.fault(i, "attention", Reason::REJECTED_INPUT);
+            }
+            self.attention_time(i, t0);
+        }
+        let s = self.join.state(i);
+        if !s.scored && s.attention.map().is_some() && s.partial.p_hat.is_some() {
+            let t0 = self.clock.now_ns();
+            self.score(i);
+            self.attention_time(i, t0);
+        }
+        if self.join.complete(i) {
+            self.publish(i, Closed::Complete, sink);
+        }
+    }
+
+    fn publish(&mut self, i: usize, how: Closed, sink: &mut dyn Sink) {
+        if self.join.key(i).is_none() {
+            return;
+        }
+        let end = Ending {
+            missing: self.join.missing(i),
+            deadline: how != Closed::Complete,
+        };
+        let now = self.clock.now_ns();
+        let s = self.join.state(i);
+        self.result.common = s.common;
+        finish(&s.partial, end, &self.th, &mut self.result);
+        let t = Timing {
+            opened_ns: self.join.opened_ns(i),
+            last_arrival_ns: s.last_arrival_ns,
+            finished_ns: now,
+        };
+        let map = match (s.attention.map(), self.models.attention) {
+            (Some(map), Some(a)) => Some(MapView {
+                layer: a.layer,
+                head: a.head as u32,
+                cameras: &s.attention.cameras[..s.attention.n_cameras],
+                map,
+            }),
+            _ => None,
+        };
+        self.counters.result(&self.result, end);
+        sink.result(&self.result, map, how, t);
+        self.join.close(i, how);
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,137 @@
+//! c_t, lift, peak and entropy of one attempt's M_t on the region around p̂ (DESIGN §3.2):
+//! each camera of the K block is found in the episode's `context`, posed (static cameras by
+//! the context, wrist cameras by the `robot_state` nearest the capture), p̂ is projected and
+//! the patches within `radius_patches` marked; cameras that do not see p̂ keep no region, and
+//! none seeing it is `target_not_visible`.
+
+use ipc_schemas::{CameraConvention, CameraMount, Pose, Reason, MAX_CAMERAS};
+
+use super::Monitor;
+use crate::clock::Clock;
+use crate::kernels::camera::{consistency, project, region_by_radius, CameraMap, ConsistencyError};
+use crate::sidecar::result::AttentionScores;
+
+/// Where one camera's grid sits in M_t and whether p̂ is in its view.
+#[derive(Clone, Copy, Default)]
+struct Placed {
+    camera_index: u32,
+    first: usize,
+    len: usize,
+    cols: usize,
+    visible: bool,
+}
+
+impl<C: Clock> Monitor<C> {
+    /// Scores the attempt's M_t on Ω(p̂); tried once per attempt.
+    pub(super) fn score(&mut self, i: usize) {
+        self.join.state_mut(i).scored = true;
+        match self.place(i) {
+            Ok(n) => self.region_scores(i, n),
+            Err((kind, reason)) => self.fault(i, kind, reason),
+        }
+    }
+
+    /// Marks Ω per camera into `self.masks`; the cameras placed.
+    fn place(&mut self, i: usize) -> Result<([Placed; MAX_CAMERAS], usize), (&'static str, u32)> {
+        let s = self.join.state(i);
+        let (Some(p_hat), Some(map)) = (s.partial.p_hat, s.attention.map()) else {
+            return Err(("attention", Reason::REJECTED_INPUT));
+        };
+        let c = s.common;
+        let ctx = self
+            .context
+            .as_ref()
+            .filter(|x| x.common.episode == c.episode)
+            .ok_or(("no_context", Reason::MISSING_INPUT))?;
+        let radius = self.models.attention.map_or(0.0, |a| a.radius_patches);
+        let robot = self
+            .robot
+            .at(c.t_capture_ns, self.settings.robot_tolerance_ns);
+        let mut placed = [Placed::default(); MAX_CAMERAS];
+        let n_ctx = (ctx.n_cameras as usize).min(MAX_CAMERAS);
+        for (k, tok) in s.attention.cameras[..s.attention.n_cameras]
+            .iter()
+            .enumerate()
+        {
+            let (rows, cols) = (tok.grid_rows as usize, tok.grid_cols as usize);
+            let first = tok.first_vis as usize;
+            let len = rows * cols;
+            if first.checked_add(len).is_none_or(|end| end > map.len()) {
+                return Err(("camera_table", Reason::REJECTED_INPUT));
+            }
+            let cam = ctx.cameras[..n_ctx]
+                .iter()
+                .find(|x| x.camera_index == tok.camera_index)
+                .filter(|x| (x.grid_rows, x.grid_cols) == (tok.grid_rows, tok.grid_cols))
+                .filter(|x| x.convention == CameraConvention::OpenCv as u32)
+                .ok_or(("camera_mismatch", Reason::REJECTED_INPUT))?;
+            let pose: Pose = match CameraMount::try_from(cam.mount) {
+                Ok(CameraMount::Static) => cam.pose,
+                Ok(CameraMount::Wrist) => {
+                    let r = robot.ok_or(("no_robot_state", Reason::MISSING_INPUT))?;
+                    let n = (r.n_wrist as usize).min(MAX_CAMERAS);
+                    let at = r.wrist_camera_index[..n]
+                        .iter()
+                        .position(|&x| x == tok.camera_index)
+                        .ok_or(("no_wrist_pose", Reason::MISSING_INPUT))?;
+                    r.wrist_poses[at]
+                }
+                Err(_) => return Err(("camera_mismatch", Reason::REJECTED_INPUT)),
+            };
+            let visible = match project(p_hat, cam, &pose) {
+                Ok(pr) => {
+                    let mask = &mut self.masks[first..first + len];
+                    region_by_radius(&pr, radius * cam.patch_size.max(1) as f32, cam, mask);
+                    true
+                }
+                Err(_) => false,
+            };
+            placed[k] = Placed {
+                camera_index: tok.camera_index,
+                first,
+                len,
+                cols,
+                visible,
+            };
+        }
+        Ok((placed, s.attention.n_cameras))
+    }
+
+    fn region_scores(&mut self, i: usize, (placed, n): ([Placed; MAX_CAMERAS], usize)) {
+        let s = self.join.state(i);
+        let Some(map) = s.attention.map() else {
+            return;
+        };
+        let blank = CameraMap {
+            camera_index: 0,
+            cols: 1,
+            map: &[],
+            region: None,
+        };
+        let mut cams = [blank; MAX_CAMERAS];
+        for (c, p) in cams.iter_mut().zip(&placed[..n]) {
+            *c = CameraMap {
+                camera_index: p.camera_index,
+                cols: p.cols,
+                map: &map[p.first..p.first + p.len],
+                region: p.visible.then(|| &self.masks[p.first..p.first + p.len]),
+            };
+        }
+        let share = s.attention.share;
+        match consistency(&cams[..n]) {
+            Ok(c) => {
+                self.join.state_mut(i).partial.attention = Some(AttentionScores {
+                    c_t: c.c_t,
+                    lift: c.lift,
+                    entropy: c.entropy,
+                    peak: (c.peak.0, c.peak.1 as u32, c.peak.2 as u32),
+                    vision_share: share,
+                })
+            }
+            Err(ConsistencyError::TargetNotVisible) => {
+                self.fault(i, "target_not_visible", Reason::TARGET_NOT_VISIBLE)
+            }
+            Err(_) => self.fault(i, "region", Reason::REJECTED_INPUT),
+        }
+    }
+}

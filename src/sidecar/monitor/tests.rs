@@ -1,0 +1,393 @@
+//! The monitor over the simulator's frames with the shipped `tiny` heads on tract: every
+//! attempt gets one result with its chunk's digest and every score; a missing, broken or
+//! foreign frame gives its reason and never a clean result; a re-run is scored from the state
+//! before its step and only the approved attempt advances the SAFE history.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use ipc_schemas::*;
+
+use super::*;
+use crate::clock::ManualClock;
+use crate::heads::Backend;
+use crate::policy::Policy;
+use crate::sidecar::models::{Models, SafeHead};
+use crate::sim::difficulty::FROZEN;
+use crate::sim::profile::Profile;
+use crate::sim::signals::{Draw, Generator, StepFrames};
+use crate::sim::world::{advance, Episode, World};
+
+#[derive(Default)]
+struct Collect {
+    results: Vec<(MonitorHeader, Option<usize>, Closed)>,
+}
+
+impl Sink for Collect {
+    fn result(&mut self, r: &MonitorHeader, map: Option<MapView<'_>>, how: Closed, _: Timing) {
+        self.results.push((*r, map.map(|m| m.map.len()), how));
+    }
+}
+
+const LAX: Thresholds = Thresholds {
+    version: 7,
+    probe_approach_m: 100.0,
+    probe_close_m: 100.0,
+    min_lift: 0.0,
+    safe_alarm: 1e9,
+};
+
+fn models(safe: SafeHead) -> Models {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("monitor-models/tiny");
+    Models::load(&dir, &Backend::Tract, Source::Base, safe).expect("tiny defaults")
+}
+
+fn generator() -> Generator {
+    let policy = Policy::load(std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/config/policy.example.toml"
+    )))
+    .expect("example policy");
+    Generator::new(
+        Profile::by_name("tiny").expect("tiny"),
+        FROZEN,
+        11,
+        false,
+        &policy,
+    )
+    .expect("generator")
+}
+
+struct Bench {
+    gen: Generator,
+    clock: Arc<ManualClock>,
+    monitor: Monitor<Arc<ManualClock>>,
+    sink: Collect,
+    frames: StepFrames,
+}
+
+impl Bench {
+    fn new(safe: SafeHead) -> Bench {
+        let clock = Arc::new(ManualClock::new(1_000_000_000));
+        let monitor = Monitor::new(models(safe), LAX, Settings::default(), clock.clone());
+        Bench {
+            gen: generator(),
+            clock,
+            monitor,
+            sink: Collect::default(),
+            frames: StepFrames::default(),
+        }
+    }
+
+    fn t(&self, e: u64, step: u64) -> u64 {
+        1_000_000_000 + e * 100_000_000_000 + step * self.gen.profile.control_period_ns
+    }
+
+    fn start(&mut self, ep: &Episode) {
+        let t = self.t(ep.episode, 0);
+        self.clock.set(t);
+        let ctx = self.gen.context(ep, t);
+        self.monitor
+            .frame(Frame::Context(&ctx, &[]), &mut self.sink);
+    }
+
+    /// Generates one attempt of the world's step into `self.frames` and files the robot state.
+    fn draw(&mut self, ep: &Episode, w: &World, draw: Draw) {
+        let t = self.t(ep.episode, w.step);
+        self.clock.set(t);
+        let r = self.gen.robot_state(w, t);
+        self.monitor
+            .frame(Frame::RobotState(&r, &[]), &mut self.sink);
+        self.gen.step_into(ep, w, draw, t, &mut self.frames);
+    }
+
+    /// Files the drawn frames, `skip`ping those it names.
+    fn file(&mut self, skip: &dyn Fn(Signal) -> bool) {
+        let f = &self.frames;
+        for (h, p) in &f.hidden {
+            if !skip(Signal::Hidden) {
+                self.monitor.frame(Frame::Hidden(h, p), &mut self.sink);
+            }
+        }
+        for (h, p) in &f.k_vis {
+            if !skip(Signal::KVis) {
+                self.monitor.frame(Frame::KVis(h, p), &mut self.sink);
+            }
+        }
+        for (h, p) in &f.q_act {
+            if !skip(Signal::QAct) {
+                self.monitor.frame(Frame::QAct(h, p), &mut self.sink);
+            }
+        }
+        if !skip(Signal::Action) {
+            let (h, p) = &f.action;
+            self.monitor.frame(Frame::Action(h, p), &mut self.sink);
+        }
+    }
+
+    fn episode(&mut self, e: u64) -> (Episode, u64) {
+        let ep = Episode::draw(11, e, false, &FROZEN, &self.gen.violations);
+        self.start(&ep);
+        let mut w = World::start(&ep);
+        while !w.done(&ep) {
+            self.draw(&ep, &w, Draw::FIRST);
+            self.file(&|_| false);
+            advance(&ep, &mut w, &self.frames.moves, &self.gen.difficulty);
+        }
+        (ep, w.step)
+    }
+}
+
+#[test]
+fn every_attempt_of_a_clean_run_gets_one_complete_result_with_its_digest() {
+    let mut b = Bench::new(SafeHead::Lstm);
+    let mut steps = 0;
+    let mut digests = Vec::new();
+    for e in 0..3 {
+        let ep = Episode::draw(11, e, false, &FROZEN, &b.gen.violations);
+        b.start(&ep);
+        let mut w = World::start(&ep);
+        while !w.done(&ep) {
+            b.draw(&ep, &w, Draw::FIRST);
+            let (h, p) = &b.frames.action;
+            digests.push((e, w.step, hash::chunk_digest(&h.common, p)));
+            b.file(&|_| false);
+            advance(&ep, &mut w, &b.frames.moves, &b.gen.difficulty);
+            steps += 1;
+        }
+    }
+    let r = &b.sink.results;
+    assert_eq!(r.len(), steps, "one result per attempt");
+    let (mut not_visible, mut moving_away) = (0, 0);
+    for ((m, map, how), (e, step, digest)) in r.iter().zip(&digests) {
+        assert_eq!((m.common.episode, m.common.step), (*e, *step));
+        assert_eq!(m.chunk_digest, *digest);
+        assert_eq!(*how, Closed::Complete);
+        assert_eq!(m.thresholds_version, 7);
+        assert_eq!(map, &Some(b.gen.profile.n_vis()));
+        let want = Validity::DISTANCE | Validity::SAFE | Validity::VISION_SHARE;
+        assert_eq!(m.valid & want, want, "{m:?}");
+        assert!((0.0..=1.0).contains(&m.safe_score), "{}", m.safe_score);
+        if m.reasons & Reason::TARGET_NOT_VISIBLE != 0 {
+            not_visible += 1;
+        } else {
+            assert!(m.valid & Validity::ATTENTION != 0, "{m:?}");
+            assert!(m.lift.is_finite() && (0.0..=1.0).contains(&m.c_t));
+        }
+        // Lax thresholds, no router: SAFE consumed attempt 0; a chunk moving away from p̂
+        // (d_t = +∞) triggers whatever the threshold.
+        let mut notes = Reason::FEATURES_FALLBACK | Reason::TARGET_NOT_VISIBLE;
+        if m.d_t == f32::INFINITY {
+            notes |= Reason::MOVING_AWAY | Reason::DISTANCE_HIGH;
+            moving_away += 1;
+        }
+        assert_eq!(m.reasons & !notes, 0, "{m:?}");
+        assert!(m.compute_ns[3] >= m.compute_ns[0]);
+    }
+    assert!(
+        not_visible * 4 < steps,
+        "{not_visible} of {steps} out of view"
+    );
+    assert!(
+        moving_away * 4 < steps,
+        "{moving_away} of {steps} moving away"
+    );
+    let c = b.monitor.counters;
+    assert_eq!(
+        (c.results, c.missing_input, c.deadline_missed),
+        (steps as u64, 0, 0)
+    );
+    assert_eq!(b.monitor.join_counters().holes, 0);
+}
+
+#[test]
+fn the_streaming_score_equals_the_head_run_over_the_episode() {
+    let mut b = Bench::new(SafeHead::Lstm);
+    let (ep, steps) = b.episode(0);
+    let mut head = models(SafeHead::Lstm).safe.expect("lstm").0.head;
+    let mut w = World::start(&ep);
+    let mut frames = StepFrames::default();
+    let layer = head.manifest().layer;
+    for (k, (m, _, _)) in b.sink.results.iter().enumerate() {
+        b.gen
+            .step_into(&ep, &w, Draw::FIRST, b.t(0, w.step), &mut frames);
+        let (h, p) = frames
+            .hidden
+            .iter()
+            .find(|(h, _)| h.layer == layer)
+            .expect("the SAFE layer");
+        assert_eq!(h.pooled, 1);
+        let x: Vec<f32> = p
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        let want = head.run(&x).expect("step")[0];
+        assert_eq!(
+            m.safe_score, want,
+            "step {k}: the LSTM carried over attempt 0's state"
+        );
+        advance(&ep, &mut w, &frames.moves, &b.gen.difficulty);
+    }
+    assert_eq!(b.sink.results.len() as u64, steps);
+}
+
+#[test]
+fn missing_broken_and_foreign_frames_never_read_clean() {
+    let mut b = Bench::new(SafeHead::Mlp);
+    let ep = Episode::draw(11, 0, false, &FROZEN, &b.gen.violations);
+    b.start(&ep);
+    let w = World::start(&ep);
+    // No q_act: published at the deadline with what it has.
+    b.draw(&ep, &w, Draw::FIRST);
+    b.file(&|s| s == Signal::QAct);
+    assert!(b.sink.results.is_empty(), "waits for q_act");
+    assert_eq!(
+        b.monitor.next_deadline(),
+        Some(b.clock.now_ns() + 100_000_000)
+    );
+    b.clock.advance(100_000_000);
+    b.monitor.poll(&mut b.sink);
+    let (m, map, how) = b.sink.results.pop().expect("expired");
+    assert_eq!((how, map), (Closed::Expired, None));
+    assert_ne!(m.reasons & Reason::MISSING_INPUT, 0);
+    assert_ne!(m.reasons & Reason::DEADLINE_MISSED, 0);
+    assert_eq!(m.valid & Validity::ATTENTION, 0);
+    assert_ne!(m.valid & Validity::DISTANCE, 0, "the probe still judged");
+
+    // A NaN in the hidden state: rejected, the SAFE state untouched, the result not clean.
+    let mut w2 = w.clone();
+    w2.step = 1;
+    b.draw(&ep, &w2, Draw::FIRST);
+    let (h, p) = &mut b.frames.hidden[1];
+    assert_eq!(h.layer, 2);
+    p[..4].copy_from_slice(&f32::NAN.to_le_bytes());
+    b.file(&|_| false);
+    let (m, _, how) = b.sink.results.pop().expect("complete");
+    assert_eq!(how, Closed::Complete);
+    assert_ne!(m.reasons & Reason::REJECTED_INPUT, 0, "{m:?}");
+    assert_eq!(m.valid & (Validity::SAFE | Validity::DISTANCE), 0);
+    assert_eq!(b.monitor.counters.faults.get("non_finite"), 1);
+
+    // Another model's hidden state: model_mismatch, no probe score.
+    w2.step = 2;
+    b.draw(&ep, &w2, Draw::FIRST);
+    b.frames.hidden[1].0.common.model_id ^= 1;
+    b.file(&|_| false);
+    let (m, _, _) = b.sink.results.pop().expect("complete");
+    assert_ne!(m.reasons & Reason::MODEL_MISMATCH, 0, "{m:?}");
+    assert_eq!(m.valid & Validity::SAFE, 0);
+
+    // A frame of another source, or of another schema, is not attributed at all.
+    w2.step = 3;
+    b.draw(&ep, &w2, Draw::FIRST);
+    b.frames.action.0.common.source = Source::Strong as u32;
+    b.frames.k_vis[1].0.common.schema_version += 1;
+    b.file(&|_| false);
+    assert!(b.sink.results.is_empty());
+    assert_eq!(b.monitor.counters.faults.get("wrong_source"), 1);
+    assert_eq!(b.monitor.counters.faults.get("schema_version"), 1);
+    b.monitor.flush(&mut b.sink);
+    let (m, _, _) = b.sink.results.pop().expect("flushed");
+    assert_ne!(m.reasons & Reason::MISSING_INPUT, 0);
+    assert_eq!(m.chunk_digest, 0, "no chunk judged");
+
+    // No context for the episode: d_t and c_t cannot be had.
+    let ep1 = Episode::draw(11, 1, false, &FROZEN, &b.gen.violations);
+    let w = World::start(&ep1);
+    b.draw(&ep1, &w, Draw::FIRST);
+    b.file(&|_| false);
+    let (m, _, _) = b.sink.results.pop().expect("complete");
+    assert_ne!(m.reasons & Reason::MISSING_INPUT, 0);
+    assert_eq!(m.valid & (Validity::DISTANCE | Validity::ATTENTION), 0);
+    assert!(m.chunk_digest != 0);
+}
+
+/// The pooled features of the drawn frames' SAFE layer (pooled on the VLA side).
+fn safe_features(b: &Bench, layer: u32) -> Vec<f32> {
+    let (_, p) = b
+        .frames
+        .hidden
+        .iter()
+        .find(|(h, _)| h.layer == layer)
+        .expect("the SAFE layer");
+    p.chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
+}
+
+#[test]
+fn a_rerun_is_scored_from_the_state_before_its_step_and_only_the_approved_attempt_counts() {
+    let mut b = Bench::new(SafeHead::Lstm);
+    // A reference LSTM that follows the approved attempts only.
+    let mut head = models(SafeHead::Lstm).safe.expect("lstm").0.head;
+    let layer = head.manifest().layer;
+    let mut before = vec![0f32; head.state_len()];
+    let ep = Episode::draw(11, 0, false, &FROZEN, &b.gen.violations);
+    b.start(&ep);
+    let mut w = World::start(&ep);
+    let rerun = |attempt| Draw {
+        attempt,
+        fresh_observation: true,
+        sampling: true,
+        sampling_seed: 5,
+    };
+    let decide = |b: &mut Bench, step: u64, attempt: u32| {
+        let d = DecisionHeader {
+            common: Common::new(Source::Base, 0, step, attempt),
+            decision: Decision::Approve as u32,
+            would_have: Decision::Approve as u32,
+            verdict: Verdict::Safe as u32,
+            ..Default::default()
+        };
+        b.monitor.frame(Frame::Decision(&d, &[]), &mut b.sink);
+    };
+    // Both attempts of a step score from the state before it; the next step continues from
+    // attempt 1's (reference: run attempt 0, restore, run attempt 1, keep).
+    let mut both = |b: &mut Bench, w: &World| {
+        head.state_into(&mut before);
+        b.draw(&ep, w, Draw::FIRST);
+        let q0 = head.run(&safe_features(b, layer)).expect("q0")[0];
+        b.file(&|_| false);
+        let moves = b.frames.moves.clone();
+        head.set_state(&before).expect("state");
+        b.draw(&ep, w, rerun(1));
+        let q1 = head.run(&safe_features(b, layer)).expect("q1")[0];
+        b.file(&|_| false);
+        (q0, q1, moves)
+    };
+    let mut told_apart = 0;
+    for step in 0..12 {
+        let (q0, q1, moves) = both(&mut b, &w);
+        decide(&mut b, step, 1);
+        let n = b.sink.results.len();
+        let (m0, m1) = (b.sink.results[n - 2].0, b.sink.results[n - 1].0);
+        assert_eq!((m0.common.attempt, m1.common.attempt), (0, 1));
+        assert_eq!(m0.safe_score, q0, "step {step}: attempt 0");
+        assert_eq!(
+            m1.safe_score, q1,
+            "step {step}: attempt 1, from the same state"
+        );
+        assert_ne!(m0.p_hat, m1.p_hat, "the re-run is judged on its own frames");
+        assert_eq!(
+            m1.reasons & Reason::FEATURES_FALLBACK,
+            0,
+            "a router decides"
+        );
+        told_apart += usize::from(q0 != q1);
+        advance(&ep, &mut w, &moves, &b.gen.difficulty);
+    }
+    assert!(
+        told_apart >= 6,
+        "only {told_apart} steps where the attempts' scores differ"
+    );
+    // No decision for the next step with a router seen: its last base attempt is committed
+    // when the step after begins, and that result says the features fell back.
+    let (_, _, moves) = both(&mut b, &w);
+    advance(&ep, &mut w, &moves, &b.gen.difficulty);
+    b.draw(&ep, &w, Draw::FIRST);
+    let q = head.run(&safe_features(&b, layer)).expect("q")[0];
+    b.file(&|_| false);
+    let (m, _, _) = *b.sink.results.last().expect("result");
+    assert_eq!(m.safe_score, q, "continued from attempt 1's state");
+    assert_ne!(m.reasons & Reason::FEATURES_FALLBACK, 0);
+}
