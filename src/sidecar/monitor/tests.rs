@@ -174,14 +174,12 @@ fn every_attempt_of_a_clean_run_gets_one_complete_result_with_its_digest() {
             assert!(m.valid & Validity::ATTENTION != 0, "{m:?}");
             assert!(m.lift.is_finite() && (0.0..=1.0).contains(&m.c_t));
         }
-        // Lax thresholds, no router: SAFE consumed attempt 0; a chunk moving away from p̂
-        // (d_t = +∞) triggers whatever the threshold.
-        let mut notes = Reason::FEATURES_FALLBACK | Reason::TARGET_NOT_VISIBLE;
-        if m.d_t == f32::INFINITY {
-            notes |= Reason::MOVING_AWAY | Reason::DISTANCE_HIGH;
-            moving_away += 1;
-        }
+        // Lax thresholds, no router: the notes are that SAFE consumed attempt 0 and that a
+        // chunk moved away from p̂ (then d_t is p̂'s distance to the tool, finite).
+        let notes = Reason::FEATURES_FALLBACK | Reason::TARGET_NOT_VISIBLE | Reason::MOVING_AWAY;
         assert_eq!(m.reasons & !notes, 0, "{m:?}");
+        assert!(m.d_t.is_finite(), "{m:?}");
+        moving_away += usize::from(m.reasons & Reason::MOVING_AWAY != 0);
         assert!(m.compute_ns[3] >= m.compute_ns[0]);
     }
     assert!(
