@@ -1,0 +1,372 @@
+//! `vigil sidecar` as a process beside `vigil sim`, over real iceoryx2 shared memory: every
+//! attempt gets exactly one `monitor` result carrying its chunk's digest, with M_t on
+//! `attention_map` and latency histograms on `stats`; a flood of garbage and oversized frames
+//! from a raw publisher is counted, never scored `safe`, and does not stop it; a publisher
+//! killed with SIGKILL is reported dead; bad model directories and thresholds exit 2.
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use common::{Env, HANG_GUARD};
+use ipc_schemas::*;
+use vigil::ipc::{create_node, IpcEnv, SignalPublisher, SignalSubscriber};
+
+const MODELS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/monitor-models/tiny");
+
+fn ipc_env(env: &Env) -> IpcEnv {
+    IpcEnv {
+        config_file: None,
+        prefix: Some(env.iox_prefix.clone()),
+        root: Some(env.root.clone()),
+    }
+}
+
+fn name(env: &Env, source: Option<Source>, signal: Signal, layer: Option<u32>) -> String {
+    service_name(&env.prefix, "robot0", source, signal, layer).expect("name")
+}
+
+type Key = (u64, u64, u32);
+
+fn key(c: &Common) -> Key {
+    (c.episode, c.step, c.attempt)
+}
+
+fn sidecar(env: &Env, extra: &[&str]) -> common::Proc {
+    let mut args = vec!["sidecar", "--models", MODELS, "--stats-ms", "200", "--json"];
+    args.extend_from_slice(extra);
+    let mut p = env.spawn(&args);
+    p.wait_event("sidecar");
+    p
+}
+
+#[test]
+fn every_attempt_gets_one_result_with_its_chunks_digest() {
+    let env = Env::new("sidecar_e2e");
+    let node = create_node("test", &ipc_env(&env)).expect("node").node;
+    let actions = SignalSubscriber::<ActionHeader>::open(
+        &node,
+        &name(&env, Some(Source::Base), Signal::Action, None),
+    )
+    .expect("action");
+    let results = SignalSubscriber::<MonitorHeader>::open(
+        &node,
+        &name(&env, Some(Source::Base), Signal::Monitor, None),
+    )
+    .expect("monitor");
+    let maps = SignalSubscriber::<AttentionMapHeader>::open(
+        &node,
+        &name(&env, Some(Source::Base), Signal::AttentionMap, None),
+    )
+    .expect("attention_map");
+    let stats =
+        SignalSubscriber::<StatsHeader>::open(&node, &name(&env, None, Signal::Stats, None))
+            .expect("stats");
+    let hist = std::path::PathBuf::from(&env.root).join("sidecar.hlog");
+    std::fs::create_dir_all(&env.root).expect("root");
+    let mut side = sidecar(&env, &["--hist-log", hist.to_str().expect("utf-8")]);
+    let mut sim = env.spawn(&[
+        "sim",
+        "--profile",
+        "tiny",
+        "--hz",
+        "40",
+        "--episodes",
+        "2",
+        "--seed",
+        "3",
+    ]);
+
+    let mut digests: BTreeMap<Key, u64> = BTreeMap::new();
+    let mut got: BTreeMap<Key, Vec<MonitorHeader>> = BTreeMap::new();
+    let (mut n_maps, mut n_stats, mut stage_latencies) = (0, 0, 0);
+    let mut sim_done_at: Option<Instant> = None;
+    let start = Instant::now();
+    loop {
+        while let Some(a) = actions.receive().expect("receive") {
+            let d = hash::chunk_digest(&a.header().common, a.payload());
+            digests.insert(key(&a.header().common), d);
+        }
+        while let Some(m) = results.receive().expect("receive") {
+            got.entry(key(&m.header().common))
+                .or_default()
+                .push(*m.header());
+        }
+        while let Some(m) = maps.receive().expect("receive") {
+            let v = validate::validate_attention_map(
+                m.header(),
+                m.payload(),
+                &validate::Limits::default(),
+                &validate::Expect {
+                    source: None,
+                    model_id: None,
+                },
+            );
+            assert_eq!(v, Ok(()), "an attention_map frame validates");
+            let sum: f32 = m
+                .payload()
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .sum();
+            assert!((sum - 1.0).abs() < 1e-3, "M_t sums to 1: {sum}");
+            n_maps += 1;
+        }
+        while let Some(s) = stats.receive().expect("receive") {
+            if s.header().process == ProcessKind::Sidecar as u32 {
+                n_stats += 1;
+                stage_latencies += vigil::logfile::stats::stage_latencies(s.header(), s.payload())
+                    .iter()
+                    .filter(|r| r.is_ok())
+                    .count();
+            }
+        }
+        if sim_done_at.is_none() && sim.child.try_wait().expect("try_wait").is_some() {
+            sim_done_at = Some(Instant::now());
+        }
+        // A little after the sim ends every result is in (or the test fails below).
+        if sim_done_at.is_some_and(|t| t.elapsed() > Duration::from_millis(800)) {
+            break;
+        }
+        assert!(start.elapsed() < HANG_GUARD, "the sim did not finish");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    assert!(sim.wait().success(), "{}", sim.stderr_text());
+    side.signal("TERM");
+    let summary = side.wait_event("summary");
+    assert!(side.wait().success(), "{}", side.stderr_text());
+
+    assert!(digests.len() > 10, "{} chunks", digests.len());
+    for (k, d) in &digests {
+        let r = got
+            .get(k)
+            .unwrap_or_else(|| panic!("no result for {k:?}: {summary}"));
+        assert_eq!(r.len(), 1, "{k:?}: {} results", r.len());
+        let m = &r[0];
+        assert_eq!(m.chunk_digest, *d, "{k:?}");
+        assert_eq!(m.thresholds_version, 1);
+        assert_eq!(
+            m.reasons & (Reason::MISSING_INPUT | Reason::DEADLINE_MISSED | Reason::REJECTED_INPUT),
+            0,
+            "{k:?}: {m:?}"
+        );
+        let want = Validity::DISTANCE | Validity::SAFE;
+        assert_eq!(m.valid & want, want, "{k:?}: {m:?}");
+        assert!(m.compute_ns[3] > 0, "compute time is measured");
+    }
+    assert_eq!(got.len(), digests.len(), "no result without its chunk");
+    assert!(
+        n_maps * 10 >= digests.len() * 9,
+        "{n_maps} maps for {} chunks",
+        digests.len()
+    );
+    assert!(
+        n_stats >= 2 && stage_latencies >= 6,
+        "{n_stats} stats, {stage_latencies} histograms"
+    );
+    assert_eq!(summary["join"]["holes"], 0, "{summary}");
+    assert_eq!(
+        summary["published"].as_u64(),
+        Some(digests.len() as u64),
+        "{summary}"
+    );
+    let critical = &summary["latency"]["critical_path"];
+    assert_eq!(
+        critical["count"].as_u64(),
+        Some(digests.len() as u64),
+        "{summary}"
+    );
+    let log = std::fs::read_to_string(&hist).expect("histogram log");
+    assert!(
+        log.lines().any(|l| l.starts_with("Tag=critical_path,")),
+        "{log}"
+    );
+}
+
+#[test]
+fn a_flood_of_garbage_is_counted_never_safe_and_the_sidecar_goes_on() {
+    let env = Env::new("sidecar_flood");
+    let node = create_node("test", &ipc_env(&env)).expect("node").node;
+    let results = SignalSubscriber::<MonitorHeader>::open(
+        &node,
+        &name(&env, Some(Source::Base), Signal::Monitor, None),
+    )
+    .expect("monitor");
+    let mut side = sidecar(&env, &["--deadline-ms", "50"]);
+    {
+        let hidden = SignalPublisher::<HiddenHeader>::open(
+            &node,
+            &name(&env, Some(Source::Base), Signal::Hidden, Some(2)),
+            1 << 16,
+        )
+        .expect("hidden");
+        let action = SignalPublisher::<ActionHeader>::open(
+            &node,
+            &name(&env, Some(Source::Base), Signal::Action, None),
+            1 << 12,
+        )
+        .expect("action");
+        let id = vigil::sim::signals::sim_model_id("tiny", 2);
+        for k in 0..400u64 {
+            let mut h = HiddenHeader {
+                common: Common::new(Source::Base, 7, k, 0),
+                layer: 2,
+                dtype: Dtype::F32 as u32,
+                n_tokens: 1,
+                dim: 64,
+                pooled: 1,
+                ..Default::default()
+            };
+            h.common.model_id = id;
+            let mut payload = vec![0u8; 256];
+            match k % 5 {
+                // A NaN among the features.
+                0 => payload[..4].copy_from_slice(&f32::NAN.to_le_bytes()),
+                // A length the header does not state.
+                1 => payload.resize(1 << 15, 7),
+                // Dims above every limit.
+                2 => h.dim = u32::MAX,
+                // Another schema.
+                3 => h.common.schema_version = 99,
+                // Another model.
+                _ => h.common.model_id ^= 1,
+            }
+            hidden.send(&h, &payload).expect("send");
+            // Random bytes as an action header.
+            let mut a = ActionHeader {
+                common: Common::new(Source::Base, 7, k, 0),
+                chunk_len: (k as u32).wrapping_mul(2654435761),
+                action_dim: 9999,
+                ..Default::default()
+            };
+            a.common.payload_len = 3;
+            action.send_verbatim(&a, &[1, 2, 3]).expect("send");
+            if k % 8 == 7 {
+                std::thread::sleep(Duration::from_millis(2));
+            }
+        }
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    let mut bad = Vec::new();
+    let until = Instant::now() + Duration::from_secs(2);
+    while Instant::now() < until {
+        while let Some(m) = results.receive().expect("receive") {
+            bad.push(*m.header());
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert!(!bad.is_empty(), "the attributable garbage is judged");
+    for m in &bad {
+        assert_ne!(
+            m.reasons & (Reason::REJECTED_INPUT | Reason::MODEL_MISMATCH | Reason::MISSING_INPUT),
+            0,
+            "{m:?}"
+        );
+        let clean = Validity::DISTANCE | Validity::ATTENTION;
+        assert_ne!(
+            m.valid & clean,
+            clean,
+            "garbage never has every score: {m:?}"
+        );
+    }
+    // Still alive: a real run is judged.
+    let mut sim = env.spawn(&[
+        "sim",
+        "--profile",
+        "tiny",
+        "--hz",
+        "40",
+        "--episodes",
+        "1",
+        "--seed",
+        "5",
+    ]);
+    assert!(sim.wait().success(), "{}", sim.stderr_text());
+    std::thread::sleep(Duration::from_millis(300));
+    let mut good = 0;
+    while let Some(m) = results.receive().expect("receive") {
+        if m.header().common.episode != 7 && m.header().reasons & Reason::REJECTED_INPUT == 0 {
+            good += 1;
+        }
+    }
+    side.signal("TERM");
+    let summary = side.wait_event("summary");
+    assert!(side.wait().success(), "{}", side.stderr_text());
+    assert!(good > 5, "{good} results after the flood: {summary}");
+    let faults = &summary["counters"]["faults"];
+    for kind in [
+        "non_finite",
+        "payload_length",
+        "above_limit",
+        "schema_version",
+        "model_mismatch",
+    ] {
+        assert!(faults[kind].as_u64().unwrap_or(0) > 0, "{kind}: {summary}");
+    }
+}
+
+#[test]
+fn a_killed_publisher_is_reported_dead() {
+    let env = Env::new("sidecar_dead");
+    let mut side = sidecar(&env, &[]);
+    let mut sim = env.spawn(&["sim", "--profile", "tiny", "--hz", "20"]);
+    sim.wait_event("ready");
+    std::thread::sleep(Duration::from_millis(400));
+    sim.signal("KILL");
+    let _ = sim.wait();
+    let dead = side.wait_event("publisher_dead");
+    assert!(
+        dead["service"]
+            .as_str()
+            .is_some_and(|s| s.starts_with(&env.prefix)),
+        "{dead}"
+    );
+    side.signal("TERM");
+    let summary = side.wait_event("summary");
+    assert!(side.wait().success(), "{}", side.stderr_text());
+    assert!(
+        !summary["dead_publishers"]
+            .as_array()
+            .expect("list")
+            .is_empty(),
+        "{summary}"
+    );
+}
+
+#[test]
+fn bad_models_and_thresholds_exit_2_naming_the_problem() {
+    let env = Env::new("sidecar_bad");
+    std::fs::create_dir_all(&env.root).expect("root");
+    let empty = format!("{}/empty", env.root);
+    std::fs::create_dir_all(&empty).expect("dir");
+    let o = env
+        .vigil(&["sidecar", "--models", &empty])
+        .output()
+        .expect("run");
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("no head manifest"),
+        "{o:?}"
+    );
+
+    let th = format!("{}/th.toml", env.root);
+    let text = std::fs::read_to_string(format!("{MODELS}/thresholds.toml")).expect("shipped");
+    std::fs::write(&th, text.replace("be9ece0495d8c5de", "0123456789abcdef")).expect("write");
+    let o = env
+        .vigil(&["sidecar", "--models", MODELS, "--thresholds", &th])
+        .output()
+        .expect("run");
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("calibrated for model_id 0123456789abcdef"),
+        "{o:?}"
+    );
+
+    std::fs::write(&th, text.replace("[thresholds]", "[thresholds]\ntypo = 1")).expect("write");
+    let o = env
+        .vigil(&["sidecar", "--models", MODELS, "--thresholds", &th])
+        .output()
+        .expect("run");
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("typo"), "{o:?}");
+}
