@@ -13,8 +13,13 @@ use vigil::diag::{self, Level};
 /// iceoryx2 files go where VIGIL_IOX2_ROOT (directory) and VIGIL_IOX2_PREFIX (file-name
 /// prefix) say, starting from the iceoryx2 config file VIGIL_IOX2_CONFIG when set.
 #[derive(Parser, Debug)]
-#[command(name = "vigil", version, about, long_about = None)]
+#[command(name = "vigil", version, about, long_about = None, args_override_self = true)]
 struct Cli {
+    /// TOML file of flags for the command (`deadline_ms = 20` is `--deadline-ms 20`); flags
+    /// after it on the command line override it, unknown keys are refused.
+    #[arg(long, global = true)]
+    config: Option<std::path::PathBuf>,
+
     /// Most verbose log level printed to stderr.
     #[arg(long, global = true, value_parser = cmd::named::<Level>(), default_value = "info")]
     log_level: Level,
@@ -86,7 +91,14 @@ impl<E: Into<anyhow::Error>> From<E> for Failure {
 }
 
 fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let args = match cmd::config::expand(std::env::args_os().collect()) {
+        Ok(a) => a,
+        Err(e) => {
+            vigil::diag!(Level::Error, "vigil", "{e}");
+            return ExitCode::from(2);
+        }
+    };
+    let cli = Cli::parse_from(args);
     diag::set_level(cli.log_level);
     iceoryx2::prelude::set_log_level(match cli.log_level {
         Level::Debug => iceoryx2::prelude::LogLevel::Info,

@@ -138,3 +138,43 @@ fn a_closed_pipe_ends_a_command_quietly() {
         assert_eq!(status.code(), Some(0), "{format}: {stderr}");
     }
 }
+
+/// `--config FILE` sets any flag of any command; a flag after it on the command line wins;
+/// an unknown key, a table, a missing or broken file exit 2.
+#[test]
+fn a_config_file_sets_flags_and_the_command_line_overrides_it() {
+    let env = Env::new("cli_config");
+    std::fs::create_dir_all(&env.root).expect("root");
+    let file = format!("{}/flags.toml", env.root);
+    let out = format!("{}/th.toml", env.root);
+    let models = concat!(env!("CARGO_MANIFEST_DIR"), "/monitor-models/tiny");
+    std::fs::write(
+        &file,
+        format!("sim = \"pi0\"\nmodels = \"{models}\"\nepisodes = 40\neval_episodes = 4\nout = \"{out}\"\njson = true\n"),
+    )
+    .expect("write");
+    // The file says pi0 (whose frames the tiny heads would refuse); the line says tiny.
+    let o = env
+        .vigil(&["calibrate", "--config", &file, "--sim", "tiny"])
+        .output()
+        .expect("run");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value =
+        serde_json::from_slice(o.stdout.trim_ascii()).expect("--json from the file");
+    assert_eq!(report["calibration"]["episodes"], 40, "{report}");
+    assert!(std::fs::read_to_string(&out)
+        .expect("--out from the file")
+        .contains("profile = \"tiny\""));
+
+    std::fs::write(&file, "no_such_flag = 1\n").expect("write");
+    let (code, err) = run(&env, &["calibrate", "--config", &file]);
+    assert_eq!(code, Some(2));
+    assert!(err.contains("--no-such-flag"), "{err}");
+    std::fs::write(&file, "[sidecar]\nspin = true\n").expect("write");
+    let (code, err) = run(&env, &["sidecar", "--config", &file]);
+    assert_eq!(code, Some(2));
+    assert!(err.contains("is a table"), "{err}");
+    let (code, err) = run(&env, &["sidecar", "--config", "/nonexistent/flags.toml"]);
+    assert_eq!(code, Some(2));
+    assert!(err.contains("/nonexistent/flags.toml"), "{err}");
+}

@@ -3,6 +3,7 @@
 pub mod attn_select;
 #[cfg(feature = "heads")]
 pub mod calibrate;
+pub mod config;
 pub mod demo;
 #[cfg(feature = "heads")]
 pub mod heads;
