@@ -12,7 +12,7 @@ use ipc_schemas::{MonitorHeader, Source};
 use serde_json::json;
 use vigil::heads::Backend;
 use vigil::policy::Policy;
-use vigil::sidecar::calibrate::{calibrate, detection, EpisodeScores, Rate};
+use vigil::sidecar::calibrate::{calibrate, detection, thresholds_at, EpisodeScores, Rate};
 use vigil::sidecar::join::Closed;
 use vigil::sidecar::models::{Models, SafeHead, ThresholdsFile, THRESHOLDS_SCHEMA};
 use vigil::sidecar::monitor::{MapView, Monitor, Settings, Sink, Timing};
@@ -144,6 +144,9 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         a.episodes..a.episodes + a.eval_episodes,
     );
     let rates = detection(&eval, &th);
+    // Each monitor alone at the whole α: its own detection rate at that false-alarm rate.
+    let alone = thresholds_at(&cal, a.alpha, a.version);
+    let alone_rates = detection(&eval, &alone);
     let file = ThresholdsFile {
         schema: THRESHOLDS_SCHEMA,
         profile: Some(a.sim.clone()),
@@ -162,6 +165,10 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         "alpha_per_monitor": each,
         "calibration": {"episodes": a.episodes, "successful": successful},
         "evaluation": rates.iter().map(|(m, r)| json!({"group": m, "rate": r})).collect::<Vec<_>>(),
+        "each_monitor_alone": {
+            "thresholds": alone,
+            "evaluation": alone_rates.iter().map(|(m, r)| json!({"group": m, "rate": r})).collect::<Vec<_>>(),
+        },
     });
     if let Some(p) = &a.report {
         let body = serde_json::to_string_pretty(&report).map_err(|e| anyhow!("{e}"))?;
@@ -170,7 +177,10 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     if a.json {
         emit(&report);
     } else {
+        outln!("combined, each monitor at α/k:");
         print_table(&th, &rates);
+        outln!("each monitor alone at α:");
+        print_table(&alone, &alone_rates);
     }
     Ok(())
 }

@@ -114,35 +114,35 @@ pub fn conformal_lower(values: &[f32], alpha: f64) -> f32 {
     -conformal_upper(&neg, alpha)
 }
 
-/// Per-monitor thresholds from the successful episodes of `calibration`, so that the
-/// combined episode false-alarm rate is at most `alpha` (each of the `k` monitors in use gets
-/// `alpha / k`). A monitor no episode scored keeps a threshold that never triggers.
-pub fn calibrate(calibration: &[EpisodeScores], alpha: f64, version: u64) -> (Thresholds, f64) {
+/// The statistics of the successful episodes of `calibration`, per monitor.
+fn clean_stats(calibration: &[EpisodeScores]) -> [Vec<f32>; 4] {
     let clean: Vec<&EpisodeScores> = calibration.iter().filter(|e| e.success).collect();
-    let finite = |f: fn(&EpisodeScores) -> f32| -> Vec<f32> {
+    // −∞ (or +∞ for the lift) means the episode gave the monitor no valid step.
+    let upper = |f: fn(&EpisodeScores) -> f32| -> Vec<f32> {
         clean
             .iter()
             .map(|e| f(e))
-            .filter(|v| v.is_finite() || *v == f32::INFINITY)
+            .filter(|v| *v != f32::NEG_INFINITY)
             .collect()
     };
-    let approach = finite(|e| e.approach_max);
-    let grasp = finite(|e| e.grasp_max);
-    let lift: Vec<f32> = clean
+    let lift = clean
         .iter()
         .map(|e| e.lift_min)
         .filter(|v| *v != f32::INFINITY)
         .collect();
-    let safe = finite(|e| e.safe_max);
-    let used = [
-        !approach.is_empty() || !grasp.is_empty(),
-        !lift.is_empty(),
-        !safe.is_empty(),
-    ];
-    let k = used.iter().filter(|u| **u).count().max(1) as f64;
-    let each = alpha / k;
-    // The probe has two statistics (approach, grasp): its share is split between them.
-    let th = Thresholds {
+    [
+        upper(|e| e.approach_max),
+        upper(|e| e.grasp_max),
+        lift,
+        upper(|e| e.safe_max),
+    ]
+}
+
+/// Thresholds with each monitor at level `each` on its own: the probe's share split between
+/// its two statistics (approach, grasp). A monitor no episode scored never triggers.
+pub fn thresholds_at(calibration: &[EpisodeScores], each: f64, version: u64) -> Thresholds {
+    let [approach, grasp, lift, safe] = clean_stats(calibration);
+    Thresholds {
         version,
         probe_approach_m: conformal_upper(&approach, each / 2.0),
         probe_close_m: conformal_upper(&grasp, each / 2.0),
@@ -152,8 +152,22 @@ pub fn calibrate(calibration: &[EpisodeScores], alpha: f64, version: u64) -> (Th
             conformal_lower(&lift, each).max(0.0)
         },
         safe_alarm: conformal_upper(&safe, each),
-    };
-    (th, each)
+    }
+}
+
+/// Thresholds from the successful episodes of `calibration` such that the combined episode
+/// false-alarm rate is at most `alpha`: each of the `k` monitors in use gets `alpha / k`.
+/// Returns them and the per-monitor level.
+pub fn calibrate(calibration: &[EpisodeScores], alpha: f64, version: u64) -> (Thresholds, f64) {
+    let [approach, grasp, lift, safe] = clean_stats(calibration);
+    let used = [
+        !approach.is_empty() || !grasp.is_empty(),
+        !lift.is_empty(),
+        !safe.is_empty(),
+    ];
+    let k = used.iter().filter(|u| **u).count().max(1) as f64;
+    let each = alpha / k;
+    (thresholds_at(calibration, each, version), each)
 }
 
 /// Detections of one group of episodes (a failure mode, or the clean ones).

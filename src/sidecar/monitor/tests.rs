@@ -389,3 +389,28 @@ fn a_rerun_is_scored_from_the_state_before_its_step_and_only_the_approved_attemp
     assert_eq!(m.safe_score, q, "continued from attempt 1's state");
     assert_ne!(m.reasons & Reason::FEATURES_FALLBACK, 0);
 }
+
+#[test]
+fn the_same_frames_on_the_same_clock_give_the_same_results_bit_for_bit() {
+    let gen = generator();
+    let run = |gen: &Generator| {
+        let mut r = crate::sidecar::simrun::SimRun::new(gen, 11);
+        let mut m = Monitor::new(
+            models(SafeHead::Lstm),
+            LAX,
+            Settings::default(),
+            r.clock.clone(),
+        );
+        let mut sink = Collect::default();
+        for e in 0..3 {
+            r.episode(&mut m, e, &mut sink);
+        }
+        sink.results
+            .iter()
+            .flat_map(|(h, _, _)| bytemuck::bytes_of(h).to_vec())
+            .collect::<Vec<u8>>()
+    };
+    let (a, b) = (run(&gen), run(&gen));
+    assert!(a.len() > 30 * core::mem::size_of::<MonitorHeader>());
+    assert!(a == b, "a replay of the same frames differs");
+}
