@@ -3,7 +3,9 @@
 //! simulator's frames of its layer, and scores a step with a finite output (a probability for
 //! the SAFE heads); `attention.toml` names the profile's informative layer and head for the right
 //! model; the model card is there, and the curve against the simulator's noise
-//! (`noise_curve.json`) holds the frozen level and reads worse at more noise.
+//! (`noise_curve.json`) holds the frozen level and reads worse at more noise; the sidecar loads
+//! the directory with its `thresholds.toml`, and `detection.json`'s clean false-alarm rate is
+//! consistent with the 5% target.
 //! Every profile's directory must be there.
 
 #![cfg(feature = "heads")]
@@ -12,6 +14,7 @@ use std::path::PathBuf;
 
 use vigil::attnsel::choice::AttentionChoice;
 use vigil::heads::{Backend, ModelDir};
+use vigil::sidecar::models::{Models, SafeHead, ThresholdsFile};
 use vigil::sim::profile::Profile;
 use vigil::sim::signals::sim_model_id;
 
@@ -68,6 +71,38 @@ fn shipped_defaults_load_and_match_their_profiles() {
         );
         assert_eq!(a.model_id(), sim_model_id(name, a.layer), "{name}");
         assert!(d.join("MODEL_CARD.md").exists(), "{name}");
+        let sidecar = Models::load(
+            &d,
+            &Backend::Tract,
+            ipc_schemas::Source::Base,
+            SafeHead::Lstm,
+        )
+        .expect("the sidecar loads the directory");
+        let th = ThresholdsFile::load(&d.join("thresholds.toml"), &sidecar)
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_eq!(th.profile.as_deref(), Some(name));
+        let t = th.thresholds;
+        for v in [
+            t.probe_approach_m,
+            t.probe_close_m,
+            t.min_lift,
+            t.safe_alarm,
+        ] {
+            assert!(v.is_finite() && v > 0.0, "{name}: {t:?}");
+        }
+        let report: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(d.join("detection.json")).expect("detection.json"),
+        )
+        .expect("JSON");
+        let clean = report["evaluation"]
+            .as_array()
+            .and_then(|g| g.iter().find(|g| g["group"] == "clean"))
+            .unwrap_or_else(|| panic!("{name}: no clean group"));
+        // The measured false-alarm rate's interval reaches down to the target (0.05).
+        assert!(
+            clean["rate"]["any"]["low"].as_f64().expect("low") <= 0.05,
+            "{name}: {clean}"
+        );
         noise_curve(name, &d.join("noise_curve.json"));
     }
 }

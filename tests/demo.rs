@@ -43,4 +43,13 @@ fn the_demo_runs_both_stages() {
         assert_eq!(got["from_step_0_without_gaps"], true, "{log}");
     }
     assert!(std::path::Path::new(&format!("{out}/demo.mcap")).exists());
+    // The sidecar judged every step once, and every result is in the log.
+    let m = &last["simulation"]["monitor"];
+    assert_eq!(m["ok"], true, "{m}");
+    let steps: u64 = episodes
+        .iter()
+        .map(|e| e["steps"].as_u64().expect("steps"))
+        .sum();
+    assert_eq!(m["sidecar"]["published"].as_u64(), Some(steps), "{m}");
+    assert_eq!(m["results_logged"].as_u64(), Some(steps), "{m}");
 }

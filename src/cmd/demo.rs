@@ -3,8 +3,9 @@
 //! process publishes one example frame on each, and every frame must arrive bit for bit and
 //! valid), then the simulator (`vigil sim` runs a few episodes while `vigil inspect` watches
 //! every service, rates, sizes and rejects, and `vigil record` logs them all to
-//! `--out DIR/demo.mcap`, which is then read back). The sidecar and router join as they are
-//! built.
+//! `--out DIR/demo.mcap`, which is then read back), while `vigil sidecar` judges every step with
+//! the profile's shipped models (`monitor-models/<profile>`) and each result must reach the log.
+//! The router joins when it is built.
 
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader};
@@ -29,6 +30,9 @@ pub struct Args {
     /// Simulated episodes.
     #[arg(long, default_value_t = 3)]
     pub episodes: u64,
+    /// Model directory the sidecar judges with (default `monitor-models/<profile>`).
+    #[arg(long)]
+    pub models: Option<std::path::PathBuf>,
     /// Directory for the run's MCAP log (`demo.mcap`).
     #[arg(long, default_value = "vigil-demo")]
     pub out: std::path::PathBuf,
@@ -183,6 +187,21 @@ pub fn run(a: &Args) -> Result<(), Failure> {
             log["every_step"],
             log["read_back"]["complete"]
         );
+        let m = &sim["monitor"];
+        let c = &m["sidecar"]["counters"];
+        let crit = &m["sidecar"]["latency"]["critical_path"];
+        outln!(
+            "  4. sidecar ({}): {} results for {} steps ({} with every score and no reason, {} triggered, {} missing input), {} in the log; critical path p50 {} µs, p99 {} µs",
+            m["models"].as_str().unwrap_or("?"),
+            c["results"],
+            m["steps"],
+            c["clean"],
+            c["triggered"],
+            c["missing_input"],
+            m["results_logged"],
+            crit["p50_ns"].as_u64().unwrap_or(0) / 1000,
+            crit["p99_ns"].as_u64().unwrap_or(0) / 1000
+        );
         outln!(
             "  elapsed {:.2} s — {}",
             started.elapsed().as_secs_f64(),
@@ -210,6 +229,23 @@ fn simulate(a: &Args) -> Result<Value, Failure> {
     std::fs::create_dir_all(&a.out)
         .map_err(|e| Failure::usage(anyhow::anyhow!("cannot create {}: {e}", a.out.display())))?;
     let log = a.out.join("demo.mcap");
+    let models = a
+        .models
+        .clone()
+        .unwrap_or_else(|| std::path::Path::new("monitor-models").join(&a.profile));
+    if !models.join("thresholds.toml").exists() {
+        return Err(Failure::usage(anyhow::anyhow!(
+            "{}: no model directory with thresholds.toml (run the demo from vigil's repository, or pass --models)",
+            models.display()
+        )));
+    }
+    let mut sidecar_args: Vec<String> = ["sidecar", "--json", "--stats-ms", "500", "--models"]
+        .map(String::from)
+        .to_vec();
+    sidecar_args.push(models.to_string_lossy().into_owned());
+    sidecar_args.extend(base.iter().cloned());
+    let (mut sidecar, mut sidecar_out) = spawn(&sidecar_args)?;
+    events(&mut sidecar_out, "sidecar")?;
     let mut record_args: Vec<String> = ["record", "--json", "--tensors", "pooled", "--meta"]
         .map(String::from)
         .to_vec();
@@ -233,6 +269,10 @@ fn simulate(a: &Args) -> Result<Value, Failure> {
     let (mut sim, mut sim_out) = spawn(&sim_args)?;
     let sim_lines = events(&mut sim_out, "summary")?;
     let sim_ok = sim.wait()?.success();
+    // SAFETY: kill(2) only sends SIGTERM to our own child, whose pid we hold; it reads no memory.
+    unsafe { libc::kill(sidecar.id() as i32, libc::SIGTERM) };
+    let judged = events(&mut sidecar_out, "summary")?;
+    let sidecar_ok = sidecar.wait()?.success();
     // SAFETY: kill(2) only sends SIGTERM to our own child, whose pid we hold; it reads no memory.
     unsafe { libc::kill(inspect.id() as i32, libc::SIGTERM) };
     let seen = events(&mut inspect_out, "summary")?;
@@ -263,6 +303,15 @@ fn simulate(a: &Args) -> Result<Value, Failure> {
         && every_step
         && logged["complete"] == true
         && logged["messages"].as_u64().is_some_and(|m| m > 0);
+    // Every step of every episode judged once, and every result in the log.
+    let judged = judged.last().cloned().unwrap_or(Value::Null);
+    let steps: u64 = episodes.iter().filter_map(|e| e["steps"].as_u64()).sum();
+    let logged_results = logged["topics"]["/base/monitor"].as_u64().unwrap_or(0);
+    let monitor_ok = sidecar_ok
+        && judged["published"].as_u64() == Some(steps)
+        && judged["counters"]["results"].as_u64() == Some(steps)
+        && judged["join"]["holes"] == 0
+        && logged_results == steps;
     let services = seen
         .last()
         .map(|v| v["services"].clone())
@@ -284,7 +333,8 @@ fn simulate(a: &Args) -> Result<Value, Failure> {
         "services": services,
         "rejected": rejected,
         "log": {"file": log, "recorder": rec, "read_back": logged, "every_step": every_step, "ok": log_ok},
-        "ok": sim_ok && inspect_ok && log_ok && rejected == 0 && episodes.len() as u64 == a.episodes,
+        "monitor": {"models": models, "steps": steps, "sidecar": judged, "results_logged": logged_results, "ok": monitor_ok},
+        "ok": sim_ok && inspect_ok && log_ok && monitor_ok && rejected == 0 && episodes.len() as u64 == a.episodes,
     }))
 }
 

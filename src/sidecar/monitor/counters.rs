@@ -2,7 +2,7 @@
 //! reason, and the monitor's own: missing context, a head that failed, a target out of view),
 //! and results by how they ended. Fixed-size, so counting never allocates.
 
-use ipc_schemas::{MonitorHeader, Reason, Trigger};
+use ipc_schemas::{MonitorHeader, Reason, Trigger, Validity};
 use serde::ser::{Serialize, SerializeMap, Serializer};
 
 use crate::sidecar::result::Ending;
@@ -78,7 +78,8 @@ pub struct Counters {
     pub unused: u64,
     pub faults: Faults,
     pub results: u64,
-    /// Results judged with every score valid and no reason: what the router may call safe.
+    /// Results with d_t and c_t valid, no trigger and no reason but a note: what the router
+    /// may call safe.
     pub clean: u64,
     pub missing_input: u64,
     pub deadline_missed: u64,
@@ -101,7 +102,9 @@ impl Counters {
         if m.triggers & (Trigger::DISTANCE | Trigger::ATTENTION | Trigger::SAFE) != 0 {
             self.triggered += 1;
         }
-        if m.reasons & !(Reason::FEATURES_FALLBACK) == 0 {
+        let scored = Validity::DISTANCE | Validity::ATTENTION;
+        let notes = Reason::FEATURES_FALLBACK | Reason::MOVING_AWAY;
+        if m.valid & scored == scored && m.reasons & !notes == 0 && m.triggers == 0 {
             self.clean += 1;
         }
     }
