@@ -6,7 +6,10 @@
 //! place; the monitor kernels ([`kernels`]) are pure functions over their payloads; the MCAP
 //! log ([`logfile`]: codec, writer, recorder, reader) records them; the simulator ([`sim`])
 //! plays the VLA, robot and operator for tests and demos; the learned heads ([`heads`]) run
-//! through `ort`, and [`attnsel`] picks the attention monitor's layer and head from logs.
+//! through `ort`, and [`attnsel`] picks the attention monitor's layer and head from logs; the
+//! [`sidecar`] joins each attempt's frames and runs the monitors on them (`vigil sidecar`,
+//! `vigil calibrate`), and the [`router`] core decides; [`timering`] matches `robot_state` to
+//! a step by capture time for both.
 //! Beside them: the policy file
 //! ([`policy`]), example and corrupted frames ([`examples`]), per-service tallies for `vigil
 //! inspect` ([`inspect`]), the injected clock ([`clock`]) and stderr diagnostics ([`diag`]).

@@ -1,10 +1,16 @@
 //! The sidecar (DESIGN §1–3): it subscribes to a robot's signals, joins each attempt's frames,
 //! runs the monitor kernels and heads on them and publishes one `monitor` result per attempt.
-//! Built so far, pure and allocation-free after start-up: the join buffer ([`join`]), which
-//! decides which attempt a frame belongs to and when an attempt is complete, late or evicted,
-//! the SAFE history ([`history`]), which decides which attempt of each step advances the
-//! episode's recurrent state, and the result ([`result`]): validity, triggers and reasons from
-//! what an attempt gave, so that nothing missing or broken reads as `safe`.
+//!
+//! Data flow: `vigil sidecar` (`src/cmd/sidecar.rs`) receives frames in place and hands them to
+//! a [`monitor::Monitor`], which files each under its attempt in the [`join`] buffer and
+//! computes what the part allows as it arrives — pooling and the heads on `hidden`
+//! ([`models`]: probe, SAFE head, `attention.toml`, thresholds), the chosen head's keys and
+//! queries and M_t ([`attend`]), decoding and d_t on `action`, c_t on the region around p̂ —
+//! with the SAFE state taken from the [`history`] (which attempt of each step advances it);
+//! a complete or expired attempt becomes a result ([`result`]: validity, triggers, reasons,
+//! never `safe` by accident). [`latency`] keeps the stage histograms, [`calibrate`] turns
+//! clean episodes into thresholds and detection rates, [`simrun`] feeds the simulator's
+//! episodes in-process. Everything after start-up is allocation-free except the ONNX backend.
 
 pub mod attend;
 pub mod calibrate;

@@ -414,3 +414,30 @@ fn the_same_frames_on_the_same_clock_give_the_same_results_bit_for_bit() {
     assert!(a.len() > 30 * core::mem::size_of::<MonitorHeader>());
     assert!(a == b, "a replay of the same frames differs");
 }
+
+#[test]
+fn full_hidden_states_are_pooled_by_the_sidecar_to_what_the_vla_would_have_pooled() {
+    let run = |gen: &Generator| {
+        let mut r = crate::sidecar::simrun::SimRun::new(gen, 11);
+        let mut m = Monitor::new(
+            models(SafeHead::Lstm),
+            LAX,
+            Settings::default(),
+            r.clock.clone(),
+        );
+        let mut sink = Collect::default();
+        r.episode(&mut m, 0, &mut sink);
+        sink.results
+    };
+    let pooled = run(&generator());
+    let full = run(&generator().with_full_hidden());
+    assert_eq!(pooled.len(), full.len());
+    for ((a, _, _), (b, _, _)) in pooled.iter().zip(&full) {
+        assert_eq!(a.chunk_digest, b.chunk_digest);
+        assert_eq!(b.reasons & Reason::REJECTED_INPUT, 0, "{b:?}");
+        for (x, y) in a.p_hat.iter().zip(&b.p_hat) {
+            assert!((x - y).abs() < 1e-3, "{:?} vs {:?}", a.p_hat, b.p_hat);
+        }
+        assert!((a.safe_score - b.safe_score).abs() < 1e-3);
+    }
+}
