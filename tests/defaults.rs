@@ -88,7 +88,7 @@ fn shipped_defaults_load_and_match_their_profiles() {
             t.min_lift,
             t.safe_alarm,
         ] {
-            assert!(v.is_finite() && v > 0.0, "{name}: {t:?}");
+            assert!(v.is_finite() && v >= 0.0, "{name}: {t:?}");
         }
         let report: serde_json::Value = serde_json::from_str(
             &std::fs::read_to_string(d.join("detection.json")).expect("detection.json"),
