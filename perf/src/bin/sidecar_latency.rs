@@ -4,8 +4,9 @@
 //! the shipped openvla heads, and for every step this process measures, with hdrhistogram:
 //! - **critical path**: the action sent (the step's last input) → the sidecar's result
 //!   published (its `t_publish_ns`, same CLOCK_MONOTONIC);
-//! - **round trip**: the action sent → the result received here;
-//! beside a floor measured in the same run: the **raw iceoryx2 event round trip** of a
+//! - **round trip**: the action sent → the result received here.
+//!
+//! Beside them, a floor measured in the same run: the **raw iceoryx2 event round trip** of a
 //! header-only frame to a child process that answers every frame at once (same ports, same
 //! wake-up by event). Also the sidecar's CPU time per step (utime + stime from /proc) and
 //! every attempt's result accounted for.
@@ -265,7 +266,7 @@ fn main() {
                 (c.episode, c.step, c.t_capture_ns, c.t_publish_ns) =
                     (1, step, now, monotonic_ns());
             };
-            if step == 0 || step % 20 == 0 {
+            if step.is_multiple_of(20) {
                 let mut c = ctx;
                 c.common.episode = 1;
                 let _ = context.send_raw(bytemuck::bytes_of(&c), &[]);
