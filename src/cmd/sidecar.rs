@@ -90,6 +90,9 @@ pub struct Args {
 /// dead-node check runs between rounds.
 const ROUND: Duration = Duration::from_millis(50);
 
+/// How often dead nodes are looked for (at most), and the histogram interval without stats.
+const HOUSEKEEPING: Duration = Duration::from_secs(1);
+
 /// One input service.
 struct Input {
     signal: Signal,
@@ -325,8 +328,14 @@ pub fn run(a: &Args) -> Result<(), Failure> {
 
     let started = Instant::now();
     let until = (a.duration > 0.0).then(|| Duration::from_secs_f64(a.duration));
-    let stats_every = Duration::from_millis(a.stats_ms.max(1));
-    let (mut next_stats, mut interval_start) = (Instant::now() + stats_every, monotonic_ns());
+    // One interval per stats period (per HOUSEKEEPING without stats); dead nodes are reaped
+    // at least every HOUSEKEEPING.
+    let every = match a.stats_ms {
+        0 => HOUSEKEEPING,
+        ms => Duration::from_millis(ms),
+    };
+    let (mut next_interval, mut interval_start) = (Instant::now() + every, monotonic_ns());
+    let mut next_reap = Instant::now() + HOUSEKEEPING.min(every);
     let mut stats_buf = Vec::with_capacity(64 << 10);
     let mut receive_errors = 0u64;
     // Deaths seen per input (the guards borrow the inputs, so this lives beside them).
@@ -337,7 +346,9 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         if until.is_some_and(|u| started.elapsed() >= u) {
             break;
         }
-        let mut timeout = ROUND.min(next_stats.saturating_duration_since(now));
+        let mut timeout = ROUND
+            .min(next_interval.saturating_duration_since(now))
+            .min(next_reap.saturating_duration_since(now));
         if let Some(d) = monitor.next_deadline() {
             timeout = timeout.min(Duration::from_nanos(d.saturating_sub(monotonic_ns())));
         }
@@ -406,9 +417,13 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         if terminated {
             break;
         }
-        if Instant::now() >= next_stats {
-            next_stats += stats_every;
+        if Instant::now() >= next_reap {
+            // Scheduled from now, not from the last deadline: a slow round never piles them up.
+            next_reap = Instant::now() + HOUSEKEEPING.min(every);
             let _ = reap_dead_nodes(&config);
+        }
+        if Instant::now() >= next_interval {
+            next_interval = Instant::now() + every;
             let end = monotonic_ns();
             if let Some(p) = &stats {
                 stats_buf.clear();
