@@ -58,7 +58,9 @@ fn sigkilled_recorder_keeps_everything_flushed_and_recovers() {
         v.messages,
         last.written
     );
-    assert!(last.written > 50, "{last:?}");
+    // At the flush the counter reported, the stats record and at most one loss line followed
+    // the count the record carries.
+    assert!(last.written + 2 >= flushed, "{last:?}, {flushed} flushed");
     assert!(
         v.messages >= flushed,
         "{} messages read, {flushed} reported flushed before the kill",
