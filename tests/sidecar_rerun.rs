@@ -1,0 +1,240 @@
+//! Re-runs through processes: a small harness plays the router beside `vigil sim` and
+//! `vigil sidecar` over real iceoryx2 shared memory. It answers each `monitor` result the way
+//! the router will — `decision` approve, or `decision` repeat + `rerun` and later the approval
+//! of one attempt — and checks that every attempt is judged once on its own frames and that the
+//! SAFE LSTM advances once per step, on the approved attempt: the run's scores equal, bit for
+//! bit, those of the same seed run without re-runs (the simulator's frames depend only on
+//! seed, episode, step and draw, so the only thing that could differ is the sidecar's history).
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use common::{Env, HANG_GUARD};
+use ipc_schemas::*;
+use serde_json::Value;
+use vigil::ipc::{create_node, IpcEnv, SignalPublisher, SignalSubscriber};
+
+const MODELS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/monitor-models/tiny");
+const HZ: &str = "8";
+
+/// How the harness handles a step: re-run it as attempt 1 with this observation, then approve
+/// attempt `approve`.
+#[derive(Clone, Copy)]
+struct Rerun {
+    observation: ObservationMode,
+    approve: u32,
+}
+
+type Key = (u64, u64, u32);
+
+fn key(c: &Common) -> Key {
+    (c.episode, c.step, c.attempt)
+}
+
+#[derive(Default)]
+struct Run {
+    /// Chunk digest and payload of every attempt the sim published.
+    chunks: BTreeMap<Key, (u64, Vec<u8>)>,
+    results: BTreeMap<Key, Vec<MonitorHeader>>,
+    sidecar: Value,
+    sim: Value,
+}
+
+fn decision(c: &Common, digest: u64, d: Decision) -> DecisionHeader {
+    DecisionHeader {
+        common: Common::new(Source::Base, c.episode, c.step, c.attempt),
+        chunk_digest: digest,
+        decision: d as u32,
+        verdict: Verdict::Safe as u32,
+        would_have: d as u32,
+        ..Default::default()
+    }
+}
+
+fn run(tag: &str, plan: &BTreeMap<u64, Rerun>) -> Run {
+    let env = Env::new(tag);
+    let ipc = IpcEnv {
+        config_file: None,
+        prefix: Some(env.iox_prefix.clone()),
+        root: Some(env.root.clone()),
+    };
+    let name = |source, signal| service_name(&env.prefix, "robot0", source, signal, None);
+    let node = create_node("router", &ipc).expect("node").node;
+    let base = Some(Source::Base);
+    let actions =
+        SignalSubscriber::<ActionHeader>::open(&node, &name(base, Signal::Action).expect("name"))
+            .expect("action");
+    let results =
+        SignalSubscriber::<MonitorHeader>::open(&node, &name(base, Signal::Monitor).expect("name"))
+            .expect("monitor");
+    let decisions = SignalPublisher::<DecisionHeader>::open(
+        &node,
+        &name(None, Signal::Decision).expect("name"),
+        64,
+    )
+    .expect("decision");
+    let reruns =
+        SignalPublisher::<RerunHeader>::open(&node, &name(base, Signal::Rerun).expect("name"), 64)
+            .expect("rerun");
+
+    let mut side = env.spawn(&["sidecar", "--models", MODELS, "--json"]);
+    side.wait_event("sidecar");
+    let mut sim = env.spawn(&[
+        "sim",
+        "--profile",
+        "tiny",
+        "--hz",
+        HZ,
+        "--episodes",
+        "1",
+        "--seed",
+        "11",
+    ]);
+    let mut out = Run::default();
+    let mut sim_done = false;
+    let start = Instant::now();
+    loop {
+        while let Some(a) = actions.receive().expect("receive") {
+            let c = a.header().common;
+            let d = hash::chunk_digest(&c, a.payload());
+            out.chunks.insert(key(&c), (d, a.payload().to_vec()));
+        }
+        while let Some(m) = results.receive().expect("receive") {
+            let h = *m.header();
+            let c = h.common;
+            out.results.entry(key(&c)).or_default().push(h);
+            match (plan.get(&c.step), c.attempt) {
+                (Some(r), 0) => {
+                    let d = decision(&c, h.chunk_digest, Decision::Repeat);
+                    decisions.send(&d, &[]).expect("send decision");
+                    let rr = RerunHeader {
+                        common: Common::new(Source::Base, c.episode, c.step, 1),
+                        observation: r.observation as u32,
+                        sampling: Sampling::Greedy as u32,
+                        ..Default::default()
+                    };
+                    reruns.send(&rr, &[]).expect("send rerun");
+                }
+                (Some(r), 1) => {
+                    let approved = (c.episode, c.step, r.approve);
+                    let digest = out.chunks.get(&approved).map_or(0, |(d, _)| *d);
+                    let mut d = decision(&c, digest, Decision::Approve);
+                    d.common.attempt = r.approve;
+                    decisions.send(&d, &[]).expect("send decision");
+                }
+                (None, _) => {
+                    let d = decision(&c, h.chunk_digest, Decision::Approve);
+                    decisions.send(&d, &[]).expect("send decision");
+                }
+                (Some(_), _) => panic!("an attempt nobody asked for: {h:?}"),
+            }
+        }
+        if !sim_done && sim.child.try_wait().expect("try_wait").is_some() {
+            sim_done = true;
+        }
+        // Once the sim is gone its last frames are read; done when every chunk is judged.
+        if sim_done && out.chunks.keys().all(|k| out.results.contains_key(k)) {
+            break;
+        }
+        assert!(
+            start.elapsed() < HANG_GUARD,
+            "not every attempt was judged: {} chunks, {} results",
+            out.chunks.len(),
+            out.results.len()
+        );
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    }
+    out.sim = sim.wait_event("summary");
+    assert!(sim.wait().success(), "{}", sim.stderr_text());
+    side.signal("TERM");
+    out.sidecar = side.wait_event("summary");
+    assert!(side.wait().success(), "{}", side.stderr_text());
+    out
+}
+
+#[test]
+fn a_rerun_is_judged_on_its_own_frames_and_advances_the_lstm_once() {
+    let plain = run("rerun_plain", &BTreeMap::new());
+    let plan = BTreeMap::from([
+        // A greedy repeat of the same observation reproduces the chunk; the repeat is approved.
+        (
+            3,
+            Rerun {
+                observation: ObservationMode::Same,
+                approve: 1,
+            },
+        ),
+        // A fresh observation draws anew; the router keeps the first attempt.
+        (
+            6,
+            Rerun {
+                observation: ObservationMode::Fresh,
+                approve: 0,
+            },
+        ),
+    ]);
+    let rerun = run("rerun_plan", &plan);
+    assert_eq!(rerun.sim["reruns"], 2, "{}", rerun.sim);
+
+    for r in [&plain, &rerun] {
+        assert!(r.chunks.len() > 10, "{} chunks", r.chunks.len());
+        for (k, (digest, _)) in &r.chunks {
+            let got = &r.results[k];
+            assert_eq!(got.len(), 1, "{k:?}: {} results", got.len());
+            let m = &got[0];
+            assert_eq!(m.chunk_digest, *digest, "{k:?}: judged on its own chunk");
+            assert_eq!(m.features_attempt, k.2, "{k:?}: on its own features");
+            assert!(m.valid & Validity::SAFE != 0, "{k:?}: {m:?}");
+            assert_eq!(
+                m.reasons & (Reason::FEATURES_FALLBACK | Reason::MISSING_INPUT),
+                0,
+                "{k:?}: every step was decided in time: {m:?}"
+            );
+        }
+        assert_eq!(r.results.len(), r.chunks.len(), "no result without a chunk");
+        assert_eq!(r.sidecar["join"]["holes"], 0, "{}", r.sidecar);
+    }
+
+    let one = |r: &Run, step: u64, attempt: u32| {
+        let (&k, v) = r
+            .results
+            .iter()
+            .find(|(k, _)| k.1 == step && k.2 == attempt)
+            .unwrap_or_else(|| panic!("no result for step {step} attempt {attempt}"));
+        (k, v[0])
+    };
+    // Step 3: the repeat has the first attempt's chunk and, from the same state, its score.
+    let (k0, a0) = one(&rerun, 3, 0);
+    let (k1, a1) = one(&rerun, 3, 1);
+    assert_eq!(rerun.chunks[&k0].1, rerun.chunks[&k1].1, "same chunk");
+    assert_ne!(
+        a0.chunk_digest, a1.chunk_digest,
+        "the digest names the attempt"
+    );
+    assert_eq!(a0.safe_score.to_bits(), a1.safe_score.to_bits());
+    // Step 6: a fresh observation is another input, scored from the same state before it.
+    let (_, f0) = one(&rerun, 6, 0);
+    let (_, f1) = one(&rerun, 6, 1);
+    assert_ne!(f0.safe_score.to_bits(), f1.safe_score.to_bits());
+
+    // Every step's first attempt scores as without re-runs: the LSTM advanced once per step,
+    // on the attempt the router approved.
+    let first: Vec<_> = rerun.results.iter().filter(|(k, _)| k.2 == 0).collect();
+    assert_eq!(
+        first.len(),
+        plain.results.len(),
+        "the same episode, step for step"
+    );
+    for (k, m) in first {
+        let p = &plain.results[k][0];
+        assert_eq!(
+            m[0].safe_score.to_bits(),
+            p.safe_score.to_bits(),
+            "{k:?}: {} with re-runs, {} without",
+            m[0].safe_score,
+            p.safe_score
+        );
+    }
+}
