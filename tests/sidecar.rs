@@ -81,7 +81,7 @@ fn every_attempt_gets_one_result_with_its_chunks_digest() {
     let mut digests: BTreeMap<Key, u64> = BTreeMap::new();
     let mut got: BTreeMap<Key, Vec<MonitorHeader>> = BTreeMap::new();
     let (mut n_maps, mut n_stats, mut stage_latencies) = (0, 0, 0);
-    let mut sim_done_at: Option<Instant> = None;
+    let mut sim_done = false;
     let start = Instant::now();
     loop {
         while let Some(a) = actions.receive().expect("receive") {
@@ -121,14 +121,19 @@ fn every_attempt_gets_one_result_with_its_chunks_digest() {
                     .count();
             }
         }
-        if sim_done_at.is_none() && sim.child.try_wait().expect("try_wait").is_some() {
-            sim_done_at = Some(Instant::now());
+        if !sim_done && sim.child.try_wait().expect("try_wait").is_some() {
+            sim_done = true;
         }
-        // A little after the sim ends every result is in (or the test fails below).
-        if sim_done_at.is_some_and(|t| t.elapsed() > Duration::from_millis(800)) {
+        // Once the sim is gone its last frames are read; done when every chunk is judged.
+        if sim_done && digests.keys().all(|k| got.contains_key(k)) {
             break;
         }
-        assert!(start.elapsed() < HANG_GUARD, "the sim did not finish");
+        assert!(
+            start.elapsed() < HANG_GUARD,
+            "not every chunk was judged: {} chunks, {} results",
+            digests.len(),
+            got.len()
+        );
         std::thread::sleep(Duration::from_millis(2));
     }
     assert!(sim.wait().success(), "{}", sim.stderr_text());
@@ -369,4 +374,94 @@ fn bad_models_and_thresholds_exit_2_naming_the_problem() {
         .expect("run");
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("typo"), "{o:?}");
+}
+
+#[test]
+fn frames_of_an_untrusted_publisher_are_refused_counted_and_logged() {
+    let env = Env::new("sidecar_trust");
+    let intruder = create_node("intruder", &ipc_env(&env)).expect("node").node;
+    let results = SignalSubscriber::<MonitorHeader>::open(
+        &intruder,
+        &name(&env, Some(Source::Base), Signal::Monitor, None),
+    )
+    .expect("monitor");
+    let mut side = sidecar(&env, &["--trust", "*=vigil-sim", "--deadline-ms", "50"]);
+    let sent = 20u64;
+    {
+        // Well-formed frames of the right model, from a node the rules do not name.
+        let hidden = SignalPublisher::<HiddenHeader>::open(
+            &intruder,
+            &name(&env, Some(Source::Base), Signal::Hidden, Some(2)),
+            1 << 12,
+        )
+        .expect("hidden");
+        let id = vigil::sim::signals::sim_model_id("tiny", 2);
+        for k in 0..sent {
+            let mut h = HiddenHeader {
+                common: Common::new(Source::Base, 7, k, 0),
+                layer: 2,
+                dtype: Dtype::F32 as u32,
+                n_tokens: 1,
+                dim: 64,
+                pooled: 1,
+                ..Default::default()
+            };
+            h.common.model_id = id;
+            hidden.send(&h, &[0u8; 256]).expect("send");
+        }
+        let refused = side.wait_event("publisher_untrusted");
+        assert_eq!(refused["publisher"]["node"], "intruder", "{refused}");
+        assert!(
+            refused["why"]
+                .as_str()
+                .is_some_and(|w| w.contains("vigil-sim")),
+            "{refused}"
+        );
+    }
+    // The trusted publisher takes the service over once the intruder is gone.
+    let mut sim = env.spawn(&[
+        "sim",
+        "--profile",
+        "tiny",
+        "--hz",
+        "40",
+        "--episodes",
+        "1",
+        "--seed",
+        "5",
+    ]);
+    // Every step of the sim is judged (read as they come: the subscriber's buffer is small).
+    let mut episodes = BTreeMap::new();
+    let mut steps = None;
+    let start = Instant::now();
+    while steps.is_none_or(|n| episodes.values().sum::<u64>() < n) {
+        while let Some(m) = results.receive().expect("receive") {
+            *episodes.entry(m.header().common.episode).or_insert(0u64) += 1;
+        }
+        if steps.is_none() && sim.child.try_wait().expect("try_wait").is_some() {
+            steps = sim.wait_event("summary")["steps"].as_u64();
+            assert!(sim.wait().success(), "{}", sim.stderr_text());
+        }
+        assert!(
+            start.elapsed() < HANG_GUARD,
+            "{episodes:?} of {steps:?} steps"
+        );
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let steps = steps.unwrap_or_default();
+    side.signal("TERM");
+    let summary = side.wait_event("summary");
+    assert!(side.wait().success(), "{}", side.stderr_text());
+    assert!(
+        !episodes.contains_key(&7),
+        "nothing of the intruder's is judged: {episodes:?}"
+    );
+    assert_eq!(summary["published"], steps, "{summary}");
+    let refused = summary["counters"]["faults"]["untrusted_publisher"].as_u64();
+    assert!(refused.is_some_and(|n| n > 0 && n <= sent), "{summary}");
+    assert_eq!(
+        summary["untrusted_publishers"].as_array().map(Vec::len),
+        Some(1),
+        "{summary}"
+    );
 }

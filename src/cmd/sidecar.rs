@@ -5,7 +5,9 @@
 //! [`Monitor`], and publishes each attempt's result on `monitor` and its M_t on
 //! `attention_map` the moment the attempt is complete, or at its deadline. Once per
 //! `--stats-ms` it publishes counters and latency histograms on `stats` (and appends them to
-//! `--hist-log`), and cleans up dead nodes so a dead publisher is reported. SIGINT/SIGTERM or
+//! `--hist-log`), and cleans up dead nodes so a dead publisher is reported. Frames of a
+//! publisher that `--trust` (or the Unix user) does not admit are counted and dropped
+//! ([`vigil::ipc::trust`]). SIGINT/SIGTERM or
 //! `--duration` end the run: open attempts are published with what they have, and a summary
 //! is printed.
 
@@ -25,6 +27,7 @@ use vigil::ipc::discover::reap_dead_nodes;
 use vigil::ipc::env::{create_node, IpcEnv};
 use vigil::ipc::ports::SignalPublisher;
 use vigil::ipc::tap::{open_subscriber, AnySubscriber};
+use vigil::ipc::trust::{Gate, PublisherInfo, Trust, TrustRule, Untrusted};
 use vigil::ipc::watch::DRAIN_MAX;
 use vigil::sidecar::join::Closed;
 use vigil::sidecar::latency::{Latency, STAGES};
@@ -68,6 +71,12 @@ pub struct Args {
     /// Attempts open at once (the oldest is published early when a new one needs its slot).
     #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u16).range(1..=256))]
     pub slots: u16,
+    /// Accept SIGNAL only from the iceoryx2 node named NODE (repeatable; `*=NODE` for every
+    /// signal without rules of its own). Without rules, any node of this Unix user is
+    /// accepted; a publisher running as another user never is. Frames of a refused publisher
+    /// are counted (`untrusted_publisher`) and the publisher is logged once.
+    #[arg(long = "trust", value_name = "SIGNAL=NODE")]
+    pub trust: Vec<TrustRule>,
     /// Poll the subscribers instead of sleeping on the WaitSet (burns a core; for a core
     /// dedicated to vigil).
     #[arg(long)]
@@ -97,6 +106,53 @@ const HOUSEKEEPING: Duration = Duration::from_secs(1);
 struct Input {
     signal: Signal,
     sub: Box<dyn AnySubscriber>,
+}
+
+/// The trust policy and the publishers it refused.
+struct Keeper {
+    trust: Trust,
+    config: Config,
+    refused: Vec<serde_json::Value>,
+}
+
+impl Keeper {
+    /// Hands `i`'s pending frames from trusted publishers to the monitor; returns how many
+    /// were received.
+    fn receive(
+        &mut self,
+        i: &Input,
+        gate: &mut Gate,
+        monitor: &mut Monitor<MonotonicClock>,
+        out: &mut Out,
+    ) -> Result<usize, vigil::ipc::ReceiveError> {
+        let (signal, sub) = (i.signal, &*i.sub);
+        let (trust, config, refused) = (&self.trust, &self.config, &mut self.refused);
+        i.sub.drain_from(DRAIN_MAX, &mut |origin, h, p| {
+            let mut log = |info: Option<&PublisherInfo>, v: &Result<(), Untrusted>| {
+                let event = json!({
+                    "event": if v.is_ok() { "publisher" } else { "publisher_untrusted" },
+                    "service": sub.service(),
+                    "publisher": info,
+                    "why": v.as_ref().err().map(ToString::to_string),
+                });
+                if let Err(e) = v {
+                    vigil::diag!(
+                        Level::Warn,
+                        "vigil-sidecar",
+                        "refused the publisher of {}: {e}",
+                        sub.service()
+                    );
+                    refused.push(event.clone());
+                }
+                emit(&event);
+            };
+            if gate.admit(origin, signal, (trust, config), sub, &mut log) {
+                dispatch(monitor, out, signal, h, p);
+            } else {
+                monitor.counters.reject("untrusted_publisher");
+            }
+        })
+    }
 }
 
 /// Publishes results and keeps the latencies.
@@ -269,6 +325,11 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     let env = IpcEnv::from_env();
     let config = env.config()?;
     let node = create_node("vigil-sidecar", &env)?.node;
+    let mut keeper = Keeper {
+        trust: Trust::new(a.trust.clone()),
+        config: config.clone(),
+        refused: Vec::new(),
+    };
     let mut inputs = Vec::with_capacity(names.len());
     for (signal, name) in &names {
         inputs.push(Input {
@@ -340,6 +401,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     let mut receive_errors = 0u64;
     // Deaths seen per input (the guards borrow the inputs, so this lives beside them).
     let mut dead = vec![0u64; inputs.len()];
+    let mut gates = vec![Gate::default(); inputs.len()];
     let mut terminated = false;
     loop {
         let now = Instant::now();
@@ -372,11 +434,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
                 receive_errors += 1;
                 vigil::diag!(Level::Warn, "vigil-sidecar", "{e}");
             }
-            let signal = i.signal;
-            if let Err(e) = i
-                .sub
-                .drain(DRAIN_MAX, &mut |h, p| dispatch(monitor, out, signal, h, p))
-            {
+            if let Err(e) = keeper.receive(i, &mut gates[k], monitor, out) {
                 receive_errors += 1;
                 vigil::diag!(Level::Warn, "vigil-sidecar", "{e}");
             }
@@ -441,11 +499,8 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         }
     }
     // What arrived before the end is judged with what it has.
-    for i in &inputs {
-        let signal = i.signal;
-        let _ = i.sub.drain(DRAIN_MAX, &mut |h, p| {
-            dispatch(&mut monitor, &mut out, signal, h, p)
-        });
+    for (i, gate) in inputs.iter().zip(&mut gates) {
+        let _ = keeper.receive(i, gate, &mut monitor, &mut out);
     }
     monitor.flush(&mut out);
     let end = monotonic_ns();
@@ -469,6 +524,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         "counters": monitor.counters,
         "join": monitor.join_counters(),
         "dead_publishers": inputs.iter().zip(&dead).filter(|(_, d)| **d > 0).map(|(i, _)| i.sub.service().to_string()).collect::<Vec<_>>(),
+        "untrusted_publishers": keeper.refused,
         "latency": out.latency.summary(),
     });
     if a.json {

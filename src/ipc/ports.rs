@@ -326,6 +326,12 @@ impl<H: SignalHeader> Received<H> {
     pub fn payload(&self) -> &[u8] {
         payload_bytes(self.sample.payload(), self.header().common().payload_len)
     }
+
+    /// The id of the publisher that sent the sample (iceoryx2's, not a header field the
+    /// publisher writes), for [`crate::ipc::trust`].
+    pub fn origin(&self) -> u128 {
+        self.sample.origin().value()
+    }
 }
 
 /// A subscriber of one signal with the listener its publishers notify.
@@ -447,6 +453,15 @@ impl<H: SignalHeader> SignalSubscriber<H> {
                 name: self.name.clone(),
                 source,
             })
+    }
+
+    /// Calls `f(publisher id, its node's id)` for each publisher of the service.
+    pub fn publishers(&self, f: &mut dyn FnMut(u128, &iceoryx2::identifiers::UniqueNodeId)) {
+        use iceoryx2::service::port_factory::PortFactory;
+        self._pubsub.dynamic_config().list_publishers(|p| {
+            f(p.publisher_id.value(), &p.node_id);
+            CallbackProgression::Continue
+        });
     }
 
     /// The next received sample, if any. The sample borrows shared memory in place.

@@ -78,6 +78,9 @@ pub trait AnyPublisher {
     ) -> Result<(), WaitError>;
 }
 
+/// What [`AnySubscriber::drain_from`] calls per sample: publisher id, header bytes, payload.
+pub type FromFn<'a> = dyn FnMut(u128, &[u8], &[u8]) + 'a;
+
 /// A subscriber of some signal, header type erased.
 pub trait AnySubscriber {
     fn signal(&self) -> Signal;
@@ -87,7 +90,13 @@ pub trait AnySubscriber {
     fn update_connections(&self) -> Result<(), ReceiveError>;
     /// Calls `f(header bytes, payload)` for pending samples, in place, at most `max` of them (a
     /// consumer slower than its publisher must not spin here forever); returns the count.
-    fn drain(&self, max: usize, f: &mut dyn FnMut(&[u8], &[u8])) -> Result<usize, ReceiveError>;
+    fn drain(&self, max: usize, f: &mut dyn FnMut(&[u8], &[u8])) -> Result<usize, ReceiveError> {
+        self.drain_from(max, &mut |_, h, p| f(h, p))
+    }
+    /// [`AnySubscriber::drain`] with the sending publisher's id first.
+    fn drain_from(&self, max: usize, f: &mut FromFn<'_>) -> Result<usize, ReceiveError>;
+    /// See [`SignalSubscriber::publishers`].
+    fn publishers(&self, f: &mut dyn FnMut(u128, &iceoryx2::identifiers::UniqueNodeId));
 }
 
 /// Errors of the erased ports.
@@ -147,14 +156,21 @@ impl<H: SignalHeader> AnySubscriber for SignalSubscriber<H> {
     fn update_connections(&self) -> Result<(), ReceiveError> {
         SignalSubscriber::update_connections(self)
     }
-    fn drain(&self, max: usize, f: &mut dyn FnMut(&[u8], &[u8])) -> Result<usize, ReceiveError> {
+    fn drain_from(&self, max: usize, f: &mut FromFn<'_>) -> Result<usize, ReceiveError> {
         let mut n = 0;
         while n < max {
             let Some(sample) = self.receive()? else { break };
-            f(bytemuck::bytes_of(sample.header()), sample.payload());
+            f(
+                sample.origin(),
+                bytemuck::bytes_of(sample.header()),
+                sample.payload(),
+            );
             n += 1;
         }
         Ok(n)
+    }
+    fn publishers(&self, f: &mut dyn FnMut(u128, &iceoryx2::identifiers::UniqueNodeId)) {
+        SignalSubscriber::publishers(self, f)
     }
 }
 
