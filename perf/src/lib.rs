@@ -6,6 +6,8 @@
 
 use std::hint::black_box;
 
+pub mod harness;
+
 use ipc_schemas::*;
 use vigil::kernels::attention::{
     prepare_keys, targeted_attention, transpose_keys, Heads, Inputs, Scratch, Shape,

@@ -11,18 +11,7 @@ use std::process::Command;
 use std::time::Instant;
 
 use vigil::logfile::reader::{ChannelInfo, LogReader, MessageMeta, Visitor};
-
-fn arg<'a>(args: &'a [String], name: &str) -> Option<&'a str> {
-    args.iter()
-        .position(|a| a == name)
-        .and_then(|i| args.get(i + 1))
-        .map(String::as_str)
-}
-
-fn fail(msg: String) -> ! {
-    eprintln!("offline_throughput: {msg}");
-    std::process::exit(1)
-}
+use vigil_perf::harness::{arg, fail};
 
 /// Counts messages and their bytes, touching every byte (so the read is not optimised out).
 #[derive(Default)]

@@ -11,9 +11,9 @@
 //! `cargo build --release && cargo run --release -p vigil-perf --bin record_throughput --
 //! [--secs 8] [--rates 10,20,40,80] [--vigil target/release/vigil] [--json]`
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use hdrhistogram::Histogram;
@@ -21,36 +21,13 @@ use ipc_schemas::*;
 use vigil::clock::monotonic_ns;
 use vigil::ipc::{create_node, IpcEnv};
 use vigil::logfile::reader::{ChannelInfo, LogReader, MessageMeta, Visitor};
-use vigil::sim::signals::{Generator, StepFrames};
-use vigil::sim::{difficulty, profile::Profile, world};
-
-const POLICY: &str = include_str!("../../../config/policy.example.toml");
-
-fn arg<'a>(args: &'a [String], name: &str) -> Option<&'a str> {
-    args.iter()
-        .position(|a| a == name)
-        .and_then(|i| args.get(i + 1))
-        .map(String::as_str)
-}
-
-fn fail(msg: String) -> ! {
-    eprintln!("record_throughput: {msg}");
-    std::process::exit(1)
-}
+use vigil::sim::signals::StepFrames;
+use vigil::sim::world;
+use vigil_perf::harness::{self, arg, cpu_ticks, fail, wait_line};
 
 fn steps(n: usize) -> Vec<StepFrames> {
-    let profile = Profile::by_name("openvla").unwrap_or_else(|e| fail(e.to_string()));
-    let policy =
-        vigil::policy::Policy::from_toml(POLICY, "policy").unwrap_or_else(|e| fail(e.to_string()));
-    let gen = Generator::new(profile, difficulty::FROZEN, 1, false, &policy)
-        .unwrap_or_else(|e| fail(e.to_string()));
-    let ep = world::Episode::draw(
-        1,
-        1,
-        false,
-        &difficulty::FROZEN,
-        &world::Violations::from_policy(&policy),
-    );
+    let gen = harness::openvla();
+    let ep = world::Episode::draw(1, 1, false, &gen.difficulty, &gen.violations);
     let mut out = Vec::new();
     vigil::sim::run_episode(&gen, &ep, |_, f| {
         if out.len() < n {
@@ -74,24 +51,6 @@ impl Visitor for Lat {
         self.actions += u64::from(c.topic == "/base/action");
         Ok(())
     }
-}
-
-fn cpu_ticks(pid: u32) -> Option<u64> {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    let rest = &stat[stat.rfind(')')? + 2..];
-    let f: Vec<&str> = rest.split(' ').collect();
-    Some(f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?)
-}
-
-fn wait_line(child: &mut Child, event: &str) -> Option<serde_json::Value> {
-    let out = child.stdout.as_mut()?;
-    for line in BufReader::new(out).lines() {
-        let v: serde_json::Value = serde_json::from_str(&line.ok()?).ok()?;
-        if v["event"] == event {
-            return Some(v);
-        }
-    }
-    None
 }
 
 fn floor_mb_s(dir: &Path, bytes: u64) -> f64 {

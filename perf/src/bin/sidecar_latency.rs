@@ -14,7 +14,6 @@
 //! `cargo build --release && cargo run --release -p vigil-perf --bin sidecar_latency --
 //! [--secs 10] [--rates 10,50] [--vigil target/release/vigil] [--models monitor-models/openvla] [--json]`
 
-use std::io::{BufRead, BufReader};
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -23,22 +22,9 @@ use hdrhistogram::Histogram;
 use ipc_schemas::*;
 use vigil::clock::monotonic_ns;
 use vigil::ipc::{create_node, IpcEnv, SignalPublisher, SignalSubscriber};
-use vigil::sim::signals::{Draw, Generator, StepFrames};
-use vigil::sim::{difficulty, profile::Profile, world};
-
-const POLICY: &str = include_str!("../../../config/policy.example.toml");
-
-fn arg<'a>(args: &'a [String], name: &str) -> Option<&'a str> {
-    args.iter()
-        .position(|a| a == name)
-        .and_then(|i| args.get(i + 1))
-        .map(String::as_str)
-}
-
-fn fail(msg: String) -> ! {
-    eprintln!("sidecar_latency: {msg}");
-    std::process::exit(1)
-}
+use vigil::sim::signals::{Draw, StepFrames};
+use vigil::sim::world;
+use vigil_perf::harness::{self, arg, cpu_ticks, fail, wait_line};
 
 fn hist() -> Histogram<u64> {
     Histogram::new_with_bounds(1, 60_000_000_000, 3).unwrap_or_else(|e| fail(e.to_string()))
@@ -46,11 +32,7 @@ fn hist() -> Histogram<u64> {
 
 /// The first `n` steps of an openvla episode: robot state and frames, and the context.
 fn episode(n: usize) -> (ContextHeader, Vec<(RobotStateHeader, StepFrames)>) {
-    let profile = Profile::by_name("openvla").unwrap_or_else(|e| fail(e.to_string()));
-    let policy =
-        vigil::policy::Policy::from_toml(POLICY, "policy").unwrap_or_else(|e| fail(e.to_string()));
-    let gen = Generator::new(profile, difficulty::FROZEN, 1, false, &policy)
-        .unwrap_or_else(|e| fail(e.to_string()));
+    let gen = harness::openvla();
     let ep = world::Episode::draw(1, 1, false, &gen.difficulty, &gen.violations);
     let ctx = gen.context(&ep, 0);
     let mut w = world::World::start(&ep);
@@ -62,24 +44,6 @@ fn episode(n: usize) -> (ContextHeader, Vec<(RobotStateHeader, StepFrames)>) {
         out.push((r, f));
     }
     (ctx, out)
-}
-
-fn cpu_ticks(pid: u32) -> Option<u64> {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    let rest = &stat[stat.rfind(')')? + 2..];
-    let f: Vec<&str> = rest.split(' ').collect();
-    Some(f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?)
-}
-
-fn wait_line(child: &mut Child, event: &str) -> Option<serde_json::Value> {
-    let out = child.stdout.as_mut()?;
-    for line in BufReader::new(out).lines() {
-        let v: serde_json::Value = serde_json::from_str(&line.ok()?).ok()?;
-        if v["event"] == event {
-            return Some(v);
-        }
-    }
-    None
 }
 
 fn env_of(tag: &str, root: &std::path::Path) -> IpcEnv {
