@@ -8,7 +8,7 @@
 //! [`Attender::map`] builds it into the slot. Buffers are sized at start-up from the limits, so
 //! nothing allocates per step; a RoPE table is built once per (head_dim, base) the VLA uses.
 
-use ipc_schemas::validate::Limits;
+use ipc_schemas::validate::{validate_k_vis, validate_q_act, Expect, FrameError, Limits};
 use ipc_schemas::{CameraTokens, Dtype, KVisHeader, QActHeader, RopeStyle, MAX_CAMERAS};
 
 use crate::kernels::attention::{
@@ -17,6 +17,68 @@ use crate::kernels::attention::{
 };
 use crate::kernels::convert::{to_f32, ConvertError};
 use crate::kernels::rope::{RopeError, RopeTable};
+
+/// The two frames the attention monitor reads, alike to the monitor: which join part each
+/// fills, how it validates, and which [`Attender`] call takes it.
+pub trait AttentionFrame {
+    /// Bit of `monitor::part` the frame fills.
+    const PART: u8;
+    /// Fault kind counted when the attender refuses it.
+    const FAULT: &'static str;
+    fn common(&self) -> &ipc_schemas::Common;
+    fn layer(&self) -> u32;
+    /// Validates the frame and hands its sections to the attender; Ok(whether M_t can now be
+    /// built), or the frame's validation error.
+    fn feed(
+        &self,
+        payload: &[u8],
+        check: (&Limits, &Expect),
+        att: &mut Attender,
+        slot: &mut SlotAttention,
+    ) -> Result<Result<bool, AttendError>, FrameError>;
+}
+
+impl AttentionFrame for KVisHeader {
+    const PART: u8 = super::monitor::part::K_VIS;
+    const FAULT: &'static str = "keys";
+    fn common(&self) -> &ipc_schemas::Common {
+        &self.common
+    }
+    fn layer(&self) -> u32 {
+        self.layer
+    }
+    fn feed(
+        &self,
+        payload: &[u8],
+        (limits, expect): (&Limits, &Expect),
+        att: &mut Attender,
+        slot: &mut SlotAttention,
+    ) -> Result<Result<bool, AttendError>, FrameError> {
+        let secs = validate_k_vis(self, payload, limits, expect)?;
+        Ok(att.keys(slot, self, secs))
+    }
+}
+
+impl AttentionFrame for QActHeader {
+    const PART: u8 = super::monitor::part::Q_ACT;
+    const FAULT: &'static str = "queries";
+    fn common(&self) -> &ipc_schemas::Common {
+        &self.common
+    }
+    fn layer(&self) -> u32 {
+        self.layer
+    }
+    fn feed(
+        &self,
+        payload: &[u8],
+        (limits, expect): (&Limits, &Expect),
+        att: &mut Attender,
+        slot: &mut SlotAttention,
+    ) -> Result<Result<bool, AttendError>, FrameError> {
+        let secs = validate_q_act(self, payload, limits, expect)?;
+        Ok(att.queries(slot, self, secs))
+    }
+}
 
 /// Why an attempt's attention could not be built.
 #[derive(Debug, thiserror::Error)]

@@ -17,7 +17,7 @@
 use ipc_schemas::validate::*;
 use ipc_schemas::*;
 
-use super::attend::{Attender, SlotAttention};
+use super::attend::{Attender, AttentionFrame, SlotAttention};
 use super::history::{Choice, History};
 use super::join::{Closed, Filed, Join, JoinCounters, Key};
 use super::models::Models;
@@ -259,8 +259,8 @@ impl<C: Clock> Monitor<C> {
         self.counters.frames += 1;
         match f {
             Frame::Hidden(h, p) => self.hidden(h, p, sink),
-            Frame::KVis(h, p) => self.k_vis(h, p, sink),
-            Frame::QAct(h, p) => self.q_act(h, p, sink),
+            Frame::KVis(h, p) => self.attention_frame(h, p, sink),
+            Frame::QAct(h, p) => self.attention_frame(h, p, sink),
             Frame::Action(h, p) => self.action(h, p, sink),
             Frame::Context(h, p) => {
                 let expect = Expect {
@@ -401,55 +401,25 @@ impl<C: Clock> Monitor<C> {
         self.advance(i, sink);
     }
 
-    fn k_vis(&mut self, h: &KVisHeader, payload: &[u8], sink: &mut dyn Sink) {
-        let Some(a) = self.models.attention.filter(|a| a.layer == h.layer) else {
+    /// `k_vis` or `q_act` of the attention layer: validated, then its head's share prepared.
+    fn attention_frame<H: AttentionFrame>(&mut self, h: &H, payload: &[u8], sink: &mut dyn Sink) {
+        let Some(a) = self.models.attention.filter(|a| a.layer == h.layer()) else {
             self.counters.unused += 1;
             return;
         };
-        let Some(i) = self.slot(&h.common, part::K_VIS, sink) else {
+        let Some(i) = self.slot(h.common(), H::PART, sink) else {
             return;
         };
         let t0 = self.clock.now_ns();
-        let secs = match validate_k_vis(h, payload, &self.settings.limits, &self.expect(a.model_id))
-        {
-            Ok(s) => s,
-            Err(e) => return self.rejected_then(i, &e, sink),
-        };
+        let expect = self.expect(a.model_id);
         let Some(att) = self.attender.as_mut() else {
             return;
         };
-        if att
-            .keys(&mut self.join.state_mut(i).attention, h, secs)
-            .is_err()
-        {
-            self.fault(i, "keys", Reason::REJECTED_INPUT);
-        }
-        self.attention_time(i, t0);
-        self.advance(i, sink);
-    }
-
-    fn q_act(&mut self, h: &QActHeader, payload: &[u8], sink: &mut dyn Sink) {
-        let Some(a) = self.models.attention.filter(|a| a.layer == h.layer) else {
-            self.counters.unused += 1;
-            return;
-        };
-        let Some(i) = self.slot(&h.common, part::Q_ACT, sink) else {
-            return;
-        };
-        let t0 = self.clock.now_ns();
-        let secs = match validate_q_act(h, payload, &self.settings.limits, &self.expect(a.model_id))
-        {
-            Ok(s) => s,
+        let slot = &mut self.join.state_mut(i).attention;
+        match h.feed(payload, (&self.settings.limits, &expect), att, slot) {
             Err(e) => return self.rejected_then(i, &e, sink),
-        };
-        let Some(att) = self.attender.as_mut() else {
-            return;
-        };
-        if att
-            .queries(&mut self.join.state_mut(i).attention, h, secs)
-            .is_err()
-        {
-            self.fault(i, "queries", Reason::REJECTED_INPUT);
+            Ok(Err(_)) => self.fault(i, H::FAULT, Reason::REJECTED_INPUT),
+            Ok(Ok(_)) => {}
         }
         self.attention_time(i, t0);
         self.advance(i, sink);
