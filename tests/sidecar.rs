@@ -465,3 +465,41 @@ fn frames_of_an_untrusted_publisher_are_refused_counted_and_logged() {
         "{summary}"
     );
 }
+
+#[test]
+fn frames_above_the_limits_flags_are_rejected_never_scored() {
+    let env = Env::new("sidecar_limits");
+    let results = SignalSubscriber::<MonitorHeader>::open(
+        &create_node("test", &ipc_env(&env)).expect("node").node,
+        &name(&env, Some(Source::Base), Signal::Monitor, None),
+    )
+    .expect("monitor");
+    // tiny's hidden states are 64 wide.
+    let mut side = sidecar(&env, &["--max-dim", "32"]);
+    let mut sim = env.spawn(&["sim", "--profile", "tiny", "--hz", "40", "--episodes", "1"]);
+    let mut n = 0;
+    let start = Instant::now();
+    while n < 5 {
+        while let Some(m) = results.receive().expect("receive") {
+            let m = m.header();
+            assert_ne!(m.reasons & Reason::REJECTED_INPUT, 0, "{m:?}");
+            assert_eq!(m.valid & Validity::SAFE, 0, "{m:?}");
+            n += 1;
+        }
+        assert!(start.elapsed() < HANG_GUARD, "{n} results");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    assert!(sim.wait().success(), "{}", sim.stderr_text());
+    side.signal("TERM");
+    let summary = side.wait_event("summary");
+    assert!(side.wait().success(), "{}", side.stderr_text());
+    assert!(
+        summary["counters"]["faults"]["above_limit"].as_u64() > Some(0),
+        "{summary}"
+    );
+    let o = env
+        .vigil(&["sidecar", "--models", MODELS, "--max-vis", "0"])
+        .output()
+        .expect("run");
+    assert_eq!(o.status.code(), Some(2), "{o:?}");
+}

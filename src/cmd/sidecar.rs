@@ -71,6 +71,8 @@ pub struct Args {
     /// Attempts open at once (the oldest is published early when a new one needs its slot).
     #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u16).range(1..=256))]
     pub slots: u16,
+    #[command(flatten)]
+    pub limits: LimitArgs,
     /// Accept SIGNAL only from the iceoryx2 node named NODE (repeatable; `*=NODE` for every
     /// signal without rules of its own). Without rules, any node of this Unix user is
     /// accepted; a publisher running as another user never is. Frames of a refused publisher
@@ -93,6 +95,43 @@ pub struct Args {
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
+}
+
+/// Frame limits (DESIGN §2): a frame above one is rejected; the per-attempt buffers are sized
+/// from them at start-up (memory grows with --slots × --max-vis × --max-head-dim).
+#[derive(ClapArgs, Debug)]
+pub struct LimitArgs {
+    /// Most visual tokens in `k_vis` [default: 1024].
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=65536))]
+    pub max_vis: Option<u32>,
+    /// Largest attention head_dim [default: 256].
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=1024))]
+    pub max_head_dim: Option<u32>,
+    /// Most emitting queries in `q_act` [default: 64].
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=4096))]
+    pub max_act: Option<u32>,
+    /// Longest action chunk [default: 64].
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=4096))]
+    pub max_chunk: Option<u32>,
+    /// Largest hidden-state width D [default: 8192].
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=65536))]
+    pub max_dim: Option<u32>,
+}
+
+impl LimitArgs {
+    fn apply(&self, l: &mut ipc_schemas::validate::Limits) {
+        for (flag, limit) in [
+            (self.max_vis, &mut l.max_vis),
+            (self.max_head_dim, &mut l.max_head_dim),
+            (self.max_act, &mut l.max_act),
+            (self.max_chunk, &mut l.max_chunk),
+            (self.max_dim, &mut l.max_dim),
+        ] {
+            if let Some(v) = flag {
+                *limit = v;
+            }
+        }
+    }
 }
 
 /// Longest sleep between rounds: latched `context` arrives without a notification, and the
@@ -302,12 +341,13 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         .unwrap_or_else(|| a.models.join("thresholds.toml"));
     let th = ThresholdsFile::load(&th_path, &models).map_err(Failure::usage)?;
     let names = inputs(a, &models)?;
-    let settings = Settings {
+    let mut settings = Settings {
         slots: usize::from(a.slots),
         deadline_ns: a.deadline_ms.map(|ms| ms * 1_000_000),
         robot_tolerance_ns: a.robot_tolerance_ms * 1_000_000,
         ..Settings::default()
     };
+    a.limits.apply(&mut settings.limits);
     let map_bytes = settings.limits.max_vis as usize * 4;
     let describe = json!({
         "event": "sidecar",
