@@ -145,6 +145,9 @@ pub struct Monitor<C: Clock> {
     next_state: Vec<f32>,
     attender: Option<Attender>,
     context: Option<ContextHeader>,
+    /// The context's target masks (cameras in its table order); empty: Ω is the region
+    /// around p̂.
+    context_masks: Vec<u8>,
     robot: TimeRing<RobotStateHeader>,
     pooled: Vec<f32>,
     raw: Vec<f32>,
@@ -225,6 +228,7 @@ impl<C: Clock> Monitor<C> {
             raw: vec![0.0; l.max_chunk as usize * MAX_ACTION_DIM],
             decoded: vec![0.0; l.max_chunk as usize * MAX_ACTION_DIM],
             masks: vec![0; l.max_vis as usize],
+            context_masks: Vec::with_capacity(l.max_vis as usize),
             required,
             control_period_ns: None,
             result: MonitorHeader::default(),
@@ -268,7 +272,9 @@ impl<C: Clock> Monitor<C> {
                     model_id: None,
                 };
                 match validate_context(h, p, &self.settings.limits, &expect) {
-                    Ok(_) if h.common.source == self.source() as u32 => self.context = Some(*h),
+                    Ok(mask) if h.common.source == self.source() as u32 => {
+                        self.set_context(h, mask)
+                    }
                     Ok(_) => self.counters.reject("wrong_source"),
                     Err(e) => self.counters.reject(e.kind()),
                 }
@@ -299,6 +305,19 @@ impl<C: Clock> Monitor<C> {
                 }
             }
         }
+    }
+
+    /// A new context, with its target masks if it has them. Masks are bounded by the visual
+    /// tokens a K block may hold (more cannot match one), so the copy never reallocates.
+    fn set_context(&mut self, h: &ContextHeader, mask: &[u8]) {
+        self.context_masks.clear();
+        if mask.len() > self.context_masks.capacity() {
+            self.counters.reject("above_limit");
+            self.context = None;
+            return;
+        }
+        self.context_masks.extend_from_slice(mask);
+        self.context = Some(*h);
     }
 
     /// The router's decision for a step tells the SAFE history which attempt it approved.

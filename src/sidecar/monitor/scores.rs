@@ -2,7 +2,9 @@
 //! each camera of the K block is found in the episode's `context`, posed (static cameras by
 //! the context, wrist cameras by the `robot_state` nearest the capture), p̂ is projected and
 //! the patches within `radius_patches` marked; cameras that do not see p̂ keep no region, and
-//! none seeing it is `target_not_visible`.
+//! none seeing it is `target_not_visible`. When the context carries target masks, Ω is the
+//! mask instead (DESIGN §3.2: "patches within a radius, or the target mask"): no projection,
+//! and a camera whose mask is empty does not see the target.
 
 use ipc_schemas::{CameraConvention, CameraMount, Pose, Reason, MAX_CAMERAS};
 
@@ -34,9 +36,13 @@ impl<C: Clock> Monitor<C> {
     /// Marks Ω per camera into `self.masks`; the cameras placed.
     fn place(&mut self, i: usize) -> Result<([Placed; MAX_CAMERAS], usize), (&'static str, u32)> {
         let s = self.join.state(i);
-        let (Some(p_hat), Some(map)) = (s.partial.p_hat, s.attention.map()) else {
+        let masked = !self.context_masks.is_empty();
+        let (p_hat, Some(map)) = (s.partial.p_hat, s.attention.map()) else {
             return Err(("attention", Reason::REJECTED_INPUT));
         };
+        if p_hat.is_none() && !masked {
+            return Err(("attention", Reason::REJECTED_INPUT));
+        }
         let c = s.common;
         let ctx = self
             .context
@@ -59,12 +65,40 @@ impl<C: Clock> Monitor<C> {
             if first.checked_add(len).is_none_or(|end| end > map.len()) {
                 return Err(("camera_table", Reason::REJECTED_INPUT));
             }
-            let cam = ctx.cameras[..n_ctx]
+            let at = ctx.cameras[..n_ctx]
                 .iter()
-                .find(|x| x.camera_index == tok.camera_index)
-                .filter(|x| (x.grid_rows, x.grid_cols) == (tok.grid_rows, tok.grid_cols))
-                .filter(|x| x.convention == CameraConvention::OpenCv as u32)
+                .position(|x| x.camera_index == tok.camera_index)
+                .filter(|&j| {
+                    let x = &ctx.cameras[j];
+                    (x.grid_rows, x.grid_cols) == (tok.grid_rows, tok.grid_cols)
+                        && x.convention == CameraConvention::OpenCv as u32
+                })
                 .ok_or(("camera_mismatch", Reason::REJECTED_INPUT))?;
+            let cam = &ctx.cameras[at];
+            let region = &mut self.masks[first..first + len];
+            if masked {
+                // The context's mask for this camera: Ω as the VLA's side marked it.
+                let offset: usize = ctx.cameras[..at]
+                    .iter()
+                    .map(|x| (x.grid_rows * x.grid_cols) as usize)
+                    .sum();
+                let theirs = self
+                    .context_masks
+                    .get(offset..offset + len)
+                    .ok_or(("camera_mismatch", Reason::REJECTED_INPUT))?;
+                region.copy_from_slice(theirs);
+                placed[k] = Placed {
+                    camera_index: tok.camera_index,
+                    first,
+                    len,
+                    cols,
+                    visible: region.contains(&1),
+                };
+                continue;
+            }
+            let Some(p_hat) = p_hat else {
+                return Err(("attention", Reason::REJECTED_INPUT));
+            };
             let pose: Pose = match CameraMount::try_from(cam.mount) {
                 Ok(CameraMount::Static) => cam.pose,
                 Ok(CameraMount::Wrist) => {
@@ -80,8 +114,7 @@ impl<C: Clock> Monitor<C> {
             };
             let visible = match project(p_hat, cam, &pose) {
                 Ok(pr) => {
-                    let mask = &mut self.masks[first..first + len];
-                    region_by_radius(&pr, radius * cam.patch_size.max(1) as f32, cam, mask);
+                    region_by_radius(&pr, radius * cam.patch_size.max(1) as f32, cam, region);
                     true
                 }
                 Err(_) => false,

@@ -441,3 +441,47 @@ fn full_hidden_states_are_pooled_by_the_sidecar_to_what_the_vla_would_have_poole
         assert!((a.safe_score - b.safe_score).abs() < 1e-3);
     }
 }
+
+/// One tiny episode with the context's target masks all `cell` (the same for every patch).
+fn masked_episode(cell: u8) -> Vec<MonitorHeader> {
+    let mut b = Bench::new(SafeHead::None);
+    let ep = Episode::draw(11, 0, false, &FROZEN, &b.gen.violations);
+    let t = b.t(0, 0);
+    b.clock.set(t);
+    let mut ctx = b.gen.context(&ep, t);
+    let cells: u32 = ctx.cameras[..ctx.n_cameras as usize]
+        .iter()
+        .map(|c| c.grid_rows * c.grid_cols)
+        .sum();
+    (ctx.mask_offset, ctx.mask_bytes) = (0, u64::from(cells));
+    let masks = vec![cell; cells as usize];
+    ctx.common.payload_len = u64::from(cells);
+    b.monitor.frame(Frame::Context(&ctx, &masks), &mut b.sink);
+    let mut w = World::start(&ep);
+    while !w.done(&ep) {
+        b.draw(&ep, &w, Draw::FIRST);
+        b.file(&|_| false);
+        advance(&ep, &mut w, &b.frames.moves, &b.gen.difficulty);
+    }
+    assert_eq!(b.monitor.counters.faults.get("payload_length"), 0);
+    b.sink.results.iter().map(|r| r.0).collect()
+}
+
+#[test]
+fn the_contexts_target_mask_is_the_region_when_given() {
+    // Ω = every patch of every camera: all of M_t is on it, at the share its size predicts.
+    let all = masked_episode(1);
+    assert!(all.len() > 5);
+    for m in &all {
+        assert_ne!(m.valid & Validity::ATTENTION, 0, "{m:?}");
+        assert!(
+            (m.c_t - 1.0).abs() < 1e-4 && (m.lift - 1.0).abs() < 1e-4,
+            "{m:?}"
+        );
+    }
+    // An empty mask: the target is in no camera's view, whatever p̂ says.
+    for m in &masked_episode(0) {
+        assert_eq!(m.valid & Validity::ATTENTION, 0, "{m:?}");
+        assert_ne!(m.reasons & Reason::TARGET_NOT_VISIBLE, 0, "{m:?}");
+    }
+}
