@@ -320,11 +320,13 @@ impl<C: Clock> Monitor<C> {
         self.context = Some(*h);
     }
 
-    /// The router's decision for a step tells the SAFE history which attempt it approved.
+    /// The router's decision for a step tells the SAFE history which attempt it approved. A
+    /// sidecar of the stronger model keeps the same rule over its own source's attempts: a
+    /// step whose command came from the base VLA commits its last strong attempt, if any.
     fn decided(&mut self, h: &DecisionHeader) {
-        let base = h.common.source == Source::Base as u32;
+        let own = h.common.source == self.source() as u32;
         let choice = match Decision::try_from(h.decision) {
-            Ok(Decision::Approve | Decision::ApprovePurified) if base => {
+            Ok(Decision::Approve | Decision::ApprovePurified) if own => {
                 Choice::Base(h.common.attempt)
             }
             // A repeat is not final: the step's decision comes with its last attempt.

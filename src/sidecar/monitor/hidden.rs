@@ -4,7 +4,7 @@
 //! approves this attempt.
 
 use ipc_schemas::validate::validate_hidden;
-use ipc_schemas::{Dtype, HiddenHeader, Reason, Source};
+use ipc_schemas::{Dtype, HiddenHeader, Reason};
 
 use super::{part, Monitor, Sink};
 use crate::clock::Clock;
@@ -141,10 +141,9 @@ impl<C: Clock> Monitor<C> {
         m.head.state_into(&mut self.next_state[..n]);
         self.next_state[n] = score;
         self.next_state[n + 1] = f32::from(u8::from(latched || score >= self.th.safe_alarm));
-        if c.source == Source::Base as u32 {
-            self.history
-                .record(c.episode, c.step, c.attempt, &self.next_state);
-        }
+        // The attempt is the monitored source's (the identity check said so).
+        self.history
+            .record(c.episode, c.step, c.attempt, &self.next_state);
         let p = &mut self.join.state_mut(i).partial;
         p.safe = Some((score, latched));
         if settled != Settled::Decided {
