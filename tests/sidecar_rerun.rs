@@ -5,6 +5,8 @@
 //! SAFE LSTM advances once per step, on the approved attempt: the run's scores equal, bit for
 //! bit, those of the same seed run without re-runs (the simulator's frames depend only on
 //! seed, episode, step and draw, so the only thing that could differ is the sidecar's history).
+//! The stronger model, asked by `rerun` on its own source, is judged in a lane of its own with
+//! `--strong-models`, and reported (never scored) without.
 
 mod common;
 
@@ -237,4 +239,147 @@ fn a_rerun_is_judged_on_its_own_frames_and_advances_the_lstm_once() {
             p.safe_score
         );
     }
+}
+
+/// The strong model asked for steps 2 and 5 of one base episode, beside a sidecar given
+/// `extra`; its results, its chunks and the sidecar's summary.
+fn strong_run(tag: &str, extra: &[&str]) -> (Run, Vec<MonitorHeader>) {
+    let env = Env::new(tag);
+    let ipc = IpcEnv {
+        config_file: None,
+        prefix: Some(env.iox_prefix.clone()),
+        root: Some(env.root.clone()),
+    };
+    let name = |source, signal| service_name(&env.prefix, "robot0", source, signal, None);
+    let node = create_node("router", &ipc).expect("node").node;
+    let (base, strong) = (Some(Source::Base), Some(Source::Strong));
+    let open_monitor = |s| {
+        SignalSubscriber::<MonitorHeader>::open(&node, &name(s, Signal::Monitor).expect("name"))
+            .expect("monitor")
+    };
+    let (base_results, strong_results) = (open_monitor(base), open_monitor(strong));
+    let actions =
+        SignalSubscriber::<ActionHeader>::open(&node, &name(strong, Signal::Action).expect("name"))
+            .expect("action");
+    let reruns = SignalPublisher::<RerunHeader>::open(
+        &node,
+        &name(strong, Signal::Rerun).expect("name"),
+        64,
+    )
+    .expect("rerun");
+    let mut args = vec!["sidecar", "--models", MODELS, "--json"];
+    args.extend_from_slice(extra);
+    let mut side = env.spawn(&args);
+    side.wait_event("sidecar");
+    let seed = ["--profile", "tiny", "--seed", "11"];
+    let mut helper = env.spawn(&[&["sim", "--role", "strong"], &seed[..]].concat());
+    helper.wait_event("ready");
+    let mut sim = env.spawn(&[&["sim", "--hz", HZ, "--episodes", "1"], &seed[..]].concat());
+    let (mut out, mut base_seen) = (Run::default(), 0);
+    let mut sim_done = false;
+    let start = Instant::now();
+    loop {
+        while let Some(m) = base_results.receive().expect("receive") {
+            let c = m.header().common;
+            base_seen += 1;
+            if c.step == 2 || c.step == 5 {
+                let rr = RerunHeader {
+                    common: Common::new(Source::Strong, c.episode, c.step, 1),
+                    observation: ObservationMode::Fresh as u32,
+                    sampling: Sampling::Greedy as u32,
+                    ..Default::default()
+                };
+                reruns.send(&rr, &[]).expect("send rerun");
+            }
+        }
+        while let Some(a) = actions.receive().expect("receive") {
+            let c = a.header().common;
+            let d = hash::chunk_digest(&c, a.payload());
+            out.chunks.insert(key(&c), (d, a.payload().to_vec()));
+        }
+        while let Some(m) = strong_results.receive().expect("receive") {
+            let h = *m.header();
+            out.results.entry(key(&h.common)).or_default().push(h);
+        }
+        if !sim_done && sim.child.try_wait().expect("try_wait").is_some() {
+            sim_done = true;
+        }
+        let judged = out.chunks.keys().all(|k| out.results.contains_key(k));
+        if sim_done && out.chunks.len() == 2 && (judged || extra.is_empty()) {
+            break;
+        }
+        assert!(
+            start.elapsed() < HANG_GUARD,
+            "{base_seen} base results, {} strong chunks, {} strong results",
+            out.chunks.len(),
+            out.results.len()
+        );
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    }
+    assert!(sim.wait().success(), "{}", sim.stderr_text());
+    helper.signal("TERM");
+    assert!(helper.wait().success(), "{}", helper.stderr_text());
+    if extra.is_empty() {
+        out.sim = side.wait_event("source_unmodelled");
+    }
+    side.signal("TERM");
+    out.sidecar = side.wait_event("summary");
+    assert!(side.wait().success(), "{}", side.stderr_text());
+    let flat = out.results.values().flatten().copied().collect();
+    (out, flat)
+}
+
+/// The tiny heads as a user would have them for the stronger model: the simulator's strong
+/// role encodes hidden states as the base one does, so only the manifests' source differs.
+fn strong_models(dir: &std::path::Path) -> String {
+    std::fs::create_dir_all(dir).expect("dir");
+    for entry in std::fs::read_dir(MODELS).expect("models") {
+        let path = entry.expect("entry").path();
+        let name = path.file_name().expect("name");
+        let bytes = std::fs::read(&path).expect("read");
+        let bytes = if path.extension().is_some_and(|e| e == "json") {
+            String::from_utf8(bytes)
+                .expect("utf-8")
+                .replace("\"source\": \"base\"", "\"source\": \"strong\"")
+                .into_bytes()
+        } else {
+            bytes
+        };
+        std::fs::write(dir.join(name), bytes).expect("write");
+    }
+    dir.to_string_lossy().into_owned()
+}
+
+#[test]
+fn the_stronger_model_is_judged_in_its_own_lane_or_reported_without_models() {
+    let dir = std::env::temp_dir().join(format!("vigil-strong-models-{}", std::process::id()));
+    let strong = strong_models(&dir);
+    let (with, results) = strong_run("strong_lane", &["--strong-models", &strong]);
+    let _ = std::fs::remove_dir_all(&dir);
+    assert_eq!(results.len(), 2, "{:?}", with.sidecar);
+    for (k, (digest, _)) in &with.chunks {
+        let got = &with.results[k];
+        assert_eq!(got.len(), 1, "{k:?}");
+        let m = &got[0];
+        assert_eq!(m.common.source, Source::Strong as u32);
+        assert_eq!(m.chunk_digest, *digest, "{k:?}");
+        let want = Validity::DISTANCE | Validity::SAFE;
+        assert_eq!(m.valid & want, want, "{k:?}: {m:?}");
+        assert_eq!(m.reasons & Reason::MISSING_INPUT, 0, "{k:?}: {m:?}");
+    }
+    let lanes = with.sidecar["lanes"].as_array().expect("lanes");
+    assert_eq!(lanes.len(), 2, "{}", with.sidecar);
+    assert_eq!(lanes[1]["source"], "strong");
+    assert_eq!(lanes[1]["published"], 2, "{}", with.sidecar);
+    assert_eq!(with.sidecar["unmodelled"]["strong"], 0);
+
+    // Without models for it, the strong source's frames are reported and counted, not scored.
+    let (without, results) = strong_run("strong_unmodelled", &[]);
+    assert!(results.is_empty(), "{results:?}");
+    assert_eq!(
+        without.sidecar["unmodelled"]["strong"], 2,
+        "{}",
+        without.sidecar
+    );
+    assert_eq!(without.sim["source"], "strong", "{}", without.sim);
 }

@@ -5,7 +5,9 @@
 //! [`Monitor`], and publishes each attempt's result on `monitor` and its M_t on
 //! `attention_map` the moment the attempt is complete, or at its deadline. Once per
 //! `--stats-ms` it publishes counters and latency histograms on `stats` (and appends them to
-//! `--hist-log`), and cleans up dead nodes so a dead publisher is reported. Frames of a
+//! `--hist-log`), and cleans up dead nodes so a dead publisher is reported. Each source with
+//! models (`--models` for `--source`, `--strong-models` for the stronger one) is a lane of its
+//! own (`lane`); a source without models is watched on its `action` and reported, not scored. Frames of a
 //! publisher that `--trust` (or the Unix user) does not admit are counted and dropped
 //! ([`vigil::ipc::trust`]). SIGINT/SIGTERM or
 //! `--duration` end the run: open attempts are published with what they have, and a summary
@@ -15,7 +17,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use clap::Args as ClapArgs;
-use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
+use hdrhistogram::serialization::interval_log::IntervalLogWriterBuilder;
 use hdrhistogram::serialization::V2DeflateSerializer;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
@@ -23,16 +25,18 @@ use ipc_schemas::*;
 use serde_json::json;
 use vigil::clock::{monotonic_ns, MonotonicClock};
 use vigil::diag::Level;
+use vigil::heads::Backend;
 use vigil::ipc::discover::reap_dead_nodes;
 use vigil::ipc::env::{create_node, IpcEnv};
 use vigil::ipc::ports::SignalPublisher;
-use vigil::ipc::tap::{open_subscriber, AnySubscriber};
-use vigil::ipc::trust::{Gate, PublisherInfo, Trust, TrustRule, Untrusted};
-use vigil::ipc::watch::DRAIN_MAX;
-use vigil::sidecar::join::Closed;
-use vigil::sidecar::latency::{Latency, STAGES};
+use vigil::ipc::tap::open_subscriber;
+use vigil::ipc::trust::{Gate, Trust, TrustRule};
+use vigil::sidecar::latency::Latency;
 use vigil::sidecar::models::{Models, SafeHead, ThresholdsFile};
-use vigil::sidecar::monitor::{Frame, MapView, Monitor, Settings, Sink, Timing};
+use vigil::sidecar::monitor::{Monitor, Settings};
+
+mod lane;
+use lane::{stats_header, write_intervals, Input, Keeper, Lane, Out, Route, Sources};
 
 use super::heads::{backend_of, BackendName};
 use super::{emit, millis, seconds, LiveArgs};
@@ -52,6 +56,14 @@ pub struct Args {
     /// Thresholds file (TOML, schema 1, with the model_id it was calibrated for).
     #[arg(long)]
     pub thresholds: Option<PathBuf>,
+    /// Model directory for the stronger model's frames (source `strong`), judged beside the
+    /// base VLA's in a lane of their own. Without it, strong frames are counted and reported
+    /// (`source_unmodelled`), never scored. Only with `--source base`.
+    #[arg(long)]
+    pub strong_models: Option<PathBuf>,
+    /// Thresholds file for --strong-models (default: its thresholds.toml).
+    #[arg(long, requires = "strong_models")]
+    pub strong_thresholds: Option<PathBuf>,
     /// Which SAFE head scores.
     #[arg(long, value_enum, default_value = "lstm")]
     pub safe: SafeHead,
@@ -141,145 +153,18 @@ const ROUND: Duration = Duration::from_millis(50);
 /// How often dead nodes are looked for (at most), and the histogram interval without stats.
 const HOUSEKEEPING: Duration = Duration::from_secs(1);
 
-/// One input service.
-struct Input {
+fn service(
+    a: &Args,
+    source: Source,
     signal: Signal,
-    sub: Box<dyn AnySubscriber>,
-}
-
-/// The trust policy and the publishers it refused.
-struct Keeper {
-    trust: Trust,
-    config: Config,
-    refused: Vec<serde_json::Value>,
-}
-
-impl Keeper {
-    /// Hands `i`'s pending frames from trusted publishers to the monitor; returns how many
-    /// were received.
-    fn receive(
-        &mut self,
-        i: &Input,
-        gate: &mut Gate,
-        monitor: &mut Monitor<MonotonicClock>,
-        out: &mut Out,
-    ) -> Result<usize, vigil::ipc::ReceiveError> {
-        let (signal, sub) = (i.signal, &*i.sub);
-        let (trust, config, refused) = (&self.trust, &self.config, &mut self.refused);
-        i.sub.drain_from(DRAIN_MAX, &mut |origin, h, p| {
-            let mut log = |info: Option<&PublisherInfo>, v: &Result<(), Untrusted>| {
-                let event = json!({
-                    "event": if v.is_ok() { "publisher" } else { "publisher_untrusted" },
-                    "service": sub.service(),
-                    "publisher": info,
-                    "why": v.as_ref().err().map(ToString::to_string),
-                });
-                if let Err(e) = v {
-                    vigil::diag!(
-                        Level::Warn,
-                        "vigil-sidecar",
-                        "refused the publisher of {}: {e}",
-                        sub.service()
-                    );
-                    refused.push(event.clone());
-                }
-                emit(&event);
-            };
-            if gate.admit(origin, signal, (trust, config), sub, &mut log) {
-                dispatch(monitor, out, signal, h, p);
-            } else {
-                monitor.counters.reject("untrusted_publisher");
-            }
-        })
-    }
-}
-
-/// Publishes results and keeps the latencies.
-struct Out {
-    monitor: SignalPublisher<MonitorHeader>,
-    map: SignalPublisher<AttentionMapHeader>,
-    latency: Latency,
-    send_errors: u64,
-    published: u64,
-}
-
-impl Sink for Out {
-    fn result(&mut self, r: &MonitorHeader, map: Option<MapView<'_>>, _: Closed, t: Timing) {
-        let mut h = *r;
-        h.common.t_publish_ns = monotonic_ns();
-        if let Err(e) = self.monitor.send(&h, &[]) {
-            self.send_error(&e);
-        } else {
-            self.published += 1;
-        }
-        let published = monotonic_ns();
-        self.latency
-            .record(t.opened_ns, t.last_arrival_ns, published, r.compute_ns);
-        if let Some(m) = map {
-            self.send_map(&h.common, m);
-        }
-    }
-}
-
-impl Out {
-    fn send_error(&mut self, e: &dyn std::fmt::Display) {
-        self.send_errors += 1;
-        if self.send_errors <= 10 || self.send_errors.is_power_of_two() {
-            vigil::diag!(
-                Level::Warn,
-                "vigil-sidecar",
-                "cannot publish: {e} ({} so far)",
-                self.send_errors
-            );
-        }
-    }
-
-    fn send_map(&mut self, common: &Common, m: MapView<'_>) {
-        let mut h = AttentionMapHeader {
-            common: *common,
-            layer: m.layer,
-            head: m.head,
-            n_cameras: m.cameras.len() as u32,
-            ..Default::default()
-        };
-        // The grids in table order, contiguous (as the contract wants), from the K block.
-        let mut len = 0usize;
-        for (c, t) in h.cameras.iter_mut().zip(m.cameras) {
-            let cells = (t.grid_rows * t.grid_cols) as usize;
-            *c = MapCamera {
-                camera_index: t.camera_index,
-                rows: t.grid_rows,
-                cols: t.grid_cols,
-                reserved: 0,
-                offset: (len * 4) as u64,
-                bytes: (cells * 4) as u64,
-            };
-            len += cells;
-        }
-        let cameras = m.cameras;
-        let sent = self.map.send_with(&h, len * 4, |buf| {
-            let mut at = 0;
-            for t in cameras {
-                let (first, cells) = (t.first_vis as usize, (t.grid_rows * t.grid_cols) as usize);
-                for v in m.map.get(first..first + cells).unwrap_or(&[]) {
-                    buf[at..at + 4].copy_from_slice(&v.to_le_bytes());
-                    at += 4;
-                }
-            }
-        });
-        if let Err(e) = sent {
-            self.send_error(&e);
-        }
-    }
-}
-
-fn service(a: &Args, signal: Signal, layer: Option<u32>) -> Result<String, Failure> {
-    let source = (signal.scope() == Scope::PerSource).then_some(a.live.source);
+    layer: Option<u32>,
+) -> Result<String, Failure> {
+    let source = (signal.scope() == Scope::PerSource).then_some(source);
     service_name(&a.live.prefix, &a.live.robot, source, signal, layer).map_err(Failure::usage)
 }
 
-/// The services the models need, each once.
-fn inputs(a: &Args, m: &Models) -> Result<Vec<(Signal, String)>, Failure> {
+/// The services a lane's models need, each once.
+fn lane_inputs(m: &Models) -> Vec<(Signal, Option<u32>)> {
     let mut want: Vec<(Signal, Option<u32>)> = Vec::new();
     if let Some(p) = &m.probe {
         want.push((Signal::Hidden, Some(p.layer)));
@@ -291,56 +176,72 @@ fn inputs(a: &Args, m: &Models) -> Result<Vec<(Signal, String)>, Failure> {
         want.push((Signal::KVis, Some(att.layer)));
         want.push((Signal::QAct, Some(att.layer)));
     }
-    want.extend([
-        (Signal::Action, None),
-        (Signal::Context, None),
-        (Signal::RobotState, None),
-        (Signal::Decision, None),
-    ]);
+    want.extend([(Signal::Action, None), (Signal::Context, None)]);
     want.dedup();
-    want.into_iter()
-        .map(|(s, l)| Ok((s, service(a, s, l)?)))
-        .collect()
+    want
 }
 
-fn header<H: bytemuck::Pod>(bytes: &[u8]) -> Option<H> {
-    bytemuck::try_pod_read_unaligned(bytes).ok()
+/// A lane's models and thresholds, loaded and checked against each other.
+fn load_lane(
+    dir: &std::path::Path,
+    thresholds: Option<&std::path::Path>,
+    (source, a, backend): (Source, &Args, &Backend),
+) -> Result<(Models, ThresholdsFile, PathBuf), Failure> {
+    let models = Models::load(dir, backend, source, a.safe).map_err(Failure::usage)?;
+    let path = thresholds.map_or_else(|| dir.join("thresholds.toml"), PathBuf::from);
+    let th = ThresholdsFile::load(&path, &models).map_err(Failure::usage)?;
+    Ok((models, th, path))
 }
 
-/// Hands one received frame to the monitor.
-fn dispatch(m: &mut Monitor<MonotonicClock>, out: &mut Out, signal: Signal, h: &[u8], p: &[u8]) {
-    // Header sizes come from the port's own type, so a failed read cannot happen; it is
-    // still not trusted.
-    macro_rules! go {
-        ($H:ty, $v:ident) => {
-            match header::<$H>(h) {
-                Some(x) => m.frame(Frame::$v(&x, p), out),
-                None => m.counters.reject("header_size"),
-            }
-        };
-    }
-    match signal {
-        Signal::Hidden => go!(HiddenHeader, Hidden),
-        Signal::KVis => go!(KVisHeader, KVis),
-        Signal::QAct => go!(QActHeader, QAct),
-        Signal::Action => go!(ActionHeader, Action),
-        Signal::Context => go!(ContextHeader, Context),
-        Signal::RobotState => go!(RobotStateHeader, RobotState),
-        Signal::Decision => go!(DecisionHeader, Decision),
-        _ => m.counters.unused += 1,
-    }
+fn describe_lane(
+    dir: &std::path::Path,
+    th: &ThresholdsFile,
+    path: &std::path::Path,
+    m: &Models,
+) -> serde_json::Value {
+    json!({
+        "models": dir,
+        "thresholds": path,
+        "thresholds_version": th.thresholds.version,
+        "probe": m.probe.as_ref().map(|p| p.layer),
+        "safe": m.safe.as_ref().map(|(s, _)| s.layer),
+        "attention": m.attention.map(|x| json!({"layer": x.layer, "head": x.head})),
+    })
+}
+
+/// What one lane did, for the summary.
+fn lane_summary(l: &Lane) -> serde_json::Value {
+    json!({
+        "source": l.source.as_str(),
+        "published": l.out.published,
+        "send_errors": l.out.send_errors,
+        "counters": l.monitor.counters,
+        "join": l.monitor.join_counters(),
+        "latency": l.out.latency.summary(),
+    })
 }
 
 pub fn run(a: &Args) -> Result<(), Failure> {
     let backend = backend_of(a.backend, a.ort_lib.as_deref())?;
-    let models =
-        Models::load(&a.models, &backend, a.live.source, a.safe).map_err(Failure::usage)?;
-    let th_path = a
-        .thresholds
-        .clone()
-        .unwrap_or_else(|| a.models.join("thresholds.toml"));
-    let th = ThresholdsFile::load(&th_path, &models).map_err(Failure::usage)?;
-    let names = inputs(a, &models)?;
+    let primary = a.live.source;
+    if a.strong_models.is_some() && primary != Source::Base {
+        return Err(Failure::usage(anyhow::anyhow!(
+            "--strong-models is for a base sidecar: with --source strong, --models already are the strong model's"
+        )));
+    }
+    let mut loaded = vec![(
+        primary,
+        a.models.clone(),
+        load_lane(&a.models, a.thresholds.as_deref(), (primary, a, &backend))?,
+    )];
+    if let Some(dir) = &a.strong_models {
+        let lane = load_lane(
+            dir,
+            a.strong_thresholds.as_deref(),
+            (Source::Strong, a, &backend),
+        )?;
+        loaded.push((Source::Strong, dir.clone(), lane));
+    }
     let mut settings = Settings {
         slots: usize::from(a.slots),
         deadline_ns: a.deadline_ms.map(|ms| ms * 1_000_000),
@@ -349,18 +250,32 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     };
     a.limits.apply(&mut settings.limits);
     let map_bytes = settings.limits.max_vis as usize * 4;
-    let describe = json!({
-        "event": "sidecar",
-        "models": a.models,
-        "thresholds": th_path,
-        "thresholds_version": th.thresholds.version,
-        "backend": backend.name(),
-        "probe": models.probe.as_ref().map(|p| p.layer),
-        "safe": models.safe.as_ref().map(|(s, _)| s.layer),
-        "attention": models.attention.map(|x| json!({"layer": x.layer, "head": x.head})),
-        "inputs": names.iter().map(|(_, n)| n.clone()).collect::<Vec<_>>(),
-    });
-    let mut monitor = Monitor::new(models, th.thresholds, settings, MonotonicClock);
+    // Each lane's services, then the robot-wide ones once, then the action of a source
+    // without models (watched, so its frames are reported rather than ignored).
+    let mut names: Vec<(Signal, String, Route)> = Vec::new();
+    for (n, (source, _, (models, _, _))) in loaded.iter().enumerate() {
+        for (signal, layer) in lane_inputs(models) {
+            names.push((signal, service(a, *source, signal, layer)?, Route::Lane(n)));
+        }
+    }
+    for signal in [Signal::RobotState, Signal::Decision] {
+        names.push((signal, service(a, primary, signal, None)?, Route::All));
+    }
+    for source in [Source::Base, Source::Strong] {
+        if !loaded.iter().any(|l| l.0 == source) {
+            let name = service(a, source, Signal::Action, None)?;
+            names.push((Signal::Action, name, Route::Unmodelled(source)));
+        }
+    }
+    let (_, dir0, (models0, th0, path0)) = &loaded[0];
+    let mut describe = describe_lane(dir0, th0, path0, models0);
+    describe["event"] = json!("sidecar");
+    describe["source"] = json!(primary.as_str());
+    describe["backend"] = json!(backend.name());
+    describe["inputs"] = json!(names.iter().map(|(_, n, _)| n.clone()).collect::<Vec<_>>());
+    if let Some((_, dir, (m, th, path))) = loaded.get(1) {
+        describe["strong"] = describe_lane(dir, th, path, m);
+    }
 
     let env = IpcEnv::from_env();
     let config = env.config()?;
@@ -371,23 +286,41 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         refused: Vec::new(),
     };
     let mut inputs = Vec::with_capacity(names.len());
-    for (signal, name) in &names {
+    for (signal, name, route) in &names {
         inputs.push(Input {
             signal: *signal,
             sub: open_subscriber(&node, *signal, name, PORT_NAME)?,
+            route: *route,
         });
     }
-    let mut out = Out {
-        monitor: SignalPublisher::open(&node, &service(a, Signal::Monitor, None)?, 0)?,
-        map: SignalPublisher::open(&node, &service(a, Signal::AttentionMap, None)?, map_bytes)?,
-        latency: Latency::default(),
-        send_errors: 0,
-        published: 0,
+    let mut lanes = Vec::with_capacity(loaded.len());
+    for (source, _, (models, th, _)) in loaded {
+        let out = Out {
+            monitor: SignalPublisher::open(&node, &service(a, source, Signal::Monitor, None)?, 0)?,
+            map: SignalPublisher::open(
+                &node,
+                &service(a, source, Signal::AttentionMap, None)?,
+                map_bytes,
+            )?,
+            latency: Latency::default(),
+            send_errors: 0,
+            published: 0,
+        };
+        let monitor = Monitor::new(models, th.thresholds, settings, MonotonicClock);
+        lanes.push(Lane {
+            source,
+            monitor,
+            out,
+        });
+    }
+    let mut sources = Sources {
+        lanes,
+        unmodelled: [0; 3],
     };
     let stats = (a.stats_ms > 0)
         .then(|| {
-            SignalPublisher::<StatsHeader>::open(&node, &service(a, Signal::Stats, None)?, 64 << 10)
-                .map_err(Failure::from)
+            let name = service(a, primary, Signal::Stats, None)?;
+            SignalPublisher::<StatsHeader>::open(&node, &name, 64 << 10).map_err(Failure::from)
         })
         .transpose()?;
     let mut hist_file = match &a.hist_log {
@@ -442,6 +375,9 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     // Deaths seen per input (the guards borrow the inputs, so this lives beside them).
     let mut dead = vec![0u64; inputs.len()];
     let mut gates = vec![Gate::default(); inputs.len()];
+    let contexts: Vec<usize> = (0..inputs.len())
+        .filter(|&k| inputs[k].signal == Signal::Context)
+        .collect();
     let mut terminated = false;
     loop {
         let now = Instant::now();
@@ -451,13 +387,13 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         let mut timeout = ROUND
             .min(next_interval.saturating_duration_since(now))
             .min(next_reap.saturating_duration_since(now));
-        if let Some(d) = monitor.next_deadline() {
+        if let Some(d) = sources.next_deadline() {
             timeout = timeout.min(Duration::from_nanos(d.saturating_sub(monotonic_ns())));
         }
         if let Some(u) = until {
             timeout = timeout.min(u.saturating_sub(started.elapsed()));
         }
-        let mut take = |k: usize, monitor: &mut Monitor<MonotonicClock>, out: &mut Out| {
+        let mut take = |k: usize, sources: &mut Sources| {
             let i = &inputs[k];
             let w = i.sub.drain_events();
             if w.dead > 0 {
@@ -474,14 +410,14 @@ pub fn run(a: &Args) -> Result<(), Failure> {
                 receive_errors += 1;
                 vigil::diag!(Level::Warn, "vigil-sidecar", "{e}");
             }
-            if let Err(e) = keeper.receive(i, &mut gates[k], monitor, out) {
+            if let Err(e) = keeper.receive(i, &mut gates[k], sources) {
                 receive_errors += 1;
                 vigil::diag!(Level::Warn, "vigil-sidecar", "{e}");
             }
         };
         if a.spin {
             for k in 0..inputs.len() {
-                take(k, &mut monitor, &mut out);
+                take(k, &mut sources);
             }
             if node.wait(Duration::ZERO).is_err() {
                 terminated = true;
@@ -491,7 +427,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
                 |id| {
                     for (k, g) in guards.iter().enumerate() {
                         if id.has_event_from(g) {
-                            take(k, &mut monitor, &mut out);
+                            take(k, &mut sources);
                         }
                     }
                     CallbackProgression::Continue
@@ -506,12 +442,11 @@ pub fn run(a: &Args) -> Result<(), Failure> {
                 Err(e) => return Err(anyhow::Error::from(e).into()),
             }
             // Latched context comes without a notification.
-            let context = inputs.iter().position(|i| i.signal == Signal::Context);
-            if let Some(k) = context {
-                take(k, &mut monitor, &mut out);
+            for &k in &contexts {
+                take(k, &mut sources);
             }
         }
-        monitor.poll(&mut out);
+        sources.poll();
         if terminated {
             break;
         }
@@ -523,49 +458,61 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         if Instant::now() >= next_interval {
             next_interval = Instant::now() + every;
             let end = monotonic_ns();
-            if let Some(p) = &stats {
-                stats_buf.clear();
-                let n = out.latency.stats_payload(&mut stats_buf);
-                let h = stats_header(&monitor, &out, n, interval_start, end, receive_errors);
-                if let Err(e) = p.send(&h, &stats_buf) {
-                    out.send_error(&e);
+            for lane in &mut sources.lanes {
+                if let Some(p) = &stats {
+                    stats_buf.clear();
+                    let n = lane.out.latency.stats_payload(&mut stats_buf);
+                    let h = stats_header(lane, n, interval_start, end, receive_errors);
+                    if let Err(e) = p.send(&h, &stats_buf) {
+                        lane.out.send_error(&e);
+                    }
                 }
+                if let Some(log) = hist_log.as_mut() {
+                    let at = (interval_start, end);
+                    write_intervals(log, (&lane.out.latency, tag(lane, primary)), at, epoch_ns);
+                }
+                lane.out.latency.end_interval();
             }
-            if let Some(log) = hist_log.as_mut() {
-                write_intervals(log, &out.latency, (interval_start, end), epoch_ns);
-            }
-            out.latency.end_interval();
             interval_start = end;
         }
     }
     // What arrived before the end is judged with what it has.
     for (i, gate) in inputs.iter().zip(&mut gates) {
-        let _ = keeper.receive(i, gate, &mut monitor, &mut out);
+        let _ = keeper.receive(i, gate, &mut sources);
     }
-    monitor.flush(&mut out);
+    sources.flush();
     let end = monotonic_ns();
-    if let Some(log) = hist_log.as_mut() {
-        write_intervals(log, &out.latency, (interval_start, end), epoch_ns);
+    for lane in &mut sources.lanes {
+        if let Some(log) = hist_log.as_mut() {
+            let at = (interval_start, end);
+            write_intervals(log, (&lane.out.latency, tag(lane, primary)), at, epoch_ns);
+        }
+        lane.out.latency.end_interval();
     }
-    out.latency.end_interval();
     drop(hist_log);
     if let Some(f) = hist_file.as_mut() {
         use std::io::Write;
         f.flush()
             .map_err(|e| anyhow::anyhow!("histogram log: {e}"))?;
     }
-    let summary = json!({
-        "event": "summary",
-        "terminated": terminated,
-        "seconds": started.elapsed().as_secs_f64(),
-        "published": out.published,
-        "send_errors": out.send_errors,
-        "receive_errors": receive_errors,
-        "counters": monitor.counters,
-        "join": monitor.join_counters(),
-        "dead_publishers": inputs.iter().zip(&dead).filter(|(_, d)| **d > 0).map(|(i, _)| i.sub.service().to_string()).collect::<Vec<_>>(),
-        "untrusted_publishers": keeper.refused,
-        "latency": out.latency.summary(),
+    // The first lane's figures at the top (the source the sidecar was started for), every
+    // lane's under `lanes`.
+    let mut summary = lane_summary(&sources.lanes[0]);
+    summary["event"] = json!("summary");
+    summary["terminated"] = json!(terminated);
+    summary["seconds"] = json!(started.elapsed().as_secs_f64());
+    summary["receive_errors"] = json!(receive_errors);
+    summary["dead_publishers"] = json!(inputs
+        .iter()
+        .zip(&dead)
+        .filter(|(_, d)| **d > 0)
+        .map(|(i, _)| i.sub.service().to_string())
+        .collect::<Vec<_>>());
+    summary["untrusted_publishers"] = json!(keeper.refused);
+    summary["lanes"] = json!(sources.lanes.iter().map(lane_summary).collect::<Vec<_>>());
+    summary["unmodelled"] = json!({
+        "base": sources.unmodelled[Source::Base as usize],
+        "strong": sources.unmodelled[Source::Strong as usize],
     });
     if a.json {
         emit(&summary);
@@ -575,58 +522,12 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     Ok(())
 }
 
-fn stats_header(
-    m: &Monitor<MonotonicClock>,
-    out: &Out,
-    n_histograms: u32,
-    start: u64,
-    end: u64,
-    receive_errors: u64,
-) -> StatsHeader {
-    let mut h = StatsHeader {
-        common: Common::new(Source::None, 0, 0, 0),
-        process: ProcessKind::Sidecar.into(),
-        n_histograms,
-        interval_start_ns: start,
-        interval_end_ns: end,
-        ..Default::default()
-    };
-    (h.common.t_capture_ns, h.common.t_publish_ns) = (end, end);
-    let (c, j) = (m.counters, m.join_counters());
-    for (counter, value) in [
-        (Counter::FramesIn, c.frames),
-        (Counter::FramesOut, out.published),
-        (Counter::Rejected, c.faults.total()),
-        (Counter::Dropped, j.evicted + j.late + j.duplicates),
-        (Counter::MissingInput, c.missing_input),
-        (Counter::DeadlineMissed, c.deadline_missed),
-        (Counter::Triggers, c.triggered),
-        (Counter::LoanFailed, out.send_errors),
-        (Counter::ReceiveErrors, receive_errors),
-        (Counter::StepsMissed, j.holes),
-    ] {
-        h.counters[counter as usize] = value;
-    }
-    h
-}
-
-fn write_intervals<W: std::io::Write>(
-    log: &mut IntervalLog<'_, '_, W>,
-    latency: &Latency,
-    (start_ns, end_ns): (u64, u64),
-    epoch_ns: u64,
-) {
-    for (i, (_, name)) in STAGES.iter().enumerate() {
-        let Some(h) = latency.interval(i).filter(|h| !h.is_empty()) else {
-            continue;
-        };
-        let start = Duration::from_nanos(start_ns.saturating_sub(epoch_ns));
-        let len = Duration::from_nanos(end_ns.saturating_sub(start_ns));
-        if let Err(e) = log.write_histogram(h, start, len, Tag::new(name)) {
-            vigil::diag!(Level::Warn, "vigil-sidecar", "histogram log: {e}");
-        }
+/// The interval-log tag prefix of a lane: none for the sidecar's own source, the source's
+/// name for the other (`strong_critical_path`).
+fn tag(lane: &Lane, primary: Source) -> &'static str {
+    match lane.source {
+        s if s == primary => "",
+        Source::Strong => "strong_",
+        _ => "base_",
     }
 }
-
-type IntervalLog<'a, 'b, W> =
-    hdrhistogram::serialization::interval_log::IntervalLogWriter<'a, 'b, W, V2DeflateSerializer>;

@@ -9,7 +9,8 @@
 //! reproduces the chunk bit for bit; a fresh observation or sampling draws anew). The robot
 //! executes the first attempt's executed rows (there is no router yet to send commands).
 //! With `--role strong` it publishes only the `strong` source's signals, on request: it follows
-//! `episode` and `robot_state` to know the scene and the tool, and answers `rerun` requests.
+//! `episode` and `robot_state` to know the scene and the tool, publishes its own `context` for
+//! each episode, and answers `rerun` requests.
 //! With `--offline` nothing is published: the episodes go straight into a log
 //! (`sim_offline`).
 
@@ -449,6 +450,8 @@ fn run_strong(
     emit(&json!({"event": "ready", "profile": gen.profile.name, "source": gen.source().as_str()}));
     let mut ep = Episode::draw(a.seed, 0, true, &gen.difficulty, &gen.violations);
     let mut world = World::start(&ep);
+    // The strong source's own context (decoding, cameras), kept for late subscribers.
+    send(&ports.context, &gen.context(&ep, monotonic_ns()), &[])?;
     let mut answered = 0u64;
     while node.wait(Duration::ZERO).is_ok() {
         let _ = ports.rerun.wait(Duration::from_millis(50));
@@ -463,6 +466,7 @@ fn run_strong(
                     &gen.violations,
                 );
                 world = World::start(&ep);
+                send(&ports.context, &gen.context(&ep, monotonic_ns()), &[])?;
             }
         }
         while let Some(s) = robot.receive()? {

@@ -1,0 +1,335 @@
+//! The sidecar's lanes and what feeds them. A [`Lane`] is one source's [`Monitor`] with its
+//! output ports (`monitor`, `attention_map`) and stage latencies. [`Sources`] routes each
+//! received frame: a source's own frames to its lane, `robot_state` and `decision` to every
+//! lane, and frames of a source that has no models to a count (reported once, never scored).
+//! [`Keeper`] lets only trusted publishers' frames through ([`vigil::ipc::trust`]). Also the
+//! lane's `stats` header and HdrHistogram interval log.
+
+use std::time::Duration;
+
+use hdrhistogram::serialization::interval_log::Tag;
+use hdrhistogram::serialization::V2DeflateSerializer;
+use iceoryx2::prelude::*;
+use ipc_schemas::*;
+use serde_json::json;
+use vigil::clock::{monotonic_ns, MonotonicClock};
+use vigil::diag::Level;
+use vigil::ipc::ports::SignalPublisher;
+use vigil::ipc::tap::AnySubscriber;
+use vigil::ipc::trust::{Gate, PublisherInfo, Trust, Untrusted};
+use vigil::ipc::watch::DRAIN_MAX;
+use vigil::sidecar::join::Closed;
+use vigil::sidecar::latency::{Latency, STAGES};
+use vigil::sidecar::monitor::{Frame, MapView, Monitor, Sink, Timing};
+
+use crate::cmd::emit;
+
+/// Where an input's frames go.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum Route {
+    /// To lane `n`.
+    Lane(usize),
+    /// To every lane (robot-wide signals).
+    All,
+    /// A source without models: counted.
+    Unmodelled(Source),
+}
+
+/// One input service.
+pub(super) struct Input {
+    pub signal: Signal,
+    pub sub: Box<dyn AnySubscriber>,
+    pub route: Route,
+}
+
+/// One source's monitor and its outputs.
+pub(super) struct Lane {
+    pub source: Source,
+    pub monitor: Monitor<MonotonicClock>,
+    pub out: Out,
+}
+
+/// Every lane, and the frames of sources without one.
+pub(super) struct Sources {
+    pub lanes: Vec<Lane>,
+    /// Frames of sources without models, by source code.
+    pub unmodelled: [u64; 3],
+}
+
+impl Sources {
+    fn frame(&mut self, route: Route, signal: Signal, service: &str, h: &[u8], p: &[u8]) {
+        match route {
+            Route::Lane(l) => {
+                if let Some(lane) = self.lanes.get_mut(l) {
+                    dispatch(&mut lane.monitor, &mut lane.out, signal, h, p);
+                }
+            }
+            Route::All => {
+                for lane in &mut self.lanes {
+                    dispatch(&mut lane.monitor, &mut lane.out, signal, h, p);
+                }
+            }
+            Route::Unmodelled(s) => {
+                let n = &mut self.unmodelled[s as usize % 3];
+                if *n == 0 {
+                    vigil::diag!(
+                        Level::Warn,
+                        "vigil-sidecar",
+                        "frames of source {} arrive on {service} and no models were given for it: they are counted, not scored",
+                        s.as_str()
+                    );
+                    emit(
+                        &json!({"event": "source_unmodelled", "source": s.as_str(), "service": service}),
+                    );
+                }
+                *n += 1;
+            }
+        }
+    }
+
+    /// A refused publisher's frame, counted by the lanes it would have reached.
+    fn refused(&mut self, route: Route) {
+        for (i, lane) in self.lanes.iter_mut().enumerate() {
+            if route == Route::All || route == Route::Lane(i) {
+                lane.monitor.counters.reject("untrusted_publisher");
+            }
+        }
+    }
+
+    /// The earliest deadline of any lane's open attempts.
+    pub fn next_deadline(&self) -> Option<u64> {
+        self.lanes
+            .iter()
+            .filter_map(|l| l.monitor.next_deadline())
+            .min()
+    }
+
+    /// Publishes every attempt whose deadline passed.
+    pub fn poll(&mut self) {
+        for l in &mut self.lanes {
+            l.monitor.poll(&mut l.out);
+        }
+    }
+
+    /// Publishes every open attempt (at exit).
+    pub fn flush(&mut self) {
+        for l in &mut self.lanes {
+            l.monitor.flush(&mut l.out);
+        }
+    }
+}
+
+/// The trust policy and the publishers it refused.
+pub(super) struct Keeper {
+    pub trust: Trust,
+    pub config: Config,
+    pub refused: Vec<serde_json::Value>,
+}
+
+impl Keeper {
+    /// Hands `i`'s pending frames from trusted publishers to where they go; returns how many
+    /// were received.
+    pub(super) fn receive(
+        &mut self,
+        i: &Input,
+        gate: &mut Gate,
+        sources: &mut Sources,
+    ) -> Result<usize, vigil::ipc::ReceiveError> {
+        let (signal, sub, route) = (i.signal, &*i.sub, i.route);
+        let (trust, config, refused) = (&self.trust, &self.config, &mut self.refused);
+        i.sub.drain_from(DRAIN_MAX, &mut |origin, h, p| {
+            let mut log = |info: Option<&PublisherInfo>, v: &Result<(), Untrusted>| {
+                let event = json!({
+                    "event": if v.is_ok() { "publisher" } else { "publisher_untrusted" },
+                    "service": sub.service(),
+                    "publisher": info,
+                    "why": v.as_ref().err().map(ToString::to_string),
+                });
+                if let Err(e) = v {
+                    vigil::diag!(
+                        Level::Warn,
+                        "vigil-sidecar",
+                        "refused the publisher of {}: {e}",
+                        sub.service()
+                    );
+                    refused.push(event.clone());
+                }
+                emit(&event);
+            };
+            if gate.admit(origin, signal, (trust, config), sub, &mut log) {
+                sources.frame(route, signal, sub.service(), h, p);
+            } else {
+                sources.refused(route);
+            }
+        })
+    }
+}
+
+/// Publishes results and keeps the latencies.
+pub(super) struct Out {
+    pub monitor: SignalPublisher<MonitorHeader>,
+    pub map: SignalPublisher<AttentionMapHeader>,
+    pub latency: Latency,
+    pub send_errors: u64,
+    pub published: u64,
+}
+
+impl Sink for Out {
+    fn result(&mut self, r: &MonitorHeader, map: Option<MapView<'_>>, _: Closed, t: Timing) {
+        let mut h = *r;
+        h.common.t_publish_ns = monotonic_ns();
+        if let Err(e) = self.monitor.send(&h, &[]) {
+            self.send_error(&e);
+        } else {
+            self.published += 1;
+        }
+        let published = monotonic_ns();
+        self.latency
+            .record(t.opened_ns, t.last_arrival_ns, published, r.compute_ns);
+        if let Some(m) = map {
+            self.send_map(&h.common, m);
+        }
+    }
+}
+
+impl Out {
+    pub(super) fn send_error(&mut self, e: &dyn std::fmt::Display) {
+        self.send_errors += 1;
+        if self.send_errors <= 10 || self.send_errors.is_power_of_two() {
+            vigil::diag!(
+                Level::Warn,
+                "vigil-sidecar",
+                "cannot publish: {e} ({} so far)",
+                self.send_errors
+            );
+        }
+    }
+
+    fn send_map(&mut self, common: &Common, m: MapView<'_>) {
+        let mut h = AttentionMapHeader {
+            common: *common,
+            layer: m.layer,
+            head: m.head,
+            n_cameras: m.cameras.len() as u32,
+            ..Default::default()
+        };
+        // The grids in table order, contiguous (as the contract wants), from the K block.
+        let mut len = 0usize;
+        for (c, t) in h.cameras.iter_mut().zip(m.cameras) {
+            let cells = (t.grid_rows * t.grid_cols) as usize;
+            *c = MapCamera {
+                camera_index: t.camera_index,
+                rows: t.grid_rows,
+                cols: t.grid_cols,
+                reserved: 0,
+                offset: (len * 4) as u64,
+                bytes: (cells * 4) as u64,
+            };
+            len += cells;
+        }
+        let cameras = m.cameras;
+        let sent = self.map.send_with(&h, len * 4, |buf| {
+            let mut at = 0;
+            for t in cameras {
+                let (first, cells) = (t.first_vis as usize, (t.grid_rows * t.grid_cols) as usize);
+                for v in m.map.get(first..first + cells).unwrap_or(&[]) {
+                    buf[at..at + 4].copy_from_slice(&v.to_le_bytes());
+                    at += 4;
+                }
+            }
+        });
+        if let Err(e) = sent {
+            self.send_error(&e);
+        }
+    }
+}
+
+fn header<H: bytemuck::Pod>(bytes: &[u8]) -> Option<H> {
+    bytemuck::try_pod_read_unaligned(bytes).ok()
+}
+
+/// Hands one received frame to the monitor.
+fn dispatch(m: &mut Monitor<MonotonicClock>, out: &mut Out, signal: Signal, h: &[u8], p: &[u8]) {
+    // Header sizes come from the port's own type, so a failed read cannot happen; it is
+    // still not trusted.
+    macro_rules! go {
+        ($H:ty, $v:ident) => {
+            match header::<$H>(h) {
+                Some(x) => m.frame(Frame::$v(&x, p), out),
+                None => m.counters.reject("header_size"),
+            }
+        };
+    }
+    match signal {
+        Signal::Hidden => go!(HiddenHeader, Hidden),
+        Signal::KVis => go!(KVisHeader, KVis),
+        Signal::QAct => go!(QActHeader, QAct),
+        Signal::Action => go!(ActionHeader, Action),
+        Signal::Context => go!(ContextHeader, Context),
+        Signal::RobotState => go!(RobotStateHeader, RobotState),
+        Signal::Decision => go!(DecisionHeader, Decision),
+        _ => m.counters.unused += 1,
+    }
+}
+
+pub(super) fn stats_header(
+    lane: &Lane,
+    n_histograms: u32,
+    start: u64,
+    end: u64,
+    receive_errors: u64,
+) -> StatsHeader {
+    let mut h = StatsHeader {
+        common: Common::new(lane.source, 0, 0, 0),
+        process: ProcessKind::Sidecar.into(),
+        n_histograms,
+        interval_start_ns: start,
+        interval_end_ns: end,
+        ..Default::default()
+    };
+    (h.common.t_capture_ns, h.common.t_publish_ns) = (end, end);
+    let (c, j, out) = (
+        lane.monitor.counters,
+        lane.monitor.join_counters(),
+        &lane.out,
+    );
+    for (counter, value) in [
+        (Counter::FramesIn, c.frames),
+        (Counter::FramesOut, out.published),
+        (Counter::Rejected, c.faults.total()),
+        (Counter::Dropped, j.evicted + j.late + j.duplicates),
+        (Counter::MissingInput, c.missing_input),
+        (Counter::DeadlineMissed, c.deadline_missed),
+        (Counter::Triggers, c.triggered),
+        (Counter::LoanFailed, out.send_errors),
+        (Counter::ReceiveErrors, receive_errors),
+        (Counter::StepsMissed, j.holes),
+    ] {
+        h.counters[counter as usize] = value;
+    }
+    h
+}
+
+/// Appends a lane's interval histograms to the log, tagged with the stage's name (after
+/// `prefix`).
+pub(super) fn write_intervals<W: std::io::Write>(
+    log: &mut IntervalLog<'_, '_, W>,
+    (latency, prefix): (&Latency, &str),
+    (start_ns, end_ns): (u64, u64),
+    epoch_ns: u64,
+) {
+    for (i, (_, name)) in STAGES.iter().enumerate() {
+        let Some(h) = latency.interval(i).filter(|h| !h.is_empty()) else {
+            continue;
+        };
+        let start = Duration::from_nanos(start_ns.saturating_sub(epoch_ns));
+        let len = Duration::from_nanos(end_ns.saturating_sub(start_ns));
+        let tag = format!("{prefix}{name}");
+        if let Err(e) = log.write_histogram(h, start, len, Tag::new(&tag)) {
+            vigil::diag!(Level::Warn, "vigil-sidecar", "histogram log: {e}");
+        }
+    }
+}
+
+pub(super) type IntervalLog<'a, 'b, W> =
+    hdrhistogram::serialization::interval_log::IntervalLogWriter<'a, 'b, W, V2DeflateSerializer>;
