@@ -367,7 +367,26 @@ fn bad_models_and_thresholds_exit_2_naming_the_problem() {
         "{o:?}"
     );
 
-    std::fs::write(&th, text.replace("[thresholds]", "[thresholds]\ntypo = 1")).expect("write");
+    std::fs::write(
+        &th,
+        text.replace("\n[thresholds]\n", "\n[thresholds]\nlift_window = 0\n"),
+    )
+    .expect("write");
+    let o = env
+        .vigil(&["sidecar", "--models", MODELS, "--thresholds", &th])
+        .output()
+        .expect("run");
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("lift_window = 0 must be 1 to 32"),
+        "{o:?}"
+    );
+
+    std::fs::write(
+        &th,
+        text.replace("\n[thresholds]\n", "\n[thresholds]\ntypo = 1\n"),
+    )
+    .expect("write");
     let o = env
         .vigil(&["sidecar", "--models", MODELS, "--thresholds", &th])
         .output()

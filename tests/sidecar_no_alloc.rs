@@ -45,6 +45,7 @@ const TH: Thresholds = Thresholds {
     probe_close_m: 0.1,
     min_lift: 0.5,
     safe_alarm: 0.9,
+    lift_window: 1,
 };
 
 fn models(safe: SafeHead) -> Models {

@@ -50,6 +50,10 @@ pub struct Args {
     /// Target false-alarm rate of a clean episode, all monitors combined.
     #[arg(long, default_value_t = 0.05, value_parser = alpha)]
     pub alpha: f64,
+    /// The attention trigger's window: τ_a applies to the median lift of the last this many
+    /// attention-valid steps (1: each step's own lift, DESIGN §3.2's rule).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=vigil::sidecar::window::MAX_WINDOW as i64))]
+    pub lift_window: u32,
     /// Version the thresholds carry (every result names it).
     #[arg(long, default_value_t = 1)]
     pub version: u64,
@@ -88,6 +92,7 @@ const NEVER: Thresholds = Thresholds {
     probe_close_m: f32::INFINITY,
     min_lift: 0.0,
     safe_alarm: f32::INFINITY,
+    lift_window: 1,
 };
 
 fn group(mode: &str, success: bool) -> String {
@@ -102,12 +107,14 @@ fn run_episodes(
     monitor: &mut Monitor<std::sync::Arc<vigil::clock::ManualClock>>,
     run: &mut SimRun<'_>,
     episodes: std::ops::Range<u64>,
+    lift_window: u32,
 ) -> Vec<EpisodeScores> {
     let mut out = Vec::new();
     for e in episodes {
         let mut steps = Steps::default();
         let r = run.episode(monitor, e, &mut steps);
-        let mut s = EpisodeScores::new(e, r.success, &group(r.episode.failure.as_str(), r.success));
+        let group = group(r.episode.failure.as_str(), r.success);
+        let mut s = EpisodeScores::new(e, r.success, &group, lift_window);
         for m in &steps.0 {
             s.add(m);
         }
@@ -130,7 +137,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     let model_id = models.calibrated_for();
     let mut run = SimRun::new(&gen, a.seed);
     let mut monitor = Monitor::new(models, NEVER, Settings::default(), run.clock.clone());
-    let cal = run_episodes(&mut monitor, &mut run, 0..a.episodes);
+    let cal = run_episodes(&mut monitor, &mut run, 0..a.episodes, a.lift_window);
     let successful = cal.iter().filter(|e| e.success).count();
     if successful < 20 {
         return Err(Failure::usage(anyhow!(
@@ -142,6 +149,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         &mut monitor,
         &mut run,
         a.episodes..a.episodes + a.eval_episodes,
+        a.lift_window,
     );
     let rates = detection(&eval, &th);
     // Each monitor alone at the whole α: its own detection rate at that false-alarm rate.
@@ -186,13 +194,20 @@ pub fn run(a: &Args) -> Result<(), Failure> {
 }
 
 fn recipe(a: &Args, successful: usize, each: f64) -> Result<toml::Table, Failure> {
+    let (window, lift) = match a.lift_window {
+        1 => (String::new(), "lift".to_string()),
+        k => (
+            format!(" --lift-window {k}"),
+            format!("median lift over {k} attention-valid steps"),
+        ),
+    };
     let r = json!({
         "command": format!(
-            "vigil calibrate --sim {} --models {} --safe {} --episodes {} --eval-episodes {} --seed {} --alpha {}",
+            "vigil calibrate --sim {} --models {} --safe {} --episodes {} --eval-episodes {} --seed {} --alpha {}{window}",
             a.sim, a.models.display(), match a.safe { SafeHead::Lstm => "lstm", SafeHead::Mlp => "mlp", SafeHead::None => "none" },
             a.episodes, a.eval_episodes, a.seed, a.alpha
         ),
-        "statistic": "per episode: max approach d_t, max grasp d_t, min lift, max SAFE score over valid steps; split-conformal quantile over successful calibration episodes",
+        "statistic": format!("per episode: max approach d_t, max grasp d_t, min {lift}, max SAFE score over valid steps; split-conformal quantile over successful calibration episodes"),
         "alpha": a.alpha,
         "alpha_per_monitor": each,
         "calibration_episodes": a.episodes,
@@ -214,10 +229,11 @@ fn pct(i: &vigil::sidecar::calibrate::Interval) -> String {
 
 fn print_table(th: &Thresholds, rates: &[(String, Rate)]) {
     outln!(
-        "thresholds: approach {:.3} m, grasp {:.3} m, lift ≥ {:.3}, SAFE < {:.3}",
+        "thresholds: approach {:.3} m, grasp {:.3} m, lift ≥ {:.3} (median of {}), SAFE < {:.3}",
         th.probe_approach_m,
         th.probe_close_m,
         th.min_lift,
+        th.lift_window,
         th.safe_alarm
     );
     outln!(

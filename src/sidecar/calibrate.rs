@@ -1,8 +1,8 @@
 //! Thresholds from clean episodes, and detection rates at them (DESIGN §6 "calibrate").
 //!
 //! Each episode is reduced to the statistics its alarms depend on — the largest approach and
-//! grasp distances, the smallest attention lift, the largest SAFE score, over the steps whose
-//! score was valid. A threshold is the split-conformal quantile of that statistic over
+//! grasp distances, the smallest median lift over its attention windows (the lift itself with
+//! a window of one), the largest SAFE score, over the steps whose score was valid. A threshold is the split-conformal quantile of that statistic over
 //! successful calibration episodes: with n of them, the ⌈(n + 1)(1 − α)⌉-th smallest (or, for
 //! the lift, largest), so a new clean episode exceeds it with probability at most α when
 //! episodes are exchangeable. Each monitor's `α` is the combined one split over the
@@ -14,6 +14,7 @@ use ipc_schemas::{MonitorHeader, Phase, Validity};
 use serde::Serialize;
 
 use super::result::Thresholds;
+use super::window::LiftWindow;
 
 /// What one episode's results say, for calibration and evaluation.
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -26,16 +27,21 @@ pub struct EpisodeScores {
     /// Largest approach d_t (+∞ when a chunk moved away from p̂); −∞ when none was valid.
     pub approach_max: f32,
     pub grasp_max: f32,
-    /// Smallest lift; +∞ when none was valid.
+    /// Smallest median lift over the episode's attention windows (the lift itself with a
+    /// window of 1); +∞ when no window filled.
     pub lift_min: f32,
     /// Largest SAFE score; −∞ when none was valid.
     pub safe_max: f32,
     /// Steps with a score missing (not valid), for the record.
     pub incomplete: u64,
+    /// The attention window the lift statistic is taken over (the sidecar's `lift_window`).
+    pub lift_window: u32,
+    #[serde(skip)]
+    window: LiftWindow,
 }
 
 impl EpisodeScores {
-    pub fn new(episode: u64, success: bool, mode: &str) -> EpisodeScores {
+    pub fn new(episode: u64, success: bool, mode: &str, lift_window: u32) -> EpisodeScores {
         EpisodeScores {
             episode,
             success,
@@ -46,6 +52,8 @@ impl EpisodeScores {
             lift_min: f32::INFINITY,
             safe_max: f32::NEG_INFINITY,
             incomplete: 0,
+            lift_window,
+            window: LiftWindow::default(),
         }
     }
 
@@ -64,7 +72,10 @@ impl EpisodeScores {
             }
         }
         if m.valid & Validity::ATTENTION != 0 {
-            self.lift_min = self.lift_min.min(m.lift);
+            self.window.push(m.lift);
+            if let Some(median) = self.window.median(self.lift_window as usize) {
+                self.lift_min = self.lift_min.min(median);
+            }
         }
         if m.valid & Validity::SAFE != 0 {
             self.safe_max = self.safe_max.max(m.safe_score);
@@ -139,10 +150,12 @@ fn clean_stats(calibration: &[EpisodeScores]) -> [Vec<f32>; 4] {
 }
 
 /// Thresholds with each monitor at level `each` on its own: the probe's share split between
-/// its two statistics (approach, grasp). A monitor no episode scored never triggers.
+/// its two statistics (approach, grasp). A monitor no episode scored never triggers. The
+/// attention window is the one the episodes were reduced with.
 pub fn thresholds_at(calibration: &[EpisodeScores], each: f64, version: u64) -> Thresholds {
     let [approach, grasp, lift, safe] = clean_stats(calibration);
     Thresholds {
+        lift_window: calibration.first().map_or(1, |e| e.lift_window),
         version,
         probe_approach_m: conformal_upper(&approach, each / 2.0),
         probe_close_m: conformal_upper(&grasp, each / 2.0),
@@ -257,6 +270,33 @@ mod tests {
     }
 
     #[test]
+    fn the_lift_statistic_is_the_smallest_window_median_over_valid_steps() {
+        let step = |lift: f32, valid: bool| MonitorHeader {
+            lift,
+            valid: if valid { Validity::ATTENTION } else { 0 },
+            ..Default::default()
+        };
+        let steps = [
+            (5.0, true),
+            (0.0, true),
+            (f32::NAN, false),
+            (5.0, true),
+            (6.0, true),
+        ];
+        let reduce = |k| {
+            let mut s = EpisodeScores::new(0, true, "none", k);
+            for (lift, valid) in steps {
+                s.add(&step(lift, valid));
+            }
+            s.lift_min
+        };
+        assert_eq!(reduce(1), 0.0, "one step's dip is the minimum");
+        // Windows of 3 valid steps: [5 0 5] → 5, [0 5 6] → 5: the dip alone does not count.
+        assert_eq!(reduce(3), 5.0);
+        assert_eq!(reduce(5), f32::INFINITY, "no window filled");
+    }
+
+    #[test]
     fn wilson_intervals_cover_the_rate_and_stay_in_0_1() {
         let i = wilson(5, 100);
         assert!(i.low < 0.05 && 0.05 < i.high && i.low > 0.0, "{i:?}");
@@ -269,7 +309,7 @@ mod tests {
     fn calibrated_thresholds_keep_clean_episodes_under_alpha() {
         let eps: Vec<EpisodeScores> = (0..400)
             .map(|e| {
-                let mut s = EpisodeScores::new(e, true, "none");
+                let mut s = EpisodeScores::new(e, true, "none", 1);
                 let x = ((e * 7919) % 400) as f32 / 400.0;
                 (s.approach_max, s.grasp_max, s.lift_min, s.safe_max) = (x, x, 1.0 + x, x);
                 s

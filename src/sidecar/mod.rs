@@ -6,7 +6,8 @@
 //! computes what the part allows as it arrives — pooling and the heads on `hidden`
 //! ([`models`]: probe, SAFE head, `attention.toml`, thresholds), the chosen head's keys and
 //! queries and M_t ([`attend`]), decoding and d_t on `action`, c_t on the region around p̂ —
-//! with the SAFE state taken from the [`history`] (which attempt of each step advances it);
+//! with the SAFE state taken from the [`history`] (which attempt of each step advances it),
+//! and the attention trigger on the median lift of a [`window`] of steps;
 //! a complete or expired attempt becomes a result ([`result`]: validity, triggers, reasons,
 //! never `safe` by accident). [`latency`] keeps the stage histograms, [`calibrate`] turns
 //! clean episodes into thresholds and detection rates, [`simrun`] feeds the simulator's
@@ -24,3 +25,4 @@ pub mod monitor;
 pub mod result;
 #[cfg(feature = "heads")]
 pub mod simrun;
+pub mod window;

@@ -217,6 +217,8 @@ pub enum ThresholdsError {
         file: String,
         models: u64,
     },
+    #[error("{path}: lift_window = {window} must be 1 to {max}", path = .path.display(), max = crate::sidecar::window::MAX_WINDOW)]
+    Window { path: PathBuf, window: u32 },
     #[error("{path}: {field} = {value} must be a finite number ≥ 0", path = .path.display())]
     Value {
         path: PathBuf,
@@ -248,6 +250,12 @@ impl ThresholdsFile {
             });
         }
         let t = &f.thresholds;
+        if !(1..=crate::sidecar::window::MAX_WINDOW as u32).contains(&t.lift_window) {
+            return Err(ThresholdsError::Window {
+                path: p(),
+                window: t.lift_window,
+            });
+        }
         for (field, value) in [
             ("probe_approach_m", t.probe_approach_m),
             ("probe_close_m", t.probe_close_m),

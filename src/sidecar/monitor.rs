@@ -22,6 +22,7 @@ use super::history::{Choice, History};
 use super::join::{Closed, Filed, Join, JoinCounters, Key};
 use super::models::Models;
 use super::result::{finish, Ending, Partial, Thresholds};
+use super::window::LiftWindow;
 use crate::clock::Clock;
 use crate::kernels::decode::{chunk_motion, decode_chunk, probe_distance, Motion};
 use crate::kernels::geometry::{norm, sub};
@@ -142,6 +143,8 @@ pub struct Monitor<C: Clock> {
     join: Join<Slot>,
     /// SAFE states: the head's state, then the running sum, then the latched alarm (0 / 1).
     history: History<Vec<f32>>,
+    /// The attention window's lifts, advanced like the SAFE state (approved attempts only).
+    lifts: History<LiftWindow>,
     next_state: Vec<f32>,
     attender: Option<Attender>,
     context: Option<ContextHeader>,
@@ -216,6 +219,7 @@ impl<C: Clock> Monitor<C> {
                 last_arrival_ns: 0,
             }),
             history: History::new(vec![0.0; state_len + 2]),
+            lifts: History::new(LiftWindow::default()),
             next_state: vec![0.0; state_len + 2],
             attender,
             context: None,
@@ -333,6 +337,7 @@ impl<C: Clock> Monitor<C> {
             Ok(Decision::Repeat) => return,
             _ => Choice::Other,
         };
+        self.lifts.decided(h.common.episode, h.common.step, choice);
         self.history
             .decided(h.common.episode, h.common.step, choice);
     }

@@ -21,10 +21,19 @@ pub struct Thresholds {
     pub probe_approach_m: f32,
     /// τ_p when the executed chunk closes the gripper (distance to the closing point), metres.
     pub probe_close_m: f32,
-    /// τ_a: a lift below this triggers.
+    /// τ_a: a median lift below this triggers.
     pub min_lift: f32,
     /// The SAFE score at or above which the alarm latches.
     pub safe_alarm: f32,
+    /// Attention-valid steps whose median lift τ_a applies to, this one included (1: the
+    /// step's own lift; fewer valid steps so far: no attention trigger). See
+    /// [`crate::sidecar::window`].
+    #[serde(default = "one_step")]
+    pub lift_window: u32,
+}
+
+fn one_step() -> u32 {
+    1
 }
 
 /// The attention monitor's scores for one attempt.
@@ -48,6 +57,8 @@ pub struct Partial {
     /// d_t and the phase it was measured in.
     pub distance: Option<(Phase, f32)>,
     pub attention: Option<AttentionScores>,
+    /// The median lift over the attention window ending at this attempt, once it is full.
+    pub lift_median: Option<f32>,
     /// SAFE score s_t after this attempt, and whether the episode's alarm is latched.
     pub safe: Option<(f32, bool)>,
     /// The attempt whose features the SAFE state consumed.
@@ -130,7 +141,7 @@ pub fn finish(p: &Partial, end: Ending, th: &Thresholds, out: &mut MonitorHeader
             valid |= Validity::VISION_SHARE;
             out.vision_share = share;
         }
-        if a.lift < th.min_lift {
+        if p.lift_median.is_some_and(|m| m < th.min_lift) {
             triggers |= Trigger::ATTENTION;
             reasons |= Reason::ATTENTION_LOW;
         }

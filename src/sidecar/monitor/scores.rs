@@ -130,6 +130,16 @@ impl<C: Clock> Monitor<C> {
         Ok((placed, s.attention.n_cameras))
     }
 
+    /// The median lift of the window ending at this attempt: the window before its step (as
+    /// the approved attempts left it) plus this lift, kept as the state this attempt leads to.
+    fn window_median(&mut self, c: &ipc_schemas::Common, lift: f32) -> Option<f32> {
+        let k = self.th.lift_window as usize;
+        let mut w = *self.lifts.begin(c.episode, c.step).0;
+        w.push(lift);
+        self.lifts.record(c.episode, c.step, c.attempt, &w);
+        w.median(k)
+    }
+
     fn region_scores(&mut self, i: usize, (placed, n): ([Placed; MAX_CAMERAS], usize)) {
         let s = self.join.state(i);
         let Some(map) = s.attention.map() else {
@@ -150,10 +160,13 @@ impl<C: Clock> Monitor<C> {
                 region: p.visible.then(|| &self.masks[p.first..p.first + p.len]),
             };
         }
-        let share = s.attention.share;
+        let (share, common) = (s.attention.share, s.common);
         match consistency(&cams[..n]) {
             Ok(c) => {
-                self.join.state_mut(i).partial.attention = Some(AttentionScores {
+                let median = self.window_median(&common, c.lift);
+                let partial = &mut self.join.state_mut(i).partial;
+                partial.lift_median = median;
+                partial.attention = Some(AttentionScores {
                     c_t: c.c_t,
                     lift: c.lift,
                     entropy: c.entropy,

@@ -35,6 +35,7 @@ const LAX: Thresholds = Thresholds {
     probe_close_m: 100.0,
     min_lift: 0.0,
     safe_alarm: 1e9,
+    lift_window: 1,
 };
 
 fn models(safe: SafeHead) -> Models {
@@ -483,5 +484,40 @@ fn the_contexts_target_mask_is_the_region_when_given() {
     for m in &masked_episode(0) {
         assert_eq!(m.valid & Validity::ATTENTION, 0, "{m:?}");
         assert_ne!(m.reasons & Reason::TARGET_NOT_VISIBLE, 0, "{m:?}");
+    }
+}
+
+#[test]
+fn the_attention_trigger_waits_for_its_window() {
+    let clock = Arc::new(ManualClock::new(1_000_000_000));
+    // Every lift is "low"; with a window of 3 the first two valid steps cannot trigger.
+    let th = Thresholds {
+        min_lift: 1e9,
+        lift_window: 3,
+        ..LAX
+    };
+    let mut b = Bench::new(SafeHead::None);
+    b.monitor = Monitor::new(
+        models(SafeHead::None),
+        th,
+        Settings::default(),
+        clock.clone(),
+    );
+    b.clock = clock;
+    for e in 0..2 {
+        b.sink.results.clear();
+        b.episode(e);
+        let valid: Vec<&MonitorHeader> = b
+            .sink
+            .results
+            .iter()
+            .map(|r| &r.0)
+            .filter(|m| m.valid & Validity::ATTENTION != 0)
+            .collect();
+        assert!(valid.len() > 5, "{} attention-valid steps", valid.len());
+        for (n, m) in valid.iter().enumerate() {
+            let fired = m.triggers & Trigger::ATTENTION != 0;
+            assert_eq!(fired, n >= 2, "episode {e}, valid step {n}: {m:?}");
+        }
     }
 }

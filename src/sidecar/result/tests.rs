@@ -12,6 +12,7 @@ const TH: Thresholds = Thresholds {
     probe_close_m: 0.05,
     min_lift: 2.0,
     safe_alarm: 0.8,
+    lift_window: 1,
 };
 
 fn clean() -> Partial {
@@ -26,6 +27,7 @@ fn clean() -> Partial {
             peak: (0, 3, 4),
             vision_share: Some(0.6),
         }),
+        lift_median: Some(9.0),
         safe: Some((0.1, false)),
         ..Partial::default()
     }
@@ -162,6 +164,8 @@ fn partial() -> impl Strategy<Value = (Partial, Ending)> {
                     peak: (0, 0, 0),
                     vision_share: share,
                 }),
+                // A window of one: the median is the step's own lift.
+                lift_median: a.map(|(_, lift, _)| lift),
                 safe: s,
                 reasons,
                 ..Partial::default()
