@@ -21,7 +21,7 @@ use crate::kernels::rope::{RopeError, RopeTable};
 /// The two frames the attention monitor reads, alike to the monitor: which join part each
 /// fills, how it validates, and which [`Attender`] call takes it.
 pub trait AttentionFrame {
-    /// Bit of `monitor::part` the frame fills.
+    /// Bit of `join::part` the frame fills.
     const PART: u8;
     /// Fault kind counted when the attender refuses it.
     const FAULT: &'static str;
@@ -39,7 +39,7 @@ pub trait AttentionFrame {
 }
 
 impl AttentionFrame for KVisHeader {
-    const PART: u8 = super::monitor::part::K_VIS;
+    const PART: u8 = super::join::part::K_VIS;
     const FAULT: &'static str = "keys";
     fn common(&self) -> &ipc_schemas::Common {
         &self.common
@@ -60,7 +60,7 @@ impl AttentionFrame for KVisHeader {
 }
 
 impl AttentionFrame for QActHeader {
-    const PART: u8 = super::monitor::part::Q_ACT;
+    const PART: u8 = super::join::part::Q_ACT;
     const FAULT: &'static str = "queries";
     fn common(&self) -> &ipc_schemas::Common {
         &self.common

@@ -34,16 +34,7 @@ mod scores;
 
 pub use counters::Counters;
 
-/// The join's parts (bit numbers).
-pub mod part {
-    /// `hidden` of the probe's layer (and of the SAFE head's, when they share it).
-    pub const PROBE: u8 = 0;
-    /// `hidden` of the SAFE head's layer, when it is another than the probe's.
-    pub const SAFE: u8 = 1;
-    pub const K_VIS: u8 = 2;
-    pub const Q_ACT: u8 = 3;
-    pub const ACTION: u8 = 4;
-}
+pub use super::join::part;
 
 /// How the monitor is sized and timed.
 #[derive(Clone, Copy, Debug, PartialEq)]
