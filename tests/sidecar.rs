@@ -342,57 +342,36 @@ fn a_killed_publisher_is_reported_dead() {
 fn bad_models_and_thresholds_exit_2_naming_the_problem() {
     let env = Env::new("sidecar_bad");
     std::fs::create_dir_all(&env.root).expect("root");
+    let refused = |args: &[&str], names: &str| {
+        let o = env.vigil(args).output().expect("run");
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {o:?}");
+        assert!(
+            String::from_utf8_lossy(&o.stderr).contains(names),
+            "{args:?} should name {names:?}: {o:?}"
+        );
+    };
     let empty = format!("{}/empty", env.root);
     std::fs::create_dir_all(&empty).expect("dir");
-    let o = env
-        .vigil(&["sidecar", "--models", &empty])
-        .output()
-        .expect("run");
-    assert_eq!(o.status.code(), Some(2));
-    assert!(
-        String::from_utf8_lossy(&o.stderr).contains("no head manifest"),
-        "{o:?}"
-    );
+    refused(&["sidecar", "--models", &empty], "no head manifest");
 
     let th = format!("{}/th.toml", env.root);
     let text = std::fs::read_to_string(format!("{MODELS}/thresholds.toml")).expect("shipped");
-    std::fs::write(&th, text.replace("be9ece0495d8c5de", "0123456789abcdef")).expect("write");
-    let o = env
-        .vigil(&["sidecar", "--models", MODELS, "--thresholds", &th])
-        .output()
-        .expect("run");
-    assert_eq!(o.status.code(), Some(2));
-    assert!(
-        String::from_utf8_lossy(&o.stderr).contains("calibrated for model_id 0123456789abcdef"),
-        "{o:?}"
-    );
-
-    std::fs::write(
-        &th,
-        text.replace("\n[thresholds]\n", "\n[thresholds]\nlift_window = 0\n"),
-    )
-    .expect("write");
-    let o = env
-        .vigil(&["sidecar", "--models", MODELS, "--thresholds", &th])
-        .output()
-        .expect("run");
-    assert_eq!(o.status.code(), Some(2));
-    assert!(
-        String::from_utf8_lossy(&o.stderr).contains("lift_window = 0 must be 1 to 32"),
-        "{o:?}"
-    );
-
-    std::fs::write(
-        &th,
-        text.replace("\n[thresholds]\n", "\n[thresholds]\ntypo = 1\n"),
-    )
-    .expect("write");
-    let o = env
-        .vigil(&["sidecar", "--models", MODELS, "--thresholds", &th])
-        .output()
-        .expect("run");
-    assert_eq!(o.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("typo"), "{o:?}");
+    let section = "\n[thresholds]\n";
+    for (edited, names) in [
+        (
+            text.replace("be9ece0495d8c5de", "0123456789abcdef"),
+            "calibrated for model_id 0123456789abcdef",
+        ),
+        (
+            text.replace(section, "\n[thresholds]\nlift_window = 0\n"),
+            "lift_window = 0 must be 1 to 32",
+        ),
+        (text.replace(section, "\n[thresholds]\ntypo = 1\n"), "typo"),
+    ] {
+        assert_ne!(edited, text, "the edit for {names:?} changed nothing");
+        std::fs::write(&th, edited).expect("write");
+        refused(&["sidecar", "--models", MODELS, "--thresholds", &th], names);
+    }
 }
 
 #[test]

@@ -16,7 +16,7 @@ use std::time::Instant;
 use common::{Env, HANG_GUARD};
 use ipc_schemas::*;
 use serde_json::Value;
-use vigil::ipc::{create_node, IpcEnv, SignalPublisher, SignalSubscriber};
+use vigil::ipc::{create_node, IpcEnv, NodeHandle, SignalPublisher, SignalSubscriber};
 
 const MODELS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/monitor-models/tiny");
 const HZ: &str = "8";
@@ -55,31 +55,56 @@ fn decision(c: &Common, digest: u64, d: Decision) -> DecisionHeader {
     }
 }
 
+/// The harness's side of the shared memory: a node named `router` in the test's iceoryx2
+/// namespace, opening ports on `robot0`'s services.
+struct Router {
+    node: NodeHandle,
+    prefix: String,
+}
+
+impl Router {
+    fn new(env: &Env) -> Self {
+        let ipc = IpcEnv {
+            config_file: None,
+            prefix: Some(env.iox_prefix.clone()),
+            root: Some(env.root.clone()),
+        };
+        let node = create_node("router", &ipc).expect("node");
+        Router {
+            node,
+            prefix: env.prefix.clone(),
+        }
+    }
+
+    fn name(&self, source: Option<Source>, signal: Signal) -> String {
+        service_name(&self.prefix, "robot0", source, signal, None).expect("name")
+    }
+
+    fn subscriber<H: SignalHeader>(
+        &self,
+        source: Option<Source>,
+        signal: Signal,
+    ) -> SignalSubscriber<H> {
+        SignalSubscriber::open(&self.node.node, &self.name(source, signal)).expect("subscriber")
+    }
+
+    fn publisher<H: SignalHeader>(
+        &self,
+        source: Option<Source>,
+        signal: Signal,
+    ) -> SignalPublisher<H> {
+        SignalPublisher::open(&self.node.node, &self.name(source, signal), 64).expect("publisher")
+    }
+}
+
 fn run(tag: &str, plan: &BTreeMap<u64, Rerun>) -> Run {
     let env = Env::new(tag);
-    let ipc = IpcEnv {
-        config_file: None,
-        prefix: Some(env.iox_prefix.clone()),
-        root: Some(env.root.clone()),
-    };
-    let name = |source, signal| service_name(&env.prefix, "robot0", source, signal, None);
-    let node = create_node("router", &ipc).expect("node").node;
+    let router = Router::new(&env);
     let base = Some(Source::Base);
-    let actions =
-        SignalSubscriber::<ActionHeader>::open(&node, &name(base, Signal::Action).expect("name"))
-            .expect("action");
-    let results =
-        SignalSubscriber::<MonitorHeader>::open(&node, &name(base, Signal::Monitor).expect("name"))
-            .expect("monitor");
-    let decisions = SignalPublisher::<DecisionHeader>::open(
-        &node,
-        &name(None, Signal::Decision).expect("name"),
-        64,
-    )
-    .expect("decision");
-    let reruns =
-        SignalPublisher::<RerunHeader>::open(&node, &name(base, Signal::Rerun).expect("name"), 64)
-            .expect("rerun");
+    let actions = router.subscriber::<ActionHeader>(base, Signal::Action);
+    let results = router.subscriber::<MonitorHeader>(base, Signal::Monitor);
+    let decisions = router.publisher::<DecisionHeader>(None, Signal::Decision);
+    let reruns = router.publisher::<RerunHeader>(base, Signal::Rerun);
 
     let mut side = env.spawn(&["sidecar", "--models", MODELS, "--json"]);
     side.wait_event("sidecar");
@@ -245,28 +270,12 @@ fn a_rerun_is_judged_on_its_own_frames_and_advances_the_lstm_once() {
 /// `extra`; its results, its chunks and the sidecar's summary.
 fn strong_run(tag: &str, extra: &[&str]) -> (Run, Vec<MonitorHeader>) {
     let env = Env::new(tag);
-    let ipc = IpcEnv {
-        config_file: None,
-        prefix: Some(env.iox_prefix.clone()),
-        root: Some(env.root.clone()),
-    };
-    let name = |source, signal| service_name(&env.prefix, "robot0", source, signal, None);
-    let node = create_node("router", &ipc).expect("node").node;
+    let router = Router::new(&env);
     let (base, strong) = (Some(Source::Base), Some(Source::Strong));
-    let open_monitor = |s| {
-        SignalSubscriber::<MonitorHeader>::open(&node, &name(s, Signal::Monitor).expect("name"))
-            .expect("monitor")
-    };
-    let (base_results, strong_results) = (open_monitor(base), open_monitor(strong));
-    let actions =
-        SignalSubscriber::<ActionHeader>::open(&node, &name(strong, Signal::Action).expect("name"))
-            .expect("action");
-    let reruns = SignalPublisher::<RerunHeader>::open(
-        &node,
-        &name(strong, Signal::Rerun).expect("name"),
-        64,
-    )
-    .expect("rerun");
+    let base_results = router.subscriber::<MonitorHeader>(base, Signal::Monitor);
+    let strong_results = router.subscriber::<MonitorHeader>(strong, Signal::Monitor);
+    let actions = router.subscriber::<ActionHeader>(strong, Signal::Action);
+    let reruns = router.publisher::<RerunHeader>(strong, Signal::Rerun);
     let mut args = vec!["sidecar", "--models", MODELS, "--json"];
     args.extend_from_slice(extra);
     let mut side = env.spawn(&args);

@@ -38,47 +38,35 @@ pub trait AttentionFrame {
     ) -> Result<Result<bool, AttendError>, FrameError>;
 }
 
-impl AttentionFrame for KVisHeader {
-    const PART: u8 = super::join::part::K_VIS;
-    const FAULT: &'static str = "keys";
-    fn common(&self) -> &ipc_schemas::Common {
-        &self.common
-    }
-    fn layer(&self) -> u32 {
-        self.layer
-    }
-    fn feed(
-        &self,
-        payload: &[u8],
-        (limits, expect): (&Limits, &Expect),
-        att: &mut Attender,
-        slot: &mut SlotAttention,
-    ) -> Result<Result<bool, AttendError>, FrameError> {
-        let secs = validate_k_vis(self, payload, limits, expect)?;
-        Ok(att.keys(slot, self, secs))
-    }
+/// Both frames implement [`AttentionFrame`] the same way, differing only in their part, fault
+/// kind, validator and attender call.
+macro_rules! attention_frame {
+    ($header:ty, $part:ident, $fault:literal, $validate:ident, $take:ident) => {
+        impl AttentionFrame for $header {
+            const PART: u8 = super::join::part::$part;
+            const FAULT: &'static str = $fault;
+            fn common(&self) -> &ipc_schemas::Common {
+                &self.common
+            }
+            fn layer(&self) -> u32 {
+                self.layer
+            }
+            fn feed(
+                &self,
+                payload: &[u8],
+                (limits, expect): (&Limits, &Expect),
+                att: &mut Attender,
+                slot: &mut SlotAttention,
+            ) -> Result<Result<bool, AttendError>, FrameError> {
+                let secs = $validate(self, payload, limits, expect)?;
+                Ok(att.$take(slot, self, secs))
+            }
+        }
+    };
 }
 
-impl AttentionFrame for QActHeader {
-    const PART: u8 = super::join::part::Q_ACT;
-    const FAULT: &'static str = "queries";
-    fn common(&self) -> &ipc_schemas::Common {
-        &self.common
-    }
-    fn layer(&self) -> u32 {
-        self.layer
-    }
-    fn feed(
-        &self,
-        payload: &[u8],
-        (limits, expect): (&Limits, &Expect),
-        att: &mut Attender,
-        slot: &mut SlotAttention,
-    ) -> Result<Result<bool, AttendError>, FrameError> {
-        let secs = validate_q_act(self, payload, limits, expect)?;
-        Ok(att.queries(slot, self, secs))
-    }
-}
+attention_frame!(KVisHeader, K_VIS, "keys", validate_k_vis, keys);
+attention_frame!(QActHeader, Q_ACT, "queries", validate_q_act, queries);
 
 /// Why an attempt's attention could not be built.
 #[derive(Debug, thiserror::Error)]
