@@ -160,6 +160,10 @@ def write(directory):
         ]
         out += [f"- `{c}`" for c in recipe["data"]]
         out += [""]
+        # A head retrained alone after the directory was made (e.g. on another machine, whose
+        # BLAS moves the last digits) says so, so the card never claims one run made everything.
+        for r in recipe.get("retrained", []):
+            out += [f"Retrained since: `{r['head']}` by `{r['command']}` on {r['machine']} ({r['why']}).", ""]
     manifests = {k: json.loads((d / f"{k}.json").read_text()) for k in KINDS if (d / f"{k}.json").exists()}
     if manifests:
         first = next(iter(manifests.values()))
