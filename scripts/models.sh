@@ -9,7 +9,8 @@
 # scripts/noise_curve.sh, run last; VIGIL_CURVE=0 skips it.
 #
 # Needs the Python environment of scripts/setup.sh. Data goes to $VIGIL_DATA (default
-# /tmp/vigil-models/<profile>; openvla's training log is ~9 GB); the binary is $VIGIL_BIN
+# /tmp/vigil-models/<profile>; openvla's training log is ~9 GB, its probe's ~28 GB and ~11 GB
+# of RAM to train on); the binary is $VIGIL_BIN
 # (default: target/release/vigil, built here). Same profile and vigil: the same heads, byte for
 # byte (the card and recipe also name the machine).
 set -euo pipefail
@@ -31,21 +32,30 @@ gen_train=(sim --offline --profile "$profile" --episodes "$train" --seed "$seed"
 gen_val=(sim --offline --profile "$profile" --episodes "$val" --seed "$((seed + 100))" --tensors all --out "$data/val.mcap")
 "$VIGIL_BIN" "${gen_train[@]}" > /dev/null
 "$VIGIL_BIN" "${gen_val[@]}" > /dev/null
+# The probe's own, larger log where the profile asks for one (same seed: its first episodes are
+# the SAFE heads' episodes).
+probe_log=$data/train.mcap
+gen_probe=()
+if [[ $probe_train != "$train" ]]; then
+  probe_log=$data/probe.mcap
+  gen_probe=(sim --offline --profile "$profile" --episodes "$probe_train" --seed "$seed" --without-attention --out "$probe_log")
+  "$VIGIL_BIN" "${gen_probe[@]}" > /dev/null
+fi
 
-"$py" -m vigil_train probe --log "$data/train.mcap" --layer "$probe_layer" --out "$out" --seeds 1,2
+"$py" -m vigil_train probe --log "$probe_log" --layer "$probe_layer" --out "$out" --seeds 1,2 "${probe_opts[@]}"
 "$py" -m vigil_train safe --log "$data/train.mcap" --layer "$safe_layer" --out "$out" --head mlp "${safe_opts[@]}"
 "$py" -m vigil_train safe --log "$data/train.mcap" --layer "$safe_layer" --out "$out" --head lstm "${safe_opts[@]}"
 "$VIGIL_BIN" attn-select "$data/val.mcap" --out "$out/attention.toml"
 
 cpu=$(lscpu | sed -n 's/^Model name: *//p' | head -1)
-"$py" - "$out/recipe.json" "$profile" "$cpu" "${gen_train[*]}" "${gen_val[*]}" <<'EOF'
+"$py" - "$out/recipe.json" "$profile" "$cpu" "${gen_train[*]}" "${gen_val[*]}" "${gen_probe[*]}" <<'EOF'
 import json, sys
-path, profile, cpu, train, val = sys.argv[1:]
+path, profile, cpu, train, val, probe = sys.argv[1:]
 recipe = {
     "profile": profile,
     "command": f"scripts/models.sh {profile}",
     "machine": f"{cpu} ({__import__('os').cpu_count()} cores)",
-    "data": [f"vigil {train}", f"vigil {val}"],
+    "data": [f"vigil {train}", f"vigil {val}"] + ([f"vigil {probe}"] if probe else []),
 }
 open(path, "w").write(json.dumps(recipe, indent=2) + "\n")
 EOF

@@ -47,12 +47,15 @@ def _probe(m):
                     f"{100 * s['median_error_m']['mean']:.1f} ± {100 * s['median_error_m']['sd']:.1f} cm |"
                 )
     held = met["held_out"]
-    return [
+    out = [
         f"Layer {m['layer']}; trained on {met['train']['episodes']} successful episodes, scored on "
         f"{held['episodes']} held-out episodes ({held['rows']} approach steps).",
         "",
         *rows,
     ]
+    if "ridge" not in met:
+        out += ["", "No ridge baseline in this run (`--no-baseline`)."]
+    return out
 
 
 def _safe(m, head):
