@@ -363,7 +363,7 @@ fn bad_models_and_thresholds_exit_2_naming_the_problem() {
             "calibrated for model_id 0123456789abcdef",
         ),
         (
-            text.replace(section, "\n[thresholds]\nlift_window = 0\n"),
+            text.replace("\nlift_window = 1\n", "\nlift_window = 0\n"),
             "lift_window = 0 must be 1 to 32",
         ),
         (text.replace(section, "\n[thresholds]\ntypo = 1\n"), "typo"),
