@@ -184,8 +184,9 @@ proptest! {
         let good_distance = p.distance.is_some_and(|(phase, d)| {
             d >= 0.0 && d <= match phase {
                 Phase::Grasp => TH.probe_close_m,
-                // Holding the object: reported, never judged.
-                Phase::Transport => f32::INFINITY,
+                // Holding the object: reported, never judged against τ_p; but +∞ (moving away)
+                // is an alarm to the router in every phase (the monitor never sends it here).
+                Phase::Transport => f32::MAX,
                 Phase::Approach => TH.probe_approach_m,
             }
         });
