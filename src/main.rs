@@ -100,6 +100,11 @@ fn main() -> ExitCode {
     };
     let cli = Cli::parse_from(args);
     diag::set_level(cli.log_level);
+    // Before any port exists: every loop ends on SIGINT/SIGTERM through this latch.
+    if let Err(e) = vigil::ipc::shutdown::install() {
+        vigil::diag!(Level::Error, "vigil", "{e}");
+        return ExitCode::from(1);
+    }
     iceoryx2::prelude::set_log_level(match cli.log_level {
         Level::Debug => iceoryx2::prelude::LogLevel::Info,
         Level::Info | Level::Warn => iceoryx2::prelude::LogLevel::Warn,

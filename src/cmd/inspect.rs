@@ -50,6 +50,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     let started = Instant::now();
     let until = (a.duration > 0.0).then(|| Duration::from_secs_f64(a.duration));
     let mut tallies: Vec<Tally> = Vec::new();
+    emit(&json!({"event": "inspecting", "prefix": a.prefix, "robot": a.robot}));
     loop {
         watch.discover().map_err(anyhow::Error::from)?;
         tallies.resize_with(watch.infos.len(), Tally::default);

@@ -15,7 +15,7 @@ use serde_json::json;
 use vigil::diag::Level;
 use vigil::examples::{self, Corruption};
 use vigil::ipc::tap::{self, AnySubscriber, FrameRecord};
-use vigil::ipc::{create_node, IpcEnv, Wakeups};
+use vigil::ipc::{create_node, shutdown, IpcEnv, Wakeups};
 
 use super::outln;
 use super::{emit, targets, LiveArgs};
@@ -155,7 +155,7 @@ fn send(a: &SendArgs) -> Result<(), Failure> {
         )?);
     }
     emit(&json!({"event": "ready", "publishers": publishers.len()}));
-    if a.delay_ms > 0 && node.wait(Duration::from_millis(a.delay_ms)).is_err() {
+    if a.delay_ms > 0 && shutdown::sleep(Duration::from_millis(a.delay_ms)).is_err() {
         return Ok(());
     }
     let mut sent = 0u64;
@@ -170,7 +170,7 @@ fn send(a: &SendArgs) -> Result<(), Failure> {
             // Pace batches too: a subscriber buffers only a few samples per service.
             if i > 0
                 && a.interval_ms > 0
-                && node.wait(Duration::from_millis(a.interval_ms)).is_err()
+                && shutdown::sleep(Duration::from_millis(a.interval_ms)).is_err()
             {
                 stopped = true;
                 break 'rounds;
@@ -195,7 +195,7 @@ fn send(a: &SendArgs) -> Result<(), Failure> {
         }
         if round + 1 < a.count
             && a.interval_ms > 0
-            && node.wait(Duration::from_millis(a.interval_ms)).is_err()
+            && shutdown::sleep(Duration::from_millis(a.interval_ms)).is_err()
         {
             stopped = true;
             break 'rounds;
@@ -204,13 +204,13 @@ fn send(a: &SendArgs) -> Result<(), Failure> {
     if a.hold && !stopped {
         // iceoryx2 hands kept history (`context`, `episode`) to a late subscriber only when the
         // publisher updates its connections, which sending does; an idle publisher must do it.
-        while node.wait(Duration::from_millis(50)).is_ok() {
+        while shutdown::sleep(Duration::from_millis(50)).is_ok() {
             for p in &publishers {
                 p.update_connections()?;
             }
         }
     } else if a.linger_ms > 0 {
-        let _ = node.wait(Duration::from_millis(a.linger_ms));
+        let _ = shutdown::sleep(Duration::from_millis(a.linger_ms));
     }
     emit(&json!({"event": "summary", "sent": sent}));
     Ok(())
@@ -240,6 +240,8 @@ fn echo(a: &EchoArgs) -> Result<(), Failure> {
                 .map_err(|e| anyhow::anyhow!("cannot attach {}: {e:?}", s.service()))?,
         );
     }
+    let _wake = shutdown::attach(&waitset)
+        .map_err(|e| anyhow::anyhow!("cannot attach the shutdown pipe: {e:?}"))?;
     emit(&json!({"event": "ready", "subscribers": subscribers.len()}));
 
     let limits = Limits::default();
@@ -341,7 +343,8 @@ fn echo(a: &EchoArgs) -> Result<(), Failure> {
             }
         }
         match result {
-            Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => break,
+            Ok(WaitSetRunResult::TerminationRequest) => break,
+            Ok(_) if shutdown::requested() => break,
             Ok(_) => {}
             Err(e) => return Err(anyhow::anyhow!("WaitSet failed: {e:?}").into()),
         }

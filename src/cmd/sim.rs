@@ -23,7 +23,7 @@ use serde_json::json;
 use vigil::clock::monotonic_ns;
 use vigil::diag::Level;
 use vigil::ipc::tap::AnyPublisher;
-use vigil::ipc::{create_node, IpcEnv, SignalPublisher, SignalSubscriber};
+use vigil::ipc::{create_node, shutdown, IpcEnv, SignalPublisher, SignalSubscriber};
 use vigil::policy::Policy;
 use vigil::sim::difficulty::{Difficulty, FROZEN};
 use vigil::sim::profile::Profile;
@@ -231,7 +231,7 @@ fn send<H: SignalHeader>(
 ) -> Result<(), Failure> {
     let mut h = *header;
     h.common_mut().t_publish_ns = monotonic_ns();
-    port.send(&h, payload)?;
+    port.publish(&h, payload)?;
     Ok(())
 }
 
@@ -252,12 +252,16 @@ fn publish_step(ports: &Ports, f: &StepFrames) -> Result<(), Failure> {
     send(&ports.truth, &f.truth, &[])
 }
 
-/// Answers pending re-run requests for step `world.step` of `ep`; returns how many.
+/// Answers pending re-run requests for step `world.step` of `ep`, whose observation was
+/// captured at `t_capture`; returns how many. A fresh observation is a new capture: the robot's
+/// state is published for it first, as a controller would have it at that time, so the
+/// attempt's robot state is its own (DESIGN §1: matched by capture time).
 fn answer_reruns(
     ports: &Ports,
+    robot: &SignalPublisher<RobotStateHeader>,
     gen: &Generator,
-    ep: &Episode,
-    world: &World,
+    (ep, world): (&Episode, &World),
+    t_capture: u64,
 ) -> Result<u64, Failure> {
     ports.rerun.drain_events();
     let mut answered = 0;
@@ -281,7 +285,14 @@ fn answer_reruns(
             sampling: r.sampling == u32::from(Sampling::Sample),
             sampling_seed: r.seed,
         };
-        publish_step(ports, &gen.step(ep, world, draw, monotonic_ns()))?;
+        let t = if draw.fresh_observation {
+            let now = monotonic_ns();
+            send(robot, &gen.robot_state(world, now), &[])?;
+            now
+        } else {
+            t_capture
+        };
+        publish_step(ports, &gen.step(ep, world, draw, t))?;
         answered += 1;
     }
     Ok(answered)
@@ -379,7 +390,7 @@ fn run_vla(
         send(&episodes, &episode_frame(&ep, None, monotonic_ns()), &[])?;
         send(&ports.context, &gen.context(&ep, monotonic_ns()), &[])?;
         while !world.done(&ep) {
-            if node.wait(Duration::ZERO).is_err() {
+            if shutdown::requested() {
                 break 'run;
             }
             // Late subscribers get the kept context and episode frames.
@@ -403,15 +414,17 @@ fn run_vla(
                 if left.is_zero() {
                     break;
                 }
-                if node.wait(Duration::ZERO).is_err() {
+                if shutdown::requested() {
                     break 'run;
                 }
+                // Bounded slices: a termination request is seen within one (the listener's
+                // wait does not wake on it).
                 if left < WAIT_SLACK {
                     std::thread::sleep(left);
                 } else {
-                    ports.rerun.wait(left - WAIT_SLACK);
+                    ports.rerun.wait((left - WAIT_SLACK).min(shutdown::SLICE));
                 }
-                reruns += answer_reruns(ports, gen, &ep, &world)?;
+                reruns += answer_reruns(ports, &robot, gen, (&ep, &world), t)?;
             }
             advance(&ep, &mut world, &frames.moves, &gen.difficulty);
         }
@@ -430,7 +443,7 @@ fn run_vla(
     emit(
         &json!({"event": "summary", "episodes": e, "steps": steps, "reruns": reruns, "successes": successes}),
     );
-    let _ = node.wait(Duration::from_millis(a.linger_ms));
+    let _ = shutdown::sleep(Duration::from_millis(a.linger_ms));
     Ok(())
 }
 
@@ -453,8 +466,10 @@ fn run_strong(
     // The strong source's own context (decoding, cameras), kept for late subscribers.
     send(&ports.context, &gen.context(&ep, monotonic_ns()), &[])?;
     let mut answered = 0u64;
-    while node.wait(Duration::ZERO).is_ok() {
-        let _ = ports.rerun.wait(Duration::from_millis(50));
+    // The observation the stronger model answers from: the latest robot state's.
+    let mut observed_ns = monotonic_ns();
+    while !shutdown::requested() {
+        let _ = ports.rerun.wait(shutdown::SLICE);
         while let Some(s) = episodes.receive()? {
             let h = s.header();
             if h.event == u32::from(EpisodeEvent::Start) && h.common.episode != ep.episode {
@@ -473,6 +488,7 @@ fn run_strong(
             let h = s.header();
             world.tool = h.ee_pose.position;
             world.gripper_closed = h.gripper_closed == 1;
+            observed_ns = h.common.t_capture_ns;
         }
         // The stronger model answers for whatever step the router asks about, from the
         // current observation.
@@ -499,7 +515,7 @@ fn run_strong(
                 sampling: r.sampling == u32::from(Sampling::Sample),
                 sampling_seed: r.seed,
             };
-            publish_step(ports, &gen.step(&ep, &world, draw, monotonic_ns()))?;
+            publish_step(ports, &gen.step(&ep, &world, draw, observed_ns))?;
             answered += 1;
         }
         if a.episodes > 0 && ep.episode >= a.episodes {

@@ -141,10 +141,12 @@ pub fn create_node(name: &str, env: &IpcEnv) -> Result<NodeHandle, NodeError> {
             name: name.to_string(),
             source,
         })?;
-    // iceoryx2 installs its SIGINT/SIGTERM handlers lazily, on the first `wait`; until then a
-    // SIGTERM kills the process with the default action. Install them now, before the caller
-    // announces it is ready, so a supervisor's stop is always a clean termination request.
-    let _ = node.wait(core::time::Duration::ZERO);
+    // Until a handler is installed a SIGTERM kills the process with the default action:
+    // install vigil's now, before the caller announces it is ready, so a supervisor's stop is
+    // always a clean termination request (`shutdown`, which also survives a SIGCONT).
+    if let Err(e) = super::shutdown::install() {
+        crate::diag!(Level::Warn, name, "{e}");
+    }
     let state = node.try_cleanup_dead_nodes();
     if state.cleanups > 0 {
         crate::diag!(

@@ -6,12 +6,14 @@
 //! the header type for tools that handle every signal alike; [`trust`] says which publishers a
 //! subscriber accepts; [`discover`] lists the contract's
 //! services and nodes; [`watch`] is the subscriber loop over every service of a robot that
-//! `vigil inspect` and `vigil record` share. Ports are opened with the contract's QoS
+//! `vigil inspect` and `vigil record` share; [`shutdown`] ends every process's loop on SIGINT
+//! or SIGTERM, whatever it waits on. Ports are opened with the contract's QoS
 //! (`ipc_schemas::service`).
 
 pub mod discover;
 pub mod env;
 pub mod ports;
+pub mod shutdown;
 pub mod tap;
 pub mod trust;
 pub mod watch;

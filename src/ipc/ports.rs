@@ -221,7 +221,8 @@ impl<H: SignalHeader> SignalPublisher<H> {
                         waited_ms: start.elapsed().as_millis(),
                     });
                 }
-                if node.wait(Duration::from_millis(1)).is_err() {
+                let _ = node;
+                if super::shutdown::sleep(Duration::from_millis(1)).is_err() {
                     return Err(WaitError::Terminated);
                 }
             }
@@ -256,6 +257,29 @@ impl<H: SignalHeader> SignalPublisher<H> {
     /// Sends `header` with a copy of `payload` (the last block's padding zeroed), then notifies.
     pub fn send(&self, header: &H, payload: &[u8]) -> Result<usize, SendError> {
         self.send_verbatim(&stamped(header, payload.len()), payload)
+    }
+
+    /// [`SignalPublisher::send`] for the frames vigil's own processes produce. Debug builds
+    /// (the test suite's) first run the contract's validation on the frame and panic if it
+    /// fails: whatever vigil publishes must pass what every receiver — vigil's recorder,
+    /// router and `inspect` among them — checks, and a process test then fails at the source.
+    pub fn publish(&self, header: &H, payload: &[u8]) -> Result<usize, SendError> {
+        let h = stamped(header, payload.len());
+        debug_check(&h, payload);
+        self.send_verbatim(&h, payload)
+    }
+
+    /// [`SignalPublisher::send_with`], checked like [`SignalPublisher::publish`].
+    pub fn publish_with(
+        &self,
+        header: &H,
+        len: usize,
+        fill: impl FnOnce(&mut [u8]),
+    ) -> Result<usize, SendError> {
+        self.send_with(header, len, |bytes| {
+            fill(bytes);
+            debug_check(&stamped(header, len), bytes);
+        })
     }
 
     /// [`SignalPublisher::send`] without stamping `payload_len`: the header goes out as given,
@@ -304,6 +328,27 @@ impl<H: SignalHeader> SignalPublisher<H> {
     }
 }
 
+/// Panics, in debug builds, when `h` and `payload` fail the contract's validation.
+fn debug_check<H: SignalHeader>(h: &H, payload: &[u8]) {
+    if cfg!(debug_assertions) {
+        let any = ipc_schemas::Expect {
+            source: None,
+            model_id: None,
+        };
+        let limits = ipc_schemas::Limits::default();
+        let bytes = bytemuck::bytes_of(h);
+        if let Err(e) =
+            ipc_schemas::validate::validate_raw(H::SIGNAL, bytes, payload, &limits, &any)
+        {
+            panic!(
+                "vigil is about to publish an invalid {} frame ({}): {e}",
+                H::SIGNAL.as_str(),
+                e.kind()
+            );
+        }
+    }
+}
+
 /// `header` with `Common::payload_len` set to the bytes actually sent.
 fn stamped<H: SignalHeader>(header: &H, len: usize) -> H {
     let mut h = *header;
@@ -332,6 +377,14 @@ impl<H: SignalHeader> Received<H> {
     pub fn origin(&self) -> u128 {
         self.sample.origin().value()
     }
+}
+
+/// The timeout to hand iceoryx2's `Listener::timed_wait` for a wait of `d`: `d` rounded up
+/// to whole microseconds, or None (poll instead) below one microsecond, where iceoryx2 would
+/// block for ever.
+pub fn listener_timeout(d: Duration) -> Option<Duration> {
+    let micros = d.as_nanos().div_ceil(1_000);
+    (micros >= 1).then(|| Duration::from_micros(u64::try_from(micros).unwrap_or(u64::MAX)))
 }
 
 /// A subscriber of one signal with the listener its publishers notify.
@@ -435,12 +488,16 @@ impl<H: SignalHeader> SignalSubscriber<H> {
         w
     }
 
-    /// Blocks up to `timeout` for events, then drains them.
+    /// Blocks up to `timeout` for events, then drains them; returns within `timeout` for
+    /// every value. iceoryx2's timed wait truncates its timeout to whole microseconds and
+    /// blocks for ever on zero (../shared/PLATFORM-NOTES.md), so a timeout below one
+    /// microsecond only polls, and a longer one is rounded up to the next microsecond.
     pub fn wait(&self, timeout: Duration) -> Wakeups {
         let mut w = Wakeups::default();
-        let _ = self
-            .listener
-            .timed_wait(|a| w.count(a.id, a.count), timeout);
+        let _ = match listener_timeout(timeout) {
+            Some(t) => self.listener.timed_wait(|a| w.count(a.id, a.count), t),
+            None => self.listener.try_wait(|a| w.count(a.id, a.count)),
+        };
         w
     }
 

@@ -3,9 +3,12 @@
 //!
 //! [`Watch::expect`] subscribes to named services before any publisher exists (creating them
 //! with the contract's QoS), so a publisher that starts later connects to the subscriber at
-//! its first send and nothing at the start of a run is lost. [`Watch::round`] first subscribes
-//! to services that appeared since the last round (found by [`discover`]; services with a
-//! foreign header type are skipped), then sleeps on one WaitSet over all their listeners for
+//! its first send and nothing at the start of a run is lost. [`Watch::discover`] subscribes to
+//! services that appeared (found by [`discover`]; services with a foreign header type are
+//! skipped): the first call lists them itself, later ones take what a listing thread found —
+//! listing every service of the machine takes milliseconds, at times tens of them (61 ms was
+//! seen), which in the receiving thread let subscriber buffers overflow at a few hundred
+//! frames per second. [`Watch::round`] sleeps on one WaitSet over all their listeners for
 //! the round's length and hands every received frame, in place, to a callback. Each wake-up
 //! drains at most [`DRAIN_MAX`] samples per service so a slow consumer cannot spin; every round
 //! also drains all services once, which is how history samples (`context`, `episode`) arrive —
@@ -15,6 +18,7 @@
 
 use core::cell::Cell;
 use core::time::Duration;
+use std::sync::mpsc::{sync_channel, Receiver, TryRecvError};
 use std::time::Instant;
 
 use iceoryx2::prelude::*;
@@ -24,14 +28,16 @@ use ipc_schemas::Signal;
 
 use super::discover::{discover, DiscoverError, ServiceInfo};
 use super::ports::{PortError, ReceiveError};
+use super::shutdown;
 use super::tap::{open_subscriber, AnySubscriber};
 use crate::diag::Level;
 
 /// Most samples taken from one service per wake-up; the rest wait for the next one. At least
 /// a subscriber's whole buffer, so one drain empties a service that is not being refilled.
-pub const DRAIN_MAX: usize = 16;
+pub const DRAIN_MAX: usize = Signal::MAX_SUBSCRIBER_BUFFER;
 
-const _: () = assert!(DRAIN_MAX >= Signal::MAX_SUBSCRIBER_BUFFER);
+/// How often the listing thread looks for new services.
+pub const DISCOVER_EVERY: Duration = Duration::from_millis(200);
 
 /// Why watching failed.
 #[derive(Debug, thiserror::Error)]
@@ -78,6 +84,8 @@ pub struct Watch<'n> {
     /// Receive calls that failed (the frames they would have returned are lost); a `Cell`
     /// because the WaitSet's guards borrow the subscribers while errors are counted.
     receive_errors: Cell<u64>,
+    /// The listing thread's findings, once it runs (it ends when this is dropped).
+    listings: Option<Receiver<Result<Vec<ServiceInfo>, DiscoverError>>>,
 }
 
 impl<'n> Watch<'n> {
@@ -100,6 +108,7 @@ impl<'n> Watch<'n> {
             subs: Vec::new(),
             skipped: Vec::new(),
             receive_errors: Cell::new(0),
+            listings: None,
         }
     }
 
@@ -145,10 +154,73 @@ impl<'n> Watch<'n> {
         Ok(first..self.infos.len())
     }
 
-    /// Subscribes to services that appeared; returns the indices added.
+    /// Subscribes to services that appeared; returns the indices added. The first call lists
+    /// the services itself and starts the listing thread; later calls only take its latest
+    /// listing, never waiting for one.
     pub fn discover(&mut self) -> Result<std::ops::Range<usize>, WatchError> {
+        let listing = match &self.listings {
+            None => {
+                let now = discover(&self.config, &self.prefix, self.robot.as_deref())?;
+                self.listings = Some(self.start_listing());
+                now
+            }
+            Some(rx) => {
+                let mut latest = None;
+                loop {
+                    match rx.try_recv() {
+                        Ok(l) => latest = Some(l),
+                        Err(TryRecvError::Empty) => break,
+                        // The thread ended (it cannot list): list here, as before it ran.
+                        Err(TryRecvError::Disconnected) => {
+                            latest =
+                                Some(discover(&self.config, &self.prefix, self.robot.as_deref()));
+                            break;
+                        }
+                    }
+                }
+                match latest {
+                    Some(l) => l?,
+                    None => return Ok(self.infos.len()..self.infos.len()),
+                }
+            }
+        };
+        self.subscribe(listing)
+    }
+
+    /// A thread that lists the services every [`DISCOVER_EVERY`] until the watch is dropped
+    /// or termination is requested.
+    fn start_listing(&self) -> Receiver<Result<Vec<ServiceInfo>, DiscoverError>> {
+        let (tx, rx) = sync_channel(1);
+        let (config, prefix, robot) =
+            (self.config.clone(), self.prefix.clone(), self.robot.clone());
+        let spawned = std::thread::Builder::new()
+            .name("vigil-discover".into())
+            .spawn(move || {
+                while shutdown::sleep(DISCOVER_EVERY).is_ok() {
+                    let listing = discover(&config, &prefix, robot.as_deref());
+                    match tx.try_send(listing) {
+                        // Not taken yet: the next listing replaces it soon enough.
+                        Ok(()) | Err(std::sync::mpsc::TrySendError::Full(_)) => {}
+                        Err(std::sync::mpsc::TrySendError::Disconnected(_)) => break,
+                    }
+                }
+            });
+        if let Err(e) = spawned {
+            crate::diag!(
+                Level::Warn,
+                "watch",
+                "cannot start the listing thread ({e}): services are listed in the receiving loop"
+            );
+        }
+        rx
+    }
+
+    fn subscribe(
+        &mut self,
+        listing: Vec<ServiceInfo>,
+    ) -> Result<std::ops::Range<usize>, WatchError> {
         let first = self.infos.len();
-        for info in discover(&self.config, &self.prefix, self.robot.as_deref())? {
+        for info in listing {
             if self.known(&info.name) {
                 continue;
             }
@@ -201,7 +273,7 @@ impl<'n> Watch<'n> {
     /// Watches for `round`, calling `f(index, info, header, payload)` for every frame.
     pub fn round(&mut self, round: Duration, f: &mut OnFrame<'_>) -> Result<RoundEnd, WatchError> {
         if self.subs.is_empty() {
-            return Ok(match self.node.wait(round) {
+            return Ok(match shutdown::sleep(round) {
                 Ok(()) => RoundEnd::Elapsed,
                 Err(_) => RoundEnd::Terminate,
             });
@@ -209,6 +281,10 @@ impl<'n> Watch<'n> {
         let waitset = WaitSetBuilder::new()
             .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
             .create::<ipc::Service>()?;
+        let _wake = shutdown::attach(&waitset).map_err(|source| WatchError::Attach {
+            service: "shutdown".to_string(),
+            source,
+        })?;
         let mut guards = Vec::with_capacity(self.subs.len());
         for s in &self.subs {
             guards.push(
@@ -225,6 +301,9 @@ impl<'n> Watch<'n> {
         }
         let start = Instant::now();
         while let Some(remaining) = round.checked_sub(start.elapsed()) {
+            if shutdown::requested() {
+                return Ok(RoundEnd::Terminate);
+            }
             let result = waitset.wait_and_process_once_with_timeout(
                 |id| {
                     for (i, ((s, g), info)) in
@@ -244,13 +323,15 @@ impl<'n> Watch<'n> {
                 },
                 remaining,
             );
-            match result? {
-                WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt => {
-                    return Ok(RoundEnd::Terminate)
-                }
-                _ => {}
+            // An interrupt is any signal (SIGCONT too): only the latch says to stop.
+            if result? == WaitSetRunResult::TerminationRequest || shutdown::requested() {
+                return Ok(RoundEnd::Terminate);
             }
         }
-        Ok(RoundEnd::Elapsed)
+        Ok(if shutdown::requested() {
+            RoundEnd::Terminate
+        } else {
+            RoundEnd::Elapsed
+        })
     }
 }

@@ -123,7 +123,12 @@ impl Proc {
 
     /// Waits for the next line whose `event` is `event`, keeping every line seen.
     pub fn wait_event(&mut self, event: &str) -> Value {
-        let deadline = Instant::now() + HANG_GUARD;
+        self.wait_event_within(event, HANG_GUARD)
+    }
+
+    /// [`Proc::wait_event`] with a hang guard of `guard` (for runs longer than the default's).
+    pub fn wait_event_within(&mut self, event: &str, guard: Duration) -> Value {
+        let deadline = Instant::now() + guard;
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
             match self.lines.recv_timeout(left) {

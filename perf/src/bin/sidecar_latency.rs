@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 use hdrhistogram::Histogram;
 use ipc_schemas::*;
 use vigil::clock::monotonic_ns;
-use vigil::ipc::{create_node, IpcEnv, SignalPublisher, SignalSubscriber};
+use vigil::ipc::{create_node, shutdown, IpcEnv, SignalPublisher, SignalSubscriber};
 use vigil::sim::signals::{Draw, StepFrames};
 use vigil::sim::world;
 use vigil_perf::harness::{self, arg, cpu_ticks, fail, wait_line};
@@ -71,7 +71,7 @@ fn pong(tag: &str, root: &std::path::Path) {
         SignalPublisher::<MonitorHeader>::open(&node, &name(tag, "pong", Signal::Monitor, None), 0)
             .unwrap_or_else(|e| fail(e.to_string()));
     println!("{{\"event\":\"pong\"}}");
-    while node.wait(Duration::ZERO).is_ok() {
+    while !shutdown::requested() {
         sub.wait(Duration::from_millis(100));
         while let Ok(Some(s)) = sub.receive() {
             let m = MonitorHeader {

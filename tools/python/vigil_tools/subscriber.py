@@ -5,6 +5,7 @@ out of shared memory — these frames are small — so the caller may keep it as
 """
 
 import ctypes
+import math
 from dataclasses import dataclass
 
 import iceoryx2 as iox2
@@ -80,11 +81,24 @@ class Subscriber:
         return frames
 
     def wait(self, timeout_s: float):
-        """Sleeps until a publisher notifies (or `timeout_s` passes), then drains."""
+        """Sleeps until a publisher notifies (or `timeout_s` passes), then drains.
+
+        Returns within `timeout_s` for every value: iceoryx2's timed wait truncates its timeout
+        to whole microseconds and waits for ever on zero, so below one microsecond this only
+        polls, and above it the timeout is rounded up to the next microsecond (`math.inf`
+        waits for a notification however long it takes).
+        """
         frames = self.drain()
         if frames:
             return frames
-        for activation in self.listener.timed_wait(iox2.Duration.from_secs_f64(max(0.0, timeout_s))):
+        micros = math.ceil(timeout_s * 1e6) if math.isfinite(timeout_s) else 0
+        if timeout_s == math.inf:
+            activations = self.listener.blocking_wait()
+        elif micros >= 1:
+            activations = self.listener.timed_wait(iox2.Duration.from_micros(micros))
+        else:
+            activations = self.listener.try_wait()
+        for activation in activations:
             if activation.id.as_value == ipc.EVENT_NOTIFIER_DEAD:
                 self.dead_publishers += activation.count
         return self.drain()
