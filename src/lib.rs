@@ -8,8 +8,8 @@
 //! plays the VLA, robot and operator for tests and demos; the learned heads ([`heads`]) run
 //! through `ort`, and [`attnsel`] picks the attention monitor's layer and head from logs; the
 //! [`sidecar`] joins each attempt's frames and runs the monitors on them (`vigil sidecar`,
-//! `vigil calibrate`), and the [`router`] core decides; [`timering`] matches `robot_state` to
-//! a step by capture time for both.
+//! `vigil calibrate`), and the [`router`] core decides; [`timeline`] matches `robot_state` to
+//! a step by capture time for all of them, with one rule.
 //! Beside them: the policy file
 //! ([`policy`]), example and corrupted frames ([`examples`]), per-service tallies for `vigil
 //! inspect` ([`inspect`]), the injected clock ([`clock`]) and stderr diagnostics ([`diag`]).
@@ -29,7 +29,7 @@ pub mod policy;
 pub mod router;
 pub mod sidecar;
 pub mod sim;
-pub mod timering;
+pub mod timeline;
 
 pub use ipc_schemas as schemas;
 

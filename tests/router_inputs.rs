@@ -80,22 +80,37 @@ fn the_fallback_needs_a_robot_state_within_tolerance_of_now() {
 }
 
 #[test]
-fn a_stale_robot_state_that_arrives_last_is_not_the_current_pose() {
-    let mut b = Bench::new(no_repeat());
-    b.tool = [0.65, 0.0, 0.45];
-    let f = b.frame(0, 0, Source::Base, &rows([0.2, 0.0, 0.0], false, ROWS));
-    b.send(&f);
-    // Delivered late: a state from a second ago, at another pose.
-    let old = b.now() - 1_000 * MS;
-    robot_state_at(&mut b, HOME, old);
-    b.judge(&f, Mon::Good);
-    let ev = b.take();
+fn a_stale_robot_state_that_arrives_last_is_refused_and_changes_nothing() {
+    // A stream is kept in its own order (the one matching rule, `vigil::timeline`): a state
+    // delivered late, older than one already filed, is refused, and the pose a command starts
+    // from stays the newest one. The same step with and without it commands the same.
+    let run = |late: bool| {
+        let mut b = Bench::new(no_repeat());
+        b.tool = [0.65, 0.0, 0.45];
+        let f = b.frame(0, 0, Source::Base, &rows([0.2, 0.0, 0.0], false, ROWS));
+        b.send(&f);
+        if late {
+            // A state from a second ago, at another pose.
+            let old = b.now() - 1_000 * MS;
+            robot_state_at(&mut b, HOME, old);
+        }
+        b.judge(&f, Mon::Good);
+        let ev = b.take();
+        (commands(&ev), b.router.counters().rejected)
+    };
+    let (without, rejected) = run(false);
+    let (with, rejected_late) = run(true);
     assert!(
-        commands(&ev)
+        without
             .iter()
-            .all(|(h, _)| h.stage != u32::from(Stage::Fallback)),
-        "{ev:#?}"
+            .any(|(h, _)| h.stage == u32::from(Stage::Fallback)),
+        "the fallback runs from the current pose: {without:#?}"
     );
+    assert_eq!(rejected_late, rejected + 1, "the late state is refused");
+    assert_eq!(with.len(), without.len());
+    for ((a, ca), (b, cb)) in with.iter().zip(&without) {
+        assert_eq!((a.stage, a.chunk_digest, ca), (b.stage, b.chunk_digest, cb));
+    }
 }
 
 #[test]
@@ -114,6 +129,8 @@ fn a_safe_stop_is_not_computed_from_a_stale_pose() {
 #[test]
 fn at_a_1_khz_controller_the_state_at_capture_is_still_there_when_the_chunk_arrives() {
     let mut b = Bench::new(RouterConfig::default());
+    // The controller's report at the camera's capture, then the chunk captured then.
+    b.robot_state();
     let f = b.frame(0, 0, Source::Base, &rows([0.1, 0.0, 0.0], false, ROWS));
     // The VLA takes 120 ms; the controller reports every millisecond meanwhile.
     for _ in 0..120 {

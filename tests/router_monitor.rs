@@ -168,7 +168,9 @@ fn a_result_from_before_the_death_does_not_show_the_sidecar_alive() {
 #[test]
 fn a_result_that_arrived_before_its_rerun_was_asked_for_does_not_count() {
     let mut b = Bench::new(RouterConfig::default());
-    // A result for attempt 1, with the digest its chunk will have, before anyone asked.
+    // A result for attempt 1, with the digest its chunk will have, before anyone asked (the
+    // controller reports at the chunk's capture: its state is the latest at or before it).
+    b.robot_state();
     let early = b.frame(0, 1, Source::Base, &moving());
     b.judge(&early, Mon::Good);
     b.clock.advance(MS);

@@ -36,6 +36,14 @@ pub use vla::*;
 ///   world, so the mode is no longer the outcome).
 pub const SCHEMA_VERSION: u32 = 3;
 
+/// How much older than a step's `t_capture_ns` its `robot_state` may be. A step is matched
+/// to **the latest `robot_state` captured at or before its `t_capture_ns`**, if that one is at
+/// most this much older; otherwise it has none (`missing_input`). Receivers may configure
+/// another tolerance, never another rule: the sidecar, the router, `vigil attn-select` and the
+/// training data (`vigil_tools.dataset`) all match this way (`golden/robot_match.json` holds
+/// cases both languages check).
+pub const ROBOT_STATE_TOLERANCE_NS: u64 = 50_000_000;
+
 /// An integer code that names no variant of its enum.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 #[error("unknown {kind} code {code}")]

@@ -163,6 +163,11 @@ pub fn python() -> String {
     );
     let _ = writeln!(o, "SCHEMA_VERSION = {SCHEMA_VERSION}");
     let _ = writeln!(o, "PAYLOAD_ALIGNMENT = {}", service::PAYLOAD_ALIGNMENT);
+    let _ = writeln!(
+        o,
+        "ROBOT_STATE_TOLERANCE_NS = {}",
+        crate::ROBOT_STATE_TOLERANCE_NS
+    );
     let _ = writeln!(o, "SHARED_SEGMENT = {}", py_str(service::SHARED_SEGMENT));
     for (n, v) in [
         ("EVENT_SENT", service::EVENT_SENT),

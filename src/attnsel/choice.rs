@@ -30,6 +30,10 @@ pub struct AttentionChoice {
     /// arrives before `q_act`; files written before it existed lack it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub n_heads: Option<u32>,
+    /// The `action` frames' `model_id` of the same model, 16 hex digits (so a directory with
+    /// only this file still checks its chunks' model).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_model_id: Option<String>,
     pub selection: Selection,
 }
 
@@ -89,6 +93,7 @@ impl AttentionChoice {
             radius_patches,
             model_id: format!("{:016x}", r.model_id),
             n_heads: (r.n_heads > 0).then_some(r.n_heads),
+            action_model_id: r.action_model_id.map(|id| format!("{id:016x}")),
             selection: Selection {
                 statistic: "mean over successful episodes of the mean attention mass on the \
                             target region over approach steps"
@@ -111,6 +116,13 @@ impl AttentionChoice {
         u64::from_str_radix(&self.model_id, 16).unwrap_or(0)
     }
 
+    /// The action frames' model_id, when the file names it (checked when read).
+    pub fn action_id(&self) -> Option<u64> {
+        self.action_model_id
+            .as_deref()
+            .and_then(|a| u64::from_str_radix(a, 16).ok())
+    }
+
     /// Reads and checks `path`.
     pub fn load(path: &Path) -> Result<Self, ChoiceError> {
         let text = std::fs::read_to_string(path).map_err(|source| ChoiceError::Read {
@@ -127,11 +139,13 @@ impl AttentionChoice {
                 found: c.schema,
             });
         }
-        if c.model_id.len() != 16 || u64::from_str_radix(&c.model_id, 16).is_err() {
-            return Err(ChoiceError::ModelId {
-                path: path.to_path_buf(),
-                text: c.model_id,
-            });
+        for text in std::iter::once(&c.model_id).chain(&c.action_model_id) {
+            if text.len() != 16 || u64::from_str_radix(text, 16).is_err() {
+                return Err(ChoiceError::ModelId {
+                    path: path.to_path_buf(),
+                    text: text.clone(),
+                });
+            }
         }
         if !(c.radius_patches.is_finite() && c.radius_patches >= 0.0) {
             return Err(ChoiceError::Radius {
@@ -145,8 +159,8 @@ impl AttentionChoice {
     /// Writes `path` (through a temporary file, so a reader never sees half a file).
     pub fn save(&self, path: &Path) -> Result<(), ChoiceError> {
         let text = format!(
-            "# Written by `vigil attn-select`; the sidecar reads layer, head, n_heads, radius_patches and\n\
-             # model_id. The selection table is the evidence.\n{}",
+            "# Written by `vigil attn-select`; the sidecar reads layer, head, n_heads, radius_patches,\n\
+             # model_id and action_model_id. The selection table is the evidence.\n{}",
             toml::to_string(self)?
         );
         let tmp = path.with_extension("toml.tmp");

@@ -2,9 +2,10 @@
 //! vision attention falls on the target region over recorded rollouts (DESIGN §3.2, §6).
 //!
 //! Data flow, in log order: `context` gives the camera table; each step's `k_vis` + `q_act`
-//! pair of a layer becomes every head's map ([`maps::MapBuilder`]) and is buffered with the
-//! wrist-camera poses of the latest `robot_state` (a controller does not know episodes: its
-//! state belongs to the episode the operator's `start` opened). The first `robot_state` with
+//! pair of a layer becomes every head's map ([`maps::MapBuilder`]) and is buffered with its
+//! capture time; `robot_state` frames go into a [`Timeline`], the step's own (wrist-camera
+//! poses) found by the one matching rule of DESIGN §1 (a controller does not know episodes:
+//! its state belongs to the episode the operator's `start` opened). The first `robot_state` with
 //! the gripper closed in an episode gives the label — the tool position then, the rule the
 //! probe trains on, read from the robot, never from `truth` — and ends the approach: each
 //! buffered step's label
@@ -26,6 +27,7 @@ use ipc_schemas::{
 use serde::Serialize;
 
 use crate::kernels::camera::{consistency, project, region_by_radius, CameraMap};
+use crate::timeline::{Match, Timeline, TOLERANCE_NS};
 use maps::HeadMaps;
 
 /// Selection settings.
@@ -68,6 +70,12 @@ pub struct Counts {
     pub no_context: u64,
     /// Cameras skipped: unknown index, unsupported convention, or a grid unlike `context`'s.
     pub camera_mismatches: u64,
+    /// Scored steps without a robot state at their capture (their wrist cameras unposed).
+    #[serde(default)]
+    pub steps_without_robot_state: u64,
+    /// `robot_state` frames out of stream order (not used).
+    #[serde(default)]
+    pub robot_states_refused: u64,
 }
 
 /// One candidate's evidence.
@@ -100,6 +108,8 @@ pub struct Ranking {
     pub model_id: u64,
     /// The chosen layer's query heads (its `q_act` frames' `n_heads`).
     pub n_heads: u32,
+    /// The `action` frames' model_id, when the logs had action frames.
+    pub action_model_id: Option<u64>,
     pub counts: Counts,
 }
 
@@ -116,6 +126,8 @@ pub enum SelectError {
     NoEvidence { counts: Counts },
     #[error("layer {layer}'s queries carry {n} model_ids ({ids}): logs of different models")]
     ModelIds { layer: u32, n: usize, ids: String },
+    #[error("the action frames carry {n} model_ids ({ids}): logs of different models")]
+    ActionModelIds { n: usize, ids: String },
 }
 
 #[derive(Clone, Copy, Debug, Default)]
@@ -139,6 +151,7 @@ struct Totals {
 
 struct Step {
     step: u64,
+    t_capture_ns: u64,
     wrist: Vec<(u32, Pose)>,
     layers: Vec<HeadMaps>,
 }
@@ -146,7 +159,6 @@ struct Step {
 #[derive(Default)]
 struct Episode {
     steps: Vec<Step>,
-    wrist: Vec<(u32, Pose)>,
     /// The approach ended (first gripper close); set even when scoring was impossible.
     closed: bool,
     scores: Option<BTreeMap<(u32, u32), Acc>>,
@@ -156,12 +168,14 @@ struct Episode {
 pub struct Selector {
     cfg: Config,
     context: Option<ContextHeader>,
+    robot: Timeline<RobotStateHeader>,
     episodes: HashMap<u64, Episode>,
     /// The episode in progress: a robot controller does not know episodes, so its state
     /// belongs to the operator's latest `start` (or, before any, the latest step's episode).
     current: Option<u64>,
     totals: BTreeMap<(u32, u32), Totals>,
     model_ids: BTreeMap<u32, BTreeSet<u64>>,
+    action_ids: BTreeSet<u64>,
     n_heads: BTreeMap<u32, u32>,
     counts: Counts,
 }
@@ -171,10 +185,12 @@ impl Selector {
         Selector {
             cfg,
             context: None,
+            robot: Timeline::new(4096, TOLERANCE_NS, RobotStateHeader::default()),
             episodes: HashMap::new(),
             current: None,
             totals: BTreeMap::new(),
             model_ids: BTreeMap::new(),
+            action_ids: BTreeSet::new(),
             n_heads: BTreeMap::new(),
             counts: Counts::default(),
         }
@@ -184,25 +200,42 @@ impl Selector {
         self.context = Some(*h);
     }
 
-    /// Keeps the wrist poses for the next steps; the first closed gripper scores the approach.
+    /// Notes the `model_id` an `action` frame of the selected source carries.
+    pub fn action(&mut self, model_id: u64) {
+        self.action_ids.insert(model_id);
+    }
+
+    /// Files a robot state; the first closed gripper of an episode scores its approach, each
+    /// step with the wrist poses of its own robot state.
     pub fn robot_state(&mut self, h: &RobotStateHeader) {
+        // A log has no "now": a state is never from the future of its own stamp.
+        if self.robot.push(*h, h.common.t_capture_ns).is_err() {
+            self.counts.robot_states_refused += 1;
+            return;
+        }
         let Some(current) = self.current else {
             return;
         };
         let ep = self.episodes.entry(current).or_default();
-        let n = (h.n_wrist as usize).min(MAX_CAMERAS);
-        ep.wrist.clear();
-        ep.wrist.extend(
-            h.wrist_camera_index[..n]
-                .iter()
-                .copied()
-                .zip(h.wrist_poses[..n].iter().copied()),
-        );
         if h.gripper_closed == 0 || ep.closed {
             return;
         }
         ep.closed = true;
-        let steps = core::mem::take(&mut ep.steps);
+        let mut steps = core::mem::take(&mut ep.steps);
+        for step in &mut steps {
+            match self.robot.at(step.t_capture_ns) {
+                Match::Found(r) => {
+                    let n = (r.n_wrist as usize).min(MAX_CAMERAS);
+                    step.wrist.extend(
+                        r.wrist_camera_index[..n]
+                            .iter()
+                            .copied()
+                            .zip(r.wrist_poses[..n].iter().copied()),
+                    );
+                }
+                _ => self.counts.steps_without_robot_state += 1,
+            }
+        }
         let Some(context) = self.context.as_ref() else {
             self.counts.no_context += 1;
             return;
@@ -227,8 +260,9 @@ impl Selector {
         self.episodes.get(&episode).is_none_or(|e| !e.closed)
     }
 
-    /// Buffers one layer-step's maps (approach steps only: before the first close).
-    pub fn maps(&mut self, episode: u64, step: u64, maps: HeadMaps) {
+    /// Buffers one layer-step's maps (approach steps only: before the first close), with the
+    /// step's capture time.
+    pub fn maps(&mut self, episode: u64, step: u64, t_capture_ns: u64, maps: HeadMaps) {
         self.counts.layer_steps += 1;
         self.current.get_or_insert(episode);
         self.model_ids
@@ -249,10 +283,10 @@ impl Selector {
             self.counts.steps_dropped += 1;
             return;
         }
-        let wrist = ep.wrist.clone();
         ep.steps.push(Step {
             step,
-            wrist,
+            t_capture_ns,
+            wrist: Vec::new(),
             layers: vec![maps],
         });
     }
@@ -372,10 +406,25 @@ impl Selector {
                 })
             }
         };
+        let action_model_id = match self.action_ids.iter().collect::<Vec<_>>()[..] {
+            [] => None,
+            [&id] => Some(id),
+            ref many => {
+                return Err(SelectError::ActionModelIds {
+                    n: many.len(),
+                    ids: many
+                        .iter()
+                        .map(|i| format!("{i:016x}"))
+                        .collect::<Vec<_>>()
+                        .join(", "),
+                })
+            }
+        };
         Ok(Ranking {
             candidates,
             margin_se,
             model_id,
+            action_model_id,
             n_heads: self.n_heads.get(&layer).copied().unwrap_or(0),
             counts: self.counts,
         })

@@ -80,12 +80,12 @@ fn episode(s: &mut Selector, ep: u64, outcome: Outcome, peak: f32) {
     s.episode(&start(ep));
     s.robot_state(&robot(false));
     for step in 0..5 {
-        s.maps(ep, step, maps(3, 8 * 16 + 8, peak));
+        s.maps(ep, step, 0, maps(3, 8 * 16 + 8, peak));
     }
     s.robot_state(&robot(true));
     // After the close the policy attends elsewhere: these steps must not count.
     for step in 5..9 {
-        s.maps(ep, step, maps(3, 0, 0.9));
+        s.maps(ep, step, 0, maps(3, 0, 0.9));
     }
     s.episode(&end(ep, outcome));
 }
@@ -119,13 +119,13 @@ fn failed_episodes_and_episodes_without_a_close_do_not_count() {
     s.episode(&start(2));
     s.robot_state(&robot(false));
     for step in 0..5 {
-        s.maps(2, step, maps(3, 0, 0.9));
+        s.maps(2, step, 0, maps(3, 0, 0.9));
     }
     s.robot_state(&robot(true));
     s.episode(&end(2, Outcome::Failure));
     // A success that never closed the gripper.
     s.episode(&start(3));
-    s.maps(3, 0, maps(3, 0, 0.9));
+    s.maps(3, 0, 0, maps(3, 0, 0.9));
     s.episode(&end(3, Outcome::Success));
     let r = s.finish().expect("ranking");
     assert_eq!(r.candidates[0].episodes, 1);
@@ -152,7 +152,7 @@ fn a_target_out_of_view_is_counted_not_scored() {
     let mut closed = robot(true);
     closed.ee_pose.position = [0.0, 0.0, 2.0]; // above the camera
     s.episode(&start(1));
-    s.maps(1, 0, maps(3, 0, 0.9));
+    s.maps(1, 0, 0, maps(3, 0, 0.9));
     s.robot_state(&closed);
     s.episode(&end(1, Outcome::Success));
     assert_eq!(s.counts.steps_not_visible, 1);
@@ -261,7 +261,7 @@ fn a_start_opens_a_fresh_episode_when_logs_reuse_ids() {
     s.context(&context());
     // A first log cut short after its episode 1 closed the gripper: no end record.
     s.episode(&start(1));
-    s.maps(1, 0, maps(3, 0, 0.9));
+    s.maps(1, 0, 0, maps(3, 0, 0.9));
     s.robot_state(&robot(true));
     // The next log starts its own episode 1.
     episode(&mut s, 1, Outcome::Success, 0.5);

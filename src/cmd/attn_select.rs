@@ -126,7 +126,9 @@ impl Reader {
             (tensor(&q, "q"), tensor(&q, "positions"), tensor(&q, "lse")),
         );
         match maps {
-            Ok(m) => self.selector.maps(common.episode, common.step, m),
+            Ok(m) => self
+                .selector
+                .maps(common.episode, common.step, common.t_capture_ns, m),
             Err(e) => self.skipped.add("maps", || e.to_string()),
         }
     }
@@ -139,7 +141,12 @@ impl Visitor for Reader {
         };
         if !matches!(
             signal,
-            Signal::Context | Signal::RobotState | Signal::Episode | Signal::KVis | Signal::QAct
+            Signal::Context
+                | Signal::RobotState
+                | Signal::Episode
+                | Signal::KVis
+                | Signal::QAct
+                | Signal::Action
         ) {
             return Ok(());
         }
@@ -163,6 +170,7 @@ impl Visitor for Reader {
                 Some(h) => self.selector.context(&h),
                 None => self.skipped.add("header", || "context".into()),
             },
+            Signal::Action if ours => self.selector.action(common.model_id),
             Signal::RobotState => match header::<RobotStateHeader>(&f) {
                 Some(h) => self.selector.robot_state(&h),
                 None => self.skipped.add("header", || "robot_state".into()),

@@ -10,7 +10,6 @@ use serde::{Deserialize, Serialize};
 use ipc_schemas::{ObservationMode, Sampling};
 
 use super::check::ViolationKind;
-use super::store::MAX_ROBOT_SAMPLES;
 
 /// Everything the router core is told at start-up.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -39,11 +38,11 @@ pub struct Deadlines {
     pub repeat_ns: u64,
     /// The stronger model: from its `rerun` request to its (judged) chunk.
     pub strong_ns: u64,
-    /// `robot_state` within this distance of a chunk's `t_capture_ns` is matched to it; the
-    /// last robot state describes the robot now only when it is this recent.
+    /// A chunk's `robot_state` is the latest captured at or before its `t_capture_ns`, at most
+    /// this much older (`crate::timeline`); the last robot state describes the robot now only
+    /// when it is this recent.
     pub robot_state_tolerance_ns: u64,
-    /// The oldest observation a chunk may answer (now − its `t_capture_ns`); robot states
-    /// are kept this far back (plus the tolerance) for matching.
+    /// The oldest observation a chunk may answer (now − its `t_capture_ns`).
     pub max_observation_age_ns: u64,
     /// An approved command stays valid for its executed rows' duration plus this.
     pub valid_slack_ns: u64,
@@ -63,14 +62,6 @@ impl Default for Deadlines {
             valid_slack_ns: 20_000_000,
             hold_valid_ns: 1_000_000_000,
         }
-    }
-}
-
-impl Deadlines {
-    /// How far back robot states are kept: the oldest usable capture, and its tolerance.
-    pub fn robot_state_span_ns(&self) -> u64 {
-        self.max_observation_age_ns
-            .saturating_add(self.robot_state_tolerance_ns.saturating_mul(2))
     }
 }
 
@@ -295,15 +286,6 @@ impl RouterConfig {
                 "must not exceed deadlines.step_ns",
             ));
         }
-        if d.robot_state_span_ns() / (d.robot_state_tolerance_ns / 2).max(1)
-            > (MAX_ROBOT_SAMPLES / 2) as u64
-        {
-            return Err(invalid(
-                "deadlines.robot_state_tolerance_ns",
-                "too small for deadlines.max_observation_age_ns: robot states are kept at half \
-                 the tolerance's spacing over the age, at most 32768 of them",
-            ));
-        }
         let p = &self.purify;
         if !(p.mild_speed_ratio.is_finite() && p.mild_speed_ratio >= 1.0) {
             return Err(invalid(
@@ -386,8 +368,8 @@ mod tests {
         assert!(e.to_string().contains("deadlines.check_ns"), "{e}");
         let e = RouterConfig::from_toml("[deadlines]\nrobot_state_tolerance_ns = 0").unwrap_err();
         assert!(e.to_string().contains("robot_state_tolerance_ns"), "{e}");
-        let e = RouterConfig::from_toml("[deadlines]\nrobot_state_tolerance_ns = 2").unwrap_err();
-        assert!(e.to_string().contains("too small"), "{e}");
+        // Every robot state is kept now, so a small tolerance is no longer a memory bound.
+        assert!(RouterConfig::from_toml("[deadlines]\nrobot_state_tolerance_ns = 2").is_ok());
     }
 
     #[test]

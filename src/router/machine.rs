@@ -127,7 +127,7 @@ impl Router {
             ..Limits::default()
         };
         let d = &cfg.deadlines;
-        let store = Store::new(d.robot_state_span_ns(), d.robot_state_tolerance_ns);
+        let store = Store::new(d.robot_state_tolerance_ns);
         Ok(Router {
             checker: PolicyChecker::new(policy, &cfg.purify),
             cost: CostAccount::new(&cfg.cost, &cfg.hierarchy),
@@ -180,9 +180,8 @@ impl Router {
                 }
             }
             Input::RobotState(h) => {
-                let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
-                let filed = validate_robot_state(h, &[], &any).is_ok()
-                    && self.store.put_robot(h, now, tolerance);
+                let filed =
+                    validate_robot_state(h, &[], &any).is_ok() && self.store.put_robot(h, now);
                 if !filed {
                     self.counters.rejected += 1;
                 }
@@ -342,8 +341,7 @@ impl Router {
             self.counters.holds_unavailable += 1;
             return false;
         };
-        let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
-        let Some(robot) = self.store.current_robot(now, tolerance) else {
+        let Some(robot) = self.store.current_robot(now) else {
             self.counters.holds_unavailable += 1;
             return false;
         };

@@ -173,8 +173,7 @@ impl Router {
     /// Where a command approved now starts: the current robot state (the last, within
     /// tolerance of now) with the drift its age allows. None when the last state is stale.
     pub(super) fn start_now(&self, now: u64) -> Option<Start> {
-        let tolerance = self.cfg.deadlines.robot_state_tolerance_ns;
-        self.store.current_robot(now, tolerance).map(|r| Start {
+        self.store.current_robot(now).map(|r| Start {
             drift: self.checker.drift(now.saturating_sub(r.t_ns)),
             ..r.start
         })
@@ -182,7 +181,7 @@ impl Router {
 
     /// Reasons the observation a chunk answers cannot be acted on now: captured in the future
     /// (`rejected_input`), older than the cap (`deadline_missed`: the world it saw may have
-    /// changed), or without a robot state near its capture (`missing_input`, DESIGN §1).
+    /// changed), or without a robot state at its capture (`missing_input`, DESIGN §1).
     pub(super) fn observation_reasons(&self, now: u64, meta: &ChunkMeta) -> u32 {
         let d = &self.cfg.deadlines;
         let t = meta.t_capture_ns;
@@ -192,7 +191,7 @@ impl Router {
         } else if now.saturating_sub(t) > d.max_observation_age_ns {
             reasons |= Reason::DEADLINE_MISSED;
         }
-        if self.store.robot_at(t, d.robot_state_tolerance_ns).is_none() {
+        if self.store.robot_at(t).is_none() {
             reasons |= Reason::MISSING_INPUT;
         }
         reasons

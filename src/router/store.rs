@@ -3,15 +3,15 @@
 //! monitor results. Fixed-size arrays, filled in place, so storing allocates nothing.
 //!
 //! Data flow: the state machine files every valid frame here and looks up what one attempt
-//! needs when it judges it: `robot_state` by the nearest `t_capture_ns` within a tolerance
-//! (DESIGN §1), `context` and the instruction by episode id, a monitor result by the full step
-//! identity (episode, step, attempt, source).
+//! needs when it judges it: `robot_state` by capture time with the one matching rule of
+//! [`crate::timeline`] (DESIGN §1), `context` and the instruction by episode id, a monitor
+//! result by the full step identity (episode, step, attempt, source).
 
 use ipc_schemas::{ContextHeader, MonitorHeader, RobotStateHeader, Source};
 
 use super::episodes::Episodes;
 use super::transitions::Start;
-use crate::timering::{TimeRing, Timed};
+use crate::timeline::{Match, Timed, Timeline};
 
 /// Recent monitor results kept (results may arrive before their chunk).
 const MONITOR_SLOTS: usize = 8;
@@ -61,8 +61,8 @@ impl RobotSample {
     }
 }
 
-/// Most robot states a ring keeps (config validation keeps real configurations well below).
-pub const MAX_ROBOT_SAMPLES: usize = crate::timering::MAX_SAMPLES;
+/// Robot states kept: every one (4 s of a 1 kHz controller).
+pub const ROBOT_SAMPLES: usize = 4096;
 
 impl Timed for RobotSample {
     fn t_ns(&self) -> u64 {
@@ -75,20 +75,20 @@ impl Timed for RobotSample {
 pub struct Store {
     contexts: [Option<ContextHeader>; 2],
     pub episodes: Episodes,
-    robot: TimeRing<RobotSample>,
+    robot: Timeline<RobotSample>,
     /// (arrival, result).
     monitors: [Option<(u64, MonitorHeader)>; MONITOR_SLOTS],
     monitor_next: usize,
 }
 
 impl Store {
-    /// A store that keeps robot states `span_ns` back for matching within `tolerance_ns`.
-    pub fn new(span_ns: u64, tolerance_ns: u64) -> Store {
+    /// A store that matches robot states within `tolerance_ns` of a capture.
+    pub fn new(tolerance_ns: u64) -> Store {
         Store {
             contexts: [None; 2],
             episodes: Episodes::default(),
-            robot: TimeRing::new(
-                span_ns,
+            robot: Timeline::new(
+                ROBOT_SAMPLES,
                 tolerance_ns,
                 RobotSample {
                     t_ns: 0,
@@ -132,22 +132,31 @@ impl Store {
     }
 
     /// Files a robot state that arrived at `now`; false (nothing filed) when it claims a time
-    /// more than `tolerance_ns` in the future: such a state would otherwise be the nearest
-    /// match, or the newest, for ever.
-    pub fn put_robot(&mut self, h: &RobotStateHeader, now: u64, tolerance_ns: u64) -> bool {
-        self.robot.push(RobotSample::of(h), now, tolerance_ns)
+    /// more than the tolerance in the future (it would be the match for ever) or is older than
+    /// one filed before (a stream is kept in its own order).
+    pub fn put_robot(&mut self, h: &RobotStateHeader, now: u64) -> bool {
+        self.robot.push(RobotSample::of(h), now).is_ok()
     }
 
-    /// The robot state nearest `t_capture_ns`, within `tolerance_ns`.
-    pub fn robot_at(&self, t_capture_ns: u64, tolerance_ns: u64) -> Option<RobotSample> {
-        self.robot.at(t_capture_ns, tolerance_ns)
+    /// The robot state of a capture at `t_capture_ns` (the latest at or before it, within the
+    /// tolerance). While the stream has not passed the capture yet, the newest state if it
+    /// qualifies: the router judges a chunk now, from the robot as it is now
+    /// ([`Store::current_robot`]), so this only says the controller reported near the capture.
+    pub fn robot_at(&self, t_capture_ns: u64) -> Option<RobotSample> {
+        match self.robot.at(t_capture_ns) {
+            Match::Found(r) => Some(r),
+            Match::None(_) => None,
+            Match::Pending => self.robot.newest().filter(|r| {
+                r.t_ns <= t_capture_ns && t_capture_ns - r.t_ns <= self.robot.tolerance_ns()
+            }),
+        }
     }
 
-    /// The robot state that arrived last, when it describes the robot within `tolerance_ns`
-    /// of `now`: the pose a proposal made now (fallback, hold) starts from. None when the
-    /// controller's last report is stale.
-    pub fn current_robot(&self, now: u64, tolerance_ns: u64) -> Option<RobotSample> {
-        self.robot.current(now, tolerance_ns)
+    /// The newest robot state, when it describes the robot within the tolerance of `now`: the
+    /// pose a proposal made now (fallback, hold) starts from. None when the controller's last
+    /// report is stale.
+    pub fn current_robot(&self, now: u64) -> Option<RobotSample> {
+        self.robot.current(now)
     }
 
     /// Files a result that arrived at `now`.
@@ -188,25 +197,30 @@ mod tests {
     fn robot_states_are_matched_by_capture_time_and_future_ones_refused() {
         const MS: u64 = 1_000_000;
         let tol = 50 * MS;
-        let mut store = Store::new(600 * MS, tol);
+        let mut store = Store::new(tol);
         let mut h = RobotStateHeader::default();
         h.ee_pose.quat_xyzw = [0.0, 0.0, 0.0, 1.0];
         for k in 0..100 {
             h.common.t_capture_ns = 10_000 * MS + k * 10 * MS;
             h.ee_pose.position = [k as f32, 0.0, 0.0];
-            assert!(store.put_robot(&h, h.common.t_capture_ns, tol));
+            assert!(store.put_robot(&h, h.common.t_capture_ns));
         }
         let now = h.common.t_capture_ns;
-        let got = store.robot_at(now - 300 * MS, tol).map(|r| r.t_ns);
+        // The latest at or before the capture, never a nearer later one.
+        let got = store.robot_at(now - 305 * MS).map(|r| r.t_ns);
+        assert_eq!(got, Some(now - 310 * MS));
+        assert_eq!(store.robot_at(now + 20 * MS).map(|r| r.t_ns), Some(now));
         assert!(
-            got.is_some_and(|t| t.abs_diff(now - 300 * MS) <= tol / 2),
-            "{got:?}"
+            store.robot_at(now + 60 * MS).is_none(),
+            "older than the tolerance"
         );
         assert_eq!(
-            store.current_robot(now, tol).map(|r| r.start.position[0]),
+            store.current_robot(now).map(|r| r.start.position[0]),
             Some(99.0)
         );
         h.common.t_capture_ns = now + tol + 1;
-        assert!(!store.put_robot(&h, now, tol), "from the future");
+        assert!(!store.put_robot(&h, now), "from the future");
+        h.common.t_capture_ns = now - 1;
+        assert!(!store.put_robot(&h, now), "out of order");
     }
 }

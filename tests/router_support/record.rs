@@ -54,14 +54,19 @@ impl Oracle {
         }
     }
 
-    /// The controller's last accepted word, when it is true and recent at `t`.
+    /// The controller's last accepted word, when it is true and recent at `t`. A report is
+    /// accepted when it is not from the future of its arrival and not older than the newest
+    /// accepted before it (a stream is kept in its own order, `vigil::timeline`).
     pub fn true_pose(&self, t: u64) -> Option<Pose> {
         let tol = self.cfg.deadlines.robot_state_tolerance_ns;
-        let last = self
-            .reports
-            .iter()
-            .rev()
-            .find(|(fed, at, _, _)| *at <= fed + tol)?;
+        let mut newest: Option<&(u64, u64, Pose, bool)> = None;
+        for r in &self.reports {
+            let (fed, at, _, _) = *r;
+            if at <= fed + tol && newest.is_none_or(|n| at >= n.1) {
+                newest = Some(r);
+            }
+        }
+        let last = newest?;
         (last.3 && last.1.abs_diff(t) <= tol).then_some(last.2)
     }
 

@@ -5,16 +5,18 @@ type names, codes, bit sets, QoS); this module adds the contract's hashes and th
 builder, written independently of the Rust code and checked against the same golden vectors.
 """
 
+import bisect
 import re
 import struct
 
 import xxhash
 
 from ._contract import *  # noqa: F401,F403
-from ._contract import SHARED_SEGMENT, SIGNALS, Common, SCHEMA_VERSION, Source
+from ._contract import ROBOT_STATE_TOLERANCE_NS, SHARED_SEGMENT, SIGNALS, Common, SCHEMA_VERSION, Source
 
 __all__ = [name for name in dir() if not name.startswith("_")]
-__all__ += ["model_id", "chunk_digest", "text_hash", "service_name", "new_common"]
+__all__ += ["model_id", "chunk_digest", "text_hash", "service_name", "new_common",
+            "robot_state_match"]
 
 _SEGMENT = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 
@@ -35,6 +37,22 @@ def chunk_digest(episode: int, step: int, attempt: int, source: int, payload) ->
 def text_hash(text: str) -> int:
     """xxh3-64 of a UTF-8 string (e.g. an instruction's text)."""
     return xxhash.xxh3_64_intdigest(text.encode("utf-8"))
+
+
+def robot_state_match(times, t, tolerance_ns=ROBOT_STATE_TOLERANCE_NS):
+    """The robot state a step captured at `t` is judged with (the contract's one rule).
+
+    `times` are a `robot_state` stream's `t_capture_ns` in stream order (non-decreasing).
+    Returns `(index, None)` for the latest state captured at or before `t` when it is at most
+    `tolerance_ns` older, else `(None, why)`: "stale" (none that recent) or "late" (the stream
+    never reached `t`, so a state that would match may not have been sent).
+    """
+    if not times or times[-1] < t:
+        return None, "late"
+    i = bisect.bisect_right(times, t) - 1
+    if i < 0 or t - times[i] > tolerance_ns:
+        return None, "stale"
+    return i, None
 
 
 def service_name(prefix: str, robot: str, source, signal: str, layer=None) -> str:

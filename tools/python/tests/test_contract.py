@@ -93,3 +93,16 @@ def test_service_names_follow_the_contract():
 def test_codes_are_integer_enums_matching_rust():
     assert ipc.Dtype.BF16 == 3 and ipc.Source.BASE == 1 and ipc.RopeStyle.INTERLEAVED == 2
     assert ipc.Reason.MISSING_INPUT | ipc.Reason.SAFE_ALARM == (1 << 0) | (1 << 7)
+
+
+def test_robot_state_matching_follows_the_golden_cases():
+    """The contract's one rule for a step's robot state, checked on the cases the Rust
+    timeline checks too (`src/timeline.rs`)."""
+    g = json.loads((REPO / "ipc-schemas" / "golden" / "robot_match.json").read_text())
+    assert len(g["cases"]) >= 3
+    for case in g["cases"]:
+        for q in case["queries"]:
+            i, why = ipc.robot_state_match(case["stream"], q["t"], case["tolerance_ns"])
+            assert (i, why) == (q.get("match"), q.get("none")), (case["name"], q)
+    assert ipc.robot_state_match([], 5, 10) == (None, "late")
+    assert ipc.ROBOT_STATE_TOLERANCE_NS == 50_000_000

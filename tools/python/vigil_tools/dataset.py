@@ -15,7 +15,8 @@ Features come from the `hidden_pooled/<layer>` channel (the recorder's per-role 
 roles that tile `tokens` exactly are recombined, weighted by their token counts, so any range
 made of whole roles can be asked for; a VLA that pooled on its side offers its one `pooled`
 range. The robot state of a step is the latest `robot_state` captured at or before the step's
-`t_capture_ns` within `tolerance_ns`. Only the first attempt of each step is used (attempt 0,
+`t_capture_ns` within `tolerance_ns` (the contract's rule, `vigil_ipc.robot_state_match`, the
+one the live sidecar uses). Only the first attempt of each step is used (attempt 0,
 what the robot executed when no router ran); re-run attempts are counted in `reruns`.
 """
 
@@ -74,6 +75,9 @@ class Episode:
     unmatched_state: int = 0
     #: The hidden frames' `model_id` (checkpoint, layer and pooling hashed, DESIGN §2).
     model_id: int = 0
+    #: The action frames' `model_id` (the same checkpoint's layer-0 id), None when the logs
+    #: have no action frames of the episode.
+    action_model_id: int = None
 
 
 def recombine(roles, tokens):
@@ -101,6 +105,7 @@ class _Builder:
         self.truth = {}
         self.reruns = 0
         self.model_ids = set()
+        self.action_ids = set()
 
 
 def _messages(files, topics):
@@ -129,7 +134,8 @@ def run_metadata(files) -> dict:
 TRUTH_FIELDS = ("failure_mode", "phase", "target_object", "attended_object", "target", "intent", "cause")
 
 
-def episodes(files, layer, tokens=None, source="base", tolerance_ns=50_000_000, require_outcome=True):
+def episodes(files, layer, tokens=None, source="base", tolerance_ns=ipc.ROBOT_STATE_TOLERANCE_NS,
+             require_outcome=True):
     """Yields each episode of `files` that has an end record (see the module docs).
 
     `tokens` is the [start, end) token range to pool over; None takes the one logged range of
@@ -138,7 +144,8 @@ def episodes(files, layer, tokens=None, source="base", tolerance_ns=50_000_000, 
     """
     hidden_topic = f"/{source}/hidden_pooled/{layer}"
     truth_topic = f"/{source}/truth"
-    topics = [hidden_topic, truth_topic, "/shared/robot_state", "/shared/episode"]
+    action_topic = f"/{source}/action"
+    topics = [hidden_topic, truth_topic, action_topic, "/shared/robot_state", "/shared/episode"]
     open_eps, seen = {}, set()
     states = []  # (t_capture_ns, position, closed), the last few
     yielded = 0
@@ -146,7 +153,12 @@ def episodes(files, layer, tokens=None, source="base", tolerance_ns=50_000_000, 
         seen.add(topic)
         if topic == "/shared/robot_state":
             h = m.header
-            states.append((h.common.t_capture_ns, tuple(h.ee_pose.position), bool(h.gripper_closed)))
+            t = h.common.t_capture_ns
+            # A stream is kept in its own order, as the live sidecar keeps it (an older state
+            # arriving after a newer one is not used).
+            if states and t < states[-1][0]:
+                continue
+            states.append((t, tuple(h.ee_pose.position), bool(h.gripper_closed)))
             # More than an episode's steps: states are matched when the episode ends, since
             # frames of one step may share a log time and arrive in any order.
             del states[:-4096]
@@ -170,6 +182,9 @@ def episodes(files, layer, tokens=None, source="base", tolerance_ns=50_000_000, 
             continue
         if b is None:
             continue  # an episode whose start is not in the logs
+        if topic == action_topic:
+            b.action_ids.add(int(c.model_id))
+            continue
         if c.attempt != 0:
             b.reruns += topic == hidden_topic
             continue
@@ -196,25 +211,26 @@ def episodes(files, layer, tokens=None, source="base", tolerance_ns=50_000_000, 
         raise DatasetError("no episode of the logs has both its start and its end record")
 
 
-def _state_at(states, t, tolerance_ns):
-    """The latest state captured at or before `t`, within the tolerance."""
-    best = None
-    for ts, pos, closed in states:
-        if ts <= t and t - ts <= tolerance_ns and (best is None or ts >= best[0]):
-            best = (ts, pos, closed)
-    return None if best is None else (best[1], best[2])
+def _state_at(states, times, t, tolerance_ns):
+    """The step's state by the contract's rule (`vigil_ipc.robot_state_match`): the latest
+    captured at or before `t`, within the tolerance, once the stream has passed `t`."""
+    i, _ = ipc.robot_state_match(times, t, tolerance_ns)
+    return None if i is None else (states[i][1], states[i][2])
 
 
 def _finish(b, end, states, tolerance_ns):
     if not b.rows:
         return None
-    if len(b.model_ids) > 1:
-        ids = ", ".join(f"{m:#018x}" for m in sorted(b.model_ids))
-        raise DatasetError(f"episode {b.episode}: its hidden frames carry several model_ids ({ids})")
+    for what, ids in (("hidden", b.model_ids), ("action", b.action_ids)):
+        if len(ids) > 1:
+            listed = ", ".join(f"{m:#018x}" for m in sorted(ids))
+            raise DatasetError(f"episode {b.episode}: its {what} frames carry several model_ids ({listed})")
     steps = np.array(sorted(b.rows), dtype=np.uint64)
     lo = min(t for _, t in b.rows.values()) - tolerance_ns
     near = [s for s in states if s[0] >= lo]
-    rows = [(b.rows[int(s)][0], _state_at(near, b.rows[int(s)][1], tolerance_ns)) for s in steps]
+    times = [s[0] for s in near]
+    rows = [(b.rows[int(s)][0], _state_at(near, times, b.rows[int(s)][1], tolerance_ns))
+            for s in steps]
     features = np.stack([r[0] for r in rows])
     tool = np.array([r[1][0] if r[1] else (np.nan,) * 3 for r in rows], dtype=np.float32)
     closed = np.array([bool(r[1] and r[1][1]) for r in rows])
@@ -236,6 +252,7 @@ def _finish(b, end, states, tolerance_ns):
         reruns=b.reruns,
         unmatched_state=sum(r[1] is None for r in rows),
         model_id=b.model_ids.pop(),
+        action_model_id=b.action_ids.pop() if b.action_ids else None,
     )
 
 
