@@ -49,6 +49,27 @@ def model_id_text(model_id):
     return f"{model_id:016x}"
 
 
+def action_model_id(ids):
+    """The one `model_id` the episodes' action frames carry (None when no episode had any);
+    a mix of several is an error: heads are trained beside one model's chunks."""
+    ids = {i for i in ids if i is not None}
+    if len(ids) > 1:
+        listed = ", ".join(model_id_text(i) for i in sorted(ids))
+        raise ValueError(f"the logs mix action frames of several models (model_id {listed}): train one at a time")
+    return ids.pop() if ids else None
+
+
+def with_action_model_id(m, action_id):
+    """Adds `action_model_id` after `model_id` (the sidecar refuses a directory without it: it
+    checks every chunk's model against it)."""
+    out = {}
+    for k, v in m.items():
+        out[k] = v
+        if k == "model_id" and action_id is not None:
+            out["action_model_id"] = model_id_text(action_id)
+    return out
+
+
 def write(path, manifest):
     with open(path, "w") as f:
         json.dump(manifest, f, indent=2, sort_keys=False)

@@ -42,12 +42,13 @@ class Rows:
     model_id: int
     profile: str | None
     tokens: list | None
+    action_model_id: int | None = None
 
 
 def collect(logs, layer, tokens=None, source="base") -> Rows:
     xs, ys, gs, files = [], [], [], []
     n_eps = n_ok = no_state = 0
-    model_ids, profiles = set(), set()
+    model_ids, action_ids, profiles = set(), set(), set()
     for log in logs:
         fs = log_files(log)
         files += fs
@@ -55,6 +56,7 @@ def collect(logs, layer, tokens=None, source="base") -> Rows:
         for ep in episodes(fs, layer=layer, tokens=tokens, source=source):
             n_eps += 1
             model_ids.add(ep.model_id)
+            action_ids.add(ep.action_model_id)
             target = grasp_target(ep)
             if target is None:
                 continue
@@ -92,7 +94,15 @@ def collect(logs, layer, tokens=None, source="base") -> Rows:
         model_id=model_ids.pop(),
         profile=",".join(sorted(profiles)) or None,
         tokens=list(tokens) if tokens else None,
+        action_model_id=_action_id(action_ids),
     )
+
+
+def _action_id(ids):
+    try:
+        return manifest.action_model_id(ids)
+    except ValueError as e:
+        raise TrainError(str(e)) from None
 
 
 def split(n_groups, holdout, seed):
@@ -264,5 +274,5 @@ def train(logs, layer, out, tokens=None, source="base", components=64, hidden=(2
         "export_check_max_abs_m": diff,
         "versions": manifest.versions(),
     }
-    manifest.write(os.path.join(out, "probe.json"), m)
+    manifest.write(os.path.join(out, "probe.json"), manifest.with_action_model_id(m, rows.action_model_id))
     return m

@@ -46,10 +46,12 @@ class Data:
     files: list
     model_id: int
     profile: str | None
+    action_model_id: int | None = None
 
 
 def collect(logs, layer, tokens=None, source="base") -> Data:
     feats, failed, task, files, ids, profiles = [], [], [], [], set(), set()
+    action_ids = set()
     for log in logs:
         fs = log_files(log)
         files += fs
@@ -61,6 +63,7 @@ def collect(logs, layer, tokens=None, source="base") -> Data:
             failed.append(not ep.success)
             task.append(ep.task_id)
             ids.add(ep.model_id)
+            action_ids.add(ep.action_model_id)
     failed = np.array(failed, dtype=bool)
     if failed.sum() < MIN_PER_CLASS or (~failed).sum() < MIN_PER_CLASS:
         raise TrainError(
@@ -70,7 +73,12 @@ def collect(logs, layer, tokens=None, source="base") -> Data:
     if len(ids) > 1:
         raise TrainError("the logs mix hidden states of several models: train one at a time")
     profiles.discard(None)
-    return Data(feats, failed, np.array(task), files, ids.pop(), ",".join(sorted(profiles)) or None)
+    try:
+        action_id = manifest.action_model_id(action_ids)
+    except ValueError as e:
+        raise TrainError(str(e)) from None
+    return Data(feats, failed, np.array(task), files, ids.pop(), ",".join(sorted(profiles)) or None,
+                action_id)
 
 
 @dataclass
@@ -295,5 +303,5 @@ def train(logs, layer, out, tokens=None, source="base", head="mlp", seeds=(0, 1,
     }
     if head == "lstm":
         m["state"] = {"inputs": list(lstm.STATE), "outputs": list(lstm.STATE_OUT), "initial": "zeros"}
-    manifest.write(os.path.join(out, f"{name}.json"), m)
+    manifest.write(os.path.join(out, f"{name}.json"), manifest.with_action_model_id(m, data.action_model_id))
     return m

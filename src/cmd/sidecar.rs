@@ -29,8 +29,10 @@ use vigil::heads::Backend;
 use vigil::ipc::discover::reap_dead_nodes;
 use vigil::ipc::env::{create_node, IpcEnv};
 use vigil::ipc::ports::SignalPublisher;
+use vigil::ipc::shutdown;
 use vigil::ipc::tap::open_subscriber;
 use vigil::ipc::trust::{Gate, Trust, TrustRule};
+use vigil::ipc::watch::DRAIN_MAX;
 use vigil::sidecar::latency::Latency;
 use vigil::sidecar::models::{Models, SafeHead, ThresholdsFile};
 use vigil::sidecar::monitor::{Monitor, Settings};
@@ -359,6 +361,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
                 .map_err(anyhow::Error::from)?,
         );
     }
+    let _wake = shutdown::attach(&waitset).map_err(anyhow::Error::from)?;
 
     let started = Instant::now();
     let until = (a.duration > 0.0).then(|| Duration::from_secs_f64(a.duration));
@@ -375,9 +378,20 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     // Deaths seen per input (the guards borrow the inputs, so this lives beside them).
     let mut dead = vec![0u64; inputs.len()];
     let mut gates = vec![Gate::default(); inputs.len()];
-    let contexts: Vec<usize> = (0..inputs.len())
-        .filter(|&k| inputs[k].signal == Signal::Context)
+    // What the VLA's frames are judged with (the step's robot state, the episode's context,
+    // the router's decisions) is drained before any VLA frame of the same wake-up, so what was
+    // published before a frame is there when the frame is judged. Latched context also
+    // arrives without a notification, so these are drained every round.
+    let side: Vec<usize> = (0..inputs.len())
+        .filter(|&k| {
+            matches!(
+                inputs[k].signal,
+                Signal::Context | Signal::RobotState | Signal::Decision
+            )
+        })
         .collect();
+    let vla: Vec<usize> = (0..inputs.len()).filter(|k| !side.contains(k)).collect();
+    let mut triggered = vec![false; inputs.len()];
     let mut terminated = false;
     loop {
         let now = Instant::now();
@@ -393,8 +407,25 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         if let Some(u) = until {
             timeout = timeout.min(u.saturating_sub(started.elapsed()));
         }
-        let mut take = |k: usize, sources: &mut Sources| {
-            let i = &inputs[k];
+        triggered.fill(a.spin);
+        if !a.spin {
+            let result = waitset.wait_and_process_once_with_timeout(
+                |id| {
+                    for (k, g) in guards.iter().enumerate() {
+                        triggered[k] |= id.has_event_from(g);
+                    }
+                    CallbackProgression::Continue
+                },
+                timeout,
+            );
+            match result {
+                Ok(WaitSetRunResult::TerminationRequest) => terminated = true,
+                // Any signal interrupts the wait (SIGCONT too): only the latch ends the run.
+                Ok(_) => {}
+                Err(e) => return Err(anyhow::Error::from(e).into()),
+            }
+        }
+        for (k, i) in inputs.iter().enumerate().filter(|(k, _)| triggered[*k]) {
             let w = i.sub.drain_events();
             if w.dead > 0 {
                 dead[k] += w.dead;
@@ -410,42 +441,29 @@ pub fn run(a: &Args) -> Result<(), Failure> {
                 receive_errors += 1;
                 vigil::diag!(Level::Warn, "vigil-sidecar", "{e}");
             }
-            if let Err(e) = keeper.receive(i, &mut gates[k], sources) {
-                receive_errors += 1;
-                vigil::diag!(Level::Warn, "vigil-sidecar", "{e}");
+        }
+        // The VLA's services are read one frame each in turn, so the parts of one step are
+        // filed together (a service drained ahead would open the next steps' attempts while
+        // this one's other parts still wait in their queues), with what they are judged by
+        // drained before each turn. Bounded, so a publisher faster than the sidecar cannot
+        // keep it here.
+        for _ in 0..DRAIN_MAX {
+            for &k in &side {
+                keeper
+                    .receive(&inputs[k], &mut gates[k], &mut sources, DRAIN_MAX)
+                    .unwrap_or_else(|e| receive_failed(&mut receive_errors, &e));
             }
-        };
-        if a.spin {
-            for k in 0..inputs.len() {
-                take(k, &mut sources);
+            let mut pulled = 0;
+            for &k in &vla {
+                pulled += keeper
+                    .receive(&inputs[k], &mut gates[k], &mut sources, 1)
+                    .unwrap_or_else(|e| receive_failed(&mut receive_errors, &e));
             }
-            if node.wait(Duration::ZERO).is_err() {
-                terminated = true;
-            }
-        } else {
-            let result = waitset.wait_and_process_once_with_timeout(
-                |id| {
-                    for (k, g) in guards.iter().enumerate() {
-                        if id.has_event_from(g) {
-                            take(k, &mut sources);
-                        }
-                    }
-                    CallbackProgression::Continue
-                },
-                timeout,
-            );
-            match result {
-                Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => {
-                    terminated = true
-                }
-                Ok(_) => {}
-                Err(e) => return Err(anyhow::Error::from(e).into()),
-            }
-            // Latched context comes without a notification.
-            for &k in &contexts {
-                take(k, &mut sources);
+            if pulled == 0 {
+                break;
             }
         }
+        terminated |= shutdown::requested();
         sources.poll();
         if terminated {
             break;
@@ -463,7 +481,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
                     stats_buf.clear();
                     let n = lane.out.latency.stats_payload(&mut stats_buf);
                     let h = stats_header(lane, n, interval_start, end, receive_errors);
-                    if let Err(e) = p.send(&h, &stats_buf) {
+                    if let Err(e) = p.publish(&h, &stats_buf) {
                         lane.out.send_error(&e);
                     }
                 }
@@ -478,7 +496,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     }
     // What arrived before the end is judged with what it has.
     for (i, gate) in inputs.iter().zip(&mut gates) {
-        let _ = keeper.receive(i, gate, &mut sources);
+        let _ = keeper.receive(i, gate, &mut sources, DRAIN_MAX);
     }
     sources.flush();
     let end = monotonic_ns();
@@ -520,6 +538,13 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         vigil::diag!(Level::Info, "vigil-sidecar", "{summary}");
     }
     Ok(())
+}
+
+/// Counts and logs a failed receive; nothing was received.
+fn receive_failed(errors: &mut u64, e: &vigil::ipc::ReceiveError) -> usize {
+    *errors += 1;
+    vigil::diag!(Level::Warn, "vigil-sidecar", "{e}");
+    0
 }
 
 /// The interval-log tag prefix of a lane: none for the sidecar's own source, the source's

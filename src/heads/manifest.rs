@@ -49,6 +49,10 @@ pub struct Manifest {
     pub profile: Option<String>,
     /// The hidden frames' `model_id`, 16 hex digits.
     pub model_id: String,
+    /// The `action` frames' `model_id` of the same model (its layer-0 id), 16 hex digits: the
+    /// sidecar judges only chunks of the model the head was trained beside.
+    #[serde(default)]
+    pub action_model_id: Option<String>,
     pub source: String,
     pub layer: u32,
     pub tokens: Option<[u32; 2]>,
@@ -85,8 +89,12 @@ pub enum ManifestError {
     },
     #[error("{p}: schema {found:?}, this vigil reads {SCHEMA:?}", p = .path.display())]
     Schema { path: PathBuf, found: String },
-    #[error("{p}: model_id {text:?} is not 16 hex digits", p = .path.display())]
-    ModelIdText { path: PathBuf, text: String },
+    #[error("{p}: {field} {text:?} is not 16 hex digits", p = .path.display())]
+    ModelIdText {
+        path: PathBuf,
+        field: &'static str,
+        text: String,
+    },
     #[error("{p}: onnx_sha256 says {manifest}, {o} hashes to {file}: the manifest and the model file do not belong together", p = .path.display(), o = .onnx.display())]
     Sha256 {
         path: PathBuf,
@@ -128,14 +136,19 @@ impl Manifest {
                 found: m.schema,
             });
         }
-        let id = (m.model_id.len() == 16)
-            .then(|| u64::from_str_radix(&m.model_id, 16).ok())
-            .flatten()
-            .ok_or_else(|| ManifestError::ModelIdText {
-                path: path.to_path_buf(),
-                text: m.model_id.clone(),
-            })?;
+        let id = hex_id(path, "model_id", &m.model_id)?;
+        if let Some(a) = &m.action_model_id {
+            hex_id(path, "action_model_id", a)?;
+        }
         Ok((m, id))
+    }
+
+    /// The `action` frames' `model_id` the manifest names, if it names one (checked by
+    /// [`Manifest::read`]).
+    pub fn action_id(&self) -> Option<u64> {
+        self.action_model_id
+            .as_deref()
+            .and_then(|a| u64::from_str_radix(a, 16).ok())
     }
 
     /// Compares the manifest with the ONNX file's bytes and the graph's interface
@@ -195,6 +208,18 @@ impl Manifest {
             })
         }
     }
+}
+
+/// A `model_id` written as 16 hex digits.
+fn hex_id(path: &Path, field: &'static str, text: &str) -> Result<u64, ManifestError> {
+    (text.len() == 16)
+        .then(|| u64::from_str_radix(text, 16).ok())
+        .flatten()
+        .ok_or_else(|| ManifestError::ModelIdText {
+            path: path.to_path_buf(),
+            field,
+            text: text.to_string(),
+        })
 }
 
 fn describe(ports: &[(String, Vec<i64>)]) -> String {

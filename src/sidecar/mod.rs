@@ -9,12 +9,15 @@
 //! with the SAFE state taken from the [`history`] (which attempt of each step advances it),
 //! and the attention trigger on the median lift of a [`window`] of steps;
 //! a complete or expired attempt becomes a result ([`result`]: validity, triggers, reasons,
-//! never `safe` by accident). [`latency`] keeps the stage histograms, [`calibrate`] turns
+//! never `safe` by accident). The episode's context comes from [`contexts`], and every fault
+//! kind counted has its text in [`fault`]. [`latency`] keeps the stage histograms, [`calibrate`] turns
 //! clean episodes into thresholds and detection rates, [`simrun`] feeds the simulator's
 //! episodes in-process. Everything after start-up is allocation-free except the ONNX backend.
 
 pub mod attend;
 pub mod calibrate;
+pub mod contexts;
+pub mod fault;
 pub mod history;
 pub mod join;
 pub mod latency;

@@ -66,6 +66,10 @@ pub struct Models {
     pub probe: Option<HeadModel>,
     pub safe: Option<(HeadModel, Accumulate)>,
     pub attention: Option<AttentionModel>,
+    /// The `model_id` the `action` frames of this model carry (the manifests'
+    /// `action_model_id`): a chunk with another is `model_mismatch`, never scored. None only
+    /// for directories made in code (tests); a directory on disk must name it.
+    pub action_model_id: Option<u64>,
 }
 
 /// Why a model directory cannot be used by the sidecar.
@@ -90,6 +94,10 @@ pub enum ModelsError {
     },
     #[error("{dir}: nothing to monitor (no probe, no SAFE head, no attention.toml)", dir = .dir.display())]
     Nothing { dir: PathBuf },
+    #[error("{dir}: no manifest (nor attention.toml) names `action_model_id`, the model_id the VLA's action frames carry (xxh3-64 of `<checkpoint>|0|<pooling>`): without it a chunk of another model would be judged as this one's", dir = .dir.display())]
+    NoActionModelId { dir: PathBuf },
+    #[error("{dir}: the manifests name different action_model_ids ({ids}): heads of different models", dir = .dir.display())]
+    ActionModelIds { dir: PathBuf, ids: String },
 }
 
 impl Models {
@@ -105,7 +113,9 @@ impl Models {
         let found = found.join(", ");
         let mut probe = None;
         let mut safe_head = None;
+        let mut action_ids: Vec<u64> = Vec::new();
         for head in all.heads {
+            action_ids.extend(head.manifest().action_id());
             if head.manifest().source != source.as_str() {
                 return Err(ModelsError::Source {
                     dir: dir.to_path_buf(),
@@ -142,6 +152,7 @@ impl Models {
         let toml = dir.join("attention.toml");
         let attention = if toml.exists() {
             let c = AttentionChoice::load(&toml)?;
+            action_ids.extend(c.action_id());
             Some(AttentionModel {
                 layer: c.layer,
                 head: c.head as usize,
@@ -157,12 +168,33 @@ impl Models {
                 dir: dir.to_path_buf(),
             });
         }
+        action_ids.sort_unstable();
+        action_ids.dedup();
+        let action_model_id = match action_ids[..] {
+            [id] => id,
+            [] => {
+                return Err(ModelsError::NoActionModelId {
+                    dir: dir.to_path_buf(),
+                })
+            }
+            _ => {
+                return Err(ModelsError::ActionModelIds {
+                    dir: dir.to_path_buf(),
+                    ids: action_ids
+                        .iter()
+                        .map(|i| format!("{i:016x}"))
+                        .collect::<Vec<_>>()
+                        .join(", "),
+                })
+            }
+        };
         Ok(Models {
             dir: dir.to_path_buf(),
             source,
             probe,
             safe: safe_head,
             attention,
+            action_model_id: Some(action_model_id),
         })
     }
 

@@ -7,30 +7,39 @@
 //! loaded `model_id` → the part's own work, as soon as it arrives: `hidden` is pooled and fed
 //! to the probe (p̂) and the SAFE head (scored from the history's state, [`super::history`]);
 //! `k_vis` and `q_act` fill the attention slot ([`super::attend`]); `action` gives the digest
-//! and, decoded with `context` and the `robot_state` nearest its capture time, the chunk's
-//! motion. Whatever has all its inputs then runs — d_t once p̂ and the motion are in, M_t once
-//! keys and queries are, c_t once M_t and p̂ are — and a complete attempt is finished
+//! and, decoded with the episode's `context` and the step's `robot_state`, the chunk's motion.
+//! Whatever has all its inputs then runs — d_t once p̂ and the motion are in, M_t once keys
+//! and queries are, c_t once M_t, p̂ and the context are — and a complete attempt is finished
 //! ([`super::result::finish`]) and handed to the [`Sink`] at once. [`Monitor::poll`] finishes
-//! attempts whose deadline passed. `context`, `robot_state` and `decision` frames update what
-//! the attempts are judged with. Buffers are sized at start-up from [`Settings`].
+//! attempts whose deadline passed.
+//!
+//! A verdict is a function of the frames, never of their arrival order or the machine's load:
+//! the robot state and the context an attempt is judged with are chosen by rules over their
+//! own timestamps ([`crate::timeline`], [`super::contexts`]), and an attempt whose robot state
+//! or context has not arrived yet *waits* for it (`side`) instead of being judged without it;
+//! each arriving `robot_state` or `context` resumes the attempts it completes. Only a deadline
+//! ends the wait, and then the attempt is `missing_input`, never `safe`. Buffers are sized at
+//! start-up from [`Settings`].
 
 use ipc_schemas::validate::*;
 use ipc_schemas::*;
 
 use super::attend::{Attender, AttentionFrame, SlotAttention};
+use super::contexts::Contexts;
 use super::history::{Choice, History};
 use super::join::{Closed, Filed, Join, JoinCounters, Key};
 use super::models::Models;
 use super::result::{finish, Ending, Partial, Thresholds};
 use super::window::LiftWindow;
 use crate::clock::Clock;
-use crate::kernels::decode::{chunk_motion, decode_chunk, probe_distance, Motion};
+use crate::kernels::decode::{probe_distance, Motion};
 use crate::kernels::geometry::{norm, sub};
-use crate::timering::TimeRing;
+use crate::timeline::{NoMatch, Timeline};
 
 mod counters;
 mod hidden;
 mod scores;
+mod side;
 
 pub use counters::Counters;
 
@@ -48,14 +57,16 @@ pub struct Settings {
     pub deadline_ns: Option<u64>,
     /// The deadline before any action chunk was seen.
     pub initial_deadline_ns: u64,
-    /// `robot_state` matches an attempt within this of its capture time.
+    /// An attempt's `robot_state` is the latest captured at or before its capture, at most
+    /// this much older ([`crate::timeline`]).
     pub robot_tolerance_ns: u64,
-    /// How far back robot states are kept.
-    pub robot_span_ns: u64,
+    /// Robot states kept (every one: 4096 is 4 s of a 1 kHz controller).
+    pub robot_capacity: usize,
 }
 
 impl Default for Settings {
-    /// OpenVLA and π0 shapes with room; 8 attempts; 50 ms robot-state tolerance over 2 s.
+    /// OpenVLA and π0 shapes with room; 8 attempts; the contract's 50 ms robot-state
+    /// tolerance, 4096 robot states.
     fn default() -> Self {
         Settings {
             limits: Limits {
@@ -69,8 +80,8 @@ impl Default for Settings {
             slots: 8,
             deadline_ns: None,
             initial_deadline_ns: 100_000_000,
-            robot_tolerance_ns: 50_000_000,
-            robot_span_ns: 2_000_000_000,
+            robot_tolerance_ns: crate::timeline::TOLERANCE_NS,
+            robot_capacity: 4096,
         }
     }
 }
@@ -81,13 +92,39 @@ pub struct Slot {
     /// The identity and capture time of the attempt's first frame.
     common: Common,
     attention: SlotAttention,
+    /// The action chunk's raw rows and shape, kept until its motion can be found.
+    chunk: Vec<f32>,
+    chunk_shape: Option<ChunkShape>,
     /// The executed rows' motion, the tool position it starts from, and whether the gripper
     /// was already closed then (transport: the probe's grasp target is behind).
     motion: Option<(Motion, [f32; 3], bool)>,
+    /// Whether the motion was tried (found, or faulted: it is not retried).
+    moved: bool,
+    /// The attempt's robot state, once the stream has said which it is.
+    robot: RobotAt,
     /// Whether c_t was tried (it is not retried after a failure).
     scored: bool,
     /// Arrival of the attempt's latest part.
     last_arrival_ns: u64,
+}
+
+/// What an action chunk's header says about its rows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct ChunkShape {
+    rows: usize,
+    exec: usize,
+    dim: usize,
+}
+
+/// An attempt's robot state, kept in the attempt's preallocated slot (boxing the large
+/// variant would allocate per attempt).
+#[derive(Clone, Copy, Debug)]
+#[allow(clippy::large_enum_variant)]
+enum RobotAt {
+    /// The stream has not passed the attempt's capture time yet.
+    Waiting,
+    Found(RobotStateHeader),
+    Missing(NoMatch),
 }
 
 /// M_t of a finished attempt.
@@ -138,13 +175,11 @@ pub struct Monitor<C: Clock> {
     lifts: History<LiftWindow>,
     next_state: Vec<f32>,
     attender: Option<Attender>,
-    context: Option<ContextHeader>,
-    /// The context's target masks (cameras in its table order); empty: Ω is the region
-    /// around p̂.
-    context_masks: Vec<u8>,
-    robot: TimeRing<RobotStateHeader>,
+    /// The episodes' contexts with their target masks (cameras in table order; empty: Ω is
+    /// the region around p̂).
+    contexts: Contexts,
+    robot: Timeline<RobotStateHeader>,
     pooled: Vec<f32>,
-    raw: Vec<f32>,
     decoded: Vec<f32>,
     masks: Vec<u8>,
     required: u32,
@@ -153,18 +188,21 @@ pub struct Monitor<C: Clock> {
     pub counters: Counters,
 }
 
-/// Frames whose identity cannot be trusted are not attributed to any attempt.
-fn own_identity(c: &Common, source: Source) -> Result<Key, &'static str> {
-    if c.schema_version != SCHEMA_VERSION {
-        return Err("schema_version");
-    }
+/// The attempt a frame belongs to. A frame of another source opens nothing (its identity
+/// names another model's attempt); a frame of this source stamped with another schema version
+/// is attributed to its attempt (the common block's layout is every version's) so that step is
+/// judged `rejected_input` for it, not merely missing the part.
+fn own_identity(c: &Common, source: Source) -> Result<(Key, bool), &'static str> {
     match Source::try_from(c.source) {
-        Ok(s) if s == source => Ok(Key {
-            episode: c.episode,
-            step: c.step,
-            attempt: c.attempt,
-            source: s,
-        }),
+        Ok(s) if s == source => Ok((
+            Key {
+                episode: c.episode,
+                step: c.step,
+                attempt: c.attempt,
+                source: s,
+            },
+            c.schema_version == SCHEMA_VERSION,
+        )),
         Ok(_) => Err("wrong_source"),
         Err(_) => Err("unknown_code"),
     }
@@ -172,12 +210,6 @@ fn own_identity(c: &Common, source: Source) -> Result<Key, &'static str> {
 
 fn dist(a: [f32; 3], b: [f32; 3]) -> f32 {
     norm(sub(a, b))
-}
-
-fn f32s(bytes: &[u8], out: &mut [f32]) {
-    for (o, b) in out.iter_mut().zip(bytes.chunks_exact(4)) {
-        *o = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
-    }
 }
 
 impl<C: Clock> Monitor<C> {
@@ -205,7 +237,11 @@ impl<C: Clock> Monitor<C> {
                 partial: Partial::default(),
                 common: blank_common,
                 attention: SlotAttention::new(&l),
+                chunk: vec![0.0; l.max_chunk as usize * MAX_ACTION_DIM],
+                chunk_shape: None,
                 motion: None,
+                moved: false,
+                robot: RobotAt::Waiting,
                 scored: false,
                 last_arrival_ns: 0,
             }),
@@ -213,17 +249,17 @@ impl<C: Clock> Monitor<C> {
             lifts: History::new(LiftWindow::default()),
             next_state: vec![0.0; state_len + 2],
             attender,
-            context: None,
-            robot: TimeRing::new(
-                settings.robot_span_ns,
+            // Masks are bounded by the visual tokens a K block may hold (more cannot match
+            // one), so keeping a context never reallocates.
+            contexts: Contexts::new(l.max_vis as usize),
+            robot: Timeline::new(
+                settings.robot_capacity,
                 settings.robot_tolerance_ns,
                 RobotStateHeader::default(),
             ),
             pooled: vec![0.0; l.max_dim as usize],
-            raw: vec![0.0; l.max_chunk as usize * MAX_ACTION_DIM],
             decoded: vec![0.0; l.max_chunk as usize * MAX_ACTION_DIM],
             masks: vec![0; l.max_vis as usize],
-            context_masks: Vec::with_capacity(l.max_vis as usize),
             required,
             control_period_ns: None,
             result: MonitorHeader::default(),
@@ -268,10 +304,10 @@ impl<C: Clock> Monitor<C> {
                 };
                 match validate_context(h, p, &self.settings.limits, &expect) {
                     Ok(mask) if h.common.source == self.source() as u32 => {
-                        self.set_context(h, mask)
+                        self.context(h, mask, sink)
                     }
                     Ok(_) => self.counters.reject("wrong_source"),
-                    Err(e) => self.counters.reject(e.kind()),
+                    Err(e) => self.counters.reject_frame(&e),
                 }
             }
             Frame::RobotState(h, p) => {
@@ -280,13 +316,8 @@ impl<C: Clock> Monitor<C> {
                     model_id: None,
                 };
                 match validate_robot_state(h, p, &expect) {
-                    Ok(()) => {
-                        let now = self.clock.now_ns();
-                        if !self.robot.push(*h, now, self.settings.robot_tolerance_ns) {
-                            self.counters.reject("robot_state_from_the_future");
-                        }
-                    }
-                    Err(e) => self.counters.reject(e.kind()),
+                    Ok(()) => self.robot_state(h, sink),
+                    Err(e) => self.counters.reject_frame(&e),
                 }
             }
             Frame::Decision(h, p) => {
@@ -296,23 +327,10 @@ impl<C: Clock> Monitor<C> {
                 };
                 match validate_decision(h, p, &expect) {
                     Ok(()) => self.decided(h),
-                    Err(e) => self.counters.reject(e.kind()),
+                    Err(e) => self.counters.reject_frame(&e),
                 }
             }
         }
-    }
-
-    /// A new context, with its target masks if it has them. Masks are bounded by the visual
-    /// tokens a K block may hold (more cannot match one), so the copy never reallocates.
-    fn set_context(&mut self, h: &ContextHeader, mask: &[u8]) {
-        self.context_masks.clear();
-        if mask.len() > self.context_masks.capacity() {
-            self.counters.reject("above_limit");
-            self.context = None;
-            return;
-        }
-        self.context_masks.extend_from_slice(mask);
-        self.context = Some(*h);
     }
 
     /// The router's decision for a step tells the SAFE history which attempt it approved. A
@@ -341,6 +359,13 @@ impl<C: Clock> Monitor<C> {
         }
     }
 
+    /// Open attempts waiting for a `robot_state` or `context` (not yet judged for it).
+    pub fn waiting(&self) -> usize {
+        (0..self.join.capacity())
+            .filter(|&i| self.join.key(i).is_some() && self.waits(i))
+            .count()
+    }
+
     /// Finishes every open attempt now (at exit).
     pub fn flush(&mut self, sink: &mut dyn Sink) {
         for i in 0..self.join.capacity() {
@@ -360,13 +385,31 @@ impl<C: Clock> Monitor<C> {
     /// The slot of `c`'s attempt for `part`, opening it (evicting the oldest when full);
     /// None when the frame is not to be used (foreign identity, duplicate, late).
     fn slot(&mut self, c: &Common, part: u8, sink: &mut dyn Sink) -> Option<usize> {
-        let key = match own_identity(c, self.source()) {
+        let (key, current) = match own_identity(c, self.source()) {
             Ok(k) => k,
             Err(kind) => {
                 self.counters.reject(kind);
                 return None;
             }
         };
+        let i = self.open(key, c, part, sink)?;
+        if !current {
+            // The part arrived, and is unusable: the step is judged for it.
+            self.rejected_then(
+                i,
+                &FrameError::SchemaVersion {
+                    expected: SCHEMA_VERSION,
+                    got: c.schema_version,
+                },
+                sink,
+            );
+            return None;
+        }
+        Some(i)
+    }
+
+    /// The slot of attempt `key` with `part` filed, opening it from `c`.
+    fn open(&mut self, key: Key, c: &Common, part: u8, sink: &mut dyn Sink) -> Option<usize> {
         let now = self.clock.now_ns();
         let deadline = now.saturating_add(self.deadline_ns());
         for _ in 0..2 {
@@ -375,14 +418,20 @@ impl<C: Clock> Monitor<C> {
                     let s = self.join.state_mut(i);
                     s.partial.clear();
                     s.partial.features_attempt = c.attempt;
+                    // The result's own block: this contract's version whatever the frame
+                    // said (a frame of another version is judged, and says so in reasons).
                     s.common = Common {
+                        schema_version: SCHEMA_VERSION,
                         model_id: 0,
                         t_publish_ns: 0,
                         payload_len: 0,
                         ..*c
                     };
                     s.attention.clear();
-                    (s.motion, s.scored, s.last_arrival_ns) = (None, false, now);
+                    (s.chunk_shape, s.motion, s.moved) = (None, None, false);
+                    (s.scored, s.last_arrival_ns) = (false, now);
+                    s.robot = RobotAt::Waiting;
+                    self.match_robot(i);
                     return Some(i);
                 }
                 Filed::Joined(i) => {
@@ -397,7 +446,7 @@ impl<C: Clock> Monitor<C> {
     }
 
     fn rejected(&mut self, i: usize, e: &FrameError) {
-        self.counters.reject(e.kind());
+        self.counters.reject_frame(e);
         self.join.state_mut(i).partial.reasons |= e.reason();
     }
 
@@ -456,7 +505,7 @@ impl<C: Clock> Monitor<C> {
         let t0 = self.clock.now_ns();
         let expect = Expect {
             source: Some(self.source()),
-            model_id: None,
+            model_id: self.models.action_model_id,
         };
         let [actions, _] = match validate_action(h, payload, &self.settings.limits, &expect) {
             Ok(s) => s,
@@ -464,7 +513,7 @@ impl<C: Clock> Monitor<C> {
         };
         self.join.state_mut(i).partial.digest = Some(hash::chunk_digest(&h.common, payload));
         self.control_period_ns = Some(h.control_period_ns);
-        self.motion(i, h, actions);
+        self.keep_chunk(i, h, actions);
         let dt = self.clock.now_ns() - t0;
         let p = &mut self.join.state_mut(i).partial;
         p.compute_ns[0] += dt;
@@ -472,40 +521,19 @@ impl<C: Clock> Monitor<C> {
         self.advance(i, sink);
     }
 
-    /// Decodes the chunk with the episode's context and finds its motion from the tool pose
-    /// at the attempt's capture time.
-    fn motion(&mut self, i: usize, h: &ActionHeader, actions: &[u8]) {
-        let c = self.join.state(i).common;
-        let Some(ctx) = self.context.filter(|x| x.common.episode == c.episode) else {
-            return self.fault(i, "no_context", Reason::MISSING_INPUT);
-        };
-        let tol = self.settings.robot_tolerance_ns;
-        let Some(robot) = self.robot.at(c.t_capture_ns, tol) else {
-            return self.fault(i, "no_robot_state", Reason::MISSING_INPUT);
-        };
-        let n = (h.chunk_len * h.action_dim) as usize;
-        let (raw, decoded) = (&mut self.raw[..n], &mut self.decoded[..n]);
-        f32s(actions, raw);
-        let motion =
-            decode_chunk(raw, h.chunk_len as usize, &ctx.decoding, decoded).and_then(|()| {
-                chunk_motion(
-                    decoded,
-                    h.exec_horizon as usize,
-                    &ctx.decoding,
-                    robot.ee_pose.quat_xyzw,
-                )
-            });
-        match motion {
-            Ok(m) => {
-                let holding = robot.gripper_closed == 1;
-                self.join.state_mut(i).motion = Some((m, robot.ee_pose.position, holding));
-            }
-            Err(_) => self.fault(i, "decode", Reason::REJECTED_INPUT),
+    /// Runs whatever the attempt now has the inputs for, and finishes it when complete and
+    /// not waiting for a robot state or context.
+    fn advance(&mut self, i: usize, sink: &mut dyn Sink) {
+        self.progress(i, false);
+        if self.join.complete(i) && !self.waits(i) {
+            self.publish(i, Closed::Complete, sink);
         }
     }
 
-    /// Runs whatever the attempt now has the inputs for, and finishes it when complete.
-    fn advance(&mut self, i: usize, sink: &mut dyn Sink) {
+    /// Runs whatever the attempt has the inputs for; `last`: no more inputs will come (its
+    /// deadline), so what it still waits for is judged missing.
+    fn progress(&mut self, i: usize, last: bool) {
+        self.try_motion(i, last);
         let s = self.join.state_mut(i);
         if s.partial.distance.is_none() {
             s.partial.distance = match (s.partial.p_hat, s.motion) {
@@ -536,20 +564,33 @@ impl<C: Clock> Monitor<C> {
             }
             self.attention_time(i, t0);
         }
-        let s = self.join.state(i);
-        if !s.scored && s.attention.map().is_some() && s.partial.p_hat.is_some() {
+        if self.scorable(i) && (last || self.side_ready(i)) {
             let t0 = self.clock.now_ns();
             self.score(i);
             self.attention_time(i, t0);
         }
-        if self.join.complete(i) {
-            self.publish(i, Closed::Complete, sink);
-        }
+    }
+
+    /// M_t and p̂ are in and c_t was not tried yet.
+    fn scorable(&self, i: usize) -> bool {
+        let s = self.join.state(i);
+        !s.scored && s.attention.map().is_some() && s.partial.p_hat.is_some()
+    }
+
+    /// Whether the attempt still waits for its robot state or context before it can be
+    /// judged: a chunk whose motion needs them, or an M_t whose region needs them.
+    fn waits(&self, i: usize) -> bool {
+        let s = self.join.state(i);
+        (s.chunk_shape.is_some() && !s.moved) || self.scorable(i)
     }
 
     fn publish(&mut self, i: usize, how: Closed, sink: &mut dyn Sink) {
         if self.join.key(i).is_none() {
             return;
+        }
+        if how != Closed::Complete {
+            // Judged with what it has: what it waited for is missing now.
+            self.progress(i, true);
         }
         let end = Ending {
             missing: self.join.missing(i),
@@ -579,5 +620,7 @@ impl<C: Clock> Monitor<C> {
     }
 }
 
+#[cfg(test)]
+mod order_tests;
 #[cfg(test)]
 mod tests;

@@ -48,6 +48,13 @@ pub struct AttentionScores {
     pub vision_share: Option<f32>,
 }
 
+impl AttentionScores {
+    /// c_t, the lift and the entropy are numbers (a valid attention score is all three).
+    pub fn numbers(&self) -> bool {
+        self.c_t.is_finite() && self.lift.is_finite() && self.entropy.is_finite()
+    }
+}
+
 /// What one attempt's frames gave so far.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Partial {
@@ -103,8 +110,7 @@ pub fn finish(p: &Partial, end: Ending, th: &Thresholds, out: &mut MonitorHeader
     // A score that was computed but is not a number (or a negative distance) is a fault, not
     // an absence: the attempt is never clean.
     let broken = p.distance.is_some_and(|(_, d)| d.is_nan() || d < 0.0)
-        || p.attention
-            .is_some_and(|a| !(a.lift.is_finite() && a.c_t.is_finite()))
+        || p.attention.is_some_and(|a| !a.numbers())
         || p.safe.is_some_and(|(s, _)| !s.is_finite());
     if broken {
         reasons |= Reason::REJECTED_INPUT;
@@ -130,10 +136,7 @@ pub fn finish(p: &Partial, end: Ending, th: &Thresholds, out: &mut MonitorHeader
     (out.c_t, out.lift, out.attn_entropy, out.vision_share) =
         (f32::NAN, f32::NAN, f32::NAN, f32::NAN);
     (out.peak_camera, out.peak_row, out.peak_col) = (0, 0, 0);
-    if let Some(a) = p
-        .attention
-        .filter(|a| a.lift.is_finite() && a.c_t.is_finite())
-    {
+    if let Some(a) = p.attention.filter(AttentionScores::numbers) {
         valid |= Validity::ATTENTION;
         (out.c_t, out.lift, out.attn_entropy) = (a.c_t, a.lift, a.entropy);
         (out.peak_camera, out.peak_row, out.peak_col) = a.peak;

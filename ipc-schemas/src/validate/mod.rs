@@ -58,7 +58,7 @@ pub struct Expect {
 }
 
 /// Why a frame was rejected.
-#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[derive(Clone, Copy, Debug, PartialEq, thiserror::Error)]
 pub enum FrameError {
     #[error("schema version {got}, expected {expected}")]
     SchemaVersion { expected: u32, got: u32 },

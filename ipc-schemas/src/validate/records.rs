@@ -48,22 +48,45 @@ pub fn validate_operator(h: &OperatorHeader, payload: &[u8], expect: &Expect) ->
     Ok(())
 }
 
-/// `monitor`: no payload; `d_t` may be +∞, no score may be NaN.
+/// `monitor`: no payload.
+///
+/// The `Validity` bits say which scores are there: a valid score must be a number (finite;
+/// `d_t` ≥ 0, possibly +∞, with `phase` a `Phase` code), an absent one is not read — vigil
+/// writes NaN (and `phase` 0) there, but a receiver must not rely on it. A result that could
+/// not be judged is still a valid frame: its reasons say why.
 pub fn validate_monitor(h: &MonitorHeader, payload: &[u8], expect: &Expect) -> R {
     identity(&h.common, payload, expect, false)?;
     exact_len(payload, 0)?;
-    Phase::try_from(h.phase)?;
-    if h.d_t.is_nan() || h.d_t == f32::NEG_INFINITY {
-        return Err(FrameError::NonFinite {
-            section: "d_t",
-            index: 0,
-        });
+    if h.valid & Validity::DISTANCE != 0 {
+        Phase::try_from(h.phase)?;
+        if h.d_t.is_nan() {
+            return Err(FrameError::NonFinite {
+                section: "d_t",
+                index: 0,
+            });
+        }
+        if h.d_t < 0.0 {
+            return Err(FrameError::Invalid {
+                field: "d_t",
+                value: h.d_t.to_bits().into(),
+                why: "a distance is never negative",
+            });
+        }
+        finite("p_hat", &h.p_hat)?;
     }
-    finite(
-        "scores",
-        &[h.c_t, h.lift, h.vision_share, h.safe_score, h.attn_entropy],
-    )?;
-    finite("p_hat", &h.p_hat)?;
+    for (bit, section, values) in [
+        (
+            Validity::ATTENTION,
+            "c_t, lift, attn_entropy",
+            &[h.c_t, h.lift, h.attn_entropy][..],
+        ),
+        (Validity::VISION_SHARE, "vision_share", &[h.vision_share]),
+        (Validity::SAFE, "safe_score", &[h.safe_score]),
+    ] {
+        if h.valid & bit != 0 {
+            finite(section, values)?;
+        }
+    }
     flag("safe_alarm", h.safe_alarm)?;
     for (field, bits, all) in [
         ("valid", h.valid, Validity::ALL),

@@ -17,7 +17,6 @@ use vigil::diag::Level;
 use vigil::ipc::ports::SignalPublisher;
 use vigil::ipc::tap::AnySubscriber;
 use vigil::ipc::trust::{Gate, PublisherInfo, Trust, Untrusted};
-use vigil::ipc::watch::DRAIN_MAX;
 use vigil::sidecar::join::Closed;
 use vigil::sidecar::latency::{Latency, STAGES};
 use vigil::sidecar::monitor::{Frame, MapView, Monitor, Sink, Timing};
@@ -127,17 +126,18 @@ pub(super) struct Keeper {
 }
 
 impl Keeper {
-    /// Hands `i`'s pending frames from trusted publishers to where they go; returns how many
-    /// were received.
+    /// Hands up to `max` of `i`'s pending frames from trusted publishers to where they go;
+    /// returns how many were received.
     pub(super) fn receive(
         &mut self,
         i: &Input,
         gate: &mut Gate,
         sources: &mut Sources,
+        max: usize,
     ) -> Result<usize, vigil::ipc::ReceiveError> {
         let (signal, sub, route) = (i.signal, &*i.sub, i.route);
         let (trust, config, refused) = (&self.trust, &self.config, &mut self.refused);
-        i.sub.drain_from(DRAIN_MAX, &mut |origin, h, p| {
+        i.sub.drain_from(max, &mut |origin, h, p| {
             let mut log = |info: Option<&PublisherInfo>, v: &Result<(), Untrusted>| {
                 let event = json!({
                     "event": if v.is_ok() { "publisher" } else { "publisher_untrusted" },
@@ -178,7 +178,7 @@ impl Sink for Out {
     fn result(&mut self, r: &MonitorHeader, map: Option<MapView<'_>>, _: Closed, t: Timing) {
         let mut h = *r;
         h.common.t_publish_ns = monotonic_ns();
-        if let Err(e) = self.monitor.send(&h, &[]) {
+        if let Err(e) = self.monitor.publish(&h, &[]) {
             self.send_error(&e);
         } else {
             self.published += 1;
@@ -228,7 +228,7 @@ impl Out {
             len += cells;
         }
         let cameras = m.cameras;
-        let sent = self.map.send_with(&h, len * 4, |buf| {
+        let sent = self.map.publish_with(&h, len * 4, |buf| {
             let mut at = 0;
             for t in cameras {
                 let (first, cells) = (t.first_vis as usize, (t.grid_rows * t.grid_cols) as usize);

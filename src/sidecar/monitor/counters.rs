@@ -1,19 +1,43 @@
 //! What the monitor counts: frames, faults by kind (rejected frames by their validation
 //! reason, and the monitor's own: missing context, a head that failed, a target out of view),
-//! and results by how they ended. Fixed-size, so counting never allocates.
+//! and results by how they ended. Each fault kind keeps what its latest occurrence said (the
+//! validation error, or the kind's text from [`crate::sidecar::fault`]), so the process can log
+//! the reason beside the count. Fixed-size, so counting never allocates.
 
-use ipc_schemas::{MonitorHeader, Reason, Trigger, Validity};
+use ipc_schemas::{FrameError, MonitorHeader, Reason, Trigger, Validity};
 use serde::ser::{Serialize, SerializeMap, Serializer};
 
+use crate::sidecar::fault;
 use crate::sidecar::result::Ending;
 
 /// Distinct fault kinds kept; a further kind is counted under `other`.
-const KINDS: usize = 32;
+const KINDS: usize = 48;
+
+/// What a fault's latest occurrence said.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Note {
+    /// The kind's text ([`fault::text`]).
+    Text(&'static str),
+    /// The validation error, with its field and values.
+    Frame(FrameError),
+}
+
+impl std::fmt::Display for Note {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Note::Text(t) => f.write_str(t),
+            Note::Frame(e) => match fault::text(e.kind()) {
+                Some(t) => write!(f, "{e} ({t})"),
+                None => write!(f, "{e}"),
+            },
+        }
+    }
+}
 
 /// Faults by kind: the validation reasons of `FrameError::kind` and the monitor's own.
 #[derive(Clone, Copy, Debug)]
 pub struct Faults {
-    kinds: [(&'static str, u64); KINDS],
+    kinds: [(&'static str, u64, Note); KINDS],
     len: usize,
     other: u64,
 }
@@ -21,7 +45,7 @@ pub struct Faults {
 impl Default for Faults {
     fn default() -> Self {
         Faults {
-            kinds: [("", 0); KINDS],
+            kinds: [("", 0, Note::Text("")); KINDS],
             len: 0,
             other: 0,
         }
@@ -29,15 +53,26 @@ impl Default for Faults {
 }
 
 impl Faults {
-    pub fn count(&mut self, kind: &'static str) {
+    /// Counts `kind` with what its occurrence said.
+    pub fn count_with(&mut self, kind: &'static str, note: Note) {
         if let Some(k) = self.kinds[..self.len].iter_mut().find(|k| k.0 == kind) {
-            k.1 += 1;
+            (k.1, k.2) = (k.1 + 1, note);
         } else if self.len < KINDS {
-            self.kinds[self.len] = (kind, 1);
+            self.kinds[self.len] = (kind, 1, note);
             self.len += 1;
         } else {
             self.other += 1;
         }
+    }
+
+    /// Counts one of the monitor's own kinds (its text from [`fault::text`]).
+    pub fn count(&mut self, kind: &'static str) {
+        let text = fault::text(kind);
+        debug_assert!(
+            text.is_some(),
+            "fault kind {kind:?} has no text in sidecar::fault"
+        );
+        self.count_with(kind, Note::Text(text.unwrap_or("")));
     }
 
     /// The count of `kind`.
@@ -52,7 +87,13 @@ impl Faults {
         self.kinds[..self.len].iter().map(|k| k.1).sum::<u64>() + self.other
     }
 
+    /// (kind, count) of every kind counted so far.
     pub fn iter(&self) -> impl Iterator<Item = (&'static str, u64)> + '_ {
+        self.kinds[..self.len].iter().map(|k| (k.0, k.1))
+    }
+
+    /// (kind, count, what its latest occurrence said).
+    pub fn notes(&self) -> impl Iterator<Item = (&'static str, u64, Note)> + '_ {
         self.kinds[..self.len].iter().copied()
     }
 }
@@ -89,6 +130,11 @@ pub struct Counters {
 impl Counters {
     pub fn reject(&mut self, kind: &'static str) {
         self.faults.count(kind);
+    }
+
+    /// A frame the contract's validation refused.
+    pub fn reject_frame(&mut self, e: &FrameError) {
+        self.faults.count_with(e.kind(), Note::Frame(*e));
     }
 
     pub fn result(&mut self, m: &MonitorHeader, end: Ending) {

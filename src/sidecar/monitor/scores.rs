@@ -1,6 +1,6 @@
 //! c_t, lift, peak and entropy of one attempt's M_t on the region around p̂ (DESIGN §3.2):
 //! each camera of the K block is found in the episode's `context`, posed (static cameras by
-//! the context, wrist cameras by the `robot_state` nearest the capture), p̂ is projected and
+//! the context, wrist cameras by the attempt's `robot_state`), p̂ is projected and
 //! the patches within `radius_patches` marked; cameras that do not see p̂ keep no region, and
 //! none seeing it is `target_not_visible`. When the context carries target masks, Ω is the
 //! mask instead (DESIGN §3.2: "patches within a radius, or the target mask"): no projection,
@@ -36,23 +36,20 @@ impl<C: Clock> Monitor<C> {
     /// Marks Ω per camera into `self.masks`; the cameras placed.
     fn place(&mut self, i: usize) -> Result<([Placed; MAX_CAMERAS], usize), (&'static str, u32)> {
         let s = self.join.state(i);
-        let masked = !self.context_masks.is_empty();
+        let c = s.common;
+        let (ctx, context_masks) = self
+            .contexts
+            .at(c.episode, c.t_capture_ns)
+            .ok_or(("no_context", Reason::MISSING_INPUT))?;
+        let masked = !context_masks.is_empty();
         let (p_hat, Some(map)) = (s.partial.p_hat, s.attention.map()) else {
             return Err(("attention", Reason::REJECTED_INPUT));
         };
         if p_hat.is_none() && !masked {
             return Err(("attention", Reason::REJECTED_INPUT));
         }
-        let c = s.common;
-        let ctx = self
-            .context
-            .as_ref()
-            .filter(|x| x.common.episode == c.episode)
-            .ok_or(("no_context", Reason::MISSING_INPUT))?;
         let radius = self.models.attention.map_or(0.0, |a| a.radius_patches);
-        let robot = self
-            .robot
-            .at(c.t_capture_ns, self.settings.robot_tolerance_ns);
+        let robot = self.robot_of(i, true);
         let mut placed = [Placed::default(); MAX_CAMERAS];
         let n_ctx = (ctx.n_cameras as usize).min(MAX_CAMERAS);
         for (k, tok) in s.attention.cameras[..s.attention.n_cameras]
@@ -82,8 +79,7 @@ impl<C: Clock> Monitor<C> {
                     .iter()
                     .map(|x| (x.grid_rows * x.grid_cols) as usize)
                     .sum();
-                let theirs = self
-                    .context_masks
+                let theirs = context_masks
                     .get(offset..offset + len)
                     .ok_or(("camera_mismatch", Reason::REJECTED_INPUT))?;
                 region.copy_from_slice(theirs);
@@ -102,7 +98,11 @@ impl<C: Clock> Monitor<C> {
             let pose: Pose = match CameraMount::try_from(cam.mount) {
                 Ok(CameraMount::Static) => cam.pose,
                 Ok(CameraMount::Wrist) => {
-                    let r = robot.ok_or(("no_robot_state", Reason::MISSING_INPUT))?;
+                    let r = match robot {
+                        Some(Ok(r)) => r,
+                        Some(Err(kind)) => return Err((kind, Reason::MISSING_INPUT)),
+                        None => return Err(("robot_state_late", Reason::MISSING_INPUT)),
+                    };
                     let n = (r.n_wrist as usize).min(MAX_CAMERAS);
                     let at = r.wrist_camera_index[..n]
                         .iter()

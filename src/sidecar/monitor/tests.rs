@@ -276,7 +276,8 @@ fn missing_broken_and_foreign_frames_never_read_clean() {
     assert_ne!(m.reasons & Reason::MODEL_MISMATCH, 0, "{m:?}");
     assert_eq!(m.valid & Validity::SAFE, 0);
 
-    // A frame of another source, or of another schema, is not attributed at all.
+    // A frame of another source is not attributed at all (it names another model's
+    // attempt); one of another schema is this step's part, rejected: `rejected_input`.
     w2.step = 3;
     b.draw(&ep, &w2, Draw::FIRST);
     b.frames.action.0.common.source = Source::Strong as u32;
@@ -287,18 +288,35 @@ fn missing_broken_and_foreign_frames_never_read_clean() {
     assert_eq!(b.monitor.counters.faults.get("schema_version"), 1);
     b.monitor.flush(&mut b.sink);
     let (m, _, _) = b.sink.results.pop().expect("flushed");
-    assert_ne!(m.reasons & Reason::MISSING_INPUT, 0);
+    assert_ne!(
+        m.reasons & Reason::MISSING_INPUT,
+        0,
+        "the action never came"
+    );
+    assert_ne!(
+        m.reasons & Reason::REJECTED_INPUT,
+        0,
+        "k_vis came, rejected"
+    );
     assert_eq!(m.chunk_digest, 0, "no chunk judged");
 
-    // No context for the episode: d_t and c_t cannot be had.
+    // No context for the episode: the attempt waits for it, and at its deadline d_t and c_t
+    // cannot be had.
     let ep1 = Episode::draw(11, 1, false, &FROZEN, &b.gen.violations);
     let w = World::start(&ep1);
     b.draw(&ep1, &w, Draw::FIRST);
     b.file(&|_| false);
-    let (m, _, _) = b.sink.results.pop().expect("complete");
+    assert!(b.sink.results.is_empty(), "waits for its context");
+    assert_eq!(b.monitor.waiting(), 1);
+    b.clock.advance(100_000_000);
+    b.monitor.poll(&mut b.sink);
+    let (m, _, how) = b.sink.results.pop().expect("expired");
+    assert_eq!(how, Closed::Expired);
     assert_ne!(m.reasons & Reason::MISSING_INPUT, 0);
     assert_eq!(m.valid & (Validity::DISTANCE | Validity::ATTENTION), 0);
     assert!(m.chunk_digest != 0);
+    // Counted by each part that needed it: the chunk's motion and M_t's region.
+    assert_eq!(b.monitor.counters.faults.get("no_context"), 2);
 }
 
 /// The pooled features of the drawn frames' SAFE layer (pooled on the VLA side).

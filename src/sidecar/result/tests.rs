@@ -151,27 +151,31 @@ fn partial() -> impl Strategy<Value = (Partial, Ending)> {
         ]),
         0u32..4,
         prop::bool::ANY,
+        (prop::bool::ANY, score(3.0)),
     )
-        .prop_map(|(d, a, s, reasons, missing, deadline)| {
-            let p = Partial {
-                digest: Some(1),
-                p_hat: Some([0.0; 3]),
-                distance: d,
-                attention: a.map(|(c_t, lift, share)| AttentionScores {
-                    c_t,
-                    lift,
-                    entropy: 1.0,
-                    peak: (0, 0, 0),
-                    vision_share: share,
-                }),
-                // A window of one: the median is the step's own lift.
-                lift_median: a.map(|(_, lift, _)| lift),
-                safe: s,
-                reasons,
-                ..Partial::default()
-            };
-            (p, Ending { missing, deadline })
-        })
+        .prop_map(
+            |(d, a, s, reasons, missing, deadline, (has_p_hat, entropy))| {
+                let p = Partial {
+                    digest: Some(1),
+                    p_hat: has_p_hat.then_some([0.0; 3]),
+                    // d_t is measured from p̂: no p̂, no distance.
+                    distance: d.filter(|_| has_p_hat),
+                    attention: a.map(|(c_t, lift, share)| AttentionScores {
+                        c_t,
+                        lift,
+                        entropy,
+                        peak: (0, 0, 0),
+                        vision_share: share,
+                    }),
+                    // A window of one: the median is the step's own lift.
+                    lift_median: a.map(|(_, lift, _)| lift),
+                    safe: s,
+                    reasons,
+                    ..Partial::default()
+                };
+                (p, Ending { missing, deadline })
+            },
+        )
 }
 
 proptest! {
@@ -190,7 +194,7 @@ proptest! {
                 Phase::Approach => TH.probe_approach_m,
             }
         });
-        let good_attention = p.attention.is_some_and(|a| a.c_t.is_finite() && a.lift.is_finite() && a.lift >= TH.min_lift);
+        let good_attention = p.attention.is_some_and(|a| a.numbers() && a.lift >= TH.min_lift);
         let no_alarm = p.safe.is_none_or(|(s, latched)| !latched && s.is_finite() && s < TH.safe_alarm);
         let expected = end.missing == 0
             && !end.deadline
@@ -203,5 +207,15 @@ proptest! {
         if m.valid & Validity::DISTANCE != 0 { prop_assert!(!m.d_t.is_nan()); }
         if m.valid & Validity::ATTENTION != 0 { prop_assert!(m.lift.is_finite()); }
         if m.valid & Validity::SAFE != 0 { prop_assert!(m.safe_score.is_finite()); }
+    }
+
+    /// Every result the sidecar publishes passes the contract's own validation — the not-safe
+    /// ones too (they were the ones the recorder and the router refused, phase 0 and NaN).
+    #[test]
+    fn every_result_is_a_valid_monitor_frame((p, end) in partial()) {
+        let mut m = result(&p, end);
+        m.common = ipc_schemas::Common::new(ipc_schemas::Source::Base, 1, 2, 0);
+        let any = ipc_schemas::Expect { source: None, model_id: None };
+        prop_assert_eq!(ipc_schemas::validate::validate_monitor(&m, &[], &any), Ok(()), "{:?} {:?} -> {:?}", p, end, m);
     }
 }

@@ -1,0 +1,162 @@
+//! A verdict is a function of the frames, not of their arrival order: the simulator's frames
+//! for a few `tiny` episodes at 200 Hz (robot states 5 ms apart, the rate at which a busy
+//! machine's verdicts once differed from an idle one's), delivered in the order they were
+//! published and then in many random interleavings of the streams — each stream in its own
+//! order, each frame late by a random delay, the clock moving with the arrivals — give every
+//! attempt the same result, bit for bit but for compute times.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use ipc_schemas::*;
+use proptest::prelude::*;
+
+use super::*;
+use crate::clock::ManualClock;
+use crate::heads::Backend;
+use crate::policy::Policy;
+use crate::sidecar::models::{Models, SafeHead, ThresholdsFile};
+use crate::sim::difficulty::FROZEN;
+use crate::sim::profile::Profile;
+use crate::sim::signals::{Draw, Generator, StepFrames};
+use crate::sim::world::{advance, Episode, World};
+
+/// One frame of one stream, with the time it was published.
+#[derive(Clone)]
+enum Sent {
+    Context(Box<ContextHeader>),
+    Robot(RobotStateHeader),
+    Hidden(HiddenHeader, Vec<u8>),
+    KVis(KVisHeader, Vec<u8>),
+    QAct(QActHeader, Vec<u8>),
+    Action(ActionHeader, Vec<u8>),
+}
+
+/// The streams as published: `(stream, t_publish, frame)` in publish order.
+fn published(episodes: u64) -> Vec<(usize, u64, Sent)> {
+    let policy = Policy::load(std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/config/policy.example.toml"
+    )))
+    .expect("policy");
+    let gen = Generator::new(
+        Profile::by_name("tiny").expect("tiny"),
+        FROZEN,
+        5,
+        false,
+        &policy,
+    )
+    .expect("generator");
+    const PERIOD: u64 = 5_000_000;
+    let mut out = Vec::new();
+    let mut t = 1_000_000_000;
+    let mut f = StepFrames::default();
+    for e in 0..episodes {
+        let ep = Episode::draw(5, e, false, &gen.difficulty, &gen.violations);
+        out.push((0, t, Sent::Context(Box::new(gen.context(&ep, t)))));
+        let mut w = World::start(&ep);
+        while !w.done(&ep) {
+            t += PERIOD;
+            out.push((1, t, Sent::Robot(gen.robot_state(&w, t))));
+            gen.step_into(&ep, &w, Draw::FIRST, t, &mut f);
+            for (h, p) in &f.hidden {
+                out.push((2 + h.layer as usize, t, Sent::Hidden(*h, p.clone())));
+            }
+            for (h, p) in &f.k_vis {
+                out.push((10 + h.layer as usize, t, Sent::KVis(*h, p.clone())));
+            }
+            for (h, p) in &f.q_act {
+                out.push((20 + h.layer as usize, t, Sent::QAct(*h, p.clone())));
+            }
+            out.push((30, t, Sent::Action(f.action.0, f.action.1.clone())));
+            advance(&ep, &mut w, &f.moves, &gen.difficulty);
+        }
+        t += PERIOD;
+    }
+    out
+}
+
+#[derive(Default)]
+struct Collect(BTreeMap<(u64, u64, u32), MonitorHeader>);
+
+impl Sink for Collect {
+    fn result(&mut self, r: &MonitorHeader, _: Option<MapView<'_>>, _: Closed, _: Timing) {
+        let mut m = *r;
+        m.compute_ns = [0; 4];
+        let c = m.common;
+        assert!(self.0.insert((c.episode, c.step, c.attempt), m).is_none());
+    }
+}
+
+/// Delivers `frames` (in the order given, each at its arrival time) to a fresh monitor with
+/// the shipped `tiny` heads and thresholds.
+fn deliver(frames: &[(u64, &Sent)]) -> Collect {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("monitor-models/tiny");
+    let models = Models::load(&dir, &Backend::Tract, Source::Base, SafeHead::Lstm).expect("models");
+    let th = ThresholdsFile::load(&dir.join("thresholds.toml"), &models).expect("thresholds");
+    let clock = Arc::new(ManualClock::new(0));
+    // Deadlines are not what this is about: a step is judged once its frames are in.
+    let settings = Settings {
+        deadline_ns: Some(10_000_000_000),
+        ..Settings::default()
+    };
+    let mut m = Monitor::new(models, th.thresholds, settings, clock.clone());
+    let mut sink = Collect::default();
+    for &(at, f) in frames {
+        clock.set(at.max(clock.now_ns()));
+        let frame = match f {
+            Sent::Context(h) => Frame::Context(h, &[]),
+            Sent::Robot(h) => Frame::RobotState(h, &[]),
+            Sent::Hidden(h, p) => Frame::Hidden(h, p),
+            Sent::KVis(h, p) => Frame::KVis(h, p),
+            Sent::QAct(h, p) => Frame::QAct(h, p),
+            Sent::Action(h, p) => Frame::Action(h, p),
+        };
+        m.frame(frame, &mut sink);
+        m.poll(&mut sink);
+    }
+    clock.advance(20_000_000_000);
+    m.poll(&mut sink);
+    assert_eq!(m.waiting(), 0);
+    sink
+}
+
+/// The frames as they arrive: each stream in its order, each frame `delay` late (at least as
+/// late as the one before it on its stream), all streams merged by arrival.
+fn arrivals<'a>(sent: &'a [(usize, u64, Sent)], delays: &[u64]) -> Vec<(u64, &'a Sent)> {
+    let mut last: BTreeMap<usize, u64> = BTreeMap::new();
+    let mut out: Vec<(u64, usize, &Sent)> = sent
+        .iter()
+        .enumerate()
+        .map(|(i, (stream, t, f))| {
+            let at = (t + delays[i % delays.len()]).max(last.get(stream).copied().unwrap_or(0));
+            last.insert(*stream, at);
+            (at, i, f)
+        })
+        .collect();
+    out.sort_by_key(|&(at, i, _)| (at, i));
+    out.into_iter().map(|(at, _, f)| (at, f)).collect()
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 12, ..ProptestConfig::default() })]
+
+    #[test]
+    fn any_arrival_order_gives_every_attempt_the_same_result(
+        delays in prop::collection::vec(0u64..40_000_000, 1..64),
+    ) {
+        let sent = published(3);
+        let in_order: Vec<(u64, &Sent)> = sent.iter().map(|(_, t, f)| (*t, f)).collect();
+        let want = deliver(&in_order).0;
+        prop_assert!(want.len() > 40, "{} attempts", want.len());
+        let got = deliver(&arrivals(&sent, &delays)).0;
+        prop_assert_eq!(got.len(), want.len());
+        for (k, w) in &want {
+            let g = got.get(k);
+            prop_assert!(
+                g.is_some_and(|g| bytemuck::bytes_of(g) == bytemuck::bytes_of(w)),
+                "{:?}: {:?}\nin order: {:?}", k, g, w
+            );
+        }
+    }
+}
