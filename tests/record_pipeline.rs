@@ -148,3 +148,22 @@ fn frames_of_an_unregistered_service_are_counted() {
     );
     assert_eq!(s.unregistered, 1, "{s:?}");
 }
+
+#[test]
+fn a_rejected_frame_is_no_missing_step() {
+    // Step 1 of k_vis arrives with another schema version: rejected, counted as rejected, and
+    // its step was seen (it is not a hole in the step sequence).
+    let mut frames: Vec<(usize, RawFrame)> = (0..3).map(|s| (0, at(Signal::KVis, 1, s))).collect();
+    let n = core::mem::size_of::<ipc_schemas::Common>();
+    let mut c: ipc_schemas::Common = bytemuck::pod_read_unaligned(&frames[1].1.header[..n]);
+    c.schema_version += 1;
+    frames[1].1.header[..n].copy_from_slice(bytemuck::bytes_of(&c));
+    let s = record(
+        "rejected",
+        options(TensorPolicy::All, 16),
+        &[Signal::KVis],
+        &frames,
+    );
+    assert_eq!((s.received, s.rejected), (3, 1), "{s:?}");
+    assert_eq!(s.steps_missed, 0, "{s:?}");
+}

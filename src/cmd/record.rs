@@ -433,7 +433,7 @@ fn publish_stats(
         h.counters[counter as usize] = value;
     }
     *interval_start = now;
-    if let Err(e) = p.send(&h, &[]) {
+    if let Err(e) = p.publish(&h, &[]) {
         vigil::diag!(Level::Warn, "vigil-record", "cannot publish stats: {e}");
     }
 }

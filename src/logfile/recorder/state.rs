@@ -363,6 +363,18 @@ impl State {
         let verdict = frame_tensors(signal, &buf.header, &buf.payload, &self.opts.limits, source);
         if let Err(e) = verdict {
             let name = ch.desc.name.clone();
+            // A rejected frame of a VLA service still arrived: its step is no hole, when its
+            // identity can be read (its source is its service's).
+            let c = common(&buf.header);
+            let vla = matches!(
+                signal,
+                Signal::Hidden | Signal::KVis | Signal::QAct | Signal::Action
+            );
+            let readable = buf.header.len() >= core::mem::size_of::<Common>()
+                && source.is_some_and(|s| c.source == s as u32);
+            if vla && readable {
+                self.count_missed(buf.service, c.episode, c.step);
+            }
             self.reject(&buf, &name, e.kind(), &e.to_string())?;
             self.pool.give(buf);
             return Ok(());
