@@ -151,6 +151,14 @@ const SIGNAL_QOS: Qos = Qos {
     max_listeners: 8,
 };
 
+/// `robot_state`: a controller reports at up to 1 kHz, and a state dropped while a receiver
+/// was descheduled would change which state a step is matched to (the latest at or before its
+/// capture): room for a quarter second of it.
+const ROBOT_STATE_QOS: Qos = Qos {
+    subscriber_max_buffer_size: 256,
+    ..SIGNAL_QOS
+};
+
 const LATCHED_QOS: Qos = Qos {
     history_size: 1,
     ..SIGNAL_QOS
@@ -220,7 +228,7 @@ signals! {
     /// Decoding and camera context (keeps the last sample for late subscribers).
     Context = "context", ContextHeader, PerSource, layered = false, LATCHED_QOS;
     /// Robot controller state.
-    RobotState = "robot_state", RobotStateHeader, Shared, layered = false, SIGNAL_QOS;
+    RobotState = "robot_state", RobotStateHeader, Shared, layered = false, ROBOT_STATE_QOS;
     /// Episode start/end (keeps the last sample).
     Episode = "episode", EpisodeHeader, Shared, layered = false, LATCHED_QOS;
     /// Operator commands.

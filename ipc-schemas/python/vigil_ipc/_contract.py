@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 SCHEMA_VERSION = 3
 PAYLOAD_ALIGNMENT = 64
+ROBOT_STATE_TOLERANCE_NS = 50000000
 SHARED_SEGMENT = "shared"
 EVENT_SENT = 1
 EVENT_NOTIFIER_DEAD = 2
@@ -863,7 +864,7 @@ SIGNALS = {
     "q_act": SignalSpec("q_act", QActHeader, False, True, Qos(1, 4, 8, 0, 8, 2, 2, 4)),
     "action": SignalSpec("action", ActionHeader, False, False, Qos(1, 8, 12, 0, 8, 2, 2, 8)),
     "context": SignalSpec("context", ContextHeader, False, False, Qos(1, 8, 12, 1, 8, 2, 2, 8)),
-    "robot_state": SignalSpec("robot_state", RobotStateHeader, True, False, Qos(1, 8, 12, 0, 8, 2, 2, 8)),
+    "robot_state": SignalSpec("robot_state", RobotStateHeader, True, False, Qos(1, 8, 12, 0, 256, 2, 2, 8)),
     "episode": SignalSpec("episode", EpisodeHeader, True, False, Qos(1, 8, 12, 1, 8, 2, 2, 8)),
     "operator": SignalSpec("operator", OperatorHeader, True, False, Qos(1, 8, 12, 0, 8, 2, 2, 8)),
     "monitor": SignalSpec("monitor", MonitorHeader, False, False, Qos(1, 8, 12, 0, 8, 2, 2, 8)),
