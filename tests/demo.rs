@@ -37,6 +37,10 @@ fn the_demo_runs_both_stages() {
     // The start of the run is not lost: every step of every episode is in the log.
     assert_eq!(log["every_step"], true, "{log}");
     assert_eq!(log["recorder"]["steps_missed"], 0, "{log}");
+    assert_eq!(
+        log["recorder"]["rejected"], 0,
+        "every frame vigil published is valid: {log}"
+    );
     for e in episodes {
         let got = &log["read_back"]["action_steps"][e["episode"].to_string()];
         assert_eq!(got["steps"], e["steps"], "{log}");

@@ -307,7 +307,20 @@ fn a_flood_of_garbage_is_counted_never_safe_and_the_sidecar_goes_on() {
         "model_mismatch",
     ] {
         assert!(faults[kind].as_u64().unwrap_or(0) > 0, "{kind}: {summary}");
+        // Counted, and logged with its reason: a `fault` event, a stderr line, the summary.
+        let event = side
+            .seen
+            .iter()
+            .find(|v| v["event"] == "fault" && v["kind"] == kind)
+            .unwrap_or_else(|| panic!("no fault event for {kind}: {:?}", side.seen));
+        assert!(
+            event["text"].as_str().is_some_and(|t| t.len() > 10),
+            "{event}"
+        );
+        let reason = summary["fault_reasons"][kind].as_str().unwrap_or("");
+        assert!(reason.len() > 10, "{kind}: {summary}");
     }
+    assert!(side.stderr_text().contains("base lane: non_finite"));
 }
 
 #[test]

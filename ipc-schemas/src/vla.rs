@@ -79,7 +79,9 @@ contract! {
         pub pooled: u32,
         /// Zero.
         pub reserved: u32,
-        /// Token range the VLA pooled over when `pooled`; else zero.
+        /// Token range the VLA pooled over when `pooled`, else zero. A receiver judges only
+        /// the range its model was trained on (vigil: the heads' manifest `tokens`; null = every
+        /// token, start 0 and end at or past the last role) and refuses others (`pooled_range`).
         pub pooled_range: TokenRange,
     }
 }

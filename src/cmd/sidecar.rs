@@ -213,11 +213,19 @@ fn describe_lane(
 
 /// What one lane did, for the summary.
 fn lane_summary(l: &Lane) -> serde_json::Value {
+    let notes: serde_json::Map<String, serde_json::Value> = l
+        .monitor
+        .counters
+        .faults
+        .notes()
+        .map(|(kind, _, note)| (kind.to_string(), json!(note.to_string())))
+        .collect();
     json!({
         "source": l.source.as_str(),
         "published": l.out.published,
         "send_errors": l.out.send_errors,
         "counters": l.monitor.counters,
+        "fault_reasons": notes,
         "join": l.monitor.join_counters(),
         "latency": l.out.latency.summary(),
     })
@@ -313,6 +321,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
             source,
             monitor,
             out,
+            logged: Vec::with_capacity(64),
         });
     }
     let mut sources = Sources {
@@ -465,6 +474,9 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         }
         terminated |= shutdown::requested();
         sources.poll();
+        for lane in &mut sources.lanes {
+            lane.log_faults();
+        }
         if terminated {
             break;
         }
@@ -499,6 +511,9 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         let _ = keeper.receive(i, gate, &mut sources, DRAIN_MAX);
     }
     sources.flush();
+    for lane in &mut sources.lanes {
+        lane.log_faults();
+    }
     let end = monotonic_ns();
     for lane in &mut sources.lanes {
         if let Some(log) = hist_log.as_mut() {

@@ -149,11 +149,23 @@ pub fn start_record(env: &Env, out: &Path, args: &[&str]) -> Proc {
     rec
 }
 
-/// SIGTERMs a recorder, asserts it exited cleanly, and returns its summary line.
+/// SIGTERMs a recorder, asserts it exited cleanly and rejected nothing (every frame vigil's
+/// processes publish must pass the contract), and returns its summary line.
 pub fn stop_record(rec: &mut Proc) -> Value {
+    stop_record_expecting_rejects(rec, 0)
+}
+
+/// [`stop_record`] for a test that sends `rejects` invalid frames on purpose.
+pub fn stop_record_expecting_rejects(rec: &mut Proc, rejects: u64) -> Value {
     rec.signal("TERM");
     let summary = rec.wait_event("summary");
     assert!(rec.wait().success(), "{}", rec.stderr_text());
+    assert_eq!(
+        summary["record"]["rejected"],
+        rejects,
+        "the recorder rejected frames: {summary}; stderr: {}",
+        rec.stderr_text()
+    );
     summary
 }
 

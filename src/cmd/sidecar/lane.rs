@@ -46,6 +46,43 @@ pub(super) struct Lane {
     pub source: Source,
     pub monitor: Monitor<MonotonicClock>,
     pub out: Out,
+    /// Each fault kind's count when it was last logged.
+    pub logged: Vec<(&'static str, u64)>,
+}
+
+impl Lane {
+    /// Logs each fault kind with its reason: the first time (also as a `fault` event) and
+    /// whenever its count has doubled since, so a steady fault does not flood stderr.
+    pub(super) fn log_faults(&mut self) {
+        for (kind, count, note) in self.monitor.counters.faults.notes() {
+            let at = match self.logged.iter().position(|l| l.0 == kind) {
+                Some(at) => at,
+                None => {
+                    self.logged.push((kind, 0));
+                    self.logged.len() - 1
+                }
+            };
+            let last = self.logged[at].1;
+            if count == last || (last > 0 && count < 2 * last) {
+                continue;
+            }
+            self.logged[at].1 = count;
+            vigil::diag!(
+                Level::Warn,
+                "vigil-sidecar",
+                "{} lane: {kind} ({count} so far): {note}",
+                self.source.as_str()
+            );
+            if last == 0 {
+                emit(&json!({
+                    "event": "fault",
+                    "source": self.source.as_str(),
+                    "kind": kind,
+                    "text": note.to_string(),
+                }));
+            }
+        }
+    }
 }
 
 /// Every lane, and the frames of sources without one.
