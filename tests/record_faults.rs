@@ -421,7 +421,7 @@ fn rejections_are_all_kept_and_the_lines_say_when_they_thin_out() {
     counters.wait_until(Counter::Rejected, 40);
     send.signal("TERM");
     assert!(send.wait().success());
-    let summary = stop_record_expecting_rejects(&mut rec, 40);
+    stop_record_expecting_rejects(&mut rec, 40);
     let stderr = rec.stderr_text();
     let lines = stderr.matches("rejected a frame of").count();
     assert_eq!(lines, 21, "20 one by one, then the 32nd: {stderr}");
