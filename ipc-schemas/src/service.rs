@@ -139,13 +139,15 @@ const TENSOR_QOS: Qos = Qos {
     max_listeners: 4,
 };
 
-/// Small frames: room for every vigil process and a few tools.
+/// Small frames: room for every vigil process and a few tools, and for a receiver that falls
+/// 32 frames behind (160 ms at 200 Hz) before the oldest is dropped — results and decisions
+/// are what the log is for.
 const SIGNAL_QOS: Qos = Qos {
     max_publishers: 1,
     max_subscribers: 8,
     max_nodes: 12,
     history_size: 0,
-    subscriber_max_buffer_size: 8,
+    subscriber_max_buffer_size: 32,
     subscriber_max_borrowed_samples: 2,
     max_loaned_samples: 2,
     max_listeners: 8,
