@@ -391,3 +391,51 @@ fn a_late_subscriber_gets_the_kept_history_of_an_idle_publisher() {
     send.signal("TERM");
     assert!(send.wait().success());
 }
+
+/// `SignalSubscriber::wait` returns for every timeout with nothing coming, the sub-microsecond
+/// ones included (iceoryx2's listener truncates to whole microseconds and blocks for ever on
+/// zero). Each wait runs on a thread the test only waits for within the hang guard.
+#[test]
+fn a_listener_wait_returns_for_every_timeout() {
+    use std::time::{Duration, Instant};
+    let env = Env::new("wait_timeouts");
+    let ipc = vigil::ipc::IpcEnv {
+        config_file: None,
+        prefix: Some(env.iox_prefix.clone()),
+        root: Some(env.root.clone()),
+    };
+    let name = ipc_schemas::service_name(&env.prefix, "robot0", None, Signal::Operator, None)
+        .expect("name");
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let node = vigil::ipc::create_node("wait-test", &ipc)
+            .expect("node")
+            .node;
+        let sub = vigil::ipc::SignalSubscriber::<ipc_schemas::OperatorHeader>::open(&node, &name)
+            .expect("subscriber");
+        for nanos in [0u64, 1, 999, 1_000, 1_001, 1_500, 20_000_000] {
+            let t = Instant::now();
+            let w = sub.wait(Duration::from_nanos(nanos));
+            let _ = tx.send((nanos, t.elapsed(), w.sent));
+        }
+    });
+    for want in [0u64, 1, 999, 1_000, 1_001, 1_500, 20_000_000] {
+        let (nanos, took, sent) = rx
+            .recv_timeout(common::HANG_GUARD)
+            .unwrap_or_else(|_| panic!("a wait after {want} ns never returned"));
+        assert_eq!((nanos, sent), (want, 0));
+        if nanos >= 20_000_000 {
+            // Slept, not skipped (a lower bound: no scheduler makes it shorter).
+            assert!(took >= Duration::from_millis(19), "{took:?}");
+        }
+    }
+    assert_eq!(vigil::ipc::ports::listener_timeout(Duration::ZERO), None);
+    assert_eq!(
+        vigil::ipc::ports::listener_timeout(Duration::from_nanos(999)),
+        Some(Duration::from_micros(1))
+    );
+    assert_eq!(
+        vigil::ipc::ports::listener_timeout(Duration::from_nanos(1_001)),
+        Some(Duration::from_micros(2))
+    );
+}

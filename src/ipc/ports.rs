@@ -380,8 +380,8 @@ impl<H: SignalHeader> Received<H> {
 }
 
 /// The timeout to hand iceoryx2's `Listener::timed_wait` for a wait of `d`: `d` rounded up
-/// to whole microseconds, or None (poll instead) below one microsecond, where iceoryx2 would
-/// block for ever.
+/// to whole microseconds (truncated, 999 ns would be the zero that blocks for ever), or None
+/// (poll instead) for a zero wait.
 pub fn listener_timeout(d: Duration) -> Option<Duration> {
     let micros = d.as_nanos().div_ceil(1_000);
     (micros >= 1).then(|| Duration::from_micros(u64::try_from(micros).unwrap_or(u64::MAX)))
@@ -488,10 +488,10 @@ impl<H: SignalHeader> SignalSubscriber<H> {
         w
     }
 
-    /// Blocks up to `timeout` for events, then drains them; returns within `timeout` for
-    /// every value. iceoryx2's timed wait truncates its timeout to whole microseconds and
-    /// blocks for ever on zero (../shared/PLATFORM-NOTES.md), so a timeout below one
-    /// microsecond only polls, and a longer one is rounded up to the next microsecond.
+    /// Blocks up to `timeout` for events, then drains them; returns for every value.
+    /// iceoryx2's timed wait truncates its timeout to whole microseconds and blocks for ever on
+    /// zero (../shared/PLATFORM-NOTES.md), so a zero timeout only polls and any other is
+    /// rounded up to the next whole microsecond.
     pub fn wait(&self, timeout: Duration) -> Wakeups {
         let mut w = Wakeups::default();
         let _ = match listener_timeout(timeout) {

@@ -83,10 +83,10 @@ class Subscriber:
     def wait(self, timeout_s: float):
         """Sleeps until a publisher notifies (or `timeout_s` passes), then drains.
 
-        Returns within `timeout_s` for every value: iceoryx2's timed wait truncates its timeout
-        to whole microseconds and waits for ever on zero, so below one microsecond this only
-        polls, and above it the timeout is rounded up to the next microsecond (`math.inf`
-        waits for a notification however long it takes).
+        Returns for every value: iceoryx2's timed wait truncates its timeout to whole
+        microseconds and waits for ever on zero, so a timeout of zero or less (or NaN) only
+        polls and any other is rounded up to the next whole microsecond (`math.inf` waits for a
+        notification however long it takes).
         """
         frames = self.drain()
         if frames:
