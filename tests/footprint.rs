@@ -111,25 +111,10 @@ fn render() -> String {
     o
 }
 
-const BEGIN: &str = "<!-- BEGIN GENERATED FOOTPRINT -->\n";
-const END: &str = "<!-- END GENERATED FOOTPRINT -->";
-
 #[test]
 fn the_readme_documents_the_footprint_of_every_profile() {
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/ipc-schemas/README.md");
-    let text = std::fs::read_to_string(path).expect("readme");
-    let (Some(a), Some(b)) = (text.find(BEGIN), text.find(END)) else {
-        panic!("{path} has no footprint markers");
-    };
-    let want = format!("{}{BEGIN}{}{}", &text[..a], render(), &text[b..]);
-    if std::env::var_os("VIGIL_UPDATE_MIRRORS").is_some() {
-        std::fs::write(path, &want).expect("write");
-        return;
-    }
-    assert!(
-        text == want,
-        "{path}'s footprint tables are stale: run `VIGIL_UPDATE_MIRRORS=1 cargo test --test footprint`"
-    );
+    common::generated_section(path, "FOOTPRINT", &render());
 }
 
 #[test]

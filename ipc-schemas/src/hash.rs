@@ -58,6 +58,15 @@ pub fn text_hash(text: &str) -> u64 {
     xxh3_64(text.as_bytes())
 }
 
+/// `model_id`s as people read them (16 hex digits each, comma-separated), for messages about
+/// logs or directories that mix several models.
+pub fn ids_text<'a>(ids: impl IntoIterator<Item = &'a u64>) -> String {
+    ids.into_iter()
+        .map(|i| format!("{i:016x}"))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
 fn decimal(mut v: u32, buf: &mut [u8; 10]) -> &[u8] {
     let mut i = buf.len();
     loop {

@@ -398,11 +398,7 @@ impl Selector {
                 return Err(SelectError::ModelIds {
                     layer,
                     n: ids.len(),
-                    ids: ids
-                        .iter()
-                        .map(|i| format!("{i:016x}"))
-                        .collect::<Vec<_>>()
-                        .join(", "),
+                    ids: ipc_schemas::hash::ids_text(&ids),
                 })
             }
         };
@@ -412,11 +408,7 @@ impl Selector {
             ref many => {
                 return Err(SelectError::ActionModelIds {
                     n: many.len(),
-                    ids: many
-                        .iter()
-                        .map(|i| format!("{i:016x}"))
-                        .collect::<Vec<_>>()
-                        .join(", "),
+                    ids: ipc_schemas::hash::ids_text(many.iter().copied()),
                 })
             }
         };

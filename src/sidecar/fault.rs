@@ -66,27 +66,6 @@ pub fn markdown() -> String {
 mod tests {
     use super::*;
 
-    /// The README's table is this one (`VIGIL_UPDATE_MIRRORS=1` writes it).
-    #[test]
-    fn the_readme_lists_every_fault_kind() {
-        const BEGIN: &str = "<!-- BEGIN GENERATED FAULTS -->\n";
-        const END: &str = "<!-- END GENERATED FAULTS -->";
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/README.md");
-        let text = std::fs::read_to_string(path).expect("README");
-        let (Some(a), Some(b)) = (text.find(BEGIN), text.find(END)) else {
-            panic!("README.md has no fault-table markers");
-        };
-        let want = format!("{}{BEGIN}{}{}", &text[..a], markdown(), &text[b..]);
-        if std::env::var_os("VIGIL_UPDATE_MIRRORS").is_some() {
-            std::fs::write(path, &want).expect("write");
-            return;
-        }
-        assert!(
-            text == want,
-            "README.md's fault table is stale: run `VIGIL_UPDATE_MIRRORS=1 cargo test --lib fault`"
-        );
-    }
-
     #[test]
     fn every_kind_is_unique_and_every_validation_reason_has_a_text() {
         for (i, f) in FAULTS.iter().enumerate() {

@@ -180,11 +180,7 @@ impl Models {
             _ => {
                 return Err(ModelsError::ActionModelIds {
                     dir: dir.to_path_buf(),
-                    ids: action_ids
-                        .iter()
-                        .map(|i| format!("{i:016x}"))
-                        .collect::<Vec<_>>()
-                        .join(", "),
+                    ids: ipc_schemas::hash::ids_text(&action_ids),
                 })
             }
         };

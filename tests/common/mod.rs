@@ -227,3 +227,25 @@ pub fn needs_root(test: &str, what: &str) -> bool {
     cannot_run(test, &format!("{what} needs root"));
     false
 }
+
+/// Checks that the section of `path` between `<!-- BEGIN GENERATED {name} -->` and
+/// `<!-- END GENERATED {name} -->` is `content`; with `VIGIL_UPDATE_MIRRORS` set, writes it.
+pub fn generated_section(path: &str, name: &str, content: &str) {
+    let (begin, end) = (
+        format!("<!-- BEGIN GENERATED {name} -->\n"),
+        format!("<!-- END GENERATED {name} -->"),
+    );
+    let text = std::fs::read_to_string(path).expect("document");
+    let (Some(a), Some(b)) = (text.find(&begin), text.find(&end)) else {
+        panic!("{path} has no {name} markers");
+    };
+    let want = format!("{}{begin}{content}{}", &text[..a], &text[b..]);
+    if std::env::var_os("VIGIL_UPDATE_MIRRORS").is_some() {
+        std::fs::write(path, &want).expect("write");
+        return;
+    }
+    assert!(
+        text == want,
+        "{path}'s {name} section is stale: run the test with VIGIL_UPDATE_MIRRORS=1"
+    );
+}
