@@ -7,6 +7,9 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
 VIGIL = os.environ.get("VIGIL_BIN", str(REPO / "target" / "debug" / "vigil"))
+# The log every trainer test reads (conftest.py's `train_log`, simulated once per run).
+TRAIN_EPISODES = 160
+TRAIN_SEED = 8
 
 
 def offline(out, episodes, seed, attention=False):

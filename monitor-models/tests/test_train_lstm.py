@@ -19,8 +19,8 @@ train = functools.partial(simlog.train, "safe")
 
 
 @pytest.fixture(scope="module")
-def log(tmp_path_factory):
-    return simlog.offline(tmp_path_factory.mktemp("lstm") / "sim.mcap", 160, seed=8)
+def log(train_log):
+    return train_log
 
 
 def test_the_loss_gradients_match_finite_differences():
@@ -74,3 +74,13 @@ def test_one_seed_reproduces_the_lstm_and_its_manifest_names_the_state(log, tmp_
     assert set(m["metrics"]["summary"]["unseen"]) == {"lstm", "mahalanobis"}
     s = ort.InferenceSession(str(tmp_path / "a" / "safe_lstm.onnx"), providers=["CPUExecutionProvider"])
     assert [(i.name, i.shape) for i in s.get_inputs()] == [(i["name"], i["shape"]) for i in m["inputs"]]
+
+
+def test_the_lstm_learns_a_failure_signal():
+    from sklearn.metrics import roc_auc_score
+    from test_train_safe import synthetic
+    feats, failed = synthetic(0)
+    held, held_failed = synthetic(1)
+    model = lstm.train_lstm(feats, failed, hidden=16, epochs=30, seed=0)
+    auc = roc_auc_score(held_failed, [model.p(x.astype(np.float64)).max() for x in held])
+    assert auc > 0.85, auc

@@ -24,8 +24,8 @@ train = functools.partial(simlog.train, "probe")
 
 
 @pytest.fixture(scope="module")
-def log(tmp_path_factory):
-    return offline(tmp_path_factory.mktemp("probe") / "sim.mcap", 160)
+def log(train_log):
+    return train_log
 
 
 def test_the_exported_graph_gives_the_fitted_pipelines_outputs(log, tmp_path):
@@ -106,3 +106,18 @@ def test_logs_that_cannot_give_a_probe_exit_2_saying_why(log, tmp_path):
     assert not (tmp_path / "never" / "probe.onnx").exists()
     with pytest.raises(TrainError):
         probe.split(5, 0.9, 0)
+
+
+def test_the_mlp_learns_what_ridge_cannot_read():
+    # Rows whose target is a non-linear function of the features: a probe that learned
+    # nothing, or only the linear part (ridge), reads R² ≈ 0.
+    rng = np.random.default_rng(4)
+    episodes, steps, dim = 300, 8, 16
+    z = rng.normal(size=(episodes * steps, dim))
+    target = np.stack([z[:, 0] ** 2 - 1, z[:, 1] * z[:, 2], np.abs(z[:, 3]) - 0.8], axis=1) * 0.1
+    rows = probe.Rows(x=z.astype(np.float32), y=target, group=np.repeat(np.arange(episodes), steps),
+                      files=[], episodes=episodes, successful=episodes, skipped_no_state=0,
+                      model_id=0, profile=None, tokens=None)
+    _, metrics, _ = probe.fit(rows, components=16, hidden=(64, 64), max_iter=300)
+    mlp, ridge = metrics["mlp"]["r2_mean"], metrics["ridge"]["r2_mean"]
+    assert mlp > 0.7 and mlp > ridge + 0.5, metrics

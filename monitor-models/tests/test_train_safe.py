@@ -21,8 +21,8 @@ train = functools.partial(simlog.train, "safe")
 
 
 @pytest.fixture(scope="module")
-def log(tmp_path_factory):
-    return offline(tmp_path_factory.mktemp("safe") / "sim.mcap", 160)
+def log(train_log):
+    return train_log
 
 
 def test_the_loss_gradients_match_finite_differences():
@@ -89,3 +89,28 @@ def test_logs_without_enough_failures_exit_2_saying_so(tmp_path):
     one_task = safe.Data([np.ones((3, 2), np.float32)] * 10, np.array([True, False] * 5), np.zeros(10, int), [], 0, None)
     with pytest.raises(TrainError, match="1 task"):
         safe.protocol(one_task)
+
+
+def synthetic(seed, episodes=240, steps=16, dim=12):
+    """Episodes whose failures show in the features from a random step on (a shift along a
+    direction, as a failure's hidden states drift), with as much noise as signal per step."""
+    rng = np.random.default_rng(seed)
+    failed = rng.random(episodes) < 0.4
+    direction = np.eye(dim)[0] + np.eye(dim)[1]
+    feats = []
+    for f in failed:
+        x = rng.normal(size=(steps, dim))
+        if f:
+            x[rng.integers(steps // 4, steps // 2):] += 1.0 * direction
+        feats.append(x.astype(np.float32))
+    return feats, failed
+
+
+def test_the_mlp_head_learns_a_failure_signal():
+    from sklearn.metrics import roc_auc_score
+    feats, failed = synthetic(0)
+    held, held_failed = synthetic(1)
+    head = safe.train_mlp(feats, failed, hidden=32, epochs=30, seed=0)
+    auc = roc_auc_score(held_failed, [head.p(x).max() for x in held])
+    # Chance is 0.5; a head that did not learn (epochs=0) scores near it.
+    assert auc > 0.85, auc
