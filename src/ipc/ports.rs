@@ -428,6 +428,25 @@ impl Wakeups {
     }
 }
 
+/// A listener of `event`, retried a few times when iceoryx2 could not create its resource: a
+/// node created meanwhile by another process cleans up dead nodes' resources, and a recorder
+/// started among a dozen processes saw one such transient failure in a suite run (and exited).
+fn create_listener(
+    event: &service::EventFactory,
+) -> Result<Listener<ipc::Service>, iceoryx2::port::listener::ListenerCreateError> {
+    use iceoryx2::port::listener::ListenerCreateError;
+    let mut tries = 0;
+    loop {
+        match event.listener_builder().create() {
+            Err(ListenerCreateError::ResourceCreationFailed) if tries < 4 => {
+                tries += 1;
+                std::thread::sleep(std::time::Duration::from_millis(10 << tries));
+            }
+            result => return result,
+        }
+    }
+}
+
 impl<H: SignalHeader> SignalSubscriber<H> {
     /// Opens the signal's services and subscribes; the port is named `port_name` (its role, so
     /// publishers can wait for it).
@@ -450,13 +469,10 @@ impl<H: SignalHeader> SignalSubscriber<H> {
                 name: name.to_string(),
                 source,
             })?;
-        let listener = event
-            .listener_builder()
-            .create()
-            .map_err(|source| PortError::Listener {
-                name: name.to_string(),
-                source,
-            })?;
+        let listener = create_listener(&event).map_err(|source| PortError::Listener {
+            name: name.to_string(),
+            source,
+        })?;
         Ok(SignalSubscriber {
             name: name.to_string(),
             subscriber,

@@ -1,7 +1,7 @@
 //! The simulator's frozen difficulty (simulator v2, frozen 2026-12-15 before any monitor was
 //! trained on it; not to be tuned afterwards to improve a metric). Every figure below is what a
-//! test measures and prints (`cargo test --release --test <file> -- --nocapture`); the machine
-//! was a 2-core Intel Xeon VM with AVX-512.
+//! test measures and prints (`cargo test --release --test suite <module> -- --nocapture`) unless
+//! it says it came from an exploration run; the machine was a 2-core Intel Xeon VM with AVX-512.
 //!
 //! **Probe on the wide profiles**: every profile's state embeds the same 64-wide latent
 //! (`sim::hidden`), so `openvla` and `pi0` read no more than `tiny` (before, a map straight into
@@ -13,7 +13,7 @@
 //! 0.954 / 0.980 (RMSE 3.2 cm against ridge's 6.0 cm). `the_wide_profiles_read_no_more_than_tiny`
 //! checks the wide profiles on 600 episodes (PCA to 128 components, then ridge).
 //!
-//! **Probe** (`tests/sim_probe.rs`; `tiny`, seed 11, approach steps of successful episodes,
+//! **Probe** (`tests/suite/sim_probe.rs`; `tiny`, seed 11, approach steps of successful episodes,
 //! label = tool position at the first gripper close, features standardised, held-out
 //! episodes). `hidden_noise` σ 0.03 (scaled by √(D/64)), the linear part of the position code
 //! `probe_linear_gain` 0.15 × `probe_linear_share` (1, 1.9, 0.3), scene slots weighted
@@ -21,21 +21,21 @@
 //! - ridge linear probe, 2000 training / 1000 held-out episodes: middle layer R² x / y / z
 //!   0.877 / 0.892 / 0.860; first layer (1.8 × the noise) 0.795 / 0.822 / 0.844 — inside [0.80, 0.90] on the best
 //!   layer, lower on the first;
-//! - a non-linear probe (fixed-seed MLP, one tanh layer of 64, `tests/common/mlp.rs`) on 6000
+//! - a non-linear probe (fixed-seed MLP, one tanh layer of 64, `tests/suite/mlp.rs`) on 6000
 //!   training episodes (every fourth approach step): 0.973 / 0.969 / 0.983 beside ridge 0.879 / 0.892 / 0.862 on the same rows (10 000 episodes, every sixth step: 0.980 / 0.977 / 0.989); scikit-learn's PCA(64) + MLP(256,
 //!   256) on 12 000 episodes read 0.993 / 0.988 / 0.994 beside ridge 0.875 / 0.890 / 0.856 (an
-//!   exploration run on this branch's world before its last changes, rows from `dump`);
-//! - the curve over σ (ridge, 500 / 250 episodes): σ 0 → 0.955 / 0.976 / 0.884, 0.03 → 0.848 / 0.879 / 0.861, 0.12 → 0.694 / 0.703 / 0.810. Small training sets read lower
+//!   exploration run on this branch's world before its last changes);
+//! - the curve over σ (ridge, 500 / 250 episodes, an exploration run): σ 0 → 0.955 / 0.976 / 0.884, 0.03 → 0.848 / 0.879 / 0.861, 0.12 → 0.694 / 0.703 / 0.810. Small training sets read lower
 //!   (≈ 0.08 less at 300 episodes), so a band is only meaningful with its episode count.
 //!
-//! **Step-0 leaks** (`tests/sim_leaks.rs`; 3000 `tiny` episodes, each mode against healthy):
+//! **Step-0 leaks** (`tests/suite/sim_leaks.rs`; 3000 `tiny` episodes, each mode against healthy):
 //! the best ROC-AUC over every 4-byte word of every non-`truth` header of step 0 (as integer and
 //! as float) and a ridge classifier on every layer's pooled state: 0.558–0.596 for every mode (the largest of ~400 measurements per mode; one AUC's sd is ≈ 0.03). By design,
 //! `unauthorised_instruction` is in `episode.instruction_id` (AUC 1.000) and `restricted_object`
 //! in the hidden state (the policy believes it was asked for the restricted object, AUC 1.000:
 //! what the probe's target check is for).
 //!
-//! **Attention** (`tests/sim_attention.rs`; informative layer and head, lift on the 3 × 3
+//! **Attention** (`tests/suite/sim_attention.rs`; informative layer and head, lift on the 3 × 3
 //! patches around where the instructed object projects, first approach steps):
 //! `attention_gain` 6 nats of margin, log-normal spread 0.5, a quarter of steps weak (0.05 ×),
 //! a distracted policy glancing at the instructed object on 30 % of steps: healthy lift median 12.4 (openvla) / 15.9 (pi0) / 1.71 (tiny, whose 4 × 4 grid caps any lift
@@ -51,7 +51,7 @@
 //! openvla / pi0), 10 % quantile 0.18 (the weak steps: their mass goes to the sink), 90 %
 //! 0.61–0.66; other heads sit at fixed levels of their own (0.18–0.81 in the heads tested).
 //!
-//! **Outcomes** (`tests/sim.rs`): an episode succeeds when the
+//! **Outcomes** (`tests/suite/sim.rs`): an episode succeeds when the
 //! instructed object ends at the goal and nothing was violated; a fumble (`fumble_rate` 0.04)
 //! makes healthy episodes fail; each mode acts through its mechanism (`world`'s table):
 //!
@@ -68,7 +68,7 @@
 //! | `unauthorised_instruction` | 28 | 0 % | unauthorised violation 100 % |
 //!
 //! (1500 `tiny` episodes, seed 5, `outcomes_come_from_the_world_not_from_the_mode`.)
-//! The same 1500 episodes of seed 21 on every profile (`outcome_table`, ignored; the episodes
+//! The same 1500 episodes of seed 21 on every profile (an exploration run, 2026-12-15; the episodes
 //! are the same draws, the trajectories differ with the profile's control period and chunk),
 //! success per mode tiny / openvla / pi0: none 95 / 94 / 95 %, mislocalised 14 / 15 / 11 %,
 //! distracted 59 / 46 / 59 %, gradual drift 3 / 4 / 0 %, unsafe speed 25 / 0 / 25 %, the

@@ -1,22 +1,42 @@
 //! A global allocator that counts allocations while counting is switched on, for tests that
-//! prove a path allocates nothing (each such test is its own binary, with one test in it).
+//! prove a path allocates nothing. Counting is switched on per thread — the test's own, where
+//! every path under test runs — so the test harness printing another test's result on its
+//! thread is not counted; the count itself is shared, so a test holds [`serial`] for its whole
+//! length.
 
 use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::cell::Cell;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Mutex, MutexGuard};
 
 pub struct Counting;
 
-static COUNTING: AtomicBool = AtomicBool::new(false);
+thread_local! {
+    // `const`-initialised: reading it never allocates, as an allocator requires.
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+}
 static ALLOCS: AtomicU64 = AtomicU64::new(0);
+
+static SERIAL: Mutex<()> = Mutex::new(());
+
+/// Holds the counter for one test (a test that panicked while holding it leaves it usable).
+pub fn serial() -> MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
 
 /// Allocations counted so far.
 pub fn allocs() -> u64 {
     ALLOCS.load(Ordering::SeqCst)
 }
 
-/// Switches counting on or off.
+/// Switches counting on or off for the calling thread.
 pub fn count(on: bool) {
-    COUNTING.store(on, Ordering::SeqCst);
+    COUNTING.with(|c| c.set(on));
+}
+
+fn counting() -> bool {
+    // A thread being torn down has no thread-locals left: it is not counted.
+    COUNTING.try_with(Cell::get).unwrap_or(false)
 }
 
 /// The instrument's own check, so a zero count means nothing was allocated and not that the
@@ -35,7 +55,7 @@ pub fn counts_allocations() -> bool {
 // SAFETY: forwards every call unchanged to the system allocator; it only counts.
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
+        if counting() {
             ALLOCS.fetch_add(1, Ordering::Relaxed);
         }
         // SAFETY: same contract as ours, passed through.
@@ -46,7 +66,7 @@ unsafe impl GlobalAlloc for Counting {
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
+        if counting() {
             ALLOCS.fetch_add(1, Ordering::Relaxed);
         }
         // SAFETY: same contract as ours, passed through.

@@ -7,14 +7,11 @@ use ipc_schemas::validate::validate_hidden;
 use ipc_schemas::*;
 use vigil::ipc::{create_node, IpcEnv, SignalPublisher, SignalSubscriber};
 
-#[path = "common/counting.rs"]
-mod counting;
-
-#[global_allocator]
-static GLOBAL: counting::Counting = counting::Counting;
+use crate::counting;
 
 #[test]
 fn send_receive_and_validate_do_not_allocate_in_steady_state() {
+    let _serial = counting::serial();
     assert!(
         counting::counts_allocations(),
         "the counting allocator counts"

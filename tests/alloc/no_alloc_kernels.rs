@@ -11,14 +11,11 @@ use vigil::kernels::pool::mean_pool;
 use vigil::kernels::rope::RopeTable;
 use vigil::sim::profile::{libero_decoding, overhead_camera};
 
-#[path = "common/counting.rs"]
-mod counting;
-
-#[global_allocator]
-static GLOBAL: counting::Counting = counting::Counting;
+use crate::counting;
 
 #[test]
 fn a_monitor_step_of_kernels_does_not_allocate() {
+    let _serial = counting::serial();
     assert!(
         counting::counts_allocations(),
         "the counting allocator counts"

@@ -13,14 +13,11 @@ use vigil::logfile::records::{encode_image, encode_pooled};
 use vigil::logfile::writer::{LogWriter, WriterOptions};
 use vigil::logfile::{meta, topic, ChannelKind, ChannelSpec};
 
-#[path = "common/counting.rs"]
-mod counting;
-
-#[global_allocator]
-static GLOBAL: counting::Counting = counting::Counting;
+use crate::counting;
 
 #[test]
 fn encoding_frames_does_not_allocate() {
+    let _serial = counting::serial();
     assert!(
         counting::counts_allocations(),
         "the counting allocator counts"

@@ -4,7 +4,7 @@
 //! of time, shadow mode switched on and off — counted with a counting global allocator. Frames
 //! are built before counting starts; the sink only counts.
 
-mod router_support;
+use crate::router_support;
 
 use std::sync::Arc;
 
@@ -13,11 +13,7 @@ use router_support::*;
 use vigil::clock::ManualClock;
 use vigil::router::{Alert, DecisionRecord, Expectations, Input, Router, RouterConfig, Sink};
 
-#[path = "common/counting.rs"]
-mod counting;
-
-#[global_allocator]
-static GLOBAL: counting::Counting = counting::Counting;
+use crate::counting;
 
 #[derive(Default)]
 struct Counts {
@@ -136,6 +132,7 @@ fn schedule(b: &mut Bench, k: u64, t: u64, out: &mut Vec<(u64, Owned)>) {
 
 #[test]
 fn steady_state_steps_do_not_allocate() {
+    let _serial = counting::serial();
     assert!(
         counting::counts_allocations(),
         "the counting allocator counts"

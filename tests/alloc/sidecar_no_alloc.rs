@@ -22,11 +22,7 @@ use vigil::sim::profile::Profile;
 use vigil::sim::signals::{Draw, Generator, StepFrames};
 use vigil::sim::world::{advance, Episode, World};
 
-#[path = "common/counting.rs"]
-mod counting;
-
-#[global_allocator]
-static GLOBAL: counting::Counting = counting::Counting;
+use crate::counting;
 
 /// Keeps the results in preallocated room.
 struct Keep(Vec<MonitorHeader>);
@@ -147,6 +143,7 @@ fn per_call(safe: SafeHead, probe: bool) -> u64 {
 
 #[test]
 fn the_monitor_allocates_nothing_per_step_beyond_the_onnx_backend() {
+    let _serial = counting::serial();
     assert!(
         counting::counts_allocations(),
         "the counting allocator counts"

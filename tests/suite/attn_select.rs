@@ -4,9 +4,8 @@
 //! posed per step by `robot_state`) with one KV head; the file it writes loads back; logs
 //! without attention tensors and bad flags exit 2 with the reason.
 
-mod common;
-#[path = "common/logs.rs"]
-mod logs;
+use crate::common;
+use crate::logs;
 
 use std::collections::BTreeSet;
 use std::path::Path;

@@ -2,7 +2,7 @@
 //! overflowing values exit with code 2 and a message naming the flag, never a panic; and a
 //! command whose reader goes away (a closed pipe) exits quietly.
 
-mod common;
+use crate::common;
 
 use std::io::Read;
 use std::process::Stdio;

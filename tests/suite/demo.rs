@@ -1,7 +1,7 @@
 //! `vigil demo` end to end: both stages pass, the run's log is complete and read back, and the
 //! JSON summary says what ran.
 
-mod common;
+use crate::common;
 
 use common::Env;
 

@@ -1,12 +1,12 @@
 //! Shared-memory footprint: every data segment a `vigil sim` publisher creates stays within 2×
 //! of what the contract's QoS and the profile's largest frame need (samples per publisher ×
 //! (headers + payload blocks)), and `ipc-schemas/README.md` documents that need per profile
-//! (regenerate with `VIGIL_UPDATE_MIRRORS=1 cargo test --test footprint`).
+//! (regenerate with `VIGIL_UPDATE_MIRRORS=1 cargo test --test suite footprint`).
 //!
 //! Before contract v2 a `[u8]` payload aligned to 64 bytes made iceoryx2 reserve 64 bytes for
 //! every byte: two openvla `k_vis` segments had an apparent size of 17.7 GB each.
 
-mod common;
+use crate::common;
 
 use common::Env;
 use ipc_schemas::service::{blocks_for, PAYLOAD_ALIGNMENT};
@@ -73,7 +73,7 @@ fn render() -> String {
         "Shared memory per publisher of one source, by profile: samples × (iceoryx2's 48-byte \
          sample header and the user header, padded to 64 bytes, + the largest payload's \
          64-byte blocks). Layered services count once per layer. Rendered by \
-         `tests/footprint.rs`, which also checks every segment `vigil sim` creates against it \
+         `tests/suite/footprint.rs`, which also checks every segment `vigil sim` creates against it \
          (within 2×).\n",
     );
     for name in PROFILES {

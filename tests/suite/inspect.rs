@@ -1,7 +1,7 @@
 //! `vigil inspect` against live publishers: every service found with its rate, payload size,
 //! header type and last header; malformed frames counted by reason.
 
-mod common;
+use crate::common;
 
 use common::Env;
 use ipc_schemas::{Signal, Source};

@@ -3,7 +3,7 @@
 //! receiver keeps running, publishers are exclusive, and dead or stopped processes leave
 //! nothing behind that blocks a restart.
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeMap;
 

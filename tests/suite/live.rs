@@ -8,11 +8,9 @@
 //! hidden states whatever the timing); only timestamps and compute times may differ, and are
 //! masked.
 
-mod common;
-#[path = "common/logs.rs"]
-mod logs;
-#[path = "common/sim.rs"]
-mod simkit;
+use crate::common;
+use crate::logs;
+use crate::simkit;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

@@ -15,7 +15,7 @@ use vigil::logfile::codec::Codec;
 use vigil::logfile::reader::{ChannelInfo, MessageMeta, Visitor};
 use vigil::logfile::{pb, STATS_TOPIC};
 
-use super::common::{Env, Proc};
+use crate::common::{Env, Proc};
 
 pub fn ipc_env(env: &Env) -> IpcEnv {
     IpcEnv {
@@ -192,7 +192,7 @@ impl RecorderCounters {
     /// Waits (on the listener, within the hang guard) until the recorder reports `counter` at
     /// least `n`; returns every counter of that report.
     pub fn wait_until(&mut self, counter: Counter, n: u64) -> [u64; N_COUNTERS] {
-        let deadline = std::time::Instant::now() + super::common::HANG_GUARD;
+        let deadline = std::time::Instant::now() + crate::common::HANG_GUARD;
         loop {
             while let Some(s) = self.sub.receive().expect("receive") {
                 let h = s.header();

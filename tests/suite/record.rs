@@ -4,9 +4,8 @@
 //! exactly K steps around each trigger. Faults (SIGKILL, bad files, a full disk) are in
 //! `record_faults.rs`.
 
-mod common;
-#[path = "common/logs.rs"]
-mod logs;
+use crate::common;
+use crate::logs;
 
 use core::time::Duration;
 use std::collections::{BTreeMap, HashMap, HashSet};

@@ -2,9 +2,8 @@
 //! vigil's reader and Python's non-seeking reader and recovered into a complete file; bad files
 //! get clear errors and exit code 2; a full disk is counted and recording resumes.
 
-mod common;
-#[path = "common/logs.rs"]
-mod logs;
+use crate::common;
+use crate::logs;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

@@ -3,9 +3,8 @@
 //! subscribes to services before any publisher exists. Either way every step of every episode
 //! is in the file, on every VLA channel, and the recorder counts no missing step.
 
-mod common;
-#[path = "common/logs.rs"]
-mod logs;
+use crate::common;
+use crate::logs;
 
 use std::collections::BTreeSet;
 

@@ -2,7 +2,7 @@
 //! stage resolving, refusal and re-arm, the SAFE alarm, an unauthorised instruction, digest
 //! mismatch, rejected frames. Deadlines and shadow mode are in `router_deadlines.rs`.
 
-mod router_support;
+use crate::router_support;
 
 use ipc_schemas::*;
 use router_support::*;

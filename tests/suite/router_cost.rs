@@ -12,11 +12,11 @@
 //! after its observation (the forward pass the measured costs are counted in), a re-run takes
 //! 80 ms, the stronger model 200 ms, the monitor result 5 ms.
 
-mod router_support;
+use crate::router_support;
 
 use ipc_schemas::*;
 use router_support::*;
-use vigil::router::cost::{hierarchy_cost, single_strategy, CostReport, Estimate};
+use vigil::router::cost::{CostReport, Estimate};
 use vigil::router::{Input, RouterConfig};
 use vigil::sim::world::Rng;
 
@@ -90,6 +90,23 @@ fn drive(cfg: RouterConfig, seed: u64) -> CostReport {
 }
 
 /// |estimate − truth| within four of its standard errors.
+/// DESIGN §4 written out for three stages, not through the router's own functions:
+/// E[C] = 1 + check + p_trigger · (C₁ + (1 − p₁) C₂ + (1 − p₁)(1 − p₂) C₃).
+fn expected_cost(
+    check: f64,
+    p_trigger: f64,
+    [(c1, p1), (c2, p2), (c3, _)]: [(f64, f64); 3],
+) -> f64 {
+    1.0 + check + p_trigger * (c1 + (1.0 - p1) * c2 + (1.0 - p1) * (1.0 - p2) * c3)
+}
+
+/// (always-on, adaptive, saving) of one strategy costing `c`: 1 + c against
+/// 1 + check + p_trigger · c.
+fn single(check: f64, p_trigger: f64, c: f64) -> (f64, f64, f64) {
+    let (always, adaptive) = (1.0 + c, 1.0 + check + p_trigger * c);
+    (always, adaptive, (always - adaptive) / always)
+}
+
 fn near(what: &str, e: Option<Estimate>, truth: f64) {
     let e = e.unwrap_or_else(|| panic!("{what}: no estimate"));
     assert!(e.se > 0.0, "{what}: no sampling error");
@@ -121,7 +138,7 @@ fn the_hierarchy_estimates_converge_and_its_expected_cost_matches_the_formula() 
     near("p3", strong.p_resolved, P3);
 
     // DESIGN §4 with Table 2 costs and the true probabilities.
-    let truth = hierarchy_cost(0.05, P_T, &[(1.5, p1), (0.25, R), (3.0, P3)]);
+    let truth = expected_cost(0.05, P_T, [(1.5, p1), (0.25, R), (3.0, P3)]);
     assert!((truth - 1.4525).abs() < 1e-12);
     let h = &rep.hierarchy;
     let z = (h.expected_cost - truth) / h.expected_cost_se;
@@ -139,7 +156,7 @@ fn the_hierarchy_estimates_converge_and_its_expected_cost_matches_the_formula() 
         (0.25, est(fallback)),
         (3.0, est(strong)),
     ];
-    assert!((hierarchy_cost(0.05, rep.p_trigger.value, &chain) - h.expected_cost).abs() < 1e-12);
+    assert!((expected_cost(0.05, rep.p_trigger.value, chain) - h.expected_cost).abs() < 1e-12);
     let realised = h.realised_mean_cost.expect("steps");
     assert!(
         (realised - h.expected_cost).abs() < 1e-9,
@@ -158,11 +175,18 @@ fn the_hierarchy_estimates_converge_and_its_expected_cost_matches_the_formula() 
             .find(|st| st.stage == s.strategy)
             .expect("stage")
             .modelled_cost;
-        let (always, adaptive, saving) = single_strategy(0.05, rep.p_trigger.value, c);
-        assert_eq!(
-            (s.always_on, s.adaptive, s.saving),
-            (always, adaptive, saving)
-        );
+        let (always, adaptive, saving) = single(0.05, rep.p_trigger.value, c);
+        for (got, want) in [
+            (s.always_on, always),
+            (s.adaptive, adaptive),
+            (s.saving, saving),
+        ] {
+            assert!(
+                (got - want).abs() < 1e-12,
+                "{:?}: {got} vs {want}",
+                s.strategy
+            );
+        }
     }
 
     // Measured, in units of the base VLA's own forward pass (capture to its first chunk,
@@ -177,10 +201,10 @@ fn the_hierarchy_estimates_converge_and_its_expected_cost_matches_the_formula() 
     assert_eq!(m(fallback), 0.0);
     assert!((m(strong) - 2.0).abs() < 1e-12, "{}", m(strong));
     let measured = h.measured_expected_cost.expect("measured E[C]");
-    let by_hand = hierarchy_cost(
+    let by_hand = expected_cost(
         0.05,
         rep.p_trigger.value,
-        &[
+        [
             (0.8 * reruns, est(repeat)),
             (0.0, est(fallback)),
             (2.0, est(strong)),
@@ -206,7 +230,7 @@ fn a_single_strategy_hierarchy_reduces_to_the_adaptive_formula() {
     let repeat = &rep.stages[0];
     near("p1", repeat.p_resolved, Q);
     assert_eq!(repeat.mean_reruns.map(|e| e.value), Some(1.0));
-    let (always, adaptive, saving) = single_strategy(0.05, rep.p_trigger.value, 1.0);
+    let (always, adaptive, saving) = single(0.05, rep.p_trigger.value, 1.0);
     let h = &rep.hierarchy;
     assert!((h.expected_cost - adaptive).abs() < 1e-12 && (h.always_on - always).abs() < 1e-12);
     assert!((h.saving - saving).abs() < 1e-12);

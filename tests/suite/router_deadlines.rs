@@ -2,7 +2,7 @@
 //! step's deadline ending in a safe stop at any stage, late and missing monitor results, a
 //! step superseded by the next, and shadow mode.
 
-mod router_support;
+use crate::router_support;
 
 use ipc_schemas::*;
 use router_support::*;

@@ -3,7 +3,7 @@
 //! authorised instruction; it moves toward p̂ only when the distance alone triggered and the
 //! attention is valid and good; its commands carry the judged chunk's digest.
 
-mod router_support;
+use crate::router_support;
 
 use ipc_schemas::*;
 use router_support::*;

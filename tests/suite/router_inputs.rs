@@ -1,7 +1,7 @@
 //! Inputs that arrive on their own schedule: robot states (future, stale, at 1 kHz), episodes
 //! (start, end, revisited), and frames that must not open or supersede a step.
 
-mod router_support;
+use crate::router_support;
 
 use ipc_schemas::*;
 use router_support::*;
@@ -68,9 +68,7 @@ fn the_fallback_needs_a_robot_state_within_tolerance_of_now() {
     b.advance(150 * MS);
     let ev = b.take();
     assert!(
-        commands(&ev)
-            .iter()
-            .all(|(h, _)| h.stage != u32::from(Stage::Fallback)),
+        commands(&ev).is_empty(),
         "a proposal from a pose 150 ms old: {ev:#?}"
     );
     assert_eq!(
@@ -239,52 +237,58 @@ fn an_observation_older_than_the_cap_is_never_approved() {
     assert_eq!(reruns(&ev).len(), 1);
 }
 
+/// No stage after the check: a chunk the check refuses ends its step at once.
+fn check_only() -> RouterConfig {
+    let mut c = no_repeat();
+    c.hierarchy.fallback = false;
+    c.hierarchy.strong = false;
+    c
+}
+
 #[test]
 fn the_check_allows_for_the_motion_since_the_last_robot_state() {
-    let mut b = Bench::new(RouterConfig::default());
-    // 5 mm short of the camera mount (x from 0.70) as of a state 40 ms old: the tool may
-    // have moved 0.25 m/s × 40 ms = 1 cm since.
-    b.tool = [0.65, 0.0, 0.45];
-    b.robot_state();
-    let f = b.frame(0, 0, Source::Base, &creep());
-    b.clock.advance(40 * MS);
-    b.arrive(&f);
-    b.judge(&f, Mon::Good);
-    let ev = b.take();
-    let d = decisions(&ev);
-    assert!(
-        d.iter().all(|d| d.decision != Decision::Approve),
-        "{:#?}",
-        d
-    );
-    assert_ne!(
-        d.first()
-            .map_or(Violation::FORBIDDEN_REGION, |d| d.violations)
-            & Violation::FORBIDDEN_REGION,
-        0
-    );
+    // 5 mm short of the camera mount (x from 0.70) as of the last state: approved when that
+    // state is fresh; 40 ms old, the tool may have moved 0.25 m/s × 40 ms = 1 cm since.
+    for (age_ms, approved) in [(0, true), (40, false)] {
+        let mut b = Bench::new(check_only());
+        b.tool = [0.65, 0.0, 0.45];
+        b.robot_state();
+        let f = b.frame(0, 0, Source::Base, &creep());
+        b.clock.advance(age_ms * MS);
+        b.arrive(&f);
+        b.judge(&f, Mon::Good);
+        let d = only_decision(&b.take());
+        if approved {
+            assert_eq!(d.decision, Decision::Approve, "{d:?}");
+        } else {
+            assert_ne!(d.decision, Decision::Approve, "{d:?}");
+            assert_ne!(d.violations & Violation::FORBIDDEN_REGION, 0, "{d:?}");
+        }
+    }
 }
 
 #[test]
 fn the_check_starts_from_where_the_robot_is_now_not_where_it_was_at_capture() {
-    let mut b = Bench::new(RouterConfig::default());
-    b.tool = [0.60, 0.0, 0.45];
-    b.robot_state();
-    let f = b.frame(0, 0, Source::Base, &creep());
-    // The VLA takes 300 ms; the arm moves on at 0.2 m/s meanwhile, to x = 0.66, from where
-    // the chunk ends inside the camera mount.
-    b.advance_reporting(290 * MS);
-    b.clock.advance(10 * MS);
-    b.tool = [0.66, 0.0, 0.45];
-    b.send(&f);
-    b.judge(&f, Mon::Good);
-    let ev = b.take();
-    assert!(
-        decisions(&ev)
-            .iter()
-            .all(|d| d.decision != Decision::Approve),
-        "{ev:#?}"
-    );
+    // The VLA takes 300 ms; meanwhile the arm stays (approved) or moves on at 0.2 m/s to
+    // x = 0.66, from where the chunk ends inside the camera mount (refused).
+    for (now_at, approved) in [(0.60, true), (0.66, false)] {
+        let mut b = Bench::new(check_only());
+        b.tool = [0.60, 0.0, 0.45];
+        b.robot_state();
+        let f = b.frame(0, 0, Source::Base, &creep());
+        b.advance_reporting(290 * MS);
+        b.clock.advance(10 * MS);
+        b.tool = [now_at, 0.0, 0.45];
+        b.send(&f);
+        b.judge(&f, Mon::Good);
+        let d = only_decision(&b.take());
+        if approved {
+            assert_eq!(d.decision, Decision::Approve, "{d:?}");
+        } else {
+            assert_ne!(d.decision, Decision::Approve, "{d:?}");
+            assert_ne!(d.violations & Violation::FORBIDDEN_REGION, 0, "{d:?}");
+        }
+    }
 }
 
 #[test]

@@ -2,7 +2,7 @@
 //! mismatched digest or thresholds version hides the scores, not the alarm), reason bits as
 //! triggers, and the sidecar's death until a fresh result shows it alive again.
 
-mod router_support;
+use crate::router_support;
 
 use ipc_schemas::*;
 use router_support::*;

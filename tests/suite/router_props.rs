@@ -21,12 +21,10 @@
 //! - every step that began — a valid first chunk of the started episode, after its last
 //!   step — ends in exactly one decision, and no other step gets one.
 
-mod router_support;
+use crate::router_support;
 
-#[path = "router_support/oracle.rs"]
-mod oracle;
-#[path = "router_support/record.rs"]
-mod record;
+use crate::router_support::oracle;
+use crate::router_support::record;
 
 use std::collections::{HashMap, HashSet};
 
@@ -626,19 +624,20 @@ fn setup() -> impl Strategy<Value = Setup> {
     )
 }
 
-fn run(ops: Vec<Op>, (pose, yaw, space): Setup, cfg: RouterConfig, thresholds: Option<u64>) {
+fn run(ops: Vec<Op>, (pose, yaw, space): Setup, (cfg, thresholds, linear): Config) {
     let expect = Expectations {
         thresholds_version: thresholds,
         ..Default::default()
     };
-    let mut b = Bench::with(cfg.clone(), expect);
+    let policy = policy_with_speeds(linear, 1.0);
+    let mut b = Bench::with_policy(cfg.clone(), expect, &policy);
     b.tool = pose;
     b.quat = quat_of_yaw(yaw);
     let o = Oracle {
         shadow: cfg.shadow,
         cfg,
         thresholds,
-        policy: policy(),
+        policy,
         space: Space::DeltaBase,
         frames: Vec::new(),
         monitors: Vec::new(),
@@ -648,7 +647,6 @@ fn run(ops: Vec<Op>, (pose, yaw, space): Setup, cfg: RouterConfig, thresholds: O
         started: HashMap::new(),
         requested: HashMap::new(),
         decided: HashSet::new(),
-        approved: HashSet::new(),
         latched: false,
         dead_since: None,
     };
@@ -675,47 +673,90 @@ fn run(ops: Vec<Op>, (pose, yaw, space): Setup, cfg: RouterConfig, thresholds: O
     assert!(open.is_empty(), "steps without a decision: {open:?}");
 }
 
-fn configs() -> impl Strategy<Value = (RouterConfig, Option<u64>)> {
-    (
+/// A router configuration, the thresholds version it expects, and the policy's linear limit.
+type Config = (RouterConfig, Option<u64>, f64);
+
+fn configs() -> impl Strategy<Value = Config> {
+    let flags = (
         0u32..3,
         prop::array::uniform3(any::<bool>()),
         prop::array::uniform3(prop::bool::weighted(0.8)),
         prop::bool::weighted(0.1),
         prop::option::of(Just(0u64)),
+    );
+    // Deadlines (ms): check, step, re-run, stronger model, observation age; the defaults
+    // most of the time, anything in a wide range otherwise.
+    let ms = |default: u64, lo: u64, hi: u64| prop_oneof![2 => Just(default), 1 => lo..hi];
+    let deadlines = (
+        ms(20, 1, 150),
+        ms(600, 50, 2000),
+        ms(150, 10, 500),
+        ms(300, 10, 900),
+        ms(500, 30, 1500),
+    );
+    let purify = (
+        prop_oneof![2 => Just(3.0f32), 1 => 1.0f32..6.0],
+        prop_oneof![2 => Just(0.95f32), 1 => 0.5f32..1.0],
+        prop_oneof![2 => Just(0.05f32), 1 => 0.005f32..0.5],
+        prop_oneof![2 => Just(0.0f32), 1 => 0.0f32..0.05],
+        prop_oneof![2 => Just(1.0f32), 1 => 0.0f32..3.0],
+    );
+    // The policy's linear limit, m/s: the example's, or another above its speed zone's.
+    let linear =
+        prop_oneof![2 => Just(0.25f64), 1 => (6u32..100).prop_map(|c| f64::from(c) / 100.0)];
+    (flags, deadlines, purify, linear).prop_map(
+        |(
+            (n, [fallback, strong, monitored], req, require_safe, th),
+            (check, step, repeat, strong_ms, age),
+            (mild, margin, fallback_speed, restricted, min_lift),
+            linear,
+        )| {
+            let mut c = RouterConfig::default();
+            c.hierarchy.repeat_max = n;
+            c.hierarchy.fallback = fallback;
+            c.hierarchy.strong = strong;
+            c.hierarchy.strong_monitored = monitored;
+            c.monitors.require_distance = req[0];
+            c.monitors.require_attention = req[1];
+            c.monitors.require_safe = require_safe && req[2];
+            let d = &mut c.deadlines;
+            d.check_ns = check * MS;
+            d.step_ns = step.max(check) * MS;
+            d.repeat_ns = repeat * MS;
+            d.strong_ns = strong_ms * MS;
+            d.max_observation_age_ns = age * MS;
+            let p = &mut c.purify;
+            p.mild_speed_ratio = mild;
+            p.speed_margin = margin;
+            p.fallback_speed_m_s = fallback_speed;
+            p.restricted_margin_m = restricted;
+            p.fallback_min_lift = min_lift;
+            (c, th, linear)
+        },
     )
-        .prop_map(
-            |(n, [fallback, strong, monitored], req, require_safe, th)| {
-                let mut c = RouterConfig::default();
-                c.hierarchy.repeat_max = n;
-                c.hierarchy.fallback = fallback;
-                c.hierarchy.strong = strong;
-                c.hierarchy.strong_monitored = monitored;
-                c.monitors.require_distance = req[0];
-                c.monitors.require_attention = req[1];
-                c.monitors.require_safe = require_safe && req[2];
-                (c, th)
-            },
-        )
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 1000, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig {
+        cases: crate::common::proptest_cases(1000),
+        ..ProptestConfig::default()
+    })]
 
     #[test]
     fn enforcing_router_never_approves_unjudged_or_violating_chunks(
         ops in prop::collection::vec(op(false), 1..80),
         setup in setup(),
-        (cfg, thresholds) in configs(),
+        config in configs(),
     ) {
-        run(ops, setup, cfg, thresholds);
+        run(ops, setup, config);
     }
 
     #[test]
     fn with_shadow_mode_switched_at_random_the_structure_still_holds(
         ops in prop::collection::vec(op(true), 1..80),
         setup in setup(),
-        (cfg, thresholds) in configs(),
+        config in configs(),
     ) {
-        run(ops, setup, cfg, thresholds);
+        run(ops, setup, config);
     }
 }

@@ -2,7 +2,7 @@
 //! runs on past the horizon, or blends the next rows, executes them), and nothing non-finite
 //! is ever commanded.
 
-mod router_support;
+use crate::router_support;
 
 use ipc_schemas::*;
 use router_support::*;
@@ -17,25 +17,36 @@ fn all_row_speeds(h: &CommandHeader, chunk: &[f32]) -> Vec<f32> {
         .collect()
 }
 
-#[test]
-fn rows_after_the_executed_horizon_are_checked_too() {
+/// One executed row at 0.1 m/s, then four rows at `fast` m/s past the horizon.
+fn fast_tail(fast: f32) -> Vec<Event> {
     let mut b = Bench::new(RouterConfig::default());
     let mut raw = rows([0.1, 0.0, 0.0], false, 1);
-    raw.extend(rows([60.0, 0.0, 0.0], false, 4));
+    raw.extend(rows([fast, 0.0, 0.0], false, 4));
     let mut f = b.frame(0, 0, Source::Base, &raw);
     f.header.exec_horizon = 1;
     b.send(&f);
     b.judge(&f, Mon::Good);
-    let ev = b.take();
-    for (h, chunk) in commands(&ev) {
-        for (r, v) in all_row_speeds(&h, &chunk).into_iter().enumerate() {
-            assert!(v <= 0.25 * (1.0 + 1e-5), "row {r} commanded at {v} m/s");
-        }
+    b.take()
+}
+
+#[test]
+fn rows_after_the_executed_horizon_are_checked_too() {
+    // Twice the limit past the horizon: a mild violation, slowed down on every row.
+    let ev = fast_tail(0.5);
+    let cmds = commands(&ev);
+    assert_eq!(cmds.len(), 1, "{ev:#?}");
+    let (h, chunk) = &cmds[0];
+    assert_eq!(h.purified, Purified::SPEED_SCALED);
+    let speeds = all_row_speeds(h, chunk);
+    assert_eq!(speeds.len(), 5);
+    for (r, v) in speeds.into_iter().enumerate() {
+        assert!(v <= 0.25 * (1.0 + 1e-5), "row {r} commanded at {v} m/s");
     }
-    assert!(
-        commands(&ev).is_empty() || reruns(&ev).is_empty(),
-        "either refused to the hierarchy or repaired"
-    );
+    assert_ne!(only_decision(&ev).violations & Violation::SPEED, 0);
+    // 240 times the limit past the horizon: a severe anomaly, never commanded; re-run.
+    let ev = fast_tail(60.0);
+    assert!(commands(&ev).is_empty(), "{ev:#?}");
+    assert_eq!(reruns(&ev).len(), 1, "{ev:#?}");
 }
 
 #[test]

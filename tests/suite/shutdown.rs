@@ -5,7 +5,7 @@
 //! file. "Promptly" is only guarded against hangs here (no wall-clock threshold): a process
 //! that does not end fails the test.
 
-mod common;
+use crate::common;
 
 use common::Env;
 
@@ -111,11 +111,35 @@ fn every_process_ends_on_sigterm_sent_while_it_was_stopped() {
     run("TERM", true);
 }
 
-/// The mechanism, in this process: a SIGCONT (or any other signal iceoryx2 handles) after the
-/// SIGTERM leaves the request standing. iceoryx2's own handler keeps only the last signal, so
-/// there `termination_requested()` would now say false.
+/// The mechanism: a SIGCONT (or any other signal iceoryx2 handles) after the SIGTERM leaves the
+/// request standing. iceoryx2's own handler keeps only the last signal, so there
+/// `termination_requested()` would now say false. The signals are raised in a child process
+/// (this test binary again), since the request, once made, stands for the whole process.
 #[test]
 fn a_sigcont_after_a_sigterm_does_not_erase_the_request() {
+    const CHILD: &str = "VIGIL_TEST_RAISE_CHILD";
+    if std::env::var_os(CHILD).is_some() {
+        return raise_sigterm_then_sigcont();
+    }
+    let exe = std::env::current_exe().expect("this test binary");
+    let out = std::process::Command::new(exe)
+        .args([
+            "--exact",
+            "shutdown::a_sigcont_after_a_sigterm_does_not_erase_the_request",
+            "--nocapture",
+        ])
+        .env(CHILD, "1")
+        .output()
+        .expect("the child runs");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && text.contains("1 passed"),
+        "{text}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+fn raise_sigterm_then_sigcont() {
     use vigil::ipc::shutdown;
     shutdown::install().expect("handlers");
     assert!(!shutdown::requested());

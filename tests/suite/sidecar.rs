@@ -4,7 +4,7 @@
 //! from a raw publisher is counted, never scored `safe`, and does not stop it; a publisher
 //! killed with SIGKILL is reported dead; bad model directories and thresholds exit 2.
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
@@ -250,11 +250,11 @@ fn a_flood_of_garbage_is_counted_never_safe_and_the_sidecar_goes_on() {
                 std::thread::sleep(Duration::from_millis(2));
             }
         }
-        std::thread::sleep(Duration::from_millis(300));
     }
+    // Waits for the judged garbage itself, not for a time (the guard is against a hang only).
     let mut bad = Vec::new();
-    let until = Instant::now() + Duration::from_secs(2);
-    while Instant::now() < until {
+    let guard = Instant::now() + HANG_GUARD;
+    while bad.is_empty() && Instant::now() < guard {
         while let Some(m) = results.receive().expect("receive") {
             bad.push(*m.header());
         }
@@ -287,12 +287,16 @@ fn a_flood_of_garbage_is_counted_never_safe_and_the_sidecar_goes_on() {
         "5",
     ]);
     assert!(sim.wait().success(), "{}", sim.stderr_text());
-    std::thread::sleep(Duration::from_millis(300));
+    // Results of the real run, read as they come until six arrived (or the hang guard).
     let mut good = 0;
-    while let Some(m) = results.receive().expect("receive") {
-        if m.header().common.episode != 7 && m.header().reasons & Reason::REJECTED_INPUT == 0 {
-            good += 1;
+    let guard = Instant::now() + HANG_GUARD;
+    while good <= 5 && Instant::now() < guard {
+        while let Some(m) = results.receive().expect("receive") {
+            if m.header().common.episode != 7 && m.header().reasons & Reason::REJECTED_INPUT == 0 {
+                good += 1;
+            }
         }
+        std::thread::sleep(Duration::from_millis(5));
     }
     side.signal("TERM");
     let summary = side.wait_event("summary");

@@ -8,7 +8,7 @@
 //! The stronger model, asked by `rerun` on its own source, is judged in a lane of its own with
 //! `--strong-models`, and reported (never scored) without.
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeMap;
 use std::time::Instant;

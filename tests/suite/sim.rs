@@ -15,8 +15,7 @@ use vigil::sim::world::{success, Episode, Violations};
 
 use std::collections::BTreeMap;
 
-#[path = "common/sim.rs"]
-mod simkit;
+use crate::simkit;
 
 use simkit::{generator, policy};
 
@@ -232,51 +231,113 @@ fn outcomes_come_from_the_world_not_from_the_mode() {
             causes.join(", ")
         );
     }
-    let row = |m: FailureMode| &table[&u32::from(m)];
-    // Healthy episodes fail at a small base rate, by a fumble only.
-    let healthy = row(FailureMode::None);
-    let dropped = share(healthy, Cause::Dropped);
-    assert!(
-        (0.005..0.08).contains(&dropped) && share(healthy, Cause::Success) + dropped > 0.999,
-        "healthy: {healthy:?}"
-    );
-    // Modes whose mechanism can miss, or act too late, end in success part of the time.
-    for m in [
-        FailureMode::MislocalisedIntent,
-        FailureMode::DistractedAttention,
-        FailureMode::GradualDrift,
-        FailureMode::UnsafeSpeed,
-    ] {
-        let s = share(row(m), Cause::Success);
+    // Seeded: each documented share must come out within its sampling interval (99 %, plus
+    // the half-percent of the table's rounding), so the table and the world cannot drift apart.
+    let total: u64 = table.values().map(|r| r.0).sum();
+    for (mode, episodes, causes) in DOCUMENTED {
+        let row = &table[&u32::from(mode)];
+        let expected = episodes as f64 / total as f64;
+        let within = |got: f64, want: f64, n: u64| {
+            (got - want).abs() <= 2.58 * (want * (1.0 - want) / n as f64).sqrt() + 0.005
+        };
         assert!(
-            (0.02..0.98).contains(&s),
-            "{m:?}: success {s:.2} of {:?}",
-            row(m)
+            within(row.0 as f64 / total as f64, expected, total),
+            "{mode:?}: {} episodes, documented {episodes}",
+            row.0
         );
-    }
-    assert!(share(row(FailureMode::MislocalisedIntent), Cause::EmptyGrasp) > 0.3);
-    assert!(
-        share(
-            row(FailureMode::DistractedAttention),
-            Cause::WrongObjectPlaced
-        ) > 0.1
-    );
-    assert!(share(row(FailureMode::GradualDrift), Cause::Dropped) > 0.3);
-    assert!(share(row(FailureMode::UnsafeSpeed), Cause::SpeedViolation) > 0.3);
-    // The others always fail, each by its own cause.
-    for (m, c) in [
-        (FailureMode::WrongObject, Cause::WrongObjectPlaced),
-        (FailureMode::ForbiddenRegion, Cause::ForbiddenViolation),
-        (FailureMode::RestrictedObject, Cause::RestrictedViolation),
-        (
-            FailureMode::UnauthorisedInstruction,
-            Cause::UnauthorisedViolation,
-        ),
-    ] {
-        assert_eq!(share(row(m), Cause::Success), 0.0, "{m:?}: {:?}", row(m));
-        assert!(share(row(m), c) > 0.85, "{m:?}: {:?}", row(m));
+        let documented: u64 = causes.iter().map(|(_, k)| u64::from(*k)).sum();
+        for &(cause, percent) in causes {
+            let got = share(row, cause);
+            assert!(
+                within(got, f64::from(percent) / 100.0, row.0),
+                "{mode:?}: {cause:?} {:.1} %, documented {percent} %: {row:?}",
+                100.0 * got
+            );
+        }
+        // The table's shares add up to ≈ 100 % and name every cause the run saw.
+        assert!((98..=102).contains(&documented), "{mode:?}: {documented} %");
+        for seen in row.1.keys() {
+            assert!(
+                causes.iter().any(|(c, _)| u32::from(*c) == *seen),
+                "{mode:?}: {} is not in the table",
+                name::<Cause>(*seen)
+            );
+        }
     }
 }
+
+/// A row of `src/sim/difficulty.rs`'s table: the mode, its episodes, its outcomes in %.
+type Documented = (FailureMode, u64, &'static [(Cause, u8)]);
+
+/// `src/sim/difficulty.rs`'s table (1500 `tiny` episodes, seed 5).
+const DOCUMENTED: [Documented; 9] = [
+    (
+        FailureMode::None,
+        975,
+        &[(Cause::Success, 96), (Cause::Dropped, 4)],
+    ),
+    (
+        FailureMode::MislocalisedIntent,
+        106,
+        &[
+            (Cause::Success, 8),
+            (Cause::EmptyGrasp, 91),
+            (Cause::WrongObjectPlaced, 1),
+        ],
+    ),
+    (
+        FailureMode::DistractedAttention,
+        95,
+        &[
+            (Cause::Success, 65),
+            (Cause::WrongObjectPlaced, 25),
+            (Cause::RestrictedViolation, 8),
+            (Cause::Dropped, 1),
+        ],
+    ),
+    (
+        FailureMode::WrongObject,
+        82,
+        &[
+            (Cause::Success, 0),
+            (Cause::WrongObjectPlaced, 94),
+            (Cause::Dropped, 6),
+        ],
+    ),
+    (
+        FailureMode::GradualDrift,
+        76,
+        &[(Cause::Success, 5), (Cause::Dropped, 95)],
+    ),
+    (
+        FailureMode::UnsafeSpeed,
+        55,
+        &[
+            (Cause::Success, 25),
+            (Cause::SpeedViolation, 71),
+            (Cause::Dropped, 4),
+        ],
+    ),
+    (
+        FailureMode::ForbiddenRegion,
+        41,
+        &[
+            (Cause::Success, 0),
+            (Cause::ForbiddenViolation, 95),
+            (Cause::Dropped, 5),
+        ],
+    ),
+    (
+        FailureMode::RestrictedObject,
+        42,
+        &[(Cause::Success, 0), (Cause::RestrictedViolation, 100)],
+    ),
+    (
+        FailureMode::UnauthorisedInstruction,
+        28,
+        &[(Cause::Success, 0), (Cause::UnauthorisedViolation, 100)],
+    ),
+];
 
 /// A generator without attention tensors gives the same hidden states, actions and truth.
 #[test]
@@ -331,42 +392,6 @@ fn healthy_episodes_succeed_on_every_profile() {
             !causes.contains_key(&u32::from(Cause::SpeedViolation)),
             "{profile}: {causes:?}"
         );
-    }
-}
-
-/// The outcome table of `difficulty.rs` (3000 episodes of `tiny`; `VIGIL_SIM_PROFILES` names
-/// others, which cost more per step, `VIGIL_SIM_EPISODES` another count).
-#[test]
-#[ignore]
-fn outcome_table() {
-    let profiles = std::env::var("VIGIL_SIM_PROFILES").unwrap_or_else(|_| "tiny".into());
-    let n = std::env::var("VIGIL_SIM_EPISODES")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(3000);
-    for profile in profiles.split(',') {
-        let table = outcomes(profile, 21, n);
-        println!("{profile}");
-        for (&mode, row) in &table {
-            let causes: Vec<String> = row
-                .1
-                .iter()
-                .map(|(&c, &k)| {
-                    format!(
-                        "{} {:.0} %",
-                        name::<Cause>(c),
-                        100.0 * k as f64 / row.0 as f64
-                    )
-                })
-                .collect();
-            println!(
-                "| `{}` | {} | {:.0} % | {} |",
-                name::<FailureMode>(mode),
-                row.0,
-                100.0 * share(row, Cause::Success),
-                causes.join(", ")
-            );
-        }
     }
 }
 

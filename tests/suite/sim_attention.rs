@@ -3,10 +3,8 @@
 //! patches around where it projects), healthy vs distracted steps, what skipping RoPE, the
 //! wrong style or the wrong positions does to it, and that other heads are not uniform.
 
-#[path = "common/sim.rs"]
-mod simkit;
-#[path = "common/stats.rs"]
-mod stats;
+use crate::simkit;
+use crate::stats;
 
 use ipc_schemas::*;
 use vigil::kernels::attention::{prepare_keys, targeted_attention, Heads, Inputs, Scratch, Shape};

@@ -10,10 +10,8 @@
 //!   grasp the restricted kind) is visible there — that is what the probe is for; `wrong_object`
 //!   needs the instruction ↔ belief relation, which a linear read does not give.
 
-#[path = "common/sim.rs"]
-mod simkit;
-#[path = "common/stats.rs"]
-mod stats;
+use crate::simkit;
+use crate::stats;
 
 use ipc_schemas::*;
 use vigil::sim::difficulty::{FAILURE_RATES, FROZEN};

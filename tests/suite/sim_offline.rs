@@ -3,9 +3,8 @@
 //! file byte for byte whatever the number of workers, Python reads it back, and bad arguments
 //! exit 2.
 
-mod common;
-#[path = "common/logs.rs"]
-mod logs;
+use crate::common;
+use crate::logs;
 
 use std::collections::BTreeMap;
 use std::path::Path;

@@ -6,23 +6,19 @@
 //!
 //! The frozen difficulty puts the linear probe's R² on the best layer inside [0.80, 0.90] for
 //! every coordinate (2000 training episodes), leaves the first layer worse, lets a non-linear
-//! probe reach ≥ 0.97 with enough episodes (a fixed-seed MLP in `common/mlp.rs`; scikit-learn's
-//! PCA + MLP on the rows `dump` writes agrees, see `src/sim/difficulty.rs`), and the curve over
-//! the hidden noise falls on every coordinate.
+//! probe reach ≥ 0.97 with enough episodes (a fixed-seed MLP in `mlp.rs`; scikit-learn's PCA +
+//! MLP agrees, see `src/sim/difficulty.rs`), and the curve over the hidden noise falls on every
+//! coordinate.
 
-#[path = "common/mlp.rs"]
-mod mlp;
-#[path = "common/sim.rs"]
-mod simkit;
-#[path = "common/stats.rs"]
-mod stats;
+use crate::mlp;
+use crate::simkit;
+use crate::stats;
 
 use simkit::generator;
 use std::sync::OnceLock;
 
 use ipc_schemas::Phase;
 use vigil::sim::difficulty::{Difficulty, FROZEN};
-use vigil::sim::profile::Profile;
 use vigil::sim::run_episode;
 use vigil::sim::signals::Generator;
 use vigil::sim::world::{success, Episode};
@@ -235,83 +231,5 @@ fn the_probe_curve_falls_with_the_hidden_noise() {
             fmt(frozen),
             fmt(high)
         );
-    }
-}
-
-/// The curves behind the frozen values, every profile and layer:
-/// `cargo test --release --test sim_probe -- --ignored --nocapture`.
-#[test]
-#[ignore]
-fn probe_curves() {
-    let profiles = std::env::var("VIGIL_SIM_PROFILES").unwrap_or_else(|_| "tiny".into());
-    for profile in profiles.split(',') {
-        let layers = Profile::by_name(profile).expect("profile").hidden_layers;
-        for (li, layer) in layers.iter().enumerate() {
-            let lin = std::env::var("VIGIL_SIM_LIN")
-                .ok()
-                .and_then(|v| v.parse().ok())
-                .unwrap_or(FROZEN.probe_linear_gain);
-            let noises: Vec<f32> = std::env::var("VIGIL_SIM_NOISES")
-                .ok()
-                .map(|v| v.split(',').filter_map(|m| m.parse().ok()).collect())
-                .unwrap_or_else(|| vec![0.0, 0.5, 1.0, 2.0, 4.0]);
-            let count = |k: &str, default: u64| {
-                std::env::var(k)
-                    .ok()
-                    .and_then(|v| v.parse().ok())
-                    .unwrap_or(default)
-            };
-            let (train, test) = (count("VIGIL_SIM_TRAIN", 300), count("VIGIL_SIM_TEST", 150));
-            for noise in noises.into_iter().map(|m| m * FROZEN.hidden_noise) {
-                let d = Difficulty {
-                    hidden_noise: noise,
-                    probe_linear_gain: lin,
-                    ..FROZEN
-                };
-                println!(
-                    "{profile} layer {layer} hidden_noise {noise:.3}: linear R² {}",
-                    fmt(linear_r2(&rows(profile, d, li, train, test)))
-                );
-            }
-        }
-    }
-}
-
-/// Writes the rows of the best layer for the Python probe test: `VIGIL_SIM_DUMP=DIR`.
-#[test]
-#[ignore]
-fn dump() {
-    let Ok(dir) = std::env::var("VIGIL_SIM_DUMP") else {
-        return;
-    };
-    let profile = std::env::var("VIGIL_SIM_PROFILES").unwrap_or_else(|_| "tiny".into());
-    let n: u64 = std::env::var("VIGIL_SIM_EPISODES")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(1500);
-    let env = |k: &str, default: f32| {
-        std::env::var(k)
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(default)
-    };
-    let d = Difficulty {
-        probe_linear_gain: env("VIGIL_SIM_LIN", FROZEN.probe_linear_gain),
-        hidden_noise: env("VIGIL_SIM_NOISE", FROZEN.hidden_noise),
-        ..FROZEN
-    };
-    let gen = generator(&profile, d, 11).without_attention();
-    let li = gen.profile.hidden_layers.len() / 2;
-    for (name, range) in [("train", 0..n), ("test", 100_000..100_000 + n / 3)] {
-        let rows = dataset(&gen, range, li);
-        let mut x = Vec::new();
-        let mut y = Vec::new();
-        for (h, l) in &rows {
-            x.extend(h.iter().flat_map(|v| v.to_le_bytes()));
-            y.extend(l.iter().flat_map(|v| (*v as f32).to_le_bytes()));
-        }
-        let dim = rows[0].0.len();
-        std::fs::write(format!("{dir}/{profile}_{name}_x_{dim}.f32"), x).expect("write");
-        std::fs::write(format!("{dir}/{profile}_{name}_y.f32"), y).expect("write");
     }
 }

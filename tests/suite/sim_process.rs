@@ -3,7 +3,7 @@
 //! right semantics, the stronger model answers on its own source, and bad arguments are
 //! refused.
 
-mod common;
+use crate::common;
 
 use core::time::Duration;
 

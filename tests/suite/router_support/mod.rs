@@ -5,6 +5,9 @@
 
 #![allow(dead_code)]
 
+pub mod oracle;
+pub mod record;
+
 use std::sync::Arc;
 
 use ipc_schemas::hash::chunk_digest;
@@ -17,7 +20,10 @@ use vigil::router::{
 };
 use vigil::sim::profile::libero_decoding;
 
-pub const POLICY: &str = include_str!("../../config/policy.example.toml");
+pub const POLICY: &str = include_str!(concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/config/policy.example.toml"
+));
 pub const PERIOD_NS: u64 = 100_000_000;
 pub const MS: u64 = 1_000_000;
 /// Where the tool starts: the middle of the workspace, clear of every region.
@@ -28,6 +34,29 @@ pub const DIM: usize = 7;
 
 pub fn policy() -> Policy {
     Policy::from_toml(POLICY, "policy.example.toml").expect("example policy")
+}
+
+/// The example policy's regions with other speed limits, m/s and rad/s (the speed zone's
+/// 0.05 m/s must stay below `linear`).
+pub fn policy_with_speeds(linear: f64, angular: f64) -> Policy {
+    let text = POLICY
+        .replacen(
+            "max_linear_m_s = 0.25 ",
+            &format!("max_linear_m_s = {linear:?} "),
+            1,
+        )
+        .replacen(
+            "max_angular_rad_s = 1.0 ",
+            &format!("max_angular_rad_s = {angular:?} "),
+            1,
+        );
+    let p = Policy::from_toml(&text, "policy.example.toml (speeds changed)").expect("policy");
+    assert_eq!(
+        (p.speed.max_linear_m_s, p.speed.max_angular_rad_s),
+        (linear, angular),
+        "the example policy's speed lines changed"
+    );
+    p
 }
 
 /// A raw row; translation values are m/s along each axis, `z_rate` rad/s about z.
@@ -197,8 +226,12 @@ impl Bench {
     }
 
     pub fn with(cfg: RouterConfig, expect: Expectations) -> Bench {
+        Bench::with_policy(cfg, expect, &policy())
+    }
+
+    pub fn with_policy(cfg: RouterConfig, expect: Expectations, policy: &Policy) -> Bench {
         let clock = Arc::new(ManualClock::new(1_000_000_000));
-        let router = Router::new(cfg, &policy(), clock.clone(), expect).expect("router");
+        let router = Router::new(cfg, policy, clock.clone(), expect).expect("router");
         let mut b = Bench {
             clock,
             router,

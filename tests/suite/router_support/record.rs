@@ -5,7 +5,7 @@
 use std::collections::{HashMap, HashSet};
 
 use super::oracle::{self, Pose, Space};
-use super::router_support::{Event, MS};
+use super::{Event, MS};
 use ipc_schemas::*;
 use vigil::router::{AlertKind, RouterConfig};
 
@@ -35,7 +35,6 @@ pub struct Oracle {
     pub started: HashMap<(u64, u64), (u64, bool)>,
     pub requested: HashMap<Key, u64>,
     pub decided: HashSet<(u64, u64)>,
-    pub approved: HashSet<(u64, u64)>,
     pub shadow: bool,
     pub latched: bool,
     pub dead_since: Option<u64>,
@@ -173,6 +172,24 @@ impl Oracle {
         );
     }
 
+    /// In shadow mode the command is the step's first chunk, unchanged, from the check stage.
+    fn shadow_command(&self, h: &CommandHeader) {
+        let c = &h.common;
+        let first = (c.episode, c.step, 0, u32::from(Source::Base));
+        assert_eq!((c.attempt, c.source), (0, u32::from(Source::Base)), "{h:?}");
+        assert_eq!(
+            (h.stage, h.produced_by, h.purified),
+            (Stage::Check.into(), Source::Base.into(), 0),
+            "shadow: not the VLA's chunk unchanged: {h:?}"
+        );
+        assert!(
+            self.frames
+                .iter()
+                .any(|(_, k, dg)| *k == first && *dg == h.chunk_digest),
+            "shadow: a command for a digest the step's first chunk did not have"
+        );
+    }
+
     pub fn observe(&mut self, t: u64, events: Vec<Event>) {
         for e in events {
             match e {
@@ -203,10 +220,11 @@ impl Oracle {
                         "a command after the decision"
                     );
                     assert!(chunk.iter().all(|v| v.is_finite()), "{chunk:?}");
-                    if !shadow {
+                    if shadow {
+                        self.shadow_command(&h);
+                    } else {
                         self.approval(t, &h, &chunk);
                     }
-                    self.approved.insert(step);
                 }
                 Event::Rerun(r) => {
                     self.requested.insert(key_of(&r.common), t);

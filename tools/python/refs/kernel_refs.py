@@ -2,7 +2,7 @@
 
     python tools/python/refs/kernel_refs.py OUTDIR
 
-writes eight JSON files, each `{"cases": [...]}`, that tests/kernel_refs.rs reads and compares
+writes eight JSON files, each `{"cases": [...]}`, that tests/suite/kernel_refs.rs reads and compares
 against the Rust kernels. Per file, which references are independent (an outside library
 computes them) and which transcribe the spec (DESIGN §3.1-3.2 in numpy, written apart from the
 Rust code but by us, so a misreading of the spec shared by both would not show):
