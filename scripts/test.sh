@@ -11,13 +11,10 @@ source scripts/lib/stage.sh
 stage "python setup" scripts/setup.sh
 stage "format" cargo fmt --all -- --check
 
-# One compile for lints and tests: clippy's driver is the workspace's rustc wrapper, so the
-# build that the tests need also applies every lint (`-D warnings`) to every target, benches
-# and examples included; a separate `cargo clippy --all-targets` checked the whole workspace a
-# second time (5.5 min of a 32 min CI run).
-export RUSTC_WORKSPACE_WRAPPER CLIPPY_ARGS
-RUSTC_WORKSPACE_WRAPPER="$(rustup which clippy-driver)"
-CLIPPY_ARGS="-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__"
+# One compile for lints and tests (scripts/lib/clippy-env.sh): the build that the tests need
+# also applies every lint to every target, benches and examples included; a separate `cargo
+# clippy --all-targets` checked the whole workspace a second time (5.5 min of a 32 min CI run).
+source scripts/lib/clippy-env.sh
 stage "build and lint" cargo test --workspace --all-targets --no-run
 
 # cargo-nextest when it is installed (a process per test, slow tests first, each test's time);

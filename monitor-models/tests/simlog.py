@@ -1,15 +1,19 @@
 """What the trainer's tests share: the `vigil` binary, offline simulator logs, the trainer's CLI."""
 
+import atexit
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
 VIGIL = os.environ.get("VIGIL_BIN", str(REPO / "target" / "debug" / "vigil"))
-# The log every trainer test reads (conftest.py's `train_log`, simulated once per run).
+# The log every trainer test reads (`train_log`, simulated once per pytest run).
 TRAIN_EPISODES = 160
 TRAIN_SEED = 8
+_train_log = None
 
 
 def offline(out, episodes, seed, attention=False):
@@ -26,3 +30,16 @@ def train(head, *args):
     """`python -m vigil_train <head> ARGS…`, its output captured."""
     return subprocess.run([sys.executable, "-m", "vigil_train", head, *map(str, args)],
                           capture_output=True, text=True, timeout=900)
+
+
+def train_log():
+    """`TRAIN_EPISODES` episodes of `tiny` (seed `TRAIN_SEED`, no attention tensors), simulated
+    the first time a test asks and shared by every trainer test of the run (they only read it).
+    A module-level cache rather than a conftest fixture: two test directories run in one pytest
+    process, and each `conftest` module would shadow the other's."""
+    global _train_log
+    if _train_log is None:
+        root = Path(tempfile.mkdtemp(prefix="vigil-train-log-"))
+        atexit.register(shutil.rmtree, root, ignore_errors=True)
+        _train_log = offline(root / "sim.mcap", TRAIN_EPISODES, seed=TRAIN_SEED)
+    return _train_log

@@ -24,10 +24,10 @@ def vigil(*args):
 
 
 @pytest.fixture(scope="module")
-def models(tmp_path_factory, train_log):
+def models(tmp_path_factory):
     """A model directory with all three heads, and features of three episodes."""
     root = tmp_path_factory.mktemp("heads")
-    log = train_log
+    log = simlog.train_log()
     out = root / "models"
     for head, args in (
         ("probe", ["--components", "16", "--hidden", "32", "--max-iter", "30", "--no-baseline"]),

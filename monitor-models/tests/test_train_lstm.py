@@ -19,8 +19,8 @@ train = functools.partial(simlog.train, "safe")
 
 
 @pytest.fixture(scope="module")
-def log(train_log):
-    return train_log
+def log():
+    return simlog.train_log()
 
 
 def test_the_loss_gradients_match_finite_differences():

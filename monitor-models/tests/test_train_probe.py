@@ -24,8 +24,8 @@ train = functools.partial(simlog.train, "probe")
 
 
 @pytest.fixture(scope="module")
-def log(train_log):
-    return train_log
+def log():
+    return simlog.train_log()
 
 
 def test_the_exported_graph_gives_the_fitted_pipelines_outputs(log, tmp_path):
