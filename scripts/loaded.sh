@@ -2,13 +2,14 @@
 # Runs the process tests (the ones that spawn vigil processes and wait on them) RUNS times
 # (default 5) while one busy loop per core keeps the machine loaded, and prints each run's
 # result: a test that needs an idle machine to pass fails here. Needs a built suite
-# (scripts/test.sh) and cargo-nextest.
+# (scripts/test.sh) and cargo-nextest. The soak (`live`) is left out: it runs its own busy
+# loop per core, and four on two cores starve its recorder (tests/suite/live.rs).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/lib/clippy-env.sh
 runs="${1:-5}"
 cores=$(nproc)
-modules="attn_select|cards|cli|demo|footprint|inspect|ipc|live|record|record_faults|record_pipeline|record_start|shutdown|sidecar|sidecar_rerun|sim_offline|sim_process"
+modules="attn_select|cards|cli|demo|footprint|inspect|ipc|record|record_faults|record_pipeline|record_start|shutdown|sidecar|sidecar_rerun|sim_offline|sim_process"
 hogs=()
 trap 'kill "${hogs[@]}" 2>/dev/null || true' EXIT
 for _ in $(seq "$cores"); do

@@ -223,8 +223,10 @@ fn check(test: &str, seed: u64, episodes: u64, hz: u32) -> u64 {
 
 /// ≥ 20 000 steps at 300 Hz beside a process busy on every core: no hang (every process ends
 /// on SIGTERM), no rejected or dropped frame, one logged result per attempt, each equal to the
-/// in-process monitor's. One test, so that nothing else of this binary loads the machine
-/// beside it: the load is the test's own, and known.
+/// in-process monitor's. The suite may run other tests beside it, so the machine is at least
+/// as busy as the test makes it. Not beside more busy loops (`scripts/loaded.sh` leaves it
+/// out): with four on two cores the debug-build recorder, starved, falls behind a producer at
+/// a fixed rate and misses steps (48 of 21 000 at 200 Hz), as any consumer would.
 #[test]
 fn soak_live_results_equal_the_in_process_monitor_on_a_busy_machine() {
     let steps = check("live_soak", 7302, 640, 300);
