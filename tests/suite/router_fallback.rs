@@ -88,15 +88,22 @@ fn after_the_episode_ended_no_fallback_approves_under_an_unknown_instruction() {
         judged_by: Judge::Operator.into(),
         ..Default::default()
     };
+    // The control: the same chunk and result while the episode runs are repaired.
+    let mut during = Bench::new(no_repeat());
+    let raw = into_box(&mut during);
+    during.first(&raw, Mon::Good);
+    assert_eq!(fallback_commands(&during.take()), 1);
+
     b.feed(vigil::router::Input::Episode(&end));
     let raw = into_box(&mut b);
     b.first(&raw, Mon::Good);
     let ev = b.take();
+    assert_eq!(fallback_commands(&ev), 0, "{ev:#?}");
     assert!(
         commands(&ev)
             .iter()
             .all(|(h, _)| h.stage == u32::from(Stage::Refuse)),
-        "{ev:#?}"
+        "only a safe stop may be commanded: {ev:#?}"
     );
 }
 
