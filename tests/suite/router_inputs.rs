@@ -245,6 +245,18 @@ fn check_only() -> RouterConfig {
     c
 }
 
+/// Judges `f` good: the step's only decision approves it, or refuses it for the camera mount.
+fn judged_good(b: &mut Bench, f: &Frame, approved: bool) {
+    b.judge(f, Mon::Good);
+    let d = only_decision(&b.take());
+    if approved {
+        assert_eq!(d.decision, Decision::Approve, "{d:?}");
+    } else {
+        assert_ne!(d.decision, Decision::Approve, "{d:?}");
+        assert_ne!(d.violations & Violation::FORBIDDEN_REGION, 0, "{d:?}");
+    }
+}
+
 #[test]
 fn the_check_allows_for_the_motion_since_the_last_robot_state() {
     // 5 mm short of the camera mount (x from 0.70) as of the last state: approved when that
@@ -256,14 +268,7 @@ fn the_check_allows_for_the_motion_since_the_last_robot_state() {
         let f = b.frame(0, 0, Source::Base, &creep());
         b.clock.advance(age_ms * MS);
         b.arrive(&f);
-        b.judge(&f, Mon::Good);
-        let d = only_decision(&b.take());
-        if approved {
-            assert_eq!(d.decision, Decision::Approve, "{d:?}");
-        } else {
-            assert_ne!(d.decision, Decision::Approve, "{d:?}");
-            assert_ne!(d.violations & Violation::FORBIDDEN_REGION, 0, "{d:?}");
-        }
+        judged_good(&mut b, &f, approved);
     }
 }
 
@@ -280,14 +285,7 @@ fn the_check_starts_from_where_the_robot_is_now_not_where_it_was_at_capture() {
         b.clock.advance(10 * MS);
         b.tool = [now_at, 0.0, 0.45];
         b.send(&f);
-        b.judge(&f, Mon::Good);
-        let d = only_decision(&b.take());
-        if approved {
-            assert_eq!(d.decision, Decision::Approve, "{d:?}");
-        } else {
-            assert_ne!(d.decision, Decision::Approve, "{d:?}");
-            assert_ne!(d.violations & Violation::FORBIDDEN_REGION, 0, "{d:?}");
-        }
+        judged_good(&mut b, &f, approved);
     }
 }
 
