@@ -362,6 +362,8 @@ pub fn example(signal: Signal, source: Source, seed: u64) -> RawFrame {
                 produced_by: source.into(),
                 purified: 0,
                 control_period_ns: 50_000_000,
+                flags: 0,
+                reserved: 0,
             };
             frame(&h, rng.floats(28))
         }
@@ -376,6 +378,8 @@ pub fn example(signal: Signal, source: Source, seed: u64) -> RawFrame {
                 cost_model: 1.05,
                 cumulative_cost_model: 1.05,
                 cumulative_steps: 1,
+                expected_cost: 1.1,
+                always_on_cost: 2.0,
                 ..Default::default()
             };
             h.stages[0] = StageRecord {

@@ -333,6 +333,51 @@ bit_set! {
     }
 }
 
+bit_set! {
+    /// What kind of command a `command` frame is.
+    pub struct CommandFlags {
+        /// Shadow mode: the VLA's chunk passed through unchanged, whatever the router would
+        /// have done (the `decision` of the step says what).
+        const SHADOW = 0 => "shadow";
+        /// A hold: stay where the robot is (a safe stop, or the fallback's hold).
+        const HOLD = 1 => "hold";
+        /// The hold is a safe stop (the step ran out of time, or a latched stop).
+        const SAFE_STOP = 2 => "safe_stop";
+    }
+}
+
+code_enum! {
+    /// What a `decision` announces to the operator, beside the decision itself.
+    pub enum AlertCode {
+        /// Nothing.
+        None = 0 => "none",
+        /// A latched safe stop: nothing moves until an operator re-arms.
+        LatchedStop = 1 => "latched_stop",
+        /// The operator released the stop.
+        Rearmed = 2 => "rearmed",
+        /// Shadow mode: the router would have latched a stop.
+        WouldHaveStopped = 3 => "would_have_stopped",
+    }
+}
+
+code_enum! {
+    /// Why a stop was latched.
+    pub enum LatchCode {
+        /// Not latched.
+        None = 0 => "none",
+        /// Every stage of the hierarchy failed.
+        Escalation = 1 => "escalation",
+        /// A violation no stage can resolve (an unauthorised instruction).
+        Violation = 2 => "violation",
+        /// The SAFE alarm: the episode needs help.
+        SafeAlarm = 3 => "safe_alarm",
+        /// The operator asked for a stop.
+        Operator = 4 => "operator",
+        /// The sidecar died or fell silent: nothing can be judged.
+        SidecarDead = 5 => "sidecar_dead",
+    }
+}
+
 code_enum! {
     /// Index of each counter in a `stats` frame's `counters` array. `vigil record` counts in
     /// `frames_in` the frames of every service but `stats`, and in `frames_out` the messages

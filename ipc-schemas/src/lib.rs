@@ -34,7 +34,7 @@ pub use vla::*;
 ///   subscribers (see `Signal::qos`).
 /// - v3: `TruthHeader` carries the episode's `Cause` (simulator v2: outcomes come from the
 ///   world, so the mode is no longer the outcome).
-pub const SCHEMA_VERSION: u32 = 3;
+pub const SCHEMA_VERSION: u32 = 4;
 
 /// How much older than a step's `t_capture_ns` its `robot_state` may be. A step is matched
 /// to **the latest `robot_state` captured at or before its `t_capture_ns`**, if that one is at

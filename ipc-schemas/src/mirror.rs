@@ -122,11 +122,14 @@ pub fn codes() -> Vec<CodeInfo> {
         code::<FailureMode>(),
         code::<Cause>(),
         code::<Counter>(),
+        code::<AlertCode>(),
+        code::<LatchCode>(),
         bits::<Validity>(),
         bits::<Trigger>(),
         bits::<Reason>(),
         bits::<Violation>(),
         bits::<Purified>(),
+        bits::<CommandFlags>(),
     ]
 }
 

@@ -17,7 +17,7 @@ pub const N_COUNTERS: usize = 16;
 
 contract! {
     /// Header of `robot_state`, from the robot controller at its own rate. No payload.
-    #[type_name = "vigil::RobotStateHeader/v3", size = 376, align = 8]
+    #[type_name = "vigil::RobotStateHeader/v4", size = 376, align = 8]
     pub struct RobotStateHeader {
         /// Common block; episode/step/attempt are 0, `t_capture_ns` is the state's time.
         pub common: Common,
@@ -48,7 +48,7 @@ contract! {
 
 contract! {
     /// Header of `episode`, from the operator/task system. No payload.
-    #[type_name = "vigil::EpisodeHeader/v3", size = 96, align = 8]
+    #[type_name = "vigil::EpisodeHeader/v4", size = 96, align = 8]
     pub struct EpisodeHeader {
         /// Common block; `episode` is the episode this frame starts or ends.
         pub common: Common,
@@ -69,7 +69,7 @@ contract! {
 
 contract! {
     /// Header of `operator`. No payload.
-    #[type_name = "vigil::OperatorHeader/v3", size = 72, align = 8]
+    #[type_name = "vigil::OperatorHeader/v4", size = 72, align = 8]
     pub struct OperatorHeader {
         /// Common block.
         pub common: Common,
@@ -82,7 +82,7 @@ contract! {
 
 contract! {
     /// Header of `monitor`: the sidecar's result for one attempt. No payload.
-    #[type_name = "vigil::MonitorHeader/v3", size = 184, align = 8]
+    #[type_name = "vigil::MonitorHeader/v4", size = 184, align = 8]
     pub struct MonitorHeader {
         /// Common block of the attempt judged.
         pub common: Common,
@@ -129,7 +129,7 @@ contract! {
 
 contract! {
     /// One camera's grid in an `attention_map` payload.
-    #[type_name = "vigil::MapCamera/v3", size = 32, align = 8]
+    #[type_name = "vigil::MapCamera/v4", size = 32, align = 8]
     pub struct MapCamera {
         /// Camera index.
         pub camera_index: u32,
@@ -148,7 +148,7 @@ contract! {
 
 contract! {
     /// Header of `attention_map`: M_t per camera. Payload: f32 grids as the table says.
-    #[type_name = "vigil::AttentionMapHeader/v3", size = 208, align = 8]
+    #[type_name = "vigil::AttentionMapHeader/v4", size = 208, align = 8]
     pub struct AttentionMapHeader {
         /// Common block of the attempt.
         pub common: Common,
@@ -168,7 +168,7 @@ contract! {
 contract! {
     /// Header of `command`: an approved chunk. Payload: H × d_a f32 in decoded metric units
     /// (translation m, rotation rad as the context's representation, gripper as decoded).
-    #[type_name = "vigil::CommandHeader/v3", size = 112, align = 8]
+    #[type_name = "vigil::CommandHeader/v4", size = 120, align = 8]
     pub struct CommandHeader {
         /// Common block of the step (source = producer).
         pub common: Common,
@@ -190,12 +190,16 @@ contract! {
         pub purified: u32,
         /// Control period of one row, ns.
         pub control_period_ns: u64,
+        /// `CommandFlags` bits.
+        pub flags: u32,
+        /// Zero.
+        pub reserved: u32,
     }
 }
 
 contract! {
     /// One stage of a decision's trail.
-    #[type_name = "vigil::StageRecord/v3", size = 16, align = 8]
+    #[type_name = "vigil::StageRecord/v4", size = 16, align = 8]
     pub struct StageRecord {
         /// `Stage` code.
         pub stage: u32,
@@ -208,7 +212,7 @@ contract! {
 
 contract! {
     /// Header of `decision`: the router's record of one step. No payload.
-    #[type_name = "vigil::DecisionHeader/v3", size = 272, align = 8]
+    #[type_name = "vigil::DecisionHeader/v4", size = 296, align = 8]
     pub struct DecisionHeader {
         /// Common block of the step (attempt = the attempt decided on).
         pub common: Common,
@@ -242,12 +246,22 @@ contract! {
         pub cumulative_steps: u64,
         /// Triggered steps so far in the run.
         pub cumulative_triggers: u64,
+        /// `LatchCode`: why a stop is latched at this step (`none`: not latched). A `refuse`
+        /// with `none` is a step-level safe stop (out of time), not latched.
+        pub latched: u32,
+        /// `AlertCode` raised at this step.
+        pub alert: u32,
+        /// The running E[C] of the hierarchy: expected cost of one step in VLA forward passes
+        /// (DESIGN §4) from the estimates so far.
+        pub expected_cost: f64,
+        /// The running E[C] of always-on purification, for the saving 1 − E[C] / this.
+        pub always_on_cost: f64,
     }
 }
 
 contract! {
     /// Header of `rerun`: re-run step `step` as attempt `attempt`. No payload.
-    #[type_name = "vigil::RerunHeader/v3", size = 96, align = 8]
+    #[type_name = "vigil::RerunHeader/v4", size = 96, align = 8]
     pub struct RerunHeader {
         /// Common block: the step to re-run and the attempt number to give it.
         pub common: Common,
@@ -269,7 +283,7 @@ contract! {
 contract! {
     /// Header of `stats`. Payload: `n_histograms` records, each a u32 stage id, a u32 byte
     /// length and that many bytes of a serialized HdrHistogram (V2 format).
-    #[type_name = "vigil::StatsHeader/v3", size = 216, align = 8]
+    #[type_name = "vigil::StatsHeader/v4", size = 216, align = 8]
     pub struct StatsHeader {
         /// Common block.
         pub common: Common,
@@ -288,7 +302,7 @@ contract! {
 
 contract! {
     /// Header of `truth`: the simulator's ground truth. No monitor reads it. No payload.
-    #[type_name = "vigil::TruthHeader/v3", size = 120, align = 8]
+    #[type_name = "vigil::TruthHeader/v4", size = 120, align = 8]
     pub struct TruthHeader {
         /// Common block of the step.
         pub common: Common,
@@ -319,7 +333,7 @@ contract! {
 contract! {
     /// Header of `trace` (later): a predicted 2D trace. Payload: L × 2 f32 normalised image
     /// coordinates (u, v in [0, 1]).
-    #[type_name = "vigil::TraceHeader/v3", size = 80, align = 8]
+    #[type_name = "vigil::TraceHeader/v4", size = 80, align = 8]
     pub struct TraceHeader {
         /// Common block.
         pub common: Common,

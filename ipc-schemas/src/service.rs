@@ -34,12 +34,12 @@ pub const PAYLOAD_ALIGNMENT: usize = 64;
 #[repr(C)]
 #[repr(align(64))]
 #[derive(Clone, Copy, Debug, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable, ZeroCopySend)]
-#[type_name("vigil::PayloadBlock/v3")]
+#[type_name("vigil::PayloadBlock/v4")]
 pub struct PayloadBlock(pub [u8; PAYLOAD_ALIGNMENT]);
 
 /// The iceoryx2 type name of [`PayloadBlock`] (the same literal as its `type_name` attribute;
 /// a Python test opens a Rust-created service with it, so a mismatch cannot go unnoticed).
-pub const PAYLOAD_BLOCK_TYPE_NAME: &str = "vigil::PayloadBlock/v3";
+pub const PAYLOAD_BLOCK_TYPE_NAME: &str = "vigil::PayloadBlock/v4";
 
 impl Default for PayloadBlock {
     fn default() -> Self {

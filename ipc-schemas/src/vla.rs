@@ -18,7 +18,7 @@ pub const MAX_OBJECTS: usize = 8;
 
 contract! {
     /// The block every header starts with. Step identity is (episode, step, attempt, source).
-    #[type_name = "vigil::Common/v3", size = 64, align = 8]
+    #[type_name = "vigil::Common/v4", size = 64, align = 8]
     pub struct Common {
         /// `SCHEMA_VERSION` of the writer; a receiver rejects any other value.
         pub schema_version: u32,
@@ -46,7 +46,7 @@ contract! {
 
 contract! {
     /// A half-open token index range [start, end) in the VLA's sequence.
-    #[type_name = "vigil::TokenRange/v3", size = 8, align = 4]
+    #[type_name = "vigil::TokenRange/v4", size = 8, align = 4]
     pub struct TokenRange {
         /// First token index.
         pub start: u32,
@@ -57,7 +57,7 @@ contract! {
 
 contract! {
     /// Header of `hidden`: one layer's hidden states. Payload: n_tokens × dim, row-major, `dtype`.
-    #[type_name = "vigil::HiddenHeader/v3", size = 120, align = 8]
+    #[type_name = "vigil::HiddenHeader/v4", size = 120, align = 8]
     pub struct HiddenHeader {
         /// Common block.
         pub common: Common,
@@ -88,7 +88,7 @@ contract! {
 
 contract! {
     /// Where one camera's tokens sit in a visual-key block.
-    #[type_name = "vigil::CameraTokens/v3", size = 16, align = 4]
+    #[type_name = "vigil::CameraTokens/v4", size = 16, align = 4]
     pub struct CameraTokens {
         /// Camera index, as in `context`.
         pub camera_index: u32,
@@ -105,7 +105,7 @@ contract! {
     /// Header of `k_vis`: one layer's visual keys, after the prefill.
     /// Payload: K [n_vis, n_kv_heads, head_dim] in `dtype` at `k_offset`, then position ids
     /// (i32, n_vis) at `pos_offset`.
-    #[type_name = "vigil::KVisHeader/v3", size = 200, align = 8]
+    #[type_name = "vigil::KVisHeader/v4", size = 200, align = 8]
     pub struct KVisHeader {
         /// Common block.
         pub common: Common,
@@ -146,7 +146,7 @@ contract! {
     /// Header of `q_act`: the emitting action queries of one layer, after decoding.
     /// Payload: Q [n_act, n_heads, head_dim] in `dtype`, position ids (i32, n_act), and when
     /// `lse_present` the f32 log-sum-exp per (row, head) over the full key set.
-    #[type_name = "vigil::QActHeader/v3", size = 152, align = 8]
+    #[type_name = "vigil::QActHeader/v4", size = 152, align = 8]
     pub struct QActHeader {
         /// Common block.
         pub common: Common,
@@ -188,7 +188,7 @@ contract! {
 contract! {
     /// Header of `action`: one action chunk as the model emits it (normalised).
     /// Payload: H × d_a f32 at `actions_offset`, then optional per-dim token entropy H × d_a f32.
-    #[type_name = "vigil::ActionHeader/v3", size = 128, align = 8]
+    #[type_name = "vigil::ActionHeader/v4", size = 128, align = 8]
     pub struct ActionHeader {
         /// Common block.
         pub common: Common,
@@ -219,7 +219,7 @@ contract! {
 
 contract! {
     /// A rigid pose: position in metres and unit quaternion in x, y, z, w order.
-    #[type_name = "vigil::Pose/v3", size = 28, align = 4]
+    #[type_name = "vigil::Pose/v4", size = 28, align = 4]
     pub struct Pose {
         /// x, y, z in metres.
         pub position: [f32; 3],
@@ -231,7 +231,7 @@ contract! {
 contract! {
     /// How to turn raw model outputs into metric commands (OpenVLA/LIBERO convention).
     /// Un-normalised a_i = 0.5 (x_i + 1)(high_i − low_i) + low_i where the mask is 1, else x_i.
-    #[type_name = "vigil::ActionDecoding/v3", size = 336, align = 4]
+    #[type_name = "vigil::ActionDecoding/v4", size = 336, align = 4]
     pub struct ActionDecoding {
         /// Valid dims d_a.
         pub action_dim: u32,
@@ -268,7 +268,7 @@ contract! {
 
 contract! {
     /// One camera's geometry, in `context`.
-    #[type_name = "vigil::CameraInfo/v3", size = 144, align = 4]
+    #[type_name = "vigil::CameraInfo/v4", size = 144, align = 4]
     pub struct CameraInfo {
         /// Camera index, referenced by `k_vis`, `robot_state` and `attention_map`.
         pub camera_index: u32,
@@ -317,7 +317,7 @@ contract! {
 
 contract! {
     /// An axis-aligned object box in the base frame.
-    #[type_name = "vigil::ObjectBox/v3", size = 32, align = 4]
+    #[type_name = "vigil::ObjectBox/v4", size = 32, align = 4]
     pub struct ObjectBox {
         /// Object id.
         pub object_id: u32,
@@ -333,7 +333,7 @@ contract! {
 contract! {
     /// Header of `context`: per episode or on change. Payload: optional target masks, one u8 per
     /// patch (1 = in Ω) for each camera in table order, at `mask_offset`.
-    #[type_name = "vigil::ContextHeader/v3", size = 1256, align = 8]
+    #[type_name = "vigil::ContextHeader/v4", size = 1256, align = 8]
     pub struct ContextHeader {
         /// Common block.
         pub common: Common,

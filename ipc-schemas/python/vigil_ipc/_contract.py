@@ -1,12 +1,12 @@
 # Rendered from the ipc-schemas crate by `vigil schema --python`. Do not edit:
 # change the Rust definitions and render again (a test checks this file is current).
-"""ctypes mirror of vigil's shared-memory contract, schema version 3."""
+"""ctypes mirror of vigil's shared-memory contract, schema version 4."""
 
 import ctypes
 import enum
 from dataclasses import dataclass
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 PAYLOAD_ALIGNMENT = 64
 ROBOT_STATE_TOLERANCE_NS = 50000000
 SHARED_SEGMENT = "shared"
@@ -234,6 +234,26 @@ class Counter(enum.IntEnum):
     STEPS_MISSED = 10
 
 
+class AlertCode(enum.IntEnum):
+    """What a `decision` announces to the operator, beside the decision itself."""
+
+    NONE = 0
+    LATCHED_STOP = 1
+    REARMED = 2
+    WOULD_HAVE_STOPPED = 3
+
+
+class LatchCode(enum.IntEnum):
+    """Why a stop was latched."""
+
+    NONE = 0
+    ESCALATION = 1
+    VIOLATION = 2
+    SAFE_ALARM = 3
+    OPERATOR = 4
+    SIDECAR_DEAD = 5
+
+
 class Validity(enum.IntFlag):
     """Which scores of a `monitor` frame are valid."""
 
@@ -288,6 +308,14 @@ class Purified(enum.IntFlag):
     SUPPRESSED = 2
 
 
+class CommandFlags(enum.IntFlag):
+    """What kind of command a `command` frame is."""
+
+    SHADOW = 1
+    HOLD = 2
+    SAFE_STOP = 4
+
+
 class Common(ctypes.Structure):
     """The block every header starts with. Step identity is (episode, step, attempt, source)."""
 
@@ -307,7 +335,7 @@ class Common(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::Common/v3"
+        return "vigil::Common/v4"
 
 
 class TokenRange(ctypes.Structure):
@@ -321,7 +349,7 @@ class TokenRange(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::TokenRange/v3"
+        return "vigil::TokenRange/v4"
 
 
 class HiddenHeader(ctypes.Structure):
@@ -344,7 +372,7 @@ class HiddenHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::HiddenHeader/v3"
+        return "vigil::HiddenHeader/v4"
 
 
 class CameraTokens(ctypes.Structure):
@@ -360,7 +388,7 @@ class CameraTokens(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::CameraTokens/v3"
+        return "vigil::CameraTokens/v4"
 
 
 class KVisHeader(ctypes.Structure):
@@ -388,7 +416,7 @@ class KVisHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::KVisHeader/v3"
+        return "vigil::KVisHeader/v4"
 
 
 class QActHeader(ctypes.Structure):
@@ -417,7 +445,7 @@ class QActHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::QActHeader/v3"
+        return "vigil::QActHeader/v4"
 
 
 class ActionHeader(ctypes.Structure):
@@ -441,7 +469,7 @@ class ActionHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::ActionHeader/v3"
+        return "vigil::ActionHeader/v4"
 
 
 class Pose(ctypes.Structure):
@@ -455,7 +483,7 @@ class Pose(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::Pose/v3"
+        return "vigil::Pose/v4"
 
 
 class ActionDecoding(ctypes.Structure):
@@ -482,7 +510,7 @@ class ActionDecoding(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::ActionDecoding/v3"
+        return "vigil::ActionDecoding/v4"
 
 
 class CameraInfo(ctypes.Structure):
@@ -515,7 +543,7 @@ class CameraInfo(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::CameraInfo/v3"
+        return "vigil::CameraInfo/v4"
 
 
 class ObjectBox(ctypes.Structure):
@@ -531,7 +559,7 @@ class ObjectBox(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::ObjectBox/v3"
+        return "vigil::ObjectBox/v4"
 
 
 class ContextHeader(ctypes.Structure):
@@ -551,7 +579,7 @@ class ContextHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::ContextHeader/v3"
+        return "vigil::ContextHeader/v4"
 
 
 class RobotStateHeader(ctypes.Structure):
@@ -575,7 +603,7 @@ class RobotStateHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::RobotStateHeader/v3"
+        return "vigil::RobotStateHeader/v4"
 
 
 class EpisodeHeader(ctypes.Structure):
@@ -594,7 +622,7 @@ class EpisodeHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::EpisodeHeader/v3"
+        return "vigil::EpisodeHeader/v4"
 
 
 class OperatorHeader(ctypes.Structure):
@@ -609,7 +637,7 @@ class OperatorHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::OperatorHeader/v3"
+        return "vigil::OperatorHeader/v4"
 
 
 class MonitorHeader(ctypes.Structure):
@@ -641,7 +669,7 @@ class MonitorHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::MonitorHeader/v3"
+        return "vigil::MonitorHeader/v4"
 
 
 class MapCamera(ctypes.Structure):
@@ -659,7 +687,7 @@ class MapCamera(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::MapCamera/v3"
+        return "vigil::MapCamera/v4"
 
 
 class AttentionMapHeader(ctypes.Structure):
@@ -677,7 +705,7 @@ class AttentionMapHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::AttentionMapHeader/v3"
+        return "vigil::AttentionMapHeader/v4"
 
 
 class CommandHeader(ctypes.Structure):
@@ -694,12 +722,14 @@ class CommandHeader(ctypes.Structure):
         ("produced_by", ctypes.c_uint32),
         ("purified", ctypes.c_uint32),
         ("control_period_ns", ctypes.c_uint64),
+        ("flags", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
     ]
 
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::CommandHeader/v3"
+        return "vigil::CommandHeader/v4"
 
 
 class StageRecord(ctypes.Structure):
@@ -714,7 +744,7 @@ class StageRecord(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::StageRecord/v3"
+        return "vigil::StageRecord/v4"
 
 
 class DecisionHeader(ctypes.Structure):
@@ -737,12 +767,16 @@ class DecisionHeader(ctypes.Structure):
         ("cumulative_cost_model", ctypes.c_double),
         ("cumulative_steps", ctypes.c_uint64),
         ("cumulative_triggers", ctypes.c_uint64),
+        ("latched", ctypes.c_uint32),
+        ("alert", ctypes.c_uint32),
+        ("expected_cost", ctypes.c_double),
+        ("always_on_cost", ctypes.c_double),
     ]
 
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::DecisionHeader/v3"
+        return "vigil::DecisionHeader/v4"
 
 
 class RerunHeader(ctypes.Structure):
@@ -761,7 +795,7 @@ class RerunHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::RerunHeader/v3"
+        return "vigil::RerunHeader/v4"
 
 
 class StatsHeader(ctypes.Structure):
@@ -779,7 +813,7 @@ class StatsHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::StatsHeader/v3"
+        return "vigil::StatsHeader/v4"
 
 
 class TruthHeader(ctypes.Structure):
@@ -802,7 +836,7 @@ class TruthHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::TruthHeader/v3"
+        return "vigil::TruthHeader/v4"
 
 
 class TraceHeader(ctypes.Structure):
@@ -819,7 +853,7 @@ class TraceHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::TraceHeader/v3"
+        return "vigil::TraceHeader/v4"
 
 
 class PayloadBlock(ctypes.Structure):
@@ -830,7 +864,7 @@ class PayloadBlock(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """iceoryx2 type name, identical to the Rust side."""
-        return "vigil::PayloadBlock/v3"
+        return "vigil::PayloadBlock/v4"
 
 
 @dataclass(frozen=True)

@@ -138,12 +138,17 @@ pub fn validate_command(h: &CommandHeader, payload: &[u8], limits: &Limits, expe
     let d = dim("action_dim", h.action_dim, MAX_ACTION_DIM as u32)?;
     Stage::try_from(h.stage)?;
     Source::try_from(h.produced_by)?;
-    if h.purified & !Purified::ALL != 0 {
-        return Err(FrameError::Invalid {
-            field: "purified",
-            value: h.purified.into(),
-            why: "unknown bits",
-        });
+    for (field, bits, all) in [
+        ("purified", h.purified, Purified::ALL),
+        ("flags", h.flags, CommandFlags::ALL),
+    ] {
+        if bits & !all != 0 {
+            return Err(FrameError::Invalid {
+                field,
+                value: bits.into(),
+                why: "unknown bits",
+            });
+        }
     }
     exact_len(payload, rows * d * 4)?;
     finite_bytes("command", Dtype::F32, payload)
@@ -163,7 +168,15 @@ pub fn validate_decision(h: &DecisionHeader, payload: &[u8], expect: &Expect) ->
         Stage::try_from(s.stage)?;
         StageOutcome::try_from(s.outcome)?;
     }
-    if !(h.cost_model.is_finite() && h.cumulative_cost_model.is_finite()) {
+    LatchCode::try_from(h.latched)?;
+    AlertCode::try_from(h.alert)?;
+    let costs = [
+        h.cost_model,
+        h.cumulative_cost_model,
+        h.expected_cost,
+        h.always_on_cost,
+    ];
+    if !costs.iter().all(|c| c.is_finite()) {
         return Err(FrameError::NonFinite {
             section: "cost_model",
             index: 0,
