@@ -19,26 +19,21 @@ use std::time::{Duration, Instant};
 use clap::Args as ClapArgs;
 use hdrhistogram::serialization::interval_log::IntervalLogWriterBuilder;
 use hdrhistogram::serialization::V2DeflateSerializer;
-use iceoryx2::prelude::*;
-use iceoryx2::waitset::WaitSetRunResult;
 use ipc_schemas::*;
 use serde_json::json;
 use vigil::clock::{monotonic_ns, MonotonicClock};
 use vigil::diag::Level;
 use vigil::heads::Backend;
-use vigil::ipc::discover::reap_dead_nodes;
 use vigil::ipc::env::{create_node, IpcEnv};
 use vigil::ipc::ports::SignalPublisher;
-use vigil::ipc::shutdown;
-use vigil::ipc::tap::open_subscriber;
-use vigil::ipc::trust::{Gate, Trust, TrustRule};
-use vigil::ipc::watch::DRAIN_MAX;
-use vigil::sidecar::latency::Latency;
+use vigil::ipc::station::{Handler, InputSpec, LoopEnd, LoopOptions, Order, Station};
+use vigil::ipc::trust::TrustRule;
+use vigil::latency::Latency;
 use vigil::sidecar::models::{Models, SafeHead, ThresholdsFile};
 use vigil::sidecar::monitor::{Monitor, Settings};
 
 mod lane;
-use lane::{stats_header, write_intervals, Input, Keeper, Lane, Out, Route, Sources};
+use lane::{stats_header, IntervalLog, Lane, Out, Route, Sources};
 
 use super::heads::{backend_of, BackendName};
 use super::{emit, millis, seconds, LiveArgs};
@@ -148,21 +143,13 @@ impl LimitArgs {
     }
 }
 
-/// Longest sleep between rounds: latched `context` arrives without a notification, and the
-/// dead-node check runs between rounds.
-const ROUND: Duration = Duration::from_millis(50);
-
-/// How often dead nodes are looked for (at most), and the histogram interval without stats.
-const HOUSEKEEPING: Duration = Duration::from_secs(1);
-
 fn service(
     a: &Args,
     source: Source,
     signal: Signal,
     layer: Option<u32>,
 ) -> Result<String, Failure> {
-    let source = (signal.scope() == Scope::PerSource).then_some(source);
-    service_name(&a.live.prefix, &a.live.robot, source, signal, layer).map_err(Failure::usage)
+    a.live.at.service(Some(source), signal, layer)
 }
 
 /// The services a lane's models need, each once.
@@ -288,21 +275,21 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     }
 
     let env = IpcEnv::from_env();
-    let config = env.config()?;
     let node = create_node("vigil-sidecar", &env)?.node;
-    let mut keeper = Keeper {
-        trust: Trust::new(a.trust.clone()),
-        config: config.clone(),
-        refused: Vec::new(),
-    };
-    let mut inputs = Vec::with_capacity(names.len());
-    for (signal, name, route) in &names {
-        inputs.push(Input {
+    let specs: Vec<InputSpec> = names
+        .iter()
+        .map(|(signal, name, _)| InputSpec {
             signal: *signal,
-            sub: open_subscriber(&node, *signal, name, PORT_NAME)?,
-            route: *route,
-        });
-    }
+            service: name.clone(),
+            // What the VLA's frames are judged with is drained before them.
+            order: match signal {
+                Signal::Context | Signal::RobotState | Signal::Decision => Order::Side,
+                _ => Order::Stream,
+            },
+        })
+        .collect();
+    let mut station = Station::open(&node, &specs, PORT_NAME, ("vigil-sidecar", a.trust.clone()))
+        .map_err(anyhow::Error::from)?;
     let mut lanes = Vec::with_capacity(loaded.len());
     for (source, _, (models, th, _)) in loaded {
         let out = Out {
@@ -324,10 +311,6 @@ pub fn run(a: &Args) -> Result<(), Failure> {
             logged: Vec::with_capacity(64),
         });
     }
-    let mut sources = Sources {
-        lanes,
-        unmodelled: [0; 3],
-    };
     let stats = (a.stats_ms > 0)
         .then(|| {
             let name = service(a, primary, Signal::Stats, None)?;
@@ -344,7 +327,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     let mut serializer = V2DeflateSerializer::new();
     // Interval start times in the log count from here (its base time, in wall-clock terms).
     let (started_wall, epoch_ns) = (std::time::SystemTime::now(), monotonic_ns());
-    let mut hist_log = match hist_file.as_mut() {
+    let hist_log = match hist_file.as_mut() {
         Some(f) => Some(
             IntervalLogWriterBuilder::new()
                 .add_comment("vigil sidecar latency stages (ns)")
@@ -358,170 +341,29 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     };
     emit(&describe);
 
-    let waitset = WaitSetBuilder::new()
-        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
-        .create::<ipc::Service>()
-        .map_err(anyhow::Error::from)?;
-    let mut guards = Vec::with_capacity(inputs.len());
-    for i in &inputs {
-        guards.push(
-            waitset
-                .attach_notification(i.sub.listener())
-                .map_err(anyhow::Error::from)?,
-        );
-    }
-    let _wake = shutdown::attach(&waitset).map_err(anyhow::Error::from)?;
-
-    let started = Instant::now();
-    let until = (a.duration > 0.0).then(|| Duration::from_secs_f64(a.duration));
-    // One interval per stats period (per HOUSEKEEPING without stats); dead nodes are reaped
-    // at least every HOUSEKEEPING.
-    let every = match a.stats_ms {
-        0 => HOUSEKEEPING,
-        ms => Duration::from_millis(ms),
+    let mut run = Run {
+        sources: Sources {
+            lanes,
+            unmodelled: [0; 3],
+        },
+        routes: names.iter().map(|n| n.2).collect(),
+        services: names.iter().map(|n| n.1.clone()).collect(),
+        stats,
+        stats_buf: Vec::with_capacity(64 << 10),
+        hist_log,
+        epoch_ns,
+        primary,
     };
-    let (mut next_interval, mut interval_start) = (Instant::now() + every, monotonic_ns());
-    let mut next_reap = Instant::now() + HOUSEKEEPING.min(every);
-    let mut stats_buf = Vec::with_capacity(64 << 10);
-    let mut receive_errors = 0u64;
-    // Deaths seen per input (the guards borrow the inputs, so this lives beside them).
-    let mut dead = vec![0u64; inputs.len()];
-    let mut gates = vec![Gate::default(); inputs.len()];
-    // What the VLA's frames are judged with (the step's robot state, the episode's context,
-    // the router's decisions) is drained before any VLA frame of the same wake-up, so what was
-    // published before a frame is there when the frame is judged. Latched context also
-    // arrives without a notification, so these are drained every round.
-    let side: Vec<usize> = (0..inputs.len())
-        .filter(|&k| {
-            matches!(
-                inputs[k].signal,
-                Signal::Context | Signal::RobotState | Signal::Decision
-            )
-        })
-        .collect();
-    let vla: Vec<usize> = (0..inputs.len()).filter(|k| !side.contains(k)).collect();
-    let mut triggered = vec![false; inputs.len()];
-    let mut terminated = false;
-    loop {
-        let now = Instant::now();
-        if until.is_some_and(|u| started.elapsed() >= u) {
-            break;
-        }
-        let mut timeout = ROUND
-            .min(next_interval.saturating_duration_since(now))
-            .min(next_reap.saturating_duration_since(now));
-        if let Some(d) = sources.next_deadline() {
-            timeout = timeout.min(Duration::from_nanos(d.saturating_sub(monotonic_ns())));
-        }
-        if let Some(u) = until {
-            timeout = timeout.min(u.saturating_sub(started.elapsed()));
-        }
-        triggered.fill(a.spin);
-        if !a.spin {
-            let result = waitset.wait_and_process_once_with_timeout(
-                |id| {
-                    for (k, g) in guards.iter().enumerate() {
-                        triggered[k] |= id.has_event_from(g);
-                    }
-                    CallbackProgression::Continue
-                },
-                timeout,
-            );
-            match result {
-                Ok(WaitSetRunResult::TerminationRequest) => terminated = true,
-                // Any signal interrupts the wait (SIGCONT too): only the latch ends the run.
-                Ok(_) => {}
-                Err(e) => return Err(anyhow::Error::from(e).into()),
-            }
-        }
-        for (k, i) in inputs.iter().enumerate().filter(|(k, _)| triggered[*k]) {
-            let w = i.sub.drain_events();
-            if w.dead > 0 {
-                dead[k] += w.dead;
-                vigil::diag!(
-                    Level::Warn,
-                    "vigil-sidecar",
-                    "the publisher of {} died",
-                    i.sub.service()
-                );
-                emit(&json!({"event": "publisher_dead", "service": i.sub.service()}));
-            }
-            if let Err(e) = i.sub.update_connections() {
-                receive_errors += 1;
-                vigil::diag!(Level::Warn, "vigil-sidecar", "{e}");
-            }
-        }
-        // The VLA's services are read one frame each in turn, so the parts of one step are
-        // filed together (a service drained ahead would open the next steps' attempts while
-        // this one's other parts still wait in their queues), with what they are judged by
-        // drained before each turn. Bounded, so a publisher faster than the sidecar cannot
-        // keep it here.
-        for _ in 0..DRAIN_MAX {
-            for &k in &side {
-                keeper
-                    .receive(&inputs[k], &mut gates[k], &mut sources, DRAIN_MAX)
-                    .unwrap_or_else(|e| receive_failed(&mut receive_errors, &e));
-            }
-            let mut pulled = 0;
-            for &k in &vla {
-                pulled += keeper
-                    .receive(&inputs[k], &mut gates[k], &mut sources, 1)
-                    .unwrap_or_else(|e| receive_failed(&mut receive_errors, &e));
-            }
-            if pulled == 0 {
-                break;
-            }
-        }
-        terminated |= shutdown::requested();
-        sources.poll();
-        for lane in &mut sources.lanes {
-            lane.log_faults();
-        }
-        if terminated {
-            break;
-        }
-        if Instant::now() >= next_reap {
-            // Scheduled from now, not from the last deadline: a slow round never piles them up.
-            next_reap = Instant::now() + HOUSEKEEPING.min(every);
-            let _ = reap_dead_nodes(&config);
-        }
-        if Instant::now() >= next_interval {
-            next_interval = Instant::now() + every;
-            let end = monotonic_ns();
-            for lane in &mut sources.lanes {
-                if let Some(p) = &stats {
-                    stats_buf.clear();
-                    let n = lane.out.latency.stats_payload(&mut stats_buf);
-                    let h = stats_header(lane, n, interval_start, end, receive_errors);
-                    if let Err(e) = p.publish(&h, &stats_buf) {
-                        lane.out.send_error(&e);
-                    }
-                }
-                if let Some(log) = hist_log.as_mut() {
-                    let at = (interval_start, end);
-                    write_intervals(log, (&lane.out.latency, tag(lane, primary)), at, epoch_ns);
-                }
-                lane.out.latency.end_interval();
-            }
-            interval_start = end;
-        }
-    }
-    // What arrived before the end is judged with what it has.
-    for (i, gate) in inputs.iter().zip(&mut gates) {
-        let _ = keeper.receive(i, gate, &mut sources, DRAIN_MAX);
-    }
-    sources.flush();
-    for lane in &mut sources.lanes {
-        lane.log_faults();
-    }
-    let end = monotonic_ns();
-    for lane in &mut sources.lanes {
-        if let Some(log) = hist_log.as_mut() {
-            let at = (interval_start, end);
-            write_intervals(log, (&lane.out.latency, tag(lane, primary)), at, epoch_ns);
-        }
-        lane.out.latency.end_interval();
-    }
+    let started = Instant::now();
+    let opts = LoopOptions {
+        spin: a.spin,
+        stats_every: (a.stats_ms > 0).then(|| Duration::from_millis(a.stats_ms)),
+        duration: (a.duration > 0.0).then(|| Duration::from_secs_f64(a.duration)),
+    };
+    let end = station.run(&mut run, &opts).map_err(anyhow::Error::from)?;
+    let Run {
+        sources, hist_log, ..
+    } = run;
     drop(hist_log);
     if let Some(f) = hist_file.as_mut() {
         use std::io::Write;
@@ -532,16 +374,11 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     // lane's under `lanes`.
     let mut summary = lane_summary(&sources.lanes[0]);
     summary["event"] = json!("summary");
-    summary["terminated"] = json!(terminated);
+    summary["terminated"] = json!(end == LoopEnd::Terminated);
     summary["seconds"] = json!(started.elapsed().as_secs_f64());
-    summary["receive_errors"] = json!(receive_errors);
-    summary["dead_publishers"] = json!(inputs
-        .iter()
-        .zip(&dead)
-        .filter(|(_, d)| **d > 0)
-        .map(|(i, _)| i.sub.service().to_string())
-        .collect::<Vec<_>>());
-    summary["untrusted_publishers"] = json!(keeper.refused);
+    summary["receive_errors"] = json!(station.receive_errors());
+    summary["dead_publishers"] = json!(station.dead_publishers());
+    summary["untrusted_publishers"] = json!(station.refused());
     summary["lanes"] = json!(sources.lanes.iter().map(lane_summary).collect::<Vec<_>>());
     summary["unmodelled"] = json!({
         "base": sources.unmodelled[Source::Base as usize],
@@ -555,11 +392,75 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     Ok(())
 }
 
-/// Counts and logs a failed receive; nothing was received.
-fn receive_failed(errors: &mut u64, e: &vigil::ipc::ReceiveError) -> usize {
-    *errors += 1;
-    vigil::diag!(Level::Warn, "vigil-sidecar", "{e}");
-    0
+/// The sidecar as the station's handler: frames to their lanes, results out, stats.
+struct Run<'a, 'b> {
+    sources: Sources,
+    /// Per input: where its frames go, and its service name.
+    routes: Vec<Route>,
+    services: Vec<String>,
+    stats: Option<SignalPublisher<StatsHeader>>,
+    stats_buf: Vec<u8>,
+    hist_log: Option<IntervalLog<'a, 'b, std::io::BufWriter<std::fs::File>>>,
+    epoch_ns: u64,
+    primary: Source,
+}
+
+impl Handler for Run<'_, '_> {
+    fn frame(&mut self, k: usize, signal: Signal, header: &[u8], payload: &[u8]) {
+        self.sources
+            .frame(self.routes[k], signal, &self.services[k], header, payload);
+    }
+
+    fn refused(&mut self, k: usize) {
+        self.sources.refused(self.routes[k]);
+    }
+
+    fn next_deadline_ns(&self) -> Option<u64> {
+        self.sources.next_deadline()
+    }
+
+    fn after_round(&mut self) {
+        self.sources.poll();
+        for lane in &mut self.sources.lanes {
+            lane.log_faults();
+        }
+    }
+
+    fn interval(&mut self, start: u64, end: u64, receive_errors: u64) {
+        for lane in &mut self.sources.lanes {
+            if let Some(p) = &self.stats {
+                self.stats_buf.clear();
+                let n = lane.out.latency.stats_payload(&mut self.stats_buf);
+                let h = stats_header(lane, n, start, end, receive_errors);
+                if let Err(e) = p.publish(&h, &self.stats_buf) {
+                    lane.out.send_error(&e);
+                }
+            }
+            if let Some(log) = self.hist_log.as_mut() {
+                let tag = tag(lane, self.primary);
+                let at = (start, end);
+                if let Err(e) = lane
+                    .out
+                    .latency
+                    .write_intervals(log, tag, at, self.epoch_ns)
+                {
+                    vigil::diag!(Level::Warn, "vigil-sidecar", "histogram log: {e}");
+                }
+            }
+            lane.out.latency.end_interval();
+        }
+    }
+
+    fn finish(&mut self) {
+        self.sources.flush();
+        for lane in &mut self.sources.lanes {
+            lane.log_faults();
+        }
+    }
+
+    fn event(&mut self, event: serde_json::Value) {
+        emit(&event);
+    }
 }
 
 /// The interval-log tag prefix of a lane: none for the sidecar's own source, the source's

@@ -76,6 +76,8 @@ pub trait AnyPublisher {
         names: &[String],
         timeout: core::time::Duration,
     ) -> Result<(), WaitError>;
+    /// See [`SignalPublisher::has_subscriber`].
+    fn has_subscriber(&self, name: &str) -> bool;
 }
 
 /// What [`AnySubscriber::drain_from`] calls per sample: publisher id, header bytes, payload.
@@ -137,6 +139,9 @@ impl<H: SignalHeader> AnyPublisher for SignalPublisher<H> {
         timeout: core::time::Duration,
     ) -> Result<(), WaitError> {
         SignalPublisher::wait_for_subscribers(self, node, names, timeout)
+    }
+    fn has_subscriber(&self, name: &str) -> bool {
+        SignalPublisher::has_subscriber(self, name)
     }
 }
 

@@ -10,7 +10,7 @@
 //! and the attention trigger on the median lift of a [`window`] of steps;
 //! a complete or expired attempt becomes a result ([`result`]: validity, triggers, reasons,
 //! never `safe` by accident). The episode's context comes from [`contexts`], and every fault
-//! kind counted has its text in [`fault`]. [`latency`] keeps the stage histograms, [`calibrate`] turns
+//! kind counted has its text in [`fault`]. [`crate::latency`] keeps the stage histograms, [`calibrate`] turns
 //! clean episodes into thresholds and detection rates, [`simrun`] feeds the simulator's
 //! episodes in-process. Everything after start-up is allocation-free except the ONNX backend.
 
@@ -20,7 +20,6 @@ pub mod contexts;
 pub mod fault;
 pub mod history;
 pub mod join;
-pub mod latency;
 #[cfg(feature = "heads")]
 pub mod models;
 #[cfg(feature = "heads")]

@@ -2,23 +2,15 @@
 //! output ports (`monitor`, `attention_map`) and stage latencies. [`Sources`] routes each
 //! received frame: a source's own frames to its lane, `robot_state` and `decision` to every
 //! lane, and frames of a source that has no models to a count (reported once, never scored).
-//! [`Keeper`] lets only trusted publishers' frames through ([`vigil::ipc::trust`]). Also the
-//! lane's `stats` header and HdrHistogram interval log.
+//! Also the lane's `stats` header and HdrHistogram interval log.
 
-use std::time::Duration;
-
-use hdrhistogram::serialization::interval_log::Tag;
-use hdrhistogram::serialization::V2DeflateSerializer;
-use iceoryx2::prelude::*;
 use ipc_schemas::*;
 use serde_json::json;
 use vigil::clock::{monotonic_ns, MonotonicClock};
 use vigil::diag::Level;
 use vigil::ipc::ports::SignalPublisher;
-use vigil::ipc::tap::AnySubscriber;
-use vigil::ipc::trust::{Gate, PublisherInfo, Trust, Untrusted};
+use vigil::latency::Latency;
 use vigil::sidecar::join::Closed;
-use vigil::sidecar::latency::{Latency, STAGES};
 use vigil::sidecar::monitor::{Frame, MapView, Monitor, Sink, Timing};
 
 use crate::cmd::emit;
@@ -32,13 +24,6 @@ pub(super) enum Route {
     All,
     /// A source without models: counted.
     Unmodelled(Source),
-}
-
-/// One input service.
-pub(super) struct Input {
-    pub signal: Signal,
-    pub sub: Box<dyn AnySubscriber>,
-    pub route: Route,
 }
 
 /// One source's monitor and its outputs.
@@ -93,7 +78,14 @@ pub(super) struct Sources {
 }
 
 impl Sources {
-    fn frame(&mut self, route: Route, signal: Signal, service: &str, h: &[u8], p: &[u8]) {
+    pub(super) fn frame(
+        &mut self,
+        route: Route,
+        signal: Signal,
+        service: &str,
+        h: &[u8],
+        p: &[u8],
+    ) {
         match route {
             Route::Lane(l) => {
                 if let Some(lane) = self.lanes.get_mut(l) {
@@ -124,7 +116,7 @@ impl Sources {
     }
 
     /// A refused publisher's frame, counted by the lanes it would have reached.
-    fn refused(&mut self, route: Route) {
+    pub(super) fn refused(&mut self, route: Route) {
         for (i, lane) in self.lanes.iter_mut().enumerate() {
             if route == Route::All || route == Route::Lane(i) {
                 lane.monitor.counters.reject("untrusted_publisher");
@@ -152,53 +144,6 @@ impl Sources {
         for l in &mut self.lanes {
             l.monitor.flush(&mut l.out);
         }
-    }
-}
-
-/// The trust policy and the publishers it refused.
-pub(super) struct Keeper {
-    pub trust: Trust,
-    pub config: Config,
-    pub refused: Vec<serde_json::Value>,
-}
-
-impl Keeper {
-    /// Hands up to `max` of `i`'s pending frames from trusted publishers to where they go;
-    /// returns how many were received.
-    pub(super) fn receive(
-        &mut self,
-        i: &Input,
-        gate: &mut Gate,
-        sources: &mut Sources,
-        max: usize,
-    ) -> Result<usize, vigil::ipc::ReceiveError> {
-        let (signal, sub, route) = (i.signal, &*i.sub, i.route);
-        let (trust, config, refused) = (&self.trust, &self.config, &mut self.refused);
-        i.sub.drain_from(max, &mut |origin, h, p| {
-            let mut log = |info: Option<&PublisherInfo>, v: &Result<(), Untrusted>| {
-                let event = json!({
-                    "event": if v.is_ok() { "publisher" } else { "publisher_untrusted" },
-                    "service": sub.service(),
-                    "publisher": info,
-                    "why": v.as_ref().err().map(ToString::to_string),
-                });
-                if let Err(e) = v {
-                    vigil::diag!(
-                        Level::Warn,
-                        "vigil-sidecar",
-                        "refused the publisher of {}: {e}",
-                        sub.service()
-                    );
-                    refused.push(event.clone());
-                }
-                emit(&event);
-            };
-            if gate.admit(origin, signal, (trust, config), sub, &mut log) {
-                sources.frame(route, signal, sub.service(), h, p);
-            } else {
-                sources.refused(route);
-            }
-        })
     }
 }
 
@@ -347,26 +292,4 @@ pub(super) fn stats_header(
     h
 }
 
-/// Appends a lane's interval histograms to the log, tagged with the stage's name (after
-/// `prefix`).
-pub(super) fn write_intervals<W: std::io::Write>(
-    log: &mut IntervalLog<'_, '_, W>,
-    (latency, prefix): (&Latency, &str),
-    (start_ns, end_ns): (u64, u64),
-    epoch_ns: u64,
-) {
-    for (i, (_, name)) in STAGES.iter().enumerate() {
-        let Some(h) = latency.interval(i).filter(|h| !h.is_empty()) else {
-            continue;
-        };
-        let start = Duration::from_nanos(start_ns.saturating_sub(epoch_ns));
-        let len = Duration::from_nanos(end_ns.saturating_sub(start_ns));
-        let tag = format!("{prefix}{name}");
-        if let Err(e) = log.write_histogram(h, start, len, Tag::new(&tag)) {
-            vigil::diag!(Level::Warn, "vigil-sidecar", "histogram log: {e}");
-        }
-    }
-}
-
-pub(super) type IntervalLog<'a, 'b, W> =
-    hdrhistogram::serialization::interval_log::IntervalLogWriter<'a, 'b, W, V2DeflateSerializer>;
+pub(super) use vigil::latency::IntervalLog;

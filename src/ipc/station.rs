@@ -1,0 +1,372 @@
+//! The event loop every vigil process that judges frames runs (`vigil sidecar`, `vigil
+//! router`): its input services, the trust gate on each, one WaitSet over their listeners,
+//! deadlines, dead publishers, housekeeping and the stats interval. The process itself is a
+//! [`Handler`]: it is handed each admitted frame in place and asked when it next needs to be
+//! woken; everything else here is the same for both.
+//!
+//! Data flow of one round: sleep on the WaitSet until a listener fires, the handler's next
+//! deadline, the next stats interval or [`ROUND`] passes; drain the woken listeners' events
+//! (a notifier-dead event tells [`Handler::publisher_dead`]); then read the inputs. *Side*
+//! inputs (what frames are judged with: robot state, context, episode, decisions) are
+//! drained before every turn, and *stream* inputs one frame each in turn, so the parts of one
+//! step are filed together and what was published before a frame is there when it is judged.
+//! Reading is bounded ([`DRAIN_MAX`] turns) so a publisher faster than the process cannot
+//! keep it reading. Then [`Handler::after_round`] (deadlines, logging), dead-node reaping once
+//! per [`HOUSEKEEPING`], and [`Handler::interval`] once per stats period.
+
+use std::time::{Duration, Instant};
+
+use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
+use ipc_schemas::Signal;
+use serde_json::json;
+
+use super::discover::reap_dead_nodes;
+use super::shutdown;
+use super::tap::{open_subscriber, AnySubscriber};
+use super::trust::{Gate, PublisherInfo, Trust, TrustRule, Untrusted};
+use super::watch::DRAIN_MAX;
+use super::{PortError, ReceiveError};
+use crate::clock::monotonic_ns;
+use crate::diag::Level;
+
+/// Longest sleep between rounds: latched `context` and `episode` arrive without a
+/// notification, and the dead-node check runs between rounds.
+pub const ROUND: Duration = Duration::from_millis(50);
+
+/// How often dead nodes are looked for (at most), and the stats interval when there is none.
+pub const HOUSEKEEPING: Duration = Duration::from_secs(1);
+
+/// How an input is read in a round.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Order {
+    /// Drained before every turn: what the stream's frames are judged with.
+    Side,
+    /// One frame per turn, in turn with the other streams.
+    Stream,
+}
+
+/// One input service to open.
+#[derive(Clone, Debug)]
+pub struct InputSpec {
+    pub signal: Signal,
+    pub service: String,
+    pub order: Order,
+}
+
+/// What a process does with its inputs.
+pub trait Handler {
+    /// A frame of input `k` from an admitted publisher, in place.
+    fn frame(&mut self, k: usize, signal: Signal, header: &[u8], payload: &[u8]);
+    /// A frame of input `k` from a publisher the trust rules refuse.
+    fn refused(&mut self, k: usize);
+    /// The publisher of input `k` died (`died`: iceoryx2 notifier-dead event) or left (its
+    /// notifier was dropped).
+    fn publisher_gone(&mut self, _k: usize, _died: bool) {}
+    /// When the handler next needs a round, CLOCK_MONOTONIC ns.
+    fn next_deadline_ns(&self) -> Option<u64>;
+    /// After every round's reading: expire deadlines, log.
+    fn after_round(&mut self);
+    /// Once per stats period, and at the end: the interval from `start_ns` to `end_ns` ended;
+    /// `receive_errors` failed receives so far.
+    fn interval(&mut self, start_ns: u64, end_ns: u64, receive_errors: u64);
+    /// At the end, after the last frames were handed over: publish what is still open.
+    fn finish(&mut self);
+    /// A JSON event for the process's stdout (publishers seen, refused, dead).
+    fn event(&mut self, event: serde_json::Value);
+}
+
+/// How the loop runs.
+#[derive(Clone, Copy, Debug)]
+pub struct LoopOptions {
+    /// Poll instead of sleeping on the WaitSet.
+    pub spin: bool,
+    /// The stats period (`HOUSEKEEPING` when `None`).
+    pub stats_every: Option<Duration>,
+    /// End after this long (`None`: until SIGINT/SIGTERM).
+    pub duration: Option<Duration>,
+}
+
+/// Why the loop could not start or run.
+#[derive(Debug, thiserror::Error)]
+pub enum StationError {
+    #[error(transparent)]
+    Port(#[from] PortError),
+    #[error("cannot build the WaitSet: {0}")]
+    WaitSet(String),
+}
+
+/// How the loop ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LoopEnd {
+    /// SIGINT or SIGTERM.
+    Terminated,
+    /// `duration` passed.
+    Elapsed,
+}
+
+struct Input {
+    signal: Signal,
+    sub: Box<dyn AnySubscriber>,
+    order: Order,
+}
+
+/// What an input saw (apart from the ports, which the WaitSet's guards borrow).
+#[derive(Default)]
+struct Seen {
+    gate: Gate,
+    /// Notifier-dead events seen.
+    dead: u64,
+}
+
+/// A process's inputs and what they saw.
+pub struct Station {
+    inputs: Vec<Input>,
+    reader: Reader,
+}
+
+/// Reads the inputs through the trust gate.
+struct Reader {
+    seen: Vec<Seen>,
+    trust: Trust,
+    config: Config,
+    /// The process's name in logs.
+    who: &'static str,
+    refused: Vec<serde_json::Value>,
+    receive_errors: u64,
+}
+
+impl Station {
+    /// Opens every input as a subscriber port named `port_name` (publishers can wait for it).
+    pub fn open(
+        node: &Node<ipc::Service>,
+        specs: &[InputSpec],
+        port_name: &str,
+        (who, trust): (&'static str, Vec<TrustRule>),
+    ) -> Result<Station, StationError> {
+        let mut inputs = Vec::with_capacity(specs.len());
+        for s in specs {
+            inputs.push(Input {
+                signal: s.signal,
+                sub: open_subscriber(node, s.signal, &s.service, port_name)?,
+                order: s.order,
+            });
+        }
+        Ok(Station {
+            reader: Reader {
+                seen: specs.iter().map(|_| Seen::default()).collect(),
+                trust: Trust::new(trust),
+                config: node.config().clone(),
+                who,
+                refused: Vec::new(),
+                receive_errors: 0,
+            },
+            inputs,
+        })
+    }
+
+    /// The services whose publisher died at least once.
+    pub fn dead_publishers(&self) -> Vec<String> {
+        self.inputs
+            .iter()
+            .zip(&self.reader.seen)
+            .filter(|(_, s)| s.dead > 0)
+            .map(|(i, _)| i.sub.service().to_string())
+            .collect()
+    }
+
+    /// Publishers the trust rules refused, as logged.
+    pub fn refused(&self) -> &[serde_json::Value] {
+        &self.reader.refused
+    }
+
+    /// Receives that failed.
+    pub fn receive_errors(&self) -> u64 {
+        self.reader.receive_errors
+    }
+
+    /// Runs rounds until a termination request or `opts.duration`.
+    pub fn run(
+        &mut self,
+        h: &mut dyn Handler,
+        opts: &LoopOptions,
+    ) -> Result<LoopEnd, StationError> {
+        let Station { inputs, reader } = self;
+        let inputs = &inputs[..];
+        let waitset = WaitSetBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<ipc::Service>()
+            .map_err(|e| StationError::WaitSet(format!("{e:?}")))?;
+        let mut guards = Vec::with_capacity(inputs.len());
+        for i in inputs {
+            guards.push(
+                waitset
+                    .attach_notification(i.sub.listener())
+                    .map_err(|e| StationError::WaitSet(format!("{e:?}")))?,
+            );
+        }
+        let _wake =
+            shutdown::attach(&waitset).map_err(|e| StationError::WaitSet(format!("{e:?}")))?;
+        let started = Instant::now();
+        let every = opts.stats_every.unwrap_or(HOUSEKEEPING);
+        let (mut next_interval, mut interval_start) = (Instant::now() + every, monotonic_ns());
+        let mut next_reap = Instant::now() + HOUSEKEEPING.min(every);
+        let mut triggered = vec![false; inputs.len()];
+        let end = loop {
+            let now = Instant::now();
+            if opts.duration.is_some_and(|u| started.elapsed() >= u) {
+                break LoopEnd::Elapsed;
+            }
+            let mut timeout = ROUND
+                .min(next_interval.saturating_duration_since(now))
+                .min(next_reap.saturating_duration_since(now));
+            if let Some(d) = h.next_deadline_ns() {
+                timeout = timeout.min(Duration::from_nanos(d.saturating_sub(monotonic_ns())));
+            }
+            if let Some(u) = opts.duration {
+                timeout = timeout.min(u.saturating_sub(started.elapsed()));
+            }
+            triggered.fill(opts.spin);
+            let mut terminated = false;
+            if !opts.spin {
+                let result = waitset.wait_and_process_once_with_timeout(
+                    |id| {
+                        for (k, g) in guards.iter().enumerate() {
+                            triggered[k] |= id.has_event_from(g);
+                        }
+                        CallbackProgression::Continue
+                    },
+                    timeout,
+                );
+                match result {
+                    Ok(WaitSetRunResult::TerminationRequest) => terminated = true,
+                    // Any signal interrupts the wait (SIGCONT too): only the latch ends the run.
+                    Ok(_) => {}
+                    Err(e) => return Err(StationError::WaitSet(format!("{e:?}"))),
+                }
+            }
+            reader.wakeups(inputs, &triggered, h);
+            reader.read_round(inputs, h);
+            terminated |= shutdown::requested();
+            h.after_round();
+            if terminated {
+                break LoopEnd::Terminated;
+            }
+            if Instant::now() >= next_reap {
+                // Scheduled from now, not from the last deadline: a slow round never piles
+                // them up.
+                next_reap = Instant::now() + HOUSEKEEPING.min(every);
+                let _ = reap_dead_nodes(&reader.config);
+            }
+            if Instant::now() >= next_interval {
+                next_interval = Instant::now() + every;
+                let end = monotonic_ns();
+                h.interval(interval_start, end, reader.receive_errors);
+                interval_start = end;
+            }
+        };
+        // What arrived before the end is handed over, so it is judged with what it has.
+        for k in 0..inputs.len() {
+            reader.receive(inputs, k, h, DRAIN_MAX);
+        }
+        h.finish();
+        let end_ns = monotonic_ns();
+        h.interval(interval_start, end_ns, reader.receive_errors);
+        Ok(end)
+    }
+}
+
+impl Reader {
+    fn wakeups(&mut self, inputs: &[Input], triggered: &[bool], h: &mut dyn Handler) {
+        for (k, i) in inputs.iter().enumerate() {
+            if !triggered[k] {
+                continue;
+            }
+            let w = i.sub.drain_events();
+            if w.dead > 0 {
+                self.seen[k].dead += w.dead;
+                crate::diag!(
+                    Level::Warn,
+                    self.who,
+                    "the publisher of {} died",
+                    i.sub.service()
+                );
+                h.event(json!({"event": "publisher_dead", "service": i.sub.service()}));
+                h.publisher_gone(k, true);
+            } else if w.other > 0 {
+                h.event(json!({"event": "publisher_left", "service": i.sub.service()}));
+                h.publisher_gone(k, false);
+            }
+            if let Err(e) = i.sub.update_connections() {
+                self.receive_errors += 1;
+                crate::diag!(Level::Warn, self.who, "{e}");
+            }
+        }
+    }
+
+    /// One round's reading: side inputs drained before each turn, stream inputs one frame
+    /// each per turn.
+    fn read_round(&mut self, inputs: &[Input], h: &mut dyn Handler) {
+        for _ in 0..DRAIN_MAX {
+            for (k, i) in inputs.iter().enumerate() {
+                if i.order == Order::Side {
+                    self.receive(inputs, k, h, DRAIN_MAX);
+                }
+            }
+            let mut pulled = 0;
+            for (k, i) in inputs.iter().enumerate() {
+                if i.order == Order::Stream {
+                    pulled += self.receive(inputs, k, h, 1);
+                }
+            }
+            if pulled == 0 {
+                break;
+            }
+        }
+    }
+
+    /// Hands up to `max` of input `k`'s pending frames to `h`; returns how many were read.
+    fn receive(&mut self, inputs: &[Input], k: usize, h: &mut dyn Handler, max: usize) -> usize {
+        let Reader {
+            seen,
+            trust,
+            config,
+            who,
+            refused,
+            ..
+        } = self;
+        let who = *who;
+        let i = &inputs[k];
+        let (signal, sub, gate) = (i.signal, &*i.sub, &mut seen[k].gate);
+        let result = sub.drain_from(max, &mut |origin, header, payload| {
+            let mut log = |info: Option<&PublisherInfo>, v: &Result<(), Untrusted>| {
+                let event = json!({
+                    "event": if v.is_ok() { "publisher" } else { "publisher_untrusted" },
+                    "service": sub.service(),
+                    "publisher": info,
+                    "why": v.as_ref().err().map(ToString::to_string),
+                });
+                if let Err(e) = v {
+                    crate::diag!(
+                        Level::Warn,
+                        who,
+                        "refused the publisher of {}: {e}",
+                        sub.service()
+                    );
+                    refused.push(event.clone());
+                }
+                h.event(event);
+            };
+            if gate.admit(origin, signal, (trust, config), sub, &mut log) {
+                h.frame(k, signal, header, payload);
+            } else {
+                h.refused(k);
+            }
+        });
+        result.unwrap_or_else(|e: ReceiveError| {
+            self.receive_errors += 1;
+            crate::diag!(Level::Warn, who, "{e}");
+            0
+        })
+    }
+}
