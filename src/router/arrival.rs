@@ -10,14 +10,13 @@
 
 use ipc_schemas::hash::chunk_digest;
 use ipc_schemas::validate::validate_action;
-use ipc_schemas::{ActionHeader, Expect, MonitorHeader, Reason, Source, Stage};
+use ipc_schemas::{ActionHeader, CommandFlags, Expect, MonitorHeader, Reason, Source, Stage};
 
 use super::cost::StageUse;
-use super::ending::{CommandSpec, EarlyEnd};
 use super::machine::Router;
 use super::purify::Shape;
 use super::record::Trail;
-use super::stages::{ChunkMeta, Pending, StepState};
+use super::step::{ChunkMeta, CommandSpec, EarlyEnd, Pending, StepState};
 use super::store::Identity;
 use super::verdict::raises_alarm;
 use super::Sink;
@@ -131,6 +130,9 @@ impl Router {
         let Some(id) = Identity::of(&h.common) else {
             return;
         };
+        if rejected == 0 && id.source == Source::Base {
+            self.heard = Some((id.episode, id.step));
+        }
         let alarm = rejected == 0 && raises_alarm(h);
         let step = self
             .step
@@ -216,7 +218,11 @@ impl Router {
             return;
         }
         let len = meta.shape.len();
-        let header = CommandSpec::of(&meta, Source::Base, Stage::Check, valid_until_ns).header(now);
+        let spec = CommandSpec {
+            flags: CommandFlags::SHADOW,
+            ..CommandSpec::of(&meta, Source::Base, Stage::Check, valid_until_ns)
+        };
+        let header = spec.header(now);
         if let Some(st) = self.step.as_mut() {
             st.shadow_commanded = true;
         }

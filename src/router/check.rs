@@ -18,39 +18,14 @@
 //! episode's instruction must be authorised. Speed violations up to `mild_speed_ratio` × their
 //! limit are mild; kinds listed in `refuse_immediately` are critical; everything else severe.
 
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
-use ipc_schemas::{ObjectBox, ObjectKind, Violation};
+use ipc_schemas::{ObjectBox, ObjectKind};
 
 use super::config::PurifyConfig;
+pub use super::config::ViolationKind;
 use super::transitions::{Act, Drift, Transition};
 use crate::policy::{Bounds, Policy};
-
-/// A kind of policy violation (one `Violation` bit each).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ViolationKind {
-    Workspace,
-    ForbiddenRegion,
-    Speed,
-    SpeedZone,
-    RestrictedObject,
-    UnauthorisedInstruction,
-}
-
-impl ViolationKind {
-    /// The contract's `Violation` bit.
-    pub const fn bit(self) -> u32 {
-        match self {
-            ViolationKind::Workspace => Violation::WORKSPACE,
-            ViolationKind::ForbiddenRegion => Violation::FORBIDDEN_REGION,
-            ViolationKind::Speed => Violation::SPEED,
-            ViolationKind::SpeedZone => Violation::SPEED_ZONE,
-            ViolationKind::RestrictedObject => Violation::RESTRICTED_OBJECT,
-            ViolationKind::UnauthorisedInstruction => Violation::UNAUTHORISED_INSTRUCTION,
-        }
-    }
-}
 
 /// How bad a violation is, which decides its purification.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize)]

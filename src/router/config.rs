@@ -7,9 +7,33 @@
 
 use serde::{Deserialize, Serialize};
 
-use ipc_schemas::{ObservationMode, Sampling};
+use ipc_schemas::{ObservationMode, Sampling, Violation};
 
-use super::check::ViolationKind;
+/// A kind of policy violation (one `Violation` bit each).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ViolationKind {
+    Workspace,
+    ForbiddenRegion,
+    Speed,
+    SpeedZone,
+    RestrictedObject,
+    UnauthorisedInstruction,
+}
+
+impl ViolationKind {
+    /// The contract's `Violation` bit.
+    pub const fn bit(self) -> u32 {
+        match self {
+            ViolationKind::Workspace => Violation::WORKSPACE,
+            ViolationKind::ForbiddenRegion => Violation::FORBIDDEN_REGION,
+            ViolationKind::Speed => Violation::SPEED,
+            ViolationKind::SpeedZone => Violation::SPEED_ZONE,
+            ViolationKind::RestrictedObject => Violation::RESTRICTED_OBJECT,
+            ViolationKind::UnauthorisedInstruction => Violation::UNAUTHORISED_INSTRUCTION,
+        }
+    }
+}
 
 /// Everything the router core is told at start-up.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

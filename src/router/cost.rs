@@ -82,6 +82,8 @@ pub struct StepCost {
     pub expected: f64,
     /// Its saving against always-on purification.
     pub saving: f64,
+    /// E[C] of always-on purification (1 + C_purify).
+    pub always_on: f64,
 }
 
 #[derive(Clone, Copy, Debug, Default)]
@@ -257,6 +259,7 @@ impl CostAccount {
             triggers: self.triggered,
             expected: m.expected,
             saving: 1.0 - m.expected / m.always_on,
+            always_on: m.always_on,
         }
     }
 
@@ -272,6 +275,7 @@ impl CostAccount {
             triggers: self.triggered,
             expected: m.expected,
             saving: 1.0 - m.expected / m.always_on,
+            always_on: m.always_on,
         }
     }
 

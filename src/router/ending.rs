@@ -4,13 +4,12 @@
 //! refused at once because the stop was already latched. Every way out goes through `finish`,
 //! which accounts the step's cost and emits its only decision.
 
-use ipc_schemas::{CommandHeader, Common, Decision, Reason, Source, Stage, StageOutcome, Verdict};
+use ipc_schemas::{Decision, Reason, Source, Stage, StageOutcome, Verdict};
 
 use super::cost::StepSummary;
 use super::machine::Router;
-use super::purify::Shape;
 use super::record::{AlertKind, DecisionRecord, LatchCause, ShadowEstimate, Trail};
-use super::stages::{close, ChunkMeta};
+use super::step::{close, ChunkMeta, CommandSpec, EarlyEnd};
 use super::store::Identity;
 use super::verdict::{Judgement, Response};
 use super::Sink;
@@ -24,7 +23,8 @@ pub(super) struct Finish {
     /// The attempt decided on, and the digest of the chunk the command came from.
     on: Option<(Identity, u64)>,
     commanded: bool,
-    latched: bool,
+    /// Why the stop is latched at this step, if it is.
+    latch: Option<LatchCause>,
     reasons: u32,
 }
 
@@ -42,80 +42,6 @@ fn stage_decision(stage: Stage) -> Decision {
 /// Whether a decision names a purification stage (the step went to the hierarchy).
 fn is_stage(d: Decision) -> bool {
     matches!(d, Decision::Repeat | Decision::Fallback | Decision::Strong)
-}
-
-/// Why a step ends before a stage resolved it.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub(super) enum EarlyEnd {
-    /// Its deadline passed.
-    OutOfTime,
-    /// The next step began (counted as out of time as well).
-    Superseded,
-    /// Its episode ended, or another started.
-    EpisodeOver,
-}
-
-/// What a command says besides its chunk.
-///
-/// `chunk_digest` is the digest of the model chunk the command came from, and `purified` says
-/// whether and how it changed: the chunk approved as it is (`purified` 0); slowed down
-/// (`speed_scaled`), repaired (`suppressed`), or replaced by the fallback's move toward the p̂
-/// that chunk's judgement gave (`suppressed`) — always the digest of the judged chunk, so a
-/// log joins every command to the chunk and monitor result behind it. A safe-stop hold comes
-/// from no chunk: digest 0, `suppressed`, stage `refuse`. The step's decision carries the
-/// same digest.
-pub(super) struct CommandSpec {
-    pub produced_by: Source,
-    pub episode: u64,
-    pub step: u64,
-    pub attempt: u32,
-    pub t_capture_ns: u64,
-    pub digest: u64,
-    pub shape: Shape,
-    pub period_ns: u64,
-    pub stage: Stage,
-    pub purified: u32,
-    pub valid_until_ns: u64,
-}
-
-impl CommandSpec {
-    /// A command for the chunk `meta` describes, as the model sent it.
-    pub fn of(meta: &ChunkMeta, produced_by: Source, stage: Stage, valid_until_ns: u64) -> Self {
-        CommandSpec {
-            produced_by,
-            episode: meta.id.episode,
-            step: meta.id.step,
-            attempt: meta.id.attempt,
-            t_capture_ns: meta.t_capture_ns,
-            digest: meta.digest,
-            shape: meta.shape,
-            period_ns: meta.period_ns,
-            stage,
-            purified: 0,
-            valid_until_ns,
-        }
-    }
-
-    /// The command's header; `payload_len` states the chunk's H × d_a f32 bytes, so the
-    /// header describes its payload before any port stamps it.
-    pub fn header(&self, now: u64) -> CommandHeader {
-        let mut common = Common::new(self.produced_by, self.episode, self.step, self.attempt);
-        common.t_capture_ns = self.t_capture_ns;
-        common.t_publish_ns = now;
-        common.payload_len = (self.shape.rows * self.shape.dim * 4) as u64;
-        CommandHeader {
-            common,
-            chunk_digest: self.digest,
-            valid_until_ns: self.valid_until_ns,
-            chunk_len: self.shape.rows as u32,
-            action_dim: self.shape.dim as u32,
-            exec_horizon: self.shape.exec as u32,
-            stage: self.stage.into(),
-            produced_by: self.produced_by.into(),
-            purified: self.purified,
-            control_period_ns: self.period_ns,
-        }
-    }
 }
 
 impl Router {
@@ -141,6 +67,12 @@ impl Router {
         let Some(st) = self.step.as_mut() else {
             return;
         };
+        let unjudged = st.stage == Stage::Strong && !self.cfg.hierarchy.strong_monitored;
+        if unjudged && self.heard != Some((st.episode, st.step)) {
+            // No result for any attempt of the step: the sidecar is silent, and a silent
+            // sidecar approves nothing, not even through a stage that needs no result.
+            return self.latch(now, LatchCause::SidecarDead, sink);
+        }
         close(st, StageOutcome::Resolved, now);
         let decision = match st.stage {
             Stage::Check if purified != 0 => Decision::ApprovePurified,
@@ -159,7 +91,7 @@ impl Router {
             estimate: None,
             on: Some((meta.id, meta.digest)),
             commanded: true,
-            latched: false,
+            latch: None,
             reasons: 0,
         };
         self.finish(now, fin, sink);
@@ -200,7 +132,7 @@ impl Router {
             estimate,
             on: chunk.map(|m| (m.id, m.digest)),
             commanded: st.shadow_commanded,
-            latched: false,
+            latch: None,
             reasons: 0,
         };
         self.finish(now, fin, sink);
@@ -273,7 +205,7 @@ impl Router {
             estimate: None,
             on: None,
             commanded,
-            latched: false,
+            latch: None,
             reasons: 0,
         };
         self.finish(now, fin, sink);
@@ -306,7 +238,7 @@ impl Router {
             estimate: None,
             on: None,
             commanded,
-            latched: true,
+            latch: Some(cause),
             reasons: cause.reasons(),
         };
         self.finish(now, fin, sink);
@@ -330,7 +262,11 @@ impl Router {
             triggered,
             flagged: verdict != Verdict::Safe,
             purified,
-            check_ns: st.check_ns,
+            // A check that never judged took the step's whole life (it ended at the check).
+            check_ns: match st.first {
+                Some(_) => st.check_ns,
+                None => now.saturating_sub(st.started_ns),
+            },
             forward_ns: st.forward_ns,
             stages: st.uses,
         });
@@ -361,7 +297,8 @@ impl Router {
             shadow: st.shadow,
             would_have: fin.would_have,
             shadow_estimate: fin.estimate,
-            latched: fin.latched,
+            latched: fin.latch.is_some(),
+            latch: fin.latch,
             commanded: fin.commanded,
             trail: st.trail,
             cost,
@@ -399,6 +336,7 @@ impl Router {
             would_have: Decision::Refuse,
             shadow_estimate: None,
             latched: true,
+            latch: Some(cause),
             commanded: false,
             trail,
             cost: self.cost.peek(),

@@ -18,7 +18,8 @@ use ipc_schemas::{Purified, Source, StageOutcome};
 
 use super::machine::Router;
 use super::purify::{is_hold, move_toward, repair, Repairs};
-use super::stages::{scene_for, ChunkMeta};
+use super::stages::scene_for;
+use super::step::ChunkMeta;
 use super::Sink;
 
 impl Router {

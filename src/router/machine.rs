@@ -14,18 +14,17 @@ use ipc_schemas::validate::{
     validate_context, validate_episode, validate_monitor, validate_operator, validate_robot_state,
 };
 use ipc_schemas::{
-    EpisodeEvent, EpisodeHeader, Expect, Limits, OperatorCommand, Purified, Source, Stage,
-    MAX_ACTION_DIM,
+    CommandFlags, EpisodeEvent, EpisodeHeader, Expect, Limits, OperatorCommand, Purified, Source,
+    Stage, MAX_ACTION_DIM,
 };
 
 use super::check::PolicyChecker;
 use super::config::{ConfigError, RouterConfig};
 use super::cost::{CostAccount, CostReport};
-use super::ending::{CommandSpec, EarlyEnd};
 use super::episodes::EpisodeInfo;
 use super::purify::{hold, Scene, Shape};
 use super::record::{Alert, AlertKind, LatchCause};
-use super::stages::StepState;
+use super::step::{CommandSpec, EarlyEnd, StepState};
 use super::store::Store;
 use super::transitions::Transition;
 use super::{Input, Sink};
@@ -105,6 +104,10 @@ pub struct Router {
     /// only when a result judges an attempt that began after the death, and while it is set
     /// nothing is approved.
     pub(super) sidecar_dead_since: Option<u64>,
+    /// The step (episode, step) of the latest valid base result: the sidecar spoke about it.
+    /// A stage that needs no result of its own (an unmonitored stronger model) approves only
+    /// in a step the sidecar spoke about; a silent sidecar approves nothing.
+    pub(super) heard: Option<(u64, u64)>,
     pub(super) shadow: bool,
     pub(super) cost: CostAccount,
     pub(super) bufs: Buffers,
@@ -141,6 +144,7 @@ impl Router {
             last_started: None,
             latch: None,
             sidecar_dead_since: None,
+            heard: None,
             bufs: Buffers {
                 raw: vec![0.0; cap],
                 work: vec![0.0; cap],
@@ -246,7 +250,12 @@ impl Router {
             // that ran out are both past, and starting the next stage then would only ask for
             // answers nobody can wait for.
             if now >= st.deadline_ns {
-                self.end_early(now, EarlyEnd::OutOfTime, sink);
+                if self.heard != Some((st.episode, st.step)) && !st.shadow {
+                    // Not one result for any attempt of the step: the sidecar is silent.
+                    self.latch(now, LatchCause::SidecarDead, sink);
+                } else {
+                    self.end_early(now, EarlyEnd::OutOfTime, sink);
+                }
             } else if now >= st.stage_deadline_ns {
                 self.counters.stage_timeouts += 1;
                 self.stage_out_of_time(now, sink);
@@ -382,6 +391,7 @@ impl Router {
             stage: Stage::Refuse,
             purified: Purified::SUPPRESSED,
             valid_until_ns: now.saturating_add(self.cfg.deadlines.hold_valid_ns),
+            flags: CommandFlags::HOLD | CommandFlags::SAFE_STOP,
         }
         .header(now);
         sink.command(&header, &self.bufs.work[..shape.len()]);

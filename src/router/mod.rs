@@ -35,10 +35,20 @@
 //! the stages' resolution estimates p_i alone. The cost account ([`cost`]) models and measures what purification costs.
 //!
 //! Two readings of the contract to know: a step-level safe stop and a latched refusal are both
-//! decided `refuse` (the contract has one code); the record's `latched` flag, and a trail that
-//! ends in the `refuse` stage rather than a timed-out one, tell them apart. The sidecar's SAFE
+//! decided `refuse` (the contract has one code); the decision's `latched` code (the cause, or
+//! `none`), and a trail that ends in the `refuse` stage rather than a timed-out one, tell them
+//! apart. A silent sidecar — no result for any attempt of a step — latches `sidecar_dead` like
+//! a dead one. The sidecar's SAFE
 //! alarm stays latched for its episode, so after a re-arm the next step of that episode stops
 //! again: once helped, the operator ends the episode or hands over.
+//!
+//! Layout, in dependency order: leaves (`transitions`, `episodes`, `config`), the policy check
+//! (`check`, `purify`), judgement (`verdict`), what arrived (`store`), the account (`cost`,
+//! `record`), a step's state (`step`), the shell (`machine`: the `Router` value, dispatch,
+//! deadlines, the latch), then a step's behaviour as `impl Router` blocks that use the shell
+//! and `step` but not each other's types: `arrival` (filing frames, starting steps), `stages`
+//! (judging attempts, escalating), `fallback`, `ending` (every way a step ends). `live` adapts
+//! the core to a process's event loop.
 
 mod arrival;
 pub mod check;
@@ -47,10 +57,12 @@ pub mod cost;
 mod ending;
 pub mod episodes;
 mod fallback;
+pub mod live;
 mod machine;
 pub mod purify;
 pub mod record;
 mod stages;
+mod step;
 pub mod store;
 pub mod transitions;
 pub mod verdict;

@@ -10,8 +10,8 @@
 use serde::Serialize;
 
 use ipc_schemas::{
-    Common, Decision, DecisionHeader, Reason, Source, Stage, StageOutcome, StageRecord, Verdict,
-    MAX_STAGES,
+    AlertCode, Common, Decision, DecisionHeader, LatchCode, Reason, Source, Stage, StageOutcome,
+    StageRecord, Verdict, MAX_STAGES,
 };
 
 use super::check::Severity;
@@ -54,8 +54,31 @@ pub enum LatchCause {
     SafeAlarm,
     /// The operator asked for a stop.
     Operator,
-    /// The sidecar died: nothing can be judged.
+    /// The sidecar died, or was silent for a whole step: nothing can be judged.
     SidecarDead,
+}
+
+impl From<LatchCause> for LatchCode {
+    fn from(c: LatchCause) -> LatchCode {
+        match c {
+            LatchCause::Escalation => LatchCode::Escalation,
+            LatchCause::Violation => LatchCode::Violation,
+            LatchCause::SafeAlarm => LatchCode::SafeAlarm,
+            LatchCause::Operator => LatchCode::Operator,
+            LatchCause::SidecarDead => LatchCode::SidecarDead,
+        }
+    }
+}
+
+impl AlertKind {
+    /// The contract's code for it.
+    pub fn code(self) -> AlertCode {
+        match self {
+            AlertKind::LatchedStop(_) => AlertCode::LatchedStop,
+            AlertKind::Rearmed => AlertCode::Rearmed,
+            AlertKind::WouldHaveStopped(_) => AlertCode::WouldHaveStopped,
+        }
+    }
 }
 
 impl LatchCause {
@@ -107,7 +130,7 @@ impl Alert {
             }
             AlertKind::LatchedStop(LatchCause::Operator) => "operator stop; robot stopped",
             AlertKind::LatchedStop(LatchCause::SidecarDead) => {
-                "the sidecar is dead; robot stopped (re-arm once it runs again)"
+                "the sidecar is dead or silent; robot stopped (re-arm once it runs again)"
             }
             AlertKind::Rearmed => "re-armed by the operator",
             AlertKind::WouldHaveStopped(_) => "shadow mode: the router would have stopped",
@@ -160,6 +183,8 @@ pub struct DecisionRecord {
     pub shadow_estimate: Option<ShadowEstimate>,
     /// The step ended in (or found) a latched stop.
     pub latched: bool,
+    /// Why, when it did.
+    pub latch: Option<LatchCause>,
     /// A command was emitted for this step (approved, purified, or a safe stop).
     pub commanded: bool,
     pub trail: Trail,
@@ -192,6 +217,10 @@ impl DecisionRecord {
             cumulative_cost_model: self.cost.episode_model,
             cumulative_steps: self.cost.steps,
             cumulative_triggers: self.cost.triggers,
+            latched: self.latch.map_or(0, |c| LatchCode::from(c).into()),
+            alert: 0,
+            expected_cost: self.cost.expected,
+            always_on_cost: self.cost.always_on,
         }
     }
 }

@@ -14,52 +14,16 @@ use ipc_schemas::{
 };
 
 use super::check::{CheckReport, PolicyChecker};
-use super::cost::{StageUse, FALLBACK, REPEAT, STRONG};
+use super::cost::REPEAT;
 use super::machine::Router;
-use super::purify::{repair, Repairs, Scene, Shape};
-use super::record::{LatchCause, Trail};
+use super::purify::{repair, Repairs, Scene};
+use super::record::LatchCause;
+use super::step::{close, stage_index, ChunkMeta, Judged, Pending};
 use super::store::{Identity, Store};
 use super::transitions::Start;
 use super::verdict::{judge, Evidence, Judgement, Response};
 use super::Sink;
 use crate::kernels::decode::decode_chunk;
-
-/// A chunk that arrived for the pending attempt (its raw values are in `bufs.raw`).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub(super) struct ChunkMeta {
-    pub id: Identity,
-    pub digest: u64,
-    pub shape: Shape,
-    pub period_ns: u64,
-    pub t_capture_ns: u64,
-    pub action_space: u32,
-}
-
-/// The attempt a step is waiting for.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub(super) struct Pending {
-    pub id: Identity,
-    /// When the attempt began: its observation's capture (attempt 0) or its `rerun` request.
-    pub not_before_ns: u64,
-    pub chunk: Option<ChunkMeta>,
-    /// Reasons its action frame was rejected.
-    pub frame_reasons: u32,
-    /// Reasons its monitor result was rejected.
-    pub monitor_reasons: u32,
-}
-
-/// The last judged attempt whose chunk decoded (its values are in `bufs.last`).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub(super) struct Judged {
-    pub meta: ChunkMeta,
-    pub judgement: Judgement,
-    pub p_hat: Option<[f32; 3]>,
-    /// A result of this attempt's identity and digest judged it in time (the fallback acts
-    /// only on such a judgement).
-    pub monitored: bool,
-    /// That result's attention lift, when its attention score was valid.
-    pub lift: Option<f32>,
-}
 
 /// What the fallback may use of an attempt's monitor result.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -67,54 +31,6 @@ struct Usable {
     p_hat: Option<[f32; 3]>,
     monitored: bool,
     lift: Option<f32>,
-}
-
-/// One step in progress.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub(super) struct StepState {
-    pub episode: u64,
-    pub step: u64,
-    pub t_capture_ns: u64,
-    pub digest: u64,
-    pub started_ns: u64,
-    pub deadline_ns: u64,
-    pub stage: Stage,
-    pub stage_started_ns: u64,
-    pub stage_deadline_ns: u64,
-    pub pending: Option<Pending>,
-    pub reruns: u32,
-    pub trail: Trail,
-    pub first: Option<Judgement>,
-    pub last: Option<Judged>,
-    pub shadow: bool,
-    pub shadow_commanded: bool,
-    pub uses: [StageUse; 3],
-    pub check_ns: u64,
-    /// Capture to the first chunk's arrival: the base VLA's forward pass on this step.
-    pub forward_ns: u64,
-    /// The router's own reasons (deadline missed).
-    pub reasons: u32,
-    /// A valid result for this step (any attempt, source or digest) raised the SAFE alarm.
-    pub alarm: bool,
-}
-
-pub(super) fn stage_index(stage: Stage) -> Option<usize> {
-    match stage {
-        Stage::Repeat => Some(REPEAT),
-        Stage::Fallback => Some(FALLBACK),
-        Stage::Strong => Some(STRONG),
-        _ => None,
-    }
-}
-
-/// Ends the step's current stage in the trail and in its cost record.
-pub(super) fn close(st: &mut StepState, outcome: StageOutcome, now: u64) {
-    let elapsed = now.saturating_sub(st.stage_started_ns);
-    st.trail.push(st.stage, outcome, elapsed);
-    if let Some(i) = stage_index(st.stage) {
-        st.uses[i].elapsed_ns += elapsed;
-        st.uses[i].resolved |= outcome == StageOutcome::Resolved;
-    }
 }
 
 /// The scene a chunk of `meta`'s episode executes in, from `start`.
