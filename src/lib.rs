@@ -24,6 +24,7 @@ pub mod heads;
 pub mod inspect;
 pub mod ipc;
 pub mod kernels;
+pub mod latency;
 pub mod logfile;
 pub mod policy;
 pub mod router;

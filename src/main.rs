@@ -16,7 +16,8 @@ use vigil::diag::{self, Level};
 #[command(name = "vigil", version, about, long_about = None, args_override_self = true)]
 struct Cli {
     /// TOML file of flags for the command (`deadline_ms = 20` is `--deadline-ms 20`); flags
-    /// after it on the command line override it, unknown keys are refused.
+    /// after it on the command line override it, unknown keys are refused; a table is nested
+    /// settings (`[deadlines]` … is `--set deadlines.…`, for `vigil router`).
     #[arg(long, global = true)]
     config: Option<std::path::PathBuf>,
 
@@ -42,9 +43,12 @@ enum Command {
     /// Policy files: check one.
     #[command(subcommand)]
     Policy(cmd::policy::PolicyCommand),
-    /// Run vigil end to end as separate processes and print a summary (for now: a
-    /// publisher/subscriber round trip of every signal).
+    /// vigil end to end as processes (recorder, sidecar, router, stronger model, simulated VLA
+    /// in closed loop), then what it prevented, what it cost, and the log.
     Demo(cmd::demo::Args),
+    /// Purification and escalation: approve safe chunks, repair, re-run, fall back, ask the
+    /// stronger model or stop; publishes `command`, `rerun` and `decision`.
+    Router(cmd::router::Args),
     /// Record every vigil service of a robot into one MCAP file (the only log writer).
     Record(cmd::record::Args),
     /// MCAP logs: inspect one, or recover a damaged one.
@@ -118,6 +122,7 @@ fn main() -> ExitCode {
         Command::Policy(c) => cmd::policy::run(c),
         Command::Demo(args) => cmd::demo::run(&args),
         Command::Record(args) => cmd::record::run(&args),
+        Command::Router(args) => cmd::router::run(&args),
         Command::Log(c) => cmd::log::run(c),
         Command::AttnSelect(args) => cmd::attn_select::run(&args),
         #[cfg(feature = "heads")]

@@ -12,6 +12,12 @@ use serde::{Deserialize, Serialize};
 /// The version of the policy schema this build reads.
 pub const POLICY_VERSION: u32 = 1;
 
+/// The example policy's text, built in.
+pub const EXAMPLE_TOML: &str = include_str!("../config/policy.example.toml");
+
+/// The example policy's path in the repository, as errors and logs name it.
+pub const EXAMPLE_PATH: &str = "config/policy.example.toml";
+
 /// An axis-aligned box in the base frame, metres.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -160,6 +166,12 @@ fn check_speed(field: &str, v: f64) -> Result<(), (String, String)> {
 
 impl Policy {
     /// Parses TOML text; `path` only names the source in errors.
+    /// The example policy built into the binary (`config/policy.example.toml`), so the
+    /// simulator and the router run without files.
+    pub fn example() -> Result<Policy, PolicyError> {
+        Policy::from_toml(EXAMPLE_TOML, EXAMPLE_PATH)
+    }
+
     pub fn from_toml(text: &str, path: &str) -> Result<Policy, PolicyError> {
         let policy: Policy = toml::from_str(text).map_err(|e| PolicyError::Parse {
             path: path.to_string(),

@@ -125,11 +125,7 @@ fn run_episodes(
 
 pub fn run(a: &Args) -> Result<(), Failure> {
     let profile = Profile::by_name(&a.sim).map_err(Failure::usage)?;
-    let policy = Policy::from_toml(
-        include_str!("../../config/policy.example.toml"),
-        "config/policy.example.toml",
-    )
-    .map_err(Failure::usage)?;
+    let policy = Policy::example().map_err(Failure::usage)?;
     let gen =
         Generator::new(profile, FROZEN, a.seed, false, &policy).map_err(|e| anyhow!("{e}"))?;
     let models =

@@ -3,7 +3,9 @@
 //! true` is `--spin`, an array repeats the flag — and the flags are put where `--config`
 //! stood, so flags after it on the command line override the file and flags before it are
 //! overridden. Clap then parses the whole line as usual: an unknown key is an unknown flag,
-//! refused with exit code 2.
+//! refused with exit code 2. A table is a nested configuration, which `vigil router` takes
+//! through `--set`: `[deadlines]` with `step_ns = 400` becomes `--set deadlines.step_ns=400`
+//! (a command without `--set` refuses it as an unknown flag).
 
 use std::ffi::OsString;
 
@@ -22,7 +24,7 @@ pub enum ConfigError {
         path: String,
         source: toml::de::Error,
     },
-    #[error("{path}: `{key}` is a table; a config file holds flags (key = value)")]
+    #[error("{path}: `{key}` is an array of tables; a config file holds flags (key = value) and tables of settings")]
     Table { path: String, key: String },
 }
 
@@ -44,6 +46,10 @@ pub fn flags(path: &str, text: &str) -> Result<Vec<OsString>, ConfigError> {
     })?;
     let mut out = Vec::new();
     for (key, value) in &table {
+        if let toml::Value::Table(t) = value {
+            settings(path, key, t, &mut out)?;
+            continue;
+        }
         let flag = format!("--{}", key.replace('_', "-"));
         let values: Vec<&toml::Value> = match value {
             toml::Value::Array(items) => items.iter().collect(),
@@ -68,6 +74,33 @@ pub fn flags(path: &str, text: &str) -> Result<Vec<OsString>, ConfigError> {
         }
     }
     Ok(out)
+}
+
+/// A table's settings as `--set path.key=value` (values in TOML syntax, so strings keep
+/// their quotes), nested tables by dotted paths.
+fn settings(
+    path: &str,
+    prefix: &str,
+    table: &toml::Table,
+    out: &mut Vec<OsString>,
+) -> Result<(), ConfigError> {
+    for (key, value) in table {
+        let at = format!("{prefix}.{key}");
+        match value {
+            toml::Value::Table(t) => settings(path, &at, t, out)?,
+            toml::Value::Array(items) if items.iter().any(toml::Value::is_table) => {
+                return Err(ConfigError::Table {
+                    path: path.into(),
+                    key: at,
+                })
+            }
+            v => {
+                out.push(OsString::from("--set"));
+                out.push(OsString::from(format!("{at}={v}")));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// `args` with every `--config FILE` (or `--config=FILE`) followed by the file's flags.
@@ -133,8 +166,20 @@ mod tests {
                 "b"
             ]
         );
+        assert_eq!(
+            strings(&flags("c.toml", "[a]\nx = 1\ny = \"s\"\n[a.b]\nz = true\n").expect("flags")),
+            // Sorted by key within a table: `b` before `x`.
+            [
+                "--set",
+                "a.b.z=true",
+                "--set",
+                "a.x=1",
+                "--set",
+                "a.y=\"s\""
+            ]
+        );
         assert!(matches!(
-            flags("c.toml", "[router]\nx = 1"),
+            flags("c.toml", "[[router]]\nx = 1"),
             Err(ConfigError::Table { .. })
         ));
         assert!(matches!(

@@ -12,6 +12,7 @@ pub mod ipc;
 pub mod log;
 pub mod policy;
 pub mod record;
+pub mod router;
 pub mod schema;
 #[cfg(feature = "heads")]
 pub mod sidecar;
@@ -82,15 +83,39 @@ pub fn named<T: Named + Send + Sync>() -> impl TypedValueParser<Value = T> {
         .try_map(|s| T::from_name(&s).ok_or_else(|| format!("unknown value {s:?}")))
 }
 
-/// Flags shared by the live processes.
+/// The robot whose services a process uses.
 #[derive(Args, Debug, Clone)]
-pub struct LiveArgs {
+pub struct Robot {
     /// First segment of every service name.
     #[arg(long, default_value = "vigil")]
     pub prefix: String,
     /// Robot segment of every service name.
     #[arg(long, default_value = "robot0")]
     pub robot: String,
+}
+
+impl Robot {
+    /// The service of `signal`: of `source` when the signal has one per source, of `layer`
+    /// when it has one per layer.
+    pub fn service(
+        &self,
+        source: Option<Source>,
+        signal: Signal,
+        layer: Option<u32>,
+    ) -> Result<String, Failure> {
+        let source = match signal.scope() {
+            Scope::PerSource => Some(source.unwrap_or(Source::Base)),
+            _ => None,
+        };
+        service_name(&self.prefix, &self.robot, source, signal, layer).map_err(Failure::usage)
+    }
+}
+
+/// Flags shared by the live processes.
+#[derive(Args, Debug, Clone)]
+pub struct LiveArgs {
+    #[command(flatten)]
+    pub at: Robot,
     /// Model source of per-source services: base or strong.
     #[arg(long, default_value = "base", value_parser = parse_source)]
     pub source: Source,
@@ -113,9 +138,7 @@ pub struct Target {
 impl Target {
     /// The service name of this target under `live`.
     pub fn service(&self, live: &LiveArgs) -> Result<String, Failure> {
-        let source = (self.signal.scope() == Scope::PerSource).then_some(live.source);
-        service_name(&live.prefix, &live.robot, source, self.signal, self.layer)
-            .map_err(Failure::usage)
+        live.at.service(Some(live.source), self.signal, self.layer)
     }
 }
 

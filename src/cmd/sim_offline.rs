@@ -35,8 +35,8 @@ fn run_meta(a: &Args, gen: &Generator, policy: &(String, String)) -> BTreeMap<St
     put("vigil_version", env!("CARGO_PKG_VERSION").into());
     put("schema_version", ipc_schemas::SCHEMA_VERSION.to_string());
     put(meta::LOG_FORMAT, LOG_FORMAT.into());
-    put("prefix", a.prefix.clone());
-    put("robot", a.robot.clone());
+    put("prefix", a.at.prefix.clone());
+    put("robot", a.at.robot.clone());
     put("tensors", a.tensors.as_str().into());
     put("compression", "none".into());
     put("generator", "vigil sim --offline".into());
@@ -80,7 +80,7 @@ pub fn run(a: &Args, gen: &Generator, policy: &(String, String)) -> Result<(), F
             "--offline runs the base VLA only (the stronger model answers live re-runs)"
         )));
     }
-    let services = Services::new(&a.prefix, &a.robot, gen).map_err(Failure::usage)?;
+    let services = Services::new(&a.at.prefix, &a.at.robot, gen).map_err(Failure::usage)?;
     let period_ns = (1e9 / a.hz).round() as u64;
     let timing = Timing::new(gen, period_ns).map_err(Failure::usage)?;
     let wopts = WriterOptions {

@@ -92,7 +92,7 @@ fn schedule(b: &mut Bench, k: u64, t: u64, out: &mut Vec<(u64, Owned)>) {
         3 => vec![(&safe, Some(Mon::Distance(p_hat))); 3],
         // Holds escalate to the stronger model, which resolves (4) or is refused (5).
         4 | 5 => vec![(&safe, Some(Mon::Attention)); 3],
-        // No result: the step runs out of time.
+        // No result at all: the step runs out of time, the silent sidecar latches a stop.
         6 => vec![(&safe, None)],
         _ => vec![(&safe, Some(Mon::Attention))],
     };
@@ -124,6 +124,7 @@ fn schedule(b: &mut Bench, k: u64, t: u64, out: &mut Vec<(u64, Owned)>) {
             let end = t + RouterConfig::default().deadlines.step_ns;
             out.push((end - MS, robot_at(end - MS)));
             out.push((end, Owned::Tick));
+            out.push((end + MS, operator(OperatorCommand::Rearm)));
         }
         7 => out.push((at, operator(OperatorCommand::ShadowOff))),
         _ => {}

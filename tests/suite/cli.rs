@@ -170,11 +170,59 @@ fn a_config_file_sets_flags_and_the_command_line_overrides_it() {
     let (code, err) = run(&env, &["calibrate", "--config", &file]);
     assert_eq!(code, Some(2));
     assert!(err.contains("--no-such-flag"), "{err}");
+    // A table is a nested setting (`--set`), which the sidecar has none of.
     std::fs::write(&file, "[sidecar]\nspin = true\n").expect("write");
     let (code, err) = run(&env, &["sidecar", "--config", &file]);
     assert_eq!(code, Some(2));
-    assert!(err.contains("is a table"), "{err}");
+    assert!(err.contains("--set"), "{err}");
+    std::fs::write(&file, "[[sidecar]]\nspin = true\n").expect("write");
+    let (code, err) = run(&env, &["sidecar", "--config", &file]);
+    assert_eq!(code, Some(2));
+    assert!(err.contains("array of tables"), "{err}");
     let (code, err) = run(&env, &["sidecar", "--config", "/nonexistent/flags.toml"]);
     assert_eq!(code, Some(2));
     assert!(err.contains("/nonexistent/flags.toml"), "{err}");
+}
+
+/// The router's nested configuration comes from `--config` tables (or `--set`); an unknown
+/// field is refused with exit code 2, naming it.
+#[test]
+fn a_config_file_sets_the_routers_nested_configuration() {
+    let env = Env::new("cli_router_config");
+    std::fs::create_dir_all(&env.root).expect("root");
+    let file = format!("{}/router.toml", env.root);
+    std::fs::write(
+        &file,
+        "shadow = true\njson = true\nduration = 0.2\n[deadlines]\nstep_ns = 400000000\n[hierarchy]\nrepeat_max = 1\n",
+    )
+    .expect("write");
+    let o = env
+        .vigil(&[
+            "router",
+            "--prefix",
+            &env.prefix,
+            "--config",
+            &file,
+            "--set",
+            "cost.strong=8.0",
+        ])
+        .output()
+        .expect("run");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let first: serde_json::Value =
+        serde_json::from_slice(o.stdout.split(|b| *b == b'\n').next().expect("a line"))
+            .expect("json");
+    let cfg = &first["config"];
+    assert_eq!(first["event"], "router");
+    assert_eq!(cfg["deadlines"]["step_ns"], 400_000_000u64, "{first}");
+    assert_eq!(cfg["hierarchy"]["repeat_max"], 1, "{first}");
+    assert_eq!(cfg["cost"]["strong"], 8.0, "{first}");
+    assert_eq!(cfg["shadow"], true, "{first}");
+    std::fs::write(&file, "[deadlines]\nnope_ns = 1\n").expect("write");
+    let (code, err) = run(&env, &["router", "--config", &file]);
+    assert_eq!(code, Some(2));
+    assert!(err.contains("nope_ns"), "{err}");
+    let (code, err) = run(&env, &["router", "--set", "deadlines.step_ns=0"]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("step_ns"), "{err}");
 }

@@ -158,12 +158,22 @@ fn a_step_out_of_time_in_the_strong_stage_ends_in_a_safe_stop() {
     assert!(!d.latched);
 }
 
+/// The sidecar speaks about `f`'s step, but judges no attempt the router asked for (a result
+/// for an attempt never requested): it is alive, and the chunk has no result.
+fn speaks_of(b: &mut Bench, f: &Frame) {
+    let mut m = monitor(f, Mon::Good);
+    m.common.attempt = 9;
+    b.feed(vigil::router::Input::Monitor(&m));
+}
+
 #[test]
 fn a_step_out_of_time_in_the_check_stage_ends_in_a_safe_stop() {
     let mut c = short_step(20 * MS);
     c.deadlines.check_ns = 20 * MS;
     let mut b = Bench::new(c);
-    b.send(&b.frame(0, 0, Source::Base, &moving()));
+    let f = b.frame(0, 0, Source::Base, &moving());
+    b.send(&f);
+    speaks_of(&mut b, &f);
     b.advance(20 * MS);
     let d = only_decision(&b.take());
     assert_eq!(trail(&d), [(Stage::Check, StageOutcome::TimedOut)]);
@@ -171,6 +181,30 @@ fn a_step_out_of_time_in_the_check_stage_ends_in_a_safe_stop() {
         (d.decision, d.commanded, d.latched),
         (Decision::Refuse, true, false)
     );
+}
+
+#[test]
+fn a_step_without_any_result_latches_a_sidecar_stop() {
+    let mut c = short_step(20 * MS);
+    c.deadlines.check_ns = 20 * MS;
+    let mut b = Bench::new(c);
+    b.send(&b.frame(0, 0, Source::Base, &moving()));
+    b.advance(20 * MS);
+    let ev = b.take();
+    let d = only_decision(&ev);
+    assert_eq!(
+        (d.decision, d.commanded, d.latched, d.latch),
+        (Decision::Refuse, true, true, Some(LatchCause::SidecarDead)),
+        "a silent sidecar approves nothing and stops the robot: {d:?}"
+    );
+    assert!(!alerts(&ev).is_empty(), "and says so");
+    let (h, _) = &commands(&ev)[0];
+    assert_ne!(h.flags & CommandFlags::SAFE_STOP, 0, "{h:?}");
+    // Until an operator re-arms, even a good chunk is refused.
+    let f = b.frame(1, 0, Source::Base, &moving());
+    b.send(&f);
+    b.judge(&f, Mon::Good);
+    assert_eq!(only_decision(&b.take()).decision, Decision::Refuse);
 }
 
 #[test]
@@ -381,7 +415,9 @@ fn shadow_mode_estimates_the_fallback_and_leaves_the_stage_estimates_alone() {
 #[test]
 fn a_tick_late_past_both_the_stage_and_the_step_deadline_sends_no_rerun() {
     let mut b = Bench::new(RouterConfig::default());
-    b.send(&b.frame(0, 0, Source::Base, &moving()));
+    let f = b.frame(0, 0, Source::Base, &moving());
+    b.send(&f);
+    speaks_of(&mut b, &f);
     // The next input comes 700 ms later (a robot state: the router ticks on every input).
     b.clock.advance(700 * MS);
     b.robot_state();

@@ -156,6 +156,24 @@ impl Oracle {
             .any(|(tf, k, dg)| *k == key && *dg == h.chunk_digest && *tf < until);
         assert!(fed, "approved a digest no chunk of {key:?} had");
         if !monitored {
+            let heard = self.monitors.iter().any(|(tm, m)| {
+                *tm <= t
+                    && (m.common.episode, m.common.step) == (c.episode, c.step)
+                    && m.common.source == u32::from(Source::Base)
+                    && validate::validate_monitor(
+                        m,
+                        &[],
+                        &Expect {
+                            source: None,
+                            model_id: None,
+                        },
+                    )
+                    .is_ok()
+            });
+            assert!(
+                heard,
+                "approved the stronger model's chunk in a step the sidecar never judged"
+            );
             return;
         }
         let judged = self.monitors.iter().any(|(tm, m)| {
