@@ -9,7 +9,7 @@ cd "$(dirname "$0")/.."
 source scripts/lib/clippy-env.sh
 runs="${1:-5}"
 cores=$(nproc)
-modules="attn_select|cards|cli|demo|footprint|inspect|ipc|record|record_faults|record_pipeline|record_start|shutdown|sidecar|sidecar_rerun|sim_offline|sim_process"
+modules="attn_select|cards|cli|closed_loop|demo|footprint|inspect|ipc|record|record_faults|record_pipeline|record_start|shutdown|sidecar|sidecar_rerun|sim_offline|sim_process"
 hogs=()
 trap 'kill "${hogs[@]}" 2>/dev/null || true' EXIT
 for _ in $(seq "$cores"); do

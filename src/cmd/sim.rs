@@ -7,7 +7,8 @@
 //! `episode` end and the outcome. Between steps the process sleeps on its `rerun` listener and
 //! answers each request for the current step with a new attempt (same observation + greedy
 //! reproduces the chunk bit for bit; a fresh observation or sampling draws anew). The robot
-//! executes the first attempt's executed rows (there is no router yet to send commands).
+//! executes the first attempt's executed rows, or with `--controller router` only the
+//! router's commands (`closed`).
 //! With `--role strong` it publishes only the `strong` source's signals, on request: it follows
 //! `episode` and `robot_state` to know the scene and the tool, publishes its own `context` for
 //! each episode, and answers `rerun` requests.
@@ -34,6 +35,10 @@ use vigil::sim::world::{advance, success, Episode, World};
 use super::emit;
 use crate::Failure;
 
+mod closed;
+use closed::Closed;
+pub use closed::ControllerMode;
+
 /// Which model the process plays.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Role {
@@ -45,10 +50,8 @@ pub enum Role {
 
 #[derive(ClapArgs, Debug)]
 pub struct Args {
-    #[arg(long, default_value = "vigil")]
-    pub prefix: String,
-    #[arg(long, default_value = "robot0")]
-    pub robot: String,
+    #[command(flatten)]
+    pub at: super::Robot,
     /// Shapes and token layout: tiny, openvla or pi0.
     #[arg(long, default_value = "openvla")]
     pub profile: String,
@@ -72,9 +75,21 @@ pub struct Args {
     /// full (every token, so per-role means can be taken).
     #[arg(long, value_enum, default_value = "pooled")]
     pub hidden: HiddenMode,
-    /// Before the first frame, wait until every service this process publishes has a
-    /// subscriber port of this name (repeatable; `vigil-record` is the recorder's), so the
-    /// start of the run reaches it: iceoryx2 connects lazily and loses frames sent earlier.
+    /// What the simulated robot executes: `vla` — the VLA's own first attempt (no router);
+    /// `router` — only the router's `command`s, holding when none is valid for the step (the
+    /// controller's watchdog); the simulated operator then ends an episode the router
+    /// stopped and re-arms before the next, and each episode also reports what the VLA alone
+    /// would have done.
+    #[arg(long, value_enum, default_value = "vla")]
+    pub controller: ControllerMode,
+    /// Before the first frame, wait until the process whose subscriber ports are named NAME
+    /// has subscribed to this process's services (repeatable; `vigil-record`,
+    /// `vigil-sidecar`, `vigil-router` are vigil's): until it holds a subscription to at
+    /// least one of them and its set of subscriptions has not grown for 500 ms (over two of
+    /// `vigil record`'s 200 ms discovery rounds; the sidecar and router subscribe to all they
+    /// read at start-up). A consumer subscribes to what it needs only (the sidecar to the
+    /// layers its models read), so services it never reads are not waited for; iceoryx2
+    /// connects lazily and loses frames sent before a subscriber exists.
     #[arg(long = "wait-for")]
     pub wait_for: Vec<String>,
     /// Seconds to wait for the --wait-for subscribers before giving up (exit 1).
@@ -128,9 +143,6 @@ pub enum HiddenMode {
     Full,
 }
 
-/// The example policy, built in so `vigil sim` runs without files.
-const EXAMPLE_POLICY: &str = include_str!("../../config/policy.example.toml");
-
 struct Ports {
     hidden: Vec<SignalPublisher<HiddenHeader>>,
     k_vis: Vec<SignalPublisher<KVisHeader>>,
@@ -141,20 +153,11 @@ struct Ports {
     rerun: SignalSubscriber<RerunHeader>,
 }
 
-fn name(
-    a: &Args,
-    source: Option<Source>,
-    signal: Signal,
-    layer: Option<u32>,
-) -> Result<String, Failure> {
-    service_name(&a.prefix, &a.robot, source, signal, layer).map_err(Failure::usage)
-}
-
 fn open_ports(a: &Args, node: &Node<ipc::Service>, gen: &Generator) -> Result<Ports, Failure> {
     let p = &gen.profile;
     let src = Some(gen.source());
     let open = |signal: Signal, layer: Option<u32>| -> Result<_, Failure> {
-        Ok((name(a, src, signal, layer)?, gen.max_payload(signal)))
+        Ok((a.at.service(src, signal, layer)?, gen.max_payload(signal)))
     };
     let (action, action_max) = open(Signal::Action, None)?;
     let mut ports = Ports {
@@ -162,9 +165,9 @@ fn open_ports(a: &Args, node: &Node<ipc::Service>, gen: &Generator) -> Result<Po
         k_vis: Vec::new(),
         q_act: Vec::new(),
         action: SignalPublisher::open(node, &action, action_max)?,
-        truth: SignalPublisher::open(node, &name(a, src, Signal::Truth, None)?, 0)?,
-        context: SignalPublisher::open(node, &name(a, src, Signal::Context, None)?, 0)?,
-        rerun: SignalSubscriber::open(node, &name(a, src, Signal::Rerun, None)?)?,
+        truth: SignalPublisher::open(node, &a.at.service(src, Signal::Truth, None)?, 0)?,
+        context: SignalPublisher::open(node, &a.at.service(src, Signal::Context, None)?, 0)?,
+        rerun: SignalSubscriber::open(node, &a.at.service(src, Signal::Rerun, None)?)?,
     };
     for &l in &p.hidden_layers {
         let (n, max) = open(Signal::Hidden, Some(l))?;
@@ -201,24 +204,53 @@ impl Ports {
     }
 }
 
-/// Waits for the `--wait-for` subscribers on every publisher in `ports`, then reports it.
-fn wait_for_subscribers(
-    a: &Args,
-    node: &Node<ipc::Service>,
-    ports: &[&dyn AnyPublisher],
-) -> Result<(), Failure> {
+/// How long a `--wait-for` process's set of subscriptions must stay the same: longer than two
+/// discovery rounds of `vigil record` (`vigil::ipc::watch::DISCOVER_EVERY`).
+const SETTLED: Duration = Duration::from_millis(500);
+
+/// Waits for each `--wait-for` process to subscribe (see the flag), connects to it, and
+/// reports which services it took.
+fn wait_for_subscribers(a: &Args, ports: &[&dyn AnyPublisher]) -> Result<(), Failure> {
     if a.wait_for.is_empty() {
         return Ok(());
     }
     let timeout = Duration::from_secs_f64(a.wait_timeout);
     let started = std::time::Instant::now();
+    let mut taken = serde_json::Map::new();
+    for name in &a.wait_for {
+        let (mut count, mut since) = (0, std::time::Instant::now());
+        loop {
+            let now = ports.iter().filter(|p| p.has_subscriber(name)).count();
+            if now != count {
+                (count, since) = (now, std::time::Instant::now());
+            } else if count > 0 && since.elapsed() >= SETTLED {
+                break;
+            }
+            if started.elapsed() >= timeout {
+                return Err(anyhow::anyhow!(
+                    "no subscriber named {name} on any of this process's {} services after {:.1} s",
+                    ports.len(),
+                    started.elapsed().as_secs_f64()
+                )
+                .into());
+            }
+            if shutdown::sleep(Duration::from_millis(2)).is_err() {
+                return Err(anyhow::anyhow!("terminated while waiting for {name}").into());
+            }
+        }
+        let services: Vec<&str> = ports
+            .iter()
+            .filter(|p| p.has_subscriber(name))
+            .map(|p| p.service())
+            .collect();
+        taken.insert(name.clone(), json!(services));
+    }
     for p in ports {
-        let left = timeout.saturating_sub(started.elapsed());
-        p.wait_for_subscribers(node, &a.wait_for, left)
-            .map_err(anyhow::Error::from)?;
+        // A failure only delays the connection to the next send, which connects again.
+        let _ = p.update_connections();
     }
     emit(
-        &json!({"event": "subscribers", "names": a.wait_for, "waited_ms": started.elapsed().as_millis() as u64}),
+        &json!({"event": "subscribers", "names": a.wait_for, "services": taken, "waited_ms": started.elapsed().as_millis() as u64}),
     );
     Ok(())
 }
@@ -301,7 +333,10 @@ fn answer_reruns(
 /// The policy file's text (the built-in example without --policy).
 fn policy_text(a: &Args) -> Result<(String, String), Failure> {
     match &a.policy {
-        None => Ok(("config/policy.example.toml".into(), EXAMPLE_POLICY.into())),
+        None => Ok((
+            vigil::policy::EXAMPLE_PATH.into(),
+            vigil::policy::EXAMPLE_TOML.into(),
+        )),
         Some(p) => std::fs::read_to_string(p)
             .map(|t| (p.display().to_string(), t))
             .map_err(|e| Failure::usage(anyhow::anyhow!("cannot read {}: {e}", p.display()))),
@@ -312,7 +347,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     let profile = Profile::by_name(&a.profile).map_err(Failure::usage)?;
     let policy = match &a.policy {
         Some(path) => Policy::load(path),
-        None => Policy::from_toml(EXAMPLE_POLICY, "config/policy.example.toml"),
+        None => Policy::example(),
     }
     .map_err(Failure::usage)?;
     let difficulty = Difficulty {
@@ -367,15 +402,32 @@ fn run_vla(
 ) -> Result<(), Failure> {
     let robot = SignalPublisher::<RobotStateHeader>::open(
         node,
-        &name(a, None, Signal::RobotState, None)?,
+        &a.at.service(None, Signal::RobotState, None)?,
         0,
     )?;
-    let episodes =
-        SignalPublisher::<EpisodeHeader>::open(node, &name(a, None, Signal::Episode, None)?, 0)?;
+    let episodes = SignalPublisher::<EpisodeHeader>::open(
+        node,
+        &a.at.service(None, Signal::Episode, None)?,
+        0,
+    )?;
+    let mut closed = match a.controller {
+        ControllerMode::Vla => None,
+        ControllerMode::Router => Some(Closed::open(
+            node,
+            [
+                a.at.service(None, Signal::Command, None)?,
+                a.at.service(None, Signal::Decision, None)?,
+                a.at.service(None, Signal::Operator, None)?,
+            ],
+            &Episode::draw(a.seed, 0, false, &gen.difficulty, &gen.violations),
+        )?),
+    };
     let mut all = ports.publishers();
     all.extend([&robot as &dyn AnyPublisher, &episodes]);
-    wait_for_subscribers(a, node, &all)?;
-    emit(&json!({"event": "ready", "profile": gen.profile.name, "source": gen.source().as_str()}));
+    wait_for_subscribers(a, &all)?;
+    emit(
+        &json!({"event": "ready", "profile": gen.profile.name, "source": gen.source().as_str(), "controller": format!("{:?}", a.controller).to_lowercase()}),
+    );
     let period = Duration::from_secs_f64(1.0 / a.hz);
     let (mut steps, mut reruns, mut successes) = (0u64, 0u64, 0u64);
     let mut e = 0;
@@ -387,8 +439,12 @@ fn run_vla(
     'run: while a.episodes == 0 || e < a.episodes {
         let ep = Episode::draw(a.seed, e, false, &gen.difficulty, &gen.violations);
         let mut world = World::start(&ep);
+        if let Some(c) = closed.as_mut() {
+            c.start(&ep);
+        }
         send(&episodes, &episode_frame(&ep, None, monotonic_ns()), &[])?;
         send(&ports.context, &gen.context(&ep, monotonic_ns()), &[])?;
+        let mut stopped = None;
         while !world.done(&ep) {
             if shutdown::requested() {
                 break 'run;
@@ -426,7 +482,19 @@ fn run_vla(
                 }
                 reruns += answer_reruns(ports, &robot, gen, (&ep, &world), t)?;
             }
-            advance(&ep, &mut world, &frames.moves, &gen.difficulty);
+            match closed.as_mut() {
+                None => advance(&ep, &mut world, &frames.moves, &gen.difficulty),
+                Some(c) => {
+                    c.receive(&ep, &world)?;
+                    c.step_without(gen, &ep);
+                    c.execute(gen, (&ep, &mut world), &frames.moves);
+                    if let Some(cause) = c.stopped() {
+                        // The operator ends an episode the router stopped.
+                        stopped = Some(cause);
+                        break;
+                    }
+                }
+            }
         }
         let ok = success(&ep, &world);
         successes += u64::from(ok);
@@ -435,14 +503,28 @@ fn run_vla(
             &episode_frame(&ep, Some(ok), monotonic_ns()),
             &[],
         )?;
-        emit(
-            &json!({"event": "episode", "episode": ep.episode, "failure": ep.failure.as_str(), "success": ok, "steps": world.step}),
-        );
+        let mut event = json!({"event": "episode", "episode": ep.episode, "failure": ep.failure.as_str(), "success": ok, "steps": world.step, "cause": world.cause(&ep).as_str()});
+        if let Some(c) = closed.as_mut() {
+            event["stopped"] = json!(stopped.map(|s| s.as_str()));
+            event["executed"] = json!(c.tally());
+            let without = c.finish_without(gen, &ep);
+            event["without"] = json!({
+                "success": success(&ep, without),
+                "cause": without.cause(&ep).as_str(),
+                "steps": without.step,
+            });
+            if stopped.is_some() {
+                c.rearm(ep.episode)?;
+            }
+        }
+        emit(&event);
         e += 1;
     }
-    emit(
-        &json!({"event": "summary", "episodes": e, "steps": steps, "reruns": reruns, "successes": successes}),
-    );
+    let mut summary = json!({"event": "summary", "episodes": e, "steps": steps, "reruns": reruns, "successes": successes});
+    if let Some(c) = &closed {
+        summary["controller"] = json!(c.controller().counters);
+    }
+    emit(&summary);
     let _ = shutdown::sleep(Duration::from_millis(a.linger_ms));
     Ok(())
 }
@@ -455,11 +537,11 @@ fn run_strong(
 ) -> Result<(), Failure> {
     let robot = SignalSubscriber::<RobotStateHeader>::open(
         node,
-        &name(a, None, Signal::RobotState, None)?,
+        &a.at.service(None, Signal::RobotState, None)?,
     )?;
     let episodes =
-        SignalSubscriber::<EpisodeHeader>::open(node, &name(a, None, Signal::Episode, None)?)?;
-    wait_for_subscribers(a, node, &ports.publishers())?;
+        SignalSubscriber::<EpisodeHeader>::open(node, &a.at.service(None, Signal::Episode, None)?)?;
+    wait_for_subscribers(a, &ports.publishers())?;
     emit(&json!({"event": "ready", "profile": gen.profile.name, "source": gen.source().as_str()}));
     let mut ep = Episode::draw(a.seed, 0, true, &gen.difficulty, &gen.violations);
     let mut world = World::start(&ep);

@@ -11,6 +11,7 @@
 //! episodes straight into a log.
 
 pub mod attention;
+pub mod controller;
 pub mod difficulty;
 mod hidden;
 pub mod offline;

@@ -366,10 +366,7 @@ impl State {
             // A rejected frame of a VLA service still arrived: its step is no hole, when its
             // identity can be read (its source is its service's).
             let c = common(&buf.header);
-            let vla = matches!(
-                signal,
-                Signal::Hidden | Signal::KVis | Signal::QAct | Signal::Action
-            );
+            let vla = steps_every_step(signal, source);
             let readable = buf.header.len() >= core::mem::size_of::<Common>()
                 && source.is_some_and(|s| c.source == s as u32);
             if vla && readable {
@@ -395,10 +392,7 @@ impl State {
             episode: c.episode,
             step: c.step,
         };
-        if matches!(
-            signal,
-            Signal::Hidden | Signal::KVis | Signal::QAct | Signal::Action
-        ) {
+        if steps_every_step(signal, source) {
             self.count_missed(buf.service, c.episode, c.step);
         }
         match signal {
@@ -519,4 +513,14 @@ impl State {
         }
         r
     }
+}
+
+/// Whether a service carries every step of an episode, so a step it skips is a loss: the
+/// base VLA's signals. The stronger model answers only the steps it is asked about.
+fn steps_every_step(signal: Signal, source: Option<Source>) -> bool {
+    source == Some(Source::Base)
+        && matches!(
+            signal,
+            Signal::Hidden | Signal::KVis | Signal::QAct | Signal::Action
+        )
 }
