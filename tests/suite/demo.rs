@@ -1,59 +1,58 @@
-//! `vigil demo` end to end: both stages pass, the run's log is complete and read back, and the
-//! JSON summary says what ran.
+//! `vigil demo` end to end: every process runs through, the log is complete, and the summary
+//! says what the log holds (decisions, steps) and what the simulator reported.
 
 use crate::common;
 
 use common::Env;
 
 #[test]
-fn the_demo_runs_both_stages() {
+fn the_demo_runs_the_closed_loop_and_its_summary_matches_the_log() {
     let env = Env::new("demo");
     let out = format!("{}/demo-out", env.root);
-    let mut demo = env.spawn(&["demo", "--json", "--episodes", "2", "--out", &out]);
+    let mut demo = env.spawn(&[
+        "demo",
+        "--json",
+        "--episodes",
+        "4",
+        "--seed",
+        "8080",
+        "--out",
+        &out,
+    ]);
     assert!(demo.wait().success(), "{}", demo.stderr_text());
-    let last = demo.seen.last().expect("a summary line").clone();
-    assert_eq!(last["ok"], true, "{last}");
+    let s = demo.seen.last().expect("a summary line").clone();
+    assert_eq!(s["ok"], true, "{s}");
+    assert_eq!(s["processes_ok"], true, "{s}");
+    assert_eq!(s["episodes"], 4);
+    assert_eq!(s["log"]["complete"], true, "{s}");
+    assert_eq!(s["log"]["dropped"], 0, "{s}");
     assert_eq!(
-        last["ipc_round_trip"]["received_bit_exact"],
-        ipc_schemas::Signal::ALL.len()
+        s["log"]["rejected"], 0,
+        "every frame vigil published is valid: {s}"
     );
-    let episodes = last["simulation"]["episodes"].as_array().expect("episodes");
-    assert_eq!(episodes.len(), 2);
-    assert!(
-        last["simulation"]["services"]
-            .as_array()
-            .expect("services")
-            .len()
-            >= 10
-    );
-    let log = &last["simulation"]["log"];
-    assert_eq!(log["ok"], true, "{log}");
-    assert_eq!(log["read_back"]["complete"], true);
-    let topics = log["read_back"]["topics"].as_object().expect("topics");
-    assert!(
-        topics.keys().any(|t| t.starts_with("/base/hidden_pooled/")),
-        "{log}"
-    );
-    // The start of the run is not lost: every step of every episode is in the log.
-    assert_eq!(log["every_step"], true, "{log}");
-    assert_eq!(log["recorder"]["steps_missed"], 0, "{log}");
-    assert_eq!(
-        log["recorder"]["rejected"], 0,
-        "every frame vigil published is valid: {log}"
-    );
-    for e in episodes {
-        let got = &log["read_back"]["action_steps"][e["episode"].to_string()];
-        assert_eq!(got["steps"], e["steps"], "{log}");
-        assert_eq!(got["from_step_0_without_gaps"], true, "{log}");
-    }
-    assert!(std::path::Path::new(&format!("{out}/demo.mcap")).exists());
-    // The sidecar judged every step once, and every result is in the log.
-    let m = &last["simulation"]["monitor"];
-    assert_eq!(m["ok"], true, "{m}");
-    let steps: u64 = episodes
-        .iter()
-        .map(|e| e["steps"].as_u64().expect("steps"))
+    // Every episode's outcome, with vigil and without, in the table.
+    let total: u64 = s["outcomes"]
+        .as_object()
+        .expect("outcomes")
+        .values()
+        .map(|m| m["episodes"].as_u64().expect("episodes"))
         .sum();
-    assert_eq!(m["sidecar"]["published"].as_u64(), Some(steps), "{m}");
-    assert_eq!(m["results_logged"].as_u64(), Some(steps), "{m}");
+    assert_eq!(total, 4, "{s}");
+    // The decisions the summary counts are the log's.
+    let steps = s["steps"].as_u64().expect("steps");
+    assert!(steps > 0);
+    let by_kind: u64 = s["decisions"]
+        .as_object()
+        .expect("decisions")
+        .values()
+        .map(|v| v.as_u64().expect("count"))
+        .sum();
+    assert_eq!(by_kind, steps, "{s}");
+    assert!(s["decisions"]["approve"].as_u64() > Some(0), "{s}");
+    assert!(std::path::Path::new(&format!("{out}/demo.mcap")).exists());
+    assert!(std::path::Path::new(&format!("{out}/cost.json")).exists());
+    assert!(
+        s["latency"]["router_step"]["count"].as_u64() > Some(0),
+        "{s}"
+    );
 }
