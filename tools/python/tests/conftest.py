@@ -26,6 +26,15 @@ class Env:
     def shm_files(self):
         return [f for f in os.listdir("/dev/shm") if f.startswith(self.iox_prefix)]
 
+    def remove(self):
+        """Deletes the environment's iceoryx2 files and shared memory."""
+        shutil.rmtree(self.root, ignore_errors=True)
+        for f in self.shm_files():
+            try:
+                os.remove(f"/dev/shm/{f}")
+            except OSError:
+                pass
+
 
 @pytest.fixture
 def env(monkeypatch):
@@ -34,19 +43,13 @@ def env(monkeypatch):
     monkeypatch.setenv("VIGIL_IOX2_PREFIX", e.iox_prefix)
     yield e
     gc.collect()  # drop the test's ports before their files go
-    shutil.rmtree(e.root, ignore_errors=True)
-    for f in e.shm_files():
-        try:
-            os.remove(f"/dev/shm/{f}")
-        except OSError:
-            pass
+    e.remove()
 
 
-class Proc:
-    """A `vigil` child whose JSON-lines stdout is read on a thread."""
+class Child:
+    """A child process whose JSON-lines stdout is read on a thread."""
 
-    def __init__(self, env, *args):
-        cmd = [VIGIL, *args, "--prefix", env.prefix]
+    def __init__(self, cmd):
         self.p = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                   stderr=subprocess.PIPE, text=True, env=os.environ.copy())
         self.q = queue.Queue()
@@ -98,6 +101,13 @@ class Proc:
         if self.p.poll() is None:
             self.p.kill()
             self.p.wait()
+
+
+class Proc(Child):
+    """A `vigil` child in `env`'s service prefix."""
+
+    def __init__(self, env, *args):
+        super().__init__([VIGIL, *args, "--prefix", env.prefix])
 
 
 @pytest.fixture
