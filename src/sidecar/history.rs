@@ -37,10 +37,22 @@ pub enum Choice {
     Other,
 }
 
+/// How a step is settled: by the router's choice, or (a command from elsewhere) on the last
+/// base attempt published by the decision's time.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Pick {
+    Decided(Choice),
+    PublishedBy(u64),
+}
+
 /// One episode's SAFE history over states `S`.
 pub struct History<S> {
     initial: S,
     committed: S,
+    /// The state the newest step's attempts are scored from: `committed` until the step is
+    /// settled, then still the state before it, for attempts that arrive after their step's
+    /// decision (a re-run the router stopped waiting for).
+    before: S,
     episode: Option<u64>,
     /// The newest step begun.
     newest: u64,
@@ -48,6 +60,11 @@ pub struct History<S> {
     pending: bool,
     /// Kept next states of the pending step's base attempts, by slot; `None` = free.
     kept: [Option<u32>; MAX_ATTEMPTS],
+    /// When each kept attempt's features were published (`t_publish_ns` of their frame).
+    kept_at: [u64; MAX_ATTEMPTS],
+    /// The pending step's command came from elsewhere, decided at this time: settled when the
+    /// next step begins, on the last base attempt published before it.
+    other_at: Option<u64>,
     states: Vec<S>,
     router_seen: bool,
     settled: Settled,
@@ -57,34 +74,44 @@ impl<S: Clone> History<S> {
     pub fn new(initial: S) -> History<S> {
         History {
             committed: initial.clone(),
+            before: initial.clone(),
             states: (0..MAX_ATTEMPTS).map(|_| initial.clone()).collect(),
             initial,
             episode: None,
             newest: 0,
             pending: false,
             kept: [None; MAX_ATTEMPTS],
+            kept_at: [0; MAX_ATTEMPTS],
+            other_at: None,
             router_seen: false,
             settled: Settled::Decided,
         }
     }
 
     /// The state to score an attempt of (`episode`, `step`) from, and how the step before it
-    /// was settled. A step older than the newest (a stray frame), or an attempt after its
-    /// step's decision, is scored from the history as it stands and changes nothing.
+    /// was settled. An attempt of the newest step is scored from the state before that step,
+    /// also after the step's decision (it then changes nothing); a step older than the newest
+    /// (a stray frame) is scored from the history as it stands and changes nothing.
     pub fn begin(&mut self, episode: u64, step: u64) -> (&S, Settled) {
         if self.episode != Some(episode) {
             self.committed.clone_from(&self.initial);
+            self.before.clone_from(&self.initial);
             self.episode = Some(episode);
             self.newest = step;
             self.pending = true;
             self.kept = [None; MAX_ATTEMPTS];
+            self.other_at = None;
             self.settled = Settled::Decided;
         } else if step > self.newest {
             if self.pending {
-                self.settle(None);
+                let choice = self.other_at.take().map(Pick::PublishedBy);
+                self.settle(choice);
             }
+            self.before.clone_from(&self.committed);
             self.newest = step;
             self.pending = true;
+        } else if step == self.newest {
+            return (&self.before, self.settled);
         }
         (&self.committed, self.settled)
     }
@@ -93,8 +120,9 @@ impl<S: Clone> History<S> {
         self.pending && self.episode == Some(episode) && self.newest == step
     }
 
-    /// Keeps the state base attempt `attempt` of the pending step leads to.
-    pub fn record(&mut self, episode: u64, step: u64, attempt: u32, next: &S) {
+    /// Keeps the state base attempt `attempt` of the pending step leads to; its features were
+    /// published at `published_ns`.
+    pub fn record(&mut self, episode: u64, step: u64, attempt: u32, published_ns: u64, next: &S) {
         if !self.is_pending(episode, step) {
             return;
         }
@@ -105,21 +133,32 @@ impl<S: Clone> History<S> {
             .or_else(|| self.kept.iter().position(Option::is_none));
         if let Some(i) = slot {
             self.kept[i] = Some(attempt);
+            self.kept_at[i] = published_ns;
             self.states[i].clone_from(next);
         }
     }
 
-    /// The router's decision for (`episode`, `step`): commits the attempt the rule names. A
-    /// decision for another step than the pending one changes nothing.
-    pub fn decided(&mut self, episode: u64, step: u64, choice: Choice) {
+    /// The router's decision for (`episode`, `step`), sent at `decided_ns`: commits the
+    /// attempt the rule names. An approval names its attempt and commits it at once; a command
+    /// from elsewhere commits the step's last base attempt *published* before the decision,
+    /// when the next step begins — by then every such attempt's features have arrived (one
+    /// service delivers in order), so which attempt counts depends on the frames, not on
+    /// whether a re-run's features were read before or after the decision. A decision for
+    /// another step than the pending one changes nothing.
+    pub fn decided(&mut self, episode: u64, step: u64, choice: Choice, decided_ns: u64) {
         self.router_seen = true;
         if self.is_pending(episode, step) {
-            self.settle(Some(choice));
-            self.pending = false;
+            match choice {
+                Choice::Base(_) => {
+                    self.settle(Some(Pick::Decided(choice)));
+                    self.pending = false;
+                }
+                Choice::Other => self.other_at = Some(decided_ns),
+            }
         }
     }
 
-    fn settle(&mut self, choice: Option<Choice>) {
+    fn settle(&mut self, choice: Option<Pick>) {
         let by_attempt =
             |want: u32, kept: &[Option<u32>]| kept.iter().position(|k| *k == Some(want));
         let last_base = self
@@ -130,8 +169,21 @@ impl<S: Clone> History<S> {
             .max()
             .map(|(_, i)| i);
         let (slot, how) = match choice {
-            Some(Choice::Base(a)) => (by_attempt(a, &self.kept).or(last_base), Settled::Decided),
-            Some(Choice::Other) => (last_base, Settled::Decided),
+            Some(Pick::Decided(Choice::Base(a))) => {
+                (by_attempt(a, &self.kept).or(last_base), Settled::Decided)
+            }
+            Some(Pick::Decided(Choice::Other)) => (last_base, Settled::Decided),
+            Some(Pick::PublishedBy(t)) => {
+                let before = self
+                    .kept
+                    .iter()
+                    .zip(&self.kept_at)
+                    .enumerate()
+                    .filter_map(|(i, (k, &at))| k.filter(|_| at <= t).map(|a| (a, i)))
+                    .max()
+                    .map(|(_, i)| i);
+                (before, Settled::Decided)
+            }
             None if self.router_seen => (last_base, Settled::Fallback),
             None => (by_attempt(0, &self.kept), Settled::Fallback),
         };

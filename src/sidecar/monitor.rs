@@ -38,6 +38,7 @@ use crate::timeline::{NoMatch, Timeline};
 
 mod counters;
 mod hidden;
+mod raw;
 mod scores;
 mod side;
 
@@ -346,9 +347,9 @@ impl<C: Clock> Monitor<C> {
             Ok(Decision::Repeat) => return,
             _ => Choice::Other,
         };
-        self.lifts.decided(h.common.episode, h.common.step, choice);
-        self.history
-            .decided(h.common.episode, h.common.step, choice);
+        let (c, at) = (h.common, h.common.t_publish_ns);
+        self.lifts.decided(c.episode, c.step, choice, at);
+        self.history.decided(c.episode, c.step, choice, at);
     }
 
     /// Finishes every attempt whose deadline has passed (with what it has).

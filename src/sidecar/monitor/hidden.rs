@@ -142,8 +142,9 @@ impl<C: Clock> Monitor<C> {
         self.next_state[n] = score;
         self.next_state[n + 1] = f32::from(u8::from(latched || score >= self.th.safe_alarm));
         // The attempt is the monitored source's (the identity check said so).
+        let published = h.common.t_publish_ns;
         self.history
-            .record(c.episode, c.step, c.attempt, &self.next_state);
+            .record(c.episode, c.step, c.attempt, published, &self.next_state);
         let p = &mut self.join.state_mut(i).partial;
         p.safe = Some((score, latched));
         if settled != Settled::Decided {

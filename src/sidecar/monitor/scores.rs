@@ -136,7 +136,8 @@ impl<C: Clock> Monitor<C> {
         let k = self.th.lift_window as usize;
         let mut w = *self.lifts.begin(c.episode, c.step).0;
         w.push(lift);
-        self.lifts.record(c.episode, c.step, c.attempt, &w);
+        self.lifts
+            .record(c.episode, c.step, c.attempt, c.t_publish_ns, &w);
         w.median(k)
     }
 
