@@ -106,18 +106,39 @@ pub struct Live<O: Outputs> {
     turned: Turned,
     /// The alert raised since the last decision.
     alert: Option<Alert>,
+    held: Held,
 }
 
-/// The core's outputs, stamped and passed on.
+/// A command the core produced, held until its step's decision has gone out.
+struct Held {
+    header: Option<CommandHeader>,
+    /// Preallocated for the largest chunk the contract's limits admit.
+    chunk: Vec<f32>,
+}
+
+/// The core's outputs, stamped and passed on. A step's decision goes out before its command:
+/// the VLA's next step follows the command, and the sidecar must have the decision (which
+/// attempt advances the SAFE history) before that step's features, whatever the order it
+/// reads them in — so the verdict depends on the frames, not on the read order.
 struct Stamp<'a, O: Outputs> {
     out: &'a mut O,
     latency: &'a mut Latency<3>,
     arrivals: Arrivals,
     alert: &'a mut Option<Alert>,
+    held: &'a mut Held,
 }
 
-impl<O: Outputs> Sink for Stamp<'_, O> {
-    fn command(&mut self, h: &CommandHeader, chunk: &[f32]) {
+impl<O: Outputs> Stamp<'_, O> {
+    /// Sends the held command, if any.
+    fn release(&mut self) {
+        if let Some(h) = self.held.header.take() {
+            let chunk = std::mem::take(&mut self.held.chunk);
+            self.send(&h, &chunk);
+            self.held.chunk = chunk;
+        }
+    }
+
+    fn send(&mut self, h: &CommandHeader, chunk: &[f32]) {
         self.out.command(h, chunk);
         let now = monotonic_ns();
         let step = (h.common.episode, h.common.step);
@@ -132,6 +153,19 @@ impl<O: Outputs> Sink for Stamp<'_, O> {
                 .record_stage(2, now.saturating_sub(h.common.t_capture_ns));
         }
     }
+}
+
+impl<O: Outputs> Sink for Stamp<'_, O> {
+    fn command(&mut self, h: &CommandHeader, chunk: &[f32]) {
+        self.release();
+        if chunk.len() > self.held.chunk.capacity() {
+            // Above the contract's limits (never from the core): sent at once, not held.
+            return self.send(h, chunk);
+        }
+        self.held.chunk.clear();
+        self.held.chunk.extend_from_slice(chunk);
+        self.held.header = Some(*h);
+    }
 
     fn rerun(&mut self, h: &RerunHeader) {
         self.out.rerun(h);
@@ -143,6 +177,7 @@ impl<O: Outputs> Sink for Stamp<'_, O> {
             h.alert = a.kind.code().into();
         }
         self.out.decision(&h, record);
+        self.release();
     }
 
     fn alert(&mut self, alert: &Alert) {
@@ -150,6 +185,10 @@ impl<O: Outputs> Sink for Stamp<'_, O> {
         self.out.alert(alert);
     }
 }
+
+/// The largest chunk a command carries: the contract's default limit on chunk length times
+/// its largest action dimension.
+const MAX_CHUNK_FLOATS: usize = 1024 * ipc_schemas::MAX_ACTION_DIM;
 
 fn header<H: bytemuck::Pod>(bytes: &[u8]) -> Option<H> {
     bytemuck::try_pod_read_unaligned(bytes).ok()
@@ -166,6 +205,10 @@ impl<O: Outputs> Live<O> {
             arrivals: Arrivals::default(),
             turned: Turned::default(),
             alert: None,
+            held: Held {
+                header: None,
+                chunk: Vec::with_capacity(MAX_CHUNK_FLOATS),
+            },
         }
     }
 
@@ -196,8 +239,11 @@ impl<O: Outputs> Live<O> {
             latency: &mut self.latency,
             arrivals: self.arrivals,
             alert: &mut self.alert,
+            held: &mut self.held,
         };
         self.router.handle(input, &mut sink);
+        // A command without a decision in the same call (a hold) goes out now.
+        sink.release();
     }
 
     fn note_arrival(&mut self, episode: u64, step: u64, result: bool) {
