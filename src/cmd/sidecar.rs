@@ -23,19 +23,19 @@ use ipc_schemas::*;
 use serde_json::json;
 use vigil::clock::{monotonic_ns, MonotonicClock};
 use vigil::diag::Level;
-use vigil::heads::Backend;
 use vigil::ipc::env::{create_node, IpcEnv};
 use vigil::ipc::ports::SignalPublisher;
 use vigil::ipc::station::{Handler, InputSpec, LoopEnd, LoopOptions, Order, Station};
 use vigil::ipc::trust::TrustRule;
 use vigil::latency::Latency;
-use vigil::sidecar::models::{Models, SafeHead, ThresholdsFile};
-use vigil::sidecar::monitor::{Monitor, Settings};
+use vigil::sidecar::monitor::Monitor;
 
+mod judge;
 mod lane;
+
+pub use judge::{JudgeArgs, Loaded};
 use lane::{stats_header, IntervalLog, Lane, Out, Route, Sources};
 
-use super::heads::{backend_of, BackendName};
 use super::{emit, millis, seconds, LiveArgs};
 use crate::Failure;
 
@@ -46,42 +46,8 @@ pub const PORT_NAME: &str = "vigil-sidecar";
 pub struct Args {
     #[command(flatten)]
     pub live: LiveArgs,
-    /// Model directory: probe.json, safe_lstm.json or safe_mlp.json, attention.toml (each
-    /// with its ONNX file), and thresholds.toml unless --thresholds names another.
-    #[arg(long)]
-    pub models: PathBuf,
-    /// Thresholds file (TOML, schema 1, with the model_id it was calibrated for).
-    #[arg(long)]
-    pub thresholds: Option<PathBuf>,
-    /// Model directory for the stronger model's frames (source `strong`), judged beside the
-    /// base VLA's in a lane of their own. Without it, strong frames are counted and reported
-    /// (`source_unmodelled`), never scored. Only with `--source base`.
-    #[arg(long)]
-    pub strong_models: Option<PathBuf>,
-    /// Thresholds file for --strong-models (default: its thresholds.toml).
-    #[arg(long, requires = "strong_models")]
-    pub strong_thresholds: Option<PathBuf>,
-    /// Which SAFE head scores.
-    #[arg(long, value_enum, default_value = "lstm")]
-    pub safe: SafeHead,
-    /// Runtime for the heads.
-    #[arg(long, value_enum, default_value = "tract")]
-    pub backend: BackendName,
-    /// ONNX Runtime shared library (for --backend onnxruntime; default: $ORT_DYLIB_PATH).
-    #[arg(long)]
-    pub ort_lib: Option<PathBuf>,
-    /// An attempt's deadline after its first frame, ms (default: the control period of the
-    /// source's latest action chunk; 100 ms before the first).
-    #[arg(long, value_parser = millis())]
-    pub deadline_ms: Option<u64>,
-    /// `robot_state` matches a step within this many ms of its capture time.
-    #[arg(long, default_value_t = 50, value_parser = millis())]
-    pub robot_tolerance_ms: u64,
-    /// Attempts open at once (the oldest is published early when a new one needs its slot).
-    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u16).range(1..=256))]
-    pub slots: u16,
     #[command(flatten)]
-    pub limits: LimitArgs,
+    pub judge: JudgeArgs,
     /// Accept SIGNAL only from the iceoryx2 node named NODE (repeatable; `*=NODE` for every
     /// signal without rules of its own). Without rules, any node of this Unix user is
     /// accepted; a publisher running as another user never is. Frames of a refused publisher
@@ -106,43 +72,6 @@ pub struct Args {
     pub json: bool,
 }
 
-/// Frame limits (DESIGN §2): a frame above one is rejected; the per-attempt buffers are sized
-/// from them at start-up (memory grows with --slots × --max-vis × --max-head-dim).
-#[derive(ClapArgs, Debug)]
-pub struct LimitArgs {
-    /// Most visual tokens in `k_vis` [default: 1024].
-    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=65536))]
-    pub max_vis: Option<u32>,
-    /// Largest attention head_dim [default: 256].
-    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=1024))]
-    pub max_head_dim: Option<u32>,
-    /// Most emitting queries in `q_act` [default: 64].
-    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=4096))]
-    pub max_act: Option<u32>,
-    /// Longest action chunk [default: 64].
-    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=4096))]
-    pub max_chunk: Option<u32>,
-    /// Largest hidden-state width D [default: 8192].
-    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=65536))]
-    pub max_dim: Option<u32>,
-}
-
-impl LimitArgs {
-    fn apply(&self, l: &mut ipc_schemas::validate::Limits) {
-        for (flag, limit) in [
-            (self.max_vis, &mut l.max_vis),
-            (self.max_head_dim, &mut l.max_head_dim),
-            (self.max_act, &mut l.max_act),
-            (self.max_chunk, &mut l.max_chunk),
-            (self.max_dim, &mut l.max_dim),
-        ] {
-            if let Some(v) = flag {
-                *limit = v;
-            }
-        }
-    }
-}
-
 fn service(
     a: &Args,
     source: Source,
@@ -150,52 +79,6 @@ fn service(
     layer: Option<u32>,
 ) -> Result<String, Failure> {
     a.live.at.service(Some(source), signal, layer)
-}
-
-/// The services a lane's models need, each once.
-fn lane_inputs(m: &Models) -> Vec<(Signal, Option<u32>)> {
-    let mut want: Vec<(Signal, Option<u32>)> = Vec::new();
-    if let Some(p) = &m.probe {
-        want.push((Signal::Hidden, Some(p.layer)));
-    }
-    if let Some((s, _)) = &m.safe {
-        want.push((Signal::Hidden, Some(s.layer)));
-    }
-    if let Some(att) = &m.attention {
-        want.push((Signal::KVis, Some(att.layer)));
-        want.push((Signal::QAct, Some(att.layer)));
-    }
-    want.extend([(Signal::Action, None), (Signal::Context, None)]);
-    want.dedup();
-    want
-}
-
-/// A lane's models and thresholds, loaded and checked against each other.
-fn load_lane(
-    dir: &std::path::Path,
-    thresholds: Option<&std::path::Path>,
-    (source, a, backend): (Source, &Args, &Backend),
-) -> Result<(Models, ThresholdsFile, PathBuf), Failure> {
-    let models = Models::load(dir, backend, source, a.safe).map_err(Failure::usage)?;
-    let path = thresholds.map_or_else(|| dir.join("thresholds.toml"), PathBuf::from);
-    let th = ThresholdsFile::load(&path, &models).map_err(Failure::usage)?;
-    Ok((models, th, path))
-}
-
-fn describe_lane(
-    dir: &std::path::Path,
-    th: &ThresholdsFile,
-    path: &std::path::Path,
-    m: &Models,
-) -> serde_json::Value {
-    json!({
-        "models": dir,
-        "thresholds": path,
-        "thresholds_version": th.thresholds.version,
-        "probe": m.probe.as_ref().map(|p| p.layer),
-        "safe": m.safe.as_ref().map(|(s, _)| s.layer),
-        "attention": m.attention.map(|x| json!({"layer": x.layer, "head": x.head})),
-    })
 }
 
 /// What one lane did, for the summary.
@@ -219,59 +102,35 @@ fn lane_summary(l: &Lane) -> serde_json::Value {
 }
 
 pub fn run(a: &Args) -> Result<(), Failure> {
-    let backend = backend_of(a.backend, a.ort_lib.as_deref())?;
+    let backend = a.judge.backend()?;
     let primary = a.live.source;
-    if a.strong_models.is_some() && primary != Source::Base {
-        return Err(Failure::usage(anyhow::anyhow!(
-            "--strong-models is for a base sidecar: with --source strong, --models already are the strong model's"
-        )));
-    }
-    let mut loaded = vec![(
-        primary,
-        a.models.clone(),
-        load_lane(&a.models, a.thresholds.as_deref(), (primary, a, &backend))?,
-    )];
-    if let Some(dir) = &a.strong_models {
-        let lane = load_lane(
-            dir,
-            a.strong_thresholds.as_deref(),
-            (Source::Strong, a, &backend),
-        )?;
-        loaded.push((Source::Strong, dir.clone(), lane));
-    }
-    let mut settings = Settings {
-        slots: usize::from(a.slots),
-        deadline_ns: a.deadline_ms.map(|ms| ms * 1_000_000),
-        robot_tolerance_ns: a.robot_tolerance_ms * 1_000_000,
-        ..Settings::default()
-    };
-    a.limits.apply(&mut settings.limits);
+    let loaded = a.judge.load(primary, &backend)?;
+    let settings = a.judge.settings();
     let map_bytes = settings.limits.max_vis as usize * 4;
     // Each lane's services, then the robot-wide ones once, then the action of a source
     // without models (watched, so its frames are reported rather than ignored).
     let mut names: Vec<(Signal, String, Route)> = Vec::new();
-    for (n, (source, _, (models, _, _))) in loaded.iter().enumerate() {
-        for (signal, layer) in lane_inputs(models) {
-            names.push((signal, service(a, *source, signal, layer)?, Route::Lane(n)));
+    for (n, l) in loaded.iter().enumerate() {
+        for (signal, layer) in l.models.inputs() {
+            names.push((signal, service(a, l.source, signal, layer)?, Route::Lane(n)));
         }
     }
     for signal in [Signal::RobotState, Signal::Decision] {
         names.push((signal, service(a, primary, signal, None)?, Route::All));
     }
     for source in [Source::Base, Source::Strong] {
-        if !loaded.iter().any(|l| l.0 == source) {
+        if !loaded.iter().any(|l| l.source == source) {
             let name = service(a, source, Signal::Action, None)?;
             names.push((Signal::Action, name, Route::Unmodelled(source)));
         }
     }
-    let (_, dir0, (models0, th0, path0)) = &loaded[0];
-    let mut describe = describe_lane(dir0, th0, path0, models0);
+    let mut describe = loaded[0].describe();
     describe["event"] = json!("sidecar");
     describe["source"] = json!(primary.as_str());
     describe["backend"] = json!(backend.name());
     describe["inputs"] = json!(names.iter().map(|(_, n, _)| n.clone()).collect::<Vec<_>>());
-    if let Some((_, dir, (m, th, path))) = loaded.get(1) {
-        describe["strong"] = describe_lane(dir, th, path, m);
+    if let Some(strong) = loaded.get(1) {
+        describe["strong"] = strong.describe();
     }
 
     let env = IpcEnv::from_env();
@@ -291,7 +150,13 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     let mut station = Station::open(&node, &specs, PORT_NAME, ("vigil-sidecar", a.trust.clone()))
         .map_err(anyhow::Error::from)?;
     let mut lanes = Vec::with_capacity(loaded.len());
-    for (source, _, (models, th, _)) in loaded {
+    for Loaded {
+        source,
+        models,
+        thresholds: th,
+        ..
+    } in loaded
+    {
         let out = Out {
             monitor: SignalPublisher::open(&node, &service(a, source, Signal::Monitor, None)?, 0)?,
             map: SignalPublisher::open(

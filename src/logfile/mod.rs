@@ -15,6 +15,7 @@
 //! carries [`meta`] keys naming the ipc-schemas type and schema version.
 
 pub mod codec;
+pub mod payload;
 pub mod reader;
 pub mod recorder;
 pub mod records;

@@ -194,6 +194,27 @@ impl Models {
         })
     }
 
+    /// The frames these models read, each `(signal, layer)` once: the hidden layers of the
+    /// probe and the SAFE head, the attention layer's `k_vis` and `q_act`, and the source's
+    /// `action` and `context` (the robot-wide `robot_state` and `decision` come on top).
+    pub fn inputs(&self) -> Vec<(ipc_schemas::Signal, Option<u32>)> {
+        use ipc_schemas::Signal;
+        let mut want: Vec<(Signal, Option<u32>)> = Vec::new();
+        if let Some(p) = &self.probe {
+            want.push((Signal::Hidden, Some(p.layer)));
+        }
+        if let Some((s, _)) = &self.safe {
+            want.push((Signal::Hidden, Some(s.layer)));
+        }
+        if let Some(att) = &self.attention {
+            want.push((Signal::KVis, Some(att.layer)));
+            want.push((Signal::QAct, Some(att.layer)));
+        }
+        want.extend([(Signal::Action, None), (Signal::Context, None)]);
+        want.dedup();
+        want
+    }
+
     /// The `model_id` the thresholds must name: the probe's, else the SAFE head's, else the
     /// attention layer's.
     pub fn calibrated_for(&self) -> u64 {

@@ -11,7 +11,7 @@ use vigil::diag::Level;
 use vigil::ipc::ports::SignalPublisher;
 use vigil::latency::Latency;
 use vigil::sidecar::join::Closed;
-use vigil::sidecar::monitor::{Frame, MapView, Monitor, Sink, Timing};
+use vigil::sidecar::monitor::{MapView, Monitor, Sink, Timing};
 
 use crate::cmd::emit;
 
@@ -89,12 +89,12 @@ impl Sources {
         match route {
             Route::Lane(l) => {
                 if let Some(lane) = self.lanes.get_mut(l) {
-                    dispatch(&mut lane.monitor, &mut lane.out, signal, h, p);
+                    lane.monitor.raw_frame(signal, h, p, &mut lane.out);
                 }
             }
             Route::All => {
                 for lane in &mut self.lanes {
-                    dispatch(&mut lane.monitor, &mut lane.out, signal, h, p);
+                    lane.monitor.raw_frame(signal, h, p, &mut lane.out);
                 }
             }
             Route::Unmodelled(s) => {
@@ -223,34 +223,6 @@ impl Out {
         if let Err(e) = sent {
             self.send_error(&e);
         }
-    }
-}
-
-fn header<H: bytemuck::Pod>(bytes: &[u8]) -> Option<H> {
-    bytemuck::try_pod_read_unaligned(bytes).ok()
-}
-
-/// Hands one received frame to the monitor.
-fn dispatch(m: &mut Monitor<MonotonicClock>, out: &mut Out, signal: Signal, h: &[u8], p: &[u8]) {
-    // Header sizes come from the port's own type, so a failed read cannot happen; it is
-    // still not trusted.
-    macro_rules! go {
-        ($H:ty, $v:ident) => {
-            match header::<$H>(h) {
-                Some(x) => m.frame(Frame::$v(&x, p), out),
-                None => m.counters.reject("header_size"),
-            }
-        };
-    }
-    match signal {
-        Signal::Hidden => go!(HiddenHeader, Hidden),
-        Signal::KVis => go!(KVisHeader, KVis),
-        Signal::QAct => go!(QActHeader, QAct),
-        Signal::Action => go!(ActionHeader, Action),
-        Signal::Context => go!(ContextHeader, Context),
-        Signal::RobotState => go!(RobotStateHeader, RobotState),
-        Signal::Decision => go!(DecisionHeader, Decision),
-        _ => m.counters.unused += 1,
     }
 }
 
