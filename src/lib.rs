@@ -26,6 +26,7 @@ pub mod ipc;
 pub mod kernels;
 pub mod latency;
 pub mod logfile;
+pub mod offline;
 pub mod policy;
 pub mod router;
 pub mod sidecar;

@@ -56,12 +56,19 @@ enum Command {
     Log(cmd::log::LogCommand),
     /// Choose the attention monitor's layer and head from logged rollouts (attention.toml).
     AttnSelect(cmd::attn_select::Args),
+    /// Latency percentiles per process and stage from interval logs (--hist-log) or a vigil
+    /// log's stats, runs side by side, corrected for coordinated omission, plotted.
+    Hist(cmd::hist::Args),
     /// Thresholds for a model directory from clean simulated episodes, and detection rates.
     #[cfg(feature = "heads")]
     Calibrate(cmd::calibrate::Args),
     /// The monitors: join each attempt's frames, score them, publish `monitor` results.
     #[cfg(feature = "heads")]
     Sidecar(cmd::sidecar::Args),
+    /// Recorded logs through the monitors: every result again (bit for bit the live ones with
+    /// the same models), compared with the log's and labelled, as CSV and as a vigil log.
+    #[cfg(feature = "heads")]
+    Replay(cmd::replay::Args),
     /// Learned monitor heads (ONNX): check a model directory, score features with it.
     #[cfg(feature = "heads")]
     #[command(subcommand)]
@@ -125,8 +132,11 @@ fn main() -> ExitCode {
         Command::Router(args) => cmd::router::run(&args),
         Command::Log(c) => cmd::log::run(c),
         Command::AttnSelect(args) => cmd::attn_select::run(&args),
+        Command::Hist(args) => cmd::hist::run(&args),
         #[cfg(feature = "heads")]
         Command::Sidecar(args) => cmd::sidecar::run(&args),
+        #[cfg(feature = "heads")]
+        Command::Replay(args) => cmd::replay::run(&args),
         #[cfg(feature = "heads")]
         Command::Calibrate(args) => cmd::calibrate::run(&args),
         #[cfg(feature = "heads")]

@@ -7,11 +7,14 @@ pub mod config;
 pub mod demo;
 #[cfg(feature = "heads")]
 pub mod heads;
+pub mod hist;
 pub mod inspect;
 pub mod ipc;
 pub mod log;
 pub mod policy;
 pub mod record;
+#[cfg(feature = "heads")]
+pub mod replay;
 pub mod router;
 pub mod schema;
 #[cfg(feature = "heads")]
