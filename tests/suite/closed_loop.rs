@@ -19,16 +19,16 @@ use vigil::sim::world::Episode;
 
 use crate::common::{Env, Proc};
 
-const MODELS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/monitor-models/tiny");
-const LONG: Duration = Duration::from_secs(240);
+pub(crate) const MODELS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/monitor-models/tiny");
+pub(crate) const LONG: Duration = Duration::from_secs(240);
 
-fn sidecar(env: &Env) -> Proc {
+pub(crate) fn sidecar(env: &Env) -> Proc {
     let mut p = env.spawn(&["sidecar", "--json", "--stats-ms", "0", "--models", MODELS]);
     p.wait_event("sidecar");
     p
 }
 
-fn router(env: &Env, extra: &[&str]) -> Proc {
+pub(crate) fn router(env: &Env, extra: &[&str]) -> Proc {
     let mut args = vec!["router", "--json", "--truth", "--stats-ms", "0"];
     args.extend_from_slice(extra);
     let mut p = env.spawn(&args);
@@ -36,7 +36,7 @@ fn router(env: &Env, extra: &[&str]) -> Proc {
     p
 }
 
-fn strong(env: &Env, seed: &str) -> Proc {
+pub(crate) fn strong(env: &Env, seed: &str) -> Proc {
     let mut p = env.spawn(&[
         "sim",
         "--role",
@@ -50,7 +50,7 @@ fn strong(env: &Env, seed: &str) -> Proc {
     p
 }
 
-fn sim(env: &Env, episodes: &str, seed: &str, wait_for: &[&str]) -> Proc {
+pub(crate) fn sim(env: &Env, episodes: &str, seed: &str, wait_for: &[&str]) -> Proc {
     sim_at(env, "50", (episodes, seed), wait_for)
 }
 
@@ -77,14 +77,14 @@ fn sim_at(env: &Env, hz: &str, (episodes, seed): (&str, &str), wait_for: &[&str]
 }
 
 /// SIGTERM, then the process's summary.
-fn stop(p: &mut Proc) -> Value {
+pub(crate) fn stop(p: &mut Proc) -> Value {
     p.signal("TERM");
     let s = p.wait_event("summary");
     assert!(p.wait().success(), "{}", p.stderr_text());
     s
 }
 
-fn episodes(p: &Proc) -> Vec<Value> {
+pub(crate) fn episodes(p: &Proc) -> Vec<Value> {
     p.seen
         .iter()
         .filter(|v| v["event"] == "episode")

@@ -10,6 +10,7 @@ mod common;
 mod logs;
 mod mlp;
 mod router_support;
+mod safe_oracle;
 mod simkit;
 mod stats;
 
@@ -31,6 +32,7 @@ mod record;
 mod record_faults;
 mod record_pipeline;
 mod record_start;
+mod replay;
 mod router;
 mod router_adapter;
 mod router_cost;

@@ -14,6 +14,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[3]
 VIGIL = os.environ.get("VIGIL_BIN", str(REPO / "target" / "debug" / "vigil"))
+MODELS_TINY = str(REPO / "monitor-models" / "tiny")
 HANG_GUARD_S = 60.0  # guards against hangs only; no test asserts how long anything takes
 
 

@@ -1,0 +1,284 @@
+//! `vigil replay` against a live closed-loop run: the sidecar, router, stronger model and
+//! simulated VLA as processes, recorded with `--tensors all`, then replayed through the
+//! monitors. Every live result the log holds comes back bit for bit — re-run attempts too,
+//! whose SAFE history depends on the router's decisions — twice the same way; other
+//! thresholds change the verdicts and `--require-equal` says so; logs that cannot be replayed
+//! are usage errors that say why.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Output;
+
+use ipc_schemas::*;
+use serde_json::Value;
+use vigil::logfile::codec::Codec;
+use vigil::logfile::reader::{ChannelInfo, LogReader, MessageMeta, Visitor};
+
+use crate::closed_loop::{router, sidecar, sim, stop, strong, LONG, MODELS};
+use crate::common::Env;
+
+/// A closed-loop run of `episodes` recorded with `--tensors all`; the log's path.
+fn record_loop(env: &Env, episodes: &str, seed: &str) -> PathBuf {
+    std::fs::create_dir_all(&env.root).expect("root");
+    let log = PathBuf::from(format!("{}/loop.mcap", env.root));
+    let log_s = log.to_string_lossy().into_owned();
+    let mut record = env.spawn(&["record", "--json", "--tensors", "all", "--out", &log_s]);
+    record.wait_event("recording");
+    let mut side = sidecar(env);
+    let mut rout = router(env, &[]);
+    let mut strong = strong(env, seed);
+    let mut vla = sim(
+        env,
+        episodes,
+        seed,
+        &["vigil-record", "vigil-sidecar", "vigil-router"],
+    );
+    vla.wait_event_within("summary", LONG);
+    assert!(vla.wait().success(), "{}", vla.stderr_text());
+    stop(&mut strong);
+    stop(&mut rout);
+    stop(&mut side);
+    let rec = stop(&mut record);
+    assert_eq!(rec["record"]["rejected"], 0, "{rec}");
+    log
+}
+
+fn replay(env: &Env, args: &[&str]) -> (Output, Value) {
+    let out = env
+        .vigil(&[&["replay", "--json"], args].concat())
+        .output()
+        .expect("vigil replay");
+    let summary = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .find(|v| v["event"] == "summary")
+        .unwrap_or(Value::Null);
+    (out, summary)
+}
+
+/// Live `monitor` results of a log by attempt, and the attempts re-run (attempt > 0).
+#[derive(Default)]
+struct Live {
+    results: BTreeMap<(u64, u64, u32), u64>,
+}
+
+impl Visitor for Live {
+    fn message(&mut self, c: &ChannelInfo, _: MessageMeta, data: &[u8]) -> Result<(), String> {
+        if c.signal != Some(Signal::Monitor)
+            || c.metadata.get("vigil.kind").map(String::as_str) != Some("frame")
+        {
+            return Ok(());
+        }
+        let f = Codec::new()
+            .map_err(|e| e.to_string())?
+            .decode_frame(Signal::Monitor, data)
+            .map_err(|e| e.to_string())?;
+        let m: MonitorHeader = bytemuck::pod_read_unaligned(&f.header);
+        let c = m.common;
+        *self
+            .results
+            .entry((c.episode, c.step, c.attempt))
+            .or_default() += 1;
+        Ok(())
+    }
+}
+
+fn live_results(log: &Path) -> Live {
+    let mut v = Live::default();
+    LogReader::open(log)
+        .expect("open")
+        .read(&mut v)
+        .expect("read");
+    v
+}
+
+fn count(s: &Value, k: &str) -> u64 {
+    s["comparisons"][k].as_u64().unwrap_or(0)
+}
+
+#[test]
+fn a_recorded_closed_loop_replays_bit_for_bit_and_other_thresholds_do_not() {
+    let env = Env::new("replay");
+    let log = record_loop(&env, "6", "4242");
+    let live = live_results(&log);
+    assert!(
+        live.results.len() > 50,
+        "{} live results",
+        live.results.len()
+    );
+    let reruns = live.results.keys().filter(|k| k.2 > 0).count();
+
+    // The SAFE history the live sidecar kept, recomputed from the frames and the real router's
+    // decisions without the sidecar's code; a history that ignores the decisions disagrees.
+    let models = Path::new(MODELS);
+    let (compared, elsewhere) = crate::safe_oracle::check(&log, models);
+    assert!(compared > 50, "{compared} SAFE scores recomputed");
+    assert!(reruns > 0, "no re-runs: the run does not test the history");
+    let every = crate::safe_oracle::Rule::Every;
+    let (wrong, _) = crate::safe_oracle::check_with(&log, models, every);
+    assert!(
+        wrong > 0,
+        "stepping the head on every attempt would give the same scores"
+    );
+
+    let csv = format!("{}/replay.csv", env.root);
+    let out = format!("{}/replay.mcap", env.root);
+    let log_s = log.to_string_lossy().into_owned();
+    let (o, s) = replay(
+        &env,
+        &[
+            &log_s,
+            "--models",
+            MODELS,
+            "--require-equal",
+            "--csv",
+            &csv,
+            "--out",
+            &out,
+        ],
+    );
+    assert!(
+        o.status.success(),
+        "{s}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    // Every live result is replayed, each equal to it, unless one side judged it at a
+    // deadline without some input (a timing the log cannot hold).
+    let (equal, timing) = (count(&s, "equal"), count(&s, "timing"));
+    assert_eq!(count(&s, "differ"), 0, "{s}");
+    assert_eq!(count(&s, "live_only"), 0, "{s}");
+    assert_eq!(count(&s, "replay_only"), 0, "{s}");
+    assert_eq!(equal + timing, live.results.len() as u64, "{s}");
+    assert!(equal > 0 && timing * 20 <= equal, "{s}");
+    assert_eq!(s["unusable_frames"], 0, "{s}");
+    let run = &s["runs"][0]["counters"];
+    assert_eq!(run["duplicates"], 0, "{s}");
+    assert!(run["fed"].as_u64() > Some(0), "{s}");
+    eprintln!(
+        "{reruns} re-run attempts in the log ({elsewhere} steps advanced on one); {equal} equal, {timing} timing"
+    );
+
+    // The CSV: a header and one row per attempt, with the episode's outcome.
+    let text = std::fs::read_to_string(&csv).expect("csv");
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().expect("header").split(',').collect();
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len() as u64, equal + timing, "one row per attempt");
+    let col = |name: &str| header.iter().position(|h| *h == name).expect(name);
+    let (cmp, outcome, safe) = (col("comparison"), col("outcome"), col("safe_score"));
+    for r in &rows {
+        assert_eq!(r.len(), header.len(), "{r:?}");
+        assert!(["equal", "timing"].contains(&r[cmp]), "{r:?}");
+        assert!(!r[outcome].is_empty(), "every episode ended: {r:?}");
+        assert!(r[safe].parse::<f32>().is_ok(), "{r:?}");
+    }
+
+    // The replay's log holds the replayed results.
+    let replayed = live_results(Path::new(&out));
+    assert_eq!(replayed.results.len() as u64, equal + timing);
+
+    // The same log again: the same rows, byte for byte.
+    let csv2 = format!("{}/again.csv", env.root);
+    let (o, _) = replay(&env, &[&log_s, "--models", MODELS, "--csv", &csv2]);
+    assert!(o.status.success());
+    assert_eq!(std::fs::read_to_string(&csv2).expect("csv"), text);
+
+    // Other thresholds: a tighter SAFE alarm changes verdicts, and --require-equal fails.
+    let th = std::fs::read_to_string(format!("{MODELS}/thresholds.toml")).expect("thresholds");
+    let tight = th
+        .lines()
+        .map(|l| {
+            if l.starts_with("safe_alarm") {
+                "safe_alarm = 0.0001".to_string()
+            } else if l.starts_with("version") {
+                "version = 99".to_string()
+            } else {
+                l.to_string()
+            }
+        })
+        .collect::<Vec<_>>()
+        .join("\n");
+    let th_path = format!("{}/tight.toml", env.root);
+    std::fs::write(&th_path, tight).expect("write");
+    let (o, s) = replay(
+        &env,
+        &[
+            &log_s,
+            "--models",
+            MODELS,
+            "--thresholds",
+            &th_path,
+            "--require-equal",
+        ],
+    );
+    assert_eq!(o.status.code(), Some(1), "{s}");
+    assert!(count(&s, "differ") > 0, "{s}");
+    assert!(
+        s["runs"][0]["counters"]["other_thresholds"].as_u64() > Some(0),
+        "{s}"
+    );
+}
+
+#[test]
+fn logs_that_cannot_be_replayed_are_usage_errors_that_say_why() {
+    let env = Env::new("replaybad");
+    std::fs::create_dir_all(&env.root).expect("root");
+    let empty = format!("{}/empty.mcap", env.root);
+    std::fs::write(&empty, b"").expect("write");
+    let none = format!("{}/none.mcap", env.root);
+    let o = env
+        .vigil(&[
+            "sim",
+            "--offline",
+            "--profile",
+            "tiny",
+            "--episodes",
+            "1",
+            "--seed",
+            "3",
+            "--tensors",
+            "none",
+            "--out",
+            &none,
+        ])
+        .output()
+        .expect("sim");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let all = format!("{}/all.mcap", env.root);
+    let o = env
+        .vigil(&[
+            "sim",
+            "--offline",
+            "--profile",
+            "tiny",
+            "--episodes",
+            "1",
+            "--seed",
+            "3",
+            "--tensors",
+            "all",
+            "--out",
+            &all,
+        ])
+        .output()
+        .expect("sim");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for (args, says) in [
+        (vec![empty.as_str(), "--models", MODELS], "not an MCAP"),
+        (vec![none.as_str(), "--models", MODELS], "--tensors all"),
+        (vec!["/nonexistent.mcap", "--models", MODELS], "nonexistent"),
+        (
+            vec![all.as_str(), "--models", "/nonexistent"],
+            "nonexistent",
+        ),
+        (
+            vec![all.as_str(), "--models", MODELS, "--reorder-ms=x"],
+            "reorder",
+        ),
+    ] {
+        let (o, _) = replay(&env, &args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(says), "{args:?}: {err}");
+    }
+}
