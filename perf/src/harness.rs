@@ -1,6 +1,6 @@
 //! What the end-to-end harnesses (`src/bin/*`) share: flag lookup, failing with a message and
 //! exit code 1, a child process's CPU time from `/proc`, waiting for a JSON event on a child's
-//! stdout, and the openvla simulator they publish from.
+//! stdout, the openvla simulator they publish from, and the read-once floor of a file.
 
 use std::io::{BufRead, BufReader};
 use std::process::Child;
@@ -59,4 +59,23 @@ pub fn openvla() -> Generator {
         vigil::policy::Policy::from_toml(POLICY, "policy").unwrap_or_else(|e| fail(e.to_string()));
     Generator::new(profile, vigil::sim::difficulty::FROZEN, 1, false, &policy)
         .unwrap_or_else(|e| fail(e.to_string()))
+}
+
+/// Seconds to read `path` once, 1 MiB at a time into one buffer, folding its bytes.
+pub fn read_once(path: &std::path::Path) -> (f64, u8) {
+    use std::io::Read;
+    let t = std::time::Instant::now();
+    let mut f = std::fs::File::open(path).unwrap_or_else(|e| fail(format!("{path:?}: {e}")));
+    let mut buf = vec![0u8; 1 << 20];
+    let mut fold = 0u8;
+    loop {
+        let n = f
+            .read(&mut buf)
+            .unwrap_or_else(|e| fail(format!("read {path:?}: {e}")));
+        if n == 0 {
+            break;
+        }
+        fold ^= buf[..n].iter().fold(0u8, |a, &b| a ^ b);
+    }
+    (t.elapsed().as_secs_f64(), fold)
 }

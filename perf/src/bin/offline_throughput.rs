@@ -6,12 +6,12 @@
 //! `cargo build --release && cargo run --release -p vigil-perf --bin offline_throughput --
 //! [--episodes 40] [--profiles tiny,openvla,pi0] [--vigil target/release/vigil] [--dir DIR]`
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
 use std::time::Instant;
 
 use vigil::logfile::reader::{ChannelInfo, LogReader, MessageMeta, Visitor};
-use vigil_perf::harness::{arg, fail};
+use vigil_perf::harness::{arg, fail, read_once};
 
 /// Counts messages and their bytes, touching every byte (so the read is not optimised out).
 #[derive(Default)]
@@ -28,25 +28,6 @@ impl Visitor for Count {
         self.fold ^= data.iter().fold(0u8, |a, &b| a ^ b);
         Ok(())
     }
-}
-
-/// Seconds to read `path` once, 1 MiB at a time into one buffer, folding its bytes.
-fn floor(path: &Path) -> (f64, u8) {
-    use std::io::Read;
-    let t = Instant::now();
-    let mut f = std::fs::File::open(path).unwrap_or_else(|e| fail(format!("{path:?}: {e}")));
-    let mut buf = vec![0u8; 1 << 20];
-    let mut fold = 0u8;
-    loop {
-        let n = f
-            .read(&mut buf)
-            .unwrap_or_else(|e| fail(format!("read {path:?}: {e}")));
-        if n == 0 {
-            break;
-        }
-        fold ^= buf[..n].iter().fold(0u8, |a, &b| a ^ b);
-    }
-    (t.elapsed().as_secs_f64(), fold)
 }
 
 fn main() {
@@ -89,7 +70,7 @@ fn main() {
                     .and_then(|mut r| r.read(&mut count))
                     .unwrap_or_else(|e| fail(format!("read back {out:?}: {e}")));
                 let read = t.elapsed().as_secs_f64();
-                let (floor_s, fold) = floor(&out);
+                let (floor_s, fold) = read_once(&out);
                 println!(
                     "| {profile} | {attention} | {} | {episodes} | {} | {:.0} | {mb:.0} | {:.0} | {:.0} | {:.0} |",
                     s["jobs"],

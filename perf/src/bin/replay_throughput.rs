@@ -1,0 +1,103 @@
+//! Throughput of `vigil replay`: a log of every tensor (`vigil sim --offline --tensors all`,
+//! attention included) per profile, replayed through the profile's shipped monitors with one
+//! run per job — results per second and MB/s of log — beside a floor measured in the same run:
+//! reading the same file's bytes once. Peak RSS of the replay from `/proc` (VmHWM) says what
+//! "bounded memory" means in bytes.
+//!
+//! `cargo build --release && cargo run --release -p vigil-perf --bin replay_throughput --
+//! [--episodes 20] [--profiles tiny,openvla,pi0] [--vigil target/release/vigil] [--dir DIR]`
+
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+use std::time::Instant;
+
+use vigil_perf::harness::{arg, fail, read_once};
+
+fn run(cmd: &mut Command) -> serde_json::Value {
+    let o = cmd
+        .output()
+        .unwrap_or_else(|e| fail(format!("{cmd:?}: {e}")));
+    if !o.status.success() {
+        fail(String::from_utf8_lossy(&o.stderr).into_owned());
+    }
+    String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .find(|v| v["event"] == "summary")
+        .unwrap_or_else(|| fail(format!("{cmd:?}: no summary")))
+}
+
+/// Runs `cmd`, sampling its peak resident set (kB) from /proc until it exits.
+fn peak_rss_kb(cmd: &mut Command) -> (serde_json::Value, u64, f64) {
+    let t = Instant::now();
+    let mut child = cmd
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| fail(format!("{cmd:?}: {e}")));
+    let pid = child.id();
+    let mut peak = 0;
+    let out = loop {
+        if let Ok(status) = std::fs::read_to_string(format!("/proc/{pid}/status")) {
+            if let Some(v) = status
+                .lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|v| v.parse::<u64>().ok())
+            {
+                peak = peak.max(v);
+            }
+        }
+        if child.try_wait().ok().flatten().is_some() {
+            break child
+                .wait_with_output()
+                .unwrap_or_else(|e| fail(format!("{e}")));
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    };
+    let secs = t.elapsed().as_secs_f64();
+    if !out.status.success() {
+        fail(String::from_utf8_lossy(&out.stderr).into_owned());
+    }
+    let summary = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .find(|v| v["event"] == "summary")
+        .unwrap_or_else(|| fail("replay: no summary".into()));
+    (summary, peak, secs)
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let episodes = arg(&args, "--episodes").unwrap_or("20");
+    let profiles = arg(&args, "--profiles").unwrap_or("tiny,openvla,pi0");
+    let vigil = PathBuf::from(arg(&args, "--vigil").unwrap_or("target/release/vigil"));
+    let dir = PathBuf::from(arg(&args, "--dir").unwrap_or("/tmp/vigil-replay-perf"));
+    std::fs::create_dir_all(&dir).unwrap_or_else(|e| fail(format!("{dir:?}: {e}")));
+    println!("| profile | episodes | results | MB | replay s | results/s | replay MB/s | floor MB/s | peak RSS MB |");
+    println!("|---|---|---|---|---|---|---|---|---|");
+    for profile in profiles.split(',') {
+        let log = dir.join(format!("{profile}-all.mcap"));
+        run(Command::new(&vigil)
+            .args(["sim", "--offline", "--profile", profile, "--tensors", "all"])
+            .args(["--episodes", episodes, "--out"])
+            .arg(&log));
+        let models = format!("monitor-models/{profile}");
+        let (s, peak_kb, secs) = peak_rss_kb(
+            Command::new(&vigil)
+                .arg("replay")
+                .arg(&log)
+                .args(["--models", &models, "--json"]),
+        );
+        let mb = std::fs::metadata(&log).map_or(0, |m| m.len()) as f64 / 1e6;
+        let (floor_s, _) = read_once(&log);
+        let results = s["replayed_results"].as_u64().unwrap_or(0);
+        println!(
+            "| {profile} | {episodes} | {results} | {mb:.0} | {secs:.2} | {:.0} | {:.0} | {:.0} | {:.0} |",
+            results as f64 / secs,
+            mb / secs,
+            mb / floor_s,
+            peak_kb as f64 / 1e3,
+        );
+    }
+}
