@@ -17,7 +17,7 @@ use ipc_schemas::*;
 use serde_json::json;
 use vigil::clock::ManualClock;
 use vigil::logfile::meta;
-use vigil::logfile::reader::{ChannelInfo, LogReader, MessageMeta, Visitor};
+use vigil::logfile::reader::{run_metadata, ChannelInfo, LogReader, MessageMeta, Visitor};
 use vigil::offline::replay::{Lane, ReplayCounters, Replayer, Row, RowKey, RowSink};
 use vigil::sidecar::monitor::Monitor;
 
@@ -73,41 +73,19 @@ struct Run {
     messages: Option<u64>,
 }
 
-/// The `vigil.run` record of a log: which run it belongs to and how it was recorded.
-#[derive(Default)]
-struct RunMeta(BTreeMap<String, String>);
-
-impl Visitor for RunMeta {
-    fn metadata(&mut self, name: &str, map: &BTreeMap<String, String>) -> Result<(), String> {
-        if name == meta::RUN {
-            self.0 = map.clone();
-        }
-        Ok(())
-    }
-    fn channel(&mut self, _: &ChannelInfo) -> Result<(), String> {
-        Err(String::new())
-    }
-    fn message(&mut self, _: &ChannelInfo, _: MessageMeta, _: &[u8]) -> Result<(), String> {
-        Err(String::new())
-    }
-}
-
 /// Groups the logs into runs (same recorder process and start), each in the order given.
 fn runs(logs: &[PathBuf]) -> Result<Vec<Run>, Failure> {
     let mut runs: Vec<(String, Run)> = Vec::new();
     for path in logs {
-        let mut r = LogReader::open(path).map_err(Failure::usage)?;
-        let mut m = RunMeta::default();
-        // The visitor stops the read at the first channel: only the metadata is wanted.
-        let _ = r.read(&mut m);
-        if m.0.is_empty() {
+        let m = run_metadata(path).map_err(Failure::usage)?;
+        if m.is_empty() {
             return Err(Failure::usage(anyhow::anyhow!(
                 "{}: no `{}` record: not a vigil log",
                 path.display(),
                 meta::RUN
             )));
         }
-        match m.0.get("tensors").map(String::as_str) {
+        match m.get("tensors").map(String::as_str) {
             Some("all") | Some("window") => {}
             other => {
                 return Err(Failure::usage(anyhow::anyhow!(
@@ -119,8 +97,8 @@ fn runs(logs: &[PathBuf]) -> Result<Vec<Run>, Failure> {
         }
         let id = format!(
             "{}/{}",
-            m.0.get("pid").map_or("", String::as_str),
-            m.0.get("started_unix_ns").map_or("", String::as_str)
+            m.get("pid").map_or("", String::as_str),
+            m.get("started_unix_ns").map_or("", String::as_str)
         );
         let count = LogReader::open(path)
             .ok()

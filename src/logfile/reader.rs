@@ -542,6 +542,31 @@ fn read_summary(file: &mut File, size: u64) -> Result<Option<Summary>, McapError
     }
     Ok(reader.finish())
 }
+/// The `vigil.run` record of the log at `path` (how and by what it was recorded), read without
+/// reading its messages; empty when the file has none.
+pub fn run_metadata(path: &Path) -> Result<BTreeMap<String, String>, ReadError> {
+    struct Run(BTreeMap<String, String>);
+    impl Visitor for Run {
+        fn metadata(&mut self, name: &str, map: &BTreeMap<String, String>) -> Result<(), String> {
+            if name == meta::RUN {
+                self.0 = map.clone();
+            }
+            Ok(())
+        }
+        // The run record comes before every channel: stop at the first.
+        fn channel(&mut self, _: &ChannelInfo) -> Result<(), String> {
+            Err(String::new())
+        }
+        fn message(&mut self, _: &ChannelInfo, _: MessageMeta, _: &[u8]) -> Result<(), String> {
+            Err(String::new())
+        }
+    }
+    let mut run = Run(BTreeMap::new());
+    match LogReader::open(path)?.read(&mut run) {
+        Ok(_) | Err(ReadError::Visitor(_)) => Ok(run.0),
+        Err(e) => Err(e),
+    }
+}
 
 /// Counts of a rewrite.
 #[derive(Debug, Clone, serde::Serialize)]

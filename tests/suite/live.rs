@@ -60,7 +60,7 @@ impl Drop for Hog {
 
 /// The `monitor` results a log holds, by attempt (every copy, to count duplicates).
 #[derive(Default)]
-struct Results(BTreeMap<Key, Vec<MonitorHeader>>);
+pub(crate) struct Results(pub(crate) BTreeMap<Key, Vec<MonitorHeader>>);
 
 impl Visitor for Results {
     fn message(&mut self, c: &ChannelInfo, _: MessageMeta, data: &[u8]) -> Result<(), String> {

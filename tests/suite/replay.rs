@@ -11,8 +11,7 @@ use std::process::Output;
 
 use ipc_schemas::*;
 use serde_json::Value;
-use vigil::logfile::codec::Codec;
-use vigil::logfile::reader::{ChannelInfo, LogReader, MessageMeta, Visitor};
+use vigil::logfile::reader::LogReader;
 
 use crate::closed_loop::{router, sidecar, sim, stop, strong, LONG, MODELS};
 use crate::common::Env;
@@ -56,40 +55,14 @@ fn replay(env: &Env, args: &[&str]) -> (Output, Value) {
     (out, summary)
 }
 
-/// Live `monitor` results of a log by attempt, and the attempts re-run (attempt > 0).
-#[derive(Default)]
-struct Live {
-    results: BTreeMap<(u64, u64, u32), u64>,
-}
-
-impl Visitor for Live {
-    fn message(&mut self, c: &ChannelInfo, _: MessageMeta, data: &[u8]) -> Result<(), String> {
-        if c.signal != Some(Signal::Monitor)
-            || c.metadata.get("vigil.kind").map(String::as_str) != Some("frame")
-        {
-            return Ok(());
-        }
-        let f = Codec::new()
-            .map_err(|e| e.to_string())?
-            .decode_frame(Signal::Monitor, data)
-            .map_err(|e| e.to_string())?;
-        let m: MonitorHeader = bytemuck::pod_read_unaligned(&f.header);
-        let c = m.common;
-        *self
-            .results
-            .entry((c.episode, c.step, c.attempt))
-            .or_default() += 1;
-        Ok(())
-    }
-}
-
-fn live_results(log: &Path) -> Live {
-    let mut v = Live::default();
+/// The `monitor` results a log holds, by attempt.
+fn live_results(log: &Path) -> BTreeMap<(u64, u64, u32), Vec<MonitorHeader>> {
+    let mut v = crate::live::Results::default();
     LogReader::open(log)
         .expect("open")
         .read(&mut v)
         .expect("read");
-    v
+    v.0
 }
 
 fn count(s: &Value, k: &str) -> u64 {
@@ -101,12 +74,8 @@ fn a_recorded_closed_loop_replays_bit_for_bit_and_other_thresholds_do_not() {
     let env = Env::new("replay");
     let log = record_loop(&env, "6", "4242");
     let live = live_results(&log);
-    assert!(
-        live.results.len() > 50,
-        "{} live results",
-        live.results.len()
-    );
-    let reruns = live.results.keys().filter(|k| k.2 > 0).count();
+    assert!(live.len() > 50, "{} live results", live.len());
+    let reruns = live.keys().filter(|k| k.2 > 0).count();
 
     // The SAFE history the live sidecar kept, recomputed from the frames and the real router's
     // decisions without the sidecar's code; a history that ignores the decisions disagrees.
@@ -148,7 +117,7 @@ fn a_recorded_closed_loop_replays_bit_for_bit_and_other_thresholds_do_not() {
     assert_eq!(count(&s, "differ"), 0, "{s}");
     assert_eq!(count(&s, "live_only"), 0, "{s}");
     assert_eq!(count(&s, "replay_only"), 0, "{s}");
-    assert_eq!(equal + timing, live.results.len() as u64, "{s}");
+    assert_eq!(equal + timing, live.len() as u64, "{s}");
     assert!(equal > 0 && timing * 20 <= equal, "{s}");
     assert_eq!(s["unusable_frames"], 0, "{s}");
     let run = &s["runs"][0]["counters"];
@@ -175,7 +144,7 @@ fn a_recorded_closed_loop_replays_bit_for_bit_and_other_thresholds_do_not() {
 
     // The replay's log holds the replayed results.
     let replayed = live_results(Path::new(&out));
-    assert_eq!(replayed.results.len() as u64, equal + timing);
+    assert_eq!(replayed.len() as u64, equal + timing);
 
     // The same log again: the same rows, byte for byte.
     let csv2 = format!("{}/again.csv", env.root);
@@ -225,44 +194,29 @@ fn logs_that_cannot_be_replayed_are_usage_errors_that_say_why() {
     std::fs::create_dir_all(&env.root).expect("root");
     let empty = format!("{}/empty.mcap", env.root);
     std::fs::write(&empty, b"").expect("write");
-    let none = format!("{}/none.mcap", env.root);
-    let o = env
-        .vigil(&[
-            "sim",
-            "--offline",
-            "--profile",
-            "tiny",
-            "--episodes",
-            "1",
-            "--seed",
-            "3",
-            "--tensors",
-            "none",
-            "--out",
-            &none,
-        ])
-        .output()
-        .expect("sim");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let all = format!("{}/all.mcap", env.root);
-    let o = env
-        .vigil(&[
-            "sim",
-            "--offline",
-            "--profile",
-            "tiny",
-            "--episodes",
-            "1",
-            "--seed",
-            "3",
-            "--tensors",
-            "all",
-            "--out",
-            &all,
-        ])
-        .output()
-        .expect("sim");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let offline = |tensors: &str| {
+        let out = format!("{}/{tensors}.mcap", env.root);
+        let o = env
+            .vigil(&[
+                "sim",
+                "--offline",
+                "--profile",
+                "tiny",
+                "--episodes",
+                "1",
+                "--seed",
+                "3",
+                "--tensors",
+                tensors,
+                "--out",
+                &out,
+            ])
+            .output()
+            .expect("sim");
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        out
+    };
+    let (none, all) = (offline("none"), offline("all"));
     for (args, says) in [
         (vec![empty.as_str(), "--models", MODELS], "not an MCAP"),
         (vec![none.as_str(), "--models", MODELS], "--tensors all"),

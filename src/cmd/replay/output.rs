@@ -11,7 +11,7 @@ use std::sync::Arc;
 use ipc_schemas::*;
 use serde_json::json;
 use vigil::clock::ManualClock;
-use vigil::logfile::reader::{ChannelInfo, LogReader, MessageMeta, Visitor};
+use vigil::logfile::reader::run_metadata;
 use vigil::logfile::recorder::{RecordOptions, Recorder, ServiceDesc, TensorPolicy};
 use vigil::logfile::writer::{LogWriter, WriterOptions};
 use vigil::logfile::{meta, LOG_FORMAT};
@@ -146,27 +146,8 @@ impl CsvOut {
 
 /// The prefix and robot the first log was recorded under (the output log's service names).
 pub fn services_of(path: &Path) -> (String, String) {
-    #[derive(Default)]
-    struct M(BTreeMap<String, String>);
-    impl Visitor for M {
-        fn metadata(&mut self, name: &str, map: &BTreeMap<String, String>) -> Result<(), String> {
-            if name == meta::RUN {
-                self.0 = map.clone();
-            }
-            Ok(())
-        }
-        fn channel(&mut self, _: &ChannelInfo) -> Result<(), String> {
-            Err(String::new())
-        }
-        fn message(&mut self, _: &ChannelInfo, _: MessageMeta, _: &[u8]) -> Result<(), String> {
-            Err(String::new())
-        }
-    }
-    let mut m = M::default();
-    if let Ok(mut r) = LogReader::open(path) {
-        let _ = r.read(&mut m);
-    }
-    let get = |k: &str, d: &str| m.0.get(k).cloned().unwrap_or_else(|| d.to_string());
+    let m = run_metadata(path).unwrap_or_default();
+    let get = |k: &str, d: &str| m.get(k).cloned().unwrap_or_else(|| d.to_string());
     (get("prefix", "vigil"), get("robot", "robot0"))
 }
 
