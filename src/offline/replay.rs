@@ -54,6 +54,19 @@ pub enum Comparison {
     ReplayOnly,
 }
 
+impl Comparison {
+    /// The name summaries and CSV rows use.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Comparison::Equal => "equal",
+            Comparison::Differ => "differ",
+            Comparison::Timing => "timing",
+            Comparison::LiveOnly => "live_only",
+            Comparison::ReplayOnly => "replay_only",
+        }
+    }
+}
+
 /// An episode's labels, from its `episode` end frame.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct EpisodeLabel {
@@ -488,7 +501,7 @@ impl Replayer {
         *self
             .counters
             .comparisons
-            .entry(format!("{cmp:?}").to_lowercase())
+            .entry(cmp.as_str().to_string())
             .or_default() += 1;
         sink.row(key, &row)
     }
@@ -503,5 +516,60 @@ impl Replayer {
         self.counters.replayed_results = self.out.replayed;
         self.counters.duplicates += self.out.duplicates;
         self.hand_over(sink, true)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn result(safe_score: f32, reasons: u32) -> MonitorHeader {
+        MonitorHeader {
+            safe_score,
+            reasons,
+            ..bytemuck::Zeroable::zeroed()
+        }
+    }
+
+    #[test]
+    fn a_row_compares_by_its_bits_and_names_the_comparison() {
+        let row = |r: Option<MonitorHeader>, l: Option<MonitorHeader>| Row {
+            replayed: r,
+            live: l,
+            ..Row::default()
+        };
+        let mut late = result(0.5, 0);
+        late.common.t_publish_ns = 99;
+        late.compute_ns = [1, 2, 3, 4];
+        let cases = [
+            (row(Some(result(0.5, 0)), Some(late)), Some("equal")),
+            (
+                row(Some(result(0.5, 0)), Some(result(0.6, 0))),
+                Some("differ"),
+            ),
+            (
+                row(
+                    Some(result(0.5, 0)),
+                    Some(result(0.6, Reason::FEATURES_FALLBACK)),
+                ),
+                Some("timing"),
+            ),
+            (
+                row(
+                    Some(result(0.5, Reason::DEADLINE_MISSED)),
+                    Some(result(0.6, 0)),
+                ),
+                Some("timing"),
+            ),
+            (row(None, Some(result(0.5, 0))), Some("live_only")),
+            (row(Some(result(0.5, 0)), None), Some("replay_only")),
+            (row(None, None), None),
+        ];
+        for (r, want) in cases {
+            assert_eq!(r.comparison().map(Comparison::as_str), want, "{r:?}");
+        }
+        // -0.0 and 0.0 are equal numbers and different results.
+        let z = row(Some(result(0.0, 0)), Some(result(-0.0, 0)));
+        assert_eq!(z.comparison(), Some(Comparison::Differ));
     }
 }

@@ -86,11 +86,7 @@ impl CsvOut {
             step.to_string(),
             attempt.to_string(),
         ];
-        f.push(
-            row.comparison()
-                .map(|c| format!("{c:?}").to_lowercase())
-                .unwrap_or_default(),
-        );
+        f.push(row.comparison().map_or("", |c| c.as_str()).to_string());
         match &row.replayed {
             Some(m) => {
                 f.push(format!("{:016x}", m.chunk_digest));

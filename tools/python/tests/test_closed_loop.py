@@ -548,6 +548,7 @@ class Run:
     log: Log
     prefix: str
     stderr: str
+    path: str
 
 
 @pytest.fixture(scope="module")
@@ -576,7 +577,7 @@ def run(tmp_path_factory):
     (out / "summary.json").write_text(json.dumps(summary, indent=1))  # beside the log, for a look after a failure
     with open(out / "cost.json") as f:
         cost = json.load(f)
-    return Run(summary, cost, read_log(out / "demo.mcap"), e.prefix, stderr)
+    return Run(summary, cost, read_log(out / "demo.mcap"), e.prefix, stderr, str(out / "demo.mcap"))
 
 
 def test_the_demo_ran_to_a_complete_log(run):
@@ -652,3 +653,32 @@ def test_the_summary_quotes_the_cost_report_exactly(run):
         "\n(1-ulp differences: the demo re-parses the router's JSON line with serde_json, whose default "
         "float parser is not correctly rounded; serde_json's `float_roundtrip` feature would fix it)"
     )
+
+
+def test_the_fleet_export_answers_duckdb_with_the_logs_counts(run, tmp_path):
+    """The log as Parquet (`vigil_tools.fleet`), queried with DuckDB: the same results,
+    decisions and outcomes as the frames read above, and the tables join on the attempt."""
+    import duckdb
+
+    from vigil_tools import fleet
+
+    counts = fleet.export([run.path], tmp_path)
+    q = lambda sql: duckdb.sql(sql.replace("@", str(tmp_path))).fetchall()  # noqa: E731
+    assert counts["results"] == len(run.log.of("monitor"))
+    assert q("SELECT count(*) FROM '@/results.parquet'") == [(counts["results"],)]
+    want = Counter(ipc.Decision(f.h.decision).name.lower() for f in run.log.of("decision"))
+    got = dict(q("SELECT decision_name, count(*) FROM '@/decisions.parquet' GROUP BY ALL"))
+    assert got == dict(want)
+    ends = Counter(ipc.Outcome(f.h.outcome).name.lower() for f in run.log.of("episode")
+                   if f.h.event == ipc.EpisodeEvent.END)
+    got = dict(q("SELECT outcome_name, count(*) FROM '@/episodes.parquet' "
+                 "WHERE event_name = 'end' GROUP BY ALL"))
+    assert got == dict(ends) and sum(got.values()) == EPISODES
+    # Every decision of a check-stage approval has its step's results beside it.
+    joined = q("SELECT count(*) FROM '@/decisions.parquet' d JOIN '@/results.parquet' r "
+               "USING (log, episode, step) WHERE d.decision_name = 'approve'")
+    assert joined[0][0] >= want["approve"] > 0
+    # Per-role hidden means: one row per step and role, each as wide as the hidden state.
+    dims = q("SELECT DISTINCT len(mean) FROM '@/pooled.parquet'")
+    assert counts["pooled"] > 0 and len(dims) == 1 and dims[0][0] > 0
+    assert q("SELECT count(*) FROM '@/commands.parquet'") == [(len(run.log.of("command")),)]

@@ -6,7 +6,7 @@ the same file (every interval of a tag added into one histogram of the sidecar's
 count, p50, p90, p99, p99.9 and max — a percentile being the smallest value with at least
 ⌈q·N⌉ samples at or below it (the Rust crate's and current Java HdrHistogram's rule; the Python
 package rounds q·N instead, and agrees wherever both rules pick the same rank), and with `--period-ms` the coordinated-omission-corrected
-percentiles (Python's `record_corrected_value` over every recorded value). The SVG plot has a
+percentiles (Java's correction rule, written out here over Python's histogram). The SVG plot has a
 curve per stage.
 """
 
@@ -40,10 +40,18 @@ def python_histograms(path):
 
 
 def corrected(h, period):
-    """HdrHistogram's copy corrected for coordinated omission, value by value."""
+    """HdrHistogram's copy corrected for coordinated omission, as Java's
+    `copyCorrectedForCoordinatedOmission` defines it: each value v also records v − P, v − 2P, …
+    while at least P. (The Python package's `record_corrected_value` goes one step further,
+    recording the last remainder below P too, so it is not used.)"""
     out = HdrHistogram(LOW, HIGH, DIGITS)
     for item in h.get_recorded_iterator():
-        out.record_corrected_value(item.value_iterated_to, period, item.count_at_value_iterated_to)
+        v, n = item.value_iterated_to, item.count_at_value_iterated_to
+        out.record_value(v, n)
+        missing = v - period
+        while missing >= period:
+            out.record_value(missing, n)
+            missing -= period
     return out
 
 
