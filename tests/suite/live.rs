@@ -193,23 +193,16 @@ fn check(test: &str, seed: u64, episodes: u64, hz: u32) -> u64 {
     assert_eq!(steps, want_steps, "the sim ran the simulated episodes");
     assert_eq!(want.len() as u64, steps, "one in-process result per step");
     // The recorder: nothing rejected (every frame vigil publishes passes the contract), nothing
-    // dropped from its queue. Its 8-frame tensor subscriptions overflow when the busy loops
-    // keep it off the CPU longer than 8 steps: on a 2-core AVX2 machine it missed 1.7 % of the
-    // steps' tensor frames at 300 Hz and 2.2 % at 200 Hz (2026-12-21; none on the AVX-512
-    // machines): bounded here, and the verdicts below are checked for every step regardless.
+    // dropped, no step missing.
     for field in [
         "rejected",
         "dropped_queue",
+        "steps_missed",
         "receive_errors",
         "lost_to_errors",
     ] {
         assert_eq!(rec[field], 0, "recorder {field}: {rec}");
     }
-    let missed = rec["steps_missed"].as_u64().unwrap_or(u64::MAX);
-    assert!(
-        missed * 20 <= steps,
-        "recorder missed {missed} of {steps} steps: {rec}"
-    );
     // The sidecar judged every attempt once, and each result reached the log once.
     assert_eq!(side["published"], steps, "{side}");
     assert_eq!(side["join"]["opened"], steps, "{side}");
