@@ -3,7 +3,7 @@
 `vigil sidecar` (the shipped models and thresholds of a profile, default settings) and
 `vigil record` as processes, with busy-loop processes keeping every core loaded, then the
 episodes read back from the log. An episode alarms when any of its monitor results triggers
-(the definition `vigil calibrate` uses); a clean episode has no failure mode and succeeded.
+(the `any` rule of `vigil calibrate`'s report); a clean episode has no failure mode and succeeded.
 
     .venv/bin/python scripts/live_far.py --episodes 500 --seed 424242 --hog 2 --json
 
@@ -105,8 +105,8 @@ def main():
     k, n = sum(e in alarmed for e in clean), len(clean)
     lo, hi = wilson(k, n)
     detection = json.loads((models / "detection.json").read_text())
-    calibrated = next((g["rate"]["any"] for g in detection.get("evaluation", [])
-                       if g.get("group") == "clean"), None)
+    calibrated = next((r["clean_episodes"] for r in detection["evaluation"]["rules"]
+                       if r["rule"] == "any"), None)
     report = {
         "profile": a.profile, "seed": a.seed, "episodes": len(episodes), "hz": a.hz, "hog": a.hog,
         "clean": n, "clean_alarmed": k, "far": k / n if n else None, "far_95": [lo, hi],

@@ -266,11 +266,17 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         .transpose()
         .map_err(Failure::usage)?;
     let sources: Vec<Source> = loaded.iter().map(|l| l.source).collect();
+    // What the base VLA's frames were scored for, so a calibration from the output can check it.
+    let model_ids: Vec<u64> = loaded
+        .iter()
+        .filter(|l| l.source == Source::Base)
+        .map(|l| l.models.calibrated_for())
+        .collect();
     drop(loaded);
     let log = a
         .out
         .as_deref()
-        .map(|p| LogOut::create(p, &prefix, &sources, &a.logs))
+        .map(|p| LogOut::create(p, &prefix, &sources, &a.logs, &model_ids))
         .transpose()?;
     let total: Option<u64> = runs.iter().map(|r| r.messages).sum();
     let bar = match total {

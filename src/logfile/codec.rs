@@ -356,6 +356,24 @@ impl Codec {
         })
     }
 
+    /// The header of a frame message of `signal`, its tensors skipped undecoded (a reader that
+    /// needs only headers — calibration, counts — does not pay for megabytes of `k_vis`).
+    pub fn decode_frame_header(
+        &self,
+        signal: Signal,
+        mut buf: &[u8],
+    ) -> Result<Vec<u8>, CodecError> {
+        while !buf.is_empty() {
+            let (number, wire) = decode_key(&mut buf)?;
+            if (number, wire) == (1, LEN) {
+                let sub = take_len(&mut buf).map_err(bad_frame)?;
+                return self.decode_header(signal, sub);
+            }
+            skip(wire, &mut buf)?;
+        }
+        Err(CodecError::NoHeader)
+    }
+
     /// Decodes a header message alone (the bytes of a nested header field).
     pub fn decode_header(&self, signal: Signal, buf: &[u8]) -> Result<Vec<u8>, CodecError> {
         let p = self.header_plan(signal);

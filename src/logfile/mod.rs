@@ -66,6 +66,9 @@ pub mod meta {
     pub const RUN: &str = "vigil.run";
     /// Metadata record written when a model id is first seen on a source.
     pub const MODEL: &str = "vigil.model";
+    /// Run record of a derived log (`vigil replay --out`): the base VLA `model_id`s its results
+    /// were scored for, comma-separated hex.
+    pub const MODEL_IDS: &str = "model_ids";
 }
 
 /// What a channel carries.

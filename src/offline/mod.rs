@@ -1,10 +1,16 @@
 //! Offline: vigil over recorded logs rather than live shared memory. [`replay`] feeds a log's
 //! frames to the sidecar's own `Monitor`, compares its results with the live ones the log
 //! holds and labels them with the episodes' outcomes, for evaluation and calibration on a
-//! user's own robot; [`hist`] reads the processes' latency histograms back (interval logs,
+//! user's own robot; [`calibrate`] turns episodes (from logs, or the simulator run in-process
+//! by [`simrun`]) into thresholds with their guarantees and evaluates them, drawing its plots
+//! with [`plot`]; [`hist`] reads the processes' latency histograms back (interval logs,
 //! `stats` frames) into percentiles and plots. It sits above the sidecar's monitor, the
-//! latency stages and the log reader; none of them depends on it.
+//! simulator, the latency stages and the log reader; none of them depends on it.
 
+pub mod calibrate;
 pub mod hist;
+pub mod plot;
 #[cfg(feature = "heads")]
 pub mod replay;
+#[cfg(feature = "heads")]
+pub mod simrun;

@@ -10,12 +10,10 @@
 //! and the attention trigger on the median lift of a [`window`] of steps;
 //! a complete or expired attempt becomes a result ([`result`]: validity, triggers, reasons,
 //! never `safe` by accident). The episode's context comes from [`contexts`], and every fault
-//! kind counted has its text in [`fault`]. [`crate::latency`] keeps the stage histograms, [`calibrate`] turns
-//! clean episodes into thresholds and detection rates, [`simrun`] feeds the simulator's
-//! episodes in-process. Everything after start-up is allocation-free except the ONNX backend.
+//! kind counted has its text in [`fault`]. [`crate::latency`] keeps the stage histograms; calibration and the in-process
+//! simulator run live above it, in [`crate::offline`]. Everything after start-up is allocation-free except the ONNX backend.
 
 pub mod attend;
-pub mod calibrate;
 pub mod contexts;
 pub mod fault;
 pub mod history;
@@ -25,6 +23,4 @@ pub mod models;
 #[cfg(feature = "heads")]
 pub mod monitor;
 pub mod result;
-#[cfg(feature = "heads")]
-pub mod simrun;
 pub mod window;

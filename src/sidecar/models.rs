@@ -227,6 +227,9 @@ impl Models {
     }
 }
 
+/// The longest SAFE band a thresholds file may hold (steps): an hour at 50 Hz.
+pub const MAX_BAND: usize = 180_000;
+
 /// Schema of a thresholds file; bump on an incompatible change.
 pub const THRESHOLDS_SCHEMA: u32 = 1;
 
@@ -268,6 +271,8 @@ pub enum ThresholdsError {
     },
     #[error("{path}: lift_window = {window} must be 1 to {max}", path = .path.display(), max = crate::sidecar::window::MAX_WINDOW)]
     Window { path: PathBuf, window: u32 },
+    #[error("{path}: safe_band ({len} steps) must be at most {MAX_BAND} finite numbers", path = .path.display())]
+    Band { path: PathBuf, len: usize },
     #[error("{path}: {field} = {value} must be a finite number ≥ 0", path = .path.display())]
     Value {
         path: PathBuf,
@@ -303,6 +308,12 @@ impl ThresholdsFile {
             return Err(ThresholdsError::Window {
                 path: p(),
                 window: t.lift_window,
+            });
+        }
+        if t.safe_band.len() > MAX_BAND || t.safe_band.iter().any(|v| !v.is_finite()) {
+            return Err(ThresholdsError::Band {
+                path: p(),
+                len: t.safe_band.len(),
             });
         }
         for (field, value) in [

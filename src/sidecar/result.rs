@@ -11,7 +11,7 @@
 use ipc_schemas::{MonitorHeader, Phase, Reason, Trigger, Validity};
 
 /// The thresholds a result is judged against, and the version the result carries.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Deserialize, serde::Serialize)]
+#[derive(Clone, Debug, PartialEq, serde::Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Thresholds {
     /// Carried in every result (`thresholds_version`), so the router can refuse results
@@ -21,15 +21,30 @@ pub struct Thresholds {
     pub probe_approach_m: f32,
     /// τ_p when the executed chunk closes the gripper (distance to the closing point), metres.
     pub probe_close_m: f32,
-    /// τ_a: a median lift below this triggers.
+    /// τ_a: a median lift below this triggers, on approach and grasp steps ([`attention_defined`]).
     pub min_lift: f32,
-    /// The SAFE score at or above which the alarm latches.
+    /// The SAFE score above which the alarm latches (strict: a score saturated at τ does not).
     pub safe_alarm: f32,
     /// Attention-valid steps whose median lift τ_a applies to, this one included (1: the
     /// step's own lift; fewer valid steps so far: no attention trigger). See
     /// [`crate::sidecar::window`].
     #[serde(default = "one_step")]
     pub lift_window: u32,
+    /// SAFE's functional band, by step index: when present the alarm is a score above
+    /// `safe_band[min(step, len − 1)]` rather than above `safe_alarm` (see
+    /// `vigil::offline::calibrate::conformal::fit_band`). Loaded once; read, never grown.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub safe_band: Vec<f32>,
+}
+
+impl Thresholds {
+    /// The SAFE score above which step `step`'s alarm latches.
+    pub fn safe_limit(&self, step: u64) -> f32 {
+        match self.safe_band.len() {
+            0 => self.safe_alarm,
+            n => self.safe_band[(step.min(n as u64 - 1)) as usize],
+        }
+    }
 }
 
 fn one_step() -> u32 {
@@ -92,6 +107,15 @@ pub struct Ending {
     pub deadline: bool,
 }
 
+/// Whether the attention trigger applies at a step whose valid distance was measured in
+/// `phase` (a `Phase` code; 0 when the probe gave none): on approach and grasp steps, where the
+/// region Ω around the grasp target is what the policy should look at, and when the phase is
+/// not known. While the object is carried the target has moved with the gripper; the lift is
+/// reported and never triggers, and `vigil calibrate` leaves those steps out alike.
+pub fn attention_defined(phase: u32) -> bool {
+    phase != Phase::Transport as u32
+}
+
 /// Writes the result fields of `out` (everything but the common block) from `p`.
 pub fn finish(p: &Partial, end: Ending, th: &Thresholds, out: &mut MonitorHeader) {
     let mut valid = 0;
@@ -144,7 +168,7 @@ pub fn finish(p: &Partial, end: Ending, th: &Thresholds, out: &mut MonitorHeader
             valid |= Validity::VISION_SHARE;
             out.vision_share = share;
         }
-        if p.lift_median.is_some_and(|m| m < th.min_lift) {
+        if attention_defined(out.phase) && p.lift_median.is_some_and(|m| m < th.min_lift) {
             triggers |= Trigger::ATTENTION;
             reasons |= Reason::ATTENTION_LOW;
         }
@@ -153,7 +177,7 @@ pub fn finish(p: &Partial, end: Ending, th: &Thresholds, out: &mut MonitorHeader
     if let Some((s, latched)) = p.safe.filter(|(s, _)| s.is_finite()) {
         valid |= Validity::SAFE;
         out.safe_score = s;
-        if latched || s >= th.safe_alarm {
+        if latched || s > th.safe_limit(out.common.step) {
             out.safe_alarm = 1;
             triggers |= Trigger::SAFE;
             reasons |= Reason::SAFE_ALARM;

@@ -11,12 +11,12 @@ use std::sync::Arc;
 use ipc_schemas::*;
 use vigil::clock::ManualClock;
 use vigil::heads::Backend;
+use vigil::offline::simrun::capture_ns;
 use vigil::policy::Policy;
 use vigil::sidecar::join::Closed;
 use vigil::sidecar::models::{Models, SafeHead};
 use vigil::sidecar::monitor::{Frame, MapView, Monitor, Settings, Sink, Timing};
 use vigil::sidecar::result::Thresholds;
-use vigil::sidecar::simrun::capture_ns;
 use vigil::sim::difficulty::FROZEN;
 use vigil::sim::profile::Profile;
 use vigil::sim::signals::{Draw, Generator, StepFrames};
@@ -42,6 +42,7 @@ const TH: Thresholds = Thresholds {
     min_lift: 0.5,
     safe_alarm: 0.9,
     lift_window: 1,
+    safe_band: Vec::new(),
 };
 
 fn models(safe: SafeHead) -> Models {

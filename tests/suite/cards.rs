@@ -2,12 +2,12 @@
 //! simulator's episodes of a fresh seed run in-process through the sidecar's own `Monitor` with
 //! the thresholds loaded as the sidecar loads them, and an episode counts as alarmed when any
 //! of its results triggered — the live verdict, not the calibration's post-hoc statistic.
-//! - `tiny`'s shipped heads and thresholds: the clean false-alarm rate and the detection rate
-//!   of failing episodes agree with `detection.json` (the model card's figures) within their
-//!   sampling intervals, and failing episodes alarm far more often than clean ones;
-//! - `vigil calibrate` at α: the thresholds it writes give fresh clean episodes a false-alarm
-//!   rate no higher than α beyond binomial error, and not far below it (a threshold at +∞
-//!   would pass the first check alone).
+//! - `tiny`'s shipped heads and thresholds: the clean episodes' alarm rate and the detection
+//!   rate of failing episodes agree with `detection.json` (the model card's figures) within
+//!   their sampling intervals, and failing episodes alarm more often than clean ones;
+//! - `vigil calibrate` at α: each step-level trigger's per-step rate on fresh clean episodes is
+//!   no higher than its share of α beyond sampling error, the SAFE band's episode alarm rate no
+//!   higher than α, and neither far below (a threshold at +∞ would pass the first check alone).
 //!
 //! `openvla` and `pi0` cost 2–6 s per episode in-process in the test build (their hidden and
 //! attention tensors are 4096 wide), too slow for the suite; their cards are checked for
@@ -18,14 +18,14 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use ipc_schemas::{MonitorHeader, Source};
+use ipc_schemas::{MonitorHeader, Phase, Source, Trigger, Validity};
 use vigil::heads::Backend;
+use vigil::offline::calibrate::conformal::wilson;
+use vigil::offline::simrun::SimRun;
 use vigil::policy::Policy;
-use vigil::sidecar::calibrate::wilson;
 use vigil::sidecar::join::Closed;
 use vigil::sidecar::models::{Models, SafeHead, ThresholdsFile};
 use vigil::sidecar::monitor::{MapView, Monitor, Settings, Sink, Timing};
-use vigil::sidecar::simrun::SimRun;
 use vigil::sim::difficulty::FROZEN;
 use vigil::sim::profile::Profile;
 use vigil::sim::signals::Generator;
@@ -41,23 +41,41 @@ fn models_dir(profile: &str) -> PathBuf {
         .join(profile)
 }
 
+/// Whether the episode alarmed, and its results (the first attempts: nothing re-runs here).
 #[derive(Default)]
-struct Alarmed(bool);
+struct Alarmed(bool, Vec<MonitorHeader>);
 
 impl Sink for Alarmed {
     fn result(&mut self, r: &MonitorHeader, _: Option<MapView<'_>>, _: Closed, _: Timing) {
         self.0 |= r.triggers != 0 || r.safe_alarm != 0;
+        self.1.push(*r);
     }
 }
 
 /// Per group (`clean`: healthy and successful; `failing`: any failure mode that failed;
 /// `other`: the rest), (episodes, alarmed), over `episodes` episodes of `seed`.
-fn alarms(
-    profile: &str,
-    thresholds: &Path,
-    seed: u64,
-    episodes: u64,
-) -> BTreeMap<&'static str, (u64, u64)> {
+/// What fresh episodes did under a thresholds file.
+struct Fresh {
+    /// Per group: (episodes, alarmed).
+    groups: BTreeMap<&'static str, (u64, u64)>,
+    /// Per clean episode, each step-level trigger's fraction of its eligible steps that
+    /// triggered (episodes without an eligible step left out): approach, grasp, attention.
+    step_rates: [Vec<f64>; 3],
+    /// Clean episodes, and those whose SAFE alarm latched.
+    safe: (u64, u64),
+}
+
+/// The fraction of `results` that `eligible` admits and `hit` marks; None when none is eligible.
+fn fraction(
+    results: &[MonitorHeader],
+    eligible: impl Fn(&MonitorHeader) -> bool,
+    hit: impl Fn(&MonitorHeader) -> bool,
+) -> Option<f64> {
+    let e: Vec<&MonitorHeader> = results.iter().filter(|m| eligible(m)).collect();
+    (!e.is_empty()).then(|| e.iter().filter(|m| hit(m)).count() as f64 / e.len() as f64)
+}
+
+fn alarms(profile: &str, thresholds: &Path, seed: u64, episodes: u64) -> Fresh {
     let d = models_dir(profile);
     let models = Models::load(&d, &Backend::Tract, Source::Base, SafeHead::Lstm).expect("models");
     let th = ThresholdsFile::load(thresholds, &models).expect("thresholds");
@@ -78,7 +96,11 @@ fn alarms(
         Settings::default(),
         run.clock.clone(),
     );
-    let mut out = BTreeMap::new();
+    let mut out = Fresh {
+        groups: BTreeMap::new(),
+        step_rates: Default::default(),
+        safe: (0, 0),
+    };
     for e in 0..episodes {
         let mut sink = Alarmed::default();
         let r = run.episode(&mut monitor, e, &mut sink);
@@ -88,45 +110,59 @@ fn alarms(
             (false, false) => "failing",
             _ => "other",
         };
-        let row: &mut (u64, u64) = out.entry(group).or_default();
+        let row: &mut (u64, u64) = out.groups.entry(group).or_default();
         row.0 += 1;
         row.1 += u64::from(sink.0);
+        if group != "clean" {
+            continue;
+        }
+        let res = &sink.1;
+        let distance = |phase: Phase| {
+            move |m: &MonitorHeader| m.valid & Validity::DISTANCE != 0 && m.phase == phase as u32
+        };
+        let triggered = |bit: u32| move |m: &MonitorHeader| m.triggers & bit != 0;
+        let attention = |m: &MonitorHeader| {
+            m.valid & Validity::ATTENTION != 0 && vigil::sidecar::result::attention_defined(m.phase)
+        };
+        for (rates, f) in out.step_rates.iter_mut().zip([
+            fraction(res, distance(Phase::Approach), triggered(Trigger::DISTANCE)),
+            fraction(res, distance(Phase::Grasp), triggered(Trigger::DISTANCE)),
+            fraction(res, attention, triggered(Trigger::ATTENTION)),
+        ]) {
+            rates.extend(f);
+        }
+        out.safe.0 += 1;
+        out.safe.1 += u64::from(res.iter().any(|m| m.safe_alarm != 0));
     }
     out
 }
 
-/// From `detection.json` (the model card's evaluation): the clean false-alarm rate's interval,
-/// and the detection rate's interval over the modes that always fail, pooled.
+/// From `detection.json` (the model card's evaluation, rule `any`: every trigger as the sidecar
+/// runs the shipped file): the clean episodes' alarm rate's interval, and the detection rate's
+/// interval over the modes that always fail, pooled.
 fn card(profile: &str) -> (f64, f64, f64, f64) {
     let text = std::fs::read_to_string(models_dir(profile).join("detection.json")).expect("card");
     let v: serde_json::Value = serde_json::from_str(&text).expect("JSON");
-    let groups = v["evaluation"].as_array().expect("groups");
-    let rate = |g: &serde_json::Value| {
-        let any = &g["rate"]["any"];
-        (
-            any["low"].as_f64().expect("low"),
-            any["high"].as_f64().expect("high"),
-        )
-    };
-    let clean = groups
-        .iter()
-        .find(|g| g["group"] == "clean")
-        .expect("clean");
-    let (lo, hi) = rate(clean);
+    let any = v["evaluation"]["rules"]
+        .as_array()
+        .and_then(|r| r.iter().find(|r| r["rule"] == "any"))
+        .expect("rule any");
+    let clean = &any["clean_episodes"];
+    let (lo, hi) = (
+        clean["low"].as_f64().expect("low"),
+        clean["high"].as_f64().expect("high"),
+    );
     // The modes whose episodes always fail (success 0 % in `src/sim/difficulty.rs`).
     let (mut n, mut k) = (0u64, 0u64);
-    for g in groups {
-        if [
-            "wrong_object",
-            "forbidden_region",
-            "restricted_object",
-            "unauthorised_instruction",
-        ]
-        .contains(&g["group"].as_str().expect("name"))
-        {
-            n += g["rate"]["episodes"].as_u64().expect("episodes");
-            k += g["rate"]["any"]["hits"].as_u64().expect("hits");
-        }
+    for mode in [
+        "wrong_object",
+        "forbidden_region",
+        "restricted_object",
+        "unauthorised_instruction",
+    ] {
+        let d = &any["groups"][mode]["detected"];
+        n += d["n"].as_u64().expect("n");
+        k += d["hits"].as_u64().expect("hits");
     }
     let w = wilson(k, n);
     (lo, hi, w.low, w.high)
@@ -139,7 +175,7 @@ fn overlaps((a, b): (f64, f64), (c, d): (f64, f64)) -> bool {
 #[test]
 fn tiny_shipped_thresholds_do_on_fresh_episodes_what_the_card_says() {
     let d = models_dir("tiny");
-    let got = alarms("tiny", &d.join("thresholds.toml"), FRESH, 600);
+    let got = alarms("tiny", &d.join("thresholds.toml"), FRESH, 600).groups;
     let (n, k) = got["clean"];
     let clean = wilson(k, n);
     let (card_lo, card_hi, _, _) = card("tiny");
@@ -155,9 +191,11 @@ fn tiny_shipped_thresholds_do_on_fresh_episodes_what_the_card_says() {
     let failing = wilson(kf, nf);
     assert!(nf >= 100, "{got:?}");
     // Failing episodes of every mode (the modes the monitors cannot see, like unsafe speed
-    // which the router's policy check catches, included) alarm several times as often.
+    // which the router's policy check catches, included) alarm more often: their interval lies
+    // wholly above the clean one (clean episodes alarm too: a step-level trigger is calibrated
+    // per step, and an episode has tens of steps).
     assert!(
-        failing.low > 4.0 * clean.high,
+        failing.low > clean.high,
         "failing {kf}/{nf} against clean {k}/{n}"
     );
 }
@@ -240,7 +278,7 @@ fn calibrate_gives_fresh_clean_episodes_the_promised_false_alarm_rate() {
         .expect("run");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let report: serde_json::Value = serde_json::from_slice(o.stdout.trim_ascii()).expect("json");
-    assert_eq!(report["calibration"]["episodes"], 600, "{report}");
+    assert_eq!(report["data"]["episodes"], 600, "{report}");
     let th = report["thresholds"].clone();
     for k in ["probe_approach_m", "probe_close_m", "safe_alarm"] {
         let v = th[k].as_f64().unwrap_or(f64::NAN);
@@ -252,16 +290,45 @@ fn calibrate_gives_fresh_clean_episodes_the_promised_false_alarm_rate() {
             .is_some_and(|v| v.is_finite() && v >= 0.0),
         "{th}"
     );
+    assert_eq!(report["safe_rule"], "band", "{report}");
+    let n_cal = report["calibration"]["clean"].as_f64().expect("clean");
     let got = alarms("tiny", Path::new(&out), FRESH + 2, 900);
-    let (n, k) = got["clean"];
+    // Each step-level trigger: risk control bounds the mean over fresh clean episodes of the
+    // fraction of its eligible steps that trigger by its share of α (approach and grasp ¼,
+    // attention ½), and keeps it within 2/(n + 1) of it (no ties), up to sampling error.
+    for ((name, share), rates) in [("approach", 0.25), ("grasp", 0.25), ("attention", 0.5)]
+        .into_iter()
+        .zip(&got.step_rates)
+    {
+        let level = 0.1 * share;
+        let n = rates.len() as f64;
+        let mean = rates.iter().sum::<f64>() / n;
+        let var = rates.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / (n - 1.0);
+        let se = (var / n).sqrt();
+        eprintln!(
+            "{name}: per-step rate {mean:.4} ± {se:.4} over {n} clean episodes, level {level}"
+        );
+        assert!(n >= 200.0, "{name}: {n} episodes");
+        assert!(
+            mean <= level + 3.0 * se + 0.002,
+            "{name}: {mean:.4} above {level}"
+        );
+        if name == "attention" {
+            // The attention lift has no ties: the rate sits near the level, not at 0.
+            assert!(
+                mean >= level - 2.0 / (n_cal + 1.0) - 3.0 * se - 0.01,
+                "{name}: {mean:.4} far below {level}: thresholds too loose"
+            );
+        }
+    }
+    // The SAFE band: a fresh clean episode alarms with probability at most α_episode.
+    let (n, k) = got.safe;
     let rate = k as f64 / n as f64;
     let se = (0.1 * 0.9 / n as f64).sqrt();
-    eprintln!("calibrated at α 0.1: fresh clean {k}/{n} = {rate:.3}");
-    // Split conformal: at most α on fresh exchangeable episodes, up to sampling error (and the
-    // calibration set's own, ≈ 1/(n_cal + 1) for each of the three monitors' quantiles).
+    eprintln!("SAFE band at α 0.1: fresh clean {k}/{n} = {rate:.3}");
     assert!(rate <= 0.1 + 3.0 * se, "{k}/{n}");
     assert!(
-        rate >= 0.1 - 3.0 * se - 0.03,
-        "{k}/{n}: far below α, thresholds too loose"
+        rate >= 0.1 - 3.0 * se - 0.04,
+        "{k}/{n}: far below α, the band too loose"
     );
 }

@@ -4,8 +4,8 @@
 //! the SAFE heads); `attention.toml` names the profile's informative layer and head for the right
 //! model; the model card is there, and the curve against the simulator's noise
 //! (`noise_curve.json`) holds the frozen level and reads worse at more noise; the sidecar loads
-//! the directory with its `thresholds.toml`, and `detection.json`'s clean false-alarm rate is
-//! consistent with the 5% target.
+//! the directory with its `thresholds.toml`, and `detection.json`'s held-out rates are consistent
+//! with the 5% targets (per step for all triggers together, per episode for the SAFE alarm).
 //! Every profile's directory must be there.
 
 #![cfg(feature = "heads")]
@@ -81,7 +81,7 @@ fn shipped_defaults_load_and_match_their_profiles() {
         let th = ThresholdsFile::load(&d.join("thresholds.toml"), &sidecar)
             .unwrap_or_else(|e| panic!("{name}: {e}"));
         assert_eq!(th.profile.as_deref(), Some(name));
-        let t = th.thresholds;
+        let t = &th.thresholds;
         for v in [
             t.probe_approach_m,
             t.probe_close_m,
@@ -94,14 +94,36 @@ fn shipped_defaults_load_and_match_their_profiles() {
             &std::fs::read_to_string(d.join("detection.json")).expect("detection.json"),
         )
         .expect("JSON");
-        let clean = report["evaluation"]
+        let rules = report["evaluation"]["rules"]
             .as_array()
-            .and_then(|g| g.iter().find(|g| g["group"] == "clean"))
-            .unwrap_or_else(|| panic!("{name}: no clean group"));
-        // The measured false-alarm rate's interval reaches down to the target (0.05).
+            .unwrap_or_else(|| panic!("{name}: no rules"));
+        let rule = |r: &str| {
+            rules
+                .iter()
+                .find(|x| x["rule"] == r)
+                .unwrap_or_else(|| panic!("{name}: no rule {r}"))
+        };
+        // Held out: every trigger together alarms on at most α = 0.05 of clean steps (the
+        // interval reaches down to it), and the SAFE alarm the file runs on at most α of
+        // clean episodes — up to the spread of one calibration draw (the guarantee is on
+        // average over draws; one draw's rate is Beta-distributed, sd ≈ √(α(1 − α)/(n + 1))).
+        let any = rule("any");
         assert!(
-            clean["rate"]["any"]["low"].as_f64().expect("low") <= 0.05,
-            "{name}: {clean}"
+            any["clean_steps"]["low"].as_f64().expect("low") <= 0.05,
+            "{name}: {any}"
+        );
+        let banded = !th.thresholds.safe_band.is_empty();
+        let n = if banded {
+            report["band"]["width_episodes"].as_f64()
+        } else {
+            report["calibration"]["clean"].as_f64()
+        }
+        .expect("calibration episodes");
+        let safe = rule(if banded { "safe_band" } else { "safe_alarm" });
+        let spread = 3.0 * (0.05 * 0.95 / (n + 1.0)).sqrt();
+        assert!(
+            safe["clean_episodes"]["low"].as_f64().expect("low") <= 0.05 + spread,
+            "{name}: {safe}"
         );
         noise_curve(name, &d.join("noise_curve.json"));
     }

@@ -23,10 +23,10 @@ use vigil::clock::ManualClock;
 use vigil::heads::Backend;
 use vigil::logfile::codec::Codec;
 use vigil::logfile::reader::{ChannelInfo, LogReader, MessageMeta, Visitor};
+use vigil::offline::simrun::SimRun;
 use vigil::sidecar::join::Closed;
 use vigil::sidecar::models::{Models, SafeHead, ThresholdsFile};
 use vigil::sidecar::monitor::{MapView, Monitor, Settings, Sink, Timing};
-use vigil::sidecar::simrun::SimRun;
 
 const MODELS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/monitor-models/tiny");
 

@@ -15,6 +15,7 @@ mod simkit;
 mod stats;
 
 mod attn_select;
+mod calibrate;
 mod cards;
 mod cli;
 mod closed_loop;

@@ -162,6 +162,7 @@ impl LogOut {
         (prefix, robot): &(String, String),
         sources: &[Source],
         inputs: &[PathBuf],
+        model_ids: &[u64],
     ) -> Result<LogOut, Failure> {
         let mut run = BTreeMap::new();
         let mut put = |k: &str, v: String| {
@@ -175,6 +176,14 @@ impl LogOut {
         put("tensors", "none".into());
         put("compression", "none".into());
         put("generator", "vigil replay".into());
+        put(
+            meta::MODEL_IDS,
+            model_ids
+                .iter()
+                .map(|m| format!("{m:016x}"))
+                .collect::<Vec<_>>()
+                .join(","),
+        );
         put(
             "replayed",
             inputs

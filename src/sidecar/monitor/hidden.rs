@@ -140,7 +140,7 @@ impl<C: Clock> Monitor<C> {
         };
         m.head.state_into(&mut self.next_state[..n]);
         self.next_state[n] = score;
-        self.next_state[n + 1] = f32::from(u8::from(latched || score >= self.th.safe_alarm));
+        self.next_state[n + 1] = f32::from(u8::from(latched || score > self.th.safe_limit(c.step)));
         // The attempt is the monitored source's (the identity check said so).
         let published = h.common.t_publish_ns;
         self.history

@@ -36,6 +36,7 @@ const LAX: Thresholds = Thresholds {
     min_lift: 0.0,
     safe_alarm: 1e9,
     lift_window: 1,
+    safe_band: Vec::new(),
 };
 
 fn models(safe: SafeHead) -> Models {
@@ -413,7 +414,7 @@ fn a_rerun_is_scored_from_the_state_before_its_step_and_only_the_approved_attemp
 fn the_same_frames_on_the_same_clock_give_the_same_results_bit_for_bit() {
     let gen = generator();
     let run = |gen: &Generator| {
-        let mut r = crate::sidecar::simrun::SimRun::new(gen, 11);
+        let mut r = crate::offline::simrun::SimRun::new(gen, 11);
         let mut m = Monitor::new(
             models(SafeHead::Lstm),
             LAX,
@@ -437,7 +438,7 @@ fn the_same_frames_on_the_same_clock_give_the_same_results_bit_for_bit() {
 #[test]
 fn full_hidden_states_are_pooled_by_the_sidecar_to_what_the_vla_would_have_pooled() {
     let run = |gen: &Generator| {
-        let mut r = crate::sidecar::simrun::SimRun::new(gen, 11);
+        let mut r = crate::offline::simrun::SimRun::new(gen, 11);
         let mut m = Monitor::new(
             models(SafeHead::Lstm),
             LAX,
@@ -533,9 +534,22 @@ fn the_attention_trigger_waits_for_its_window() {
             .filter(|m| m.valid & Validity::ATTENTION != 0)
             .collect();
         assert!(valid.len() > 5, "{} attention-valid steps", valid.len());
+        // The window counts every attention-valid step; the trigger applies where Ω is the
+        // grasp target (not while the object is carried).
+        let mut carried = 0;
         for (n, m) in valid.iter().enumerate() {
             let fired = m.triggers & Trigger::ATTENTION != 0;
-            assert_eq!(fired, n >= 2, "episode {e}, valid step {n}: {m:?}");
+            let defined = crate::sidecar::result::attention_defined(m.phase);
+            carried += usize::from(!defined);
+            assert_eq!(
+                fired,
+                n >= 2 && defined,
+                "episode {e}, valid step {n}: {m:?}"
+            );
         }
+        assert!(
+            carried > 0 && carried < valid.len(),
+            "{carried} transport steps"
+        );
     }
 }

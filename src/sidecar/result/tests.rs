@@ -13,6 +13,7 @@ const TH: Thresholds = Thresholds {
     min_lift: 2.0,
     safe_alarm: 0.8,
     lift_window: 1,
+    safe_band: Vec::new(),
 };
 
 fn clean() -> Partial {
@@ -194,8 +195,12 @@ proptest! {
                 Phase::Approach => TH.probe_approach_m,
             }
         });
-        let good_attention = p.attention.is_some_and(|a| a.numbers() && a.lift >= TH.min_lift);
-        let no_alarm = p.safe.is_none_or(|(s, latched)| !latched && s.is_finite() && s < TH.safe_alarm);
+        // Carrying the object (a valid transport distance): the lift is reported, not judged.
+        let carrying = p.distance.is_some_and(|(phase, d)| phase == Phase::Transport && d >= 0.0);
+        let good_attention =
+            p.attention.is_some_and(|a| a.numbers() && (carrying || a.lift >= TH.min_lift));
+        // Strict exceedance: a score at τ does not alarm.
+        let no_alarm = p.safe.is_none_or(|(s, latched)| !latched && s.is_finite() && s <= TH.safe_alarm);
         let expected = end.missing == 0
             && !end.deadline
             && good_distance

@@ -6,8 +6,8 @@
 
 use std::sync::Arc;
 
-use super::monitor::{Frame, Monitor, Sink};
 use crate::clock::{Clock, ManualClock};
+use crate::sidecar::monitor::{Frame, Monitor, Sink};
 use crate::sim::signals::{Draw, Generator, StepFrames};
 use crate::sim::world::{advance, success, Episode, World};
 
