@@ -380,9 +380,21 @@ fn write_plots(dir: &Path, cal: &Calibration, data: &Data) -> Result<(), Failure
 fn write_scores(path: &Path, data: &Data) -> std::io::Result<()> {
     use std::io::Write;
     let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
-    writeln!(w, "split,run,episode,group,success,step,phase,d_t,lift,safe")?;
-    let num = |v: f32| if v.is_nan() { String::new() } else { v.to_string() };
-    for (split, eps) in [("calibration", &data.calibration), ("held_out", &data.held_out)] {
+    writeln!(
+        w,
+        "split,run,episode,group,success,step,phase,d_t,lift,safe"
+    )?;
+    let num = |v: f32| {
+        if v.is_nan() {
+            String::new()
+        } else {
+            v.to_string()
+        }
+    };
+    for (split, eps) in [
+        ("calibration", &data.calibration),
+        ("held_out", &data.held_out),
+    ] {
         for e in eps {
             for s in &e.steps {
                 writeln!(

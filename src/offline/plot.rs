@@ -1,7 +1,8 @@
 //! Line charts for the offline reports, drawn twice from one description: SVG (axes, ticks,
 //! labels, legend) for people and browsers, and PNG (the same curves and axes, no text) for
-//! tools that want pixels. Linear axes; the caller picks the ranges. No dependency: the PNG
-//! is written with stored (uncompressed) deflate blocks, which every decoder reads.
+//! tools that want pixels. Linear axes; the caller picks the ranges. No dependency: the PNG's
+//! deflate stream is one fixed-code block of literals and byte repeats (a chart is mostly
+//! flat rows: ≈ 20–40 kB a plot).
 
 /// One curve.
 #[derive(Clone, Debug)]
@@ -245,21 +246,17 @@ impl Canvas {
     }
 
     fn png(&self) -> Vec<u8> {
-        // Filter byte 0 before each row, then zlib with stored blocks.
+        // Each row with PNG's `Sub` filter (a byte minus the one a pixel before), so a plain
+        // background is runs of zeros, which deflate below packs as repeats.
         let mut raw = Vec::with_capacity((W * 3 + 1) * H);
         for row in self.px.chunks(W * 3) {
-            raw.push(0);
-            raw.extend_from_slice(row);
+            raw.push(1);
+            raw.extend(
+                (0..row.len()).map(|i| row[i].wrapping_sub(if i >= 3 { row[i - 3] } else { 0 })),
+            );
         }
         let mut z = vec![0x78, 0x01];
-        let mut blocks = raw.chunks(65_535).peekable();
-        while let Some(b) = blocks.next() {
-            z.push(u8::from(blocks.peek().is_none()));
-            let len = b.len() as u16;
-            z.extend_from_slice(&len.to_le_bytes());
-            z.extend_from_slice(&(!len).to_le_bytes());
-            z.extend_from_slice(b);
-        }
+        z.extend(deflate_runs(&raw));
         z.extend_from_slice(&adler32(&raw).to_be_bytes());
         let mut out = b"\x89PNG\r\n\x1a\n".to_vec();
         let mut ihdr = Vec::new();
@@ -271,6 +268,85 @@ impl Canvas {
         chunk(&mut out, b"IEND", &[]);
         out
     }
+}
+
+/// Bits to a byte stream, least significant first (deflate's order).
+struct Bits {
+    out: Vec<u8>,
+    acc: u32,
+    n: u32,
+}
+
+impl Bits {
+    fn put(&mut self, value: u32, count: u32) {
+        self.acc |= value << self.n;
+        self.n += count;
+        while self.n >= 8 {
+            self.out.push(self.acc as u8);
+            self.acc >>= 8;
+            self.n -= 8;
+        }
+    }
+
+    /// A Huffman code, which deflate sends most significant bit first.
+    fn code(&mut self, code: u32, len: u32) {
+        self.put(code.reverse_bits() >> (32 - len), len);
+    }
+
+    fn literal(&mut self, sym: u32) {
+        match sym {
+            0..=143 => self.code(0x30 + sym, 8),
+            144..=255 => self.code(0x190 + sym - 144, 9),
+            256..=279 => self.code(sym - 256, 7),
+            _ => self.code(0xc0 + sym - 280, 8),
+        }
+    }
+}
+
+/// One deflate block with the fixed Huffman codes (RFC 1951 §3.2.6): literals, and repeats of
+/// the byte before (distance 1, lengths 3–258) — enough for a chart's flat rows.
+fn deflate_runs(data: &[u8]) -> Vec<u8> {
+    const BASE: [u32; 29] = [
+        3, 4, 5, 6, 7, 8, 9, 10, 11, 13, 15, 17, 19, 23, 27, 31, 35, 43, 51, 59, 67, 83, 99, 115,
+        131, 163, 195, 227, 258,
+    ];
+    const EXTRA: [u32; 29] = [
+        0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3, 4, 4, 4, 4, 5, 5, 5, 5, 0,
+    ];
+    let mut b = Bits {
+        out: Vec::new(),
+        acc: 0,
+        n: 0,
+    };
+    b.put(1, 1); // the final block
+    b.put(1, 2); // fixed codes
+    let mut i = 0;
+    while i < data.len() {
+        let run = if i > 0 {
+            data[i..]
+                .iter()
+                .take(258)
+                .take_while(|&&x| x == data[i - 1])
+                .count()
+        } else {
+            0
+        };
+        if run >= 3 {
+            let k = BASE.iter().rposition(|&l| l as usize <= run).unwrap_or(0);
+            b.literal(257 + k as u32);
+            b.put(run as u32 - BASE[k], EXTRA[k]);
+            b.code(0, 5); // distance code 0: distance 1
+            i += run;
+        } else {
+            b.literal(u32::from(data[i]));
+            i += 1;
+        }
+    }
+    b.literal(256);
+    if b.n > 0 {
+        b.out.push(b.acc as u8);
+    }
+    b.out
 }
 
 fn chunk(out: &mut Vec<u8>, kind: &[u8; 4], data: &[u8]) {

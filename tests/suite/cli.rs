@@ -150,7 +150,7 @@ fn a_config_file_sets_flags_and_the_command_line_overrides_it() {
     let models = concat!(env!("CARGO_MANIFEST_DIR"), "/monitor-models/tiny");
     std::fs::write(
         &file,
-        format!("sim = \"pi0\"\nmodels = \"{models}\"\nepisodes = 40\neval_episodes = 4\nout = \"{out}\"\njson = true\n"),
+        format!("sim = \"pi0\"\nmodels = \"{models}\"\nepisodes = 40\neval_episodes = 4\nalpha = 0.5\nout = \"{out}\"\njson = true\n"),
     )
     .expect("write");
     // The file says pi0 (whose frames the tiny heads would refuse); the line says tiny.

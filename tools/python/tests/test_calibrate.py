@@ -7,10 +7,15 @@
   equal a direct numpy reading of the paper's rule, λ̂ = inf{λ : (Σᵢ Lᵢ(λ) + 1)/(n + 1) ≤ α};
 - the SAFE band equals SAFE's functional CP written out in numpy (mean and ddof-1 standard
   deviation per step from one half of the clean episodes, each carried past its end; width the
-  conformal quantile of the other half's largest standardised excess).
+  conformal quantile of the other half's largest standardised excess);
+- the plots decode with Python's zlib (PNG) and XML parser (SVG) at their stated size, with
+  the curves drawn.
 """
 
 import csv
+import struct
+import xml.etree.ElementTree as ET
+import zlib
 import json
 import math
 from collections import defaultdict
@@ -132,3 +137,51 @@ def test_the_band_is_safes_functional_conformal_prediction(calibrated):
     # The sidecar runs the band: the thresholds carry it.
     assert report["safe_rule"] == "band"
     assert np.allclose(report["thresholds"]["safe_band"], band["upper"])
+
+
+def png_pixels(path):
+    """An RGB PNG's pixels, unfiltered (filter types 0 and 1, the ones vigil writes)."""
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    i, idat, size = 8, b"", None
+    while i < len(data):
+        n = struct.unpack(">I", data[i:i + 4])[0]
+        kind, body = data[i + 4:i + 8], data[i + 8:i + 8 + n]
+        assert zlib.crc32(kind + body) == struct.unpack(">I", data[i + 8 + n:i + 12 + n])[0]
+        if kind == b"IHDR":
+            size = struct.unpack(">II", body[:8])
+            assert body[8:10] == b"\x08\x02", "8-bit RGB"
+        elif kind == b"IDAT":
+            idat += body
+        i += 12 + n
+    w, h = size
+    raw = zlib.decompress(idat)
+    assert len(raw) == (3 * w + 1) * h
+    rows = []
+    for y in range(h):
+        line = bytearray(raw[y * (3 * w + 1):(y + 1) * (3 * w + 1)])
+        kind, px = line[0], line[1:]
+        assert kind in (0, 1)
+        if kind == 1:
+            for x in range(3, len(px)):
+                px[x] = (px[x] + px[x - 3]) & 0xFF
+        rows.append(bytes(px))
+    return w, h, rows
+
+
+def test_the_plots_decode_and_show_their_curves(tmp_path):
+    run_vigil("calibrate", "--sim", "tiny", "--models", MODELS_TINY, "--episodes", "150",
+              "--eval-episodes", "150", "--seed", "77", "--alpha", "0.2",
+              "--out", str(tmp_path / "th.toml"), "--plots", str(tmp_path / "plots"))
+    for name in ["roc", "safe_over_time", "hist_min_lift", "hist_probe_approach_m",
+                 "hist_probe_close_m"]:
+        w, h, rows = png_pixels(tmp_path / "plots" / f"{name}.png")
+        assert (w, h) == (900, 520)
+        # The first curve's colour (matplotlib's C0) is drawn, and most of the chart is white.
+        flat = b"".join(rows)
+        pixels = [flat[i:i + 3] for i in range(0, len(flat), 3)]
+        assert pixels.count(bytes([0x1F, 0x77, 0xB4])) > 50, name
+        assert pixels.count(b"\xff\xff\xff") > 0.6 * w * h, name
+        svg = ET.parse(tmp_path / "plots" / f"{name}.svg").getroot()
+        assert svg.get("width") == "900" and svg.get("height") == "520"
+        assert len(svg.findall("{http://www.w3.org/2000/svg}polyline")) >= 2, name
