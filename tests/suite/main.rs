@@ -26,6 +26,7 @@ mod inspect;
 mod ipc;
 mod kernel_refs;
 mod kernels;
+mod layering;
 mod live;
 mod logfile;
 mod policy;
