@@ -18,7 +18,7 @@ use vigil::offline::calibrate::{report, Episode};
 use vigil::offline::simrun::SimRun;
 use vigil::policy::Policy;
 use vigil::sidecar::join::Closed;
-use vigil::sidecar::models::{Models, SafeHead, ThresholdsFile, THRESHOLDS_SCHEMA};
+use vigil::sidecar::models::{Accumulate, Models, SafeHead, ThresholdsFile, THRESHOLDS_SCHEMA};
 use vigil::sidecar::monitor::{MapView, Monitor, Settings as MonitorSettings, Sink, Timing};
 use vigil::sidecar::result::Thresholds;
 use vigil::sim::difficulty::FROZEN;
@@ -79,9 +79,11 @@ pub struct Args {
     /// failed ones (needs failed episodes; --miss sets β, else α).
     #[arg(long, value_enum, default_value = "false-alarm")]
     pub direction: Side,
-    /// The SAFE alarm the sidecar runs: the functional band over time (SAFE's), or one
-    /// constant threshold on the score. The other is reported beside it.
-    #[arg(long, value_enum, default_value = "band")]
+    /// The SAFE alarm the sidecar runs: the functional band over time (SAFE's), one constant
+    /// threshold on the score, or `auto`: the band for a head whose score accumulates over the
+    /// episode (the MLP's running sum, whose scale grows with time), the constant for one that
+    /// streams a probability (the LSTM). The other is reported beside it.
+    #[arg(long, value_enum, default_value = "auto")]
     pub safe_rule: SafeRule,
     /// The attention trigger's window: τ_a applies to the median lift of the last this many
     /// attention-valid steps (1: each step's own lift, DESIGN §3.2's rule).
@@ -120,6 +122,7 @@ pub enum Side {
 /// The SAFE alarm's form.
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum SafeRule {
+    Auto,
     Band,
     Constant,
 }
@@ -247,6 +250,12 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     let models =
         Models::load(&a.models, &Backend::Tract, Source::Base, a.safe).map_err(Failure::usage)?;
     let model_id = models.calibrated_for();
+    let accumulates = matches!(models.safe, Some((_, Accumulate::Sum)));
+    let band_rule = match a.safe_rule {
+        SafeRule::Band => true,
+        SafeRule::Constant => false,
+        SafeRule::Auto => accumulates,
+    };
     let data = match &a.sim {
         Some(p) => simulated(a, p, models)?,
         None => recorded(a, &models)?,
@@ -263,7 +272,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         version: a.version,
     };
     let mut cal = fit(&data.calibration, &settings).map_err(Failure::usage)?;
-    if a.safe_rule == SafeRule::Band && settings.direction == Direction::FalseAlarm {
+    if band_rule && settings.direction == Direction::FalseAlarm {
         if let Some(b) = &cal.band {
             cal.thresholds.safe_band = b.band.upper.clone();
         }

@@ -89,7 +89,16 @@ fn thresholds_from_a_replayed_log_equal_the_in_process_ones_and_hold_on_fresh_ep
         format!("{}/sim.toml", env.root),
     );
     let plots = format!("{}/plots", env.root);
-    let common = ["--models", MODELS, "--alpha", "0.3", "--miss", "0.3"];
+    let common = [
+        "--models",
+        MODELS,
+        "--alpha",
+        "0.3",
+        "--miss",
+        "0.3",
+        "--safe-rule",
+        "band",
+    ];
     let mut args = vec![
         "calibrate",
         &log,

@@ -270,6 +270,8 @@ fn calibrate_gives_fresh_clean_episodes_the_promised_false_alarm_rate() {
             "616161",
             "--alpha",
             "0.1",
+            "--safe-rule",
+            "band",
             "--out",
             &out,
             "--json",

@@ -46,47 +46,40 @@ pub fn plots(
     out
 }
 
+/// The ROC curve of `score` (higher = more alarming), failed against clean episodes; None when
+/// either side has no score.
+fn curve(
+    name: &str,
+    episodes: &[Episode],
+    score: impl Fn(&Episode) -> Option<f32>,
+    dashed: bool,
+) -> Option<Series> {
+    let side = |keep: fn(&Episode) -> bool| -> Vec<f32> {
+        episodes
+            .iter()
+            .filter(|e| keep(e))
+            .filter_map(&score)
+            .collect()
+    };
+    let (pos, neg) = (side(Episode::failed), side(Episode::clean));
+    (!pos.is_empty() && !neg.is_empty()).then(|| Series {
+        name: name.to_string(),
+        points: roc_curve(&pos, &neg),
+        dashed,
+    })
+}
+
 fn roc(cal: &Calibration, held_out: &[Episode], which: &str) -> Chart {
-    let mut series = Vec::new();
-    for t in &TRIGGERS {
-        let score = |e: &Episode| t.extreme(e).map(|x| if t.low_is_bad { -x } else { x });
-        let pos: Vec<f32> = held_out
-            .iter()
-            .filter(|e| e.failed())
-            .filter_map(score)
-            .collect();
-        let neg: Vec<f32> = held_out
-            .iter()
-            .filter(|e| e.clean())
-            .filter_map(score)
-            .collect();
-        if !pos.is_empty() && !neg.is_empty() {
-            series.push(Series {
-                name: t.key.to_string(),
-                points: roc_curve(&pos, &neg),
-                dashed: false,
-            });
-        }
-    }
+    let mut series: Vec<Series> = TRIGGERS
+        .iter()
+        .filter_map(|t| {
+            let score = |e: &Episode| t.extreme(e).map(|x| if t.low_is_bad { -x } else { x });
+            curve(t.key, held_out, score, false)
+        })
+        .collect();
     if let Some(b) = &cal.band {
         let ex = |e: &Episode| Some(b.band.excess(&e.safe_by_step())).filter(|x| x.is_finite());
-        let pos: Vec<f32> = held_out
-            .iter()
-            .filter(|e| e.failed())
-            .filter_map(ex)
-            .collect();
-        let neg: Vec<f32> = held_out
-            .iter()
-            .filter(|e| e.clean())
-            .filter_map(ex)
-            .collect();
-        if !pos.is_empty() && !neg.is_empty() {
-            series.push(Series {
-                name: "safe_band".into(),
-                points: roc_curve(&pos, &neg),
-                dashed: true,
-            });
-        }
+        series.extend(curve("safe_band", held_out, ex, true));
     }
     series.push(Series {
         name: "chance".into(),

@@ -35,7 +35,7 @@ def calibrated(tmp_path_factory):
     d = tmp_path_factory.mktemp("calibrate")
     scores, out = d / "scores.csv", d / "th.toml"
     r = run_vigil("calibrate", "--sim", "tiny", "--models", MODELS_TINY, "--episodes", "400",
-                  "--eval-episodes", "0", "--seed", "4242", "--alpha", str(ALPHA),
+                  "--eval-episodes", "0", "--seed", "4242", "--alpha", str(ALPHA), "--safe-rule", "band",
                   "--scores", str(scores), "--out", str(out), "--json")
     report = json.loads(r)
     episodes = defaultdict(list)
