@@ -1,19 +1,15 @@
 //! vigil: a zero-copy shared-memory safety monitor for Vision-Language-Action robot policies.
 //!
 //! The contract of what crosses shared memory is the `ipc-schemas` crate. This library holds
-//! what vigil's processes share, and data flows through it in this order: iceoryx2 plumbing
-//! ([`ipc`]: nodes, typed and type-erased ports, discovery, the watch loop) brings frames in
-//! place; the monitor kernels ([`kernels`]) are pure functions over their payloads; the MCAP
-//! log ([`logfile`]: codec, writer, recorder, reader) records them; the simulator ([`sim`])
-//! plays the VLA, robot and operator for tests and demos; the learned heads ([`heads`]) run
-//! through `ort`, and [`attnsel`] picks the attention monitor's layer and head from logs; the
-//! [`sidecar`] joins each attempt's frames and runs the monitors on them (`vigil sidecar`,
-//! `vigil calibrate`), and the [`router`] core decides; [`timeline`] matches `robot_state` to
-//! a step by capture time for all of them, with one rule.
-//! Beside them: the policy file
-//! ([`policy`]), example and corrupted frames ([`examples`]), per-service tallies for `vigil
-//! inspect` ([`inspect`]), the injected clock ([`clock`]) and stderr diagnostics ([`diag`]).
-//! The `vigil` binary is a thin set of subcommands around them.
+//! what vigil's processes share: iceoryx2 plumbing ([`ipc`]), pure kernels ([`kernels`]), the
+//! MCAP log ([`logfile`]), the simulator ([`sim`]), the learned heads ([`heads`]), the attention
+//! head selection ([`attnsel`]), the monitors over one attempt's frames ([`sidecar`]), the
+//! purification core ([`router`]) and the tools over logs ([`offline`]: replay, calibration,
+//! histograms), with small shared pieces ([`timeline`], [`policy`], [`latency`], [`clock`],
+//! [`diag`], [`examples`], [`inspect`]). `docs/ARCHITECTURE.md` follows one step through them,
+//! says what each module may depend on (checked by `tests/suite/layering.rs`) and where a
+//! change goes. The `vigil` binary is a thin set of subcommands around them; the library has
+//! no command-line parser.
 
 pub mod attnsel;
 pub mod clock;

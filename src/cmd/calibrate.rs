@@ -46,7 +46,7 @@ pub struct Args {
     #[arg(long)]
     pub models: PathBuf,
     /// Which SAFE head scores simulated episodes.
-    #[arg(long, value_enum, default_value = "lstm")]
+    #[arg(long, value_parser = super::named::<SafeHead>(), default_value = "lstm")]
     pub safe: SafeHead,
     /// Simulated calibration episodes (--sim).
     #[arg(long, default_value_t = 300)]

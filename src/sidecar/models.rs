@@ -18,7 +18,7 @@ use crate::attnsel::choice::{AttentionChoice, ChoiceError};
 use crate::heads::{Backend, Head, ModelDir, ModelDirError};
 
 /// Which SAFE head scores (a directory may hold both).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum SafeHead {
     /// The streaming LSTM (SAFE's stronger head on every shipped profile).
@@ -28,6 +28,17 @@ pub enum SafeHead {
     Mlp,
     /// No SAFE score.
     None,
+}
+
+impl crate::Named for SafeHead {
+    const ALL: &'static [SafeHead] = &[SafeHead::Lstm, SafeHead::Mlp, SafeHead::None];
+    fn name(self) -> &'static str {
+        match self {
+            SafeHead::Lstm => "lstm",
+            SafeHead::Mlp => "mlp",
+            SafeHead::None => "none",
+        }
+    }
 }
 
 /// A head and the frames it reads.

@@ -35,7 +35,7 @@ pub struct JudgeArgs {
     #[arg(long, requires = "strong_models")]
     pub strong_thresholds: Option<PathBuf>,
     /// Which SAFE head scores.
-    #[arg(long, value_enum, default_value = "lstm")]
+    #[arg(long, value_parser = crate::cmd::named::<SafeHead>(), default_value = "lstm")]
     pub safe: SafeHead,
     /// Runtime for the heads.
     #[arg(long, value_enum, default_value = "tract")]
