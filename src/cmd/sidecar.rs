@@ -72,15 +72,6 @@ pub struct Args {
     pub json: bool,
 }
 
-fn service(
-    a: &Args,
-    source: Source,
-    signal: Signal,
-    layer: Option<u32>,
-) -> Result<String, Failure> {
-    a.live.at.service(Some(source), signal, layer)
-}
-
 /// What one lane did, for the summary.
 fn lane_summary(l: &Lane) -> serde_json::Value {
     let notes: serde_json::Map<String, serde_json::Value> = l
@@ -112,15 +103,23 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     let mut names: Vec<(Signal, String, Route)> = Vec::new();
     for (n, l) in loaded.iter().enumerate() {
         for (signal, layer) in l.models.inputs() {
-            names.push((signal, service(a, l.source, signal, layer)?, Route::Lane(n)));
+            names.push((
+                signal,
+                a.live.at.service(Some(l.source), signal, layer)?,
+                Route::Lane(n),
+            ));
         }
     }
     for signal in [Signal::RobotState, Signal::Decision] {
-        names.push((signal, service(a, primary, signal, None)?, Route::All));
+        names.push((
+            signal,
+            a.live.at.service(Some(primary), signal, None)?,
+            Route::All,
+        ));
     }
     for source in [Source::Base, Source::Strong] {
         if !loaded.iter().any(|l| l.source == source) {
-            let name = service(a, source, Signal::Action, None)?;
+            let name = a.live.at.service(Some(source), Signal::Action, None)?;
             names.push((Signal::Action, name, Route::Unmodelled(source)));
         }
     }
@@ -158,10 +157,16 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     } in loaded
     {
         let out = Out {
-            monitor: SignalPublisher::open(&node, &service(a, source, Signal::Monitor, None)?, 0)?,
+            monitor: SignalPublisher::open(
+                &node,
+                &a.live.at.service(Some(source), Signal::Monitor, None)?,
+                0,
+            )?,
             map: SignalPublisher::open(
                 &node,
-                &service(a, source, Signal::AttentionMap, None)?,
+                &a.live
+                    .at
+                    .service(Some(source), Signal::AttentionMap, None)?,
                 map_bytes,
             )?,
             latency: Latency::default(),
@@ -178,7 +183,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     }
     let stats = (a.stats_ms > 0)
         .then(|| {
-            let name = service(a, primary, Signal::Stats, None)?;
+            let name = a.live.at.service(Some(primary), Signal::Stats, None)?;
             SignalPublisher::<StatsHeader>::open(&node, &name, 64 << 10).map_err(Failure::from)
         })
         .transpose()?;

@@ -10,7 +10,9 @@
 
 use ipc_schemas::hash::chunk_digest;
 use ipc_schemas::validate::validate_action;
-use ipc_schemas::{ActionHeader, CommandFlags, Expect, MonitorHeader, Reason, Source, Stage};
+use ipc_schemas::{
+    ActionHeader, CommandFlags, Dtype, Expect, MonitorHeader, Reason, Source, Stage,
+};
 
 use super::cost::StageUse;
 use super::machine::Router;
@@ -20,6 +22,7 @@ use super::step::{ChunkMeta, CommandSpec, EarlyEnd, Pending, StepState};
 use super::store::Identity;
 use super::verdict::raises_alarm;
 use super::Sink;
+use crate::kernels::convert::to_f32;
 
 impl Router {
     fn pending_mut(&mut self, id: Identity) -> Option<&mut Pending> {
@@ -98,8 +101,15 @@ impl Router {
                     exec: h.exec_horizon as usize,
                     dim: h.action_dim as usize,
                 };
-                for (v, b) in self.bufs.raw.iter_mut().zip(actions.chunks_exact(4)) {
-                    *v = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+                let n = actions.len() / 4;
+                let decoded = self
+                    .bufs
+                    .raw
+                    .get_mut(..n)
+                    .map(|raw| to_f32(actions, Dtype::F32, raw));
+                if !matches!(decoded, Some(Ok(()))) {
+                    // Validated against the limits the buffer was sized by: unreachable.
+                    return;
                 }
                 p.chunk = Some(ChunkMeta {
                     id,

@@ -12,11 +12,12 @@
 
 use ipc_schemas::validate::validate_command;
 use ipc_schemas::{
-    ActionDecoding, CommandFlags, CommandHeader, Expect, Limits, Stage, MAX_ACTION_DIM,
+    ActionDecoding, CommandFlags, CommandHeader, Dtype, Expect, Limits, Stage, MAX_ACTION_DIM,
 };
 use serde::Serialize;
 
 use super::world::Move;
+use crate::kernels::convert::to_f32;
 use crate::kernels::decode::gripper_closes;
 
 /// What the robot did in one step.
@@ -91,12 +92,12 @@ impl Controller {
         if self.header.is_some() {
             self.counters.replaced += 1;
         }
-        self.rows.clear();
-        self.rows.extend(
-            payload
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
-        );
+        // Validated: f32 rows of `action_dim`, within `max_chunk` (the capacity reserved at start).
+        self.rows.resize(payload.len() / 4, 0.0);
+        if to_f32(payload, Dtype::F32, &mut self.rows).is_err() {
+            self.counters.rejected += 1;
+            return;
+        }
         self.header = Some(*h);
     }
 

@@ -5,10 +5,11 @@
 //! the chunk's motion. Each arriving `robot_state` or `context` resumes the open attempts it
 //! completes; at the deadline, what is still missing is judged missing.
 
-use ipc_schemas::{ActionHeader, ContextHeader, Reason, RobotStateHeader};
+use ipc_schemas::{ActionHeader, ContextHeader, Dtype, Reason, RobotStateHeader};
 
 use super::{ChunkShape, Monitor, RobotAt, Sink};
 use crate::clock::Clock;
+use crate::kernels::convert::to_f32;
 use crate::kernels::decode::{chunk_motion, decode_chunk};
 use crate::timeline::{Match, NoMatch};
 
@@ -69,8 +70,8 @@ impl<C: Clock> Monitor<C> {
         let Some(raw) = s.chunk.get_mut(..n) else {
             return self.fault(i, "above_limit", Reason::REJECTED_INPUT);
         };
-        for (o, b) in raw.iter_mut().zip(actions.chunks_exact(4)) {
-            *o = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+        if to_f32(actions, Dtype::F32, raw).is_err() {
+            return self.fault(i, "payload_length", Reason::REJECTED_INPUT);
         }
         s.chunk_shape = Some(shape);
     }
