@@ -3,7 +3,7 @@
 //! The contract of what crosses shared memory is the `ipc-schemas` crate. This library holds
 //! what vigil's processes share: iceoryx2 plumbing ([`ipc`]), pure kernels ([`kernels`]), the
 //! MCAP log ([`logfile`]), the simulator ([`sim`]), the learned heads ([`heads`]), the attention
-//! head selection ([`attnsel`]), the monitors over one attempt's frames ([`sidecar`]), the
+//! head selection ([`attention_select`]), the monitors over one attempt's frames ([`sidecar`]), the
 //! purification core ([`router`]) and the tools over logs ([`offline`]: replay, calibration,
 //! histograms), with small shared pieces ([`timeline`], [`policy`], [`latency`], [`clock`],
 //! [`diag`], [`examples`], [`inspect`]). `docs/ARCHITECTURE.md` follows one step through them,
@@ -11,7 +11,7 @@
 //! change goes. The `vigil` binary is a thin set of subcommands around them; the library has
 //! no command-line parser.
 
-pub mod attnsel;
+pub mod attention_select;
 pub mod clock;
 pub mod diag;
 pub mod examples;

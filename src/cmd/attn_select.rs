@@ -1,5 +1,5 @@
 //! `vigil attn-select LOG...`: a thin adapter from vigil's log reader to
-//! [`vigil::attnsel::Selector`]: decodes `context`, `robot_state`, `episode`, `k_vis` and
+//! [`vigil::attention_select::Selector`]: decodes `context`, `robot_state`, `episode`, `k_vis` and
 //! `q_act` frames (never `truth`), pairs each step's keys and queries per layer, prints the
 //! ranking and writes the choice to `attention.toml`.
 
@@ -11,9 +11,9 @@ use ipc_schemas::{
     Common, ContextHeader, EpisodeHeader, KVisHeader, QActHeader, RobotStateHeader, Signal, Source,
 };
 use serde_json::json;
-use vigil::attnsel::choice::AttentionChoice;
-use vigil::attnsel::maps::MapBuilder;
-use vigil::attnsel::{Config, Ranking, Selector};
+use vigil::attention_select::choice::AttentionChoice;
+use vigil::attention_select::maps::MapBuilder;
+use vigil::attention_select::{Config, Ranking, Selector};
 use vigil::diag::Level;
 use vigil::logfile::codec::{Codec, Frame};
 use vigil::logfile::reader::{ChannelInfo, LogReader, MessageMeta, Visitor};

@@ -14,7 +14,7 @@ use ipc_schemas::Source;
 use serde::{Deserialize, Serialize};
 
 use super::result::Thresholds;
-use crate::attnsel::choice::{AttentionChoice, ChoiceError};
+use crate::attention_select::choice::{AttentionChoice, ChoiceError};
 use crate::heads::{Backend, Head, ModelDir, ModelDirError};
 
 /// Which SAFE head scores (a directory may hold both).

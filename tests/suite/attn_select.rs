@@ -14,7 +14,7 @@ use common::Env;
 use ipc_schemas::{QActHeader, Signal, TruthHeader};
 use logs::out_dir;
 use serde_json::Value;
-use vigil::attnsel::choice::AttentionChoice;
+use vigil::attention_select::choice::AttentionChoice;
 use vigil::logfile::codec::Codec;
 use vigil::logfile::reader::{ChannelInfo, LogReader, MessageMeta, Visitor};
 

@@ -12,7 +12,7 @@
 
 use std::path::PathBuf;
 
-use vigil::attnsel::choice::AttentionChoice;
+use vigil::attention_select::choice::AttentionChoice;
 use vigil::heads::{Backend, ModelDir};
 use vigil::sidecar::models::{Models, SafeHead, ThresholdsFile};
 use vigil::sim::profile::Profile;

@@ -18,13 +18,13 @@ const ALLOWED: &[(&str, &[&str])] = &[
     ("heads", &[]),
     ("ipc", &["clock", "diag"]),
     ("logfile", &["clock", "diag", "kernels"]),
-    ("attnsel", &["kernels", "timeline"]),
+    ("attention_select", &["kernels", "timeline"]),
     ("sim", &["kernels", "logfile", "policy"]),
     ("examples", &["sim"]),
     ("inspect", &[]),
     (
         "sidecar",
-        &["attnsel", "clock", "heads", "kernels", "timeline"],
+        &["attention_select", "clock", "heads", "kernels", "timeline"],
     ),
     (
         "router",

@@ -167,7 +167,7 @@ fn the_choice_round_trips_and_unknown_keys_are_refused() {
     episode(&mut s, 2, Outcome::Success, 0.6);
     let r = s.finish().expect("ranking");
     let c = AttentionChoice::from_ranking(&r, 1.5, &["a.mcap".into()]).expect("choice");
-    let dir = std::env::temp_dir().join(format!("vigil-attnsel-{}", std::process::id()));
+    let dir = std::env::temp_dir().join(format!("vigil-attention_select-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("dir");
     let path = dir.join("attention.toml");
     c.save(&path).expect("save");
