@@ -5,7 +5,7 @@
 //! a [`monitor::Monitor`], which files each under its attempt in the [`join`] buffer and
 //! computes what the part allows as it arrives — pooling and the heads on `hidden`
 //! ([`models`]: probe, SAFE head, `attention.toml`, thresholds), the chosen head's keys and
-//! queries and M_t ([`attend`]), decoding and d_t on `action`, c_t on the region around p̂ —
+//! queries and M_t ([`action_attention`]), decoding and d_t on `action`, c_t on the region around p̂ —
 //! with the SAFE state taken from the [`history`] (which attempt of each step advances it),
 //! and the attention trigger on the median lift of a [`window`] of steps;
 //! a complete or expired attempt becomes a result ([`result`]: validity, triggers, reasons,
@@ -13,7 +13,7 @@
 //! kind counted has its text in [`fault`]. [`crate::latency`] keeps the stage histograms; calibration and the in-process
 //! simulator run live above it, in [`crate::offline`]. Everything after start-up is allocation-free except the ONNX backend.
 
-pub mod attend;
+pub mod action_attention;
 pub mod contexts;
 pub mod fault;
 pub mod history;

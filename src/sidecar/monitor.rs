@@ -6,7 +6,7 @@
 //! ([`super::join`]) finds or opens the attempt's slot → validation against the limits and the
 //! loaded `model_id` → the part's own work, as soon as it arrives: `hidden` is pooled and fed
 //! to the probe (p̂) and the SAFE head (scored from the history's state, [`super::history`]);
-//! `k_vis` and `q_act` fill the attention slot ([`super::attend`]); `action` gives the digest
+//! `k_vis` and `q_act` fill the attention slot ([`super::action_attention`]); `action` gives the digest
 //! and, decoded with the episode's `context` and the step's `robot_state`, the chunk's motion.
 //! Whatever has all its inputs then runs — d_t once p̂ and the motion are in, M_t once keys
 //! and queries are, c_t once M_t, p̂ and the context are — and a complete attempt is finished
@@ -24,7 +24,7 @@
 use ipc_schemas::validate::*;
 use ipc_schemas::*;
 
-use super::attend::{Attender, AttentionFrame, SlotAttention};
+use super::action_attention::{ActionAttention, AttentionFrame, SlotAttention};
 use super::contexts::Contexts;
 use super::history::{Choice, History};
 use super::join::{Closed, Filed, Join, JoinCounters, Key};
@@ -175,7 +175,7 @@ pub struct Monitor<C: Clock> {
     /// The attention window's lifts, advanced like the SAFE state (approved attempts only).
     lifts: History<LiftWindow>,
     next_state: Vec<f32>,
-    attender: Option<Attender>,
+    attender: Option<ActionAttention>,
     /// The episodes' contexts with their target masks (cameras in table order; empty: Ω is
     /// the region around p̂).
     contexts: Contexts,
@@ -231,7 +231,7 @@ impl<C: Clock> Monitor<C> {
         let state_len = models.safe.as_ref().map_or(0, |(m, _)| m.head.state_len());
         let attender = models
             .attention
-            .map(|a| Attender::new(a.head, a.n_heads.map(|n| n as usize), &l));
+            .map(|a| ActionAttention::new(a.head, a.n_heads.map(|n| n as usize), &l));
         let blank_common = Common::default();
         Monitor {
             join: Join::new(settings.slots, || Slot {

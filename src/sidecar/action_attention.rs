@@ -3,9 +3,9 @@
 //! only, `q_act` arrival keeps that head's emitting queries (rotated) and log-sum-exp, and once
 //! both are in, M_t is built over every camera's visual keys.
 //!
-//! Data flow: [`Attender::keys`] and [`Attender::queries`] fill an attempt's [`SlotAttention`]
+//! Data flow: [`ActionAttention::keys`] and [`ActionAttention::queries`] fill an attempt's [`SlotAttention`]
 //! in whichever order the frames come; each returns whether M_t can now be built, and
-//! [`Attender::map`] builds it into the slot. Buffers are sized at start-up from the limits, so
+//! [`ActionAttention::map`] builds it into the slot. Buffers are sized at start-up from the limits, so
 //! nothing allocates per step; a RoPE table is built once per (head_dim, base) the VLA uses.
 
 use ipc_schemas::validate::{validate_k_vis, validate_q_act, Expect, FrameError, Limits};
@@ -19,7 +19,7 @@ use crate::kernels::convert::{to_f32, ConvertError};
 use crate::kernels::rope::{RopeError, RopeTable};
 
 /// The two frames the attention monitor reads, alike to the monitor: which join part each
-/// fills, how it validates, and which [`Attender`] call takes it.
+/// fills, how it validates, and which [`ActionAttention`] call takes it.
 pub trait AttentionFrame {
     /// Bit of `join::part` the frame fills.
     const PART: u8;
@@ -33,9 +33,9 @@ pub trait AttentionFrame {
         &self,
         payload: &[u8],
         check: (&Limits, &Expect),
-        att: &mut Attender,
+        att: &mut ActionAttention,
         slot: &mut SlotAttention,
-    ) -> Result<Result<bool, AttendError>, FrameError>;
+    ) -> Result<Result<bool, ActionAttentionError>, FrameError>;
 }
 
 /// Both frames implement [`AttentionFrame`] the same way, differing only in their part, fault
@@ -55,9 +55,9 @@ macro_rules! attention_frame {
                 &self,
                 payload: &[u8],
                 (limits, expect): (&Limits, &Expect),
-                att: &mut Attender,
+                att: &mut ActionAttention,
                 slot: &mut SlotAttention,
-            ) -> Result<Result<bool, AttendError>, FrameError> {
+            ) -> Result<Result<bool, ActionAttentionError>, FrameError> {
                 let secs = $validate(self, payload, limits, expect)?;
                 Ok(att.$take(slot, self, secs))
             }
@@ -70,7 +70,7 @@ attention_frame!(QActHeader, Q_ACT, "queries", validate_q_act, queries);
 
 /// Why an attempt's attention could not be built.
 #[derive(Debug, thiserror::Error)]
-pub enum AttendError {
+pub enum ActionAttentionError {
     #[error("{what} = {got} exceeds the sidecar's limit {limit}")]
     Limit {
         what: &'static str,
@@ -176,7 +176,7 @@ impl SlotAttention {
 
 /// What the monitor shares across attempts: the chosen head, the RoPE table, the scores
 /// scratch and a positions buffer.
-pub struct Attender {
+pub struct ActionAttention {
     pub head: usize,
     /// Query heads of the layer: from `attention.toml`, else learnt from the first `q_act`.
     n_heads: Option<usize>,
@@ -186,9 +186,9 @@ pub struct Attender {
     positions: Vec<i32>,
 }
 
-fn limit(what: &'static str, got: usize, limit: u32) -> Result<(), AttendError> {
+fn limit(what: &'static str, got: usize, limit: u32) -> Result<(), ActionAttentionError> {
     if got > limit as usize {
-        return Err(AttendError::Limit {
+        return Err(ActionAttentionError::Limit {
             what,
             got,
             limit: limit as usize,
@@ -197,10 +197,10 @@ fn limit(what: &'static str, got: usize, limit: u32) -> Result<(), AttendError> 
     Ok(())
 }
 
-impl Attender {
-    pub fn new(head: usize, n_heads: Option<usize>, limits: &Limits) -> Attender {
+impl ActionAttention {
+    pub fn new(head: usize, n_heads: Option<usize>, limits: &Limits) -> ActionAttention {
         let (vis, act) = (limits.max_vis as usize, limits.max_act as usize);
-        Attender {
+        ActionAttention {
             head,
             n_heads,
             limits: *limits,
@@ -211,9 +211,9 @@ impl Attender {
     }
 
     /// Copies `n` i32 positions out of `bytes` (the frame's section may sit at any address).
-    fn read_positions(&mut self, bytes: &[u8], n: usize) -> Result<&[i32], AttendError> {
+    fn read_positions(&mut self, bytes: &[u8], n: usize) -> Result<&[i32], ActionAttentionError> {
         if bytes.len() != n * 4 || n > self.positions.len() {
-            return Err(AttendError::Position);
+            return Err(ActionAttentionError::Position);
         }
         for (p, b) in self.positions.iter_mut().zip(bytes.chunks_exact(4)) {
             *p = i32::from_le_bytes([b[0], b[1], b[2], b[3]]);
@@ -223,7 +223,7 @@ impl Attender {
 
     /// Builds the RoPE table for (`head_dim`, `base`) unless it is the one kept (once per
     /// model: a VLA's layers share one).
-    fn ensure_table(&mut self, head_dim: usize, base: f32) -> Result<(), AttendError> {
+    fn ensure_table(&mut self, head_dim: usize, base: f32) -> Result<(), ActionAttentionError> {
         let key = (head_dim, base.to_bits());
         if self.rope.as_ref().is_none_or(|(d, b, _)| (*d, *b) != key) {
             let positions = self.limits.max_tokens as usize + 1;
@@ -237,11 +237,11 @@ impl Attender {
         style.and_then(|s| self.rope.as_ref().map(|(_, _, t)| (t, s)))
     }
 
-    fn style(applied: u32, code: u32) -> Result<Option<RopeStyle>, AttendError> {
+    fn style(applied: u32, code: u32) -> Result<Option<RopeStyle>, ActionAttentionError> {
         match applied {
             0 => RopeStyle::try_from(code)
                 .map(Some)
-                .map_err(|_| AttendError::Code("rope_style")),
+                .map_err(|_| ActionAttentionError::Code("rope_style")),
             _ => Ok(None),
         }
     }
@@ -253,7 +253,7 @@ impl Attender {
         slot: &mut SlotAttention,
         h: &KVisHeader,
         (k, pos): (&[u8], &[u8]),
-    ) -> Result<bool, AttendError> {
+    ) -> Result<bool, ActionAttentionError> {
         let (n_vis, d, n_kv) = (h.n_vis as usize, h.head_dim as usize, h.n_kv_heads as usize);
         limit("n_vis", n_vis, self.limits.max_vis)?;
         limit("head_dim", d, self.limits.max_head_dim)?;
@@ -261,15 +261,16 @@ impl Attender {
             Some(n) => n,
             // Every query head reads the one KV head.
             None if n_kv == 1 => self.head + 1,
-            None => return Err(AttendError::UnknownGroups { n_kv_heads: n_kv }),
+            None => return Err(ActionAttentionError::UnknownGroups { n_kv_heads: n_kv }),
         };
         if self.head >= n_heads {
-            return Err(AttendError::Head {
+            return Err(ActionAttentionError::Head {
                 head: self.head,
                 n_heads,
             });
         }
-        let dtype = Dtype::try_from(h.dtype).map_err(|_| AttendError::Code("k_vis dtype"))?;
+        let dtype =
+            Dtype::try_from(h.dtype).map_err(|_| ActionAttentionError::Code("k_vis dtype"))?;
         let style = Self::style(h.rope_applied, h.rope_style)?;
         if style.is_some() {
             self.ensure_table(d, h.rope_base)?;
@@ -311,24 +312,25 @@ impl Attender {
         slot: &mut SlotAttention,
         h: &QActHeader,
         [q, pos, lse]: [&[u8]; 3],
-    ) -> Result<bool, AttendError> {
+    ) -> Result<bool, ActionAttentionError> {
         let (n_act, n_heads, d) = (h.n_act as usize, h.n_heads as usize, h.head_dim as usize);
         limit("n_act", n_act, self.limits.max_act)?;
         limit("head_dim", d, self.limits.max_head_dim)?;
         if self.head >= n_heads {
-            return Err(AttendError::Head {
+            return Err(ActionAttentionError::Head {
                 head: self.head,
                 n_heads,
             });
         }
         match self.n_heads {
             Some(want) if want != n_heads => {
-                return Err(AttendError::HeadsChanged { got: n_heads, want })
+                return Err(ActionAttentionError::HeadsChanged { got: n_heads, want })
             }
             Some(_) => {}
             None => self.n_heads = Some(n_heads),
         }
-        let dtype = Dtype::try_from(h.dtype).map_err(|_| AttendError::Code("q_act dtype"))?;
+        let dtype =
+            Dtype::try_from(h.dtype).map_err(|_| ActionAttentionError::Code("q_act dtype"))?;
         let es = dtype.size();
         let style = Self::style(h.rope_applied, h.rope_style)?;
         if style.is_some() {
@@ -338,7 +340,7 @@ impl Attender {
         let row = d * es;
         for a in 0..n_act {
             let at = (a * n_heads + self.head) * row;
-            let src = q.get(at..at + row).ok_or(AttendError::Position)?;
+            let src = q.get(at..at + row).ok_or(ActionAttentionError::Position)?;
             let dst = &mut slot.q[a * d..(a + 1) * d];
             to_f32(src, dtype, dst)?;
             if let Some((table, s)) = self.rope(style) {
@@ -349,7 +351,7 @@ impl Attender {
         if has_lse {
             for a in 0..n_act {
                 let at = (a * n_heads + self.head) * 4;
-                let b = lse.get(at..at + 4).ok_or(AttendError::Position)?;
+                let b = lse.get(at..at + 4).ok_or(ActionAttentionError::Position)?;
                 slot.lse[a] = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
             }
         }
@@ -364,18 +366,18 @@ impl Attender {
     }
 
     /// Builds M_t in `slot` from its keys and queries (call when [`SlotAttention::ready`]).
-    pub fn map(&mut self, slot: &mut SlotAttention) -> Result<(), AttendError> {
+    pub fn map(&mut self, slot: &mut SlotAttention) -> Result<(), ActionAttentionError> {
         let (Some(k), Some(q)) = (slot.keys, slot.queries) else {
             return Ok(());
         };
         if k.head_dim != q.head_dim {
-            return Err(AttendError::HeadDim {
+            return Err(ActionAttentionError::HeadDim {
                 keys: k.head_dim,
                 queries: q.head_dim,
             });
         }
         if let Some(want) = k.n_heads.filter(|&n| n != q.n_heads) {
-            return Err(AttendError::HeadsChanged {
+            return Err(ActionAttentionError::HeadsChanged {
                 got: q.n_heads,
                 want,
             });
@@ -405,7 +407,7 @@ impl Attender {
         };
         let share = targeted_attention(&inputs, &mut self.scratch, &mut slot.map[..n_vis])?;
         if !slot.map[..n_vis].iter().all(|m| m.is_finite()) {
-            return Err(AttendError::NotFinite);
+            return Err(ActionAttentionError::NotFinite);
         }
         slot.share = share;
         slot.built = Some(n_vis);
