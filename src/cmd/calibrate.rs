@@ -15,7 +15,7 @@ use vigil::offline::calibrate::evaluate::{evaluate, RuleEval};
 use vigil::offline::calibrate::fit::{fit, Calibration, Direction, Settings};
 use vigil::offline::calibrate::logs::{collect, group};
 use vigil::offline::calibrate::{report, Episode};
-use vigil::offline::simrun::SimRun;
+use vigil::offline::in_process::InProcessRun;
 use vigil::policy::Policy;
 use vigil::sidecar::join::Closed;
 use vigil::sidecar::models::{Accumulate, Models, SafeHead, ThresholdsFile, THRESHOLDS_SCHEMA};
@@ -176,7 +176,7 @@ fn simulated(a: &Args, profile: &str, models: Models) -> Result<Data, Failure> {
     let policy = Policy::example().map_err(Failure::usage)?;
     let gen =
         Generator::new(profile_v, FROZEN, a.seed, false, &policy).map_err(|e| anyhow!("{e}"))?;
-    let mut run = SimRun::new(&gen, a.seed);
+    let mut run = InProcessRun::new(&gen, a.seed);
     let mut monitor = Monitor::new(models, NEVER, MonitorSettings::default(), run.clock.clone());
     let name = format!("sim-{profile}-{}", a.seed);
     let mut episodes = |range: std::ops::Range<u64>| -> Vec<Episode> {

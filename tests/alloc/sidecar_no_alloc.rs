@@ -11,7 +11,7 @@ use std::sync::Arc;
 use ipc_schemas::*;
 use vigil::clock::ManualClock;
 use vigil::heads::Backend;
-use vigil::offline::simrun::capture_ns;
+use vigil::offline::in_process::capture_ns;
 use vigil::policy::Policy;
 use vigil::sidecar::join::Closed;
 use vigil::sidecar::models::{Models, SafeHead};

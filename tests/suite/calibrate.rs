@@ -13,7 +13,7 @@ use std::path::Path;
 use ipc_schemas::{MonitorHeader, Source, Validity};
 use serde_json::Value;
 use vigil::heads::Backend;
-use vigil::offline::simrun::SimRun;
+use vigil::offline::in_process::InProcessRun;
 use vigil::policy::Policy;
 use vigil::sidecar::join::Closed;
 use vigil::sidecar::models::{Models, SafeHead, ThresholdsFile};
@@ -199,7 +199,7 @@ fn fresh_episodes_hold_the_rates(path: &Path, report: &Value) {
         &policy,
     )
     .expect("generator");
-    let mut run = SimRun::new(&gen, 9191);
+    let mut run = InProcessRun::new(&gen, 9191);
     let mut monitor = Monitor::new(
         models,
         th.thresholds,

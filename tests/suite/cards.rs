@@ -21,7 +21,7 @@ use std::path::{Path, PathBuf};
 use ipc_schemas::{MonitorHeader, Phase, Source, Trigger, Validity};
 use vigil::heads::Backend;
 use vigil::offline::calibrate::conformal::wilson;
-use vigil::offline::simrun::SimRun;
+use vigil::offline::in_process::InProcessRun;
 use vigil::policy::Policy;
 use vigil::sidecar::join::Closed;
 use vigil::sidecar::models::{Models, SafeHead, ThresholdsFile};
@@ -89,7 +89,7 @@ fn alarms(profile: &str, thresholds: &Path, seed: u64, episodes: u64) -> Fresh {
         &policy,
     )
     .expect("generator");
-    let mut run = SimRun::new(&gen, seed);
+    let mut run = InProcessRun::new(&gen, seed);
     let mut monitor = Monitor::new(
         models,
         th.thresholds,
@@ -216,7 +216,7 @@ fn always_failing_modes_are_detected_at_the_cards_rate() {
     .expect("generator");
     let models = Models::load(&d, &Backend::Tract, Source::Base, SafeHead::Lstm).expect("models");
     let th = ThresholdsFile::load(&d.join("thresholds.toml"), &models).expect("thresholds");
-    let mut run = SimRun::new(&gen, FRESH + 1);
+    let mut run = InProcessRun::new(&gen, FRESH + 1);
     let mut monitor = Monitor::new(
         models,
         th.thresholds,

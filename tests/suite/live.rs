@@ -23,7 +23,7 @@ use vigil::clock::ManualClock;
 use vigil::heads::Backend;
 use vigil::logfile::codec::Codec;
 use vigil::logfile::reader::{ChannelInfo, LogReader, MessageMeta, Visitor};
-use vigil::offline::simrun::SimRun;
+use vigil::offline::in_process::InProcessRun;
 use vigil::sidecar::join::Closed;
 use vigil::sidecar::models::{Models, SafeHead, ThresholdsFile};
 use vigil::sidecar::monitor::{MapView, Monitor, Settings, Sink, Timing};
@@ -113,7 +113,7 @@ fn in_process(seed: u64, episodes: u64) -> (BTreeMap<Key, MonitorHeader>, u64) {
     let models = Models::load(dir, &Backend::Tract, Source::Base, SafeHead::Lstm).expect("models");
     let th = ThresholdsFile::load(&dir.join("thresholds.toml"), &models).expect("thresholds");
     let gen = simkit::generator("tiny", vigil::sim::difficulty::FROZEN, seed);
-    let mut run = SimRun::new(&gen, seed);
+    let mut run = InProcessRun::new(&gen, seed);
     let clock: Arc<ManualClock> = run.clock.clone();
     let mut monitor = Monitor::new(models, th.thresholds, Settings::default(), clock);
     let mut sink = Collect::default();

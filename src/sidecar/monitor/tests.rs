@@ -414,7 +414,7 @@ fn a_rerun_is_scored_from_the_state_before_its_step_and_only_the_approved_attemp
 fn the_same_frames_on_the_same_clock_give_the_same_results_bit_for_bit() {
     let gen = generator();
     let run = |gen: &Generator| {
-        let mut r = crate::offline::simrun::SimRun::new(gen, 11);
+        let mut r = crate::offline::in_process::InProcessRun::new(gen, 11);
         let mut m = Monitor::new(
             models(SafeHead::Lstm),
             LAX,
@@ -438,7 +438,7 @@ fn the_same_frames_on_the_same_clock_give_the_same_results_bit_for_bit() {
 #[test]
 fn full_hidden_states_are_pooled_by_the_sidecar_to_what_the_vla_would_have_pooled() {
     let run = |gen: &Generator| {
-        let mut r = crate::offline::simrun::SimRun::new(gen, 11);
+        let mut r = crate::offline::in_process::InProcessRun::new(gen, 11);
         let mut m = Monitor::new(
             models(SafeHead::Lstm),
             LAX,

@@ -20,7 +20,7 @@ pub struct EpisodeRun {
 }
 
 /// Feeds episodes of one seed to a monitor.
-pub struct SimRun<'g> {
+pub struct InProcessRun<'g> {
     pub gen: &'g Generator,
     pub seed: u64,
     pub clock: Arc<ManualClock>,
@@ -32,9 +32,9 @@ pub fn capture_ns(gen: &Generator, e: u64, step: u64) -> u64 {
     1_000_000_000 + e * 100_000_000_000 + step * gen.profile.control_period_ns
 }
 
-impl<'g> SimRun<'g> {
-    pub fn new(gen: &'g Generator, seed: u64) -> SimRun<'g> {
-        SimRun {
+impl<'g> InProcessRun<'g> {
+    pub fn new(gen: &'g Generator, seed: u64) -> InProcessRun<'g> {
+        InProcessRun {
             gen,
             seed,
             clock: Arc::new(ManualClock::new(capture_ns(gen, 0, 0))),
