@@ -7,7 +7,7 @@
 //! ([`models`]: probe, SAFE head, `attention.toml`, thresholds), the chosen head's keys and
 //! queries and M_t ([`action_attention`]), decoding and d_t on `action`, c_t on the region around p̂ —
 //! with the SAFE state taken from the [`history`] (which attempt of each step advances it),
-//! and the attention trigger on the median lift of a [`window`] of steps;
+//! and the attention trigger on the median lift of a [`lift_median`] of steps;
 //! a complete or expired attempt becomes a result ([`result`]: validity, triggers, reasons,
 //! never `safe` by accident). The episode's context comes from [`contexts`], and every fault
 //! kind counted has its text in [`fault`]. [`crate::latency`] keeps the stage histograms; calibration and the in-process
@@ -18,9 +18,9 @@ pub mod contexts;
 pub mod fault;
 pub mod history;
 pub mod join;
+pub mod lift_median;
 #[cfg(feature = "heads")]
 pub mod models;
 #[cfg(feature = "heads")]
 pub mod monitor;
 pub mod result;
-pub mod window;

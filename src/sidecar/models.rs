@@ -280,7 +280,7 @@ pub enum ThresholdsError {
         file: String,
         models: u64,
     },
-    #[error("{path}: lift_window = {window} must be 1 to {max}", path = .path.display(), max = crate::sidecar::window::MAX_WINDOW)]
+    #[error("{path}: lift_window = {window} must be 1 to {max}", path = .path.display(), max = crate::sidecar::lift_median::MAX_LIFT_STEPS)]
     Window { path: PathBuf, window: u32 },
     #[error("{path}: safe_band ({len} steps) must be at most {MAX_BAND} finite numbers", path = .path.display())]
     Band { path: PathBuf, len: usize },
@@ -315,7 +315,7 @@ impl ThresholdsFile {
             });
         }
         let t = &f.thresholds;
-        if !(1..=crate::sidecar::window::MAX_WINDOW as u32).contains(&t.lift_window) {
+        if !(1..=crate::sidecar::lift_median::MAX_LIFT_STEPS as u32).contains(&t.lift_window) {
             return Err(ThresholdsError::Window {
                 path: p(),
                 window: t.lift_window,

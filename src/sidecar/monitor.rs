@@ -28,9 +28,9 @@ use super::action_attention::{ActionAttention, AttentionFrame, SlotAttention};
 use super::contexts::Contexts;
 use super::history::{Choice, History};
 use super::join::{Closed, Filed, Join, JoinCounters, Key};
+use super::lift_median::LiftMedian;
 use super::models::Models;
 use super::result::{finish, Ending, Partial, Thresholds};
-use super::window::LiftWindow;
 use crate::clock::Clock;
 use crate::kernels::decode::{probe_distance, Motion};
 use crate::kernels::geometry::{norm, sub};
@@ -173,7 +173,7 @@ pub struct Monitor<C: Clock> {
     /// SAFE states: the head's state, then the running sum, then the latched alarm (0 / 1).
     history: History<Vec<f32>>,
     /// The attention window's lifts, advanced like the SAFE state (approved attempts only).
-    lifts: History<LiftWindow>,
+    lifts: History<LiftMedian>,
     next_state: Vec<f32>,
     attender: Option<ActionAttention>,
     /// The episodes' contexts with their target masks (cameras in table order; empty: Ω is
@@ -247,7 +247,7 @@ impl<C: Clock> Monitor<C> {
                 last_arrival_ns: 0,
             }),
             history: History::new(vec![0.0; state_len + 2]),
-            lifts: History::new(LiftWindow::default()),
+            lifts: History::new(LiftMedian::default()),
             next_state: vec![0.0; state_len + 2],
             attender,
             // Masks are bounded by the visual tokens a K block may hold (more cannot match

@@ -27,7 +27,7 @@ pub struct Thresholds {
     pub safe_alarm: f32,
     /// Attention-valid steps whose median lift τ_a applies to, this one included (1: the
     /// step's own lift; fewer valid steps so far: no attention trigger). See
-    /// [`crate::sidecar::window`].
+    /// [`crate::sidecar::lift_median`].
     #[serde(default = "one_step")]
     pub lift_window: u32,
     /// SAFE's functional band, by step index: when present the alarm is a score above

@@ -24,7 +24,7 @@ pub mod report;
 use ipc_schemas::{MonitorHeader, Phase, Source, Validity};
 use serde::Serialize;
 
-use crate::sidecar::window::LiftWindow;
+use crate::sidecar::lift_median::LiftMedian;
 
 /// One step's scores, as the live triggers read them (NaN: not valid at that step).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
@@ -69,7 +69,7 @@ impl Episode {
             .collect();
         firsts.sort_by_key(|m| m.common.step);
         firsts.dedup_by_key(|m| m.common.step);
-        let mut window = LiftWindow::default();
+        let mut window = LiftMedian::default();
         let steps = firsts
             .into_iter()
             .map(|m| {

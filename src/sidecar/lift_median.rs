@@ -1,6 +1,6 @@
-//! The attention monitor's window (DESIGN §3.2 triggers on a low lift): the lifts of an
-//! episode's last attention-valid steps, and their median. With a window of 1 the trigger is
-//! the step's own lift, as the design states; a longer window trades a delay of about half its
+//! The attention trigger's lift median (DESIGN §3.2 triggers on a low lift): the lifts of an
+//! episode's last `lift_window` attention-valid steps, and their median. With a window of 1 the
+//! trigger is the step's own lift, as the design states; a longer window trades a delay of about half its
 //! length for robustness to single steps whose attention misses the region (measured on the
 //! `openvla` profile, where 12% of clean episodes have one such step). The sidecar keeps one
 //! per attempt in a [`super::history::History`], so only approved attempts advance it;
@@ -8,42 +8,42 @@
 //! trigger agree.
 
 /// Longest window (steps).
-pub const MAX_WINDOW: usize = 32;
+pub const MAX_LIFT_STEPS: usize = 32;
 
 /// The last lifts, oldest first once full (a ring). Fixed-size: copying never allocates.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct LiftWindow {
-    values: [f32; MAX_WINDOW],
+pub struct LiftMedian {
+    values: [f32; MAX_LIFT_STEPS],
     len: usize,
     next: usize,
 }
 
-impl Default for LiftWindow {
+impl Default for LiftMedian {
     fn default() -> Self {
-        LiftWindow {
-            values: [0.0; MAX_WINDOW],
+        LiftMedian {
+            values: [0.0; MAX_LIFT_STEPS],
             len: 0,
             next: 0,
         }
     }
 }
 
-impl LiftWindow {
+impl LiftMedian {
     pub fn push(&mut self, lift: f32) {
         self.values[self.next] = lift;
-        self.next = (self.next + 1) % MAX_WINDOW;
-        self.len = (self.len + 1).min(MAX_WINDOW);
+        self.next = (self.next + 1) % MAX_LIFT_STEPS;
+        self.len = (self.len + 1).min(MAX_LIFT_STEPS);
     }
 
     /// The median of the last `k` lifts (the mean of the two middle ones for an even `k`);
-    /// None until `k` were pushed, or for `k` = 0 or above [`MAX_WINDOW`].
+    /// None until `k` were pushed, or for `k` = 0 or above [`MAX_LIFT_STEPS`].
     pub fn median(&self, k: usize) -> Option<f32> {
-        if k == 0 || k > MAX_WINDOW || self.len < k {
+        if k == 0 || k > MAX_LIFT_STEPS || self.len < k {
             return None;
         }
-        let mut last = [0f32; MAX_WINDOW];
+        let mut last = [0f32; MAX_LIFT_STEPS];
         for (j, v) in last[..k].iter_mut().enumerate() {
-            *v = self.values[(self.next + MAX_WINDOW - 1 - j) % MAX_WINDOW];
+            *v = self.values[(self.next + MAX_LIFT_STEPS - 1 - j) % MAX_LIFT_STEPS];
         }
         let w = &mut last[..k];
         w.sort_unstable_by(f32::total_cmp);
@@ -61,7 +61,7 @@ mod tests {
 
     #[test]
     fn the_median_is_over_the_last_k_and_waits_for_them() {
-        let mut w = LiftWindow::default();
+        let mut w = LiftMedian::default();
         assert_eq!(w.median(1), None);
         for x in [5.0, 1.0, 3.0] {
             w.push(x);
@@ -76,7 +76,7 @@ mod tests {
             w.push(x as f32);
         }
         assert_eq!(w.median(3), Some(38.0));
-        assert_eq!(w.median(MAX_WINDOW), Some(23.5));
-        assert_eq!(w.median(MAX_WINDOW + 1), None);
+        assert_eq!(w.median(MAX_LIFT_STEPS), Some(23.5));
+        assert_eq!(w.median(MAX_LIFT_STEPS + 1), None);
     }
 }
