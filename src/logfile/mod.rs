@@ -2,7 +2,7 @@
 //!
 //! Data flows `vigil record`'s subscriber loop → a bounded queue → the [`recorder`] thread,
 //! which validates each frame, applies the tensor policy (per-role means every step, full
-//! tensors always or in a [`window`] around triggers), encodes it with the [`codec`] and hands
+//! tensors always or in a [`flight_recorder`] window around triggers), encodes it with the [`codec`] and hands
 //! it to the [`writer`] (chunked MCAP, timed flushes, rotation, `finish()` at the end). The
 //! [`reader`] streams a file back in log-time order — through the index when the summary is
 //! there, linearly when a killed writer left none — checks every channel's contract version,
@@ -15,13 +15,13 @@
 //! carries [`meta`] keys naming the ipc-schemas type and schema version.
 
 pub mod codec;
+pub mod flight_recorder;
 pub mod payload;
 pub mod reader;
 pub mod recorder;
 pub mod records;
 pub mod sections;
 pub mod stats;
-pub mod window;
 pub mod writer;
 
 use std::collections::BTreeMap;

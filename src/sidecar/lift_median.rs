@@ -1,11 +1,10 @@
 //! The attention trigger's lift median (DESIGN §3.2 triggers on a low lift): the lifts of an
 //! episode's last `lift_window` attention-valid steps, and their median. With a window of 1 the
-//! trigger is the step's own lift, as the design states; a longer window trades a delay of about half its
-//! length for robustness to single steps whose attention misses the region (measured on the
-//! `openvla` profile, where 12% of clean episodes have one such step). The sidecar keeps one
-//! per attempt in a [`super::history::History`], so only approved attempts advance it;
-//! `vigil calibrate` reduces an episode with the same window, so the threshold and the live
-//! trigger agree.
+//! trigger is the step's own lift, as the design states; a longer window trades a delay of about
+//! half its length for robustness to single steps whose attention misses the region (measured on
+//! the `openvla` profile, where 12% of clean episodes have one such step). The sidecar keeps one
+//! per attempt in a [`super::history::History`], so only approved attempts advance it; `vigil
+//! calibrate` reduces an episode with the same window, so the threshold and the live trigger agree.
 
 /// Longest window (steps).
 pub const MAX_LIFT_STEPS: usize = 32;
