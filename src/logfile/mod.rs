@@ -2,8 +2,9 @@
 //!
 //! Data flows `vigil record`'s subscriber loop → a bounded queue → the [`recorder`] thread,
 //! which validates each frame, applies the tensor policy (per-role means every step, full
-//! tensors always or in a [`flight_recorder`] window around triggers), encodes it with the [`codec`] and hands
-//! it to the [`writer`] (chunked MCAP, timed flushes, rotation, `finish()` at the end). The
+//! tensors always or in a [`flight_recorder`] window around triggers), encodes it with the
+//! [`codec`] and hands it to the [`writer`] (chunked MCAP, timed flushes, rotation, `finish()` at
+//! the end). The
 //! [`reader`] streams a file back in log-time order — through the index when the summary is
 //! there, linearly when a killed writer left none — checks every channel's contract version,
 //! and rewrites damaged files.
