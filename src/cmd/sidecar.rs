@@ -34,7 +34,7 @@ mod judge;
 mod lane;
 
 pub use judge::{JudgeArgs, Loaded};
-use lane::{stats_header, IntervalLog, Lane, Out, Route, Sources};
+use lane::{stats_header, Dispatch, IntervalLog, Lane, Out, Route};
 
 use super::{emit, millis, seconds, LiveArgs};
 use crate::Failure;
@@ -212,7 +212,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     emit(&describe);
 
     let mut run = Run {
-        sources: Sources {
+        dispatch: Dispatch {
             lanes,
             unmodelled: [0; 3],
         },
@@ -232,7 +232,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     };
     let end = station.run(&mut run, &opts).map_err(anyhow::Error::from)?;
     let Run {
-        sources, hist_log, ..
+        dispatch, hist_log, ..
     } = run;
     drop(hist_log);
     if let Some(f) = hist_file.as_mut() {
@@ -242,17 +242,17 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     }
     // The first lane's figures at the top (the source the sidecar was started for), every
     // lane's under `lanes`.
-    let mut summary = lane_summary(&sources.lanes[0]);
+    let mut summary = lane_summary(&dispatch.lanes[0]);
     summary["event"] = json!("summary");
     summary["terminated"] = json!(end == LoopEnd::Terminated);
     summary["seconds"] = json!(started.elapsed().as_secs_f64());
     summary["receive_errors"] = json!(station.receive_errors());
     summary["dead_publishers"] = json!(station.dead_publishers());
     summary["untrusted_publishers"] = json!(station.refused());
-    summary["lanes"] = json!(sources.lanes.iter().map(lane_summary).collect::<Vec<_>>());
+    summary["lanes"] = json!(dispatch.lanes.iter().map(lane_summary).collect::<Vec<_>>());
     summary["unmodelled"] = json!({
-        "base": sources.unmodelled[Source::Base as usize],
-        "strong": sources.unmodelled[Source::Strong as usize],
+        "base": dispatch.unmodelled[Source::Base as usize],
+        "strong": dispatch.unmodelled[Source::Strong as usize],
     });
     if a.json {
         emit(&summary);
@@ -264,7 +264,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
 
 /// The sidecar as the station's handler: frames to their lanes, results out, stats.
 struct Run<'a, 'b> {
-    sources: Sources,
+    dispatch: Dispatch,
     /// Per input: where its frames go, and its service name.
     routes: Vec<Route>,
     services: Vec<String>,
@@ -277,27 +277,27 @@ struct Run<'a, 'b> {
 
 impl Handler for Run<'_, '_> {
     fn frame(&mut self, k: usize, signal: Signal, header: &[u8], payload: &[u8]) {
-        self.sources
+        self.dispatch
             .frame(self.routes[k], signal, &self.services[k], header, payload);
     }
 
     fn refused(&mut self, k: usize) {
-        self.sources.refused(self.routes[k]);
+        self.dispatch.refused(self.routes[k]);
     }
 
     fn next_deadline_ns(&self) -> Option<u64> {
-        self.sources.next_deadline()
+        self.dispatch.next_deadline()
     }
 
     fn after_round(&mut self) {
-        self.sources.poll();
-        for lane in &mut self.sources.lanes {
+        self.dispatch.poll();
+        for lane in &mut self.dispatch.lanes {
             lane.log_faults();
         }
     }
 
     fn interval(&mut self, start: u64, end: u64, receive_errors: u64) {
-        for lane in &mut self.sources.lanes {
+        for lane in &mut self.dispatch.lanes {
             if let Some(p) = &self.stats {
                 self.stats_buf.clear();
                 let n = lane.out.latency.stats_payload(&mut self.stats_buf);
@@ -322,8 +322,8 @@ impl Handler for Run<'_, '_> {
     }
 
     fn finish(&mut self) {
-        self.sources.flush();
-        for lane in &mut self.sources.lanes {
+        self.dispatch.flush();
+        for lane in &mut self.dispatch.lanes {
             lane.log_faults();
         }
     }

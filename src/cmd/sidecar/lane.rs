@@ -1,5 +1,5 @@
 //! The sidecar's lanes and what feeds them. A [`Lane`] is one source's [`Monitor`] with its
-//! output ports (`monitor`, `attention_map`) and stage latencies. [`Sources`] routes each
+//! output ports (`monitor`, `attention_map`) and stage latencies. [`Dispatch`] routes each
 //! received frame: a source's own frames to its lane, `robot_state` and `decision` to every
 //! lane, and frames of a source that has no models to a count (reported once, never scored).
 //! Also the lane's `stats` header and HdrHistogram interval log.
@@ -71,13 +71,13 @@ impl Lane {
 }
 
 /// Every lane, and the frames of sources without one.
-pub(super) struct Sources {
+pub(super) struct Dispatch {
     pub lanes: Vec<Lane>,
     /// Frames of sources without models, by source code.
     pub unmodelled: [u64; 3],
 }
 
-impl Sources {
+impl Dispatch {
     pub(super) fn frame(
         &mut self,
         route: Route,
