@@ -19,7 +19,7 @@ use vigil::offline::in_process::InProcessRun;
 use vigil::policy::Policy;
 use vigil::sidecar::join::Closed;
 use vigil::sidecar::models::{Accumulate, Models, SafeHead, ThresholdsFile, THRESHOLDS_SCHEMA};
-use vigil::sidecar::monitor::{MapView, Monitor, Settings as MonitorSettings, Sink, Timing};
+use vigil::sidecar::monitor::{MapView, Monitor, ResultSink, Settings as MonitorSettings, Timing};
 use vigil::sidecar::result::Thresholds;
 use vigil::sim::difficulty::FROZEN;
 use vigil::sim::profile::Profile;
@@ -147,7 +147,7 @@ fn fraction(s: &str) -> Result<f64, String> {
 #[derive(Default)]
 struct Steps(Vec<MonitorHeader>);
 
-impl Sink for Steps {
+impl ResultSink for Steps {
     fn result(&mut self, r: &MonitorHeader, _: Option<MapView<'_>>, _: Closed, _: Timing) {
         self.0.push(*r);
     }

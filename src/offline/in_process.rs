@@ -7,7 +7,7 @@
 use std::sync::Arc;
 
 use crate::clock::{Clock, ManualClock};
-use crate::sidecar::monitor::{Frame, Monitor, Sink};
+use crate::sidecar::monitor::{Frame, Monitor, ResultSink};
 use crate::sim::signals::{Draw, Generator, StepFrames};
 use crate::sim::world::{advance, success, Episode, World};
 
@@ -47,7 +47,7 @@ impl<'g> InProcessRun<'g> {
         &mut self,
         monitor: &mut Monitor<C>,
         e: u64,
-        sink: &mut dyn Sink,
+        sink: &mut dyn ResultSink,
     ) -> EpisodeRun {
         let gen = self.gen;
         let ep = Episode::draw(self.seed, e, false, &gen.difficulty, &gen.violations);

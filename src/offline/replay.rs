@@ -28,7 +28,7 @@ use crate::logfile::meta;
 use crate::logfile::payload::assemble;
 use crate::logfile::reader::{ChannelInfo, MessageMeta};
 use crate::sidecar::join::Closed;
-use crate::sidecar::monitor::{MapView, Monitor, Sink, Timing};
+use crate::sidecar::monitor::{MapView, Monitor, ResultSink, Timing};
 
 /// The attempt a row is about: source code, episode, step, attempt.
 pub type RowKey = (u32, u64, u64, u32);
@@ -191,7 +191,7 @@ struct Rows {
     replayed: u64,
 }
 
-impl Sink for Rows {
+impl ResultSink for Rows {
     fn result(&mut self, r: &MonitorHeader, _: Option<MapView<'_>>, _: Closed, _: Timing) {
         let c = r.common;
         let row = self

@@ -10,7 +10,7 @@
 //! and, decoded with the episode's `context` and the step's `robot_state`, the chunk's motion.
 //! Whatever has all its inputs then runs — d_t once p̂ and the motion are in, M_t once keys
 //! and queries are, c_t once M_t, p̂ and the context are — and a complete attempt is finished
-//! ([`super::result::finish`]) and handed to the [`Sink`] at once. [`Monitor::poll`] finishes
+//! ([`super::result::finish`]) and handed to the [`ResultSink`] at once. [`Monitor::poll`] finishes
 //! attempts whose deadline passed.
 //!
 //! A verdict is a function of the frames, never of their arrival order or the machine's load:
@@ -147,7 +147,7 @@ pub struct Timing {
 }
 
 /// Where finished attempts go: the process publishes them, tests collect them.
-pub trait Sink {
+pub trait ResultSink {
     fn result(&mut self, result: &MonitorHeader, map: Option<MapView<'_>>, how: Closed, t: Timing);
 }
 
@@ -291,7 +291,7 @@ impl<C: Clock> Monitor<C> {
     }
 
     /// Files one frame; a completed attempt is handed to `sink` before this returns.
-    pub fn frame(&mut self, f: Frame<'_>, sink: &mut dyn Sink) {
+    pub fn frame(&mut self, f: Frame<'_>, sink: &mut dyn ResultSink) {
         self.counters.frames += 1;
         match f {
             Frame::Hidden(h, p) => self.hidden(h, p, sink),
@@ -353,7 +353,7 @@ impl<C: Clock> Monitor<C> {
     }
 
     /// Finishes every attempt whose deadline has passed (with what it has).
-    pub fn poll(&mut self, sink: &mut dyn Sink) {
+    pub fn poll(&mut self, sink: &mut dyn ResultSink) {
         let now = self.clock.now_ns();
         while let Some(i) = self.join.expired(now) {
             self.publish(i, Closed::Expired, sink);
@@ -368,7 +368,7 @@ impl<C: Clock> Monitor<C> {
     }
 
     /// Finishes every open attempt now (at exit).
-    pub fn flush(&mut self, sink: &mut dyn Sink) {
+    pub fn flush(&mut self, sink: &mut dyn ResultSink) {
         for i in 0..self.join.capacity() {
             if self.join.key(i).is_some() {
                 self.publish(i, Closed::Expired, sink);
@@ -385,7 +385,7 @@ impl<C: Clock> Monitor<C> {
 
     /// The slot of `c`'s attempt for `part`, opening it (evicting the oldest when full);
     /// None when the frame is not to be used (foreign identity, duplicate, late).
-    fn slot(&mut self, c: &Common, part: u8, sink: &mut dyn Sink) -> Option<usize> {
+    fn slot(&mut self, c: &Common, part: u8, sink: &mut dyn ResultSink) -> Option<usize> {
         let (key, current) = match own_identity(c, self.source()) {
             Ok(k) => k,
             Err(kind) => {
@@ -410,7 +410,7 @@ impl<C: Clock> Monitor<C> {
     }
 
     /// The slot of attempt `key` with `part` filed, opening it from `c`.
-    fn open(&mut self, key: Key, c: &Common, part: u8, sink: &mut dyn Sink) -> Option<usize> {
+    fn open(&mut self, key: Key, c: &Common, part: u8, sink: &mut dyn ResultSink) -> Option<usize> {
         let now = self.clock.now_ns();
         let deadline = now.saturating_add(self.deadline_ns());
         for _ in 0..2 {
@@ -463,13 +463,18 @@ impl<C: Clock> Monitor<C> {
         }
     }
 
-    fn rejected_then(&mut self, i: usize, e: &FrameError, sink: &mut dyn Sink) {
+    fn rejected_then(&mut self, i: usize, e: &FrameError, sink: &mut dyn ResultSink) {
         self.rejected(i, e);
         self.advance(i, sink);
     }
 
     /// `k_vis` or `q_act` of the attention layer: validated, then its head's share prepared.
-    fn attention_frame<H: AttentionFrame>(&mut self, h: &H, payload: &[u8], sink: &mut dyn Sink) {
+    fn attention_frame<H: AttentionFrame>(
+        &mut self,
+        h: &H,
+        payload: &[u8],
+        sink: &mut dyn ResultSink,
+    ) {
         let Some(a) = self.models.attention.filter(|a| a.layer == h.layer()) else {
             self.counters.unused += 1;
             return;
@@ -499,7 +504,7 @@ impl<C: Clock> Monitor<C> {
         p.compute_ns[3] += dt;
     }
 
-    fn action(&mut self, h: &ActionHeader, payload: &[u8], sink: &mut dyn Sink) {
+    fn action(&mut self, h: &ActionHeader, payload: &[u8], sink: &mut dyn ResultSink) {
         let Some(i) = self.slot(&h.common, part::ACTION, sink) else {
             return;
         };
@@ -524,7 +529,7 @@ impl<C: Clock> Monitor<C> {
 
     /// Runs whatever the attempt now has the inputs for, and finishes it when complete and
     /// not waiting for a robot state or context.
-    fn advance(&mut self, i: usize, sink: &mut dyn Sink) {
+    fn advance(&mut self, i: usize, sink: &mut dyn ResultSink) {
         self.progress(i, false);
         if self.join.complete(i) && !self.waits(i) {
             self.publish(i, Closed::Complete, sink);
@@ -585,7 +590,7 @@ impl<C: Clock> Monitor<C> {
         (s.chunk_shape.is_some() && !s.moved) || self.scorable(i)
     }
 
-    fn publish(&mut self, i: usize, how: Closed, sink: &mut dyn Sink) {
+    fn publish(&mut self, i: usize, how: Closed, sink: &mut dyn ResultSink) {
         if self.join.key(i).is_none() {
             return;
         }

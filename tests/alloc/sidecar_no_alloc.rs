@@ -15,7 +15,7 @@ use vigil::offline::in_process::capture_ns;
 use vigil::policy::Policy;
 use vigil::sidecar::join::Closed;
 use vigil::sidecar::models::{Models, SafeHead};
-use vigil::sidecar::monitor::{Frame, MapView, Monitor, Settings, Sink, Timing};
+use vigil::sidecar::monitor::{Frame, MapView, Monitor, ResultSink, Settings, Timing};
 use vigil::sidecar::result::Thresholds;
 use vigil::sim::difficulty::FROZEN;
 use vigil::sim::profile::Profile;
@@ -27,7 +27,7 @@ use crate::counting;
 /// Keeps the results in preallocated room.
 struct Keep(Vec<MonitorHeader>);
 
-impl Sink for Keep {
+impl ResultSink for Keep {
     fn result(&mut self, r: &MonitorHeader, _: Option<MapView<'_>>, _: Closed, _: Timing) {
         if self.0.len() < self.0.capacity() {
             self.0.push(*r);

@@ -17,7 +17,7 @@ use vigil::offline::in_process::InProcessRun;
 use vigil::policy::Policy;
 use vigil::sidecar::join::Closed;
 use vigil::sidecar::models::{Models, SafeHead, ThresholdsFile};
-use vigil::sidecar::monitor::{MapView, Monitor, Settings, Sink, Timing};
+use vigil::sidecar::monitor::{MapView, Monitor, ResultSink, Settings, Timing};
 use vigil::sim::difficulty::FROZEN;
 use vigil::sim::profile::Profile;
 use vigil::sim::signals::Generator;
@@ -170,7 +170,7 @@ fn thresholds_from_a_replayed_log_equal_the_in_process_ones_and_hold_on_fresh_ep
 #[derive(Default)]
 struct Results(Vec<MonitorHeader>);
 
-impl Sink for Results {
+impl ResultSink for Results {
     fn result(&mut self, r: &MonitorHeader, _: Option<MapView<'_>>, _: Closed, _: Timing) {
         self.0.push(*r);
     }

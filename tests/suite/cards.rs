@@ -25,7 +25,7 @@ use vigil::offline::in_process::InProcessRun;
 use vigil::policy::Policy;
 use vigil::sidecar::join::Closed;
 use vigil::sidecar::models::{Models, SafeHead, ThresholdsFile};
-use vigil::sidecar::monitor::{MapView, Monitor, Settings, Sink, Timing};
+use vigil::sidecar::monitor::{MapView, Monitor, ResultSink, Settings, Timing};
 use vigil::sim::difficulty::FROZEN;
 use vigil::sim::profile::Profile;
 use vigil::sim::signals::Generator;
@@ -45,7 +45,7 @@ fn models_dir(profile: &str) -> PathBuf {
 #[derive(Default)]
 struct Alarmed(bool, Vec<MonitorHeader>);
 
-impl Sink for Alarmed {
+impl ResultSink for Alarmed {
     fn result(&mut self, r: &MonitorHeader, _: Option<MapView<'_>>, _: Closed, _: Timing) {
         self.0 |= r.triggers != 0 || r.safe_alarm != 0;
         self.1.push(*r);

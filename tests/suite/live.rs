@@ -26,7 +26,7 @@ use vigil::logfile::reader::{ChannelInfo, LogReader, MessageMeta, Visitor};
 use vigil::offline::in_process::InProcessRun;
 use vigil::sidecar::join::Closed;
 use vigil::sidecar::models::{Models, SafeHead, ThresholdsFile};
-use vigil::sidecar::monitor::{MapView, Monitor, Settings, Sink, Timing};
+use vigil::sidecar::monitor::{MapView, Monitor, ResultSink, Settings, Timing};
 
 const MODELS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/monitor-models/tiny");
 
@@ -90,7 +90,7 @@ impl Visitor for Results {
 #[derive(Default)]
 struct Collect(BTreeMap<Key, MonitorHeader>);
 
-impl Sink for Collect {
+impl ResultSink for Collect {
     fn result(&mut self, r: &MonitorHeader, _: Option<MapView<'_>>, _: Closed, _: Timing) {
         let c = r.common;
         let old = self.0.insert((c.episode, c.step, c.attempt), *r);

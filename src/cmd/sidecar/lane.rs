@@ -11,7 +11,7 @@ use vigil::diag::Level;
 use vigil::ipc::ports::SignalPublisher;
 use vigil::latency::Latency;
 use vigil::sidecar::join::Closed;
-use vigil::sidecar::monitor::{MapView, Monitor, Sink, Timing};
+use vigil::sidecar::monitor::{MapView, Monitor, ResultSink, Timing};
 
 use crate::cmd::emit;
 
@@ -156,7 +156,7 @@ pub(super) struct Out {
     pub published: u64,
 }
 
-impl Sink for Out {
+impl ResultSink for Out {
     fn result(&mut self, r: &MonitorHeader, map: Option<MapView<'_>>, _: Closed, t: Timing) {
         let mut h = *r;
         h.common.t_publish_ns = monotonic_ns();

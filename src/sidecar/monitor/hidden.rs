@@ -6,7 +6,7 @@
 use ipc_schemas::validate::validate_hidden;
 use ipc_schemas::{Dtype, HiddenHeader, Reason};
 
-use super::{part, Monitor, Sink};
+use super::{part, Monitor, ResultSink};
 use crate::clock::Clock;
 use crate::kernels::convert::to_f32;
 use crate::kernels::pool::mean_pool;
@@ -14,7 +14,7 @@ use crate::sidecar::history::Settled;
 use crate::sidecar::models::Accumulate;
 
 impl<C: Clock> Monitor<C> {
-    pub(super) fn hidden(&mut self, h: &HiddenHeader, payload: &[u8], sink: &mut dyn Sink) {
+    pub(super) fn hidden(&mut self, h: &HiddenHeader, payload: &[u8], sink: &mut dyn ResultSink) {
         let probe = self.models.probe.as_ref().filter(|m| m.layer == h.layer);
         let safe = self
             .models

@@ -79,7 +79,7 @@ fn published(episodes: u64) -> Vec<(usize, u64, Sent)> {
 #[derive(Default)]
 struct Collect(BTreeMap<(u64, u64, u32), MonitorHeader>);
 
-impl Sink for Collect {
+impl ResultSink for Collect {
     fn result(&mut self, r: &MonitorHeader, _: Option<MapView<'_>>, _: Closed, _: Timing) {
         let mut m = *r;
         m.compute_ns = [0; 4];

@@ -4,14 +4,14 @@
 
 use ipc_schemas::*;
 
-use super::{Frame, Monitor, Sink};
+use super::{Frame, Monitor, ResultSink};
 use crate::clock::Clock;
 
 impl<C: Clock> Monitor<C> {
     /// Files one frame given as the bytes that crossed shared memory (or a log): the header
     /// is read by value (a header of the wrong size is rejected as `header_size`), a signal
     /// the monitor does not read is counted as `unused`.
-    pub fn raw_frame(&mut self, signal: Signal, h: &[u8], p: &[u8], sink: &mut dyn Sink) {
+    pub fn raw_frame(&mut self, signal: Signal, h: &[u8], p: &[u8], sink: &mut dyn ResultSink) {
         fn read<H: bytemuck::Pod>(bytes: &[u8]) -> Option<H> {
             bytemuck::try_pod_read_unaligned(bytes).ok()
         }

@@ -7,7 +7,7 @@
 
 use ipc_schemas::{ActionHeader, ContextHeader, Dtype, Reason, RobotStateHeader};
 
-use super::{ChunkShape, Monitor, RobotAt, Sink};
+use super::{ChunkShape, Monitor, ResultSink, RobotAt};
 use crate::clock::Clock;
 use crate::kernels::convert::to_f32;
 use crate::kernels::decode::{chunk_motion, decode_chunk};
@@ -15,7 +15,7 @@ use crate::timeline::{Match, NoMatch};
 
 impl<C: Clock> Monitor<C> {
     /// Files a `robot_state` and resumes the attempts whose robot state it settles.
-    pub(super) fn robot_state(&mut self, h: &RobotStateHeader, sink: &mut dyn Sink) {
+    pub(super) fn robot_state(&mut self, h: &RobotStateHeader, sink: &mut dyn ResultSink) {
         let now = self.clock.now_ns();
         if let Err(refused) = self.robot.push(*h, now) {
             return self.counters.reject(refused.kind());
@@ -31,7 +31,7 @@ impl<C: Clock> Monitor<C> {
     }
 
     /// Keeps a `context` and resumes the attempts of its episode.
-    pub(super) fn context(&mut self, h: &ContextHeader, masks: &[u8], sink: &mut dyn Sink) {
+    pub(super) fn context(&mut self, h: &ContextHeader, masks: &[u8], sink: &mut dyn ResultSink) {
         if self.contexts.put(h, masks).is_err() {
             return self.counters.reject("above_limit");
         }

@@ -23,7 +23,7 @@ struct Collect {
     results: Vec<(MonitorHeader, Option<usize>, Closed)>,
 }
 
-impl Sink for Collect {
+impl ResultSink for Collect {
     fn result(&mut self, r: &MonitorHeader, map: Option<MapView<'_>>, how: Closed, _: Timing) {
         self.results.push((*r, map.map(|m| m.map.len()), how));
     }
