@@ -21,7 +21,7 @@ use super::record::Trail;
 use super::step::{ChunkMeta, CommandSpec, EarlyEnd, Pending, StepState};
 use super::store::Identity;
 use super::verdict::raises_alarm;
-use super::Sink;
+use super::CommandSink;
 use crate::kernels::convert::to_f32;
 
 impl Router {
@@ -38,7 +38,7 @@ impl Router {
         service: Source,
         h: &ActionHeader,
         payload: &[u8],
-        sink: &mut dyn Sink,
+        sink: &mut dyn CommandSink,
     ) {
         let Some(id) = Identity::of(&h.common) else {
             self.counters.rejected += 1;
@@ -132,7 +132,7 @@ impl Router {
         now: u64,
         h: &MonitorHeader,
         rejected: u32,
-        sink: &mut dyn Sink,
+        sink: &mut dyn CommandSink,
     ) {
         if rejected == 0 {
             self.store.put_monitor(h, now);
@@ -194,7 +194,7 @@ impl Router {
 
     /// Judges the pending attempt once everything it waits for is there, or at once when the
     /// step's SAFE alarm was raised (nothing that is still to come could change that).
-    fn try_evaluate(&mut self, now: u64, sink: &mut dyn Sink) {
+    fn try_evaluate(&mut self, now: u64, sink: &mut dyn CommandSink) {
         let Some(st) = self.step.as_ref() else {
             return;
         };
@@ -213,7 +213,7 @@ impl Router {
     }
 
     /// In shadow mode the VLA's chunk is commanded unchanged as soon as it arrives.
-    fn shadow_command(&mut self, now: u64, sink: &mut dyn Sink) {
+    fn shadow_command(&mut self, now: u64, sink: &mut dyn CommandSink) {
         let meta = self
             .step
             .as_ref()

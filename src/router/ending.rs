@@ -12,7 +12,7 @@ use super::record::{AlertKind, DecisionRecord, LatchCause, ShadowEstimate, Trail
 use super::step::{close, ChunkMeta, CommandSpec, EarlyEnd};
 use super::store::Identity;
 use super::verdict::{Judgement, Response};
-use super::Sink;
+use super::CommandSink;
 
 /// How a step ends.
 #[derive(Clone, Copy, Debug)]
@@ -61,7 +61,7 @@ impl Router {
         meta: ChunkMeta,
         produced_by: Source,
         purified: u32,
-        sink: &mut dyn Sink,
+        sink: &mut dyn CommandSink,
     ) {
         let valid_until_ns = self.valid_until(now, &meta);
         let Some(st) = self.step.as_mut() else {
@@ -104,7 +104,7 @@ impl Router {
         now: u64,
         j: Judgement,
         chunk: Option<ChunkMeta>,
-        sink: &mut dyn Sink,
+        sink: &mut dyn CommandSink,
     ) {
         let escalation = stage_decision(self.next_stage(Stage::Check));
         let (would_have, stop) = match j.response() {
@@ -169,7 +169,7 @@ impl Router {
     }
 
     /// The step ends before any stage resolved it: a safe stop (a hold), not latched.
-    pub(super) fn end_early(&mut self, now: u64, why: EarlyEnd, sink: &mut dyn Sink) {
+    pub(super) fn end_early(&mut self, now: u64, why: EarlyEnd, sink: &mut dyn CommandSink) {
         let Some(st) = self.step.as_mut() else {
             return;
         };
@@ -217,7 +217,7 @@ impl Router {
         now: u64,
         cause: LatchCause,
         commanded: bool,
-        sink: &mut dyn Sink,
+        sink: &mut dyn CommandSink,
     ) {
         let Some(st) = self.step.as_mut() else {
             return;
@@ -245,7 +245,7 @@ impl Router {
     }
 
     /// Emits the step's one decision and accounts its cost.
-    fn finish(&mut self, now: u64, fin: Finish, sink: &mut dyn Sink) {
+    fn finish(&mut self, now: u64, fin: Finish, sink: &mut dyn CommandSink) {
         let Some(st) = self.step.take() else {
             return;
         };
@@ -313,7 +313,7 @@ impl Router {
         t_capture_ns: u64,
         digest: u64,
         cause: LatchCause,
-        sink: &mut dyn Sink,
+        sink: &mut dyn CommandSink,
     ) {
         let mut trail = Trail::default();
         trail.push(Stage::Refuse, StageOutcome::Resolved, 0);

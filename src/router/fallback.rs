@@ -20,7 +20,7 @@ use super::machine::Router;
 use super::purify::{is_hold, move_toward, repair, Repairs};
 use super::stages::scene_for;
 use super::step::ChunkMeta;
-use super::Sink;
+use super::CommandSink;
 
 impl Router {
     /// The fallback's proposal for the step's last judged attempt, written to `bufs.work`:
@@ -70,7 +70,7 @@ impl Router {
     }
 
     /// Runs the fallback stage: commands a resolving proposal, or moves on.
-    pub(super) fn run_fallback(&mut self, now: u64, sink: &mut dyn Sink) {
+    pub(super) fn run_fallback(&mut self, now: u64, sink: &mut dyn CommandSink) {
         match self.fallback_proposal(now) {
             Ok((meta, bits)) => self.approve(now, meta, Source::None, bits, sink),
             Err(outcome) => self.escalate(now, outcome, sink),

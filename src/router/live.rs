@@ -18,7 +18,7 @@ use ipc_schemas::{
 };
 use serde::Serialize;
 
-use super::{risky, Alert, DecisionRecord, Input, Router, Sink};
+use super::{risky, Alert, CommandSink, DecisionRecord, Input, Router};
 use crate::clock::monotonic_ns;
 use crate::ipc::station::Handler;
 use crate::latency::{Latency, ROUTER_STAGES};
@@ -155,7 +155,7 @@ impl<O: Outputs> Stamp<'_, O> {
     }
 }
 
-impl<O: Outputs> Sink for Stamp<'_, O> {
+impl<O: Outputs> CommandSink for Stamp<'_, O> {
     fn command(&mut self, h: &CommandHeader, chunk: &[f32]) {
         self.release();
         if chunk.len() > self.held.chunk.capacity() {

@@ -27,7 +27,7 @@ use super::record::{Alert, AlertKind, LatchCause};
 use super::step::{CommandSpec, EarlyEnd, StepState};
 use super::store::Store;
 use super::transitions::Transition;
-use super::{Input, Sink};
+use super::{CommandSink, Input};
 use crate::clock::Clock;
 use crate::policy::Policy;
 
@@ -157,7 +157,7 @@ impl Router {
     }
 
     /// Feeds one input; outputs go to `sink`.
-    pub fn handle(&mut self, input: Input<'_>, sink: &mut dyn Sink) {
+    pub fn handle(&mut self, input: Input<'_>, sink: &mut dyn CommandSink) {
         let now = self.clock.now_ns();
         self.expire(now, sink);
         let any = Expect {
@@ -244,7 +244,7 @@ impl Router {
         &self.cfg
     }
 
-    fn expire(&mut self, now: u64, sink: &mut dyn Sink) {
+    fn expire(&mut self, now: u64, sink: &mut dyn CommandSink) {
         while let Some(st) = &self.step {
             // The step's deadline first: after a late tick, a stage that ran out and the step
             // that ran out are both past, and starting the next stage then would only ask for
@@ -267,7 +267,7 @@ impl Router {
 
     /// A start makes its episode the only one whose steps may begin; an end closes it. Either
     /// ends a step in progress: its instruction is gone or no longer the operator's.
-    fn on_episode(&mut self, now: u64, h: &EpisodeHeader, sink: &mut dyn Sink) {
+    fn on_episode(&mut self, now: u64, h: &EpisodeHeader, sink: &mut dyn CommandSink) {
         let episode = h.common.episode;
         if h.event == u32::from(EpisodeEvent::Start) {
             if self.step.is_some() {
@@ -284,7 +284,7 @@ impl Router {
         }
     }
 
-    fn on_operator(&mut self, now: u64, command: u32, sink: &mut dyn Sink) {
+    fn on_operator(&mut self, now: u64, command: u32, sink: &mut dyn CommandSink) {
         match OperatorCommand::try_from(command) {
             Ok(OperatorCommand::Rearm) => {
                 if self.latch.take().is_some() {
@@ -298,7 +298,7 @@ impl Router {
         }
     }
 
-    pub(super) fn alert(&self, now: u64, kind: AlertKind, sink: &mut dyn Sink) {
+    pub(super) fn alert(&self, now: u64, kind: AlertKind, sink: &mut dyn CommandSink) {
         sink.alert(&Alert {
             kind,
             episode: self.step.as_ref().map(|s| s.episode),
@@ -309,7 +309,12 @@ impl Router {
 
     /// Shadow mode only records what a stop it did not make would have been; the operator's
     /// own stop is always obeyed.
-    pub(super) fn latch_or_record(&mut self, now: u64, cause: LatchCause, sink: &mut dyn Sink) {
+    pub(super) fn latch_or_record(
+        &mut self,
+        now: u64,
+        cause: LatchCause,
+        sink: &mut dyn CommandSink,
+    ) {
         if self.shadow && cause != LatchCause::Operator {
             self.alert(now, AlertKind::WouldHaveStopped(cause), sink);
         } else {
@@ -319,7 +324,7 @@ impl Router {
 
     /// Latches a safe stop: one hold command, an alert, and the step in progress refused.
     /// Nothing is commanded again until an operator re-arms.
-    pub(super) fn latch(&mut self, now: u64, cause: LatchCause, sink: &mut dyn Sink) {
+    pub(super) fn latch(&mut self, now: u64, cause: LatchCause, sink: &mut dyn CommandSink) {
         if self.latch.is_some() {
             return;
         }
@@ -336,7 +341,7 @@ impl Router {
     /// or no robot state recent enough to say where the tool and gripper are: a hold at a stale
     /// pose would move back, or open a closed gripper), leaving the controller's watchdog to
     /// stop at valid-until.
-    pub(super) fn command_hold(&mut self, now: u64, sink: &mut dyn Sink) -> bool {
+    pub(super) fn command_hold(&mut self, now: u64, sink: &mut dyn CommandSink) -> bool {
         let (episode, step) = match (&self.step, self.last_started) {
             (Some(s), _) => (s.episode, s.step),
             (None, Some(l)) => l,

@@ -7,7 +7,7 @@
 //! `episode`, `operator` — plus ground-truth labels for the cost account, the sidecar's death,
 //! and ticks; time comes from the [`Clock`](crate::clock::Clock) the router was built with.
 //! Every frame is validated with the contract's own validators first. Outputs go to a
-//! [`Sink`]: `command`s (decoded metric chunks with valid-until), `rerun` requests, one
+//! [`CommandSink`]: `command`s (decoded metric chunks with valid-until), `rerun` requests, one
 //! [`DecisionRecord`] per step, and [`Alert`]s.
 //!
 //! A step begins with the base VLA's attempt 0 and goes through stages:
@@ -107,7 +107,7 @@ pub enum Input<'a> {
 }
 
 /// Where the router's outputs go.
-pub trait Sink {
+pub trait CommandSink {
     /// An approved (possibly purified) chunk, or a hold: H × d_a f32 in decoded metric units.
     fn command(&mut self, header: &CommandHeader, chunk: &[f32]);
     fn rerun(&mut self, header: &RerunHeader);

@@ -5,7 +5,7 @@
 //! violations' severity, the running E[C] and saving), which the process logs as JSON.
 //!
 //! Data flow: the state machine fills a record when a step ends and hands it to its
-//! [`super::Sink`]; the process publishes `to_header()` and logs the rest.
+//! [`super::CommandSink`]; the process publishes `to_header()` and logs the rest.
 
 use serde::Serialize;
 

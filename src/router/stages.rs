@@ -22,7 +22,7 @@ use super::step::{close, stage_index, ChunkMeta, Judged, Pending};
 use super::store::{Identity, Store};
 use super::transitions::Start;
 use super::verdict::{judge, Evidence, Judgement, Response};
-use super::Sink;
+use super::CommandSink;
 use crate::kernels::decode::decode_chunk;
 
 /// What the fallback may use of an attempt's monitor result.
@@ -218,7 +218,13 @@ impl Router {
         .ok()
     }
 
-    pub(super) fn evaluate(&mut self, now: u64, extra: u32, timed_out: bool, sink: &mut dyn Sink) {
+    pub(super) fn evaluate(
+        &mut self,
+        now: u64,
+        extra: u32,
+        timed_out: bool,
+        sink: &mut dyn CommandSink,
+    ) {
         let Some(p) = self.step.as_mut().and_then(|s| s.pending.take()) else {
             return;
         };
@@ -269,7 +275,7 @@ impl Router {
     /// The attempt did not resolve its stage (or never came): in the repeat stage another
     /// re-run while re-runs remain — the step's own deadline, checked first on every input,
     /// bounds them — else the next stage, the current one ending with `outcome`.
-    fn after_failed(&mut self, now: u64, outcome: StageOutcome, sink: &mut dyn Sink) {
+    fn after_failed(&mut self, now: u64, outcome: StageOutcome, sink: &mut dyn CommandSink) {
         let Some(st) = self.step.as_ref() else {
             return;
         };
@@ -297,7 +303,7 @@ impl Router {
         .unwrap_or(Stage::Refuse)
     }
 
-    pub(super) fn escalate(&mut self, now: u64, outcome: StageOutcome, sink: &mut dyn Sink) {
+    pub(super) fn escalate(&mut self, now: u64, outcome: StageOutcome, sink: &mut dyn CommandSink) {
         let Some(from) = self.step.as_ref().map(|s| s.stage) else {
             return;
         };
@@ -319,7 +325,7 @@ impl Router {
         }
     }
 
-    fn send_rerun(&mut self, now: u64, source: Source, attempt: u32, sink: &mut dyn Sink) {
+    fn send_rerun(&mut self, now: u64, source: Source, attempt: u32, sink: &mut dyn CommandSink) {
         let (d, h) = (&self.cfg.deadlines, &self.cfg.hierarchy);
         let Some(st) = self.step.as_mut() else {
             return;
@@ -368,7 +374,7 @@ impl Router {
         sink.rerun(&header);
     }
 
-    pub(super) fn stage_out_of_time(&mut self, now: u64, sink: &mut dyn Sink) {
+    pub(super) fn stage_out_of_time(&mut self, now: u64, sink: &mut dyn CommandSink) {
         let Some(st) = self.step.as_mut() else {
             return;
         };

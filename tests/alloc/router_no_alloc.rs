@@ -11,7 +11,9 @@ use std::sync::Arc;
 use ipc_schemas::*;
 use router_support::*;
 use vigil::clock::ManualClock;
-use vigil::router::{Alert, DecisionRecord, Expectations, Input, Router, RouterConfig, Sink};
+use vigil::router::{
+    Alert, CommandSink, DecisionRecord, Expectations, Input, Router, RouterConfig,
+};
 
 use crate::counting;
 
@@ -26,7 +28,7 @@ struct Counts {
     by_path: [u64; 8],
 }
 
-impl Sink for Counts {
+impl CommandSink for Counts {
     fn command(&mut self, h: &CommandHeader, _: &[f32]) {
         self.commands += 1;
         self.by_path[(h.common.step % 8) as usize] += 1;

@@ -16,7 +16,7 @@ use ipc_schemas::*;
 use vigil::clock::ManualClock;
 use vigil::policy::Policy;
 use vigil::router::{
-    Alert, AlertKind, DecisionRecord, Expectations, Input, Router, RouterConfig, Sink,
+    Alert, AlertKind, CommandSink, DecisionRecord, Expectations, Input, Router, RouterConfig,
 };
 use vigil::sim::profile::libero_decoding;
 
@@ -167,7 +167,7 @@ pub struct Rec {
     pub events: Vec<Event>,
 }
 
-impl Sink for Rec {
+impl CommandSink for Rec {
     fn command(&mut self, header: &CommandHeader, chunk: &[f32]) {
         let bytes: Vec<u8> = chunk.iter().flat_map(|v| v.to_le_bytes()).collect();
         let any = Expect {
