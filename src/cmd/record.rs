@@ -22,8 +22,8 @@ use vigil::ipc::discover::ServiceInfo;
 use vigil::ipc::watch::{RoundEnd, Watch};
 use vigil::ipc::SignalPublisher;
 use vigil::ipc::{create_node, IpcEnv};
-use vigil::logfile::recorder::{Counters, Summary};
 use vigil::logfile::recorder::{RecordOptions, Recorder, ServiceDesc, TensorPolicy};
+use vigil::logfile::recorder::{RecorderCounts, Summary};
 use vigil::logfile::writer::{LogWriter, WriterOptions};
 use vigil::logfile::{meta, LOG_FORMAT};
 
@@ -382,7 +382,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
 }
 
 /// The counters published on `stats`, as they stand.
-fn live_counters(c: &Counters, frames_in: u64) -> [(Counter, u64); 8] {
+fn live_counters(c: &RecorderCounts, frames_in: u64) -> [(Counter, u64); 8] {
     let get = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed);
     [
         (Counter::FramesIn, frames_in),

@@ -123,9 +123,9 @@ enum Job {
     Frame(FrameBuf),
 }
 
-/// Counters shared by both sides.
+/// The recorder's counters, shared by the subscriber loop and the writing thread.
 #[derive(Debug, Default)]
-pub struct Counters {
+pub struct RecorderCounts {
     pub received: AtomicU64,
     pub dropped_queue: AtomicU64,
     /// Payload bytes queued and not yet handled by the writing thread.
@@ -235,7 +235,7 @@ pub struct Recorder {
     queue_bytes: u64,
     services: Sender<(usize, ServiceDesc)>,
     pool: Arc<Pool>,
-    counters: Arc<Counters>,
+    counters: Arc<RecorderCounts>,
     thread: Option<JoinHandle<Result<Summary, RecordError>>>,
 }
 
@@ -255,7 +255,7 @@ impl Recorder {
             opts.queue.max(1).saturating_mul(2).saturating_add(64),
             queue_bytes,
         ));
-        let counters = Arc::new(Counters::default());
+        let counters = Arc::new(RecorderCounts::default());
         let mut state = State::new(
             writer,
             opts,
@@ -340,7 +340,7 @@ impl Recorder {
         self.counters.receive_errors.store(n, Ordering::Relaxed);
     }
 
-    pub fn counters(&self) -> &Counters {
+    pub fn counters(&self) -> &RecorderCounts {
         &self.counters
     }
 

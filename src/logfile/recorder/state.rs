@@ -33,7 +33,7 @@ pub(super) struct State {
     pub(super) out: Output,
     pub(super) opts: RecordOptions,
     pub(super) pool: Arc<Pool>,
-    pub(super) counters: Arc<Counters>,
+    pub(super) counters: Arc<RecorderCounts>,
     pub(super) services: Vec<Option<Channels>>,
     pub(super) flight: Flight,
     pub(super) losses: Losses,
@@ -60,7 +60,7 @@ impl State {
         opts: RecordOptions,
         clock: Arc<dyn Clock>,
         pool: Arc<Pool>,
-        counters: Arc<Counters>,
+        counters: Arc<RecorderCounts>,
     ) -> Result<State, RecordError> {
         let ring = FlightRecorder::new(opts.window, opts.window_frames, opts.window_bytes);
         Ok(State {
