@@ -44,7 +44,7 @@ pub struct Expectations {
 
 /// Event counters, for `stats` and the exit summary.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
-pub struct Counters {
+pub struct RouterCounts {
     /// Frames that failed validation.
     pub rejected: u64,
     /// Valid frames that belong to no step in progress (late, duplicate, unrequested).
@@ -111,7 +111,7 @@ pub struct Router {
     pub(super) shadow: bool,
     pub(super) cost: CostAccount,
     pub(super) bufs: Buffers,
-    pub(super) counters: Counters,
+    pub(super) counters: RouterCounts,
     /// Shape and row period of the last chunk seen, for the shape of hold commands.
     pub(super) last_shape: Option<(Shape, u64)>,
 }
@@ -151,7 +151,7 @@ impl Router {
                 last: vec![0.0; cap],
                 trans: vec![Transition::ZERO; cap / MAX_ACTION_DIM],
             },
-            counters: Counters::default(),
+            counters: RouterCounts::default(),
             last_shape: None,
         })
     }
@@ -231,7 +231,7 @@ impl Router {
         self.shadow
     }
 
-    pub fn counters(&self) -> Counters {
+    pub fn counters(&self) -> RouterCounts {
         self.counters
     }
 

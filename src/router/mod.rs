@@ -73,7 +73,7 @@ use ipc_schemas::{
 };
 
 pub use config::RouterConfig;
-pub use machine::{Counters, Expectations, Router, RouterError};
+pub use machine::{Expectations, Router, RouterCounts, RouterError};
 pub use record::{Alert, AlertKind, DecisionRecord, LatchCause, ShadowEstimate};
 
 /// One input to the router.
