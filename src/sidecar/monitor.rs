@@ -42,7 +42,7 @@ mod raw;
 mod scores;
 mod side;
 
-pub use counters::Counters;
+pub use counters::MonitorCounts;
 
 pub use super::join::part;
 
@@ -186,7 +186,7 @@ pub struct Monitor<C: Clock> {
     required: u32,
     control_period_ns: Option<u64>,
     result: MonitorHeader,
-    pub counters: Counters,
+    pub counters: MonitorCounts,
 }
 
 /// The attempt a frame belongs to. A frame of another source opens nothing (its identity
@@ -264,7 +264,7 @@ impl<C: Clock> Monitor<C> {
             required,
             control_period_ns: None,
             result: MonitorHeader::default(),
-            counters: Counters::default(),
+            counters: MonitorCounts::default(),
             models,
             th,
             settings,

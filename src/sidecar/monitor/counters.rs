@@ -113,7 +113,7 @@ impl Serialize for Faults {
 
 /// The monitor's counters.
 #[derive(Clone, Copy, Debug, Default, serde::Serialize)]
-pub struct Counters {
+pub struct MonitorCounts {
     pub frames: u64,
     /// Frames of layers no model reads.
     pub unused: u64,
@@ -127,7 +127,7 @@ pub struct Counters {
     pub triggered: u64,
 }
 
-impl Counters {
+impl MonitorCounts {
     pub fn reject(&mut self, kind: &'static str) {
         self.faults.count(kind);
     }
