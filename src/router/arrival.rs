@@ -15,9 +15,9 @@ use ipc_schemas::{
 };
 
 use super::cost::StageUse;
+use super::decisions::Trail;
 use super::machine::Router;
 use super::purify::Shape;
-use super::record::Trail;
 use super::step::{ChunkMeta, CommandSpec, EarlyEnd, Pending, StepState};
 use super::store::Identity;
 use super::verdict::raises_alarm;

@@ -7,8 +7,8 @@
 use ipc_schemas::{Decision, Reason, Source, Stage, StageOutcome, Verdict};
 
 use super::cost::StepSummary;
+use super::decisions::{AlertKind, DecisionRecord, LatchCause, ShadowEstimate, Trail};
 use super::machine::Router;
-use super::record::{AlertKind, DecisionRecord, LatchCause, ShadowEstimate, Trail};
 use super::step::{close, ChunkMeta, CommandSpec, EarlyEnd};
 use super::store::Identity;
 use super::verdict::{Judgement, Response};

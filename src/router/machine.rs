@@ -21,9 +21,9 @@ use ipc_schemas::{
 use super::check::PolicyChecker;
 use super::config::{ConfigError, RouterConfig};
 use super::cost::{CostAccount, CostReport};
+use super::decisions::{Alert, AlertKind, LatchCause};
 use super::episodes::EpisodeInfo;
 use super::purify::{hold, Scene, Shape};
-use super::record::{Alert, AlertKind, LatchCause};
 use super::step::{CommandSpec, EarlyEnd, StepState};
 use super::store::Store;
 use super::transitions::Transition;

@@ -54,13 +54,13 @@ mod arrival;
 pub mod check;
 pub mod config;
 pub mod cost;
+pub mod decisions;
 mod ending;
 pub mod episodes;
 mod fallback;
 pub mod live;
 mod machine;
 pub mod purify;
-pub mod record;
 mod stages;
 mod step;
 pub mod store;
@@ -73,8 +73,8 @@ use ipc_schemas::{
 };
 
 pub use config::RouterConfig;
+pub use decisions::{Alert, AlertKind, DecisionRecord, LatchCause, ShadowEstimate};
 pub use machine::{Expectations, Router, RouterCounts, RouterError};
-pub use record::{Alert, AlertKind, DecisionRecord, LatchCause, ShadowEstimate};
 
 /// One input to the router.
 #[derive(Clone, Copy, Debug)]

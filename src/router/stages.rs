@@ -15,9 +15,9 @@ use ipc_schemas::{
 
 use super::check::{CheckReport, PolicyChecker};
 use super::cost::REPEAT;
+use super::decisions::LatchCause;
 use super::machine::Router;
 use super::purify::{repair, Repairs, Scene};
-use super::record::LatchCause;
 use super::step::{close, stage_index, ChunkMeta, Judged, Pending};
 use super::store::{Identity, Store};
 use super::transitions::Start;

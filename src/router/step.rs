@@ -7,8 +7,8 @@
 use ipc_schemas::{CommandHeader, Common, Source, Stage, StageOutcome};
 
 use super::cost::{StageUse, FALLBACK, REPEAT, STRONG};
+use super::decisions::Trail;
 use super::purify::Shape;
-use super::record::Trail;
 use super::store::Identity;
 use super::verdict::Judgement;
 
