@@ -16,11 +16,11 @@
 //! carries [`meta`] keys naming the ipc-schemas type and schema version.
 
 pub mod codec;
+pub mod encoders;
 pub mod flight_recorder;
 pub mod payload;
 pub mod reader;
 pub mod recorder;
-pub mod records;
 pub mod sections;
 pub mod stats;
 pub mod writer;

@@ -9,7 +9,7 @@ use ipc_schemas::validate::Limits;
 use ipc_schemas::*;
 use vigil::examples::example;
 use vigil::logfile::codec::{frame_tensors, Codec};
-use vigil::logfile::records::{encode_image, encode_pooled};
+use vigil::logfile::encoders::{encode_image, encode_pooled};
 use vigil::logfile::writer::{LogWriter, WriterOptions};
 use vigil::logfile::{meta, topic, ChannelKind, ChannelSpec};
 

@@ -12,8 +12,8 @@ use prost::Message;
 use vigil::examples::{corrupt, example, Corruption};
 use vigil::kernels::pool::mean_pool;
 use vigil::logfile::codec::{frame_tensors, Codec, Tensors};
+use vigil::logfile::encoders::encode_pooled;
 use vigil::logfile::reader::{recover, ChannelInfo, LogReader, MessageMeta, ReadError, Visitor};
-use vigil::logfile::records::encode_pooled;
 use vigil::logfile::writer::{LogWriter, WriterOptions};
 use vigil::logfile::{meta, pb, topic, ChannelKind, ChannelSpec};
 

@@ -26,8 +26,8 @@ use ipc_schemas::{Common, Limits, Signal, Source};
 use prost::Message;
 
 use super::codec::{frame_tensors, Codec, CodecError};
+use super::encoders::{encode_image, encode_log, encode_pooled, encode_rejected, LogLevel};
 use super::flight_recorder::{FlightRecorder, StepKey};
-use super::records::{encode_image, encode_log, encode_pooled, encode_rejected, LogLevel};
 use super::writer::{ChannelHandle, LogWriter, WriteError};
 use super::{image_topic, meta, pb, pooled_topic, topic, ChannelKind, ChannelSpec};
 use crate::clock::Clock;
