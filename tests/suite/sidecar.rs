@@ -519,9 +519,9 @@ fn frames_above_the_limits_flags_are_rejected_never_scored() {
     assert_eq!(o.status.code(), Some(2), "{o:?}");
 }
 
-/// The README's table of fault kinds is the sidecar's own (`vigil::sidecar::fault`).
+/// docs/MONITORS.md's table of fault kinds is the sidecar's own (`vigil::sidecar::fault`).
 #[test]
-fn the_readme_lists_every_fault_kind_with_its_reason() {
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/README.md");
+fn the_monitors_doc_lists_every_fault_kind_with_its_reason() {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/docs/MONITORS.md");
     common::generated_section(path, "FAULTS", &vigil::sidecar::fault::markdown());
 }
