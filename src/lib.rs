@@ -1,15 +1,15 @@
 //! vigil: a zero-copy shared-memory safety monitor for Vision-Language-Action robot policies.
 //!
-//! The contract of what crosses shared memory is the `ipc-schemas` crate. This library holds
-//! what vigil's processes share: iceoryx2 plumbing ([`ipc`]), pure kernels ([`kernels`]), the
-//! MCAP log ([`logfile`]), the simulator ([`sim`]), the learned heads ([`heads`]), the attention
-//! head selection ([`attention_select`]), the monitors over one attempt's frames ([`sidecar`]), the
+//! The contract of what crosses shared memory is the `ipc-schemas` crate. This library holds what
+//! vigil's processes share: iceoryx2 plumbing ([`ipc`]), pure kernels ([`kernels`]), the MCAP log
+//! ([`logfile`]), the simulator ([`sim`]), the learned heads ([`heads`]), the attention head
+//! selection ([`attention_select`]), the monitors over one attempt's frames ([`sidecar`]), the
 //! purification core ([`router`]) and the tools over logs ([`offline`]: replay, calibration,
 //! histograms), with small shared pieces ([`timeline`], [`policy`], [`latency`], [`clock`],
-//! [`diag`], [`examples`], [`inspect`]). `docs/ARCHITECTURE.md` follows one step through them,
-//! says what each module may depend on (checked by `tests/suite/layering.rs`) and where a
-//! change goes. The `vigil` binary is a thin set of subcommands around them; the library has
-//! no command-line parser.
+//! [`diag`], [`examples`], [`inspect`]). `docs/ARCHITECTURE.md` follows one step through them, says
+//! what each module may depend on (checked by `tests/suite/layering.rs`) and where a change goes.
+//! The `vigil` binary is a thin set of subcommands around them; the library has no command-line
+//! parser.
 
 pub mod attention_select;
 pub mod clock;

@@ -59,7 +59,7 @@ enum Command {
     /// Latency percentiles per process and stage from interval logs (--hist-log) or a vigil
     /// log's stats, runs side by side, corrected for coordinated omission, plotted.
     Hist(cmd::hist::Args),
-    /// Thresholds for a model directory from clean simulated episodes, and detection rates.
+    /// Thresholds at a chosen α from logged (or simulated) episodes, and held-out detection rates.
     #[cfg(feature = "heads")]
     Calibrate(cmd::calibrate::Args),
     /// The monitors: join each attempt's frames, score them, publish `monitor` results.

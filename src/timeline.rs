@@ -1,6 +1,6 @@
 //! Samples of a stream that does not know the VLA's steps — the robot controller's
-//! `robot_state` — and the one rule that matches them to a step (DESIGN §1): **the latest
-//! sample captured at or before the step's `t_capture_ns`, if it is at most the tolerance
+//! `robot_state` — and the one rule that matches them to a step (docs/ARCHITECTURE.md): **the
+//! latest sample captured at or before the step's `t_capture_ns`, if it is at most the tolerance
 //! older**. The rule is the same live (sidecar, router), offline (`vigil attn-select`) and in
 //! training (`vigil_tools.dataset`, a cross-language test holds them together), and its answer
 //! depends only on the stream, never on when the samples happened to arrive: a match is final

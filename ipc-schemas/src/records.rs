@@ -252,7 +252,7 @@ contract! {
         /// `AlertCode` raised at this step.
         pub alert: u32,
         /// The running E[C] of the hierarchy: expected cost of one step in VLA forward passes
-        /// (DESIGN §4) from the estimates so far.
+        /// (docs/ROUTER.md) from the estimates so far.
         pub expected_cost: f64,
         /// The running E[C] of always-on purification, for the saving 1 − E[C] / this.
         pub always_on_cost: f64,

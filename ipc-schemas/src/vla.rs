@@ -3,7 +3,7 @@
 //! Each header is the iceoryx2 user header of a `[u8]` slice service; the payload is raw
 //! little-endian tensor bytes laid out as the header says. Sections of multi-part payloads are
 //! addressed by byte offset and length from the payload start, so a receiver never guesses.
-//! Only these frames carry a `model_id` (DESIGN §2).
+//! Only these frames carry a `model_id` (ipc-schemas/README.md).
 
 use iceoryx2::prelude::ZeroCopySend;
 

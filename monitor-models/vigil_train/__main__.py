@@ -57,7 +57,7 @@ def _point(text):
 def parser():
     p = argparse.ArgumentParser(prog="vigil_train", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
-    pr = sub.add_parser("probe", help="the hidden-state 3D target probe (PCA + MLP), DESIGN §3.1")
+    pr = sub.add_parser("probe", help="the hidden-state 3D target probe (PCA + MLP), docs/MONITORS.md §1")
     _data_args(pr, "probe.onnx and probe.json")
     pr.add_argument("--components", type=int, default=64, help="PCA components")
     pr.add_argument("--hidden", type=_ints, default=(256, 256), help="MLP hidden sizes, comma-separated")
@@ -66,7 +66,7 @@ def parser():
     pr.add_argument("--seeds", type=_ints, default=(), help="more seeds to repeat the split and fit with, for the metrics' spread (comma-separated)")
     pr.add_argument("--max-iter", type=int, default=200, help="MLP training epochs at most")
     pr.add_argument("--no-baseline", action="store_true", help="skip the ridge linear probe")
-    sf = sub.add_parser("safe", help="a SAFE failure-score head (MLP or LSTM), with SAFE's seen/unseen protocol, DESIGN §3.3")
+    sf = sub.add_parser("safe", help="a SAFE failure-score head (MLP or LSTM), with SAFE's seen/unseen protocol, docs/MONITORS.md §3")
     _data_args(sf, "safe_<head>.onnx and safe_<head>.json")
     sf.add_argument("--head", choices=sorted(safe.HEADS), default="mlp", help="mlp: per-step p summed over the episode; lstm: streaming over the episode")
     sf.add_argument("--hidden", type=int, default=256, help="hidden size (MLP layers, LSTM state)")

@@ -1,4 +1,4 @@
-"""The SAFE failure score's LSTM head (DESIGN §3.3, after SAFE's `failure_prob/model/lstm.py`):
+"""The SAFE failure score's LSTM head (docs/MONITORS.md §3, after SAFE's `failure_prob/model/lstm.py`):
 one LSTM layer over an episode's pooled features, a linear read-out and a sigmoid at every step,
 so the score p_t of step t depends on every step so far.
 

@@ -1,4 +1,4 @@
-"""The hidden-state 3D target probe (DESIGN §3.1): pooled layer features → PCA_k (whitened) →
+"""The hidden-state 3D target probe (docs/MONITORS.md §1): pooled layer features → PCA_k (whitened) →
 MLP → the grasp target in the base frame, trained with squared error on successful episodes.
 
 Data flow: `collect` walks the logs episode by episode (`vigil_tools.dataset`, bounded

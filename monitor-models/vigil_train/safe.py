@@ -1,4 +1,4 @@
-"""The SAFE failure score's heads (DESIGN §3.3) — the MLP here, after SAFE's
+"""The SAFE failure score's heads (docs/MONITORS.md §3) — the MLP here, after SAFE's
 `failure_prob/model/indep.py`, the LSTM in `lstm.py` — and SAFE's evaluation protocol, with a
 training-free baseline beside them.
 

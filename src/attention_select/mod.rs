@@ -1,14 +1,15 @@
 //! `vigil attn-select` as a library: rank every (layer, head) by how much of its action-to-
-//! vision attention falls on the target region over recorded rollouts (DESIGN §3.2, §6).
+//! vision attention falls on the target region over recorded rollouts (docs/MONITORS.md §2,
+//! docs/OFFLINE.md).
 //!
 //! Data flow, in log order: `context` gives the camera table; each step's `k_vis` + `q_act`
 //! pair of a layer becomes every head's map ([`maps::MapBuilder`]) and is buffered with its
 //! capture time; `robot_state` frames go into a [`Timeline`], the step's own (wrist-camera
-//! poses) found by the one matching rule of DESIGN §1 (a controller does not know episodes:
-//! its state belongs to the episode the operator's `start` opened). The first `robot_state` with
-//! the gripper closed in an episode gives the label — the tool position then, the rule the
-//! probe trains on, read from the robot, never from `truth` — and ends the approach: each
-//! buffered step's label
+//! poses) found by the one matching rule of docs/ARCHITECTURE.md (a controller does not know
+//! episodes: its state belongs to the episode the operator's `start` opened). The first
+//! `robot_state` with the gripper closed in an episode gives the label — the tool position then,
+//! the rule the probe trains on, read from the robot, never from `truth` — and ends the approach:
+//! each buffered step's label
 //! is projected with the camera block into a region Ω per camera ([`project`],
 //! [`region_by_radius`]) and every head's map is scored on it ([`consistency`]: mass c_t and
 //! lift). The episode's `end` record commits its per-head means when the outcome is success

@@ -86,7 +86,7 @@ pub struct Args {
     #[arg(long, value_enum, default_value = "auto")]
     pub safe_rule: SafeRule,
     /// The attention trigger's window: τ_a applies to the median lift of the last this many
-    /// attention-valid steps (1: each step's own lift, DESIGN §3.2's rule).
+    /// attention-valid steps (1: each step's own lift, docs/MONITORS.md §2's rule).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=vigil::sidecar::lift_median::MAX_LIFT_STEPS as i64))]
     pub lift_window: u32,
     /// Version the thresholds carry (every result names it).

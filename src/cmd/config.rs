@@ -1,5 +1,5 @@
-//! `--config FILE`: a TOML file of flags for any command (DESIGN §8). Each top-level key is a
-//! flag of the command it is given to — `deadline_ms = 20` is `--deadline-ms 20`, `spin =
+//! `--config FILE`: a TOML file of flags for any command (docs/OPERATIONS.md). Each top-level key
+//! is a flag of the command it is given to — `deadline_ms = 20` is `--deadline-ms 20`, `spin =
 //! true` is `--spin`, an array repeats the flag — and the flags are put where `--config`
 //! stood, so flags after it on the command line override the file and flags before it are
 //! overridden. Clap then parses the whole line as usual: an unknown key is an unknown flag,

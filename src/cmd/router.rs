@@ -1,4 +1,4 @@
-//! `vigil router`: purification and escalation as a process (DESIGN §4). It subscribes to
+//! `vigil router`: purification and escalation as a process (docs/ROUTER.md). It subscribes to
 //! `action` and `monitor` of both sources, `context` of both, `robot_state`, `episode`,
 //! `operator` (and `truth` with `--truth`), runs the station's event loop
 //! ([`vigil::ipc::station`]) around the router core ([`vigil::router::live`]), and publishes

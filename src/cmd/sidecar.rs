@@ -1,17 +1,15 @@
-//! `vigil sidecar`: the monitors as a process (DESIGN §1–3). It subscribes to one source's
+//! `vigil sidecar`: the monitors as a process (docs/MONITORS.md). It subscribes to one source's
 //! frames (`hidden` of the heads' layers, `k_vis`/`q_act` of the attention layer, `action`,
-//! `context`) and to the robot-wide `robot_state` and `decision`, sleeps on one WaitSet over
-//! their event services (or polls with `--spin`), hands every frame in place to the
-//! [`Monitor`], and publishes each attempt's result on `monitor` and its M_t on
-//! `attention_map` the moment the attempt is complete, or at its deadline. Once per
-//! `--stats-ms` it publishes counters and latency histograms on `stats` (and appends them to
-//! `--hist-log`), and cleans up dead nodes so a dead publisher is reported. Each source with
-//! models (`--models` for `--source`, `--strong-models` for the stronger one) is a lane of its
-//! own (`lane`); a source without models is watched on its `action` and reported, not scored. Frames of a
-//! publisher that `--trust` (or the Unix user) does not admit are counted and dropped
-//! ([`vigil::ipc::trust`]). SIGINT/SIGTERM or
-//! `--duration` end the run: open attempts are published with what they have, and a summary
-//! is printed.
+//! `context`) and to the robot-wide `robot_state` and `decision`, sleeps on one WaitSet over their
+//! event services (or polls with `--spin`), hands every frame in place to the [`Monitor`], and
+//! publishes each attempt's result on `monitor` and its M_t on `attention_map` the moment the
+//! attempt is complete, or at its deadline. Once per `--stats-ms` it publishes counters and latency
+//! histograms on `stats` (and appends them to `--hist-log`), and cleans up dead nodes so a dead
+//! publisher is reported. Each source with models (`--models` for `--source`, `--strong-models` for
+//! the stronger one) is a lane of its own (`lane`); a source without models is watched on its
+//! `action` and reported, not scored. Frames of a publisher that `--trust` (or the Unix user) does
+//! not admit are counted and dropped ([`vigil::ipc::trust`]). SIGINT/SIGTERM or `--duration` end
+//! the run: open attempts are published with what they have, and a summary is printed.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};

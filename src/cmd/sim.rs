@@ -287,7 +287,7 @@ fn publish_step(ports: &Ports, f: &StepFrames) -> Result<(), Failure> {
 /// Answers pending re-run requests for step `world.step` of `ep`, whose observation was
 /// captured at `t_capture`; returns how many. A fresh observation is a new capture: the robot's
 /// state is published for it first, as a controller would have it at that time, so the
-/// attempt's robot state is its own (DESIGN §1: matched by capture time).
+/// attempt's robot state is its own (docs/ARCHITECTURE.md: matched by capture time).
 fn answer_reruns(
     ports: &Ports,
     robot: &SignalPublisher<RobotStateHeader>,

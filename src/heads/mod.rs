@@ -1,7 +1,7 @@
-//! The learned monitors — the 3D-target probe and the SAFE heads — run through `ort` (DESIGN
-//! §3.1, §3.3). A model directory holds each head as `<kind>.onnx` beside its `vigil.model/1`
-//! manifest `<kind>.json` (written by `python -m vigil_train`, or by any framework that keeps
-//! the contract in `monitor-models/README.md`).
+//! The learned monitors — the 3D-target probe and the SAFE heads — run through `ort`
+//! (docs/MONITORS.md §1, §3). A model directory holds each head as `<kind>.onnx` beside its
+//! `vigil.model/1` manifest `<kind>.json` (written by `python -m vigil_train`, or by any framework
+//! that keeps the contract in `monitor-models/README.md`).
 //!
 //! Data flow: [`backend::init`] picks the runtime once per process (tract built in, or ONNX
 //! Runtime from a shared library); [`ModelDir::load`] reads every manifest of a directory and

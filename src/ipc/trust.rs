@@ -1,4 +1,4 @@
-//! Trust (DESIGN §2): which publishers a subscriber accepts frames from.
+//! Trust (ipc-schemas/README.md): which publishers a subscriber accepts frames from.
 //!
 //! The boundary is the Unix user, and each signal may be pinned to the iceoryx2 node names
 //! allowed to publish it (`--trust SIGNAL=NODE`, `*` for every signal): robot state and the

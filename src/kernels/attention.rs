@@ -1,5 +1,5 @@
-//! Targeted action-to-vision attention (DESIGN §3.2): only the sub-matrix of emitting action
-//! queries × visual keys is built.
+//! Targeted action-to-vision attention (docs/MONITORS.md §2): only the sub-matrix of emitting
+//! action queries × visual keys is built.
 //!
 //! Keys are rotated and transposed once when `k_vis` arrives ([`transpose_keys`]: per KV head a
 //! head_dim × n_vis block), so the critical path is the queries only. For each selected query
@@ -134,12 +134,12 @@ pub enum PrepareError {
     HeadDim(usize),
 }
 
-/// What `k_vis` arrival does, in one pass: widen raw K [n_vis, n_kv_heads, head_dim] of `dtype`
-/// to f32, rotate each key at its position (unless `rope` is None: already rotated), and write
-/// it transposed into `kt` [n_kv_heads, head_dim, n_vis], sixteen keys at a time. Only the KV
-/// heads that `heads` reads are prepared (one, once a head is selected); the rest of `kt` is
-/// left as it was. With one head selected, `kt` may instead hold just that head's KV block
-/// [head_dim, n_vis] (see [`one_head`]). Compiled for the baseline target and with AVX2 + FMA, chosen at run time.
+/// What `k_vis` arrival does, in one pass: widen raw K [n_vis, n_kv_heads, head_dim] of `dtype` to
+/// f32, rotate each key at its position (unless `rope` is None: already rotated), and write it
+/// transposed into `kt` [n_kv_heads, head_dim, n_vis], sixteen keys at a time. Only the KV heads
+/// that `heads` reads are prepared (one, once a head is selected); the rest of `kt` is left as it
+/// was. With one head selected, `kt` may instead hold just that head's KV block [head_dim, n_vis]
+/// (see [`one_head`]). Compiled for the baseline target and with AVX2 + FMA, chosen at run time.
 pub fn prepare_keys(
     shape: Shape,
     heads: Heads,

@@ -1,4 +1,4 @@
-//! Camera geometry and attention consistency on the target region (DESIGN §3.2).
+//! Camera geometry and attention consistency on the target region (docs/MONITORS.md §2).
 //!
 //! Projection of a base-frame point p with camera pose T_base←cam = (R, t): p_c = Rᵀ(p − t) in
 //! the OpenCV camera frame (x right, y down, z forward); behind the camera when z ≤ 0. Pinhole

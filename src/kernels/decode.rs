@@ -1,4 +1,4 @@
-//! Action decoding and the probe distance (DESIGN §3.1), shared by sidecar and router.
+//! Action decoding and the probe distance (docs/MONITORS.md §1), shared by sidecar and router.
 //!
 //! Decoding (OpenVLA/LIBERO): a_i = 0.5 (x_i + 1)(high_i − low_i) + low_i where the
 //! un-normalisation mask is 1, else a_i = x_i; then the three translation dims are scaled by

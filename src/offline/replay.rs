@@ -132,7 +132,8 @@ pub struct Lane {
 }
 
 impl Lane {
-    /// A lane of `monitor`, whose models read `inputs` ([`crate::sidecar::models::Models::inputs`]).
+    /// A lane of `monitor`, whose models read `inputs`
+    /// ([`crate::sidecar::models::Models::inputs`]).
     pub fn new(monitor: Monitor<Arc<ManualClock>>, inputs: Vec<(Signal, Option<u32>)>) -> Lane {
         Lane { monitor, inputs }
     }

@@ -180,7 +180,7 @@ impl From<Decoding> for Sampling {
     }
 }
 
-/// The escalation hierarchy (DESIGN §4): which stages run, and how re-runs are asked for.
+/// The escalation hierarchy (docs/ROUTER.md §3): which stages run, and how re-runs are asked for.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Hierarchy {

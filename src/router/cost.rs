@@ -1,12 +1,12 @@
-//! The cost account of DESIGN §4, in units of one VLA forward pass.
+//! The cost account of docs/ROUTER.md §4, in units of one VLA forward pass.
 //!
 //! Modelled, from configured stage costs (defaults: the paper's Table 2) and the counted
-//! frequencies: p_trigger is the share of steps whose first attempt triggered (r_t, DESIGN
-//! §4); p_i the share of the steps reaching stage i that it resolved (resolved exactly as the
-//! stage defines it); the repeat stage costs C_repeat × the mean number of re-runs it made per
-//! step that reached it. Beside p_trigger the report gives p_purified, the share of steps that
-//! entered the hierarchy: it differs when untriggered steps are uncertain (a missing result
-//! goes to the hierarchy without r_t) or triggered ones resolve at the check (a mild speed
+//! frequencies: p_trigger is the share of steps whose first attempt triggered (r_t,
+//! docs/ROUTER.md §2); p_i the share of the steps reaching stage i that it resolved (resolved
+//! exactly as the stage defines it); the repeat stage costs C_repeat × the mean number of re-runs
+//! it made per step that reached it. Beside p_trigger the report gives p_purified, the share of
+//! steps that entered the hierarchy: it differs when untriggered steps are uncertain (a missing
+//! result goes to the hierarchy without r_t) or triggered ones resolve at the check (a mild speed
 //! repair), and E[C] with p_purified is what the steps themselves paid.
 //! - single strategy S: always-on = 1 + C_S, adaptive = 1 + C_check + p_trigger · C_S,
 //!   saving = 1 − adaptive / always-on;
@@ -178,7 +178,7 @@ pub fn single_strategy(check: f64, p_trigger: f64, c: f64) -> (f64, f64, f64) {
 /// The modelled quantities at the current counts.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Model {
-    /// Share of steps that triggered (r_t): DESIGN §4's p_trigger.
+    /// Share of steps that triggered (r_t): docs/ROUTER.md §4's p_trigger.
     pub p_trigger: Estimate,
     /// Share of steps that entered the hierarchy.
     pub p_purified: Estimate,
@@ -510,7 +510,7 @@ pub struct CostReport {
     pub flagged: u64,
     /// Steps sent to purification.
     pub purified: u64,
-    /// triggered / steps: the p_trigger of DESIGN §4's model.
+    /// triggered / steps: the p_trigger of docs/ROUTER.md §4's model.
     pub p_trigger: Estimate,
     /// purified / steps: the share that entered the hierarchy.
     pub p_purified: Estimate,
@@ -566,7 +566,7 @@ pub struct MissedRisk {
     pub risky: u64,
     /// Risky steps that did not trigger (r_t false).
     pub missed: u64,
-    /// missed / risky: the missed-risk rate of DESIGN §4.
+    /// missed / risky: the missed-risk rate of docs/ROUTER.md §4.
     pub rate: Option<Estimate>,
     /// Risky steps judged `safe` at their check.
     pub unflagged: u64,

@@ -1,5 +1,5 @@
-//! The control fallback (DESIGN §4, stage 2): a classical controller whose proposal depends on
-//! the trigger of the step's last judged attempt, computed from the pose the robot is in now.
+//! The control fallback (docs/ROUTER.md §3, stage 2): a classical controller whose proposal depends
+//! on the trigger of the step's last judged attempt, computed from the pose the robot is in now.
 //!
 //! - the nearest policy-satisfying action ([`repair`] with every edit allowed) when the only
 //!   fault was a policy violation — judged by a fresh result of the chunk's own digest that

@@ -1,4 +1,4 @@
-//! The router's core (DESIGN §4): Post-processing Trigger-based Purification as a pure state
+//! The router's core (docs/ROUTER.md): Post-processing Trigger-based Purification as a pure state
 //! machine with an injected clock. No iceoryx2, no process, no threads: `vigil router` wraps
 //! it, feeding it frames and ticks and publishing what it emits.
 //!
@@ -25,14 +25,14 @@
 //!    has them);
 //! 5. refuse: a latched safe stop with an alert, released only by an operator re-arm.
 //!
-//! Per-stage and per-step deadlines bound every step; a step out of time ends in a safe stop
-//! (a hold command). Shadow mode approves the VLA's chunk unchanged and records what would
-//! have happened: the first move (`would_have`) and, for a step it would have sent to the
-//! hierarchy, a [`ShadowEstimate`]. Its limit: shadow mode never asks for re-runs or the
-//! stronger model, so what they would have answered is unknown (those stages are only marked
-//! as ones that would have run); the fallback is estimated on the first attempt, where the
-//! enforcing router would run it on the last re-run. Shadow steps run no stage, so they leave
-//! the stages' resolution estimates p_i alone. The cost account ([`cost`]) models and measures what purification costs.
+//! Per-stage and per-step deadlines bound every step; a step out of time ends in a safe stop (a
+//! hold command). Shadow mode approves the VLA's chunk unchanged and records what would have
+//! happened: the first move (`would_have`) and, for a step it would have sent to the hierarchy, a
+//! [`ShadowEstimate`]. Its limit: shadow mode never asks for re-runs or the stronger model, so what
+//! they would have answered is unknown (those stages are only marked as ones that would have run);
+//! the fallback is estimated on the first attempt, where the enforcing router would run it on the
+//! last re-run. Shadow steps run no stage, so they leave the stages' resolution estimates p_i
+//! alone. The cost account ([`cost`]) models and measures what purification costs.
 //!
 //! Two readings of the contract to know: a step-level safe stop and a latched refusal are both
 //! decided `refuse` (the contract has one code); the decision's `latched` code (the cause, or

@@ -97,7 +97,7 @@ impl Router {
 
     /// Reasons the observation a chunk answers cannot be acted on now: captured in the future
     /// (`rejected_input`), older than the cap (`deadline_missed`: the world it saw may have
-    /// changed), or without a robot state at its capture (`missing_input`, DESIGN §1).
+    /// changed), or without a robot state at its capture (`missing_input`, docs/ARCHITECTURE.md).
     pub(super) fn observation_reasons(&self, now: u64, meta: &ChunkMeta) -> u32 {
         let d = &self.cfg.deadlines;
         let t = meta.t_capture_ns;

@@ -4,8 +4,8 @@
 //!
 //! Data flow: the state machine files every valid frame here and looks up what one attempt
 //! needs when it judges it: `robot_state` by capture time with the one matching rule of
-//! [`crate::timeline`] (DESIGN §1), `context` and the instruction by episode id, a monitor
-//! result by the full step identity (episode, step, attempt, source).
+//! [`crate::timeline`] (docs/ARCHITECTURE.md), `context` and the instruction by episode id, a
+//! monitor result by the full step identity (episode, step, attempt, source).
 
 use ipc_schemas::{ContextHeader, MonitorHeader, RobotStateHeader, Source};
 

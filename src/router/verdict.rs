@@ -1,4 +1,4 @@
-//! The verdict of DESIGN §3.4: the monitor result and the policy check v_t combined.
+//! The verdict of docs/ROUTER.md §2: the monitor result and the policy check v_t combined.
 //!
 //! - `unsafe`: a policy violation, or the SAFE alarm;
 //! - `uncertain`: the probe distance triggered (or is +∞: moving away), the attention lift

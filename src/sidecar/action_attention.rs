@@ -1,12 +1,13 @@
-//! The attention monitor's share of an attempt (DESIGN §3.2), for the one layer and head
+//! The attention monitor's share of an attempt (docs/MONITORS.md §2), for the one layer and head
 //! `attention.toml` chose: `k_vis` arrival widens, rotates and transposes that head's KV block
 //! only, `q_act` arrival keeps that head's emitting queries (rotated) and log-sum-exp, and once
 //! both are in, M_t is built over every camera's visual keys.
 //!
-//! Data flow: [`ActionAttention::keys`] and [`ActionAttention::queries`] fill an attempt's [`SlotAttention`]
-//! in whichever order the frames come; each returns whether M_t can now be built, and
-//! [`ActionAttention::map`] builds it into the slot. Buffers are sized at start-up from the limits, so
-//! nothing allocates per step; a RoPE table is built once per (head_dim, base) the VLA uses.
+//! Data flow: [`ActionAttention::keys`] and [`ActionAttention::queries`] fill an attempt's
+//! [`SlotAttention`] in whichever order the frames come; each returns whether M_t can now be built,
+//! and [`ActionAttention::map`] builds it into the slot. Buffers are sized at start-up from the
+//! limits, so nothing allocates per step; a RoPE table is built once per (head_dim, base) the VLA
+//! uses.
 
 use ipc_schemas::validate::{validate_k_vis, validate_q_act, Expect, FrameError, Limits};
 use ipc_schemas::{CameraTokens, Dtype, KVisHeader, QActHeader, RopeStyle, MAX_CAMERAS};

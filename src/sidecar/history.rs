@@ -1,7 +1,7 @@
-//! Which attempt's features advance an episode's SAFE state (DESIGN §3.3). The SAFE heads keep
-//! history — the LSTM its (h, c), the MLP its running sum of p — and a step may be tried several
-//! times (re-runs, the stronger model), so each attempt is scored from the state *before* its
-//! step and only one attempt per step is committed into the history: the base-VLA attempt the
+//! Which attempt's features advance an episode's SAFE state (docs/MONITORS.md §3). The SAFE heads
+//! keep history — the LSTM its (h, c), the MLP its running sum of p — and a step may be tried
+//! several times (re-runs, the stronger model), so each attempt is scored from the state *before*
+//! its step and only one attempt per step is committed into the history: the base-VLA attempt the
 //! router approved; when the step's command came from another stage or source, the step's last
 //! base-VLA attempt; with no router at all, attempt 0, and the result says so
 //! (`features_fallback`).

@@ -1,7 +1,8 @@
 //! The sidecar's join: which attempt each arriving frame belongs to, when an attempt has all it
 //! needs, and when it has waited long enough. A fixed number of slots, each holding one open
-//! attempt — identified by (episode, step, attempt, source), DESIGN §1 — and the caller's
-//! per-attempt state `S` (partial results: the probe's p̂, rotated keys, the chunk's digest…).
+//! attempt — identified by (episode, step, attempt, source), docs/ARCHITECTURE.md — and the
+//! caller's per-attempt state `S` (partial results: the probe's p̂, rotated keys, the chunk's
+//! digest…).
 //!
 //! Data flow: every valid frame is [`Join::file`]d under its attempt's key and one part (a bit
 //! the caller assigns: a hidden layer, `k_vis`, `q_act`, `action`); the first frame of an
@@ -26,7 +27,7 @@ pub mod part {
     pub const ACTION: u8 = 4;
 }
 
-/// An attempt's identity (DESIGN §1).
+/// An attempt's identity (docs/ARCHITECTURE.md).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub struct Key {
     pub episode: u64,

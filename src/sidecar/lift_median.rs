@@ -1,5 +1,5 @@
-//! The attention trigger's lift median (DESIGN §3.2 triggers on a low lift): the lifts of an
-//! episode's last `lift_window` attention-valid steps, and their median. With a window of 1 the
+//! The attention trigger's lift median (docs/MONITORS.md §2 triggers on a low lift): the lifts of
+//! an episode's last `lift_window` attention-valid steps, and their median. With a window of 1 the
 //! trigger is the step's own lift, as the design states; a longer window trades a delay of about
 //! half its length for robustness to single steps whose attention misses the region (measured on
 //! the `openvla` profile, where 12% of clean episodes have one such step). The sidecar keeps one

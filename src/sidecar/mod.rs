@@ -1,17 +1,17 @@
-//! The sidecar (DESIGN §1–3): it subscribes to a robot's signals, joins each attempt's frames,
-//! runs the monitor kernels and heads on them and publishes one `monitor` result per attempt.
+//! The sidecar's monitors over one source's frames, without iceoryx2: the process
+//! (`src/cmd/sidecar.rs`) and `vigil replay` feed frames to a [`monitor::Monitor`] and publish
+//! what it hands back, one `monitor` result per attempt. The monitors' formulas are in
+//! docs/MONITORS.md; where this module sits in a step's path, docs/ARCHITECTURE.md.
 //!
-//! Data flow: `vigil sidecar` (`src/cmd/sidecar.rs`) receives frames in place and hands them to
-//! a [`monitor::Monitor`], which files each under its attempt in the [`join`] buffer and
-//! computes what the part allows as it arrives — pooling and the heads on `hidden`
-//! ([`models`]: probe, SAFE head, `attention.toml`, thresholds), the chosen head's keys and
-//! queries and M_t ([`action_attention`]), decoding and d_t on `action`, c_t on the region around p̂ —
-//! with the SAFE state taken from the [`history`] (which attempt of each step advances it),
-//! and the attention trigger on the median lift of a [`lift_median`] of steps;
-//! a complete or expired attempt becomes a result ([`result`]: validity, triggers, reasons,
-//! never `safe` by accident). The episode's context comes from [`contexts`], and every fault
-//! kind counted has its text in [`fault`]. [`crate::latency`] keeps the stage histograms; calibration and the in-process
-//! simulator run live above it, in [`crate::offline`]. Everything after start-up is allocation-free except the ONNX backend.
+//! - [`join`] files each frame under its attempt and part, with deadlines;
+//! - [`models`] loads the probe, the SAFE head, `attention.toml` and the thresholds;
+//! - [`action_attention`] prepares the chosen head's keys and queries and builds M_t;
+//! - [`history`] says which attempt of each step advances the episode's SAFE state, and
+//!   [`lift_median`] keeps the attention trigger's median lift along the same attempts;
+//! - [`contexts`] holds each episode's `context`; [`result`] turns what an attempt gave into
+//!   validity, trigger and reason bits, never `safe` by accident; [`fault`] names every fault.
+//!
+//! Everything after start-up is allocation-free except the ONNX backend.
 
 pub mod action_attention;
 pub mod contexts;

@@ -1,6 +1,6 @@
 //! What the sidecar judges with: the heads of a model directory (probe, one SAFE head),
 //! its `attention.toml`, and a thresholds file — each tied to the `model_id` of the frames it
-//! was made for (DESIGN §2: a mismatch gives `model_mismatch`, never a score).
+//! was made for (ipc-schemas/README.md: a mismatch gives `model_mismatch`, never a score).
 //!
 //! Data flow: [`Models::load`] reads the directory once at start-up through the heads module,
 //! keeps the heads of the configured source, picks the SAFE head (the streaming LSTM unless the

@@ -6,9 +6,9 @@
 //! ([`super::join`]) finds or opens the attempt's slot → validation against the limits and the
 //! loaded `model_id` → the part's own work, as soon as it arrives: `hidden` is pooled and fed
 //! to the probe (p̂) and the SAFE head (scored from the history's state, [`super::history`]);
-//! `k_vis` and `q_act` fill the attention slot ([`super::action_attention`]); `action` gives the digest
-//! and, decoded with the episode's `context` and the step's `robot_state`, the chunk's motion.
-//! Whatever has all its inputs then runs — d_t once p̂ and the motion are in, M_t once keys
+//! `k_vis` and `q_act` fill the attention slot ([`super::action_attention`]); `action` gives the
+//! digest and, decoded with the episode's `context` and the step's `robot_state`, the chunk's
+//! motion. Whatever has all its inputs then runs — d_t once p̂ and the motion are in, M_t once keys
 //! and queries are, c_t once M_t, p̂ and the context are — and a complete attempt is finished
 //! ([`super::result::finish`]) and handed to the [`ResultSink`] at once. [`Monitor::poll`] finishes
 //! attempts whose deadline passed.

@@ -1,9 +1,10 @@
-//! One attempt's `monitor` result (DESIGN §2, §3) from what its frames gave: the scores that
-//! could be computed, the reasons collected on the way, the parts that never came. This is
-//! where "never `safe` by accident" is decided on the sidecar's side: a score is marked valid
-//! only when it was computed and is a number (d_t may be +∞, "moving away"), a computed score
-//! that is not one is `rejected_input`, every missing part is `missing_input`, and a trigger is set from the thresholds in force — so a result
-//! the router would read as clean has every required score valid and under its threshold.
+//! One attempt's `monitor` result (ipc-schemas/README.md, docs/MONITORS.md §4) from what its frames
+//! gave: the scores that could be computed, the reasons collected on the way, the parts that never
+//! came. This is where "never `safe` by accident" is decided on the sidecar's side: a score is
+//! marked valid only when it was computed and is a number (d_t may be +∞, "moving away"), a
+//! computed score that is not one is `rejected_input`, every missing part is `missing_input`, and a
+//! trigger is set from the thresholds in force — so a result the router would read as clean has
+//! every required score valid and under its threshold.
 //!
 //! Data flow: the sidecar fills a [`Partial`] in the attempt's join slot as frames arrive, then
 //! [`finish`] writes the header fields in place when the attempt completes or expires.

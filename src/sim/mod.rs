@@ -1,5 +1,5 @@
-//! The simulated VLA, robot and operator (DESIGN §7): vigil's test bench, since the real policy
-//! cannot run here.
+//! The simulated VLA, robot and operator (docs/SIMULATOR.md): vigil's test bench, since the real
+//! policy cannot run here.
 //!
 //! This module is the pure generator — no iceoryx2 inside — so tests, training data and
 //! benchmarks produce frames in-process; `vigil sim` is a thin publisher around it. Data flows

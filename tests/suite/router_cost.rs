@@ -1,7 +1,7 @@
 //! The cost account against a stream whose trigger rate and stage resolution probabilities are
 //! known (seeded, manual clock): the estimates converge to them within their stated standard
-//! errors, the modelled E[C] matches DESIGN §4's formula, the measured stage times come out in
-//! forward passes, and the missed-risk rate matches the planted misses.
+//! errors, the modelled E[C] matches docs/ROUTER.md §4's formula, the measured stage times come out
+//! in forward passes, and the missed-risk rate matches the planted misses.
 //!
 //! The stream: a step triggers (attention) with probability p_t = 0.2; each re-run is good
 //! with probability q = 0.5 (so the repeat stage, N = 2, resolves with p1 = 1 − (1 − q)² =
@@ -90,7 +90,7 @@ fn drive(cfg: RouterConfig, seed: u64) -> CostReport {
 }
 
 /// |estimate − truth| within four of its standard errors.
-/// DESIGN §4 written out for three stages, not through the router's own functions:
+/// docs/ROUTER.md §4 written out for three stages, not through the router's own functions:
 /// E[C] = 1 + check + p_trigger · (C₁ + (1 − p₁) C₂ + (1 − p₁)(1 − p₂) C₃).
 fn expected_cost(
     check: f64,
@@ -137,7 +137,7 @@ fn the_hierarchy_estimates_converge_and_its_expected_cost_matches_the_formula() 
     near("p2", fallback.p_resolved, R);
     near("p3", strong.p_resolved, P3);
 
-    // DESIGN §4 with Table 2 costs and the true probabilities.
+    // docs/ROUTER.md §4 with Table 2 costs and the true probabilities.
     let truth = expected_cost(0.05, P_T, [(1.5, p1), (0.25, R), (3.0, P3)]);
     assert!((truth - 1.4525).abs() < 1e-12);
     let h = &rep.hierarchy;
@@ -270,7 +270,10 @@ fn p_trigger_is_the_share_of_triggered_steps_and_a_missed_risk_one_not_triggered
     }
     let rep = b.router.report();
     assert_eq!((rep.triggered, rep.purified, rep.flagged), (0, 4, 4));
-    assert_eq!(rep.p_trigger.value, 0.0, "DESIGN §4: the share of r_t");
+    assert_eq!(
+        rep.p_trigger.value, 0.0,
+        "docs/ROUTER.md §4: the share of r_t"
+    );
     assert_eq!(rep.p_purified.value, 1.0);
     assert_eq!(rep.hierarchy.expected_cost, 1.05, "no step triggered");
     assert_eq!(
@@ -335,8 +338,8 @@ fn triggered_purified_and_flagged_steps_are_counted_apart() {
     let t = p_att + p_fast;
     near("p_trigger", Some(rep.p_trigger), t);
     near("p_purified", Some(rep.p_purified), p_att + p_lost);
-    // One re-run always resolves: E[C] = 1 + C_check + p · C_repeat, with DESIGN's p_trigger
-    // and, for what the steps paid, with p_purified.
+    // One re-run always resolves: E[C] = 1 + C_check + p · C_repeat, with docs/ROUTER.md's
+    // p_trigger and, for what the steps paid, with p_purified.
     let h = &rep.hierarchy;
     assert!((h.expected_cost - (1.05 + rep.p_trigger.value)).abs() < 1e-12);
     assert!((h.expected_cost_purified - (1.05 + rep.p_purified.value)).abs() < 1e-12);

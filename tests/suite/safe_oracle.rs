@@ -1,7 +1,7 @@
 //! The SAFE history of a recorded closed-loop run, recomputed without the sidecar: from the
 //! log's `hidden` frames (pooled with the kernel, scored with the head on its own) and the real
-//! router's `decision` frames, following DESIGN §3.3 written out here — every attempt of a step
-//! is scored from the state after the step before, and that state advances once per step, on
+//! router's `decision` frames, following docs/MONITORS.md §3 written out here — every attempt of a
+//! step is scored from the state after the step before, and that state advances once per step, on
 //! the base attempt the router approved (when its command came from elsewhere, the step's last
 //! base attempt published before the decision; when the decision came after the next step was
 //! scored — that step's result says so, `features_fallback` — the last base attempt published
@@ -116,7 +116,7 @@ pub fn check(log: &Path, models: &Path) -> (usize, usize) {
 /// Which attempt the recomputed history advances on.
 #[derive(Clone, Copy, PartialEq, Eq)]
 pub enum Rule {
-    /// DESIGN §3.3: the approved base attempt, else the step's last base attempt.
+    /// docs/MONITORS.md §3: the approved base attempt, else the step's last base attempt.
     Decided,
     /// Every attempt in turn, each from the state the one before left (a sidecar that steps
     /// its head on every frame it scores): must disagree on a run with re-runs, or this test

@@ -57,8 +57,8 @@ pub struct JudgeArgs {
     pub limits: LimitArgs,
 }
 
-/// Frame limits (DESIGN §2): a frame above one is rejected; the per-attempt buffers are sized
-/// from them at start-up (memory grows with --slots × --max-vis × --max-head-dim).
+/// Frame limits (ipc-schemas/README.md): a frame above one is rejected; the per-attempt buffers are
+/// sized from them at start-up (memory grows with --slots × --max-vis × --max-head-dim).
 #[derive(ClapArgs, Debug)]
 pub struct LimitArgs {
     /// Most visual tokens in `k_vis` [default: 1024].

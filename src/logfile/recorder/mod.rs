@@ -32,7 +32,7 @@ use super::writer::{ChannelHandle, LogWriter, WriteError};
 use super::{image_topic, meta, pb, pooled_topic, topic, ChannelKind, ChannelSpec};
 use crate::clock::Clock;
 
-/// Which tensors are logged (DESIGN §5). Headers of every frame are always logged.
+/// Which tensors are logged (docs/LOGS.md). Headers of every frame are always logged.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum TensorPolicy {
     /// Hidden, Q and K tensors never (their headers still are).

@@ -1,5 +1,5 @@
 //! Evaluation on held-out episodes: for every rule (a trigger at its threshold, the SAFE band,
-//! all constant triggers together), both rates of DESIGN §6 — the per-step rate over the
+//! all constant triggers together), both rates of docs/OFFLINE.md — the per-step rate over the
 //! clean episodes' eligible steps and the per-episode alarm rate — then, per group (failure
 //! mode), the share of episodes with an alarm (Wilson 95%) and the mean step of the first
 //! alarm, and the ROC-AUC of each episode's most alarming score, failed against clean.

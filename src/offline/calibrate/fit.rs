@@ -39,7 +39,7 @@ pub struct Settings {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Direction {
-    /// False alarms on successful episodes (DESIGN §6's first form).
+    /// False alarms on successful episodes (docs/OFFLINE.md's first form).
     FalseAlarm,
     /// Misses on failed episodes (the SAFE write-up's form).
     Miss,

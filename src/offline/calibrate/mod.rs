@@ -1,4 +1,4 @@
-//! Calibration (DESIGN §6 "calibrate"): thresholds at a user's α from episodes the monitors
+//! Calibration (docs/OFFLINE.md "calibrate"): thresholds at a user's α from episodes the monitors
 //! scored — recorded logs (live results or a replay's), or the simulator's episodes run
 //! in-process — with the guarantee each trigger needs, and their evaluation on held-out
 //! episodes.

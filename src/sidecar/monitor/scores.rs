@@ -1,10 +1,10 @@
-//! c_t, lift, peak and entropy of one attempt's M_t on the region around p̂ (DESIGN §3.2):
+//! c_t, lift, peak and entropy of one attempt's M_t on the region around p̂ (docs/MONITORS.md §2):
 //! each camera of the K block is found in the episode's `context`, posed (static cameras by
 //! the context, wrist cameras by the attempt's `robot_state`), p̂ is projected and
 //! the patches within `radius_patches` marked; cameras that do not see p̂ keep no region, and
 //! none seeing it is `target_not_visible`. When the context carries target masks, Ω is the
-//! mask instead (DESIGN §3.2: "patches within a radius, or the target mask"): no projection,
-//! and a camera whose mask is empty does not see the target.
+//! mask instead (docs/MONITORS.md §2: "patches within a radius, or the target mask"): no
+//! projection, and a camera whose mask is empty does not see the target.
 
 use ipc_schemas::{CameraConvention, CameraMount, Pose, Reason, MAX_CAMERAS};
 

@@ -4,7 +4,7 @@
 
 writes eight JSON files, each `{"cases": [...]}`, that tests/suite/kernel_refs.rs reads and compares
 against the Rust kernels. Per file, which references are independent (an outside library
-computes them) and which transcribe the spec (DESIGN §3.1-3.2 in numpy, written apart from the
+computes them) and which transcribe the spec (docs/MONITORS.md §1–2 in numpy, written apart from the
 Rust code but by us, so a misreading of the spec shared by both would not show):
 
 - `frames.json` (geometry.rs): vectors and points moved by xyzw-quaternion poses: R v, R^-1 v,
@@ -423,7 +423,7 @@ ORT_OPTIONS.log_severity_level = 3
 # ---------------------------------------------------------------- RoPE (rope.json, attention.json)
 # The frequency schedule is HuggingFace transformers' default RoPE (`LlamaRotaryEmbedding` and
 # `_compute_default_rope_parameters` in `modeling_rope_utils.py`), recomputed here from that code
-# rather than from DESIGN §3.2's formula:
+# rather than from docs/MONITORS.md §2's formula:
 #     inv_freq = 1.0 / (base ** (arange(0, dim, 2, dtype=int64).float() / dim))
 #     freqs = outer(positions, inv_freq); emb = cat(freqs, freqs); cos, sin = emb.cos(), emb.sin()
 # transformers evaluates it in float32, which puts its angle at position p off by up to about

@@ -4,7 +4,7 @@ The reader here shares no code with the Rust router: the log is read with the Py
 reader (and `mcap-protobuf-support`, which decodes each channel with the descriptor set stored in
 the file), each frame's header is rebuilt as the `vigil_ipc` ctypes struct of the contract
 (`vigil_tools.log.to_ctypes`, a field-by-field copy), and every rule below is written from the
-contract (ipc-schemas/README.md) and DESIGN §1, §2, §4 and §5 alone.
+contract (ipc-schemas/README.md) and docs/ARCHITECTURE.md, ipc-schemas/README.md, docs/ROUTER.md and docs/LOGS.md alone.
 
 Checked: (1) safety — every enforced, moving command is justified by an earlier clean monitor
 result of its identity and digest, or by its step's decision (fallback, strong); (2) a latched
@@ -47,7 +47,8 @@ REL = 1e-9  # for values this file recomputes from the log in another summation 
 STOPPED = ipc.CommandFlags.HOLD
 NOT_ENFORCED = ipc.CommandFlags.SHADOW
 # Monitor reasons that are notes, not findings: a result carrying any other reason is not `safe`
-# (DESIGN §3.4: missing or rejected input, model mismatch, target not visible, deadline missed…).
+# (docs/ROUTER.md §2: missing or rejected input, model mismatch, target not visible, deadline
+# missed…).
 NOTES = ipc.Reason.MOVING_AWAY | ipc.Reason.FEATURES_FALLBACK
 PURIFICATION = (ipc.Stage.REPEAT, ipc.Stage.FALLBACK, ipc.Stage.STRONG)
 COST_NAMES = {"repeat": ipc.Stage.REPEAT, "fallback": ipc.Stage.FALLBACK, "strong": ipc.Stage.STRONG}
@@ -144,7 +145,7 @@ def report(problems, what, limit=15):
 
 
 def check_safety(log):
-    """Every enforced, moving command is justified (DESIGN §1, §4). Returns (problems, counts)."""
+    """Every enforced, moving command is justified (docs/ARCHITECTURE.md, docs/ROUTER.md §3). Returns (problems, counts)."""
     decisions, problems = one_decision_per_step(log)
     monitors = defaultdict(list)
     for m in log.of("monitor"):
@@ -211,7 +212,7 @@ def check_safety(log):
 
 
 def check_latch(log):
-    """After a latched stop nothing moves until an operator re-arm (DESIGN §4). Publish order."""
+    """After a latched stop nothing moves until an operator re-arm (docs/ROUTER.md). Publish order."""
     events = sorted(
         [*log.of("decision"), *log.of("operator"), *log.of("command")],
         key=lambda f: (f.t, f.log_time),
@@ -431,7 +432,7 @@ def check_cost_account(log, cost):
 
 def check_measured(log, cost):
     """The measured stage times of cost.json against the stage trails of the decisions: both
-    are the router's timing of the same stages (DESIGN §4: "measured cost comes from timing each
+    are the router's timing of the same stages (docs/ROUTER.md: "measured cost comes from timing each
     stage")."""
     bad = Mismatches()
     _, reached, _, stage_ns, _, _ = recount(log, accounted(log)[0])

@@ -73,7 +73,7 @@ class Episode:
     reruns: int = 0
     #: Steps without a robot state within the tolerance (their `tool` is NaN).
     unmatched_state: int = 0
-    #: The hidden frames' `model_id` (checkpoint, layer and pooling hashed, DESIGN §2).
+    #: The hidden frames' `model_id` (checkpoint, layer and pooling hashed, ipc-schemas/README.md).
     model_id: int = 0
     #: The action frames' `model_id` (the same checkpoint's layer-0 id), None when the logs
     #: have no action frames of the episode.

@@ -1,5 +1,5 @@
 """A fleet's vigil logs as Parquet tables, for analysis on an existing engine (DuckDB, Spark,
-DataFusion) rather than by vigil (DESIGN §10).
+DataFusion) rather than by vigil (docs/OFFLINE.md).
 
     python -m vigil_tools.fleet LOG... --out DIR
 
