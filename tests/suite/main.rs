@@ -42,6 +42,7 @@ mod router_deadlines;
 mod router_fallback;
 mod router_inputs;
 mod router_live;
+mod router_liveness;
 mod router_monitor;
 mod router_props;
 mod router_rows;
