@@ -21,7 +21,7 @@ use crate::router_support::*;
 use ipc_schemas::*;
 use proptest::prelude::*;
 use vigil::policy::{Bounds, Policy};
-use vigil::router::{Expectations, Input, RouterConfig};
+use vigil::router::{Input, RouterConfig};
 
 /// How far a clean chunk's path keeps from every region, m.
 const CLEAR_M: f64 = 0.05;
@@ -379,14 +379,7 @@ fn run(
     shadow: bool,
 ) {
     cfg.shadow = shadow;
-    let expect = Expectations {
-        thresholds_version: thresholds,
-        ..Default::default()
-    };
-    let policy = policy_with_speeds(linear, 1.0);
-    let mut b = Bench::with_policy(cfg.clone(), expect, &policy);
-    b.tool = pose;
-    b.quat = quat_of_yaw(yaw);
+    let (b, policy) = bench_for(&cfg, thresholds, linear, pose, yaw);
     let mut case = Case {
         b,
         cfg,

@@ -34,7 +34,7 @@ use oracle::{Pose, Space};
 use proptest::prelude::*;
 use record::{key_of, Oracle};
 use router_support::*;
-use vigil::router::{Expectations, Input};
+use vigil::router::Input;
 
 #[derive(Clone, Copy, Debug)]
 enum MonKind {
@@ -530,14 +530,7 @@ impl Run {
 }
 
 fn run(ops: Vec<Op>, (pose, yaw, space): Setup, (cfg, thresholds, linear): Config) {
-    let expect = Expectations {
-        thresholds_version: thresholds,
-        ..Default::default()
-    };
-    let policy = policy_with_speeds(linear, 1.0);
-    let mut b = Bench::with_policy(cfg.clone(), expect, &policy);
-    b.tool = pose;
-    b.quat = quat_of_yaw(yaw);
+    let (b, policy) = bench_for(&cfg, thresholds, linear, pose, yaw);
     let o = Oracle {
         shadow: cfg.shadow,
         cfg,

@@ -4,10 +4,11 @@
 
 use ipc_schemas::*;
 use proptest::prelude::*;
-use vigil::router::RouterConfig;
+use vigil::policy::Policy;
+use vigil::router::{Expectations, RouterConfig};
 
 use super::oracle::{self, Pose, Space};
-use super::{context, row, DIM, HOME, MS};
+use super::{context, policy_with_speeds, row, Bench, DIM, HOME, MS};
 
 #[derive(Clone, Debug)]
 pub struct Spec {
@@ -166,4 +167,24 @@ pub fn configs() -> impl Strategy<Value = Config> {
             (c, th, linear)
         },
     )
+}
+
+/// A bench for a case: the router of `cfg` expecting `thresholds`, the example policy with the
+/// linear limit `linear`, the tool at `pose` turned by `yaw`.
+pub fn bench_for(
+    cfg: &RouterConfig,
+    thresholds: Option<u64>,
+    linear: f64,
+    pose: [f32; 3],
+    yaw: f32,
+) -> (Bench, Policy) {
+    let expect = Expectations {
+        thresholds_version: thresholds,
+        ..Default::default()
+    };
+    let policy = policy_with_speeds(linear, 1.0);
+    let mut b = Bench::with_policy(cfg.clone(), expect, &policy);
+    b.tool = pose;
+    b.quat = quat_of_yaw(yaw);
+    (b, policy)
 }
