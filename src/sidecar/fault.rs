@@ -41,6 +41,7 @@ pub const FAULTS: &[(&str, &str, &str)] = &[
     ("camera_mismatch", "rejected_input", "a camera of k_vis is not in the context (index, patch grid, or convention other than OpenCV), or its mask is missing"),
     ("target_not_visible", "target_not_visible", "p̂ projects into no camera's view (or every context mask is empty): c_t is undefined"),
     ("region", "rejected_input", "c_t could not be computed on the region"),
+    ("vision_share_above_one", "rejected_input", "the vision share exceeds 1: q_act's log-sum-exp was not taken over the scores vigil computes from the same keys and queries, so M_t is not the model's attention either — most likely the declared RoPE style, rope_base, positions or softmax scale differ from the model's"),
 ];
 
 /// The text of fault `kind`.

@@ -13,6 +13,11 @@ use crate::clock::Clock;
 use crate::kernels::camera::{consistency, project, region_by_radius, CameraMap, ConsistencyError};
 use crate::sidecar::result::AttentionScores;
 
+/// The largest vision share taken as consistent. A share is a part of one softmax row and
+/// cannot exceed 1; the 1 % above it covers a publisher whose f32 log-sum-exp summed the same
+/// scores in another order. A wrong RoPE style, θ, positions or scale give 2 to 100 and more.
+pub const VISION_SHARE_MAX: f32 = 1.01;
+
 /// Where one camera's grid sits in M_t and whether p̂ is in its view.
 #[derive(Clone, Copy, Default)]
 struct Placed {
@@ -162,6 +167,12 @@ impl<C: Clock> Monitor<C> {
             };
         }
         let (share, common) = (s.attention.share, s.common);
+        if share.is_some_and(|v| v > VISION_SHARE_MAX) {
+            // exp(s − ℓ) summed over a subset of the keys ℓ was taken over cannot pass 1: the
+            // published log-sum-exp was not taken over the scores vigil computed, so M_t, built
+            // from the same keys and queries, is not the model's attention either.
+            return self.fault(i, "vision_share_above_one", Reason::REJECTED_INPUT);
+        }
         match consistency(&cams[..n]) {
             Ok(c) => {
                 let median = self.window_median(&common, c.lift);

@@ -553,3 +553,56 @@ fn the_attention_trigger_waits_for_its_window() {
         );
     }
 }
+
+/// Runs episode `e` with every `q_act` frame passed through `edit` before it is filed.
+fn edited_episode(e: u64, edit: &dyn Fn(&mut QActHeader, &mut Vec<u8>)) -> Vec<MonitorHeader> {
+    let mut b = Bench::new(SafeHead::None);
+    let ep = Episode::draw(11, e, false, &FROZEN, &b.gen.violations);
+    b.start(&ep);
+    let mut w = World::start(&ep);
+    while !w.done(&ep) {
+        b.draw(&ep, &w, Draw::FIRST);
+        for (h, p) in &mut b.frames.q_act {
+            edit(h, p);
+        }
+        b.file(&|_| false);
+        advance(&ep, &mut w, &b.frames.moves, &b.gen.difficulty);
+    }
+    b.sink.results.iter().map(|r| r.0).collect()
+}
+
+#[test]
+fn a_vision_share_above_one_is_inconsistent_input_not_a_score() {
+    // As published, the simulator's log-sum-exp fits its own scores: shares within (0, 1].
+    let shares: Vec<f32> = edited_episode(3, &|_, _| {})
+        .iter()
+        .filter(|m| m.valid & Validity::VISION_SHARE != 0)
+        .map(|m| m.vision_share)
+        .collect();
+    assert!(shares.len() > 5, "{shares:?}");
+    assert!(shares.iter().all(|s| *s > 0.0 && *s <= 1.0), "{shares:?}");
+    // A log-sum-exp 5 nats short (as from scores other than the ones vigil computes) gives a
+    // share 148 times too large: the attention scores are refused with the reason, never a lift.
+    let short = |h: &mut QActHeader, p: &mut Vec<u8>| {
+        let at = h.lse_offset as usize..(h.lse_offset + h.lse_bytes) as usize;
+        for c in p[at].chunks_exact_mut(4) {
+            let v = f32::from_le_bytes([c[0], c[1], c[2], c[3]]) - 5.0;
+            c.copy_from_slice(&v.to_le_bytes());
+        }
+    };
+    let results = edited_episode(3, &short);
+    assert!(results.len() > 5);
+    let flagged = results
+        .iter()
+        .filter(|m| m.reasons & Reason::REJECTED_INPUT != 0)
+        .count();
+    for m in &results {
+        assert_eq!(m.valid & Validity::ATTENTION, 0, "{m:?}");
+        assert_eq!(m.valid & Validity::VISION_SHARE, 0, "{m:?}");
+    }
+    assert!(
+        flagged >= shares.len(),
+        "{flagged} flagged, {} shares before",
+        shares.len()
+    );
+}
