@@ -45,6 +45,12 @@ impl Rng {
         Rng(xxhash_rust::xxh3::xxh3_64(&bytes[..n * 8]))
     }
 
+    /// The stream whose state starts at `seed` (no hashing): for tests that fix a stream by
+    /// its number.
+    pub fn from_seed(seed: u64) -> Rng {
+        Rng(seed)
+    }
+
     pub fn next_u64(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
         let mut z = self.0;
@@ -56,6 +62,11 @@ impl Rng {
     /// Uniform in [0, 1).
     pub fn uniform(&mut self) -> f32 {
         (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32
+    }
+
+    /// Uniform in [0, 1) with all 53 bits of an f64.
+    pub fn uniform_f64(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
     }
 
     pub fn range(&mut self, lo: f32, hi: f32) -> f32 {

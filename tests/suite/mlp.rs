@@ -5,6 +5,8 @@
 
 #![allow(dead_code)]
 
+use vigil::sim::world::Rng;
+
 pub struct Mlp {
     d: usize,
     h: usize,
@@ -41,23 +43,6 @@ impl Adam {
     }
 }
 
-/// A SplitMix64 stream for the initial weights and the batch order.
-struct Stream(u64);
-
-impl Stream {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    fn uniform(&mut self) -> f32 {
-        (self.next() >> 40) as f32 / (1u64 << 24) as f32
-    }
-}
-
 impl Mlp {
     /// Fits `hidden` tanh units on `rows` for `epochs` passes of mini-batches of 64.
     pub fn fit(rows: &[(Vec<f64>, [f64; 3])], hidden: usize, epochs: usize, seed: u64) -> Mlp {
@@ -83,7 +68,8 @@ impl Mlp {
             .iter()
             .map(|r| [0, 1, 2].map(|k| ((r.1[k] - y_mean[k]) / y_sd[k]) as f32))
             .collect();
-        let mut s = Stream(seed);
+        // The simulator's SplitMix64 stream, for the initial weights and the batch order.
+        let mut s = Rng::from_seed(seed);
         let mut init = |n: usize, fan_in: usize| -> Vec<f32> {
             let a = (6.0 / fan_in as f32).sqrt();
             (0..n).map(|_| a * (2.0 * s.uniform() - 1.0)).collect()
@@ -114,7 +100,7 @@ impl Mlp {
         let mut t = 0;
         for epoch in 0..epochs {
             for i in (1..order.len()).rev() {
-                order.swap(i, (s.next() % (i as u64 + 1)) as usize);
+                order.swap(i, (s.next_u64() % (i as u64 + 1)) as usize);
             }
             // Step decay: the last third at a tenth of the rate.
             let lr = if epoch * 3 >= epochs * 2 { 2e-4 } else { 2e-3 };

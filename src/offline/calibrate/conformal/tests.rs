@@ -4,26 +4,21 @@
 //! standard errors.
 
 use super::*;
+use crate::sim::world::Rng;
 
-/// splitmix64: a seeded stream, so a failure reproduces.
-struct Rng(u64);
+/// Draws of known distributions from the simulator's seeded SplitMix64 stream, so a failure
+/// reproduces.
+trait Draws {
+    fn exponential(&mut self) -> f64;
+    fn gaussian(&mut self) -> f64;
+}
 
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+impl Draws for Rng {
+    fn exponential(&mut self) -> f64 {
+        -(1.0 - self.uniform_f64()).ln()
     }
-    fn uniform(&mut self) -> f64 {
-        (self.next() >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn exp(&mut self) -> f64 {
-        -(1.0 - self.uniform()).ln()
-    }
-    fn normal(&mut self) -> f64 {
-        let (u, v) = (1.0 - self.uniform(), self.uniform());
+    fn gaussian(&mut self) -> f64 {
+        let (u, v) = (1.0 - self.uniform_f64(), self.uniform_f64());
         (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
     }
 }
@@ -131,14 +126,14 @@ fn miss_control_on_hand_computed_units() {
 
 #[test]
 fn split_conformal_holds_its_level_over_calibration_draws() {
-    let mut rng = Rng(7);
+    let mut rng = Rng::from_seed(7);
     // Sizes where ⌈(1 − α)(n + 1)⌉ differs from ⌈(1 − α)n⌉: dropping the finite-sample
     // correction (as SAFE's code does) would show.
     for (n, alpha) in [(30usize, 0.1), (50, 0.05), (199, 0.05)] {
         // Exponential scores: the held-out rate of a threshold τ is exactly e^(−τ).
         let rates: Vec<f64> = (0..4000)
             .map(|_| {
-                let cal: Vec<f32> = (0..n).map(|_| rng.exp() as f32).collect();
+                let cal: Vec<f32> = (0..n).map(|_| rng.exponential() as f32).collect();
                 let t = split_upper(&cal, alpha).expect("threshold");
                 (-f64::from(t)).exp()
             })
@@ -155,16 +150,16 @@ fn split_conformal_holds_its_level_over_calibration_draws() {
 /// An episode of `len` correlated steps: an episode offset plus step noise, so steps within an
 /// episode are not exchangeable with those of others.
 fn episode(rng: &mut Rng) -> Vec<f32> {
-    let len = 5 + (rng.next() % 40) as usize;
-    let offset = rng.normal();
+    let len = 5 + (rng.next_u64() % 40) as usize;
+    let offset = rng.gaussian();
     (0..len)
-        .map(|_| (offset + 0.5 * rng.normal()) as f32)
+        .map(|_| (offset + 0.5 * rng.gaussian()) as f32)
         .collect()
 }
 
 #[test]
 fn risk_control_holds_the_per_step_rate_of_correlated_episodes() {
-    let mut rng = Rng(11);
+    let mut rng = Rng::from_seed(11);
     let (n, alpha) = (59usize, 0.1);
     let rates: Vec<f64> = (0..1500)
         .map(|_| {
@@ -192,11 +187,11 @@ fn risk_control_holds_the_per_step_rate_of_correlated_episodes() {
 
 #[test]
 fn miss_control_holds_its_level_over_calibration_draws() {
-    let mut rng = Rng(13);
+    let mut rng = Rng::from_seed(13);
     let (n, beta) = (49usize, 0.1);
     let rates: Vec<f64> = (0..4000)
         .map(|_| {
-            let failed: Vec<f32> = (0..n).map(|_| rng.exp() as f32).collect();
+            let failed: Vec<f32> = (0..n).map(|_| rng.exponential() as f32).collect();
             let t = miss_upper(&failed, beta).expect("threshold");
             // P(X ≤ τ) for an exponential.
             1.0 - (-f64::from(t)).exp()
@@ -207,11 +202,11 @@ fn miss_control_holds_its_level_over_calibration_draws() {
 
 /// An accumulated score: a random walk with positive drift, as a summed or streamed head gives.
 fn trajectory(rng: &mut Rng) -> Vec<f32> {
-    let len = 20 + (rng.next() % 30) as usize;
+    let len = 20 + (rng.next_u64() % 30) as usize;
     let mut s = 0.0f64;
     (0..len)
         .map(|_| {
-            s += 0.05 + 0.1 * rng.normal().abs();
+            s += 0.05 + 0.1 * rng.gaussian().abs();
             s as f32
         })
         .collect()
@@ -219,7 +214,7 @@ fn trajectory(rng: &mut Rng) -> Vec<f32> {
 
 #[test]
 fn the_functional_band_holds_its_level_over_calibration_draws() {
-    let mut rng = Rng(17);
+    let mut rng = Rng::from_seed(17);
     let (n_shape, n_width, alpha) = (30usize, 30usize, 0.1);
     let rates: Vec<f64> = (0..600)
         .map(|_| {
@@ -260,14 +255,14 @@ fn the_band_follows_the_mean_and_alarms_at_the_first_crossing() {
 #[test]
 fn the_union_bound_holds_the_joint_rate_of_dependent_monitors() {
     // Three monitors on the same units, their scores correlated; each at α/3.
-    let mut rng = Rng(19);
+    let mut rng = Rng::from_seed(19);
     let (n, alpha) = (119usize, 0.09);
     let draw = |rng: &mut Rng| {
-        let common = rng.normal();
+        let common = rng.gaussian();
         [
-            (common + rng.normal()) as f32,
-            (0.5 * common + rng.normal()) as f32,
-            rng.exp() as f32,
+            (common + rng.gaussian()) as f32,
+            (0.5 * common + rng.gaussian()) as f32,
+            rng.exponential() as f32,
         ]
     };
     let rates: Vec<f64> = (0..800)
