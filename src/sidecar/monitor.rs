@@ -334,17 +334,17 @@ impl<C: Clock> Monitor<C> {
         }
     }
 
-    /// The router's decision for a step tells the SAFE history which attempt it approved. A
-    /// sidecar of the stronger model keeps the same rule over its own source's attempts: a
-    /// step whose command came from the base VLA commits its last strong attempt, if any.
+    /// The router's decision for a step (one per step) tells the SAFE history which attempt
+    /// it approved: the step's own attempt when it approved one of this source's chunks — at
+    /// the check (`approve`, `approve_purified`), after a re-run (`repeat`, naming the re-run),
+    /// or as the stronger model (`strong`, for a sidecar of that model) — and otherwise the
+    /// step's last attempt of this source, if any (`fallback`, `refuse`, another source).
     fn decided(&mut self, h: &DecisionHeader) {
         let own = h.common.source == self.source() as u32;
         let choice = match Decision::try_from(h.decision) {
-            Ok(Decision::Approve | Decision::ApprovePurified) if own => {
-                Choice::Base(h.common.attempt)
-            }
-            // A repeat is not final: the step's decision comes with its last attempt.
-            Ok(Decision::Repeat) => return,
+            Ok(
+                Decision::Approve | Decision::ApprovePurified | Decision::Repeat | Decision::Strong,
+            ) if own => Choice::Base(h.common.attempt),
             _ => Choice::Other,
         };
         let (c, at) = (h.common, h.common.t_publish_ns);

@@ -78,9 +78,10 @@ impl Visitor for Reader<'_> {
                 let h: DecisionHeader = bytemuck::pod_read_unaligned(&f.header);
                 let cm = h.common;
                 let d = Decision::try_from(h.decision).map_err(|e| e.to_string())?;
+                // One decision per step: it names the base attempt it approved, at the check or
+                // after a re-run; any other ending commits the step's last base attempt.
                 let approved = match d {
-                    Decision::Repeat => return Ok(()),
-                    Decision::Approve | Decision::ApprovePurified
+                    Decision::Approve | Decision::ApprovePurified | Decision::Repeat
                         if cm.source == Source::Base as u32 =>
                     {
                         Some(cm.attempt)

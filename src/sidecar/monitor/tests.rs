@@ -349,11 +349,12 @@ fn a_rerun_is_scored_from_the_state_before_its_step_and_only_the_approved_attemp
         sampling: true,
         sampling_seed: 5,
     };
+    // As the router decides a step its re-run resolved: one `repeat` naming that attempt.
     let decide = |b: &mut Bench, step: u64, attempt: u32| {
         let d = DecisionHeader {
             common: Common::new(Source::Base, 0, step, attempt),
-            decision: Decision::Approve as u32,
-            would_have: Decision::Approve as u32,
+            decision: Decision::Repeat as u32,
+            would_have: Decision::Repeat as u32,
             verdict: Verdict::Safe as u32,
             ..Default::default()
         };
