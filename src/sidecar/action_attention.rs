@@ -9,7 +9,10 @@
 //! limits, so nothing allocates per step; a RoPE table is built once per (head_dim, base) the VLA
 //! uses.
 
-use ipc_schemas::validate::{validate_k_vis, validate_q_act, Expect, FrameError, Limits};
+use ipc_schemas::validate::{
+    finite_k_head, finite_q_head, validate_k_vis_layout, validate_q_act_layout, Expect, FrameError,
+    Limits,
+};
 use ipc_schemas::{CameraTokens, Dtype, KVisHeader, QActHeader, RopeStyle, MAX_CAMERAS};
 
 use crate::kernels::attention::{
@@ -40,9 +43,12 @@ pub trait AttentionFrame {
 }
 
 /// Both frames implement [`AttentionFrame`] the same way, differing only in their part, fault
-/// kind, validator and attender call.
+/// kind, validator and attender calls. The validator checks the layout; the finiteness of the
+/// tensor is checked for the head the attender reads only (one of 32 on openvla: 4 MB of keys
+/// that nothing reads need not be read), so a NaN elsewhere in the frame changes nothing vigil
+/// computes and is not a fault.
 macro_rules! attention_frame {
-    ($header:ty, $part:ident, $fault:literal, $validate:ident, $take:ident) => {
+    ($header:ty, $part:ident, $fault:literal, $validate:ident, $check:ident, $take:ident) => {
         impl AttentionFrame for $header {
             const PART: u8 = super::join::part::$part;
             const FAULT: &'static str = $fault;
@@ -60,14 +66,31 @@ macro_rules! attention_frame {
                 slot: &mut SlotAttention,
             ) -> Result<Result<bool, ActionAttentionError>, FrameError> {
                 let secs = $validate(self, payload, limits, expect)?;
+                if let Err(e) = att.$check(self, &secs)? {
+                    return Ok(Err(e));
+                }
                 Ok(att.$take(slot, self, secs))
             }
         }
     };
 }
 
-attention_frame!(KVisHeader, K_VIS, "keys", validate_k_vis, keys);
-attention_frame!(QActHeader, Q_ACT, "queries", validate_q_act, queries);
+attention_frame!(
+    KVisHeader,
+    K_VIS,
+    "keys",
+    validate_k_vis_layout,
+    check_keys,
+    keys
+);
+attention_frame!(
+    QActHeader,
+    Q_ACT,
+    "queries",
+    validate_q_act_layout,
+    check_queries,
+    queries
+);
 
 /// Why an attempt's attention could not be built.
 #[derive(Debug, thiserror::Error)]
@@ -247,17 +270,9 @@ impl ActionAttention {
         }
     }
 
-    /// Files a validated `k_vis` (K bytes, position bytes) into `slot`; true when M_t can be
-    /// built now.
-    pub fn keys(
-        &mut self,
-        slot: &mut SlotAttention,
-        h: &KVisHeader,
-        (k, pos): (&[u8], &[u8]),
-    ) -> Result<bool, ActionAttentionError> {
-        let (n_vis, d, n_kv) = (h.n_vis as usize, h.head_dim as usize, h.n_kv_heads as usize);
-        limit("n_vis", n_vis, self.limits.max_vis)?;
-        limit("head_dim", d, self.limits.max_head_dim)?;
+    /// The query heads of the layer, for keys of `n_kv` KV heads, with the chosen head among
+    /// them.
+    fn query_heads(&self, n_kv: usize) -> Result<usize, ActionAttentionError> {
         let n_heads = match self.n_heads {
             Some(n) => n,
             // Every query head reads the one KV head.
@@ -270,6 +285,58 @@ impl ActionAttention {
                 n_heads,
             });
         }
+        Ok(n_heads)
+    }
+
+    /// The finiteness of the KV head [`Self::keys`] reads (head h reads KV head
+    /// h / (n_heads / n_kv_heads)); the inner error when it cannot tell which.
+    pub fn check_keys(
+        &self,
+        h: &KVisHeader,
+        (k, _): &(&[u8], &[u8]),
+    ) -> Result<Result<(), ActionAttentionError>, FrameError> {
+        let n_kv = h.n_kv_heads as usize;
+        let n_heads = match self.query_heads(n_kv) {
+            Ok(n) => n,
+            Err(e) => return Ok(Err(e)),
+        };
+        if n_kv == 0 || !n_heads.is_multiple_of(n_kv) {
+            return Ok(Err(AttentionError::Groups {
+                n_heads,
+                n_kv_heads: n_kv,
+            }
+            .into()));
+        }
+        finite_k_head(h, k, self.head / (n_heads / n_kv)).map(Ok)
+    }
+
+    /// The finiteness of the chosen head's queries, which [`Self::queries`] reads.
+    pub fn check_queries(
+        &self,
+        h: &QActHeader,
+        [q, _, _]: &[&[u8]; 3],
+    ) -> Result<Result<(), ActionAttentionError>, FrameError> {
+        if self.head >= h.n_heads as usize {
+            return Ok(Err(ActionAttentionError::Head {
+                head: self.head,
+                n_heads: h.n_heads as usize,
+            }));
+        }
+        finite_q_head(h, q, self.head).map(Ok)
+    }
+
+    /// Files a validated `k_vis` (K bytes, position bytes) into `slot`; true when M_t can be
+    /// built now.
+    pub fn keys(
+        &mut self,
+        slot: &mut SlotAttention,
+        h: &KVisHeader,
+        (k, pos): (&[u8], &[u8]),
+    ) -> Result<bool, ActionAttentionError> {
+        let (n_vis, d, n_kv) = (h.n_vis as usize, h.head_dim as usize, h.n_kv_heads as usize);
+        limit("n_vis", n_vis, self.limits.max_vis)?;
+        limit("head_dim", d, self.limits.max_head_dim)?;
+        let n_heads = self.query_heads(n_kv)?;
         let dtype =
             Dtype::try_from(h.dtype).map_err(|_| ActionAttentionError::Code("k_vis dtype"))?;
         let style = Self::style(h.rope_applied, h.rope_style)?;

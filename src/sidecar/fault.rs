@@ -16,7 +16,7 @@ pub const FAULTS: &[(&str, &str, &str)] = &[
     ("above_limit", "rejected_input", "a dim, the payload or a context's masks exceed the sidecar's limits (--max-vis, --max-head-dim, --max-act, --max-chunk, --max-dim)"),
     ("invalid_field", "rejected_input", "a field out of its domain (the validation message names it)"),
     ("misaligned", "rejected_input", "a section's offset is not a multiple of its element size"),
-    ("non_finite", "rejected_input", "NaN or ±Inf in a VLA tensor or a float header field"),
+    ("non_finite", "rejected_input", "NaN or ±Inf in a float header field or in what the monitors read of a VLA tensor (of k_vis and q_act: the chosen head)"),
     // Inputs from outside the VLA.
     ("no_context", "missing_input", "no context of the attempt's episode stamped at or before its capture arrived before its deadline"),
     ("no_robot_state", "missing_input", "no robot_state captured at or before the attempt's capture within the tolerance (--robot-tolerance-ms)"),

@@ -265,3 +265,39 @@ fn vla_section_defects_are_caught() {
     };
     assert_eq!(kind(&short_header), "invalid_field");
 }
+
+#[test]
+fn a_reader_of_one_head_checks_that_heads_finiteness_only() {
+    let k = example(Signal::KVis, Source::Base, 1);
+    let h: KVisHeader = pod_read_unaligned(&k.header);
+    let (heads, hd) = (h.n_kv_heads as usize, h.head_dim as usize);
+    assert!(heads >= 2, "the example has {heads} KV heads");
+    // A NaN in key 1, KV head 1, element 2.
+    let mut bad = k.clone();
+    let at = (heads + 1) * hd + 2;
+    let size = Dtype::try_from(h.dtype).expect("dtype").size();
+    let byte = h.k_offset as usize + at * size;
+    bad.payload[byte..byte + size].fill(0xff);
+    let (limits, e) = (Limits::default(), expect(Signal::KVis));
+    assert_eq!(kind(&bad), "non_finite", "the whole-frame check sees it");
+    let (ks, _) = validate_k_vis_layout(&h, &bad.payload, &limits, &e).expect("layout is fine");
+    assert!(finite_k_head(&h, ks, 0).is_ok());
+    assert!(matches!(
+        finite_k_head(&h, ks, 1),
+        Err(FrameError::NonFinite { section: "k", index }) if index == at
+    ));
+    assert_eq!(
+        finite_k_head(&h, ks, heads).map_err(|e| e.kind()),
+        Err("invalid_field")
+    );
+    let q = example(Signal::QAct, Source::Base, 1);
+    let qh: QActHeader = pod_read_unaligned(&q.header);
+    let mut bad = q.clone();
+    let size = Dtype::try_from(qh.dtype).expect("dtype").size();
+    let byte = qh.q_offset as usize + (qh.head_dim as usize + 1) * size;
+    bad.payload[byte..byte + size].fill(0xff);
+    let secs =
+        validate_q_act_layout(&qh, &bad.payload, &limits, &expect(Signal::QAct)).expect("layout");
+    assert!(finite_q_head(&qh, secs[0], 0).is_ok());
+    assert!(finite_q_head(&qh, secs[0], 1).is_err());
+}

@@ -205,20 +205,88 @@ pub(crate) fn finite(section: &'static str, values: &[f32]) -> R {
 
 /// Finiteness of raw little-endian tensor bytes: an all-ones exponent is Inf or NaN.
 pub(crate) fn finite_bytes(section: &'static str, dtype: Dtype, bytes: &[u8]) -> R {
-    let index = match dtype {
-        Dtype::F32 => bytes.chunks_exact(4).position(|b| {
-            u32::from_le_bytes([b[0], b[1], b[2], b[3]]) & 0x7f80_0000 == 0x7f80_0000
-        }),
-        Dtype::F16 => bytes
-            .chunks_exact(2)
-            .position(|b| u16::from_le_bytes([b[0], b[1]]) & 0x7c00 == 0x7c00),
-        Dtype::Bf16 => bytes
-            .chunks_exact(2)
-            .position(|b| u16::from_le_bytes([b[0], b[1]]) & 0x7f80 == 0x7f80),
-    };
-    match index {
+    match first_non_finite(dtype, bytes) {
         Some(index) => Err(FrameError::NonFinite { section, index }),
         None => Ok(()),
+    }
+}
+
+/// Finiteness of `rows` runs of `run` elements, run j starting at element `j · stride +
+/// offset` of `bytes` (one head's rows of a [rows, heads, head_dim] tensor); the error names
+/// the element's index in the whole tensor. The runs must lie inside `bytes`.
+pub(crate) fn finite_runs(
+    section: &'static str,
+    dtype: Dtype,
+    bytes: &[u8],
+    (rows, stride, offset, run): (usize, usize, usize, usize),
+) -> R {
+    let size = dtype.size();
+    for j in 0..rows {
+        let first = j * stride + offset;
+        let Some(part) = bytes.get(first * size..(first + run) * size) else {
+            return Err(FrameError::NonFinite {
+                section,
+                index: first,
+            });
+        };
+        if let Some(i) = first_non_finite(dtype, part) {
+            return Err(FrameError::NonFinite {
+                section,
+                index: first + i,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Index of the first element whose exponent bits are all ones.
+fn first_non_finite(dtype: Dtype, bytes: &[u8]) -> Option<usize> {
+    match dtype {
+        Dtype::F32 => first_special::<u32, 4>(bytes, |b| b & 0x7f80_0000 == 0x7f80_0000),
+        Dtype::F16 => first_special::<u16, 2>(bytes, |b| b & 0x7c00 == 0x7c00),
+        Dtype::Bf16 => first_special::<u16, 2>(bytes, |b| b & 0x7f80 == 0x7f80),
+    }
+}
+
+/// Little-endian words of `N` bytes, tested 64 at a time with a branch-free OR that the
+/// compiler vectorises (a plain `position` stops to branch on every element: 15× slower than
+/// reading the bytes on 4 MB of keys); only a block that holds a match is searched again.
+fn first_special<W, const N: usize>(bytes: &[u8], special: impl Fn(W) -> bool) -> Option<usize>
+where
+    W: bytemuck::Pod + FromLe<N>,
+{
+    const BLOCK: usize = 64;
+    match bytemuck::try_cast_slice::<u8, W>(bytes) {
+        Ok(words) if cfg!(target_endian = "little") => {
+            let mut blocks = words.chunks_exact(BLOCK);
+            for (i, b) in blocks.by_ref().enumerate() {
+                if b.iter().fold(false, |any, &w| any | special(w)) {
+                    return b.iter().position(|&w| special(w)).map(|p| i * BLOCK + p);
+                }
+            }
+            let rest = blocks.remainder();
+            let at = rest.iter().position(|&w| special(w));
+            at.map(|p| words.len() - rest.len() + p)
+        }
+        // Unaligned (or big-endian): word by word.
+        _ => bytes.chunks_exact(N).position(|b| special(W::from_le(b))),
+    }
+}
+
+/// A word from its little-endian bytes.
+trait FromLe<const N: usize> {
+    fn from_le(b: &[u8]) -> Self;
+}
+
+impl FromLe<4> for u32 {
+    fn from_le(b: &[u8]) -> u32 {
+        u32::from_le_bytes([b[0], b[1], b[2], b[3]])
+    }
+}
+
+impl FromLe<2> for u16 {
+    fn from_le(b: &[u8]) -> u16 {
+        u16::from_le_bytes([b[0], b[1]])
     }
 }
 
@@ -372,5 +440,100 @@ pub fn validate_raw(
         S::Stats => validate_stats(&read(header)?, payload, limits, expect),
         S::Truth => validate_truth(&read(header)?, payload, expect),
         S::Trace => validate_trace(&read(header)?, payload, limits, expect),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The plain definition: the first element whose exponent bits are all ones.
+    fn reference(dtype: Dtype, bytes: &[u8]) -> Option<usize> {
+        bytes.chunks_exact(dtype.size()).position(|b| match dtype {
+            Dtype::F32 => u32::from_le_bytes([b[0], b[1], b[2], b[3]]) & 0x7f80_0000 == 0x7f80_0000,
+            Dtype::F16 => u16::from_le_bytes([b[0], b[1]]) & 0x7c00 == 0x7c00,
+            Dtype::Bf16 => u16::from_le_bytes([b[0], b[1]]) & 0x7f80 == 0x7f80,
+        })
+    }
+
+    fn special(dtype: Dtype, which: usize) -> Vec<u8> {
+        match (dtype, which % 3) {
+            (Dtype::F32, 0) => f32::NAN.to_le_bytes().to_vec(),
+            (Dtype::F32, 1) => f32::INFINITY.to_le_bytes().to_vec(),
+            (Dtype::F32, _) => f32::NEG_INFINITY.to_le_bytes().to_vec(),
+            (Dtype::F16, 0) => 0x7e00u16.to_le_bytes().to_vec(),
+            (Dtype::F16, 1) => 0x7c00u16.to_le_bytes().to_vec(),
+            (Dtype::F16, _) => 0xfc00u16.to_le_bytes().to_vec(),
+            (Dtype::Bf16, 0) => 0x7fc0u16.to_le_bytes().to_vec(),
+            (Dtype::Bf16, 1) => 0x7f80u16.to_le_bytes().to_vec(),
+            (Dtype::Bf16, _) => 0xff80u16.to_le_bytes().to_vec(),
+        }
+    }
+
+    /// Largest finite values and a subnormal, which must not count.
+    fn finite(dtype: Dtype, i: usize) -> Vec<u8> {
+        match (dtype, i % 3) {
+            (Dtype::F32, 0) => f32::MAX.to_le_bytes().to_vec(),
+            (Dtype::F32, 1) => (-f32::MAX).to_le_bytes().to_vec(),
+            (Dtype::F32, _) => f32::from_bits(1).to_le_bytes().to_vec(),
+            (_, 0) => 0x7bffu16.to_le_bytes().to_vec(),
+            (_, 1) => 0xfb7fu16.to_le_bytes().to_vec(),
+            (_, _) => 0x0001u16.to_le_bytes().to_vec(),
+        }
+    }
+
+    #[test]
+    fn the_block_search_finds_the_first_non_finite_element_wherever_it_is() {
+        for dtype in [Dtype::F32, Dtype::F16, Dtype::Bf16] {
+            for n in [0usize, 1, 2, 63, 64, 65, 127, 128, 129, 300] {
+                let clean: Vec<u8> = (0..n).flat_map(|i| finite(dtype, i)).collect();
+                // Aligned (a Vec of u32 seen as bytes) and shifted by one byte: both paths.
+                for shift in [0usize, 1] {
+                    let mut words = vec![0u32; (clean.len() + 8) / 4 + 1];
+                    let buf: &mut [u8] = bytemuck::cast_slice_mut(&mut words);
+                    buf[shift..shift + clean.len()].copy_from_slice(&clean);
+                    assert_eq!(
+                        first_non_finite(dtype, &buf[shift..shift + clean.len()]),
+                        None
+                    );
+                    for at in (0..n).step_by(1 + n / 40) {
+                        for second in [None, Some(n - 1)] {
+                            let s = dtype.size();
+                            let bytes = &mut buf[shift..shift + clean.len()];
+                            bytes.copy_from_slice(&clean);
+                            bytes[at * s..(at + 1) * s].copy_from_slice(&special(dtype, at));
+                            if let Some(j) = second {
+                                bytes[j * s..(j + 1) * s].copy_from_slice(&special(dtype, j + 1));
+                            }
+                            let got = first_non_finite(dtype, bytes);
+                            assert_eq!(got, reference(dtype, bytes), "{dtype:?} n {n} at {at}");
+                            assert_eq!(got, Some(at), "{dtype:?} n {n} at {at} shift {shift}");
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn runs_check_only_their_elements_and_name_the_index_in_the_whole_tensor() {
+        // [rows 5, heads 4, head_dim 6] f32, one NaN at row 3, head 2, element 1.
+        let (rows, heads, hd) = (5, 4, 6);
+        let mut t = vec![0.5f32; rows * heads * hd];
+        let at = (3 * heads + 2) * hd + 1;
+        t[at] = f32::NAN;
+        let bytes: &[u8] = bytemuck::cast_slice(&t);
+        for head in 0..heads {
+            let got = finite_runs("k", Dtype::F32, bytes, (rows, heads * hd, head * hd, hd));
+            match head {
+                2 => assert!(
+                    matches!(got, Err(FrameError::NonFinite { index, .. }) if index == at),
+                    "{got:?}"
+                ),
+                _ => assert!(got.is_ok(), "head {head}: {got:?}"),
+            }
+        }
+        // A run past the end is an error, not a panic.
+        assert!(finite_runs("k", Dtype::F32, bytes, (rows + 1, heads * hd, 0, hd)).is_err());
     }
 }

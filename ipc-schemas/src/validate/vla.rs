@@ -39,8 +39,21 @@ pub fn validate_hidden(
     Ok(dtype)
 }
 
-/// `k_vis`: K [n_vis, n_kv_heads, head_dim] then i32 positions.
+/// `k_vis`: K [n_vis, n_kv_heads, head_dim] then i32 positions; every key finite.
 pub fn validate_k_vis<'a>(
+    h: &KVisHeader,
+    payload: &'a [u8],
+    limits: &Limits,
+    expect: &Expect,
+) -> Result<(&'a [u8], &'a [u8]), FrameError> {
+    let (k, pos) = validate_k_vis_layout(h, payload, limits, expect)?;
+    finite_bytes("k", Dtype::try_from(h.dtype)?, k)?;
+    Ok((k, pos))
+}
+
+/// `k_vis` as [`validate_k_vis`] without the finiteness of K: for a reader that uses some KV
+/// heads only and checks those with [`finite_k_head`] (the sidecar reads one of 32).
+pub fn validate_k_vis_layout<'a>(
     h: &KVisHeader,
     payload: &'a [u8],
     limits: &Limits,
@@ -102,9 +115,22 @@ pub fn validate_k_vis<'a>(
             },
         ],
     )?;
-    finite_bytes("k", dtype, k)?;
     positions(pos)?;
     Ok((k, pos))
+}
+
+/// Every key of KV head `kv` in a layout-checked `k_vis`'s K section is finite.
+pub fn finite_k_head(h: &KVisHeader, k: &[u8], kv: usize) -> Result<(), FrameError> {
+    let (heads, hd) = (h.n_kv_heads as usize, h.head_dim as usize);
+    if kv >= heads {
+        return Err(FrameError::Invalid {
+            field: "n_kv_heads",
+            value: heads as u64,
+            why: "the KV head checked does not exist",
+        });
+    }
+    let runs = (h.n_vis as usize, heads * hd, kv * hd, hd);
+    finite_runs("k", Dtype::try_from(h.dtype)?, k, runs)
 }
 
 pub(crate) fn rope(applied: u32, style: u32, base: f32) -> R {
@@ -134,8 +160,23 @@ pub(crate) fn positions(pos: &[u8]) -> R {
     }
 }
 
-/// `q_act`: Q [n_act, n_heads, head_dim], i32 positions, optional f32 log-sum-exp.
+/// `q_act`: Q [n_act, n_heads, head_dim], i32 positions, optional f32 log-sum-exp; every
+/// query finite.
 pub fn validate_q_act<'a>(
+    h: &QActHeader,
+    payload: &'a [u8],
+    limits: &Limits,
+    expect: &Expect,
+) -> Result<[&'a [u8]; 3], FrameError> {
+    let secs = validate_q_act_layout(h, payload, limits, expect)?;
+    finite_bytes("q", Dtype::try_from(h.dtype)?, secs[0])?;
+    Ok(secs)
+}
+
+/// `q_act` as [`validate_q_act`] without the finiteness of Q (positions and the log-sum-exp
+/// are checked): for a reader that uses some heads only and checks those with
+/// [`finite_q_head`].
+pub fn validate_q_act_layout<'a>(
     h: &QActHeader,
     payload: &'a [u8],
     limits: &Limits,
@@ -191,10 +232,23 @@ pub fn validate_q_act<'a>(
             },
         ],
     )?;
-    finite_bytes("q", dtype, secs[0])?;
     positions(secs[1])?;
     finite_bytes("lse", Dtype::F32, secs[2])?;
     Ok(secs)
+}
+
+/// Every query of head `head` in a layout-checked `q_act`'s Q section is finite.
+pub fn finite_q_head(h: &QActHeader, q: &[u8], head: usize) -> Result<(), FrameError> {
+    let (heads, hd) = (h.n_heads as usize, h.head_dim as usize);
+    if head >= heads {
+        return Err(FrameError::Invalid {
+            field: "n_heads",
+            value: heads as u64,
+            why: "the query head checked does not exist",
+        });
+    }
+    let runs = (h.n_act as usize, heads * hd, head * hd, hd);
+    finite_runs("q", Dtype::try_from(h.dtype)?, q, runs)
 }
 
 /// `action`: H × d_a f32, optional H × d_a f32 entropy.

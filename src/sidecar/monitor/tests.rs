@@ -555,21 +555,76 @@ fn the_attention_trigger_waits_for_its_window() {
     }
 }
 
-/// Runs episode `e` with every `q_act` frame passed through `edit` before it is filed.
-fn edited_episode(e: u64, edit: &dyn Fn(&mut QActHeader, &mut Vec<u8>)) -> Vec<MonitorHeader> {
+/// Runs episode `e` with every step's frames passed through `edit` before they are filed;
+/// the results and the faults counted.
+fn edited_run(e: u64, edit: &dyn Fn(&mut StepFrames)) -> (Vec<MonitorHeader>, u64) {
     let mut b = Bench::new(SafeHead::None);
     let ep = Episode::draw(11, e, false, &FROZEN, &b.gen.violations);
     b.start(&ep);
     let mut w = World::start(&ep);
     while !w.done(&ep) {
         b.draw(&ep, &w, Draw::FIRST);
-        for (h, p) in &mut b.frames.q_act {
-            edit(h, p);
-        }
+        edit(&mut b.frames);
         b.file(&|_| false);
         advance(&ep, &mut w, &b.frames.moves, &b.gen.difficulty);
     }
-    b.sink.results.iter().map(|r| r.0).collect()
+    let faults = b.monitor.counters.faults.get("non_finite");
+    (b.sink.results.iter().map(|r| r.0).collect(), faults)
+}
+
+/// Runs episode `e` with every `q_act` frame passed through `edit` before it is filed.
+fn edited_episode(e: u64, edit: &dyn Fn(&mut QActHeader, &mut Vec<u8>)) -> Vec<MonitorHeader> {
+    edited_run(e, &|f: &mut StepFrames| {
+        for (h, p) in &mut f.q_act {
+            edit(h, p);
+        }
+    })
+    .0
+}
+
+#[test]
+fn only_the_head_the_monitor_reads_is_checked_for_finiteness() {
+    // tiny: 4 query heads over 2 KV heads; attention.toml reads head 1, so KV head 0.
+    let nan_at = |f: &mut StepFrames, kv: usize, head: usize| {
+        for (h, p) in &mut f.k_vis {
+            let at = h.k_offset as usize + (kv * h.head_dim as usize + 3) * 4;
+            p[at..at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+        }
+        for (h, p) in &mut f.q_act {
+            let row = h.n_heads as usize * h.head_dim as usize;
+            let at = h.q_offset as usize + (row + head * h.head_dim as usize) * 4;
+            p[at..at + 4].copy_from_slice(&f32::INFINITY.to_le_bytes());
+        }
+    };
+    let (clean, none) = edited_run(4, &|_| {});
+    let attended = clean
+        .iter()
+        .filter(|m| m.valid & Validity::ATTENTION != 0)
+        .count();
+    assert!(
+        attended > 5 && none == 0,
+        "{attended} attended, {none} faults"
+    );
+    // NaN and Inf in the heads nothing reads: the same results, bit for bit, no fault.
+    let (elsewhere, faults) = edited_run(4, &|f| nan_at(f, 1, 3));
+    assert_eq!(faults, 0);
+    assert_eq!(
+        bytemuck::cast_slice::<_, u8>(&elsewhere),
+        bytemuck::cast_slice::<_, u8>(&clean)
+    );
+    // In the keys or the queries the monitor reads: refused with the reason, every step.
+    for (kv, head) in [(0, 3), (1, 1)] {
+        let (read, faults) = edited_run(4, &|f| nan_at(f, kv, head));
+        assert_eq!(read.len(), clean.len());
+        assert!(
+            faults >= read.len() as u64,
+            "kv {kv} head {head}: {faults} faults"
+        );
+        for m in &read {
+            assert_eq!(m.valid & Validity::ATTENTION, 0, "{m:?}");
+            assert_ne!(m.reasons & Reason::REJECTED_INPUT, 0, "{m:?}");
+        }
+    }
 }
 
 #[test]
