@@ -528,6 +528,16 @@ impl<H: SignalHeader> SignalSubscriber<H> {
             })
     }
 
+    /// Whether a sample is waiting, without taking it.
+    pub fn has_samples(&self) -> Result<bool, ReceiveError> {
+        self.subscriber
+            .has_samples()
+            .map_err(|source| ReceiveError::Connect {
+                name: self.name.clone(),
+                source,
+            })
+    }
+
     /// Calls `f(publisher id, its node's id)` for each publisher of the service.
     pub fn publishers(&self, f: &mut dyn FnMut(u128, &iceoryx2::identifiers::UniqueNodeId)) {
         use iceoryx2::service::port_factory::PortFactory;

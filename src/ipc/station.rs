@@ -304,23 +304,34 @@ impl Reader {
         }
     }
 
-    /// One round's reading: side inputs drained before each turn, stream inputs one frame
-    /// each per turn.
+    /// One round's reading: stream inputs one frame each per turn, and before each stream
+    /// frame every side input drained. A stream frame is seen waiting first, so the drain that
+    /// follows takes every side frame published before it: the order a publisher (or two)
+    /// sent them in is the order they are handled in — an episode start or a re-arm published
+    /// before a step's chunk is known when the chunk is judged, however the loop was scheduled
+    /// (a drain once per turn let a chunk overtake both when the process was preempted
+    /// between the drain and the chunk; the router then refused a step of a live episode).
     fn read_round(&mut self, inputs: &[Input], h: &mut dyn Handler) {
+        self.drain_side(inputs, h);
         for _ in 0..DRAIN_MAX {
-            for (k, i) in inputs.iter().enumerate() {
-                if i.order == Order::Side {
-                    self.receive(inputs, k, h, DRAIN_MAX);
-                }
-            }
             let mut pulled = 0;
             for (k, i) in inputs.iter().enumerate() {
-                if i.order == Order::Stream {
+                // An error falls through to `receive`, which counts and logs it.
+                if i.order == Order::Stream && !matches!(i.sub.has_samples(), Ok(false)) {
+                    self.drain_side(inputs, h);
                     pulled += self.receive(inputs, k, h, 1);
                 }
             }
             if pulled == 0 {
                 break;
+            }
+        }
+    }
+
+    fn drain_side(&mut self, inputs: &[Input], h: &mut dyn Handler) {
+        for (k, i) in inputs.iter().enumerate() {
+            if i.order == Order::Side {
+                self.receive(inputs, k, h, DRAIN_MAX);
             }
         }
     }
@@ -368,5 +379,87 @@ impl Reader {
             crate::diag!(Level::Warn, who, "{e}");
             0
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ipc::{create_node, IpcEnv, SignalPublisher};
+    use ipc_schemas::{service_name, ActionHeader, EpisodeHeader, Source};
+
+    /// Records the order frames are handed over in; on the first chunk it publishes an
+    /// episode frame and then a chunk on the other stream input, as a publisher would while
+    /// the loop is between inputs.
+    struct Order3 {
+        seen: Vec<(usize, u64)>,
+        episode: SignalPublisher<EpisodeHeader>,
+        second: SignalPublisher<ActionHeader>,
+    }
+
+    impl Handler for Order3 {
+        fn frame(&mut self, k: usize, _: Signal, header: &[u8], _: &[u8]) {
+            let c: ipc_schemas::Common =
+                bytemuck::pod_read_unaligned(&header[..size_of::<ipc_schemas::Common>()]);
+            self.seen.push((k, c.episode));
+            if self.seen.len() == 1 {
+                let mut e = EpisodeHeader::default();
+                e.common.episode = 2;
+                self.episode.send(&e, &[]).expect("episode sent");
+                let mut a = ActionHeader::default();
+                a.common.episode = 3;
+                self.second.send(&a, &[]).expect("chunk sent");
+            }
+        }
+        fn refused(&mut self, _: usize) {}
+        fn next_deadline_ns(&self) -> Option<u64> {
+            None
+        }
+        fn after_round(&mut self) {}
+        fn interval(&mut self, _: u64, _: u64, _: u64) {}
+        fn finish(&mut self) {}
+        fn event(&mut self, _: serde_json::Value) {}
+    }
+
+    #[test]
+    fn a_side_frame_published_before_a_stream_frame_is_handled_before_it() {
+        let root = std::env::temp_dir().join(format!("vigil-station-{}", std::process::id()));
+        let env = IpcEnv {
+            config_file: None,
+            prefix: Some(format!("st{}_", std::process::id())),
+            root: Some(root.to_string_lossy().into_owned()),
+        };
+        let node = create_node("station-order", &env).expect("node").node;
+        let name = |robot: &str, s: Signal| {
+            let source = (s == Signal::Action).then_some(Source::Base);
+            service_name("order", robot, source, s, None).expect("name")
+        };
+        let spec = |robot, signal, order| InputSpec {
+            signal,
+            service: name(robot, signal),
+            order,
+        };
+        let specs = [
+            spec("r0", Signal::Episode, Order::Side),
+            spec("r0", Signal::Action, Order::Stream),
+            spec("r1", Signal::Action, Order::Stream),
+        ];
+        let mut station =
+            Station::open(&node, &specs, "station-order", ("test", Vec::new())).expect("station");
+        let first = SignalPublisher::<ActionHeader>::open(&node, &name("r0", Signal::Action), 0)
+            .expect("publisher");
+        let mut h = Order3 {
+            seen: Vec::new(),
+            episode: SignalPublisher::open(&node, &name("r0", Signal::Episode), 0).expect("pub"),
+            second: SignalPublisher::open(&node, &name("r1", Signal::Action), 0).expect("pub"),
+        };
+        let mut a = ActionHeader::default();
+        a.common.episode = 1;
+        first.send(&a, &[]).expect("sent");
+        let Station { inputs, reader } = &mut station;
+        reader.read_round(inputs, &mut h);
+        // The chunk of input 1, then the episode frame published before the chunk of input 2.
+        assert_eq!(h.seen, vec![(1, 1), (0, 2), (2, 3)]);
+        let _ = std::fs::remove_dir_all(root);
     }
 }

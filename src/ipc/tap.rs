@@ -90,6 +90,8 @@ pub trait AnySubscriber {
     fn listener(&self) -> &iceoryx2::port::listener::Listener<ipc::Service>;
     fn drain_events(&self) -> Wakeups;
     fn update_connections(&self) -> Result<(), ReceiveError>;
+    /// Whether a sample is waiting, without taking it.
+    fn has_samples(&self) -> Result<bool, ReceiveError>;
     /// Calls `f(header bytes, payload)` for pending samples, in place, at most `max` of them (a
     /// consumer slower than its publisher must not spin here forever); returns the count.
     fn drain(&self, max: usize, f: &mut dyn FnMut(&[u8], &[u8])) -> Result<usize, ReceiveError> {
@@ -160,6 +162,9 @@ impl<H: SignalHeader> AnySubscriber for SignalSubscriber<H> {
     }
     fn update_connections(&self) -> Result<(), ReceiveError> {
         SignalSubscriber::update_connections(self)
+    }
+    fn has_samples(&self) -> Result<bool, ReceiveError> {
+        SignalSubscriber::has_samples(self)
     }
     fn drain_from(&self, max: usize, f: &mut FromFn<'_>) -> Result<usize, ReceiveError> {
         let mut n = 0;
