@@ -44,6 +44,10 @@ pub struct Args {
     /// Run the router in shadow mode: it commands the VLA's chunks unchanged.
     #[arg(long)]
     pub shadow: bool,
+    /// What the simulated VLA publishes as hidden states: one pooled row per layer, or every
+    /// token (the sidecar then pools them, as with a VLA that cannot pool on its side).
+    #[arg(long, value_enum, default_value = "pooled")]
+    pub hidden: super::sim::HiddenMode,
     /// Directory for the run's MCAP log (`demo.mcap`) and the router's cost report
     /// (`cost.json`).
     #[arg(long, default_value = "vigil-demo")]
@@ -232,7 +236,18 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     let mut router = Proc::spawn("vigil router", &router_args)?;
     router.ready("router")?;
     let (seed, episodes, hz) = (a.seed.to_string(), a.episodes.to_string(), a.hz.to_string());
-    let sim_common = ["--profile", a.profile.as_str(), "--seed", seed.as_str()];
+    let hidden = match a.hidden {
+        super::sim::HiddenMode::Pooled => "pooled",
+        super::sim::HiddenMode::Full => "full",
+    };
+    let sim_common = [
+        "--profile",
+        a.profile.as_str(),
+        "--seed",
+        seed.as_str(),
+        "--hidden",
+        hidden,
+    ];
     let mut strong_args = with(&["sim", "--role", "strong"]);
     strong_args.extend(sim_common.iter().map(|s| s.to_string()));
     let mut strong = Proc::spawn("vigil sim --role strong", &strong_args)?;
