@@ -54,7 +54,13 @@ pub fn wait_line(child: &mut Child, event: &str) -> Option<serde_json::Value> {
 
 /// The simulator's openvla generator at the frozen difficulty, seed 1, with the example policy.
 pub fn openvla() -> Generator {
-    let profile = Profile::by_name("openvla").unwrap_or_else(|e| fail(e.to_string()));
+    generator("openvla")
+}
+
+/// The simulator's generator of `profile` at the frozen difficulty, seed 1, with the example
+/// policy.
+pub fn generator(profile: &str) -> Generator {
+    let profile = Profile::by_name(profile).unwrap_or_else(|e| fail(e.to_string()));
     let policy =
         vigil::policy::Policy::from_toml(POLICY, "policy").unwrap_or_else(|e| fail(e.to_string()));
     Generator::new(profile, vigil::sim::difficulty::FROZEN, 1, false, &policy)

@@ -6,7 +6,10 @@
 
 use std::hint::black_box;
 
+pub mod floor;
 pub mod harness;
+pub mod procs;
+pub mod steps;
 
 use ipc_schemas::*;
 use vigil::kernels::attention::{

@@ -1,7 +1,7 @@
-//! The sidecar's critical path on the openvla profile: this process publishes a simulated
+//! The sidecar's critical path (openvla unless `--profile`): this process publishes a simulated
 //! episode's frames over real iceoryx2 at each rate (`robot_state`, then `hidden` of three
 //! layers, `k_vis` and `q_act` of two, `action`), a `vigil sidecar` process judges them with
-//! the shipped openvla heads, and for every step this process measures, with hdrhistogram:
+//! the profile's shipped heads, and for every step this process measures, with hdrhistogram:
 //! - **critical path**: the action sent (the step's last input) → the sidecar's result
 //!   published (its `t_publish_ns`, same CLOCK_MONOTONIC);
 //! - **round trip**: the action sent → the result received here.
@@ -12,27 +12,25 @@
 //! every attempt's result accounted for.
 //!
 //! `cargo build --release && cargo run --release -p vigil-perf --bin sidecar_latency --
-//! [--secs 10] [--rates 10,50] [--vigil target/release/vigil] [--models monitor-models/openvla] [--json]`
+//! [--secs 10] [--rates 10,50] [--profile openvla] [--vigil target/release/vigil]
+//! [--models monitor-models/<profile>] [--json]`
 
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use hdrhistogram::Histogram;
 use ipc_schemas::*;
 use vigil::clock::monotonic_ns;
-use vigil::ipc::{create_node, shutdown, IpcEnv, SignalPublisher, SignalSubscriber};
+use vigil::ipc::{create_node, SignalSubscriber};
 use vigil::sim::signals::{Draw, StepFrames};
 use vigil::sim::world;
+use vigil_perf::floor::{self, await_result, env_of, name, Floor};
 use vigil_perf::harness::{self, arg, cpu_ticks, fail, wait_line};
+use vigil_perf::steps::{histogram as hist, quantiles};
 
-fn hist() -> Histogram<u64> {
-    Histogram::new_with_bounds(1, 60_000_000_000, 3).unwrap_or_else(|e| fail(e.to_string()))
-}
-
-/// The first `n` steps of an openvla episode: robot state and frames, and the context.
-fn episode(n: usize) -> (ContextHeader, Vec<(RobotStateHeader, StepFrames)>) {
-    let gen = harness::openvla();
+/// The first `n` steps of an episode of `profile`: robot state and frames, and the context.
+fn episode(profile: &str, n: usize) -> (ContextHeader, Vec<(RobotStateHeader, StepFrames)>) {
+    let gen = harness::generator(profile);
     let ep = world::Episode::draw(1, 1, false, &gen.difficulty, &gen.violations);
     let ctx = gen.context(&ep, 0);
     let mut w = world::World::start(&ep);
@@ -46,73 +44,10 @@ fn episode(n: usize) -> (ContextHeader, Vec<(RobotStateHeader, StepFrames)>) {
     (ctx, out)
 }
 
-fn env_of(tag: &str, root: &std::path::Path) -> IpcEnv {
-    IpcEnv {
-        config_file: None,
-        prefix: Some(format!("{tag}_")),
-        root: Some(root.to_string_lossy().into_owned()),
-    }
-}
-
-fn name(tag: &str, robot: &str, s: Signal, l: Option<u32>) -> String {
-    let source = (s.scope() == Scope::PerSource).then_some(Source::Base);
-    service_name(tag, robot, source, s, l).unwrap_or_else(|e| fail(e.to_string()))
-}
-
-/// The floor's far side: answers every `action` on robot `pong` with a header-only `monitor`.
-fn pong(tag: &str, root: &std::path::Path) {
-    let node = create_node("pong", &env_of(tag, root))
-        .unwrap_or_else(|e| fail(e.to_string()))
-        .node;
-    let sub =
-        SignalSubscriber::<ActionHeader>::open(&node, &name(tag, "pong", Signal::Action, None))
-            .unwrap_or_else(|e| fail(e.to_string()));
-    let publ =
-        SignalPublisher::<MonitorHeader>::open(&node, &name(tag, "pong", Signal::Monitor, None), 0)
-            .unwrap_or_else(|e| fail(e.to_string()));
-    println!("{{\"event\":\"pong\"}}");
-    while !shutdown::requested() {
-        sub.wait(Duration::from_millis(100));
-        while let Ok(Some(s)) = sub.receive() {
-            let m = MonitorHeader {
-                common: s.header().common,
-                ..Default::default()
-            };
-            let _ = publ.send(&m, &[]);
-        }
-    }
-}
-
-/// Waits up to `limit` for the result of `step`, draining others; its receive time.
-fn await_result(
-    sub: &SignalSubscriber<MonitorHeader>,
-    step: u64,
-    limit: Duration,
-    got: &mut Vec<MonitorHeader>,
-) -> Option<u64> {
-    let until = Instant::now() + limit;
-    loop {
-        while let Ok(Some(s)) = sub.receive() {
-            let now = monotonic_ns();
-            got.push(*s.header());
-            if s.header().common.step == step {
-                return Some(now);
-            }
-        }
-        let left = until.checked_duration_since(Instant::now())?;
-        sub.wait(left.min(Duration::from_millis(50)));
-    }
-}
-
-fn quantiles(h: &Histogram<u64>) -> serde_json::Value {
-    let us = |q: f64| h.value_at_quantile(q) as f64 / 1e3;
-    serde_json::json!({"count": h.len(), "p50_us": us(0.5), "p99_us": us(0.99), "p999_us": us(0.999), "max_us": h.max() as f64 / 1e3})
-}
-
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     if let (Some(tag), Some(root)) = (arg(&args, "--pong"), arg(&args, "--root")) {
-        return pong(tag, std::path::Path::new(root));
+        return floor::serve(tag, std::path::Path::new(root));
     }
     let secs: f64 = arg(&args, "--secs")
         .and_then(|v| v.parse().ok())
@@ -123,7 +58,9 @@ fn main() {
         .filter_map(|r| r.parse().ok())
         .collect();
     let vigil = PathBuf::from(arg(&args, "--vigil").unwrap_or("target/release/vigil"));
-    let models = arg(&args, "--models").unwrap_or("monitor-models/openvla");
+    let profile = arg(&args, "--profile").unwrap_or("openvla");
+    let default_models = format!("monitor-models/{profile}");
+    let models = arg(&args, "--models").unwrap_or(&default_models);
     let json = args.iter().any(|a| a == "--json");
     if !vigil.exists() {
         fail(format!(
@@ -135,12 +72,11 @@ fn main() {
     let root = std::env::temp_dir().join(format!("vigil-{tag}"));
     std::fs::create_dir_all(&root).unwrap_or_else(|e| fail(e.to_string()));
     let env = env_of(&tag, &root);
-    let (ctx, steps) = episode(60);
-    let node = create_node("sidecar-bench", &env)
-        .unwrap_or_else(|e| fail(e.to_string()))
-        .node;
+    let (ctx, steps) = episode(profile, 60);
+    let handle = create_node("sidecar-bench", &env).unwrap_or_else(|e| fail(e.to_string()));
+    let node = &handle.node;
     let open = |s: Signal, l: Option<u32>, max: usize| -> Box<dyn vigil::ipc::tap::AnyPublisher> {
-        vigil::ipc::tap::open_publisher(&node, s, &name(&tag, "robot0", s, l), max)
+        vigil::ipc::tap::open_publisher(node, s, &name(&tag, "robot0", s, l), max)
             .unwrap_or_else(|e| fail(e.to_string()))
     };
     let f0 = &steps[0].1;
@@ -162,17 +98,10 @@ fn main() {
     let action = open(Signal::Action, None, f0.action.1.len());
     let context = open(Signal::Context, None, 0);
     let robot = open(Signal::RobotState, None, 0);
-    let results = SignalSubscriber::<MonitorHeader>::open(
-        &node,
-        &name(&tag, "robot0", Signal::Monitor, None),
-    )
-    .unwrap_or_else(|e| fail(e.to_string()));
-    let ping =
-        SignalPublisher::<ActionHeader>::open(&node, &name(&tag, "pong", Signal::Action, None), 0)
+    let results =
+        SignalSubscriber::<MonitorHeader>::open(node, &name(&tag, "robot0", Signal::Monitor, None))
             .unwrap_or_else(|e| fail(e.to_string()));
-    let pongs =
-        SignalSubscriber::<MonitorHeader>::open(&node, &name(&tag, "pong", Signal::Monitor, None))
-            .unwrap_or_else(|e| fail(e.to_string()));
+    let mut ping = Floor::open(&handle, &tag);
 
     let spawn = |cmd: &mut Command| -> Child {
         cmd.env("VIGIL_IOX2_ROOT", &root)
@@ -182,13 +111,7 @@ fn main() {
             .spawn()
             .unwrap_or_else(|e| fail(e.to_string()))
     };
-    let me = std::env::current_exe().unwrap_or_else(|e| fail(e.to_string()));
-    let mut pong_child = spawn(
-        Command::new(&me)
-            .args(["--pong", &tag, "--root"])
-            .arg(&root),
-    );
-    wait_line(&mut pong_child, "pong");
+    let mut pong_child = floor::spawn_pong(&tag, &root);
     let mut side = spawn(Command::new(&vigil).args([
         "sidecar",
         "--prefix",
@@ -270,17 +193,9 @@ fn main() {
                 }
             }
             // The floor, on the same schedule: one header-only round trip.
-            let mut p = ActionHeader::default();
-            p.common.step = step;
-            let t = monotonic_ns();
-            if ping.send(&p, &[]).is_ok() {
-                let mut sink = Vec::new();
-                if let Some(back) =
-                    await_result(&pongs, step, Duration::from_millis(200), &mut sink)
-                {
-                    if !warm {
-                        floor.saturating_record(back.saturating_sub(t).max(1));
-                    }
+            if let Some(rt) = ping.round_trip(step) {
+                if !warm {
+                    floor.saturating_record(rt);
                 }
             }
             got.clear();
@@ -312,7 +227,7 @@ fn main() {
         println!("{out}");
         return;
     }
-    println!("openvla, {secs} s per rate; µs; floor = raw iceoryx2 event round trip of a header-only frame to a process that answers at once");
+    println!("{profile}, {secs} s per rate; µs; floor = raw iceoryx2 event round trip of a header-only frame to a process that answers at once");
     println!(
         "{:>6} {:>7} {:>8}  {:>24}  {:>24}  {:>24}  {:>10}",
         "hz",
