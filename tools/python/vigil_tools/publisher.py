@@ -26,6 +26,11 @@ _DTYPES = {np.dtype(np.float32): ipc.Dtype.F32, np.dtype(np.float16): ipc.Dtype.
 
 def as_array(x, dtype=None):
     """A C-contiguous numpy array and its contract dtype code. Accepts DLPack tensors."""
+    if type(x) is np.ndarray and x.flags.c_contiguous:
+        # The common case first: a contiguous f32/f16 array already of the asked dtype.
+        code = _DTYPES.get(x.dtype)
+        if code is not None and (dtype is None or x.dtype == dtype):
+            return x, code
     if not isinstance(x, np.ndarray):
         if hasattr(x, "__dlpack__"):
             try:
@@ -58,6 +63,7 @@ class _Port:
         self.name = name
         self.signal = signal
         self.header_type = ipc.SIGNALS[signal].header
+        self.header_size = ctypes.sizeof(self.header_type)
         self.max_payload = max(1, int(max_payload))
         self._pubsub = open_pubsub(node, name, signal)
         self._event = open_event(node, name, signal)
@@ -139,27 +145,28 @@ class Publisher:
 
     def _send(self, signal, layer, header, nbytes, write=None, stamp_len=True):
         """Loans the blocks of `nbytes` bytes, copies `header` in (stamping `payload_len` and
-        `t_publish_ns`), lets `write(u8 view)` fill the payload, zeroes the padding, sends."""
+        `t_publish_ns`), lets `write(loaned)` fill the payload (a `_Loaned`: memmove into it, or
+        its numpy view), zeroes the padding, sends."""
         port = self._ports.get((signal, layer)) or self.open(signal, layer, max(nbytes, 1))
         if nbytes > port.max_payload:
             raise ValueError(
                 f"{signal} frame of {nbytes} bytes exceeds the publisher's {port.max_payload}; "
                 "open() it with a larger max_payload"
             )
-        blocks = blocks_for(nbytes)
+        blocks = -(-nbytes // ipc.PAYLOAD_ALIGNMENT)
         sample = port.publisher.loan_slice_uninit(blocks)
-        size = ctypes.sizeof(port.header_type)
-        ctypes.memmove(sample.user_header_ptr, ctypes.addressof(header), size)
+        head = sample.user_header_ptr
+        ctypes.memmove(head, ctypes.addressof(header), port.header_size)
+        if stamp_len:
+            ctypes.c_uint64.from_address(head + _PAYLOAD_LEN).value = nbytes
         padded = blocks * ipc.PAYLOAD_ALIGNMENT
         if padded:
-            loaned = np.frombuffer((ctypes.c_uint8 * padded).from_address(sample.payload_ptr),
-                                   dtype=np.uint8)
-            loaned[nbytes:] = 0
+            ptr = sample.payload_ptr
+            ctypes.memset(ptr + nbytes, 0, padded - nbytes)
             if nbytes and write is not None:
-                write(loaned[:nbytes])
-        if stamp_len:
-            _put_u64(sample.user_header_ptr, ipc.Common.payload_len.offset, nbytes)
-        _put_u64(sample.user_header_ptr, ipc.Common.t_publish_ns.offset, time.monotonic_ns())
+                write(_Loaned(ptr, nbytes))
+        # Stamped last: the time the frame is sent, after its payload is written.
+        ctypes.c_uint64.from_address(head + _T_PUBLISH).value = time.monotonic_ns()
         reached = sample.assume_init().send()
         port.notifier.notify()
         return reached
@@ -169,7 +176,7 @@ class Publisher:
         `stamp_len` is False, to send a frame whose length lies) and payload bytes as they are.
         For custom frames and tests; the signal methods below build headers themselves."""
         data = np.frombuffer(memoryview(payload).cast("B"), dtype=np.uint8)
-        return self._send(signal, layer, header, data.size, lambda v: np.copyto(v, data),
+        return self._send(signal, layer, header, data.size, lambda v: _write_sections(v, (data,)),
                           stamp_len=stamp_len)
 
     # -- VLA signals -------------------------------------------------------------------------
@@ -186,7 +193,7 @@ class Publisher:
                              layer=layer, dtype=code, n_tokens=arr.shape[0], dim=arr.shape[1])
         h.visual, h.text, h.action = (ipc.TokenRange(*r) for r in (visual, text, action))
         return self._send("hidden", layer, h, arr.nbytes,
-                          lambda v: np.copyto(v.view(arr.dtype).reshape(arr.shape), arr))
+                          lambda v: _write_sections(v, (arr,)))
 
     def hidden_pooled(self, layer, states, *, episode, step, token_range=None, attempt=0,
                       t_capture_ns=None, visual=(0, 0), text=(0, 0), action=(0, 0), dtype=None):
@@ -203,7 +210,8 @@ class Publisher:
                              pooled=1, pooled_range=ipc.TokenRange(start, end))
         h.visual, h.text, h.action = (ipc.TokenRange(*r) for r in (visual, text, action))
         return self._send("hidden", layer, h, arr.shape[1] * 4,
-                          lambda v: np.mean(rows, axis=0, dtype=np.float32, out=v.view(np.float32)))
+                          lambda v: np.mean(rows, axis=0, dtype=np.float32,
+                                            out=v.array().view(np.float32)))
 
     def k_vis(self, layer, k, positions, *, episode, step, cameras, attempt=0, t_capture_ns=None,
               rope_applied=False, rope_style="half_split", rope_base=10000.0, dtype=None):
@@ -312,16 +320,28 @@ class Publisher:
         return self.send_raw("episode", h)
 
 
-def _put_u64(address, offset, value):
-    """Writes a little-endian u64 into a loaned header."""
-    v = ctypes.c_uint64(int(value))
-    ctypes.memmove(address + offset, ctypes.addressof(v), 8)
+# Where the loaned header's stamps go (the contract is little-endian, as x86-64 and arm64 are).
+_T_PUBLISH = ipc.Common.t_publish_ns.offset
+_PAYLOAD_LEN = ipc.Common.payload_len.offset
 
 
-def _write_sections(view, parts):
-    """Copies each array into consecutive sections of the loaned u8 view."""
+class _Loaned:
+    """A loaned payload of `nbytes` at `ptr`: copied into with `memmove` (the cheapest path for
+    small frames, and memcpy's speed for large ones), or seen as a numpy u8 view (`array()`)
+    by writers that compute into it."""
+
+    __slots__ = ("ptr", "nbytes")
+
+    def __init__(self, ptr, nbytes):
+        self.ptr, self.nbytes = ptr, nbytes
+
+    def array(self):
+        return np.frombuffer((ctypes.c_uint8 * self.nbytes).from_address(self.ptr), dtype=np.uint8)
+
+
+def _write_sections(loaned, parts):
+    """Copies each C-contiguous array into consecutive sections of the loaned payload."""
     offset = 0
     for p in parts:
-        n = p.nbytes
-        np.copyto(view[offset:offset + n].view(p.dtype).reshape(p.shape), p)
-        offset += n
+        ctypes.memmove(loaned.ptr + offset, p.ctypes.data, p.nbytes)
+        offset += p.nbytes
