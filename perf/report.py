@@ -72,6 +72,8 @@ def check(d):
     row = soak["rows"][0]
     assert row["steps"]["steps"] > 0 and row["floor_event_round_trip"]["count"] > 0, "the soak ran no step"
     assert not soak["soak_failures"], soak["soak_failures"]
+    py = load(d / "python.json")
+    assert py and all("p50_us" in c for c in py["cases"].values()), py
     print(f"perf smoke: {len(kernels)} kernel cases, {len(heads)} heads, sidecar "
           f"{side['rows'][0]['results']} results, soak {row['steps']['steps']} steps "
           f"({row['steps']['late']} late), RSS of vigil's processes flat")
@@ -127,6 +129,7 @@ def report(d):
     envelope = load(d / "envelope.json")
     record = load(d / "record.json") or []
     replay = (d / "replay.md").read_text() if (d / "replay.md").exists() else None
+    py = load(d / "python.json")
 
     L = [f"# vigil performance — {m['date']}", "",
          "Written by `scripts/perf.sh` (do not edit by hand: re-run it). Every figure below was measured in "
@@ -175,7 +178,20 @@ def report(d):
                  f"({f(r50['mb_per_s'])} MB/s) | write floor {f(r50['floor_write_mb_per_s'])} MB/s | {met(lost == 0)} (not inside the envelope) |")
     L += ["| zero heap allocations per step in the live path | tested: `tests/alloc` (`sidecar_no_alloc`, `router_no_alloc`, "
           "`no_alloc_kernels`) | – | tested, not timed |",
-          "| Python publisher ≤ 10 µs per small signal | not measured by this script | – | – |", ""]
+          ]
+    if py:
+        c = py["cases"]
+        small = c.get("action 7x7 f32", {}).get("p50_us")
+        bare = c.get("floor: iceoryx2 loan + send + notify (action's blocks)", {}).get("p50_us")
+        L.append(f"| Python publisher ≤ 10 µs per small signal | {f(small, 1)} µs p50 (`action`) | bare iceoryx2 binding "
+                 f"{f(bare, 1)} µs | {met(small is not None and small <= 10)} |")
+        for case, hot, raw in (("hidden full 284x4096 bf16", "floor: np.copyto 2.3 MB", "floor: loan + memmove 2.3 MB + send + notify"),
+                               ("k_vis 256x32x128 bf16", "floor: np.copyto 2.1 MB", "floor: loan + memmove 2.1 MB + send + notify")):
+            t, h, r = (c.get(k, {}).get("p50_us") for k in (case, hot, raw))
+            if None not in (t, h, r):
+                L.append(f"| Python tensor write within 1.2× a numpy copy (`{case}`) | {f(t)} µs | numpy copy {f(h)} µs "
+                         f"({f(t / h, 2)}×); loan + memmove {f(r)} µs ({f(t / r, 2)}×) | {met(t <= 1.2 * h)} |")
+    L.append("")
 
     if systems:
         L += ["## End to end as processes (`system_latency`)", "",
@@ -252,6 +268,15 @@ def report(d):
         for h in heads:
             L.append(f"| {h.get('dir', '')} | {h['head']} | {h['dim']} | {f(h['p50_us'], 1)} | {f(h['p99_us'], 1)} "
                      f"| {f(h['p999_us'], 1)} | {f(h['floor_p50_us'], 2)} | {f(h['allocs_per_call'], 1)} |")
+        L.append("")
+    if py:
+        L += [f"## Python publisher (`perf/python_publisher.py`, {py['calls']} calls each)", "",
+              "`vigil_tools.Publisher` per frame (loan, header, payload, send, notify), one subscriber attached; the "
+              "floors are the bare iceoryx2 Python binding's loan + send + notify, the same with one memmove of the "
+              "tensor into the loaned sample, and `np.copyto` into one preallocated (cache-warm) array.", "",
+              "| case | p50 µs | p99 µs | p99.9 µs |", "|---|---:|---:|---:|"]
+        for name, q in py["cases"].items():
+            L.append(f"| {name} | {f(q.get('p50_us'), 1)} | {f(q.get('p99_us'), 1)} | {f(q.get('p999_us'), 1)} |")
         L.append("")
     if record:
         L += ["## Recorder (`record_throughput`, openvla `--tensors all`)", "",

@@ -43,6 +43,7 @@ if (( smoke )); then
   # debug build: a deadline is wall-clock time).
   stage "perf smoke: soak 60 s at 50 Hz" into "$out/soak.json" "$bin/system_latency" --vigil "$bin/vigil" --profile tiny \
     --rates 50 --secs 60 --soak --json
+  stage "perf smoke: python publisher" into "$out/python.json" .venv/bin/python perf/python_publisher.py --calls 50
   python3 perf/report.py --check "$out"
   exit 0
 fi
@@ -72,6 +73,9 @@ if [[ -n "${VIGIL_PERF_SOAK_MINUTES:-}" ]]; then
   stage "soak ${VIGIL_PERF_SOAK_MINUTES} min" into "$out/soak.json" "$bin/system_latency" --profile tiny --rates 50 \
     --secs $(( VIGIL_PERF_SOAK_MINUTES * 60 )) --soak --strict-deadlines --json ||
     echo "perf: the soak failed its checks (RESULTS.md lists why)" >&2
+fi
+if [[ -x .venv/bin/python ]]; then
+  stage "python publisher" into "$out/python.json" .venv/bin/python perf/python_publisher.py --calls 3000
 fi
 stage "recorder" into "$out/record.json" "$bin/record_throughput" --secs 10 --rates 10,50,100 --json
 stage "replay" into "$out/replay.md" "$bin/replay_throughput" --episodes 20 --dir "$out/replay"
