@@ -92,6 +92,13 @@ def q3(p):
     return " / ".join(f(p[k]) for k in ("p50_us", "p99_us", "p999_us"))
 
 
+def section(L, heading, text, cols, rows):
+    """A `## heading`, an optional paragraph, and a table of `rows` under `cols`."""
+    L += [f"## {heading}", ""] + ([text, ""] if text else [])
+    L += ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    L += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows] + [""]
+
+
 def met(ok):
     return "–" if ok is None else ("**met**" if ok else "missed")
 
@@ -176,6 +183,13 @@ def report(d):
         lost = r50["lost_in_shm"] + r50["dropped_queue"]
         L.append(f"| recorder keeps every frame at 50 Hz, openvla `--tensors all` | {lost} lost of {r50['frames_sent']} "
                  f"({f(r50['mb_per_s'])} MB/s) | write floor {f(r50['floor_write_mb_per_s'])} MB/s | {met(lost == 0)} (not inside the envelope) |")
+    for line in (replay or "").splitlines()[2:]:
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if len(cells) >= 8:
+            prof, rate, mbs, floor = cells[0], float(cells[5]), float(cells[6]), float(cells[7])
+            L.append(f"| replay ≥ 2 000 steps/s per core; attention replay within 1.5× reading the logged K once (`{prof}`, "
+                     f"`--tensors all`, every monitor) | {f(rate)} results/s, {f(mbs)} MB/s | read once {f(floor)} MB/s "
+                     f"({f(floor / max(mbs, 1e-9), 1)}× faster) | {met(rate >= 2000 and floor <= 1.5 * mbs)} |")
     L += ["| zero heap allocations per step in the live path | tested: `tests/alloc` (`sidecar_no_alloc`, `router_no_alloc`, "
           "`no_alloc_kernels`) | – | tested, not timed |",
           ]
@@ -230,8 +244,9 @@ def report(d):
         mins = (r["steps"]["steps"] / max(r["achieved_hz"], 1e-9)) / 60
         L += [f"## Soak: the demo's system (tiny) at {f(r['target_hz'])} Hz for {f(mins, 1)} min", "",
               f"{r['steps']['steps']} steps, {r['demo']['dropped']} frames dropped, {r['demo']['rejected']} rejected, "
-              f"{r['steps']['late']} late, {r['steps']['uncommanded_before_end']} without a command. Checks "
-              f"(`system_latency --soak --strict-deadlines`): "
+              f"{r['steps']['late']} late, {r['steps']['uncommanded_before_end']} without a command before the last. "
+              "Checks (`system_latency --soak`, late steps included with `--strict-deadlines`, as scripts/perf.sh "
+              "runs it): "
               + ("all held." if not soak["soak_failures"] else "**failed**: " + "; ".join(soak["soak_failures"])), "",
               "| process | RSS after the first fifth MB | at the end MB | peak MB | CPU µs/step |", "|---|---|---|---|---|"]
         for name, p in r["processes"].items():
@@ -255,38 +270,31 @@ def report(d):
                 if isinstance(v, dict) and "p50_ns" in v) + "."]
         L.append("")
     if kernels:
-        L += ["## Kernels (`kernel_latency`, 3000 calls after 300 warm-up, one thread)", "",
-              "| case | p50 | p99 | p99.9 | GB/s | × floor (p50) | floor |", "|---|---:|---:|---:|---:|---:|---|"]
-        for k in kernels:
-            L.append(f"| `{k['case']}` | {f(k['p50_us'], 1)} | {f(k['p99_us'], 1)} | {f(k['p999_us'], 1)} | {f(k['gb_per_s'], 2)} "
-                     f"| {f(k.get('ratio_to_floor_p50'), 2)} | {k.get('floor') or '–'} |")
-        L.append("")
+        section(L, "Kernels (`kernel_latency`, 3000 calls after 300 warm-up, one thread)", "",
+                ["case", "p50", "p99", "p99.9", "GB/s", "× floor (p50)", "floor"],
+                [[f"`{k['case']}`", f(k['p50_us'], 1), f(k['p99_us'], 1), f(k['p999_us'], 1), f(k['gb_per_s'], 2),
+                  f(k.get('ratio_to_floor_p50'), 2), k.get('floor') or '–'] for k in kernels])
     if heads:
-        L += ["## Learned heads (`heads_latency`, tract, 3000 calls)", "",
-              "| model dir | head | D | p50 | p99 | p99.9 | floor p50 (copy D floats) | Rust allocations / call |",
-              "|---|---|---|---:|---:|---:|---:|---:|"]
-        for h in heads:
-            L.append(f"| {h.get('dir', '')} | {h['head']} | {h['dim']} | {f(h['p50_us'], 1)} | {f(h['p99_us'], 1)} "
-                     f"| {f(h['p999_us'], 1)} | {f(h['floor_p50_us'], 2)} | {f(h['allocs_per_call'], 1)} |")
-        L.append("")
+        section(L, "Learned heads (`heads_latency`, tract, 3000 calls)", "",
+                ["model dir", "head", "D", "p50", "p99", "p99.9", "floor p50 (copy D floats)", "Rust allocations / call"],
+                [[h.get('dir', ''), h['head'], h['dim'], f(h['p50_us'], 1), f(h['p99_us'], 1), f(h['p999_us'], 1),
+                  f(h['floor_p50_us'], 2), f(h['allocs_per_call'], 1)] for h in heads])
     if py:
-        L += [f"## Python publisher (`perf/python_publisher.py`, {py['calls']} calls each)", "",
-              "`vigil_tools.Publisher` per frame (loan, header, payload, send, notify), one subscriber attached; the "
-              "floors are the bare iceoryx2 Python binding's loan + send + notify, the same with one memmove of the "
-              "tensor into the loaned sample, and `np.copyto` into one preallocated (cache-warm) array.", "",
-              "| case | p50 µs | p99 µs | p99.9 µs |", "|---|---:|---:|---:|"]
-        for name, q in py["cases"].items():
-            L.append(f"| {name} | {f(q.get('p50_us'), 1)} | {f(q.get('p99_us'), 1)} | {f(q.get('p999_us'), 1)} |")
-        L.append("")
+        section(L, f"Python publisher (`perf/python_publisher.py`, {py['calls']} calls each)",
+                "`vigil_tools.Publisher` per frame (loan, header, payload, send, notify), one subscriber attached; the "
+                "floors are the bare iceoryx2 Python binding's loan + send + notify, the same with one memmove of the "
+                "tensor into the loaned sample, and `np.copyto` into one preallocated (cache-warm) array.",
+                ["case", "p50 µs", "p99 µs", "p99.9 µs"],
+                [[name, f(q.get('p50_us'), 1), f(q.get('p99_us'), 1), f(q.get('p999_us'), 1)]
+                 for name, q in py["cases"].items()])
     if record:
-        L += ["## Recorder (`record_throughput`, openvla `--tensors all`)", "",
-              "| Hz | frames sent | lost in shm | queue drops | MB/s | write floor MB/s | recorder CPU % | latency p50 / p99 / p99.9 ms |",
-              "|---|---|---|---|---|---|---|---|"]
-        for r in record:
-            L.append(f"| {f(r['target_hz'])} | {r['frames_sent']} | {r['lost_in_shm']} | {r['dropped_queue']} | {f(r['mb_per_s'])} "
-                     f"| {f(r['floor_write_mb_per_s'])} | {f(r['recorder_cpu_percent'])} | {f(r['latency_p50_ms'], 2)} / "
-                     f"{f(r['latency_p99_ms'], 2)} / {f(r['latency_p999_ms'], 2)} |")
-        L.append("")
+        section(L, "Recorder (`record_throughput`, openvla `--tensors all`)", "",
+                ["Hz", "frames sent", "lost in shm", "queue drops", "MB/s", "write floor MB/s", "recorder CPU %",
+                 "latency p50 / p99 / p99.9 ms"],
+                [[f(r['target_hz']), r['frames_sent'], r['lost_in_shm'], r['dropped_queue'], f(r['mb_per_s']),
+                  f(r['floor_write_mb_per_s']), f(r['recorder_cpu_percent']),
+                  f"{f(r['latency_p50_ms'], 2)} / {f(r['latency_p99_ms'], 2)} / {f(r['latency_p999_ms'], 2)}"]
+                 for r in record])
     if replay:
         L += ["## Replay (`replay_throughput`)", "", replay.strip(), ""]
     return "\n".join(L) + "\n"

@@ -121,16 +121,29 @@ pub fn validate_k_vis_layout<'a>(
 
 /// Every key of KV head `kv` in a layout-checked `k_vis`'s K section is finite.
 pub fn finite_k_head(h: &KVisHeader, k: &[u8], kv: usize) -> Result<(), FrameError> {
-    let (heads, hd) = (h.n_kv_heads as usize, h.head_dim as usize);
-    if kv >= heads {
+    let rows = h.n_vis as usize;
+    finite_head(("k", "n_kv_heads"), h.dtype, k, (rows, h.n_kv_heads, h.head_dim), kv)
+}
+
+/// One head's rows of a [rows, heads, head_dim] section (named, with the header field that
+/// counts its heads) are finite.
+fn finite_head(
+    (section, field): (&'static str, &'static str),
+    dtype: u32,
+    bytes: &[u8],
+    (rows, heads, hd): (usize, u32, u32),
+    head: usize,
+) -> R {
+    let (heads, hd) = (heads as usize, hd as usize);
+    if head >= heads {
         return Err(FrameError::Invalid {
-            field: "n_kv_heads",
+            field,
             value: heads as u64,
-            why: "the KV head checked does not exist",
+            why: "the head checked does not exist",
         });
     }
-    let runs = (h.n_vis as usize, heads * hd, kv * hd, hd);
-    finite_runs("k", Dtype::try_from(h.dtype)?, k, runs)
+    let runs = (rows, heads * hd, head * hd, hd);
+    finite_runs(section, Dtype::try_from(dtype)?, bytes, runs)
 }
 
 pub(crate) fn rope(applied: u32, style: u32, base: f32) -> R {
@@ -239,16 +252,8 @@ pub fn validate_q_act_layout<'a>(
 
 /// Every query of head `head` in a layout-checked `q_act`'s Q section is finite.
 pub fn finite_q_head(h: &QActHeader, q: &[u8], head: usize) -> Result<(), FrameError> {
-    let (heads, hd) = (h.n_heads as usize, h.head_dim as usize);
-    if head >= heads {
-        return Err(FrameError::Invalid {
-            field: "n_heads",
-            value: heads as u64,
-            why: "the query head checked does not exist",
-        });
-    }
-    let runs = (h.n_act as usize, heads * hd, head * hd, hd);
-    finite_runs("q", Dtype::try_from(h.dtype)?, q, runs)
+    let rows = h.n_act as usize;
+    finite_head(("q", "n_heads"), h.dtype, q, (rows, h.n_heads, h.head_dim), head)
 }
 
 /// `action`: H × d_a f32, optional H × d_a f32 entropy.
