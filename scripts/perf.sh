@@ -45,6 +45,8 @@ if (( smoke )); then
     --rates 50 --secs 60 --soak --json
   stage "perf smoke: python publisher" into "$out/python.json" .venv/bin/python perf/python_publisher.py --calls 50
   python3 perf/report.py --check "$out"
+  # The report renders from what the smoke wrote (into the run's directory, not perf/).
+  python3 perf/report.py "$out" >"$out/RESULTS.md"
   exit 0
 fi
 

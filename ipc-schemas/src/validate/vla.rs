@@ -122,7 +122,13 @@ pub fn validate_k_vis_layout<'a>(
 /// Every key of KV head `kv` in a layout-checked `k_vis`'s K section is finite.
 pub fn finite_k_head(h: &KVisHeader, k: &[u8], kv: usize) -> Result<(), FrameError> {
     let rows = h.n_vis as usize;
-    finite_head(("k", "n_kv_heads"), h.dtype, k, (rows, h.n_kv_heads, h.head_dim), kv)
+    finite_head(
+        ("k", "n_kv_heads"),
+        h.dtype,
+        k,
+        (rows, h.n_kv_heads, h.head_dim),
+        kv,
+    )
 }
 
 /// One head's rows of a [rows, heads, head_dim] section (named, with the header field that
@@ -253,7 +259,13 @@ pub fn validate_q_act_layout<'a>(
 /// Every query of head `head` in a layout-checked `q_act`'s Q section is finite.
 pub fn finite_q_head(h: &QActHeader, q: &[u8], head: usize) -> Result<(), FrameError> {
     let rows = h.n_act as usize;
-    finite_head(("q", "n_heads"), h.dtype, q, (rows, h.n_heads, h.head_dim), head)
+    finite_head(
+        ("q", "n_heads"),
+        h.dtype,
+        q,
+        (rows, h.n_heads, h.head_dim),
+        head,
+    )
 }
 
 /// `action`: H × d_a f32, optional H × d_a f32 entropy.
