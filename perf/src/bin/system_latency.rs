@@ -278,7 +278,9 @@ fn run_rate(s: &Settings, hz: f64, tag: &str) -> Value {
 
     let log = dir.join("demo.mcap");
     let lat = steps::read(&log, period.as_nanos() as u64).unwrap_or_else(|e| fail(e));
-    let steps_n = summary["steps"].as_u64().unwrap_or(lat.steps).max(1);
+    // Steps published (from the log), not the demo's count: a run whose router stalled
+    // reports fewer steps than the processes worked on.
+    let steps_n = lat.steps.max(1);
     let (run_from, run_to) = lat.span.unwrap_or((alone_to, monotonic_ns()));
     let run_secs = (run_to.saturating_sub(run_from)) as f64 / 1e9;
     let tick = procs::ticks_per_second();
