@@ -3,8 +3,11 @@
 //! vigil's processes report reasons (rejected frames, dead peers, cleanups) as they happen; the
 //! level is set once at start-up from `--log-level`. (A *log* in vigil is the MCAP file of a
 //! run, [`crate::logfile`]; the recorder copies its own diagnostics into it as `foxglove.Log`.)
+//! Lines go through [`outlet`], so a stderr nobody reads never blocks the loop that reports.
 
 use std::sync::atomic::{AtomicU8, Ordering};
+
+pub mod outlet;
 
 /// Log levels, most severe first.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
@@ -48,7 +51,10 @@ pub fn print(level: Level, target: &str, args: core::fmt::Arguments<'_>) {
             Level::Info => "INFO",
             Level::Debug => "DEBUG",
         };
-        eprintln!("{tag} {target}: {args}");
+        outlet::line(
+            outlet::Stream::Stderr,
+            format_args!("{tag} {target}: {args}"),
+        );
     }
 }
 

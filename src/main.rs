@@ -102,6 +102,26 @@ impl<E: Into<anyhow::Error>> From<E> for Failure {
 }
 
 fn main() -> ExitCode {
+    // Before anything prints: stdout and stderr through rings that a stalled reader cannot
+    // block (`vigil::diag::outlet`).
+    diag::outlet::start();
+    // What was queued before a panic is written before the panic's own message.
+    let report = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        diag::outlet::flush(
+            diag::outlet::Stream::Stderr,
+            std::time::Duration::from_secs(1),
+        );
+        report(info);
+    }));
+    let code = run();
+    for stream in [diag::outlet::Stream::Stdout, diag::outlet::Stream::Stderr] {
+        diag::outlet::flush(stream, cmd::FLUSH_WAIT);
+    }
+    code
+}
+
+fn run() -> ExitCode {
     let args = match cmd::config::expand(std::env::args_os().collect()) {
         Ok(a) => a,
         Err(e) => {

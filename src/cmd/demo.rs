@@ -57,11 +57,14 @@ pub struct Args {
     pub json: bool,
 }
 
-/// A child process with its stdout's JSON lines.
+/// A child process with its stdout's JSON lines. A thread reads them from the start to the
+/// end, whether or not the demo is waiting for one: a pipe left unread fills at 64 KB, and the
+/// child's events then queue until its own outlet drops them (a router that raises hundreds of
+/// alerts in a long run would lose the rest of them).
 struct Proc {
     name: &'static str,
     child: Child,
-    lines: std::io::Lines<BufReader<std::process::ChildStdout>>,
+    events: std::sync::mpsc::Receiver<Value>,
     seen: Vec<Value>,
 }
 
@@ -78,20 +81,31 @@ impl Proc {
             .stdout
             .take()
             .ok_or_else(|| anyhow::anyhow!("{name} has no stdout"))?;
+        let (tx, events) = std::sync::mpsc::channel();
+        std::thread::Builder::new()
+            .name(format!(
+                "demo-{}",
+                args.first().map_or("child", |s| s.as_str())
+            ))
+            .spawn(move || {
+                for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                    if let Ok(v) = serde_json::from_str::<Value>(&line) {
+                        // The demo has stopped listening (it failed): keep draining the pipe.
+                        let _ = tx.send(v);
+                    }
+                }
+            })?;
         Ok(Proc {
             name,
             child,
-            lines: BufReader::new(stdout).lines(),
+            events,
             seen: Vec::new(),
         })
     }
 
     /// Reads events until one named `until` (or the end of the output); calls `f` on each.
     fn until(&mut self, until: &str, f: &mut dyn FnMut(&Value)) -> Result<Option<Value>, Failure> {
-        for line in self.lines.by_ref() {
-            let Ok(v) = serde_json::from_str::<Value>(&line?) else {
-                continue;
-            };
+        while let Ok(v) = self.events.recv() {
             f(&v);
             self.seen.push(v.clone());
             if v["event"] == until {

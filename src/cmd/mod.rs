@@ -191,13 +191,32 @@ pub fn targets(specs: &[String], all: bool, default_layer: u32) -> Result<Vec<Ta
         .collect()
 }
 
-/// Prints one JSON line to stdout and flushes, so a parent process sees it at once. A live
-/// process keeps running when nobody reads its events any more (a closed pipe).
+/// How long a process waits for its stdout's reader before it gives up on a line it must not
+/// lose (a summary, a one-shot command's answer) and goes on.
+pub const FLUSH_WAIT: std::time::Duration = std::time::Duration::from_secs(5);
+
+/// Prints one JSON line to stdout and waits (up to [`FLUSH_WAIT`] for room, and as long again
+/// until it is written), so a parent process sees it at once. A process keeps running when
+/// nobody reads its events any more (a closed pipe, or a full one: `vigil::diag::outlet`).
 pub fn emit(value: &serde_json::Value) {
-    use std::io::Write;
-    let mut out = std::io::stdout().lock();
-    let _ = writeln!(out, "{value}");
-    let _ = out.flush();
+    use vigil::diag::outlet::{self, Stream};
+    outlet::line_within(Stream::Stdout, format_args!("{value}"), FLUSH_WAIT);
+    outlet::flush(Stream::Stdout, FLUSH_WAIT);
+}
+
+/// Queues one JSON line for stdout without waiting: for events from a live loop, which must
+/// not stall behind a slow reader (lines that do not fit are dropped and counted,
+/// [`lines_dropped`]).
+pub fn emit_live(value: &serde_json::Value) {
+    use vigil::diag::outlet::{self, Stream};
+    outlet::line(Stream::Stdout, format_args!("{value}"));
+}
+
+/// Event and diagnostic lines dropped because stdout's or stderr's reader did not keep up, for
+/// a process's summary.
+pub fn lines_dropped() -> serde_json::Value {
+    use vigil::diag::outlet::{dropped, Stream};
+    serde_json::json!({"stdout": dropped(Stream::Stdout), "stderr": dropped(Stream::Stderr)})
 }
 
 /// Writes to stdout; when the reader has gone (a closed pipe, as in `vigil schema | head`) the

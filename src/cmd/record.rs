@@ -27,8 +27,8 @@ use vigil::logfile::recorder::{RecorderCounts, Summary};
 use vigil::logfile::writer::{LogWriter, WriterOptions};
 use vigil::logfile::{meta, LOG_FORMAT};
 
-use super::emit;
 use super::outln;
+use super::{emit, emit_live, lines_dropped};
 use crate::Failure;
 
 /// Chunk compression.
@@ -333,7 +333,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         let added = watch.discover().map_err(anyhow::Error::from)?;
         if !added.is_empty() {
             register(&watch, added.clone());
-            emit(
+            emit_live(
                 &json!({"event": "subscribed", "services": watch.infos[added].iter().map(|i| &i.name).collect::<Vec<_>>()}),
             );
         }
@@ -364,7 +364,9 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     }
     let secs = started.elapsed().as_secs_f64();
     if a.json {
-        emit(&json!({"event": "summary", "duration_s": secs, "record": summary}));
+        emit(
+            &json!({"event": "summary", "duration_s": secs, "record": summary, "lines_dropped": lines_dropped()}),
+        );
     } else {
         outln!(
             "recorded {} frames ({} dropped, {} steps missing, {} rejected, {} lost to receive, \

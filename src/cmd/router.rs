@@ -22,7 +22,7 @@ use vigil::policy::Policy;
 use vigil::router::live::{Feed, Live, LiveStats, Outputs};
 use vigil::router::{Alert, DecisionRecord, Expectations, Router, RouterConfig};
 
-use super::{emit, millis, seconds};
+use super::{emit, emit_live, lines_dropped, millis, seconds};
 use crate::Failure;
 
 /// The subscriber port name (publishers can wait for it).
@@ -207,11 +207,11 @@ impl Outputs for Ports {
     fn alert(&mut self, a: &Alert) {
         self.tally.alerts += 1;
         vigil::diag!(Level::Warn, "vigil-router", "{}", a.message());
-        emit(&json!({"event": "alert", "alert": a, "message": a.message()}));
+        emit_live(&json!({"event": "alert", "alert": a, "message": a.message()}));
     }
 
     fn event(&mut self, event: serde_json::Value) {
-        emit(&event);
+        emit_live(&event);
     }
 
     fn interval(&mut self, live: &mut LiveStats<'_>, start: u64, end: u64) {
@@ -380,6 +380,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         "receive_errors": station.receive_errors(),
         "dead_publishers": station.dead_publishers(),
         "untrusted_publishers": station.refused(),
+        "lines_dropped": lines_dropped(),
         "cost": report,
     });
     if a.json {

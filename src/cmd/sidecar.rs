@@ -34,7 +34,7 @@ mod lane;
 pub use judge::{JudgeArgs, Loaded};
 use lane::{stats_header, Dispatch, IntervalLog, Lane, Out, Route};
 
-use super::{emit, millis, seconds, LiveArgs};
+use super::{emit, emit_live, lines_dropped, millis, seconds, LiveArgs};
 use crate::Failure;
 
 /// The subscriber port name (publishers can wait for it).
@@ -247,6 +247,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     summary["receive_errors"] = json!(station.receive_errors());
     summary["dead_publishers"] = json!(station.dead_publishers());
     summary["untrusted_publishers"] = json!(station.refused());
+    summary["lines_dropped"] = lines_dropped();
     summary["lanes"] = json!(dispatch.lanes.iter().map(lane_summary).collect::<Vec<_>>());
     summary["unmodelled"] = json!({
         "base": dispatch.unmodelled[Source::Base as usize],
@@ -327,7 +328,7 @@ impl Handler for Run<'_, '_> {
     }
 
     fn event(&mut self, event: serde_json::Value) {
-        emit(&event);
+        emit_live(&event);
     }
 }
 

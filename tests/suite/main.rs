@@ -29,6 +29,7 @@ mod kernels;
 mod layering;
 mod live;
 mod logfile;
+mod outlet;
 mod policy;
 mod record;
 mod record_faults;

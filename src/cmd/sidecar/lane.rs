@@ -13,7 +13,7 @@ use vigil::latency::Latency;
 use vigil::sidecar::join::Closed;
 use vigil::sidecar::monitor::{MapView, Monitor, ResultSink, Timing};
 
-use crate::cmd::emit;
+use crate::cmd::emit_live;
 
 /// Where an input's frames go.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -59,7 +59,7 @@ impl Lane {
                 self.source.as_str()
             );
             if last == 0 {
-                emit(&json!({
+                emit_live(&json!({
                     "event": "fault",
                     "source": self.source.as_str(),
                     "kind": kind,
@@ -106,7 +106,7 @@ impl Dispatch {
                         "frames of source {} arrive on {service} and no models were given for it: they are counted, not scored",
                         s.as_str()
                     );
-                    emit(
+                    emit_live(
                         &json!({"event": "source_unmodelled", "source": s.as_str(), "service": service}),
                     );
                 }
