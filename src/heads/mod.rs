@@ -9,6 +9,7 @@
 //! its manifest; the caller then feeds each step's pooled features to [`Head::run`].
 
 pub mod backend;
+mod ffi;
 pub mod manifest;
 mod run;
 

@@ -11,10 +11,11 @@
 use std::path::{Path, PathBuf};
 
 use ort::session::builder::GraphOptimizationLevel;
-use ort::session::{Session, SessionInputValue};
+use ort::session::Session;
 use ort::value::{Tensor, ValueType};
 
 use super::backend::{self, Backend, BackendError};
+use super::ffi;
 use super::manifest::{Manifest, ManifestError};
 
 /// Why a head could not be loaded or run.
@@ -64,6 +65,8 @@ pub struct Head {
     path: PathBuf,
     backend: &'static str,
     session: Session,
+    /// The manifest's input and output names, as the run passes them.
+    names: ffi::Names,
     /// The features input, then (streaming heads) the state inputs, in the graph's order.
     inputs: Vec<Tensor<f32>>,
     /// For each state input, the index of the output that feeds it.
@@ -146,7 +149,18 @@ impl Head {
             inputs.push(t);
         }
         let width = manifest.outputs[0].shape.iter().product::<i64>().max(0) as usize;
+        let names = ffi::Names::new(
+            &port_names(&manifest.inputs),
+            &port_names(&manifest.outputs),
+        )
+        .ok_or_else(|| {
+            interface(format!(
+                "a head has at most {} inputs and outputs, with names free of NUL bytes",
+                ffi::MAX_PORTS
+            ))
+        })?;
         let head = Head {
+            names,
             model_id,
             path: manifest_path.to_path_buf(),
             backend: backend.name(),
@@ -263,6 +277,7 @@ impl Head {
             .copy_from_slice(features);
         let Head {
             session,
+            names,
             inputs,
             state_from,
             out,
@@ -275,22 +290,9 @@ impl Head {
             backend,
             detail,
         };
-        // A fixed array of views (no Vec per call); a head has at most three inputs (features
-        // and two state tensors, checked at load), and only the first `inputs.len()` are passed.
-        let values: [SessionInputValue<'_>; 3] =
-            std::array::from_fn(|i| SessionInputValue::from(&inputs[i.min(inputs.len() - 1)]));
-        let outputs = session
-            .run(&values[..inputs.len()])
-            .map_err(|e| run_error(e.to_string()))?;
-        let read = |i: usize| -> Result<&[f32], HeadError> {
-            let name = &manifest.outputs[i].name;
-            let v = outputs
-                .get(name)
-                .ok_or_else(|| run_error(format!("no output {name:?}")))?;
-            v.try_extract_tensor::<f32>()
-                .map(|(_, data)| data)
-                .map_err(|e| run_error(e.to_string()))
-        };
+        // Not `Session::run`, which leaks per output (`ffi`); no allocation of vigil's per call.
+        let outputs = ffi::run(session, names, inputs).map_err(run_error)?;
+        let read = |i: usize| outputs.f32s(i).map_err(run_error);
         // A backend that returns another size than the graph declares is an error, not a panic.
         let copy = |dst: &mut [f32], src: &[f32], what: &str| {
             if dst.len() != src.len() {
@@ -313,6 +315,10 @@ impl Head {
         }
         Ok(&self.out)
     }
+}
+
+fn port_names(ports: &[super::manifest::Port]) -> Vec<&str> {
+    ports.iter().map(|p| p.name.as_str()).collect()
 }
 
 /// For a streaming manifest, which output feeds each state input (inputs after the first);

@@ -9,6 +9,7 @@ mod router_support;
 #[global_allocator]
 static GLOBAL: counting::Counting = counting::Counting;
 
+mod heads_keep_nothing;
 mod no_alloc;
 mod no_alloc_kernels;
 mod no_alloc_record;
