@@ -88,4 +88,10 @@ for f in "$out"/logs/openvla-pooled-50hz/demo.mcap "$out"/logs/pi0-pooled-50hz/d
 done
 python3 perf/report.py --machine >"$out/machine-after.json"
 python3 perf/report.py "$out" >perf/RESULTS.md
-echo "perf: wrote perf/RESULTS.md (raw results in $out)"
+# Machines differ from session to session (AVX-512 or AVX2 only): each run is also kept under
+# its date and SIMD level, so the latest of each kind stays beside the other.
+simd=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["simd"].replace("-", "").lower())' "$out/machine.json")
+mkdir -p perf/results
+# (its links to the plots made relative to perf/results/; the plots are the latest run's)
+sed "s|(plots/|(../plots/|g" perf/RESULTS.md >"perf/results/$(date +%F)-$simd.md"
+echo "perf: wrote perf/RESULTS.md and perf/results/$(date +%F)-$simd.md (raw results in $out)"
