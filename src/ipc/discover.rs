@@ -4,7 +4,9 @@
 //! contract names (`<prefix>/<robot>/<source>/<signal>[/<layer>]`), and says whether each was
 //! created with the header type the contract expects; [`nodes`] lists every node with its
 //! state (alive, dead, another user's). `vigil inspect`, `vigil record` and `vigil ipc nodes`
-//! build on them.
+//! build on them. Listing parses every service's static config (TOML, milliseconds per call);
+//! [`service_files`] reads only the names in iceoryx2's service directory, so a watcher can list
+//! again only when that set changed.
 
 use iceoryx2::prelude::*;
 use iceoryx2::service::static_config::messaging_pattern::MessagingPattern as StaticPattern;
@@ -36,14 +38,46 @@ pub enum DiscoverError {
     Nodes(#[from] iceoryx2::node::NodeListFailure),
 }
 
+/// The static-config files of every service under `config` (iceoryx2's service directory,
+/// names with the config's prefix and static suffix), sorted; `None` when the directory cannot
+/// be read. A new or removed service changes this set; the files' contents are not read.
+pub fn service_files(config: &Config) -> Option<Vec<std::ffi::OsString>> {
+    let g = &config.global;
+    let dir = std::path::PathBuf::from(g.service_dir().to_string());
+    let prefix = g.prefix.to_string();
+    let suffix = g.service.static_config_storage_suffix.to_string();
+    let mut names: Vec<_> = std::fs::read_dir(dir)
+        .ok()?
+        .filter_map(|e| e.ok().map(|e| e.file_name()))
+        .filter(|n| {
+            n.to_str()
+                .is_some_and(|n| n.starts_with(&prefix) && n.ends_with(&suffix))
+        })
+        .collect();
+    names.sort();
+    Some(names)
+}
+
 /// The contract services under `config` whose prefix is `prefix` (and robot `robot`, if given).
 pub fn discover(
     config: &Config,
     prefix: &str,
     robot: Option<&str>,
 ) -> Result<Vec<ServiceInfo>, DiscoverError> {
+    discover_counted(config, prefix, robot).map(|(found, _)| found)
+}
+
+/// [`discover`], and how many services of any kind the listing saw (to compare with
+/// [`service_files`]: fewer means one was still being created).
+pub fn discover_counted(
+    config: &Config,
+    prefix: &str,
+    robot: Option<&str>,
+) -> Result<(Vec<ServiceInfo>, usize), DiscoverError> {
     let mut found = Vec::new();
+    let mut seen = 0;
     ipc::Service::list(config, |details| {
+        seen += 1;
         let s = &details.static_details;
         let StaticPattern::PublishSubscribe(ps) = s.messaging_pattern() else {
             return CallbackProgression::Continue;
@@ -76,7 +110,7 @@ pub fn discover(
         CallbackProgression::Continue
     })?;
     found.sort_by(|a, b| a.name.cmp(&b.name));
-    Ok(found)
+    Ok((found, seen))
 }
 
 /// One iceoryx2 node and its state.

@@ -26,7 +26,7 @@ use iceoryx2::waitset::WaitSetRunResult;
 use ipc_schemas::service::parse_service_name;
 use ipc_schemas::Signal;
 
-use super::discover::{discover, DiscoverError, ServiceInfo};
+use super::discover::{discover, discover_counted, service_files, DiscoverError, ServiceInfo};
 use super::ports::{PortError, ReceiveError};
 use super::shutdown;
 use super::tap::{open_subscriber, AnySubscriber};
@@ -38,6 +38,10 @@ pub const DRAIN_MAX: usize = Signal::MAX_SUBSCRIBER_BUFFER;
 
 /// How often the listing thread looks for new services.
 pub const DISCOVER_EVERY: Duration = Duration::from_millis(200);
+
+/// Longest time between two full listings while iceoryx2's service directory holds the same
+/// files (the services' node counts are refreshed then).
+pub const FULL_LISTING_EVERY: Duration = Duration::from_secs(5);
 
 /// Why watching failed.
 #[derive(Debug, thiserror::Error)]
@@ -86,6 +90,8 @@ pub struct Watch<'n> {
     receive_errors: Cell<u64>,
     /// The listing thread's findings, once it runs (it ends when this is dropped).
     listings: Option<Receiver<Result<Vec<ServiceInfo>, DiscoverError>>>,
+    /// Full listings made so far (by this thread or the listing thread).
+    full_listings: std::sync::Arc<std::sync::atomic::AtomicU64>,
 }
 
 impl<'n> Watch<'n> {
@@ -109,7 +115,16 @@ impl<'n> Watch<'n> {
             skipped: Vec::new(),
             receive_errors: Cell::new(0),
             listings: None,
+            full_listings: Default::default(),
         }
+    }
+
+    /// Full listings of the services made so far: one at the first [`Watch::discover`], then
+    /// one whenever iceoryx2's service directory changed, and at least every
+    /// [`FULL_LISTING_EVERY`].
+    pub fn full_listings(&self) -> u64 {
+        self.full_listings
+            .load(std::sync::atomic::Ordering::Relaxed)
     }
 
     pub fn config(&self) -> &Config {
@@ -160,6 +175,8 @@ impl<'n> Watch<'n> {
     pub fn discover(&mut self) -> Result<std::ops::Range<usize>, WatchError> {
         let listing = match &self.listings {
             None => {
+                self.full_listings
+                    .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 let now = discover(&self.config, &self.prefix, self.robot.as_deref())?;
                 self.listings = Some(self.start_listing());
                 now
@@ -172,6 +189,8 @@ impl<'n> Watch<'n> {
                         Err(TryRecvError::Empty) => break,
                         // The thread ended (it cannot list): list here, as before it ran.
                         Err(TryRecvError::Disconnected) => {
+                            self.full_listings
+                                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                             latest =
                                 Some(discover(&self.config, &self.prefix, self.robot.as_deref()));
                             break;
@@ -187,20 +206,39 @@ impl<'n> Watch<'n> {
         self.subscribe(listing)
     }
 
-    /// A thread that lists the services every [`DISCOVER_EVERY`] until the watch is dropped
-    /// or termination is requested.
+    /// A thread that looks every [`DISCOVER_EVERY`] whether iceoryx2's service directory
+    /// changed, and lists the services when it did (and at least every
+    /// [`FULL_LISTING_EVERY`]), until the watch is dropped or termination is requested.
     fn start_listing(&self) -> Receiver<Result<Vec<ServiceInfo>, DiscoverError>> {
         let (tx, rx) = sync_channel(1);
         let (config, prefix, robot) =
             (self.config.clone(), self.prefix.clone(), self.robot.clone());
+        let full = self.full_listings.clone();
         let spawned = std::thread::Builder::new()
             .name("vigil-discover".into())
             .spawn(move || {
+                // The files of the last complete listing the receiving loop has, and when it
+                // was made (none yet: the loop's own first listing may predate a service).
+                let mut settled: Option<(Vec<std::ffi::OsString>, Instant)> = None;
                 while shutdown::sleep(DISCOVER_EVERY).is_ok() {
-                    let listing = discover(&config, &prefix, robot.as_deref());
-                    match tx.try_send(listing) {
-                        // Not taken yet: the next listing replaces it soon enough.
-                        Ok(()) | Err(std::sync::mpsc::TrySendError::Full(_)) => {}
+                    let files = service_files(&config);
+                    if let (Some(f), Some((last, at))) = (&files, &settled) {
+                        if f == last && at.elapsed() < FULL_LISTING_EVERY {
+                            continue;
+                        }
+                    }
+                    full.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let listing = discover_counted(&config, &prefix, robot.as_deref());
+                    // A service whose file exists but that the listing did not see was still
+                    // being created: list again next time.
+                    settled = match (&listing, files) {
+                        (Ok((_, seen)), Some(f)) if *seen >= f.len() => Some((f, Instant::now())),
+                        _ => None,
+                    };
+                    match tx.try_send(listing.map(|(found, _)| found)) {
+                        Ok(()) => {}
+                        // The last one not taken yet: this one is lost, so list again next time.
+                        Err(std::sync::mpsc::TrySendError::Full(_)) => settled = None,
                         Err(std::sync::mpsc::TrySendError::Disconnected(_)) => break,
                     }
                 }

@@ -57,3 +57,4 @@ mod sim_offline;
 mod sim_probe;
 mod sim_process;
 mod validation;
+mod watch;
