@@ -9,8 +9,9 @@ use std::sync::Arc;
 
 use ipc_schemas::{Limits, MonitorHeader, Signal, Source, Trigger};
 use vigil::clock::ManualClock;
-use vigil::examples::{example, RawFrame};
+use vigil::examples::{corrupt, example, Corruption, RawFrame};
 use vigil::logfile::meta;
+use vigil::logfile::reader::{ChannelInfo, LogReader, MessageMeta, Visitor};
 use vigil::logfile::recorder::{RecordOptions, Recorder, ServiceDesc, Summary, TensorPolicy};
 use vigil::logfile::writer::{LogWriter, WriterOptions};
 
@@ -35,6 +36,18 @@ fn record(
     signals: &[Signal],
     frames: &[(usize, RawFrame)],
 ) -> Summary {
+    let (summary, dir) = record_in(name, opts, signals, frames);
+    let _ = std::fs::remove_dir_all(&dir);
+    summary
+}
+
+/// [`record`], leaving the log (`run.mcap`) in the directory returned.
+fn record_in(
+    name: &str,
+    opts: RecordOptions,
+    signals: &[Signal],
+    frames: &[(usize, RawFrame)],
+) -> (Summary, std::path::PathBuf) {
     let dir = std::env::temp_dir().join(format!("vigil-pipeline-{}-{name}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("dir");
     let wopts = WriterOptions {
@@ -62,9 +75,7 @@ fn record(
     for (i, f) in frames {
         rec.offer(*i, 1, &f.header, &f.payload);
     }
-    let summary = rec.finish().expect("finish");
-    let _ = std::fs::remove_dir_all(&dir);
-    summary
+    (rec.finish().expect("finish"), dir)
 }
 
 fn at(signal: Signal, episode: u64, step: u64) -> RawFrame {
@@ -166,4 +177,61 @@ fn a_rejected_frame_is_no_missing_step() {
     );
     assert_eq!((s.received, s.rejected), (3, 1), "{s:?}");
     assert_eq!(s.steps_missed, 0, "{s:?}");
+}
+
+/// Message sizes per topic.
+#[derive(Default)]
+struct Sizes(BTreeMap<String, Vec<usize>>);
+
+impl Visitor for Sizes {
+    fn message(&mut self, c: &ChannelInfo, _: MessageMeta, data: &[u8]) -> Result<(), String> {
+        self.0.entry(c.topic.clone()).or_default().push(data.len());
+        Ok(())
+    }
+}
+
+#[test]
+fn under_pooled_keys_are_checked_in_place_and_a_bad_one_is_still_kept_whole() {
+    // The subscriber loop validates k_vis itself and copies only the header (`pooled` drops
+    // the keys); a frame that fails goes whole to the rejects, as before.
+    let mut frames: Vec<(usize, RawFrame)> = (0..4).map(|s| (0, at(Signal::KVis, 1, s))).collect();
+    let payload = frames[2].1.payload.len();
+    frames[2].1 = corrupt(&frames[2].1, Corruption::Nan).expect("a NaN k_vis");
+    let (s, dir) = record_in(
+        "pooled-keys",
+        options(TensorPolicy::Pooled, 16),
+        &[Signal::KVis],
+        &frames,
+    );
+    assert_eq!(
+        (s.received, s.rejected, s.dropped_queue),
+        (4, 1, 0),
+        "{s:?}"
+    );
+    let mut sizes = Sizes::default();
+    LogReader::open(&dir.join("run.mcap"))
+        .expect("open")
+        .read(&mut sizes)
+        .expect("read");
+    let _ = std::fs::remove_dir_all(&dir);
+    let rejects = &sizes.0[vigil::logfile::REJECTS_TOPIC];
+    assert!(
+        rejects.len() == 1 && rejects[0] > payload,
+        "the reject keeps its {payload} payload bytes: {rejects:?}"
+    );
+    let keys = &sizes.0[&vigil::logfile::topic(Signal::KVis, Some(Source::Base), Some(8))];
+    assert_eq!(keys.len(), 3, "{keys:?}");
+    assert!(keys.iter().all(|&n| n < payload), "headers only: {keys:?}");
+
+    // Valid keys take no room in the queue: a queue smaller than one frame's keys drops none
+    // (copied whole, each would exceed it and be dropped).
+    let valid: Vec<(usize, RawFrame)> = (0..4).map(|s| (0, at(Signal::KVis, 1, s))).collect();
+    let mut small = options(TensorPolicy::Pooled, 16);
+    small.queue_bytes = payload as u64 / 2;
+    let s = record("pooled-small-queue", small, &[Signal::KVis], &valid);
+    assert_eq!(
+        (s.received, s.dropped_queue, s.rejected),
+        (4, 0, 0),
+        "{s:?}"
+    );
 }

@@ -1,7 +1,8 @@
 //! The recording pipeline: a subscriber loop offers frames, a writing thread logs them.
 //!
 //! [`Recorder::offer`] copies a frame out of shared memory into a buffer from a bounded pool and
-//! `try_send`s it into a bounded crossbeam queue; when the queue is full the frame is dropped
+//! `try_send`s it into a bounded crossbeam queue (a frame whose tensors the policy drops is
+//! validated in place and only its header copied, unless it fails); when the queue is full the frame is dropped
 //! and counted, so subscribing never waits for the disk. The writing thread (`state`) validates
 //! each frame (rejects go whole to `/vigil/rejects`), applies the [`TensorPolicy`] — with the
 //! flight recorder of the `window` policy — and derives per-role means, images and latency
@@ -110,6 +111,9 @@ pub struct FrameBuf {
     recv_ns: u64,
     header: Vec<u8>,
     payload: Vec<u8>,
+    /// Validated by the subscriber loop, which left out the payload: the policy writes only
+    /// the header of this signal, and a frame that passed validation has no use for its bytes.
+    checked: bool,
 }
 
 impl FrameBuf {
@@ -229,8 +233,48 @@ pub enum RecordError {
     Stopped,
 }
 
+/// A registered service's signal and source.
+type Kind = (Signal, Option<Source>);
+
+/// What the subscriber loop checks itself: frames whose payload the policy drops are validated
+/// where they are, in shared memory, and only their header is copied; one that fails goes to
+/// the writer whole, to be logged as a reject.
+struct Screen {
+    tensors: TensorPolicy,
+    limits: Limits,
+    /// Each registered service's signal and source, by index.
+    kinds: std::sync::Mutex<Vec<Option<Kind>>>,
+}
+
+impl Screen {
+    /// The service's signal and source when the policy keeps only its frames' headers.
+    fn header_only(&self, index: usize) -> Option<Kind> {
+        if !matches!(self.tensors, TensorPolicy::None | TensorPolicy::Pooled) {
+            return None;
+        }
+        let kinds = self.kinds.lock().ok()?;
+        let (signal, source) = (*kinds.get(index)?)?;
+        matches!(signal, Signal::KVis | Signal::QAct).then_some((signal, source))
+    }
+
+    /// Copies a frame into `buf`, leaving out a payload that validates and is not kept.
+    fn fill(&self, buf: &mut FrameBuf, index: usize, header: &[u8], payload: &[u8]) -> u64 {
+        buf.header.clear();
+        buf.header.extend_from_slice(header);
+        buf.payload.clear();
+        buf.checked = self.header_only(index).is_some_and(|(signal, source)| {
+            frame_tensors(signal, header, payload, &self.limits, source).is_ok()
+        });
+        if !buf.checked {
+            buf.payload.extend_from_slice(payload);
+        }
+        buf.payload.len() as u64
+    }
+}
+
 /// The subscriber side of the pipeline.
 pub struct Recorder {
+    screen: Screen,
     tx: Option<Sender<Job>>,
     queue_bytes: u64,
     services: Sender<(usize, ServiceDesc)>,
@@ -256,6 +300,11 @@ impl Recorder {
             queue_bytes,
         ));
         let counters = Arc::new(RecorderCounts::default());
+        let screen = Screen {
+            tensors: opts.tensors,
+            limits: opts.limits,
+            kinds: Default::default(),
+        };
         let mut state = State::new(
             writer,
             opts,
@@ -268,6 +317,7 @@ impl Recorder {
             .spawn(move || state.run(rx, service_rx))
             .map_err(RecordError::Thread)?;
         Ok(Recorder {
+            screen,
             tx: Some(tx),
             queue_bytes,
             services,
@@ -279,6 +329,12 @@ impl Recorder {
 
     /// Announces service `index` (before its first frame).
     pub fn register(&self, index: usize, desc: ServiceDesc) {
+        if let Ok(mut kinds) = self.screen.kinds.lock() {
+            if kinds.len() <= index {
+                kinds.resize(index + 1, None);
+            }
+            kinds[index] = Some((desc.signal, desc.source));
+        }
         let _ = self.services.send((index, desc));
     }
 
@@ -287,18 +343,20 @@ impl Recorder {
         let c = &self.counters;
         c.received.fetch_add(1, Ordering::Relaxed);
         let Some(tx) = &self.tx else { return };
-        let len = payload.len() as u64;
-        if c.queued_bytes.load(Ordering::Relaxed).saturating_add(len) > self.queue_bytes {
+        // What the queue would hold: the header alone for a frame the screen can pass.
+        let room = if self.screen.header_only(index).is_some() {
+            0
+        } else {
+            payload.len() as u64
+        };
+        if c.queued_bytes.load(Ordering::Relaxed).saturating_add(room) > self.queue_bytes {
             c.dropped_queue.fetch_add(1, Ordering::Relaxed);
             return;
         }
         let mut buf = self.pool.take();
         buf.service = index;
         buf.recv_ns = recv_ns;
-        buf.header.clear();
-        buf.header.extend_from_slice(header);
-        buf.payload.clear();
-        buf.payload.extend_from_slice(payload);
+        let len = self.screen.fill(&mut buf, index, header, payload);
         c.queued_bytes.fetch_add(len, Ordering::Relaxed);
         if let Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) =
             tx.try_send(Job::Frame(buf))
@@ -323,11 +381,7 @@ impl Recorder {
         let mut buf = self.pool.take();
         buf.service = index;
         buf.recv_ns = recv_ns;
-        buf.header.clear();
-        buf.header.extend_from_slice(header);
-        buf.payload.clear();
-        buf.payload.extend_from_slice(payload);
-        let len = payload.len() as u64;
+        let len = self.screen.fill(&mut buf, index, header, payload);
         self.counters.queued_bytes.fetch_add(len, Ordering::Relaxed);
         tx.send(Job::Frame(buf)).map_err(|_| {
             self.counters.queued_bytes.fetch_sub(len, Ordering::Relaxed);

@@ -360,7 +360,12 @@ impl State {
             return Ok(());
         };
         let (signal, source) = (ch.desc.signal, ch.desc.source);
-        let verdict = frame_tensors(signal, &buf.header, &buf.payload, &self.opts.limits, source);
+        // A frame the subscriber loop validated comes without its payload (`Screen`).
+        let verdict = match buf.checked {
+            true => Ok(()),
+            false => frame_tensors(signal, &buf.header, &buf.payload, &self.opts.limits, source)
+                .map(|_| ()),
+        };
         if let Err(e) = verdict {
             let name = ch.desc.name.clone();
             // A rejected frame of a VLA service still arrived: its step is no hole, when its
