@@ -7,8 +7,9 @@
 //! further lines are dropped whole and counted ([`dropped`]), never half-written. [`flush`]
 //! waits, for a bounded time, until what was queued before it is written, so a one-shot
 //! command's output and a process's summary are not lost on a healthy pipe and a dead one
-//! cannot hang the exit. Before [`start`] (the library in tests, other embedders) a line is
-//! written directly, as `eprintln!` would.
+//! cannot hang the exit. Lines keep the order of direct writes across the two streams: what
+//! went to stderr before a stdout line is written before it. Before [`start`] (the library in
+//! tests, other embedders) a line is written directly, as `eprintln!` would.
 
 use std::collections::VecDeque;
 use std::fmt::Write as _;
@@ -28,6 +29,8 @@ pub enum Stream {
 const RING_BYTES: usize = 256 << 10;
 /// Bytes the writer takes out of the ring per write(2).
 const CHUNK_BYTES: usize = 16 << 10;
+/// Longest the stdout writer waits for stderr to write what was queued before its chunk.
+const ORDER_WAIT: Duration = Duration::from_millis(200);
 
 struct Ring {
     buf: VecDeque<u8>,
@@ -228,6 +231,15 @@ impl Outlet {
                 let n = r.buf.len().min(CHUNK_BYTES);
                 chunk.clear();
                 chunk.extend(r.buf.drain(..n));
+            }
+            // A diagnostic printed before an event is on stderr before the event is on stdout,
+            // as with direct writes (a reader that sees an event may look for its warning):
+            // every stderr line queued before this chunk was taken is written first, unless
+            // stderr's own reader is stalled.
+            if self.stream == Stream::Stdout {
+                if let Some(err) = outlet(Stream::Stderr) {
+                    err.flush(ORDER_WAIT);
+                }
             }
             // A closed or failing stream loses the bytes, as a closed pipe lost them before;
             // the process goes on either way.
