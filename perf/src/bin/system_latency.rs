@@ -8,8 +8,9 @@
 //! - the floor, in the same run and on the same schedule: the raw iceoryx2 event round trip of
 //!   a header-only frame to a child that answers at once ([`vigil_perf::floor`]);
 //! - each process's CPU time per step, peak and final resident memory, and its RSS over the
-//!   run (`--soak` fails when vigil's processes grow after the first fifth, or anything was
-//!   dropped, rejected or left unjudged; [`soak_failures`]);
+//!   run (`--soak` runs for `--secs` of wall time, interrupting the demo when it is up, and
+//!   fails when vigil's processes grow after the first fifth, or anything was dropped,
+//!   rejected or left unjudged; [`soak_failures`]);
 //! - with `--envelope`: vigil's processes (and the floor's far side) pinned to `--vigil-cpus`
 //!   under a memory cgroup of `--memory-mb`, while a CPU-bound stand-in for the VLA's own work
 //!   runs on `--vla-cpus` beside the simulated VLA; the stand-in's rate alone and during the
@@ -139,6 +140,10 @@ struct Settings {
     profile: String,
     hidden: String,
     secs: f64,
+    /// Run for `secs` of wall time (the soak): episodes enough for several times that, and
+    /// the demo interrupted once the time is up (it then ends its episodes and shuts down in
+    /// order). Otherwise the run is `secs` worth of episodes at the usual episode length.
+    timed: bool,
     envelope: Option<Envelope>,
     out: PathBuf,
 }
@@ -157,7 +162,8 @@ fn is_vla(label: &str) -> bool {
 /// One rate: the demo run, sampled, pinged beside, and its log read back.
 fn run_rate(s: &Settings, hz: f64, tag: &str) -> Value {
     let period = Duration::from_secs_f64(1.0 / hz);
-    let episodes = ((s.secs * hz / steps_per_episode(&s.profile)).round() as u64).max(1);
+    let estimate = s.secs * hz / steps_per_episode(&s.profile);
+    let episodes = ((estimate * if s.timed { 4.0 } else { 1.0 }).round() as u64).max(1);
     let dir = s.out.join(format!("{}-{}-{hz}hz", s.profile, s.hidden));
     let _ = std::fs::remove_dir_all(&dir);
     let root = std::env::temp_dir().join(format!("vigil-{tag}"));
@@ -242,8 +248,15 @@ fn run_rate(s: &Settings, hz: f64, tag: &str) -> Value {
     let mut floor_hist = steps::histogram();
     let mut sampler = Sampler::new(demo.id());
     let (mut n, mut next_sample) = (0u64, Instant::now());
+    let (started, mut interrupted) = (Instant::now(), false);
     while matches!(demo.try_wait(), Ok(None)) {
         let t0 = Instant::now();
+        if s.timed && !interrupted && started.elapsed().as_secs_f64() >= s.secs {
+            // SAFETY: kill(2) with the pid of the demo this process spawned; it reads no
+            // memory. The demo tells its simulator to end early, as on Ctrl-C.
+            unsafe { libc::kill(demo.id() as i32, libc::SIGINT) };
+            interrupted = true;
+        }
         if t0 >= next_sample {
             next_sample = t0 + Duration::from_millis(100);
             for pid in sampler.sample() {
@@ -269,8 +282,16 @@ fn run_rate(s: &Settings, hz: f64, tag: &str) -> Value {
             let _ = demo.kill();
         }
     }
-    let demo_ok = demo.wait().map(|st| st.success()).unwrap_or(false);
+    let exited_ok = demo.wait().map(|st| st.success()).unwrap_or(false);
     let summary = summary.join().ok().flatten().unwrap_or(Value::Null);
+    // Interrupted on time, the demo has fewer episodes than it was asked for and says so; it
+    // ran through when every process ended cleanly and the log is whole and holds every step's
+    // decision.
+    let demo_ok = exited_ok
+        || (interrupted
+            && summary["processes_ok"] == true
+            && summary["log"]["complete"] == true
+            && summary["steps"].as_u64().is_some_and(|n| n > 0));
     // SAFETY: kill(2) with a pid this process spawned and still owns; it reads no memory.
     unsafe { libc::kill(pong.id() as i32, libc::SIGTERM) };
     let _ = pong.wait();
@@ -303,6 +324,7 @@ fn run_rate(s: &Settings, hz: f64, tag: &str) -> Value {
     let mut row = json!({
         "profile": s.profile, "hidden": s.hidden, "target_hz": hz, "episodes": episodes,
         "achieved_hz": lat.steps as f64 / run_secs.max(1e-9), "demo_ok": demo_ok,
+        "interrupted_on_time": interrupted,
         "log": log, "steps": lat.json(), "floor_event_round_trip": steps::quantiles(&floor_hist),
         "processes": processes,
         "demo": {
@@ -405,6 +427,7 @@ fn main() {
         secs: arg(&args, "--secs")
             .and_then(|v| v.parse().ok())
             .unwrap_or(30.0),
+        timed: args.iter().any(|a| a == "--soak"),
         envelope,
         out: keep
             .clone()
