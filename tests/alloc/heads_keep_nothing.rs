@@ -24,12 +24,13 @@ fn kept_per_call(kind: &str) -> f64 {
     }
     let before = counting::live_bytes();
     counting::count(true);
-    for _ in 0..CALLS {
-        if head.run(&x).is_err() {
-            break;
-        }
-    }
+    // Every call must score: a head that fails each call would keep nothing, and pass.
+    let scored = (0..CALLS).filter(|_| head.run(&x).is_ok()).count();
     counting::count(false);
+    assert_eq!(
+        scored, CALLS,
+        "{kind}: only {scored} of {CALLS} calls scored"
+    );
     (counting::live_bytes() - before) as f64 / CALLS as f64
 }
 
