@@ -119,13 +119,20 @@ impl Models {
         source: Source,
         safe: SafeHead,
     ) -> Result<Models, ModelsError> {
-        let all = ModelDir::load(dir, backend)?;
-        let found: Vec<String> = all.heads.iter().map(|h| h.kind().to_string()).collect();
+        let toml = dir.join("attention.toml");
+        // A directory may hold only `attention.toml`: the attention monitor alone (a VLA
+        // attached before any head was trained for it).
+        let heads = match ModelDir::load(dir, backend) {
+            Ok(all) => all.heads,
+            Err(ModelDirError::Empty(_)) if toml.exists() => Vec::new(),
+            Err(e) => return Err(e.into()),
+        };
+        let found: Vec<String> = heads.iter().map(|h| h.kind().to_string()).collect();
         let found = found.join(", ");
         let mut probe = None;
         let mut safe_head = None;
         let mut action_ids: Vec<u64> = Vec::new();
-        for head in all.heads {
+        for head in heads {
             action_ids.extend(head.manifest().action_id());
             if head.manifest().source != source.as_str() {
                 return Err(ModelsError::Source {
@@ -160,7 +167,6 @@ impl Models {
                 found,
             });
         }
-        let toml = dir.join("attention.toml");
         let attention = if toml.exists() {
             let c = AttentionChoice::load(&toml)?;
             action_ids.extend(c.action_id());
@@ -342,5 +348,32 @@ impl ThresholdsFile {
             }
         }
         Ok(f)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A directory holding only `attention.toml`: the attention monitor alone.
+    #[test]
+    fn a_directory_with_only_attention_toml_loads_the_attention_monitor() {
+        let tiny = Path::new(env!("CARGO_MANIFEST_DIR")).join("monitor-models/tiny");
+        let dir = std::env::temp_dir().join(format!("vigil-models-att-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        std::fs::copy(tiny.join("attention.toml"), dir.join("attention.toml")).expect("copy");
+        let m = Models::load(&dir, &Backend::Tract, Source::Base, SafeHead::None).expect("load");
+        assert!(m.probe.is_none() && m.safe.is_none());
+        let att = m.attention.expect("attention");
+        assert_eq!((att.layer, att.head), (2, 1));
+        assert_eq!(m.calibrated_for(), att.model_id);
+        assert_eq!(m.inputs().len(), 4, "k_vis, q_act, action, context");
+        // A SAFE head asked for and not there is still refused, and so is an empty directory.
+        let lstm = Models::load(&dir, &Backend::Tract, Source::Base, SafeHead::Lstm);
+        assert!(matches!(lstm, Err(ModelsError::NoHead { .. })));
+        std::fs::remove_file(dir.join("attention.toml")).expect("rm");
+        let empty = Models::load(&dir, &Backend::Tract, Source::Base, SafeHead::None);
+        assert!(matches!(empty, Err(ModelsError::Dir(ModelDirError::Empty(_)))));
+        std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -577,10 +577,16 @@ impl<C: Clock> Monitor<C> {
         }
     }
 
-    /// M_t and p̂ are in and c_t was not tried yet.
+    /// M_t and Ω's source are in (p̂, or target masks in the attempt's `context`: the
+    /// attention monitor without a probe) and c_t was not tried yet.
     fn scorable(&self, i: usize) -> bool {
         let s = self.join.state(i);
-        !s.scored && s.attention.map().is_some() && s.partial.p_hat.is_some()
+        let masked = || {
+            self.contexts
+                .at(s.common.episode, s.common.t_capture_ns)
+                .is_some_and(|(_, masks)| !masks.is_empty())
+        };
+        !s.scored && s.attention.map().is_some() && (s.partial.p_hat.is_some() || masked())
     }
 
     /// Whether the attempt still waits for its robot state or context before it can be

@@ -463,9 +463,15 @@ fn full_hidden_states_are_pooled_by_the_sidecar_to_what_the_vla_would_have_poole
     }
 }
 
-/// One tiny episode with the context's target masks all `cell` (the same for every patch).
-fn masked_episode(cell: u8) -> Vec<MonitorHeader> {
+/// One tiny episode with the context's target masks all `cell` (the same for every patch);
+/// `probe` false judges it with the attention monitor alone (no p̂).
+fn masked_episode(cell: u8, probe: bool) -> Vec<MonitorHeader> {
     let mut b = Bench::new(SafeHead::None);
+    if !probe {
+        let mut m = models(SafeHead::None);
+        m.probe = None;
+        b.monitor = Monitor::new(m, LAX, Settings::default(), b.clock.clone());
+    }
     let ep = Episode::draw(11, 0, false, &FROZEN, &b.gen.violations);
     let t = b.t(0, 0);
     b.clock.set(t);
@@ -491,7 +497,7 @@ fn masked_episode(cell: u8) -> Vec<MonitorHeader> {
 #[test]
 fn the_contexts_target_mask_is_the_region_when_given() {
     // Ω = every patch of every camera: all of M_t is on it, at the share its size predicts.
-    let all = masked_episode(1);
+    let all = masked_episode(1, true);
     assert!(all.len() > 5);
     for m in &all {
         assert_ne!(m.valid & Validity::ATTENTION, 0, "{m:?}");
@@ -501,9 +507,22 @@ fn the_contexts_target_mask_is_the_region_when_given() {
         );
     }
     // An empty mask: the target is in no camera's view, whatever p̂ says.
-    for m in &masked_episode(0) {
+    for m in &masked_episode(0, true) {
         assert_eq!(m.valid & Validity::ATTENTION, 0, "{m:?}");
         assert_ne!(m.reasons & Reason::TARGET_NOT_VISIBLE, 0, "{m:?}");
+    }
+}
+
+#[test]
+fn target_masks_score_the_attention_monitor_without_a_probe() {
+    // A directory with only attention.toml (a VLA attached before any head was trained):
+    // Ω comes from the context's masks, so c_t and the lift need no p̂.
+    let all = masked_episode(1, false);
+    assert!(all.len() > 5);
+    for m in &all {
+        assert_ne!(m.valid & Validity::ATTENTION, 0, "{m:?}");
+        assert_eq!(m.valid & Validity::DISTANCE, 0, "no probe, no d_t: {m:?}");
+        assert!((m.c_t - 1.0).abs() < 1e-4, "{m:?}");
     }
 }
 

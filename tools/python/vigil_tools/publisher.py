@@ -134,10 +134,12 @@ class Publisher:
     def __exit__(self, *exc):
         self.close()
 
-    def common(self, episode, step, attempt=0, t_capture_ns=None, vla=False):
-        """A common block for this publisher's source (`model_id` only on VLA frames)."""
+    def common(self, episode, step, attempt=0, t_capture_ns=None, vla=False, model_id=None):
+        """A common block for this publisher's source (`model_id` only on VLA frames: the
+        publisher's own unless `model_id` names the frame's, e.g. for a layer of its own)."""
+        mid = (self.model_id if model_id is None else int(model_id)) if vla else 0
         return ipc.new_common(
-            self.source_code, episode, step, attempt, self.model_id if vla else 0,
+            self.source_code, episode, step, attempt, mid,
             time.monotonic_ns() if t_capture_ns is None else int(t_capture_ns),
         )
 
@@ -182,21 +184,30 @@ class Publisher:
     # -- VLA signals -------------------------------------------------------------------------
 
     def hidden(self, layer, states, *, episode, step, attempt=0, t_capture_ns=None,
-               visual=(0, 0), text=(0, 0), action=(0, 0), dtype=None):
-        """Hidden states [N, D] of `layer`; token-role ranges index the full sequence."""
+               visual=(0, 0), text=(0, 0), action=(0, 0), dtype=None, pooled_range=None,
+               model_id=None):
+        """Hidden states [N, D] of `layer`; token-role ranges index the full sequence. With
+        `pooled_range` (start, end), `states` is one row already mean-pooled over those tokens
+        (for instance on the GPU) and is sent as a pooled frame."""
         arr, code = as_array(states, dtype)
         if arr.ndim == 1:
             arr = arr[None, :]
         if arr.ndim != 2:
             raise ValueError(f"hidden states must be [N, D], got shape {arr.shape}")
-        h = ipc.HiddenHeader(common=self.common(episode, step, attempt, t_capture_ns, vla=True),
+        if pooled_range is not None and arr.shape[0] != 1:
+            raise ValueError(f"a pooled frame is one row, got {arr.shape[0]}")
+        h = ipc.HiddenHeader(common=self.common(episode, step, attempt, t_capture_ns, vla=True,
+                                                model_id=model_id),
                              layer=layer, dtype=code, n_tokens=arr.shape[0], dim=arr.shape[1])
+        if pooled_range is not None:
+            h.pooled, h.pooled_range = 1, ipc.TokenRange(*pooled_range)
         h.visual, h.text, h.action = (ipc.TokenRange(*r) for r in (visual, text, action))
         return self._send("hidden", layer, h, arr.nbytes,
                           lambda v: _write_sections(v, (arr,)))
 
     def hidden_pooled(self, layer, states, *, episode, step, token_range=None, attempt=0,
-                      t_capture_ns=None, visual=(0, 0), text=(0, 0), action=(0, 0), dtype=None):
+                      t_capture_ns=None, visual=(0, 0), text=(0, 0), action=(0, 0), dtype=None,
+                      model_id=None):
         """Mean-pools states[start:end] in f32 straight into the loaned sample (N = 1)."""
         arr, code = as_array(states, dtype)
         if arr.ndim != 2:
@@ -205,7 +216,8 @@ class Publisher:
         if not 0 <= start < end <= arr.shape[0]:
             raise ValueError(f"token range {token_range} outside [0, {arr.shape[0]}]")
         rows = _bf16_to_f32(arr[start:end]) if code == ipc.Dtype.BF16 else arr[start:end]
-        h = ipc.HiddenHeader(common=self.common(episode, step, attempt, t_capture_ns, vla=True),
+        h = ipc.HiddenHeader(common=self.common(episode, step, attempt, t_capture_ns, vla=True,
+                                                model_id=model_id),
                              layer=layer, dtype=ipc.Dtype.F32, n_tokens=1, dim=arr.shape[1],
                              pooled=1, pooled_range=ipc.TokenRange(start, end))
         h.visual, h.text, h.action = (ipc.TokenRange(*r) for r in (visual, text, action))
@@ -214,7 +226,8 @@ class Publisher:
                                             out=v.array().view(np.float32)))
 
     def k_vis(self, layer, k, positions, *, episode, step, cameras, attempt=0, t_capture_ns=None,
-              rope_applied=False, rope_style="half_split", rope_base=10000.0, dtype=None):
+              rope_applied=False, rope_style="half_split", rope_base=10000.0, dtype=None,
+              model_id=None):
         """Visual keys [n_vis, n_kv_heads, head_dim] and their i32 position ids. `cameras` is a
         list of (camera_index, grid_rows, grid_cols) in the order of K's rows."""
         arr, code = as_array(k, dtype)
@@ -224,7 +237,8 @@ class Publisher:
                              f"got {arr.shape} and {pos.shape}")
         if not 1 <= len(cameras) <= 4:
             raise ValueError("one to four cameras")
-        h = ipc.KVisHeader(common=self.common(episode, step, attempt, t_capture_ns, vla=True),
+        h = ipc.KVisHeader(common=self.common(episode, step, attempt, t_capture_ns, vla=True,
+                                              model_id=model_id),
                            layer=layer, dtype=code, n_kv_heads=arr.shape[1], head_dim=arr.shape[2],
                            n_vis=arr.shape[0], n_cameras=len(cameras),
                            rope_applied=int(bool(rope_applied)),
@@ -240,7 +254,7 @@ class Publisher:
 
     def q_act(self, layer, q, positions, *, episode, step, attempt=0, t_capture_ns=None, lse=None,
               rope_applied=False, rope_style="half_split", rope_base=10000.0,
-              softmax_scale=None, dtype=None):
+              softmax_scale=None, dtype=None, model_id=None):
         """Emitting queries [n_act, n_heads, head_dim], their i32 position ids and optionally
         the f32 log-sum-exp [n_act, n_heads] over the full key set."""
         arr, code = as_array(q, dtype)
@@ -255,7 +269,8 @@ class Publisher:
                 raise ValueError(f"lse must be [n_act, n_heads], got {lse.shape}")
             parts.append(lse)
         scale = 1.0 / math.sqrt(arr.shape[2]) if softmax_scale is None else softmax_scale
-        h = ipc.QActHeader(common=self.common(episode, step, attempt, t_capture_ns, vla=True),
+        h = ipc.QActHeader(common=self.common(episode, step, attempt, t_capture_ns, vla=True,
+                                              model_id=model_id),
                            layer=layer, dtype=code, n_heads=arr.shape[1], head_dim=arr.shape[2],
                            n_act=arr.shape[0], rope_applied=int(bool(rope_applied)),
                            rope_style=ipc.RopeStyle[rope_style.upper()], rope_base=rope_base,
@@ -268,7 +283,7 @@ class Publisher:
                           lambda v: _write_sections(v, parts))
 
     def action(self, chunk, *, episode, step, exec_horizon, control_period_ns, attempt=0,
-               t_capture_ns=None, action_space="delta_ee", entropy=None):
+               t_capture_ns=None, action_space="delta_ee", entropy=None, model_id=None):
         """An action chunk [H, d_a] of raw (normalised) model outputs, optionally with the
         per-dim token entropy [H, d_a]."""
         arr = np.ascontiguousarray(as_array(chunk, np.float32)[0])
@@ -280,7 +295,8 @@ class Publisher:
             if entropy.shape != arr.shape:
                 raise ValueError(f"entropy must be {arr.shape}, got {entropy.shape}")
             parts.append(entropy)
-        h = ipc.ActionHeader(common=self.common(episode, step, attempt, t_capture_ns, vla=True),
+        h = ipc.ActionHeader(common=self.common(episode, step, attempt, t_capture_ns, vla=True,
+                                                model_id=model_id),
                              chunk_len=arr.shape[0], exec_horizon=exec_horizon,
                              action_dim=arr.shape[1],
                              action_space=ipc.ActionSpace[action_space.upper()],

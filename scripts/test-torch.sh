@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# The `torch` extra: vigil_tools.hooks on small random-weight transformers models, checked
+# through the real `vigil sidecar` against the models' own attention (tools/python/tests/
+# test_hooks_torch.py), then the hooks' cost harness briefly (perf/hooks_cost.py). Sets up its
+# own venv (.venv-torch: torch and transformers from PyPI, ≈ 6 GB, ≈ 1 min here with pip's
+# cache, more without) and needs target/debug/vigil (scripts/test.sh builds it). Idempotent.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source scripts/lib/stage.sh
+
+PYTHON=${PYTHON:-python3}
+setup() {
+  if [ ! -x .venv-torch/bin/python ]; then
+    "$PYTHON" -m venv .venv-torch
+  fi
+  .venv-torch/bin/python -m pip install --quiet --upgrade pip
+  .venv-torch/bin/python -m pip install --quiet -r tools/python/requirements-torch.txt
+  .venv-torch/bin/python -m pip install --quiet --no-deps -e ipc-schemas/python -e tools/python
+}
+stage "torch setup" setup
+if [ ! -x target/debug/vigil ]; then
+  source scripts/lib/clippy-env.sh
+  stage "vigil build" cargo build
+fi
+# VIGIL_TORCH_TESTS=1: a missing torch fails the run instead of skipping the tests.
+stage "torch hooks tests" env VIGIL_TORCH_TESTS=1 VIGIL_BIN="$PWD/target/debug/vigil" \
+  .venv-torch/bin/python -m pytest -q tools/python/tests/test_hooks_torch.py
+stage "torch hooks cost (smoke)" .venv-torch/bin/python perf/hooks_cost.py --steps 3
