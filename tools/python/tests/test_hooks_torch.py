@@ -5,7 +5,8 @@ over the visual keys (renormalised over them, averaged over the emitting queries
 vision share equals their sum, and each pooled hidden state equals `output_hidden_states`
 pooled over the same range. Families: Llama with GQA (OpenVLA's backbone), Llama with llama3
 scaled RoPE (published rotated), Gemma with MQA and head_dim 256 over hidden 64 (π0's
-PaliGemma), SmolLM (SmolVLA's text model: Llama-shaped, θ = 100 000). A declared RoPE base,
+PaliGemma), SmolLM (SmolVLA's text model: Llama-shaped, θ = 100 000), and π0's two stacks (the
+VLM's visual keys, the action expert's queries over the prefix cache, causal or block mask). A declared RoPE base,
 style or position offset that differs from the model's must fail the same comparison.
 
 Needs the `torch` extra (scripts/test-torch.sh); skipped otherwise, and fails instead of
@@ -73,14 +74,14 @@ def build(family, seed=0):
     return model.eval()
 
 
-def reference(model, ids, head=HEAD):
+def reference(model, ids, head=HEAD, emitting=EMITTING, tokens=TOKENS):
     """The model's own M_t, vision share and hidden states, from one eager forward pass."""
     with torch.no_grad():
         out = model(ids, output_attentions=True, output_hidden_states=True)
     w = out.attentions[LAYER - 1][0, head].double().numpy()
-    w = w[EMITTING[0]:EMITTING[1], FIRST:FIRST + ROWS * COLS]
+    w = w[emitting[0]:emitting[1], FIRST:FIRST + ROWS * COLS]
     m = (w / w.sum(axis=1, keepdims=True)).mean(axis=0)
-    hidden = {layer: h[0, TOKENS[0]:TOKENS[1]].double().mean(0).numpy()
+    hidden = {layer: h[0, tokens[0]:tokens[1]].double().mean(0).numpy()
               for layer, h in enumerate(out.hidden_states)}
     return m.reshape(ROWS, COLS), float(w.sum(axis=1).mean()), hidden
 
@@ -150,12 +151,12 @@ class Rig:
                 self.side.seen.append(v)
         return [e for e in self.side.seen if e.get("event") != "sidecar"]
 
-    def step(self, pub, taps, run, episode, step):
+    def step(self, pub, taps, run, episode, step, **ranges):
         """Runs `run()` (the model) inside a tapped step, publishes context and action, and
         returns the sidecar's (result, map) for that step."""
         robot_state(pub)  # at or before the step's capture, and after it below
         context(pub, episode, step)
-        with taps.step(episode=episode, step=step):
+        with taps.step(episode=episode, step=step, **ranges):
             run()
         pub.action(np.zeros((1, 7), np.float32), episode=episode, step=step, exec_horizon=1,
                    control_period_ns=50_000_000, model_id=taps.action_model_id)
@@ -230,6 +231,68 @@ def test_published_attention_is_the_models_own(env, vigil, tmp_path, family):
     want_map, want_share, _ = reference(model, gen["out"][:, :SEQ])
     np.testing.assert_allclose(got, want_map, atol=1e-5)
     assert abs(result.vision_share - want_share) < 1e-5
+
+    # Step 2: another instruction, 2 prompt tokens shorter: the emitting queries move with it.
+    short = torch.cat([ids[:, :PROMPT - 2], ids[:, PROMPT:]], dim=1)
+    moved = (EMITTING[0] - 2, EMITTING[1] - 2)
+    want_map, want_share, _ = reference(model, short, emitting=moved)
+    with torch.no_grad():
+        result, got = rig.step(pub, taps, lambda: model(short), 1, 2,
+                               emitting=moved, tokens=(FIRST, PROMPT - 2))
+    np.testing.assert_allclose(got, want_map, atol=1e-5)
+    assert abs(result.vision_share - want_share) < 1e-5
+    assert result.valid & ipc.Validity.VISION_SHARE and result.valid & ipc.Validity.ATTENTION
+
+
+def pi0_like():
+    """π0's shape: a Gemma VLM runs the prefix (images, prompt) and fills the cache; an action
+    expert (another Gemma, narrower, the same heads and head_dim) runs the action tokens over
+    that cache. The visual keys are the VLM's, the emitting queries the expert's."""
+    torch.manual_seed(0)
+    cfg = dict(num_hidden_layers=3, num_attention_heads=4, num_key_value_heads=1, head_dim=32)
+    vlm = transformers.GemmaForCausalLM(transformers.GemmaConfig(
+        vocab_size=96, hidden_size=64, intermediate_size=128, **cfg))
+    expert = transformers.GemmaModel(transformers.GemmaConfig(
+        vocab_size=8, hidden_size=48, intermediate_size=96, **cfg))
+    for m in (vlm, expert):
+        m.config._attn_implementation = "eager"
+        m.eval()
+    return torch.nn.ModuleDict({"vlm": vlm, "expert": expert})
+
+
+@pytest.mark.parametrize("mask", ["causal", "block"])
+def test_pi0_expert_queries_over_the_vlm_prefix(env, vigil, tmp_path, mask):
+    """`queries_decoder=`: M_t of the expert's queries over the VLM's visual keys equals the
+    expert's own attention weights; with π0's block mask (action tokens see each other, not
+    causal) the log-sum-exp follows the mask the model used."""
+    both = pi0_like()
+    ids = torch.randint(1, 96, (1, PROMPT), generator=torch.Generator().manual_seed(3))
+    actions = torch.randn(1, 5, 48, generator=torch.Generator().manual_seed(4))
+    emitting = (PROMPT, PROMPT + 5)
+    block = torch.ones(1, 1, 5, PROMPT + 5, dtype=torch.bool) if mask == "block" else None
+
+    def run(output_attentions=False):
+        with torch.no_grad():
+            prefix = both["vlm"].model(ids, use_cache=True)
+            return both["expert"](inputs_embeds=actions, cache=prefix.cache, attention_mask=block,
+                                  output_attentions=output_attentions)
+
+    w = run(True).attentions[LAYER - 1][0, HEAD].double().numpy()[:, FIRST:FIRST + ROWS * COLS]
+    want_map = (w / w.sum(axis=1, keepdims=True)).mean(axis=0).reshape(ROWS, COLS)
+    want_share = float(w.sum(axis=1).mean())
+    pub = publisher(env)
+    taps = attach(both, pub, checkpoint="pi0-like", decoder="vlm.model", queries_decoder="expert",
+                  attention_layer=LAYER, cameras=[Camera(0, FIRST, ROWS, COLS)],
+                  emitting=emitting)
+    rig = Rig(env, vigil, tmp_path, taps, 4)
+    open_ports(pub, taps)
+    pub.wait_for_subscribers(1, timeout=HANG_GUARD_S)
+    result, got = rig.step(pub, taps, run, 2, 0)
+    np.testing.assert_allclose(got, want_map, atol=1e-5)
+    assert abs(result.vision_share - want_share) < 1e-5, (result.vision_share, want_share)
+    with pytest.raises(TapError, match="2 causal decoder stacks"):
+        attach(both, pub, checkpoint="x", attention_layer=LAYER,
+               cameras=[Camera(0, FIRST, ROWS, COLS)], emitting=emitting)
 
 
 def test_pooled_hidden_states_are_output_hidden_states(env, tmp_path):

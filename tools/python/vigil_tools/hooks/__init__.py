@@ -108,7 +108,7 @@ class Taps:
 
     def __init__(self, model, publisher, *, checkpoint, hidden_layers=(), tokens=None,
                  pooling="mean", attention_layer=None, cameras=(), emitting=None,
-                 rope="auto", decoder=None, pooling_name=None):
+                 rope="auto", decoder=None, queries_decoder=None, pooling_name=None):
         self.publisher = publisher
         self.decoder = find_decoder(model, decoder)
         blocks = self.decoder.layers
@@ -130,6 +130,14 @@ class Taps:
         if pooling == "none" and hidden_layers and tokens[0] != 0:
             raise TapError("pooling='none' publishes rows 0..end (row = sequence index): "
                            "tokens must start at 0")
+        q_blocks = None
+        if queries_decoder is not None:
+            if attention_layer is None:
+                raise TapError("queries_decoder= without an attention tap")
+            q_blocks = find_decoder(model, queries_decoder).layers
+            if len(q_blocks) < attention_layer:
+                raise TapError(f"the query stack has {len(q_blocks)} blocks, layer "
+                               f"{attention_layer} asked")
         if attention_layer is not None:
             check_args(blocks[attention_layer - 1].self_attn, cameras, emitting)
         self.pooling, self.tokens = pooling, tokens
@@ -137,7 +145,8 @@ class Taps:
         tapped = {*hidden_layers, *([attention_layer] if attention_layer else [])}
         self.model_ids = {layer: ipc.model_id(checkpoint, layer, name) for layer in tapped}
         self.action_model_id = ipc.model_id(checkpoint, 0, name)
-        self.active, self.cur, self.cost_ns = False, None, {"hooks": 0, "publish": 0}
+        self.active, self.cost_ns = False, {"hooks": 0, "publish": 0}
+        self.cur = self.cur_q = None  # (start, T, position ids) of each stack's forward
         self._hook_ns, self._pinned = 0, {}
         self._hidden = {layer: {} for layer in hidden_layers}
         self._error, self._seq_len = None, 0
@@ -157,9 +166,13 @@ class Taps:
                 on(lambda m, a, out, layer=layer: self._on_hidden(layer, first_tensor(out, {})))))
         self.attention = None
         if attention_layer is not None:
+            attn_q = None if q_blocks is None else q_blocks[attention_layer - 1].self_attn
             self.attention = AttentionTap(self, blocks[attention_layer - 1].self_attn,
-                                          attention_layer, cameras, emitting, rope)
+                                          attention_layer, cameras, emitting, rope, attn_q)
             self._handles += self.attention.handles
+        if q_blocks is not None:
+            self._handles.append(q_blocks[0].register_forward_pre_hook(
+                on(lambda m, a, kw: self._on_forward(m, a, kw, queries=True)), with_kwargs=True))
 
     @property
     def rope_applied(self):
@@ -183,13 +196,13 @@ class Taps:
 
     # -- during the forwards -----------------------------------------------------------------
 
-    def _on_forward(self, module, args, kwargs):
+    def _on_forward(self, module, args, kwargs, queries=False):
         if not self.active:
             return
         h = first_tensor(args, kwargs)
         if h.shape[0] != 1:
             self._error = TapError(f"vigil taps one observation per step; batch {h.shape[0]}")
-            self.cur = None
+            self.cur = self.cur_q = None
             return
         cache = kwargs.get("cache", kwargs.get("past_key_values"))
         start = int(cache.get_seq_length()) if cache is not None else 0
@@ -197,7 +210,12 @@ class Taps:
         pos = kwargs.get("position_ids")
         pos = pos[0] if isinstance(pos, torch.Tensor) else \
             torch.arange(start, start + t, device=h.device)
-        self.cur = (start, t, pos)
+        if queries:
+            self.cur_q = (start, t, pos)
+        else:
+            self.cur = (start, t, pos)
+            if self.attention is not None and self.attention.attn_q is self.attention.attn_k:
+                self.cur_q = self.cur
         self._seq_len = max(self._seq_len, start + t)
 
     def _on_hidden(self, layer, h):
@@ -211,8 +229,20 @@ class Taps:
 
     # -- steps -------------------------------------------------------------------------------
 
-    def begin(self, *, episode, step, attempt=0, t_capture_ns=None):
-        """Starts a step: the forwards until `publish()` are this step's sequence."""
+    def begin(self, *, episode, step, attempt=0, t_capture_ns=None, tokens=None,
+              emitting=None):
+        """Starts a step: the forwards until `publish()` are this step's sequence. `tokens`
+        and `emitting` replace the attach-time ranges from this step on (the prompt's length
+        changes with the instruction: OpenVLA's emitting queries start at its last token)."""
+        if tokens is not None:
+            if not 0 <= tokens[0] < tokens[1] or (self.pooling == "none" and tokens[0] != 0):
+                raise TapError(f"token range {tokens} is empty, negative or (pooling='none') "
+                               "does not start at 0")
+            self.tokens = tokens
+        if emitting is not None:
+            if self.attention is None:
+                raise TapError("emitting= without an attention tap")
+            self.attention.set_emitting(emitting)
         self._ident = dict(episode=episode, step=step, attempt=attempt,
                            t_capture_ns=time.monotonic_ns() if t_capture_ns is None
                            else int(t_capture_ns))
@@ -220,13 +250,15 @@ class Taps:
             parts.clear()
         if self.attention is not None:
             self.attention.reset()
-        self.cur, self._seq_len, self._error, self._hook_ns = None, 0, None, 0
+        self.cur = self.cur_q = None
+        self._seq_len, self._error, self._hook_ns = 0, None, 0
         self.active = True
 
     @contextlib.contextmanager
-    def step(self, *, episode, step, attempt=0, t_capture_ns=None):
+    def step(self, *, episode, step, attempt=0, t_capture_ns=None, tokens=None, emitting=None):
         """`with taps.step(...): model(...)` — publishes when the block ends without error."""
-        self.begin(episode=episode, step=step, attempt=attempt, t_capture_ns=t_capture_ns)
+        self.begin(episode=episode, step=step, attempt=attempt, t_capture_ns=t_capture_ns,
+                   tokens=tokens, emitting=emitting)
         try:
             yield self
         except BaseException:
@@ -305,5 +337,7 @@ def attach(model, publisher, **options):
     checkpoint: the string the frames' `model_id` hashes (`<checkpoint>|<layer>|<pooling>`);
     hidden_layers, tokens=(start, end), pooling="mean" | "none"; attention_layer, cameras
     (a list of `Camera`), emitting=(start, end) sequence indices of the emitting queries;
-    rope="auto" | "vigil" | "model"; decoder= the decoder stack when there are several."""
+    rope="auto" | "vigil" | "model"; decoder= the decoder stack when there are several;
+    queries_decoder= the stack whose block of the attention layer emits the actions when it
+    is not the decoder's own (π0's action expert, run over the VLM prefix's cache)."""
     return Taps(model, publisher, **options)

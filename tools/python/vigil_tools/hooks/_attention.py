@@ -50,12 +50,25 @@ def check_args(attn, cameras, emitting):
 
 
 class AttentionTap:
-    """Hooks on one attention block; `frames()` gives its `k_vis` and `q_act` tensors."""
+    """Hooks on one attention block; `frames()` gives its `k_vis` and `q_act` tensors. The
+    emitting queries may come from another stack's block of the same index attending over the
+    same cache (π0's action expert over the VLM's prefix): `attn_q`; the visual keys always
+    come from `attn`."""
 
-    def __init__(self, taps, attn, layer, cameras, emitting, rope):
+    def __init__(self, taps, attn, layer, cameras, emitting, rope, attn_q=None):
         cfg = attn.config
         self.taps, self.layer, self.cameras = taps, layer, list(cameras)
-        self.index = getattr(attn, "layer_idx", layer - 1)
+        self.attn_k, self.attn_q = attn, attn if attn_q is None else attn_q
+        if self.attn_q is not attn:
+            qc = self.attn_q.config
+            same = (qc.num_attention_heads, getattr(qc, "num_key_value_heads", None),
+                    self.attn_q.head_dim) == (cfg.num_attention_heads,
+                                              getattr(cfg, "num_key_value_heads", None),
+                                              attn.head_dim)
+            if not same or float(self.attn_q.scaling) != float(attn.scaling):
+                raise TapError("the query stack's attention must have the key stack's heads, "
+                               "head_dim and scaling (one attention over both, as in π0)")
+        self.index = getattr(self.attn_q, "layer_idx", layer - 1)
         self.n_heads = cfg.num_attention_heads
         self.n_kv = getattr(cfg, "num_key_value_heads", None) or self.n_heads
         self.scaling = float(attn.scaling)
@@ -78,20 +91,28 @@ class AttentionTap:
         self.checked = self.rope_applied
         self.k = Ranges((c.tokens.start, c.tokens.stop) for c in self.cameras)
         self.q = Ranges([emitting])
-        self.qk = {}
-        self.kw = None
+        self.qk, self.kw = {}, {}
         self.reset()
-        q_src = attn.q_norm if isinstance(getattr(attn, "q_norm", None), torch.nn.Module) \
-            else attn.q_proj
-        k_src = attn.k_norm if isinstance(getattr(attn, "k_norm", None), torch.nn.Module) \
-            else attn.k_proj
+
+        def source(a, which):  # after q_norm / k_norm where the family has them
+            norm = getattr(a, f"{which}_norm", None)
+            return norm if isinstance(norm, torch.nn.Module) else getattr(a, f"{which}_proj")
+
         timed = taps.timed
         self.handles = [
-            q_src.register_forward_hook(timed(lambda m, a, out: self._keep("q", out))),
-            k_src.register_forward_hook(timed(lambda m, a, out: self._keep("k", out))),
-            attn.register_forward_pre_hook(timed(self._on_in), with_kwargs=True),
-            attn.register_forward_hook(timed(self._on_out), with_kwargs=True),
+            source(self.attn_q, "q").register_forward_hook(
+                timed(lambda m, a, out: self._keep("q", out))),
+            source(attn, "k").register_forward_hook(timed(lambda m, a, out: self._keep("k", out))),
         ]
+        for a in {id(attn): attn, id(self.attn_q): self.attn_q}.values():
+            self.handles += [a.register_forward_pre_hook(timed(self._on_in), with_kwargs=True),
+                             a.register_forward_hook(timed(self._on_out), with_kwargs=True)]
+
+    def set_emitting(self, emitting):
+        if emitting is None or not 0 <= emitting[0] < emitting[1]:
+            raise TapError(f"emitting=(start, end) must be a non-empty range, got {emitting}")
+        if (int(emitting[0]), int(emitting[1])) != self.q.ranges[0]:
+            self.q = Ranges([emitting])
 
     def reset(self):
         self.k.seen[:] = False
@@ -108,27 +129,34 @@ class AttentionTap:
 
     def _on_in(self, module, args, kwargs):
         if self.taps.active:
-            self.kw = kwargs
+            self.kw[id(module)] = kwargs
 
     def _on_out(self, module, args, kwargs, out):
-        if not self.taps.active or self.taps.cur is None:
+        keys_side, queries_side = module is self.attn_k, module is self.attn_q
+        cur = self.taps.cur if keys_side else self.taps.cur_q
+        if not self.taps.active or cur is None:
             return
-        start, t, pos = self.taps.cur
-        q, k = heads(self.qk.pop("q"), self.n_heads), heads(self.qk.pop("k"), self.n_kv)
-        kw = self.kw
+        start, t, pos = cur
+        kw = self.kw[id(module)]
         cos_sin = kw.get("position_embeddings") if self.apply_rope is not None else None
+        if keys_side:
+            k = heads(self.qk.pop("k"), self.n_kv)
+            for lo, hi, at in self.k.overlaps(start, t):
+                self.k_parts[at] = (at, k[lo:hi], pos[lo:hi], lo + start)
+                self.k.mark(at, hi - lo)
+        if not queries_side:
+            return
+        q = heads(self.qk.pop("q"), self.n_heads)
         keys = self._cache_keys(kw, start + t)
         if keys is None:
-            if start != 0:
+            if start != 0 or not keys_side:
                 self.error = TapError(
-                    f"layer {self.layer}: the cache does not hold every key of the step (a "
-                    "sliding-window or offloaded cache?): the log-sum-exp needs them all")
+                    f"layer {self.layer}: the cache does not hold every key the queries "
+                    "attended to (a sliding-window or offloaded cache, or a query stack run "
+                    "without the prefix's cache?): the log-sum-exp needs them all")
                 return
             keys = (k, cos_sin)  # a forward over the whole sequence: rotated in frames()
         self.keys = keys
-        for lo, hi, at in self.k.overlaps(start, t):
-            self.k_parts[at] = (at, k[lo:hi], pos[lo:hi], lo + start)
-            self.k.mark(at, hi - lo)
         mask = kw.get("attention_mask")
         for lo, hi, at in self.q.overlaps(start, t):
             cs = None if cos_sin is None else (cos_sin[0][:, lo:hi], cos_sin[1][:, lo:hi])
@@ -212,6 +240,8 @@ class AttentionTap:
         s_len, group, n = keys.shape[1], self.n_heads // self.n_kv, q.shape[0]
         scores = torch.einsum("rkgd,ksd->rkgs", q.reshape(n, self.n_kv, group, -1), keys)
         scores = scores.reshape(n, self.n_heads, s_len) * self.scaling
+        # A query's row of its forward's 4-D mask where the model had one (prefix-LM and
+        # block masks are not causal); causal by sequence index where it had none.
         seq = torch.tensor(self.q.indices, device=q.device)
         allowed = torch.arange(s_len, device=q.device)[None, :] <= seq[:, None]
         for at, rows, _, _, m in qs:
@@ -219,6 +249,6 @@ class AttentionTap:
                 continue
             r, w = rows.shape[0], min(m.shape[-1], s_len)
             m = m[:, :w] if m.dtype == torch.bool else m[:, :w] > torch.finfo(m.dtype).min / 2
-            allowed[at:at + r, :w] &= m
+            allowed[at:at + r, :w] = m
             allowed[at:at + r, w:] = False
         return torch.logsumexp(scores.masked_fill(~allowed[:, None, :], -math.inf), dim=-1)
