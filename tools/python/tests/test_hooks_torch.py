@@ -13,6 +13,7 @@ Needs the `torch` extra (scripts/test-torch.sh); skipped otherwise, and fails in
 skipping when VIGIL_TORCH_TESTS=1 (the CI stage that installs it)."""
 
 import os
+import sys
 import time
 
 import numpy as np
@@ -161,19 +162,23 @@ class Rig:
         pub.action(np.zeros((1, 7), np.float32), episode=episode, step=step, exec_horizon=1,
                    control_period_ns=50_000_000, model_id=taps.action_model_id)
         robot_state(pub)  # the state stream passes the step's capture time
+        return self.result(episode, step)
+
+    def result(self, episode, step):
+        """The sidecar's (result header, M_t grid) for the step."""
         result = grid = None
         deadline = HANG_GUARD_S * 1e9 + ipc_now()
         while result is None or grid is None:
             assert ipc_now() < deadline, f"no result for step {step}: {self.side.stderr()}"
             for f in self.monitor.wait(0.05):
                 if (f.header.common.episode, f.header.common.step) == (episode, step):
-                    result = f
+                    result = f.header
             for f in self.maps.drain():
                 if (f.header.common.episode, f.header.common.step) == (episode, step):
                     cam = f.header.cameras[0]
                     grid = np.frombuffer(f.payload, np.float32, cam.rows * cam.cols,
                                          cam.offset).reshape(cam.rows, cam.cols)
-        return result.header, grid
+        return result, grid
 
 
 def ipc_now():
@@ -293,6 +298,57 @@ def test_pi0_expert_queries_over_the_vlm_prefix(env, vigil, tmp_path, mask):
     with pytest.raises(TapError, match="2 causal decoder stacks"):
         attach(both, pub, checkpoint="x", attention_layer=LAYER,
                cameras=[Camera(0, FIRST, ROWS, COLS)], emitting=emitting)
+
+
+class StandInLeRobotPolicy(torch.nn.Module):
+    """A LeRobot policy's interface (`predict_action_chunk` over a batch dict) around a
+    transformers Llama backbone, the taps' side of it: greedy action tokens decoded as
+    OpenVLA's bins (one action of 7 dims per inference)."""
+
+    def __init__(self):
+        super().__init__()
+        self.backbone = build("llama_gqa")
+
+    def predict_action_chunk(self, batch):
+        ids = batch["observation.language.tokens"]
+        out = self.backbone.generate(ids, attention_mask=torch.ones_like(ids), max_new_tokens=7,
+                                     do_sample=False, pad_token_id=0)
+        return (out[:, ids.shape[1]:].float() / 48.0 - 1.0)[:, None, :]  # [B, 1, 7]
+
+
+def test_a_lerobot_style_policy_is_judged_through_its_backbone(env, vigil, tmp_path):
+    """examples/policy_adapters.py's LeRobotVLA with taps on the policy's backbone: every step
+    gets a sidecar result for the chunk the policy emitted, with its M_t the model's own."""
+    sys.path.insert(0, str(REPO / "tools" / "python" / "examples"))
+    from policy_adapters import LeRobotVLA
+
+    policy = StandInLeRobotPolicy().eval()
+    pub = publisher(env)
+    emitting = (PROMPT - 1, PROMPT + 6)
+    taps = tap(policy, pub, emitting=emitting, hidden_layers=[LAYER])
+    rig = Rig(env, vigil, tmp_path, taps, 4)
+    actions = Subscriber("action", prefix=env.prefix, node=create_node("py-actions"),
+                         port_name="py-actions")
+    open_ports(pub, taps)
+    pub.wait_for_subscribers(1, timeout=HANG_GUARD_S)
+    vla = LeRobotVLA(policy, pub, taps=taps, exec_horizon=1, control_period_ns=50_000_000)
+    for step in range(2):
+        ids = torch.randint(1, 96, (1, PROMPT), generator=torch.Generator().manual_seed(step))
+        robot_state(pub)
+        context(pub, 4, step)
+        chunk = vla.act({"observation.language.tokens": ids}, episode=4, step=step)
+        robot_state(pub)
+        result, got = rig.result(4, step)
+        (sent,) = [f for f in actions.wait(HANG_GUARD_S) if f.header.common.step == step]
+        assert np.array_equal(sent.array(np.float32, chunk.shape), chunk)
+        assert result.chunk_digest == ipc.chunk_digest(4, step, 0, ipc.Source.BASE, chunk)
+        with torch.no_grad():
+            full = policy.backbone.generate(ids, attention_mask=torch.ones_like(ids),
+                                            max_new_tokens=7, do_sample=False, pad_token_id=0)
+        want_map, want_share, _ = reference(policy.backbone, full[:, :PROMPT + 6],
+                                            emitting=emitting)
+        np.testing.assert_allclose(got, want_map, atol=1e-5)
+        assert abs(result.vision_share - want_share) < 1e-5
 
 
 def test_pooled_hidden_states_are_output_hidden_states(env, tmp_path):

@@ -280,8 +280,8 @@ class Taps:
         hidden = {layer: (host(t, self._pinned), extra) for layer, (t, extra) in hidden.items()}
         if attention is not None:
             attention = [[host(t, self._pinned) for t in part] for part in attention]
-        if any(t.is_cuda for t, _ in hidden.values()) or torch.cuda.is_initialized():
-            torch.cuda.synchronize()
+        if torch.cuda.is_initialized():  # the queued copies into pinned memory (untested here:
+            torch.cuda.synchronize()      # no GPU on the machines this was built on)
         ident, pub = self._ident, self.publisher
         for layer, (t, extra) in hidden.items():
             arr, dtype = as_numpy(t)
