@@ -3,8 +3,9 @@
 
 A one-block Llama decoder with OpenVLA's attention shape (hidden 4096, 32 heads × 128, 32 KV
 heads, bf16) runs the step a robot runs: a prefill of BOS + 256 patches + 20 prompt tokens,
-then 7 greedy decode steps with the KV cache. Two configurations: `pooled` — the hidden state
-of tokens 1…277 pooled in f32 and published (one `hidden` frame); `pooled_and_attention` —
+then 7 greedy decode steps with the KV cache. Three configurations: `pooled` — the hidden state
+of tokens 1…277 pooled in f32 and published (one `hidden` frame); `full` — that layer's rows
+0…276 sent as they are (bf16, 2.3 MB; the sidecar pools them); `pooled_and_attention` —
 that plus the 256 visual keys and the 7 emitting queries with their log-sum-exp (one `k_vis`
 of 2.1 MB and one `q_act`). Per step, from the taps' own
 clock (`Taps.cost_ns`): the time inside the hooks, the time of `publish()` (checks, host copy,
@@ -121,7 +122,7 @@ def main():
     pub = Publisher(prefix="perf")
     node = create_node("perf-hooks-sub")
     for signal, layer in (("hidden", 1), ("k_vis", 1), ("q_act", 1)):
-        pub.open(signal, layer, max_payload=4 << 20)
+        pub.open(signal, layer, max_payload=4 << 20)  # a full hidden frame is 2.3 MB
     subs = [Subscriber(s, prefix="perf", layer=1, node=node, port_name=f"s{s}")
             for s in ("hidden", "k_vis", "q_act")]
     pub.wait_for_subscribers(1, timeout=30)
@@ -136,11 +137,15 @@ def main():
         "untapped": lambda: None,
         # Pooled features only: one layer's hidden state pooled over tokens 1…277.
         "pooled": lambda: attach(m, pub, **attach_kw),
+        # The same layer's rows 0…276 sent as they are (bf16, 2.3 MB): the sidecar pools them.
+        "full": lambda: attach(m, pub, checkpoint="openvla-shaped", hidden_layers=[1],
+                               tokens=(0, PROMPT), pooling="none"),
         # Pooled features and the attention taps.
         "pooled_and_attention": lambda: attach(m, pub, **attach_kw, **attention_kw),
     }
     out.update(measure(m, configs, subs, args.steps, ids))
     out["pooled"]["floor_copy_once"] = floor([np.empty(4096, np.float32)], args.steps)
+    out["full"]["floor_copy_once"] = floor([np.empty((PROMPT, 4096), np.uint16)], args.steps)
     out["pooled_and_attention"]["floor_copy_once"] = floor(
         [np.empty((PATCHES, 32, 128), np.uint16), np.empty((ACTIONS, 32, 128), np.uint16),
          np.empty((ACTIONS, 32), np.float32), np.empty(4096, np.float32)], args.steps)

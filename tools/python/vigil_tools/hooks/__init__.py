@@ -315,7 +315,8 @@ class Taps:
         if self.attention is not None:
             cams = self.attention.cameras
             vis = (cams[0].first_token, cams[-1].tokens.stop)
-        return torch.cat(rows), {"visual": vis}
+        # One part (a prefill): its rows as they are, copied once, into the loaned sample.
+        return (rows[0] if len(rows) == 1 else torch.cat(rows)), {"visual": vis}
 
     def detach(self):
         """Removes every hook."""
