@@ -79,6 +79,17 @@ pub fn accumulate_rows(bytes: &[u8], dtype: Dtype, acc: &mut [f32]) -> Result<()
     }
     #[cfg(target_arch = "x86_64")]
     {
+        if dtype == Dtype::F16
+            && std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("f16c")
+        {
+            if let Ok(src) = bytemuck::try_cast_slice::<u8, u16>(bytes) {
+                // SAFETY: the CPU supports AVX2 and F16C (checked just above), the only
+                // requirement of calling a function compiled with those target features.
+                unsafe { accumulate_f16_f16c(src, acc) };
+                return Ok(());
+            }
+        }
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU supports AVX2 (checked just above), the only requirement of
             // calling a function compiled with that target feature.
@@ -88,6 +99,44 @@ pub fn accumulate_rows(bytes: &[u8], dtype: Dtype, acc: &mut [f32]) -> Result<()
     }
     accumulate_body(bytes, dtype, acc);
     Ok(())
+}
+
+/// f16 rows summed with F16C's `vcvtph2ps` (eight halves widened per instruction; the portable
+/// widening is a dozen bit operations per value), four rows per pass and in the same order of
+/// additions as [`sum_rows`], so both paths give the same bits.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,f16c")]
+fn accumulate_f16_f16c(src: &[u16], acc: &mut [f32]) {
+    use std::arch::x86_64::{__m256, _mm256_add_ps, _mm256_cvtph_ps};
+    let dim = acc.len();
+    let widen = |x: &[u16; 8]| -> __m256 { _mm256_cvtph_ps(bytemuck::cast(*x)) };
+    let mut quads = src.chunks_exact(4 * dim);
+    for q in &mut quads {
+        let rows: [&[u16]; 4] = std::array::from_fn(|i| &q[i * dim..(i + 1) * dim]);
+        let (a8, a_tail) = acc.as_chunks_mut::<8>();
+        let r8 = rows.map(|r| r.as_chunks::<8>().0);
+        for (i, a) in a8.iter_mut().enumerate() {
+            let pair01 = _mm256_add_ps(widen(&r8[0][i]), widen(&r8[1][i]));
+            let pair23 = _mm256_add_ps(widen(&r8[2][i]), widen(&r8[3][i]));
+            let sum = _mm256_add_ps(pair01, pair23);
+            *a = bytemuck::cast(_mm256_add_ps(bytemuck::cast(*a), sum));
+        }
+        let done = a8.len() * 8;
+        for (k, a) in a_tail.iter_mut().enumerate() {
+            let x = |r: usize| f16_to_f32(rows[r][done + k]);
+            *a += (x(0) + x(1)) + (x(2) + x(3));
+        }
+    }
+    for r in quads.remainder().chunks_exact(dim) {
+        let (a8, a_tail) = acc.as_chunks_mut::<8>();
+        let (r8, r_tail) = r.as_chunks::<8>();
+        for (a, x) in a8.iter_mut().zip(r8) {
+            *a = bytemuck::cast(_mm256_add_ps(bytemuck::cast(*a), widen(x)));
+        }
+        for (a, &x) in a_tail.iter_mut().zip(r_tail) {
+            *a += f16_to_f32(x);
+        }
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -144,6 +193,31 @@ fn accumulate_body(bytes: &[u8], dtype: Dtype, acc: &mut [f32]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn f16_rows_sum_to_the_same_bits_on_every_path() {
+        // Odd sizes: a tail after the eight-wide chunks, and rows left after the quads.
+        let (dim, rows) = (37, 11);
+        let vals: Vec<u16> = (0..dim * rows)
+            .map(|i| half::f16::from_f32(((i * 7919) % 2003) as f32 / 97.0 - 10.0).to_bits())
+            .collect();
+        let bytes: Vec<u8> = vals.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let mut portable = vec![0.5f32; dim];
+        accumulate_body(&bytes, Dtype::F16, &mut portable);
+        let mut dispatched = vec![0.5f32; dim];
+        accumulate_rows(&bytes, Dtype::F16, &mut dispatched).expect("sizes");
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&portable), bits(&dispatched));
+        let want: Vec<f32> = (0..dim)
+            .map(|j| {
+                let col = (0..rows).map(|r| half::f16::from_bits(vals[r * dim + j]).to_f32());
+                0.5 + col.map(f64::from).sum::<f64>() as f32
+            })
+            .collect();
+        for (g, w) in dispatched.iter().zip(&want) {
+            assert!((g - w).abs() < 1e-3, "{g} vs {w}");
+        }
+    }
 
     #[test]
     fn f16_widening_is_exact_for_every_bit_pattern() {
