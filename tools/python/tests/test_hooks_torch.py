@@ -420,6 +420,13 @@ def test_a_wrong_layer_range_or_camera_is_a_clear_error(env):
         tap(model, pub, hidden_layers=[7])
     with pytest.raises(TapError, match="overlaps"):
         tap(model, pub, cameras=[Camera(0, 1, 2, 2), Camera(1, 3, 2, 2)])
+    scaled = build("llama3_scaled_rope")
+    with pytest.raises(TapError, match="cannot rotate this model's RoPE"):
+        tap(scaled, pub, rope="vigil")  # refused after the hidden taps were registered
+    # Refused taps leave no hook behind.
+    for m in (model, scaled):
+        hooks = sum(len(x._forward_hooks) + len(x._forward_pre_hooks) for x in m.modules())
+        assert hooks == 0, f"{hooks} hooks left on the model"
     # A token range past the step's sequence: refused at publish, nothing sent.
     taps = tap(model, pub, emitting=(SEQ - 1, SEQ + 2))
     ids = torch.randint(0, 96, (1, SEQ))

@@ -167,8 +167,12 @@ class Taps:
         self.attention = None
         if attention_layer is not None:
             attn_q = None if q_blocks is None else q_blocks[attention_layer - 1].self_attn
-            self.attention = AttentionTap(self, blocks[attention_layer - 1].self_attn,
-                                          attention_layer, cameras, emitting, rope, attn_q)
+            try:
+                self.attention = AttentionTap(self, blocks[attention_layer - 1].self_attn,
+                                              attention_layer, cameras, emitting, rope, attn_q)
+            except TapError:
+                self.detach()  # a refused tap leaves no hook behind on the model
+                raise
             self._handles += self.attention.handles
         if q_blocks is not None:
             self._handles.append(q_blocks[0].register_forward_pre_hook(
