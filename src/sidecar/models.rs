@@ -373,7 +373,10 @@ mod tests {
         assert!(matches!(lstm, Err(ModelsError::NoHead { .. })));
         std::fs::remove_file(dir.join("attention.toml")).expect("rm");
         let empty = Models::load(&dir, &Backend::Tract, Source::Base, SafeHead::None);
-        assert!(matches!(empty, Err(ModelsError::Dir(ModelDirError::Empty(_)))));
+        assert!(matches!(
+            empty,
+            Err(ModelsError::Dir(ModelDirError::Empty(_)))
+        ));
         std::fs::remove_dir_all(&dir).ok();
     }
 }
