@@ -249,6 +249,90 @@ def test_published_attention_is_the_models_own(env, vigil, tmp_path, family):
     assert result.valid & ipc.Validity.VISION_SHARE and result.valid & ipc.Validity.ATTENTION
 
 
+def paligemma():
+    """transformers' PaliGemma (π0's backbone class): a SigLIP tower (bidirectional: not a
+    decoder the taps pick) and a Gemma language model whose prefix — image tokens, BOS, prompt —
+    attends both ways (prefix-LM), so an emitting query inside it sees later prompt tokens."""
+    torch.manual_seed(0)
+    vision = transformers.SiglipVisionConfig(hidden_size=32, intermediate_size=64,
+                                             num_hidden_layers=1, num_attention_heads=2,
+                                             image_size=32, patch_size=8)
+    text = transformers.GemmaConfig(vocab_size=128, hidden_size=64, intermediate_size=128,
+                                    num_hidden_layers=3, num_attention_heads=4,
+                                    num_key_value_heads=1, head_dim=32)
+    cfg = transformers.PaliGemmaConfig(vision_config=vision, text_config=text,
+                                       image_token_index=127, projection_dim=64)
+    model = transformers.PaliGemmaForConditionalGeneration(cfg).eval()
+    for c in (model.config, model.config.text_config, model.config.vision_config):
+        c._attn_implementation = "eager"
+    return model
+
+
+class Recorder:
+    """A publisher that keeps what it is asked to send (the taps' frames, before any
+    transport), for checks that do not need the sidecar."""
+
+    def __init__(self):
+        self.sent = {}
+
+    def __getattr__(self, signal):
+        return lambda layer, *args, **kw: self.sent.setdefault(signal, {}).update(
+            {layer: (args, kw)})
+
+
+def test_paligemma_image_tokens_and_a_bidirectional_prefix():
+    """The real multimodal class: the taps pick the language model (not the SigLIP tower),
+    the visual keys are the image features merged into `inputs_embeds`, positions are
+    PaliGemma's own (1-based), and the emitting queries sit inside the prefix-LM block, whose
+    log-sum-exp must follow the model's bidirectional mask. Checked in-process against the
+    model's eager weights (through the sidecar: see the stop note of 2026-12-24)."""
+    model = paligemma()
+    n_img = ROWS * COLS  # a 32 × 32 image in 8 × 8 patches
+    ids = torch.cat([torch.full((1, n_img), 127), torch.tensor([[2]]),
+                     torch.randint(3, 120, (1, 6), generator=torch.Generator().manual_seed(5))],
+                    dim=1)
+    pixels = torch.randn(1, 3, 32, 32, generator=torch.Generator().manual_seed(6))
+    inputs = dict(input_ids=ids, pixel_values=pixels, token_type_ids=torch.zeros_like(ids))
+    emitting = (n_img + 2, n_img + 7)  # prompt tokens, each attending to the whole prefix
+    with torch.no_grad():
+        out = model(**inputs, output_attentions=True, output_hidden_states=True)
+    weights = out.attentions[LAYER - 1][0].double().numpy()  # [heads, T, T]
+    assert weights[HEAD, emitting[0], emitting[1] - 1] > 0, "the prefix is not bidirectional"
+    pub = Recorder()
+    taps = attach(model, pub, checkpoint="paligemma-tiny", hidden_layers=[0, 3],
+                  tokens=(0, n_img + 7), attention_layer=LAYER,
+                  cameras=[Camera(0, 0, ROWS, COLS)], emitting=emitting)
+    assert taps.decoder is model.model.language_model
+    with taps.step(episode=5, step=0), torch.no_grad():
+        model(**inputs)
+    for layer in (0, 3):
+        (row,), kw = pub.sent["hidden"][layer]
+        want = out.hidden_states[layer][0, :n_img + 7].double().mean(0).numpy()
+        np.testing.assert_allclose(row[0], want, rtol=1e-5, atol=1e-5)
+    (k, k_pos), kk = pub.sent["k_vis"][LAYER]
+    (q, q_pos), kq = pub.sent["q_act"][LAYER]
+    assert list(k_pos) == list(range(1, n_img + 1)), "PaliGemma's positions start at 1"
+    if not kk["rope_applied"]:
+        k, q = (rot_half(x, p, kk["rope_base"]) for x, p in ((k, k_pos), (q, q_pos)))
+    s = kq["softmax_scale"] * np.einsum("rhd,vd->rhv", q.astype(np.float64), k[:, 0])
+    got = np.exp(s - s.max(-1, keepdims=True))
+    got /= got.sum(-1, keepdims=True)
+    w = weights[:, emitting[0]:emitting[1], :n_img].transpose(1, 0, 2)  # [rows, heads, vis]
+    np.testing.assert_allclose(got, w / w.sum(-1, keepdims=True), atol=1e-6)
+    share = np.exp(s - kq["lse"][..., None]).sum(-1)
+    np.testing.assert_allclose(share, w.sum(-1), atol=1e-5)
+
+
+def rot_half(x, pos, theta):
+    """Half-split RoPE in f64 (the contract's definition), x [rows, heads, d]."""
+    x = x.astype(np.float64)
+    d = x.shape[-1]
+    ang = np.asarray(pos, np.float64)[:, None] * theta ** (-np.arange(d // 2) * 2.0 / d)[None]
+    c, s = np.cos(ang)[:, None], np.sin(ang)[:, None]
+    a, b = x[..., :d // 2], x[..., d // 2:]
+    return np.concatenate([a * c - b * s, b * c + a * s], -1)
+
+
 def pi0_like():
     """π0's shape: a Gemma VLM runs the prefix (images, prompt) and fills the cache; an action
     expert (another Gemma, narrower, the same heads and head_dim) runs the action tokens over
@@ -295,7 +379,7 @@ def test_pi0_expert_queries_over_the_vlm_prefix(env, vigil, tmp_path, mask):
     result, got = rig.step(pub, taps, run, 2, 0)
     np.testing.assert_allclose(got, want_map, atol=1e-5)
     assert abs(result.vision_share - want_share) < 1e-5, (result.vision_share, want_share)
-    with pytest.raises(TapError, match="2 causal decoder stacks"):
+    with pytest.raises(TapError, match="2 language-model stacks"):
         attach(both, pub, checkpoint="x", attention_layer=LAYER,
                cameras=[Camera(0, FIRST, ROWS, COLS)], emitting=emitting)
 

@@ -74,7 +74,8 @@ class Camera:
 
 def find_decoder(model, decoder=None):
     """The module whose `layers` are the language model's decoder blocks. `decoder` may name it
-    (a dotted path from `model`, or the module); otherwise the one causal stack is found."""
+    (a dotted path from `model`, or the module); otherwise the one stack of decoder blocks
+    with token embeddings or RoPE is found."""
     if isinstance(decoder, torch.nn.Module):
         return decoder
     if isinstance(decoder, str):
@@ -90,11 +91,14 @@ def find_decoder(model, decoder=None):
         attn = getattr(layers[0], "self_attn", None)
         if attn is None or not (hasattr(attn, "q_proj") and hasattr(attn, "k_proj")):
             continue
-        if getattr(attn, "is_causal", True):  # vision towers are bidirectional
+        # A language model's stack owns its token embeddings or RoPE; a vision tower's (SigLIP,
+        # DINOv2) has neither. `is_causal` cannot tell them apart: PaliGemma's language model
+        # is a prefix-LM, not causal.
+        if hasattr(m, "embed_tokens") or hasattr(m, "rotary_emb"):
             found.append((name, m))
     if len(found) != 1:
         names = [n or "(the model)" for n, _ in found] or ["none"]
-        raise TapError(f"{len(found)} causal decoder stacks found ({', '.join(names)}): "
+        raise TapError(f"{len(found)} language-model stacks found ({', '.join(names)}): "
                        "name the language model's with decoder=")
     return found[0][1]
 
