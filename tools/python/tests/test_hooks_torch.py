@@ -285,7 +285,7 @@ def test_paligemma_image_tokens_and_a_bidirectional_prefix():
     the visual keys are the image features merged into `inputs_embeds`, positions are
     PaliGemma's own (1-based), and the emitting queries sit inside the prefix-LM block, whose
     log-sum-exp must follow the model's bidirectional mask. Checked in-process against the
-    model's eager weights (through the sidecar: see the stop note of 2026-12-24)."""
+    model's eager weights, every head (the sidecar's view of one head: the next test)."""
     model = paligemma()
     n_img = ROWS * COLS  # a 32 × 32 image in 8 × 8 patches
     ids = torch.cat([torch.full((1, n_img), 127), torch.tensor([[2]]),
@@ -321,6 +321,34 @@ def test_paligemma_image_tokens_and_a_bidirectional_prefix():
     np.testing.assert_allclose(got, w / w.sum(-1, keepdims=True), atol=1e-6)
     share = np.exp(s - kq["lse"][..., None]).sum(-1)
     np.testing.assert_allclose(share, w.sum(-1), atol=1e-5)
+
+
+def test_paligemma_through_the_sidecar(env, vigil, tmp_path):
+    """The same PaliGemma step through the real sidecar: M_t and the vision share are the
+    model's own inside its bidirectional prefix."""
+    model = paligemma()
+    n_img = ROWS * COLS
+    ids = torch.cat([torch.full((1, n_img), 127), torch.tensor([[2]]),
+                     torch.randint(3, 120, (1, 6), generator=torch.Generator().manual_seed(5))],
+                    dim=1)
+    pixels = torch.randn(1, 3, 32, 32, generator=torch.Generator().manual_seed(6))
+    inputs = dict(input_ids=ids, pixel_values=pixels, token_type_ids=torch.zeros_like(ids))
+    emitting = (n_img + 2, n_img + 7)
+    with torch.no_grad():
+        out = model(**inputs, output_attentions=True)
+    w = out.attentions[LAYER - 1][0, HEAD].double().numpy()[emitting[0]:emitting[1], :n_img]
+    want_map = (w / w.sum(axis=1, keepdims=True)).mean(axis=0).reshape(ROWS, COLS)
+    want_share = float(w.sum(axis=1).mean())
+    pub = publisher(env)
+    taps = attach(model, pub, checkpoint="paligemma-tiny", attention_layer=LAYER,
+                  cameras=[Camera(0, 0, ROWS, COLS)], emitting=emitting)
+    rig = Rig(env, vigil, tmp_path, taps, 4)
+    open_ports(pub, taps)
+    pub.wait_for_subscribers(1, timeout=HANG_GUARD_S)
+    with torch.no_grad():
+        result, got = rig.step(pub, taps, lambda: model(**inputs), 5, 0)
+    np.testing.assert_allclose(got, want_map, atol=1e-5)
+    assert abs(result.vision_share - want_share) < 1e-5, (result.vision_share, want_share)
 
 
 def rot_half(x, pos, theta):
