@@ -7,15 +7,16 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/lib/stage.sh
+source scripts/lib/pip.sh
 
 PYTHON=${PYTHON:-python3}
 setup() {
   if [ ! -x .venv-torch/bin/python ]; then
     "$PYTHON" -m venv .venv-torch
   fi
-  .venv-torch/bin/python -m pip install --quiet --upgrade pip
-  .venv-torch/bin/python -m pip install --quiet -r tools/python/requirements-torch.txt
-  .venv-torch/bin/python -m pip install --quiet --no-deps -e ipc-schemas/python -e tools/python
+  pip_install .venv-torch/bin/python --upgrade pip
+  pip_install .venv-torch/bin/python -r tools/python/requirements-torch.txt
+  pip_install .venv-torch/bin/python --no-deps -e ipc-schemas/python -e tools/python
 }
 stage "torch setup" setup
 if [ ! -x target/debug/vigil ]; then
