@@ -328,10 +328,14 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     out["elapsed_s"] = json!(started.elapsed().as_secs_f64());
     out["profile"] = json!(a.profile);
     out["shadow"] = json!(a.shadow);
+    // Interrupted (Ctrl-C), the simulator ends its episodes early: fewer episodes than asked
+    // for is then a clean end, not a failure, as long as everything else shut down whole.
+    let interrupted = vigil::ipc::shutdown::requested();
     let ok = processes_ok
         && logged["complete"] == true
-        && episodes.len() as u64 == a.episodes
+        && (episodes.len() as u64 == a.episodes || interrupted)
         && logged["decisions"]["steps"] == out["steps"];
+    out["interrupted"] = json!(interrupted);
     out["ok"] = json!(ok);
     if a.json {
         emit(&out);

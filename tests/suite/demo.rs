@@ -56,3 +56,48 @@ fn the_demo_runs_the_closed_loop_and_its_summary_matches_the_log() {
         "{s}"
     );
 }
+
+/// Ctrl-C on the demo ends its episodes early and shuts everything down in order: a clean
+/// exit that says it was interrupted, a whole log, every step's decision in it.
+#[test]
+fn an_interrupted_demo_ends_early_and_cleanly() {
+    let env = Env::new("demo_interrupted");
+    let out = format!("{}/demo-out", env.root);
+    let mut demo = env.spawn(&[
+        "demo",
+        "--json",
+        "--episodes",
+        "500",
+        "--seed",
+        "8081",
+        "--out",
+        &out,
+    ]);
+    // Interrupt once the log holds steps' frames (start-up writes ≈ 40 KB of schemas and
+    // stats), so the loop is running: an interrupt during start-up is a failed start.
+    let log = std::path::PathBuf::from(format!("{out}/demo.mcap"));
+    let begun = std::time::Instant::now();
+    while std::fs::metadata(&log).map_or(0, |m| m.len()) < 256 * 1024 {
+        assert!(
+            begun.elapsed() < std::time::Duration::from_secs(300),
+            "no log after 300 s: {}",
+            demo.stderr_text()
+        );
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    demo.signal("INT");
+    assert!(demo.wait().success(), "{}", demo.stderr_text());
+    let s = demo.seen.last().expect("a summary line").clone();
+    assert_eq!(s["interrupted"], true, "{s}");
+    assert_eq!(s["ok"], true, "{s}");
+    assert_eq!(s["log"]["complete"], true, "{s}");
+    let episodes = s["episodes"].as_u64().expect("episodes");
+    assert!(episodes < 500, "{s}");
+    let by_kind: u64 = s["decisions"]
+        .as_object()
+        .expect("decisions")
+        .values()
+        .map(|v| v.as_u64().expect("count"))
+        .sum();
+    assert_eq!(by_kind, s["steps"].as_u64().expect("steps"), "{s}");
+}

@@ -266,10 +266,11 @@ pub fn print(s: &Value) {
         s["episodes"],
         s["profile"].as_str().unwrap_or("?"),
         s["steps"],
-        if s["shadow"] == true {
-            " (shadow mode)"
-        } else {
-            ""
+        match (s["shadow"] == true, s["interrupted"] == true) {
+            (true, true) => " (shadow mode; interrupted: episodes ended early)",
+            (true, false) => " (shadow mode)",
+            (false, true) => " (interrupted: episodes ended early)",
+            (false, false) => "",
         }
     );
     outln!("  monitors triggered (results): {}", s["triggers"]);
