@@ -103,11 +103,21 @@ def met(ok):
     return "–" if ok is None else ("**met**" if ok else "missed")
 
 
+def floor_cpu_text(run, cpu):
+    """The floor's CPU per round trip (one wake-up, receive, publish) beside a process's per step."""
+    floor = run.get("floor_cpu_us_per_round_trip")
+    if floor is None:
+        return "–"
+    ratio = f" ({f(cpu / max(floor, 1e-9), 1)}×)" if cpu is not None else ""
+    return f"one raw wake-up + receive + publish costs {f(floor)} µs CPU{ratio}"
+
+
 def system_rows(runs):
     out = ["| profile | hidden | Hz (achieved) | steps | critical path p50 / p99 / p99.9 µs (CO-corrected) "
            "| decision path | whole step | floor: raw round trip | p99 ÷ floor p99 | sidecar CPU µs/step "
-           "| router CPU µs/step | recorder CPU µs/step | peak RSS MB sidecar / router / recorder | late steps |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "| router CPU µs/step | floor CPU µs/round trip | recorder CPU µs/step | peak RSS MB sidecar / router / recorder "
+           "| late steps |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in runs:
         s, p = r["steps"], r["processes"]
         cpu = lambda name: p.get(name, {}).get("cpu_us_per_step")
@@ -118,7 +128,7 @@ def system_rows(runs):
             f"| {r['profile']} | {r['hidden']} | {f(r['target_hz'])} ({f(r['achieved_hz'], 1)}) | {s['steps']} "
             f"| {q3(crit)} | {q3(s['decision_path']['corrected'])} | {q3(s['whole_step']['corrected'])} "
             f"| {q3(r['floor_event_round_trip'])} | {f(ratio, 1)}× | {f(cpu('vigil sidecar'))} "
-            f"| {f(cpu('vigil router'))} | {f(cpu('vigil record'))} "
+            f"| {f(cpu('vigil router'))} | {f(r.get('floor_cpu_us_per_round_trip'))} | {f(cpu('vigil record'))} "
             f"| {f(rss('vigil sidecar'))} / {f(rss('vigil router'))} / {f(rss('vigil record'))} | {s['late']} |")
     return out
 
@@ -162,7 +172,7 @@ def report(d):
         floor = ov50["floor_event_round_trip"]["p99_us"]
         dec = s["decision_path"]["corrected"]["p99_us"]
         L += [f"| sidecar CPU ≤ 1 ms per step (openvla, 50 Hz) | {f(side_cpu)} µs | – | {met(side_cpu is not None and side_cpu <= 1000)} |",
-              f"| router ≤ 50 µs per step | {f(router_cpu)} µs | – | {met(router_cpu is not None and router_cpu <= 50)} |",
+              f"| router ≤ 50 µs per step | {f(router_cpu)} µs | {floor_cpu_text(ov50, router_cpu)} | {met(router_cpu is not None and router_cpu <= 50)} |",
               f"| RSS sidecar + router ≤ 200 MB | {f(rss)} MB (peaks) | – | {met(rss <= 200)} |",
               f"| critical path p99 ≤ 300 µs and ≤ 2× the raw round trip's p99 | {f(crit)} µs | round trip p99 {f(floor)} µs "
               f"({f(crit / max(floor, 1e-9), 1)}×) | {met(crit <= 300 and crit <= 2 * floor)} |",
@@ -214,7 +224,8 @@ def report(d):
               "rate for ~30 s. Per step, from the publish times in the run's own log: **critical path** = last VLA input "
               "→ sidecar result published; **decision path** = result → command (steps approved at once); **whole step** "
               "= first input → command (escalations included). Floor: a raw iceoryx2 event round trip to a process that "
-              "answers at once, pinged on the same schedule during the run. CPU per step from `/proc` (all threads), "
+              "answers at once, pinged on the same schedule during the run; its CPU per round trip (schedstat) is what the "
+              "cheapest event-driven step — one wake-up, one receive, one publish — costs here. CPU per step from `/proc` (all threads), "
               "peak RSS = VmHWM. `hidden full` publishes every token of three layers (N ≈ 280 × 4096) and the sidecar "
               "pools them.", ""]
         L += system_rows(systems) + [""]

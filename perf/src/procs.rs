@@ -85,6 +85,18 @@ pub fn allowed_cpus(pid: u32) -> Option<String> {
         .map(|v| v.trim().to_string())
 }
 
+/// `pid`'s CPU time in ns, all threads (`/proc/PID/task/*/schedstat`): the clock ticks of
+/// `stat` are 10 ms, too coarse for a process that runs 40 µs per wake-up.
+pub fn cpu_ns(pid: u32) -> Option<u64> {
+    let mut total = 0;
+    for task in std::fs::read_dir(format!("/proc/{pid}/task")).ok()? {
+        let path = task.ok()?.path().join("schedstat");
+        let s = std::fs::read_to_string(path).ok()?;
+        total += s.split_whitespace().next()?.parse::<u64>().ok()?;
+    }
+    Some(total)
+}
+
 /// Reads `pid`'s CPU time and memory; None once it is gone.
 pub fn read(pid: u32) -> Option<Reading> {
     let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;

@@ -110,15 +110,15 @@ pub fn router_config(a: &Args) -> Result<RouterConfig, Failure> {
 fn feeds(a: &Args) -> Vec<(Feed, Option<Source>, Order)> {
     let mut f = Vec::new();
     for s in [Source::Base, Source::Strong] {
-        f.push((Feed::Context, Some(s), Order::Side));
+        f.push((Feed::Context, Some(s), Order::Quiet));
     }
     f.extend([
-        (Feed::RobotState, None, Order::Side),
+        (Feed::RobotState, None, Order::Quiet),
         (Feed::Episode, None, Order::Side),
         (Feed::Operator, None, Order::Side),
     ]);
     if a.truth {
-        f.push((Feed::Truth, Some(Source::Base), Order::Side));
+        f.push((Feed::Truth, Some(Source::Base), Order::Quiet));
     }
     for s in [Source::Base, Source::Strong] {
         f.push((Feed::Action(s), Some(s), Order::Stream));

@@ -139,7 +139,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
             service: name.clone(),
             // What the VLA's frames are judged with is drained before them.
             order: match signal {
-                Signal::Context | Signal::RobotState | Signal::Decision => Order::Side,
+                Signal::Context | Signal::RobotState | Signal::Decision => Order::Quiet,
                 _ => Order::Stream,
             },
         })

@@ -6,9 +6,10 @@
 //!
 //! Data flow of one round: sleep on the WaitSet until a listener fires, the handler's next
 //! deadline, the next stats interval or [`ROUND`] passes; drain the woken listeners' events
-//! (a notifier-dead event tells [`Handler::publisher_dead`]); then read the inputs. *Side*
-//! inputs (what frames are judged with: robot state, context, episode, decisions) are
-//! drained before every turn, and *stream* inputs one frame each in turn, so the parts of one
+//! (a notifier-dead event tells [`Handler::publisher_dead`]; quiet inputs' once per
+//! [`HOUSEKEEPING`]); then read the inputs. *Side* inputs (what frames are judged with: robot state, context,
+//! episode, decisions; *quiet* ones are side inputs that do not wake the loop) are drained
+//! before every turn, and *stream* inputs one frame each in turn, so the parts of one
 //! step are filed together and what was published before a frame is there when it is judged.
 //! Reading is bounded ([`DRAIN_MAX`] turns) so a publisher faster than the process cannot
 //! keep it reading. Then [`Handler::after_round`] (deadlines, logging), dead-node reaping once
@@ -42,6 +43,13 @@ pub const HOUSEKEEPING: Duration = Duration::from_secs(1);
 pub enum Order {
     /// Drained before every turn: what the stream's frames are judged with.
     Side,
+    /// Read as [`Order::Side`], but its arrival does not wake the loop: what it carries only
+    /// matters when a stream frame is judged (robot state, context, truth, decisions). Its
+    /// listener stays out of the WaitSet; its events (a dead publisher) are looked at once per
+    /// [`HOUSEKEEPING`]. iceoryx2 sends one datagram per listener until the listener drains
+    /// it, so the socket never fills, and until then the publisher's notify sends nothing. A
+    /// robot state at 500 Hz no longer wakes a process whose steps come at 10 Hz.
+    Quiet,
     /// One frame per turn, in turn with the other streams.
     Stream,
 }
@@ -197,13 +205,18 @@ impl Station {
             .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
             .create::<ipc::Service>()
             .map_err(|e| StationError::WaitSet(format!("{e:?}")))?;
-        let mut guards = Vec::with_capacity(inputs.len());
-        for i in inputs {
+        // `guards[g]` wakes the loop for input `woken[g]`; quiet inputs have no guard.
+        let (mut guards, mut woken) = (Vec::new(), Vec::new());
+        for (k, i) in inputs.iter().enumerate() {
+            if i.order == Order::Quiet {
+                continue;
+            }
             guards.push(
                 waitset
                     .attach_notification(i.sub.listener())
                     .map_err(|e| StationError::WaitSet(format!("{e:?}")))?,
             );
+            woken.push(k);
         }
         let _wake =
             shutdown::attach(&waitset).map_err(|e| StationError::WaitSet(format!("{e:?}")))?;
@@ -212,6 +225,7 @@ impl Station {
         let (mut next_interval, mut interval_start) = (Instant::now() + every, monotonic_ns());
         let mut next_reap = Instant::now() + HOUSEKEEPING.min(every);
         let mut triggered = vec![false; inputs.len()];
+        let mut look_at_quiet = true;
         let end = loop {
             let now = Instant::now();
             if opts.duration.is_some_and(|u| started.elapsed() >= u) {
@@ -226,12 +240,15 @@ impl Station {
             if let Some(u) = opts.duration {
                 timeout = timeout.min(u.saturating_sub(started.elapsed()));
             }
-            triggered.fill(opts.spin);
+            for (t, i) in triggered.iter_mut().zip(inputs) {
+                *t = opts.spin || (i.order == Order::Quiet && look_at_quiet);
+            }
+            look_at_quiet = false;
             let mut terminated = false;
             if !opts.spin {
                 let result = waitset.wait_and_process_once_with_timeout(
                     |id| {
-                        for (k, g) in guards.iter().enumerate() {
+                        for (g, &k) in guards.iter().zip(&woken) {
                             triggered[k] |= id.has_event_from(g);
                         }
                         CallbackProgression::Continue
@@ -257,6 +274,7 @@ impl Station {
                 // them up.
                 next_reap = Instant::now() + HOUSEKEEPING.min(every);
                 let _ = reap_dead_nodes(&reader.config);
+                look_at_quiet = true;
             }
             if Instant::now() >= next_interval {
                 next_interval = Instant::now() + every;
@@ -330,7 +348,7 @@ impl Reader {
 
     fn drain_side(&mut self, inputs: &[Input], h: &mut dyn Handler) {
         for (k, i) in inputs.iter().enumerate() {
-            if i.order == Order::Side {
+            if i.order != Order::Stream {
                 self.receive(inputs, k, h, DRAIN_MAX);
             }
         }
@@ -423,10 +441,20 @@ mod tests {
 
     #[test]
     fn a_side_frame_published_before_a_stream_frame_is_handled_before_it() {
-        let root = std::env::temp_dir().join(format!("vigil-station-{}", std::process::id()));
+        side_before_stream(Order::Side, "side");
+    }
+
+    /// A quiet input does not wake the loop, but it is read as a side input.
+    #[test]
+    fn a_quiet_frame_published_before_a_stream_frame_is_handled_before_it() {
+        side_before_stream(Order::Quiet, "quiet");
+    }
+
+    fn side_before_stream(order: Order, tag: &str) {
+        let root = std::env::temp_dir().join(format!("vigil-station-{tag}-{}", std::process::id()));
         let env = IpcEnv {
             config_file: None,
-            prefix: Some(format!("st{}_", std::process::id())),
+            prefix: Some(format!("st{tag}{}_", std::process::id())),
             root: Some(root.to_string_lossy().into_owned()),
         };
         let node = create_node("station-order", &env).expect("node").node;
@@ -440,7 +468,7 @@ mod tests {
             order,
         };
         let specs = [
-            spec("r0", Signal::Episode, Order::Side),
+            spec("r0", Signal::Episode, order),
             spec("r0", Signal::Action, Order::Stream),
             spec("r1", Signal::Action, Order::Stream),
         ];

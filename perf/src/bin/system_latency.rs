@@ -292,6 +292,11 @@ fn run_rate(s: &Settings, hz: f64, tag: &str) -> Value {
             && summary["processes_ok"] == true
             && summary["log"]["complete"] == true
             && summary["steps"].as_u64().is_some_and(|n| n > 0));
+    // The floor's own CPU per round trip: one wake-up, one receive, one publish and notify —
+    // what the cheapest event-driven step costs on this machine.
+    let floor_cpu_us = procs::cpu_ns(pong.id())
+        .filter(|_| !floor_hist.is_empty())
+        .map(|ns| ns as f64 / 1e3 / floor_hist.len() as f64);
     // SAFETY: kill(2) with a pid this process spawned and still owns; it reads no memory.
     unsafe { libc::kill(pong.id() as i32, libc::SIGTERM) };
     let _ = pong.wait();
@@ -326,6 +331,7 @@ fn run_rate(s: &Settings, hz: f64, tag: &str) -> Value {
         "achieved_hz": lat.steps as f64 / run_secs.max(1e-9), "demo_ok": demo_ok,
         "interrupted_on_time": interrupted,
         "log": log, "steps": lat.json(), "floor_event_round_trip": steps::quantiles(&floor_hist),
+        "floor_cpu_us_per_round_trip": floor_cpu_us,
         "processes": processes,
         "demo": {
             "ok": summary["ok"], "steps": summary["steps"], "monitor_results": summary["monitor_results"],
