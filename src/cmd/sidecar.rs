@@ -137,9 +137,12 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         .map(|(signal, name, _)| InputSpec {
             signal: *signal,
             service: name.clone(),
-            // What the VLA's frames are judged with is drained before them.
+            // What the VLA's frames are judged with is drained before them. An attempt waits
+            // for its robot state and context (they must wake the loop); decisions settle the
+            // SAFE history only when the next step begins, so they need not.
             order: match signal {
-                Signal::Context | Signal::RobotState | Signal::Decision => Order::Quiet,
+                Signal::Context | Signal::RobotState => Order::Side,
+                Signal::Decision => Order::Quiet,
                 _ => Order::Stream,
             },
         })

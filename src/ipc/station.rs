@@ -44,7 +44,9 @@ pub enum Order {
     /// Drained before every turn: what the stream's frames are judged with.
     Side,
     /// Read as [`Order::Side`], but its arrival does not wake the loop: what it carries only
-    /// matters when a stream frame is judged (robot state, context, truth, decisions). Its
+    /// matters when a stream frame is judged and nothing waits for it (the router's robot
+    /// state, context and truth, the sidecar's decisions; not the sidecar's robot state and
+    /// context, which a complete attempt may wait for). Its
     /// listener stays out of the WaitSet; its events (a dead publisher) are looked at once per
     /// [`HOUSEKEEPING`]. iceoryx2 sends one datagram per listener until the listener drains
     /// it, so the socket never fills, and until then the publisher's notify sends nothing. A
