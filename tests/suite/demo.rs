@@ -5,20 +5,26 @@ use crate::common;
 
 use common::Env;
 
-#[test]
-fn the_demo_runs_the_closed_loop_and_its_summary_matches_the_log() {
-    let env = Env::new("demo");
+/// `vigil demo --json` with its output in the test's root; the process and that directory.
+fn spawn_demo(env: &Env, episodes: &str, seed: &str) -> (common::Proc, String) {
     let out = format!("{}/demo-out", env.root);
-    let mut demo = env.spawn(&[
+    let demo = env.spawn(&[
         "demo",
         "--json",
         "--episodes",
-        "4",
+        episodes,
         "--seed",
-        "8080",
+        seed,
         "--out",
         &out,
     ]);
+    (demo, out)
+}
+
+#[test]
+fn the_demo_runs_the_closed_loop_and_its_summary_matches_the_log() {
+    let env = Env::new("demo");
+    let (mut demo, out) = spawn_demo(&env, "4", "8080");
     assert!(demo.wait().success(), "{}", demo.stderr_text());
     let s = demo.seen.last().expect("a summary line").clone();
     assert_eq!(s["ok"], true, "{s}");
@@ -62,17 +68,7 @@ fn the_demo_runs_the_closed_loop_and_its_summary_matches_the_log() {
 #[test]
 fn an_interrupted_demo_ends_early_and_cleanly() {
     let env = Env::new("demo_interrupted");
-    let out = format!("{}/demo-out", env.root);
-    let mut demo = env.spawn(&[
-        "demo",
-        "--json",
-        "--episodes",
-        "500",
-        "--seed",
-        "8081",
-        "--out",
-        &out,
-    ]);
+    let (mut demo, out) = spawn_demo(&env, "500", "8081");
     // Interrupt once the log holds steps' frames (start-up writes ≈ 40 KB of schemas and
     // stats), so the loop is running: an interrupt during start-up is a failed start.
     let log = std::path::PathBuf::from(format!("{out}/demo.mcap"));
