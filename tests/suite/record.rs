@@ -424,3 +424,67 @@ fn window_policy_writes_exactly_k_steps_around_each_trigger() {
     );
     assert_eq!(summary["record"]["triggers"], 3);
 }
+
+/// Triggers in a burst share their flushes: every flush ends an MCAP chunk, whose index the
+/// writer keeps in memory until the file is finished, so one flush per trigger grew the
+/// recorder without bound (12.8 MB in a 30-minute soak). 200 triggering results sent as fast as
+/// the recorder takes them make at most four trigger flushes per `--flush-ms` period (plus the
+/// periodic ones), not 200 chunks.
+#[test]
+fn a_burst_of_triggers_shares_its_flushes() {
+    let env = Env::new("rec_trigger_flush");
+    let out = out_dir(&env).join("burst.mcap");
+    let node = create_node("rec-burst", &ipc_env(&env)).expect("node").node;
+    let monitor = SignalPublisher::<MonitorHeader>::open(
+        &node,
+        &service_name(
+            &env.prefix,
+            "robot0",
+            Some(Source::Base),
+            Signal::Monitor,
+            None,
+        )
+        .expect("name"),
+        0,
+    )
+    .expect("pub");
+    let fm = example(Signal::Monitor, Source::Base, 1);
+    let mut counters = RecorderCounters::open(&env);
+    let mut rec = start_record(
+        &env,
+        &out,
+        &[
+            "--flush-ms",
+            "1000",
+            "--stats-ms",
+            "20",
+            "--expect",
+            "base/monitor",
+        ],
+    );
+    let begun = std::time::Instant::now();
+    let n = 200u64;
+    for step in 0..n {
+        let mut m: MonitorHeader = bytemuck::pod_read_unaligned(&fm.header);
+        (m.common.episode, m.common.step) = (1, step);
+        m.triggers = Trigger::SAFE;
+        monitor.send(&m, &[]).expect("send");
+        // One in flight at a time: the subscriber buffer never overflows.
+        counters.wait_until(Counter::FramesIn, step + 1);
+    }
+    let secs = begun.elapsed().as_secs_f64();
+    let summary = stop_record(&mut rec);
+    assert_eq!(summary["record"]["triggers"], n, "{summary}");
+    let bytes = std::fs::read(&out).expect("log");
+    let chunks = mcap::Summary::read(&bytes)
+        .expect("summary")
+        .expect("a summary section")
+        .chunk_indexes
+        .len() as f64;
+    // Per started second: four trigger flushes and one periodic; two more for start and end.
+    let bound = 5.0 * (secs.ceil() + 1.0) + 2.0;
+    assert!(
+        chunks <= bound,
+        "{chunks} chunks for {n} triggers in {secs:.2} s (at most {bound})"
+    );
+}
