@@ -7,10 +7,11 @@
 //! Data flow of one round: sleep on the WaitSet until a listener fires, the handler's next
 //! deadline, the next stats interval or [`ROUND`] passes; drain the woken listeners' events
 //! (a notifier-dead event tells [`Handler::publisher_dead`]; quiet inputs' once per
-//! [`HOUSEKEEPING`]); then read the inputs. *Side* inputs (what frames are judged with: robot state, context,
-//! episode, decisions; *quiet* ones are side inputs that do not wake the loop) are drained
-//! before every turn, and *stream* inputs one frame each in turn, so the parts of one
-//! step are filed together and what was published before a frame is there when it is judged.
+//! [`HOUSEKEEPING`]); then read the inputs. *Side* inputs (what frames are judged with: robot
+//! state, context, episode, decisions; *quiet* ones are side inputs that do not wake the loop)
+//! are drained before every turn, and *stream* inputs one frame each in turn, so the parts of
+//! one step are filed together and what was published before a frame is there when it is
+//! judged.
 //! Reading is bounded ([`DRAIN_MAX`] turns) so a publisher faster than the process cannot
 //! keep it reading. Then [`Handler::after_round`] (deadlines, logging), dead-node reaping once
 //! per [`HOUSEKEEPING`], and [`Handler::interval`] once per stats period.
@@ -46,11 +47,11 @@ pub enum Order {
     /// Read as [`Order::Side`], but its arrival does not wake the loop: what it carries only
     /// matters when a stream frame is judged and nothing waits for it (the router's robot
     /// state, context and truth, the sidecar's decisions; not the sidecar's robot state and
-    /// context, which a complete attempt may wait for). Its
-    /// listener stays out of the WaitSet; its events (a dead publisher) are looked at once per
-    /// [`HOUSEKEEPING`]. iceoryx2 sends one datagram per listener until the listener drains
-    /// it, so the socket never fills, and until then the publisher's notify sends nothing. A
-    /// robot state at 500 Hz no longer wakes a process whose steps come at 10 Hz.
+    /// context, which a complete attempt may wait for). Its listener stays out of the WaitSet;
+    /// its events (a dead publisher) are looked at once per [`HOUSEKEEPING`]. iceoryx2 sends
+    /// one datagram per listener until the listener drains it, so the socket never fills, and
+    /// until then the publisher's notify sends nothing. A robot state at 500 Hz no longer
+    /// wakes a process whose steps come at 10 Hz.
     Quiet,
     /// One frame per turn, in turn with the other streams.
     Stream,
