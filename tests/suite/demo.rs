@@ -21,6 +21,16 @@ fn spawn_demo(env: &Env, episodes: &str, seed: &str) -> (common::Proc, String) {
     (demo, out)
 }
 
+/// The summary's decisions of every kind, added up.
+fn decisions(s: &serde_json::Value) -> u64 {
+    s["decisions"]
+        .as_object()
+        .expect("decisions")
+        .values()
+        .map(|v| v.as_u64().expect("count"))
+        .sum()
+}
+
 #[test]
 fn the_demo_runs_the_closed_loop_and_its_summary_matches_the_log() {
     let env = Env::new("demo");
@@ -47,12 +57,7 @@ fn the_demo_runs_the_closed_loop_and_its_summary_matches_the_log() {
     // The decisions the summary counts are the log's.
     let steps = s["steps"].as_u64().expect("steps");
     assert!(steps > 0);
-    let by_kind: u64 = s["decisions"]
-        .as_object()
-        .expect("decisions")
-        .values()
-        .map(|v| v.as_u64().expect("count"))
-        .sum();
+    let by_kind = decisions(&s);
     assert_eq!(by_kind, steps, "{s}");
     assert!(s["decisions"]["approve"].as_u64() > Some(0), "{s}");
     assert!(std::path::Path::new(&format!("{out}/demo.mcap")).exists());
@@ -89,11 +94,6 @@ fn an_interrupted_demo_ends_early_and_cleanly() {
     assert_eq!(s["log"]["complete"], true, "{s}");
     let episodes = s["episodes"].as_u64().expect("episodes");
     assert!(episodes < 500, "{s}");
-    let by_kind: u64 = s["decisions"]
-        .as_object()
-        .expect("decisions")
-        .values()
-        .map(|v| v.as_u64().expect("count"))
-        .sum();
+    let by_kind = decisions(&s);
     assert_eq!(by_kind, s["steps"].as_u64().expect("steps"), "{s}");
 }
