@@ -226,7 +226,7 @@ impl Station {
         let started = Instant::now();
         let every = opts.stats_every.unwrap_or(HOUSEKEEPING);
         let (mut next_interval, mut interval_start) = (Instant::now() + every, monotonic_ns());
-        let mut next_reap = Instant::now() + HOUSEKEEPING.min(every);
+        let mut next_reap = Instant::now() + HOUSEKEEPING;
         let mut triggered = vec![false; inputs.len()];
         let mut look_at_quiet = true;
         let end = loop {
@@ -275,7 +275,7 @@ impl Station {
             if Instant::now() >= next_reap {
                 // Scheduled from now, not from the last deadline: a slow round never piles
                 // them up.
-                next_reap = Instant::now() + HOUSEKEEPING.min(every);
+                next_reap = Instant::now() + HOUSEKEEPING;
                 let _ = reap_dead_nodes(&reader.config);
                 look_at_quiet = true;
             }
