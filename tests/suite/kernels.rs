@@ -188,6 +188,58 @@ proptest! {
     }
 }
 
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(48))]
+
+    /// Key preparation (widen, rotate, transpose to [kv, d, n_vis]) against the formulas: head
+    /// dims and key counts on both sides of the 8 × 8 register blocks and the 16-key tiles.
+    #[test]
+    fn prepared_keys_are_the_rotated_keys_transposed(
+        half_d in prop::sample::select(vec![1usize, 3, 4, 7, 8, 12, 32, 64, 68]),
+        n_vis in 1usize..50,
+        n_kv in 1usize..4,
+        seed in any::<u64>(),
+        style in prop::sample::select(vec![None, Some(RopeStyle::HalfSplit), Some(RopeStyle::Interleaved)]),
+        bf16 in any::<bool>(),
+        one in any::<bool>(),
+    ) {
+        let d = half_d * 2;
+        let mut rng = seed | 1;
+        let mut f = || { rng ^= rng << 13; rng ^= rng >> 7; rng ^= rng << 17; (rng >> 40) as f32 / (1u64 << 22) as f32 - 2.0 };
+        let raw: Vec<f32> = (0..n_vis * n_kv * d).map(|_| f()).collect();
+        let (bytes, dtype, k): (Vec<u8>, _, Vec<f32>) = if bf16 {
+            let h: Vec<half::bf16> = raw.iter().map(|&v| half::bf16::from_f32(v)).collect();
+            (h.iter().flat_map(|v| v.to_bits().to_le_bytes()).collect(), Dtype::Bf16, h.iter().map(|v| v.to_f32()).collect())
+        } else {
+            (raw.iter().flat_map(|v| v.to_le_bytes()).collect(), Dtype::F32, raw.clone())
+        };
+        let pos: Vec<i32> = (0..n_vis as i32).map(|j| 3 * j + 1).collect();
+        let rotated = match style {
+            Some(s) => naive_rope(&k, n_kv, d, &pos, 10_000.0, s),
+            None => k.clone(),
+        };
+        let table = RopeTable::new(d, 10_000.0, 256).expect("table");
+        let shape = Shape { n_act: 1, n_heads: n_kv, n_kv_heads: n_kv, head_dim: d, n_vis };
+        let (heads, kv_heads, compact) = if one {
+            let h = (seed >> 7) as usize % n_kv;
+            (Heads::One(h), h..h + 1, true)
+        } else {
+            (Heads::Mean, 0..n_kv, false)
+        };
+        let mut kt = vec![f32::NAN; if compact { d * n_vis } else { n_kv * d * n_vis }];
+        prepare_keys(shape, heads, &bytes, dtype, &pos, style.map(|s| (&table, s)), &mut kt).expect("prepare");
+        for kv in kv_heads {
+            let block = if compact { 0 } else { kv * d * n_vis };
+            for l in 0..d {
+                for j in 0..n_vis {
+                    let (got, want) = (kt[block + l * n_vis + j], rotated[(j * n_kv + kv) * d + l]);
+                    prop_assert!((got - want).abs() <= 1e-5 * (1.0 + want.abs()), "kv {kv} dim {l} key {j}: {got} vs {want}");
+                }
+            }
+        }
+    }
+}
+
 #[test]
 fn attention_edge_cases() {
     let mut scratch = Scratch::new(4, 16);
