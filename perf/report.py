@@ -177,12 +177,17 @@ def report(d):
               f"| critical path p99 ≤ 300 µs and ≤ 2× the raw round trip's p99 | {f(crit)} µs | round trip p99 {f(floor)} µs "
               f"({f(crit / max(floor, 1e-9), 1)}×) | {met(crit <= 300 and crit <= 2 * floor)} |",
               f"| decision path adds ≤ 100 µs p99 | {f(dec)} µs | – | {met(dec <= 100)} |"]
+    by_case = {k["case"]: k for k in kernels}
     for k in kernels:
         name, ratio = k["case"], k.get("ratio_to_floor_p50")
         if ratio is None:
             continue
         bound = 2.0 if name.startswith("attention") else 1.5
         kind = "GEMM floor (matrixmultiply)" if name.startswith("attention") else "read once"
+        # Kernels that write f32 are also shown against reading and writing the bytes once.
+        widen = by_case.get((k.get("floor") or "").replace("read/", "widen/", 1))
+        if widen:
+            kind += f"; {f(k['p50_us'] / max(widen['p50_us'], 1e-9), 2)}× widen once (read + write f32)"
         L.append(f"| `{name}` ≤ {bound}× its floor | {f(k['p50_us'], 1)} µs p50 | {f(ratio, 2)}× {kind} | {met(ratio <= bound)} |")
     for h in heads:
         ratio = h["p99_us"] / max(h["p50_us"], 1e-9)

@@ -1,7 +1,7 @@
 //! Benchmark cases for vigil's kernels at the `openvla` and `pi0` shapes, each paired with the
 //! floor it should be judged against, measured in the same run: reading the same bytes once
-//! for memory-bound kernels, and the bare QKᵀ GEMMs (matrixmultiply, the tuned GEMM vigil uses)
-//! for attention. Both the criterion bench (`benches/kernels.rs`) and the percentile harness
+//! for memory-bound kernels (and, for those that write f32, widening them once: read and
+//! write), and the bare QKᵀ GEMMs (matrixmultiply, the tuned GEMM vigil uses) for attention. Both the criterion bench (`benches/kernels.rs`) and the percentile harness
 //! (`src/bin/kernel_latency.rs`) run these same cases.
 
 use std::hint::black_box;
@@ -63,6 +63,29 @@ fn read_once(bytes: &[u8]) -> u64 {
     bytes.chunks_exact(8).fold(0u64, |acc, c| {
         acc ^ u64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]])
     })
+}
+
+/// The floor of a kernel that widens to f32 (key preparation, rotation): every bf16 read once
+/// and written once as f32, `rows` runs of `run` values `stride` values apart (the KV head's
+/// share of each key, or everything), with no rotation or transpose. Read-once does not count
+/// the f32 writes, twice the bytes read; this does.
+fn widen_case(name: &'static str, bytes: Vec<u8>, rows: usize, run: usize, stride: usize) -> Case {
+    let mut out = vec![0f32; rows * run];
+    Case {
+        name,
+        floor: None,
+        bytes: rows * run * 2,
+        run: Box::new(move || {
+            let src = black_box(&bytes);
+            for (r, dst) in out.chunks_exact_mut(run).enumerate() {
+                let row = &src[r * stride * 2..(r * stride + run) * 2];
+                for (o, b) in dst.iter_mut().zip(row.chunks_exact(2)) {
+                    *o = f32::from_bits(u32::from(u16::from_le_bytes([b[0], b[1]])) << 16);
+                }
+            }
+            black_box(&out);
+        }),
+    }
 }
 
 fn read_case(name: &'static str, bytes: Vec<u8>) -> Case {
@@ -203,18 +226,18 @@ fn attention_cases(
 }
 
 fn rope_case(
-    name: &'static str,
-    floor: &'static str,
+    [name, floor, widen]: [&'static str; 3],
     rows: usize,
     heads: usize,
     d: usize,
     dtype: Dtype,
-) -> [Case; 2] {
+) -> [Case; 3] {
     let table = RopeTable::new(d, 10_000.0, 4096).unwrap_or_else(|e| panic!("{e}"));
     let raw = tensor_bytes(rows * heads * d, dtype, 3);
     let positions: Vec<i32> = (1..=rows as i32).collect();
     let mut x = vec![0f32; rows * heads * d];
     let floor_case = read_case(floor, raw.clone());
+    let widen_case = widen_case(widen, raw.clone(), 1, rows * heads * d, 0);
     let bytes = raw.len();
     let run = Box::new(move || {
         to_f32(black_box(&raw), dtype, &mut x).ok();
@@ -231,11 +254,12 @@ fn rope_case(
             run,
         },
         floor_case,
+        widen_case,
     ]
 }
 
 /// What `k_vis` arrival costs: convert bf16 → f32, rotate, transpose for the score kernel.
-fn keys_case(name: &'static str, floor: &'static str, shape: Shape, heads: Heads) -> [Case; 2] {
+fn keys_case([name, floor, widen]: [&'static str; 3], shape: Shape, heads: Heads) -> [Case; 3] {
     let d = shape.head_dim;
     let table = RopeTable::new(d, 10_000.0, 4096).unwrap_or_else(|e| panic!("{e}"));
     let raw = tensor_bytes(shape.n_vis * shape.n_kv_heads * d, Dtype::Bf16, 9);
@@ -247,6 +271,11 @@ fn keys_case(name: &'static str, floor: &'static str, shape: Shape, heads: Heads
         Heads::One(_) => raw.len() / shape.n_kv_heads,
     };
     let floor_case = read_case(floor, raw[..touched].to_vec());
+    let (row, stride) = (shape.n_kv_heads * d, shape.n_kv_heads * d);
+    let widen_case = match heads {
+        Heads::Mean => widen_case(widen, raw.clone(), shape.n_vis, row, stride),
+        Heads::One(_) => widen_case(widen, raw.clone(), shape.n_vis, d, stride),
+    };
     let bytes = touched;
     let run = Box::new(move || {
         let rope = Some((&table, RopeStyle::HalfSplit));
@@ -270,6 +299,7 @@ fn keys_case(name: &'static str, floor: &'static str, shape: Shape, heads: Heads
             run,
         },
         floor_case,
+        widen_case,
     ]
 }
 
@@ -366,34 +396,45 @@ pub fn cases() -> Vec<Case> {
         Dtype::F16,
     ));
     v.extend(keys_case(
-        "keys_prepare/openvla_bf16",
-        "read/openvla_k_bf16",
+        [
+            "keys_prepare/openvla_bf16",
+            "read/openvla_k_bf16",
+            "widen/openvla_k_bf16",
+        ],
         openvla,
         Heads::Mean,
     ));
     v.extend(keys_case(
-        "keys_prepare/openvla_head_bf16",
-        "read/openvla_k_bf16_one_head",
+        [
+            "keys_prepare/openvla_head_bf16",
+            "read/openvla_k_bf16_one_head",
+            "widen/openvla_k_bf16_one_head",
+        ],
         openvla,
         Heads::One(5),
     ));
     v.extend(rope_case(
-        "rope_q/openvla_bf16",
-        "read/openvla_q_bf16",
+        [
+            "rope_q/openvla_bf16",
+            "read/openvla_q_bf16",
+            "widen/openvla_q_bf16",
+        ],
         7,
         32,
         128,
         Dtype::Bf16,
     ));
     v.extend(keys_case(
-        "keys_prepare/pi0_bf16",
-        "read/pi0_k_bf16",
+        [
+            "keys_prepare/pi0_bf16",
+            "read/pi0_k_bf16",
+            "widen/pi0_k_bf16",
+        ],
         pi0,
         Heads::Mean,
     ));
     v.extend(rope_case(
-        "rope_q/pi0_bf16",
-        "read/pi0_q_bf16",
+        ["rope_q/pi0_bf16", "read/pi0_q_bf16", "widen/pi0_q_bf16"],
         50,
         8,
         256,

@@ -2,10 +2,11 @@
 //! attention included) per profile, replayed through the profile's shipped monitors with one
 //! run per job — results per second and MB/s of log — beside a floor measured in the same run:
 //! reading the same file's bytes once. Peak RSS of the replay from `/proc` (VmHWM) says what
-//! "bounded memory" means in bytes.
+//! "bounded memory" means in bytes. Each log is deleted once measured unless `--keep`.
 //!
 //! `cargo build --release && cargo run --release -p vigil-perf --bin replay_throughput --
-//! [--episodes 20] [--profiles tiny,openvla,pi0] [--vigil target/release/vigil] [--dir DIR]`
+//! [--episodes 20] [--profiles tiny,openvla,pi0] [--vigil target/release/vigil] [--dir DIR]
+//! [--keep]`
 
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
@@ -73,6 +74,7 @@ fn main() {
     let profiles = arg(&args, "--profiles").unwrap_or("tiny,openvla,pi0");
     let vigil = PathBuf::from(arg(&args, "--vigil").unwrap_or("target/release/vigil"));
     let dir = PathBuf::from(arg(&args, "--dir").unwrap_or("/tmp/vigil-replay-perf"));
+    let keep = args.iter().any(|a| a == "--keep");
     std::fs::create_dir_all(&dir).unwrap_or_else(|e| fail(format!("{dir:?}: {e}")));
     println!("| profile | episodes | results | MB | replay s | results/s | replay MB/s | floor MB/s | peak RSS MB |");
     println!("|---|---|---|---|---|---|---|---|---|");
@@ -92,6 +94,11 @@ fn main() {
         let mb = std::fs::metadata(&log).map_or(0, |m| m.len()) as f64 / 1e6;
         let (floor_s, _) = read_once(&log);
         let results = s["replayed_results"].as_u64().unwrap_or(0);
+        // An openvla log of 20 episodes is 14 GB: kept, a few runs fill a disk (one did, and
+        // the next CI build on it died).
+        if !keep {
+            std::fs::remove_file(&log).unwrap_or_else(|e| fail(format!("{log:?}: {e}")));
+        }
         println!(
             "| {profile} | {episodes} | {results} | {mb:.0} | {secs:.2} | {:.0} | {:.0} | {:.0} | {:.0} |",
             results as f64 / secs,
