@@ -326,7 +326,22 @@ impl Codec {
     }
 
     /// Decodes a frame message of `signal` into the header's exact bytes and its tensors.
-    pub fn decode_frame(&self, signal: Signal, mut buf: &[u8]) -> Result<Frame, CodecError> {
+    pub fn decode_frame(&self, signal: Signal, buf: &[u8]) -> Result<Frame, CodecError> {
+        let f = self.decode_frame_view(signal, buf)?;
+        Ok(Frame {
+            signal,
+            header: f.header,
+            tensors: f.tensors.iter().map(TensorView::to_tensor).collect(),
+        })
+    }
+
+    /// [`Self::decode_frame`] with every tensor's bytes borrowed from `buf`: what replay uses,
+    /// so a 4 MB `k_vis` is copied once, into the payload it rebuilds, not twice.
+    pub fn decode_frame_view<'a>(
+        &self,
+        signal: Signal,
+        mut buf: &'a [u8],
+    ) -> Result<Frame<TensorView<'a>>, CodecError> {
         let p = self.header_plan(signal);
         let mut header = vec![0u8; p.size];
         let mut tensors = Vec::new();
@@ -341,7 +356,7 @@ impl Codec {
                 }
                 (2, LEN) => {
                     let sub = take_len(&mut buf).map_err(bad_frame)?;
-                    tensors.push(decode_tensor(sub)?);
+                    tensors.push(decode_tensor_view(sub)?);
                 }
                 _ => skip(wire, &mut buf)?,
             }
@@ -390,12 +405,13 @@ fn bad_frame(why: &'static str) -> CodecError {
     }
 }
 
-/// A decoded frame: the header exactly as it crossed shared memory, and owned tensors.
+/// A decoded frame: the header exactly as it crossed shared memory, and its tensors (owned,
+/// or [`TensorView`]s borrowed from the message).
 #[derive(Debug, Clone, PartialEq)]
-pub struct Frame {
+pub struct Frame<T = Tensor> {
     pub signal: Signal,
     pub header: Vec<u8>,
-    pub tensors: Vec<Tensor>,
+    pub tensors: Vec<T>,
 }
 
 /// An owned tensor.
@@ -441,14 +457,39 @@ pub fn encode_tensor(number: u32, t: &TensorRef, out: &mut Vec<u8>) {
 }
 
 /// Decodes a `vigil.v1.Tensor` message.
-pub fn decode_tensor(mut buf: &[u8]) -> Result<Tensor, CodecError> {
-    let mut t = Tensor::default();
-    let text = |b: &[u8]| String::from_utf8_lossy(b).into_owned();
+pub fn decode_tensor(buf: &[u8]) -> Result<Tensor, CodecError> {
+    decode_tensor_view(buf).map(|t| t.to_tensor())
+}
+
+/// A `vigil.v1.Tensor` whose name, dtype and bytes are borrowed from the message.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct TensorView<'a> {
+    pub name: &'a [u8],
+    pub dtype: &'a [u8],
+    pub shape: Vec<u64>,
+    pub data: &'a [u8],
+}
+
+impl TensorView<'_> {
+    pub fn to_tensor(&self) -> Tensor {
+        let text = |b: &[u8]| String::from_utf8_lossy(b).into_owned();
+        Tensor {
+            name: text(self.name),
+            dtype: text(self.dtype),
+            shape: self.shape.clone(),
+            data: self.data.to_vec(),
+        }
+    }
+}
+
+/// Decodes a `vigil.v1.Tensor` in place.
+pub fn decode_tensor_view(mut buf: &[u8]) -> Result<TensorView<'_>, CodecError> {
+    let mut t = TensorView::default();
     while !buf.is_empty() {
         let (number, wire) = decode_key(&mut buf)?;
         match (number, wire) {
-            (1, LEN) => t.name = text(take_len(&mut buf).map_err(bad_frame)?),
-            (2, LEN) => t.dtype = text(take_len(&mut buf).map_err(bad_frame)?),
+            (1, LEN) => t.name = take_len(&mut buf).map_err(bad_frame)?,
+            (2, LEN) => t.dtype = take_len(&mut buf).map_err(bad_frame)?,
             (3, LEN) => {
                 let mut sub = take_len(&mut buf).map_err(bad_frame)?;
                 while !sub.is_empty() {
@@ -456,7 +497,7 @@ pub fn decode_tensor(mut buf: &[u8]) -> Result<Tensor, CodecError> {
                 }
             }
             (3, WireType::Varint) => t.shape.push(decode_varint(&mut buf)?),
-            (4, LEN) => t.data = take_len(&mut buf).map_err(bad_frame)?.to_vec(),
+            (4, LEN) => t.data = take_len(&mut buf).map_err(bad_frame)?,
             _ => skip(wire, &mut buf)?,
         }
     }

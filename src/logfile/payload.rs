@@ -5,7 +5,31 @@
 
 use ipc_schemas::*;
 
-use super::codec::Tensor;
+use super::codec::{Tensor, TensorView};
+
+/// What [`assemble`] reads of a logged tensor: its name and its bytes.
+pub trait Logged {
+    fn name(&self) -> &[u8];
+    fn bytes(&self) -> &[u8];
+}
+
+impl Logged for Tensor {
+    fn name(&self) -> &[u8] {
+        self.name.as_bytes()
+    }
+    fn bytes(&self) -> &[u8] {
+        &self.data
+    }
+}
+
+impl Logged for TensorView<'_> {
+    fn name(&self) -> &[u8] {
+        self.name
+    }
+    fn bytes(&self) -> &[u8] {
+        self.data
+    }
+}
 
 /// Why a payload cannot be rebuilt.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -93,15 +117,16 @@ fn places(signal: Signal, header: &[u8]) -> Result<Vec<Place>, PayloadError> {
 /// (cleared first). Sections the header gives no bytes need no tensor; a `hidden` frame
 /// logged without its tensor is an error, as is any other section it names and the log lacks.
 /// `attention_map` frames (vigil's own output) are not rebuilt.
-pub fn assemble(
+pub fn assemble<T: Logged>(
     signal: Signal,
     header: &[u8],
-    tensors: &[Tensor],
+    tensors: &[T],
     out: &mut Vec<u8>,
 ) -> Result<(), PayloadError> {
     out.clear();
+    let mut sections = Vec::new();
     for (section, offset, len) in places(signal, header)? {
-        let t = tensors.iter().find(|t| t.name == section);
+        let t = tensors.iter().find(|t| t.name() == section.as_bytes());
         let Some(t) = t else {
             if len == 0 || (len == u64::MAX && !tensors_expected(signal)) {
                 continue;
@@ -111,30 +136,43 @@ pub fn assemble(
                 section,
             });
         };
-        let len = if len == u64::MAX {
-            t.data.len() as u64
-        } else {
-            len
-        };
-        if t.data.len() as u64 != len {
+        let data = t.bytes();
+        if len != u64::MAX && data.len() as u64 != len {
             return Err(PayloadError::Length {
                 signal: signal.as_str(),
                 section,
-                found: t.data.len(),
+                found: data.len(),
                 expected: len,
             });
         }
         let at = usize::try_from(offset)
             .ok()
-            .filter(|o| o.checked_add(t.data.len()).is_some())
+            .filter(|o| o.checked_add(data.len()).is_some())
             .ok_or(PayloadError::Offset {
                 signal: signal.as_str(),
                 section,
             })?;
-        if out.len() < at + t.data.len() {
-            out.resize(at + t.data.len(), 0);
+        sections.push((at, data));
+    }
+    // Each byte written once: a section that starts at the end (the contract lays them out in
+    // this order, without gaps) is appended, and only a gap is zero-filled.
+    out.reserve(
+        sections
+            .iter()
+            .map(|(at, d)| at + d.len())
+            .max()
+            .unwrap_or(0),
+    );
+    for (at, data) in sections {
+        if at >= out.len() {
+            out.resize(at, 0);
+            out.extend_from_slice(data);
+        } else {
+            if out.len() < at + data.len() {
+                out.resize(at + data.len(), 0);
+            }
+            out[at..at + data.len()].copy_from_slice(data);
         }
-        out[at..at + t.data.len()].copy_from_slice(&t.data);
     }
     Ok(())
 }
@@ -202,13 +240,15 @@ mod tests {
     #[test]
     fn a_frame_logged_without_its_tensors_says_so() {
         let f = crate::examples::example(Signal::KVis, Source::Base, 1);
-        let err = assemble(Signal::KVis, &f.header, &[], &mut Vec::new()).expect_err("missing");
+        let err =
+            assemble::<Tensor>(Signal::KVis, &f.header, &[], &mut Vec::new()).expect_err("missing");
         assert!(
             matches!(err, PayloadError::Missing { section: "k", .. }),
             "{err}"
         );
         let f = crate::examples::example(Signal::Hidden, Source::Base, 1);
-        let err = assemble(Signal::Hidden, &f.header, &[], &mut Vec::new()).expect_err("missing");
+        let err = assemble::<Tensor>(Signal::Hidden, &f.header, &[], &mut Vec::new())
+            .expect_err("missing");
         assert!(err.to_string().contains("--tensors none"), "{err}");
         let short = Tensor {
             name: "hidden".into(),
@@ -216,7 +256,8 @@ mod tests {
             ..Default::default()
         };
         assert!(assemble(Signal::Hidden, &f.header, &[short], &mut Vec::new()).is_ok());
-        let err = assemble(Signal::KVis, &[0u8; 5], &[], &mut Vec::new()).expect_err("size");
+        let err =
+            assemble::<Tensor>(Signal::KVis, &[0u8; 5], &[], &mut Vec::new()).expect_err("size");
         assert!(
             matches!(err, PayloadError::HeaderSize { found: 5, .. }),
             "{err}"

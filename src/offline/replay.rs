@@ -310,7 +310,7 @@ impl Replayer {
         if !wanted {
             return Ok(());
         }
-        let frame = match self.codec.decode_frame(signal, data) {
+        let frame = match self.codec.decode_frame_view(signal, data) {
             Ok(f) => f,
             Err(e) => {
                 self.unusable(&format!("{}: {e}", signal.as_str()));
