@@ -217,6 +217,9 @@ pub struct Replayer {
     held: BinaryHeap<Reverse<(u64, u64, usize)>>,
     slots: Vec<Option<Held>>,
     free: Vec<usize>,
+    /// Payload buffers of fed frames, reused: a fresh 4 MB `k_vis` buffer each frame cost its
+    /// page faults and the kernel's zeroing of every page.
+    spare: Vec<Vec<u8>>,
     seq: u64,
     released_ns: u64,
     out: Rows,
@@ -243,6 +246,9 @@ fn layer_of(signal: Signal, header: &[u8]) -> Option<u32> {
         _ => None,
     }
 }
+
+/// How many fed payloads are kept for reuse (a step's frames; more only hold memory).
+const SPARE_PAYLOADS: usize = 16;
 
 const INPUTS: [Signal; 7] = [
     Signal::Hidden,
@@ -272,6 +278,7 @@ impl Replayer {
             held: BinaryHeap::new(),
             slots: Vec::new(),
             free: Vec::new(),
+            spare: Vec::new(),
             seq: 0,
             released_ns: 0,
             out: Rows::default(),
@@ -344,7 +351,7 @@ impl Replayer {
                     self.counters.unread += 1;
                     return Ok(());
                 }
-                let mut payload = Vec::new();
+                let mut payload = self.spare.pop().unwrap_or_default();
                 if let Err(e) = assemble(signal, &frame.header, &frame.tensors, &mut payload) {
                     self.unusable(&e.to_string());
                     return Ok(());
@@ -450,6 +457,9 @@ impl Replayer {
             };
             self.free.push(slot);
             self.feed(order, &f);
+            if self.spare.len() < SPARE_PAYLOADS {
+                self.spare.push(f.payload);
+            }
         }
         self.hand_over(sink, false)
     }
