@@ -349,3 +349,60 @@ pub fn one_head(shape: Shape) -> Shape {
         ..shape
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A CPU without AVX2 and FMA (or not x86) runs the baseline body: it gives the bits the
+    /// dispatched one gives here, so a verdict does not depend on the machine's SIMD level.
+    #[test]
+    fn keys_are_the_same_bits_on_every_path() {
+        let (d, n_kv, n_vis) = (136, 2, 37);
+        let shape = Shape {
+            n_act: 1,
+            n_heads: 4,
+            n_kv_heads: n_kv,
+            head_dim: d,
+            n_vis,
+        };
+        let k: Vec<u8> = (0..n_vis * n_kv * d)
+            .flat_map(|i| {
+                let v = ((i * 7919) % 2003) as f32 / 501.0 - 2.0;
+                half::bf16::from_f32(v).to_bits().to_le_bytes()
+            })
+            .collect();
+        let positions: Vec<i32> = (0..n_vis as i32).map(|j| 2 * j + 5).collect();
+        let table = RopeTable::new(d, 10_000.0, 128).expect("table");
+        for (heads, style) in [
+            (Heads::Mean, RopeStyle::HalfSplit),
+            (Heads::One(3), RopeStyle::Interleaved),
+        ] {
+            let rope = Some((&table, style));
+            let mut portable = vec![0f32; n_kv * d * n_vis];
+            prepare_keys_body(
+                shape,
+                heads,
+                &k,
+                Dtype::Bf16,
+                &positions,
+                rope,
+                &mut portable,
+            )
+            .expect("baseline");
+            let mut dispatched = vec![0f32; n_kv * d * n_vis];
+            prepare_keys(
+                shape,
+                heads,
+                &k,
+                Dtype::Bf16,
+                &positions,
+                rope,
+                &mut dispatched,
+            )
+            .expect("dispatched");
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&portable), bits(&dispatched), "{heads:?}");
+        }
+    }
+}

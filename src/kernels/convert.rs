@@ -219,6 +219,28 @@ mod tests {
         }
     }
 
+    /// The other dtypes: the same body, compiled for the baseline target and for AVX2.
+    #[test]
+    fn bf16_and_f32_rows_sum_to_the_same_bits_on_every_path() {
+        let (dim, rows) = (45, 9);
+        let vals: Vec<f32> = (0..dim * rows)
+            .map(|i| ((i * 7919) % 2003) as f32 / 97.0 - 10.0)
+            .collect();
+        let bf16: Vec<u8> = vals
+            .iter()
+            .flat_map(|&v| half::bf16::from_f32(v).to_bits().to_le_bytes())
+            .collect();
+        let f32s: Vec<u8> = vals.iter().flat_map(|v| v.to_le_bytes()).collect();
+        for (dtype, bytes) in [(Dtype::Bf16, &bf16), (Dtype::F32, &f32s)] {
+            let mut portable = vec![0.25f32; dim];
+            accumulate_body(bytes, dtype, &mut portable);
+            let mut dispatched = vec![0.25f32; dim];
+            accumulate_rows(bytes, dtype, &mut dispatched).expect("sizes");
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&portable), bits(&dispatched), "{dtype:?}");
+        }
+    }
+
     #[test]
     fn f16_widening_is_exact_for_every_bit_pattern() {
         for bits in 0..=u16::MAX {

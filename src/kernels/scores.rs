@@ -246,3 +246,37 @@ fn softmax_body(row: &mut [f32], weight: f32, lse: Option<f32>, map: &mut [f32])
         .for_each(|(m, &p)| *m += p * w);
     share
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The baseline bodies (CPUs without AVX2 and FMA, and other architectures) against the
+    /// dispatched ones: the softmax gives the same bits (it has no fused operation), the
+    /// scores agree to rounding (the baseline multiplies and adds, FMA rounds once).
+    #[test]
+    fn the_baseline_paths_agree_with_the_dispatched_ones() {
+        let (n_act, d, n_vis, q_row) = (5, 72, 43, 80);
+        let f = |i: usize, m: usize| ((i * 7919) % m) as f32 / m as f32 - 0.5;
+        let q: Vec<f32> = (0..(n_act - 1) * q_row + d).map(|i| f(i, 1009)).collect();
+        let kt: Vec<f32> = (0..d * n_vis).map(|i| f(i, 2003)).collect();
+        let mut portable = vec![0f32; n_act * n_vis];
+        body::<false>(&q, q_row, &kt, n_act, d, n_vis, 0.125, &mut portable);
+        let mut dispatched = vec![0f32; n_act * n_vis];
+        scale_q_kt(&q, q_row, &kt, n_act, d, n_vis, 0.125, &mut dispatched).expect("shape");
+        for (p, g) in portable.iter().zip(&dispatched) {
+            assert!((p - g).abs() <= 1e-6 * (1.0 + g.abs()), "{p} vs {g}");
+        }
+        let (mut row_a, mut row_b) = (dispatched.clone(), dispatched.clone());
+        let (mut map_a, mut map_b) = (vec![0.1f32; n_vis], vec![0.1f32; n_vis]);
+        for a in 0..n_act {
+            let row = a * n_vis..(a + 1) * n_vis;
+            let s_a = softmax_body(&mut row_a[row.clone()], 0.2, Some(1.5), &mut map_a);
+            let s_b =
+                softmax_accumulate(&mut row_b[row], 0.2, Some(1.5), &mut map_b).expect("lengths");
+            assert_eq!(s_a.to_bits(), s_b.to_bits());
+        }
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&map_a), bits(&map_b));
+    }
+}
