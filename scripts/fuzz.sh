@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Runs every fuzz target for SECONDS each (default 20), one after the other, single process,
-# and fails on the first crash, hang (> 10 s per input) or memory blow-up (> 1 GB RSS).
+# Runs every fuzz target for SECONDS each (default 20), as many at once as there are cores,
+# and fails if any crashes, hangs (> 10 s per input) or blows up its memory (> 1 GB RSS).
 # Installs nothing: it needs cargo-fuzz on PATH (`.ci/run` installs it; see fuzz/README.md).
 # Each target starts from its committed seeds (fuzz/seeds/<target>) and grows a working corpus
 # in fuzz/corpus/<target> (not committed). A crash input lands in fuzz/artifacts/<target>/.
@@ -17,19 +17,39 @@ fi
 targets=(validate_frame record_frames read_log kernels)
 cargo fuzz build -s none
 mkdir -p fuzz/artifacts
-for t in "${targets[@]}"; do
+# One target per core at a time (each libFuzzer run is one process), so the stage takes
+# ceil(targets / cores) × SECONDS instead of targets × SECONDS.
+run_target() {
+  local t="$1" log="fuzz/artifacts/$1.log"
   mkdir -p "fuzz/corpus/$t"
-  log="fuzz/artifacts/$t.log"
-  echo "fuzz.sh: $t for ${seconds}s (full output in $log)"
-  status=0
   cargo fuzz run -s none "$t" "fuzz/corpus/$t" "fuzz/seeds/$t" -- \
     -max_total_time="$seconds" -timeout=10 -rss_limit_mb=1024 -print_final_stats=1 \
-    >"$log" 2>&1 || status=$?
-  grep -E '^#[0-9]+[[:space:]]+(INITED|DONE)|^stat::(number_of_executed_units|average_exec_per_sec|new_units_added|peak_rss_mb)' "$log" || true
-  if [ "$status" -ne 0 ]; then
-    tail -n 40 "$log" >&2
-    echo "fuzz.sh: $t failed (exit $status); the input is in fuzz/artifacts/$t/" >&2
-    exit 1
-  fi
+    >"$log" 2>&1
+}
+jobs_max=$(nproc 2>/dev/null || echo 1)
+failed=()
+for ((i = 0; i < ${#targets[@]}; i += jobs_max)); do
+  batch=("${targets[@]:i:jobs_max}")
+  pids=()
+  for t in "${batch[@]}"; do
+    echo "fuzz.sh: $t for ${seconds}s (full output in fuzz/artifacts/$t.log)"
+    run_target "$t" &
+    pids+=($!)
+  done
+  for k in "${!batch[@]}"; do
+    t="${batch[$k]}" status=0
+    wait "${pids[$k]}" || status=$?
+    grep -E '^#[0-9]+[[:space:]]+(INITED|DONE)|^stat::(number_of_executed_units|average_exec_per_sec|new_units_added|peak_rss_mb)' \
+      "fuzz/artifacts/$t.log" | sed "s/^/$t: /" || true
+    if [ "$status" -ne 0 ]; then
+      tail -n 40 "fuzz/artifacts/$t.log" >&2
+      echo "fuzz.sh: $t failed (exit $status); the input is in fuzz/artifacts/$t/" >&2
+      failed+=("$t")
+    fi
+  done
 done
+if [ "${#failed[@]}" -gt 0 ]; then
+  echo "fuzz.sh: ${failed[*]} failed" >&2
+  exit 1
+fi
 echo "fuzz.sh: ${#targets[@]} targets ran ${seconds}s each without a crash"
