@@ -5,7 +5,9 @@
 //! is rendered from), so a header is written field by field without a hand-written twin per
 //! struct, and decoding gives back the exact bytes that crossed shared memory (a test proves it
 //! for every signal). The payload's tensors come from [`frame_tensors`] (in `sections.rs`);
-//! the writer encodes into a reused buffer and allocates nothing per frame.
+//! the writer encodes into a reused buffer and allocates nothing per frame. A reader decodes a
+//! frame's tensors owned ([`Codec::decode_frame`]) or borrowed from the message
+//! ([`Codec::decode_frame_view`]: replay copies each tensor once, into the payload it rebuilds).
 
 use ipc_schemas::proto::{plans, FieldPlan, Kind, Scalar, StructPlan, Unmapped};
 use ipc_schemas::Signal;
