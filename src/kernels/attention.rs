@@ -354,6 +354,16 @@ pub fn one_head(shape: Shape) -> Shape {
 mod tests {
     use super::*;
 
+    type Prepare = fn(
+        Shape,
+        Heads,
+        &[u8],
+        Dtype,
+        &[i32],
+        Option<(&RopeTable, RopeStyle)>,
+        &mut [f32],
+    ) -> Result<(), PrepareError>;
+
     /// A CPU without AVX2 and FMA (or not x86) runs the baseline body: it gives the bits the
     /// dispatched one gives here, so a verdict does not depend on the machine's SIMD level.
     #[test]
@@ -379,30 +389,12 @@ mod tests {
             (Heads::One(3), RopeStyle::Interleaved),
         ] {
             let rope = Some((&table, style));
-            let mut portable = vec![0f32; n_kv * d * n_vis];
-            prepare_keys_body(
-                shape,
-                heads,
-                &k,
-                Dtype::Bf16,
-                &positions,
-                rope,
-                &mut portable,
-            )
-            .expect("baseline");
-            let mut dispatched = vec![0f32; n_kv * d * n_vis];
-            prepare_keys(
-                shape,
-                heads,
-                &k,
-                Dtype::Bf16,
-                &positions,
-                rope,
-                &mut dispatched,
-            )
-            .expect("dispatched");
-            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-            assert_eq!(bits(&portable), bits(&dispatched), "{heads:?}");
+            let run = |prepare: Prepare| {
+                let mut kt = vec![0f32; n_kv * d * n_vis];
+                prepare(shape, heads, &k, Dtype::Bf16, &positions, rope, &mut kt).expect("keys");
+                kt.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+            };
+            assert_eq!(run(prepare_keys_body), run(prepare_keys), "{heads:?}");
         }
     }
 }
