@@ -186,11 +186,17 @@ impl LogReader {
             });
         }
         let size = file.metadata().map_err(io_err)?.len();
-        let (summary, summary_problem) = match read_summary(&mut file, size) {
+        let read = match summary_holds_a_chunk(&mut file, size) {
+            Ok(true) => Err(CHUNK_IN_SUMMARY.to_string()),
+            _ => {
+                read_summary(&mut file, size).map_err(|e| format!("the summary is unreadable: {e}"))
+            }
+        };
+        let (summary, summary_problem) = match read {
             Ok(Some(s)) if !s.chunk_indexes.is_empty() || s.channels.is_empty() => (Some(s), None),
             Ok(Some(_)) => (None, Some("the summary has no chunk index".to_string())),
             Ok(None) => (None, Some("the file has no summary".to_string())),
-            Err(e) => (None, Some(format!("the summary is unreadable: {e}"))),
+            Err(e) => (None, Some(e)),
         };
         Ok(LogReader {
             path: path.to_path_buf(),
@@ -521,6 +527,46 @@ fn attachment<'a>(
         media_type: header.media_type,
         data,
     }
+}
+
+const CHUNK_IN_SUMMARY: &str =
+    "the summary section holds a chunk (it holds only schemas, channels, indexes and statistics)";
+
+/// Whether the summary section the footer points to holds a chunk record, or records that run
+/// past it. MCAP's summary holds none, and the `mcap` crate's summary reader, given a chunk whose
+/// records overrun it, subtracts past zero (a panic where overflow is checked: a fuzzed log found
+/// it). Anything the footer itself gets wrong is left to that reader, which reports it.
+fn summary_holds_a_chunk(file: &mut File, size: u64) -> io::Result<bool> {
+    // Footer: opcode, length, summary_start, summary_offset_start, summary_crc; then the magic.
+    const FOOTER: u64 = 1 + 8 + 8 + 8 + 4;
+    let Some(footer_at) = size.checked_sub(MAGIC.len() as u64 + FOOTER) else {
+        return Ok(false);
+    };
+    file.seek(SeekFrom::Start(footer_at))?;
+    let mut footer = [0u8; FOOTER as usize];
+    file.read_exact(&mut footer)?;
+    let start = u64::from_le_bytes(footer[9..17].try_into().unwrap_or_default());
+    if footer[0] != mcap::records::op::FOOTER || start == 0 || start >= footer_at {
+        return Ok(false);
+    }
+    let mut r = io::BufReader::new(&mut *file);
+    r.seek(SeekFrom::Start(start))?;
+    let mut at = start;
+    while at < footer_at {
+        let mut head = [0u8; 9];
+        if footer_at - at < 9 || r.read_exact(&mut head).is_err() {
+            return Ok(true);
+        }
+        let len = u64::from_le_bytes(head[1..].try_into().unwrap_or_default());
+        match at.checked_add(9).and_then(|a| a.checked_add(len)) {
+            Some(next) if next <= footer_at && head[0] != mcap::records::op::CHUNK => {
+                r.seek_relative(i64::try_from(len).unwrap_or(i64::MAX))?;
+                at = next;
+            }
+            _ => return Ok(true),
+        }
+    }
+    Ok(false)
 }
 
 fn read_summary(file: &mut File, size: u64) -> Result<Option<Summary>, McapError> {
