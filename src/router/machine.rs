@@ -159,7 +159,9 @@ impl Router {
     /// Feeds one input; outputs go to `sink`.
     pub fn handle(&mut self, input: Input<'_>, sink: &mut dyn CommandSink) {
         let now = self.clock.now_ns();
-        self.expire(now, sink);
+        if !input.only_files_state() {
+            self.expire(now, sink);
+        }
         let any = Expect {
             source: None,
             model_id: None,

@@ -106,6 +106,21 @@ pub enum Input<'a> {
     Tick,
 }
 
+impl Input<'_> {
+    /// Whether the input only files state (the robot's pose, a decoding block, ground truth)
+    /// and checks no deadline. Such frames are read in batches — a loop that sleeps until a
+    /// deadline reads the robot states that came meanwhile on waking — and a step that ran out
+    /// during the sleep must be ended with the newest of them: expired at the first, its hold
+    /// was planned from the state before the sleep, older than the tolerance, and the router
+    /// sent no hold at all. The next tick, or any other input, expires the step.
+    pub fn only_files_state(&self) -> bool {
+        matches!(
+            self,
+            Input::RobotState(_) | Input::Context { .. } | Input::Truth { .. }
+        )
+    }
+}
+
 /// Where the router's outputs go.
 pub trait CommandSink {
     /// An approved (possibly purified) chunk, or a hold: H × d_a f32 in decoded metric units.

@@ -207,6 +207,52 @@ fn a_step_without_any_result_latches_a_sidecar_stop() {
     assert_eq!(only_decision(&b.take()).decision, Decision::Refuse);
 }
 
+/// The router's loop reads robot states without waking for them: one that sleeps until a
+/// step's deadline finds the states of the sleep waiting, and reads them before it ticks. The
+/// step must end with a hold at the newest; expired at the first state read, it was planned
+/// from the state before the sleep, older than the tolerance, and no hold went out (the VLA
+/// loop's example saw "the router sent nothing" in one run of three).
+#[test]
+fn a_deadline_passed_while_states_waited_unread_holds_at_the_newest() {
+    let mut c = short_step(20 * MS);
+    c.deadlines.check_ns = 20 * MS;
+    let mut b = Bench::new(c);
+    b.send(&b.frame(0, 0, Source::Base, &moving()));
+    // Asleep through the deadline while the controller reports every 10 ms.
+    let mut times = Vec::new();
+    for _ in 0..6 {
+        b.clock.advance(10 * MS);
+        times.push(b.now());
+    }
+    assert!(b.take().is_empty(), "nothing is decided without an input");
+    // On waking, the states in the order they came, each with its own time, then the tick.
+    for &t in &times {
+        b.robot_state_at(t);
+    }
+    assert!(
+        b.take().is_empty(),
+        "a robot state only files the pose: the tick ends the step"
+    );
+    b.feed(vigil::router::Input::Tick);
+    let ev = b.take();
+    let d = only_decision(&ev);
+    assert_eq!(
+        (d.decision, d.commanded, d.latch),
+        (Decision::Refuse, true, Some(LatchCause::SidecarDead)),
+        "{d:?}"
+    );
+    let hold = commands(&ev);
+    assert_eq!(hold.len(), 1, "one hold");
+    let (h, _) = &hold[0];
+    assert_ne!(h.flags & CommandFlags::HOLD, 0, "{h:?}");
+    assert_eq!(
+        h.common.t_capture_ns,
+        b.now(),
+        "planned from the newest state"
+    );
+    assert_eq!(b.router.counters().holds_unavailable, 0);
+}
+
 #[test]
 fn the_next_step_supersedes_a_step_still_in_purification() {
     let mut b = Bench::new(RouterConfig::default());
@@ -418,9 +464,10 @@ fn a_tick_late_past_both_the_stage_and_the_step_deadline_sends_no_rerun() {
     let f = b.frame(0, 0, Source::Base, &moving());
     b.send(&f);
     speaks_of(&mut b, &f);
-    // The next input comes 700 ms later (a robot state: the router ticks on every input).
+    // The loop wakes 700 ms later (a robot state read, then the round's tick).
     b.clock.advance(700 * MS);
     b.robot_state();
+    b.feed(vigil::router::Input::Tick);
     let ev = b.take();
     assert!(
         reruns(&ev).is_empty(),

@@ -295,11 +295,16 @@ impl Bench {
 
     /// The robot controller reports the tool now.
     pub fn robot_state(&mut self) {
+        self.robot_state_at(self.now());
+    }
+
+    /// A report of the tool stamped `t_ns`, read now (a state that waited to be read).
+    pub fn robot_state_at(&mut self, t_ns: u64) {
         let mut common = Common::new(Source::None, 0, 0, 0);
-        common.t_capture_ns = self.now();
+        common.t_capture_ns = t_ns;
         let h = RobotStateHeader {
             common,
-            t_state_ns: self.now(),
+            t_state_ns: t_ns,
             ee_pose: Pose {
                 position: self.tool,
                 quat_xyzw: self.quat,
