@@ -6,15 +6,15 @@
 //!
 //! Data flow of one round: sleep on the WaitSet until a listener fires, the handler's next
 //! deadline, the next stats interval or [`ROUND`] passes; drain the woken listeners' events
-//! (a notifier-dead event tells [`Handler::publisher_dead`]; quiet inputs' once per
-//! [`HOUSEKEEPING`]); then read the inputs. *Side* inputs (what frames are judged with: robot
-//! state, context, episode, decisions; *quiet* ones are side inputs that do not wake the loop)
-//! are drained before every turn, and *stream* inputs one frame each in turn, so the parts of
-//! one step are filed together and what was published before a frame is there when it is
-//! judged.
-//! Reading is bounded ([`DRAIN_MAX`] turns) so a publisher faster than the process cannot
-//! keep it reading. Then [`Handler::after_round`] (deadlines, logging), dead-node reaping once
-//! per [`HOUSEKEEPING`], and [`Handler::interval`] once per stats period.
+//! (quiet inputs' once per [`HOUSEKEEPING`]); then read the inputs. *Side* inputs (what frames
+//! are judged with: robot state, context, episode, decisions; *quiet* ones are side inputs
+//! that do not wake the loop) are drained before every turn, and *stream* inputs one frame
+//! each in turn, so the parts of one step are filed together and what was published before a
+//! frame is there when it is judged. Reading is bounded ([`DRAIN_MAX`] turns) so a publisher
+//! faster than the process cannot keep it reading. Then [`Handler::publisher_gone`] for each
+//! publisher that died or left (after the state read meanwhile), [`Handler::after_round`]
+//! (deadlines, logging), dead-node reaping once per [`HOUSEKEEPING`], and
+//! [`Handler::interval`] once per stats period.
 
 use std::time::{Duration, Instant};
 
@@ -145,6 +145,9 @@ struct Reader {
     who: &'static str,
     refused: Vec<serde_json::Value>,
     receive_errors: u64,
+    /// Inputs whose publisher went this round, and whether it died: told after the round's
+    /// reading (capacity for every input, so the loop does not allocate).
+    gone: Vec<(usize, bool)>,
 }
 
 impl Station {
@@ -171,6 +174,7 @@ impl Station {
                 who,
                 refused: Vec::new(),
                 receive_errors: 0,
+                gone: Vec::with_capacity(specs.len()),
             },
             inputs,
         })
@@ -265,8 +269,9 @@ impl Station {
                     Err(e) => return Err(StationError::WaitSet(format!("{e:?}"))),
                 }
             }
-            reader.wakeups(inputs, &triggered, h);
+            reader.wakeups(inputs, &triggered);
             reader.read_round(inputs, h);
+            reader.tell_gone(inputs, h);
             terminated |= shutdown::requested();
             h.after_round();
             if terminated {
@@ -298,7 +303,11 @@ impl Station {
 }
 
 impl Reader {
-    fn wakeups(&mut self, inputs: &[Input], triggered: &[bool], h: &mut dyn Handler) {
+    /// Drains the woken listeners' events and connects new publishers. A publisher that went
+    /// is told after the round's reading, so what the handler does about it sees the state
+    /// that waited meanwhile (the router's hold on a dead sidecar starts from the newest robot
+    /// state, not the one read before the loop slept).
+    fn wakeups(&mut self, inputs: &[Input], triggered: &[bool]) {
         for (k, i) in inputs.iter().enumerate() {
             if !triggered[k] {
                 continue;
@@ -306,22 +315,30 @@ impl Reader {
             let w = i.sub.drain_events();
             if w.dead > 0 {
                 self.seen[k].dead += w.dead;
-                crate::diag!(
-                    Level::Warn,
-                    self.who,
-                    "the publisher of {} died",
-                    i.sub.service()
-                );
-                h.event(json!({"event": "publisher_dead", "service": i.sub.service()}));
-                h.publisher_gone(k, true);
+                self.gone.push((k, true));
             } else if w.other > 0 {
-                h.event(json!({"event": "publisher_left", "service": i.sub.service()}));
-                h.publisher_gone(k, false);
+                self.gone.push((k, false));
             }
             if let Err(e) = i.sub.update_connections() {
                 self.receive_errors += 1;
                 crate::diag!(Level::Warn, self.who, "{e}");
             }
+        }
+    }
+
+    fn tell_gone(&mut self, inputs: &[Input], h: &mut dyn Handler) {
+        for (k, died) in self.gone.drain(..) {
+            let service = inputs[k].sub.service();
+            if died {
+                crate::diag!(Level::Warn, self.who, "the publisher of {service} died");
+            }
+            let event = if died {
+                "publisher_dead"
+            } else {
+                "publisher_left"
+            };
+            h.event(json!({"event": event, "service": service}));
+            h.publisher_gone(k, died);
         }
     }
 
@@ -491,6 +508,83 @@ mod tests {
         reader.read_round(inputs, &mut h);
         // The chunk of input 1, then the episode frame published before the chunk of input 2.
         assert_eq!(h.seen, vec![(1, 1), (0, 2), (2, 3)]);
+        let _ = std::fs::remove_dir_all(root);
+    }
+
+    /// Logs frames and goings in the order the handler is told of them.
+    #[derive(Default)]
+    struct Goings(Vec<(&'static str, usize, u64)>);
+
+    impl Handler for Goings {
+        fn frame(&mut self, k: usize, _: Signal, header: &[u8], _: &[u8]) {
+            let c: ipc_schemas::Common =
+                bytemuck::pod_read_unaligned(&header[..size_of::<ipc_schemas::Common>()]);
+            self.0.push(("frame", k, c.episode));
+        }
+        fn refused(&mut self, _: usize) {}
+        fn publisher_gone(&mut self, k: usize, _: bool) {
+            self.0.push(("gone", k, 0));
+        }
+        fn next_deadline_ns(&self) -> Option<u64> {
+            None
+        }
+        fn after_round(&mut self) {}
+        fn interval(&mut self, _: u64, _: u64, _: u64) {}
+        fn finish(&mut self) {}
+        fn event(&mut self, _: serde_json::Value) {}
+    }
+
+    /// A publisher that went is told after the state that waited while the loop slept: the
+    /// router's hold on a dead sidecar starts from the robot state read in the same round
+    /// (told first, it was planned from the state before the sleep). A dropped publisher's
+    /// own samples go with it.
+    #[test]
+    fn a_publisher_that_went_is_told_after_the_rounds_frames() {
+        let tag = format!("gone{}", std::process::id());
+        let root = std::env::temp_dir().join(format!("vigil-station-{tag}"));
+        let env = IpcEnv {
+            config_file: None,
+            prefix: Some(format!("st{tag}_")),
+            root: Some(root.to_string_lossy().into_owned()),
+        };
+        let node = create_node("station-gone", &env).expect("node").node;
+        let name = |s: Signal| {
+            let source = (s == Signal::Action).then_some(Source::Base);
+            service_name("gone", "r0", source, s, None).expect("name")
+        };
+        let specs = [
+            InputSpec {
+                signal: Signal::Episode,
+                service: name(Signal::Episode),
+                order: Order::Quiet,
+            },
+            InputSpec {
+                signal: Signal::Action,
+                service: name(Signal::Action),
+                order: Order::Stream,
+            },
+        ];
+        let mut station =
+            Station::open(&node, &specs, "station-gone", ("test", Vec::new())).expect("station");
+        let side = SignalPublisher::<EpisodeHeader>::open(&node, &name(Signal::Episode), 0)
+            .expect("publisher");
+        let chunks = SignalPublisher::<ActionHeader>::open(&node, &name(Signal::Action), 0)
+            .expect("publisher");
+        let mut a = ActionHeader::default();
+        a.common.episode = 1;
+        chunks.send(&a, &[]).expect("sent");
+        let mut e = EpisodeHeader::default();
+        e.common.episode = 2;
+        side.send(&e, &[]).expect("sent");
+        drop(chunks);
+        let mut h = Goings::default();
+        let opts = LoopOptions {
+            spin: false,
+            stats_every: None,
+            duration: Some(Duration::from_millis(200)),
+        };
+        station.run(&mut h, &opts).expect("run");
+        assert_eq!(h.0, [("frame", 0, 2), ("gone", 1, 0)]);
         let _ = std::fs::remove_dir_all(root);
     }
 }
