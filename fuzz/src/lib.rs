@@ -22,6 +22,7 @@ use vigil::examples::{example, example_model_id, EXAMPLE_LAYER};
 use vigil::kernels::{attention, camera, convert, decode, pool, rope, scores};
 use vigil::logfile::codec::Codec;
 use vigil::logfile::meta;
+use vigil::logfile::payload::assemble;
 use vigil::logfile::reader::{recover, ChannelInfo, LogReader, MessageMeta, Visitor};
 use vigil::logfile::recorder::{RecordOptions, Recorder, ServiceDesc, Summary, TensorPolicy};
 use vigil::logfile::writer::{LogWriter, WriterOptions};
@@ -477,10 +478,13 @@ pub fn example_run(config: u8, steps: u64, trigger_at: u64) -> Vec<u8> {
 // ---------------------------------------------------------------------------------------------
 // read_log
 
-/// Touches everything a log tool reads: decodes every frame message with the codec.
+/// Touches everything a log tool reads: decodes every frame message with the codec and
+/// rebuilds its payload as replay does (a header naming a huge offset once had the reader
+/// reserve it).
 #[derive(Default)]
 struct Decode {
     messages: u64,
+    payload: Vec<u8>,
 }
 
 impl Visitor for Decode {
@@ -495,7 +499,9 @@ impl Visitor for Decode {
     fn message(&mut self, c: &ChannelInfo, _m: MessageMeta, data: &[u8]) -> Result<(), String> {
         self.messages += 1;
         if let Some(signal) = c.signal {
-            let _ = codec().decode_frame(signal, data);
+            if let Ok(f) = codec().decode_frame_view(signal, data) {
+                let _ = assemble(signal, &f.header, &f.tensors, &mut self.payload);
+            }
         }
         Ok(())
     }

@@ -61,6 +61,13 @@ pub enum PayloadError {
         signal: &'static str,
         section: &'static str,
     },
+    #[error("the {signal} frame's `{section}` section ends at byte {end}, past the contract's payload limit of {limit} bytes (a frame that size was never sent)")]
+    TooLarge {
+        signal: &'static str,
+        section: &'static str,
+        end: u64,
+        limit: u64,
+    },
 }
 
 /// One section: tensor name, offset, length.
@@ -152,6 +159,18 @@ pub fn assemble<T: Logged>(
                 signal: signal.as_str(),
                 section,
             })?;
+        // The header's offset is the log's word: bounded before anything is reserved, or a
+        // damaged one would have the reader allocate (and zero) whatever it names.
+        let end = (at + data.len()) as u64;
+        let limit = Limits::default().max_payload_bytes;
+        if end > limit {
+            return Err(PayloadError::TooLarge {
+                signal: signal.as_str(),
+                section,
+                end,
+                limit,
+            });
+        }
         sections.push((at, data));
     }
     // Each byte written once: a section that starts at the end (the contract lays them out in
@@ -262,5 +281,29 @@ mod tests {
             matches!(err, PayloadError::HeaderSize { found: 5, .. }),
             "{err}"
         );
+    }
+
+    /// A damaged or hostile header can name any offset: the reader refuses one past the
+    /// contract's payload limit before reserving anything (it reserved and zero-filled up to
+    /// the offset, 64 GB here).
+    #[test]
+    fn a_section_past_the_payload_limit_is_refused_before_anything_is_reserved() {
+        let f = crate::examples::example(Signal::KVis, Source::Base, 1);
+        let mut h: KVisHeader = bytemuck::pod_read_unaligned(&f.header);
+        let k = Tensor {
+            name: "k".into(),
+            data: vec![0; h.k_bytes as usize],
+            ..Default::default()
+        };
+        h.k_offset = 1 << 36;
+        let mut out = Vec::new();
+        let err =
+            assemble(Signal::KVis, bytemuck::bytes_of(&h), &[k], &mut out).expect_err("too large");
+        assert!(
+            matches!(err, PayloadError::TooLarge { section: "k", .. }),
+            "{err}"
+        );
+        assert!(err.to_string().contains("payload limit"), "{err}");
+        assert_eq!(out.capacity(), 0, "nothing reserved");
     }
 }
