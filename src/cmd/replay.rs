@@ -18,7 +18,7 @@ use serde_json::json;
 use vigil::clock::ManualClock;
 use vigil::logfile::meta;
 use vigil::logfile::reader::{run_metadata, ChannelInfo, LogReader, MessageMeta, Visitor};
-use vigil::offline::replay::{Lane, ReplayCounters, Replayer, Row, RowKey, RowSink};
+use vigil::offline::replay::{HiddenFrom, Lane, ReplayCounters, Replayer, Row, RowKey, RowSink};
 use vigil::sidecar::monitor::Monitor;
 
 use super::sidecar::JudgeArgs;
@@ -71,6 +71,10 @@ pub struct Args {
 struct Run {
     files: Vec<PathBuf>,
     messages: Option<u64>,
+    /// Where its hidden states are: full frames (`--tensors all`) or pooled records.
+    hidden: HiddenFrom,
+    /// Recorded with `--tensors pooled`: no attention tensors at all.
+    pooled: bool,
 }
 
 /// Groups the logs into runs (same recorder process and start), each in the order given.
@@ -85,16 +89,20 @@ fn runs(logs: &[PathBuf]) -> Result<Vec<Run>, Failure> {
                 meta::RUN
             )));
         }
-        match m.get("tensors").map(String::as_str) {
-            Some("all") | Some("window") => {}
+        let policy = m.get("tensors").map(String::as_str);
+        let hidden = match policy {
+            Some("all") => HiddenFrom::Frames,
+            // Every hidden frame's pooled record; full tensors (attention's) at most around
+            // triggers.
+            Some("pooled") | Some("window") => HiddenFrom::Pooled,
             other => {
                 return Err(Failure::usage(anyhow::anyhow!(
-                    "{}: recorded with --tensors {}: the monitors need every frame's tensors (record with --tensors all)",
+                    "{}: recorded with --tensors {}: the monitors need every frame's tensors, or the probe and SAFE their pooled rows (record with --tensors all or pooled)",
                     path.display(),
                     other.unwrap_or("?")
                 )))
             }
-        }
+        };
         let id = format!(
             "{}/{}",
             m.get("pid").map_or("", String::as_str),
@@ -113,6 +121,8 @@ fn runs(logs: &[PathBuf]) -> Result<Vec<Run>, Failure> {
                 Run {
                     files: vec![path.clone()],
                     messages: count,
+                    hidden,
+                    pooled: policy == Some("pooled"),
                 },
             )),
         }
@@ -209,6 +219,7 @@ fn replay_run(
         })
         .collect();
     let mut replayer = Replayer::new(lanes, clock, a.reorder_ms * 1_000_000, a.reorder_frames)?;
+    replayer.read_hidden_from(run.hidden);
     let mut out = Outputs {
         run: index,
         csv: outs.0,
@@ -258,6 +269,18 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     // Models are checked once before any thread starts, so a bad directory is one usage error.
     let backend = a.judge.backend()?;
     let loaded = a.judge.load(a.source, &backend)?;
+    let attention = loaded.iter().any(|l| {
+        l.models
+            .inputs()
+            .iter()
+            .any(|&(s, _)| s == Signal::KVis || s == Signal::QAct)
+    });
+    if let Some(r) = runs.iter().find(|r| attention && r.pooled) {
+        return Err(Failure::usage(anyhow::anyhow!(
+            "{}: recorded with --tensors pooled: the attention monitor needs every step's k_vis and q_act (record with --tensors all), or replay the probe and SAFE alone with a models directory without attention.toml",
+            r.files[0].display()
+        )));
+    }
     let prefix = output::services_of(&a.logs[0]);
     let csv = a
         .csv

@@ -3,8 +3,9 @@
 //!
 //! Role means: a `hidden` frame of N token rows is reduced to the mean of each token role
 //! (visual, text, action, and `other` for tokens outside every role, such as BOS) with its token
-//! count, so the mean over any range made of whole roles is Σ count·mean / Σ count. A frame the
-//! VLA already pooled (N = 1) gives one `pooled` role over its `pooled_range`.
+//! count, so the mean over any range made of whole roles is Σ count·mean / Σ count, and the mean
+//! over every token as the sidecar takes it (`all`: what a head over every token reads, exact).
+//! A frame the VLA already pooled (N = 1) gives one `pooled` role over its `pooled_range`.
 
 use ipc_schemas::{Dtype, HiddenHeader, Signal};
 use prost::encoding::{encode_key, encode_varint, encoded_len_varint, key_len, WireType};
@@ -115,8 +116,9 @@ pub enum PoolRecordError {
     Encode(#[from] super::codec::CodecError),
 }
 
-/// Appends a `vigil.v1.PooledHidden` of the validated frame `h`/`payload` to `out`; `means`
-/// is scratch space that grows to 7 × dim once.
+/// Appends a `vigil.v1.PooledHidden` of the validated frame `h`/`payload` to `out`: its role
+/// means, and for a frame of several rows the mean over every token (`all`); `means` is
+/// scratch space that grows to 8 × dim once.
 pub fn encode_pooled(
     codec: &Codec,
     h: &HiddenHeader,
@@ -128,8 +130,8 @@ pub fn encode_pooled(
     let dim = h.dim as usize;
     let dtype = Dtype::try_from(h.dtype)?;
     let (roles, n) = roles(h);
-    if means.len() < 7 * dim {
-        means.resize(7 * dim, 0.0);
+    if means.len() < 8 * dim {
+        means.resize(8 * dim, 0.0);
     }
     for (i, r) in roles.iter().take(n).flatten().enumerate() {
         let m = &mut means[i * dim..(i + 1) * dim];
@@ -174,6 +176,21 @@ pub fn encode_pooled(
         varint_field(3, r.end.into(), out);
         varint_field(4, count, out);
         encode_tensor(5, &mean, out);
+    }
+    if h.n_tokens > 1 {
+        // The sidecar's own pooling of a head over every token, not a recombination of the
+        // roles: replay must hand that head the live row bit for bit.
+        let all = &mut means[7 * dim..8 * dim];
+        let n = h.n_tokens as usize;
+        mean_pool(payload, dtype, n, dim, 0..n, all)?;
+        let all = TensorRef {
+            name: "all",
+            dtype: "f32",
+            shape: [dim as u64, 0, 0],
+            rank: 1,
+            data: bytemuck::cast_slice(all),
+        };
+        encode_tensor(3, &all, out);
     }
     Ok(())
 }

@@ -19,6 +19,7 @@ pub mod codec;
 pub mod encoders;
 pub mod flight_recorder;
 pub mod payload;
+pub mod pooled;
 pub mod reader;
 pub mod recorder;
 pub mod sections;

@@ -26,8 +26,10 @@ use crate::clock::ManualClock;
 use crate::logfile::codec::Codec;
 use crate::logfile::meta;
 use crate::logfile::payload::assemble;
+use crate::logfile::pooled::{decode_pooled, pooled_frame};
 use crate::logfile::reader::{ChannelInfo, MessageMeta};
 use crate::sidecar::join::Closed;
+use crate::sidecar::models::TokensDiffer;
 use crate::sidecar::monitor::{MapView, Monitor, ResultSink, Timing};
 
 /// The attempt a row is about: source code, episode, step, attempt.
@@ -129,13 +131,34 @@ pub trait RowSink {
 pub struct Lane {
     pub monitor: Monitor<Arc<ManualClock>>,
     inputs: Vec<(Signal, Option<u32>)>,
+    /// Per hidden layer read, the token range its heads pool over (for pooled records).
+    tokens: Vec<(u32, HeadTokens)>,
 }
+
+/// The token range heads pool over (None: every token), or why they have none in common.
+type HeadTokens = Result<Option<[u32; 2]>, TokensDiffer>;
 
 impl Lane {
     /// A lane of `monitor`, whose models read `inputs`
     /// ([`crate::sidecar::models::Models::inputs`]).
     pub fn new(monitor: Monitor<Arc<ManualClock>>, inputs: Vec<(Signal, Option<u32>)>) -> Lane {
-        Lane { monitor, inputs }
+        let tokens = inputs
+            .iter()
+            .filter_map(|&(s, l)| l.filter(|_| s == Signal::Hidden))
+            .map(|l| (l, monitor.models().hidden_tokens(l)))
+            .collect();
+        Lane {
+            monitor,
+            inputs,
+            tokens,
+        }
+    }
+
+    fn tokens(&self, layer: u32) -> HeadTokens {
+        self.tokens
+            .iter()
+            .find(|(l, _)| *l == layer)
+            .map_or(Ok(None), |(_, t)| *t)
     }
 
     fn reads(&self, signal: Signal, source: u32, layer: Option<u32>) -> bool {
@@ -147,6 +170,17 @@ impl Lane {
             }
         }
     }
+}
+
+/// Where the hidden states the heads read come from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum HiddenFrom {
+    /// The `hidden` frames' tensors (`--tensors all`).
+    #[default]
+    Frames,
+    /// The `hidden_pooled` records, one per frame (`--tensors pooled` or `window`, whose full
+    /// frames only surround triggers): [`crate::logfile::pooled`].
+    Pooled,
 }
 
 /// How a replay went.
@@ -220,6 +254,7 @@ pub struct Replayer {
     /// Payload buffers of fed frames, reused: a fresh 4 MB `k_vis` buffer each frame cost its
     /// page faults and the kernel's zeroing of every page.
     spare: Vec<Vec<u8>>,
+    hidden_from: HiddenFrom,
     seq: u64,
     released_ns: u64,
     out: Rows,
@@ -244,6 +279,17 @@ fn layer_of(signal: Signal, header: &[u8]) -> Option<u32> {
         Signal::KVis => read::<KVisHeader>(header).map(|h| h.layer),
         Signal::QAct => read::<QActHeader>(header).map(|h| h.layer),
         _ => None,
+    }
+}
+
+/// Where a frame goes in the publish order: a publisher's stamp is when it sent the frame; one
+/// from the future (another clock) or absent orders by the recorder's receive time instead.
+fn order(common: &Common, m: MessageMeta) -> u64 {
+    let t = common.t_publish_ns;
+    if t > 0 && t <= m.log_time {
+        t
+    } else {
+        m.log_time
     }
 }
 
@@ -279,6 +325,7 @@ impl Replayer {
             slots: Vec::new(),
             free: Vec::new(),
             spare: Vec::new(),
+            hidden_from: HiddenFrom::Frames,
             seq: 0,
             released_ns: 0,
             out: Rows::default(),
@@ -290,6 +337,11 @@ impl Replayer {
 
     pub fn lanes(&self) -> &[Lane] {
         &self.lanes
+    }
+
+    /// Reads the heads' hidden states from `from` (the log's tensor policy says which).
+    pub fn read_hidden_from(&mut self, from: HiddenFrom) {
+        self.hidden_from = from;
     }
 
     fn unusable(&mut self, why: &str) {
@@ -306,15 +358,19 @@ impl Replayer {
     ) -> Result<(), String> {
         self.counters.messages += 1;
         self.counters.bytes += data.len() as u64;
-        if c.metadata.get(meta::KIND).map(String::as_str) != Some("frame") {
-            return Ok(());
-        }
+        let kind = c.metadata.get(meta::KIND).map(String::as_str);
         let Some(signal) = c.signal else {
             return Ok(());
         };
+        if kind == Some("pooled") && self.hidden_from == HiddenFrom::Pooled {
+            self.pooled(m, data);
+            let release_before = m.log_time.saturating_sub(self.reorder_ns);
+            return self.release(release_before, sink);
+        }
         let wanted = INPUTS.contains(&signal)
             || matches!(signal, Signal::Monitor | Signal::Episode | Signal::Truth);
-        if !wanted {
+        let rows_elsewhere = signal == Signal::Hidden && self.hidden_from == HiddenFrom::Pooled;
+        if kind != Some("frame") || !wanted || rows_elsewhere {
             return Ok(());
         }
         let frame = match self.codec.decode_frame_view(signal, data) {
@@ -356,16 +412,8 @@ impl Replayer {
                     self.unusable(&e.to_string());
                     return Ok(());
                 }
-                // A publisher's stamp is when it sent the frame; one from the future (another
-                // clock) or absent orders by the recorder's receive time instead.
-                let t = common.t_publish_ns;
-                let order = if t > 0 && t <= m.log_time {
-                    t
-                } else {
-                    m.log_time
-                };
                 self.hold(
-                    order,
+                    order(&common, m),
                     Held {
                         signal,
                         source: common.source,
@@ -378,6 +426,43 @@ impl Replayer {
         }
         let release_before = m.log_time.saturating_sub(self.reorder_ns);
         self.release(release_before, sink)
+    }
+
+    /// A `hidden_pooled` record: the hidden frame its lane's heads would have pooled.
+    fn pooled(&mut self, m: MessageMeta, data: &[u8]) {
+        let rec = match decode_pooled(&self.codec, data) {
+            Ok(r) => r,
+            Err(e) => return self.unusable(&format!("hidden_pooled: {e}")),
+        };
+        let common = rec.header.common;
+        let layer = rec.header.layer;
+        let lane = self
+            .lanes
+            .iter()
+            .find(|l| l.reads(Signal::Hidden, common.source, Some(layer)));
+        let Some(lane) = lane else {
+            self.counters.unread += 1;
+            return;
+        };
+        let tokens = match lane.tokens(layer) {
+            Ok(t) => t,
+            Err(e) => return self.unusable(&format!("hidden_pooled: {e}")),
+        };
+        let mut payload = self.spare.pop().unwrap_or_default();
+        let h = match pooled_frame(&rec, tokens, &mut payload) {
+            Ok(h) => h,
+            Err(e) => return self.unusable(&format!("hidden_pooled: {e}")),
+        };
+        self.hold(
+            order(&common, m),
+            Held {
+                signal: Signal::Hidden,
+                source: common.source,
+                layer: Some(layer),
+                header: bytemuck::bytes_of(&h).to_vec(),
+                payload,
+            },
+        );
     }
 
     fn live(&mut self, header: &[u8]) {

@@ -83,6 +83,15 @@ pub struct Models {
     pub action_model_id: Option<u64>,
 }
 
+/// The probe and the SAFE head read one hidden layer over different token ranges.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("the probe and the SAFE head read layer {layer} over different tokens ({a:?}, {b:?}): a pooled log holds one row per frame for both")]
+pub struct TokensDiffer {
+    pub layer: u32,
+    pub a: Option<[u32; 2]>,
+    pub b: Option<[u32; 2]>,
+}
+
 /// Why a model directory cannot be used by the sidecar.
 #[derive(Debug, thiserror::Error)]
 pub enum ModelsError {
@@ -230,6 +239,23 @@ impl Models {
         want.extend([(Signal::Action, None), (Signal::Context, None)]);
         want.dedup();
         want
+    }
+
+    /// The token range the heads reading hidden layer `layer` pool over (None: every token);
+    /// Err when the probe and the SAFE head read it over different ranges (one pooled row
+    /// cannot serve both).
+    pub fn hidden_tokens(&self, layer: u32) -> Result<Option<[u32; 2]>, TokensDiffer> {
+        let heads = [self.probe.as_ref(), self.safe.as_ref().map(|(m, _)| m)];
+        let mut reading = heads.into_iter().flatten().filter(|m| m.layer == layer);
+        let first = reading.next().and_then(|m| m.tokens);
+        match reading.find(|m| m.tokens != first) {
+            Some(m) => Err(TokensDiffer {
+                layer,
+                a: first,
+                b: m.tokens,
+            }),
+            None => Ok(first),
+        }
     }
 
     /// The `model_id` the thresholds must name: the probe's, else the SAFE head's, else the

@@ -276,6 +276,10 @@ impl<C: Clock> Monitor<C> {
         self.models.source
     }
 
+    pub fn models(&self) -> &Models {
+        &self.models
+    }
+
     /// The join parts every attempt needs (bits of [`part`]).
     pub fn required(&self) -> u32 {
         self.required

@@ -245,3 +245,95 @@ fn logs_that_cannot_be_replayed_are_usage_errors_that_say_why() {
         assert!(err.contains(says), "{args:?}: {err}");
     }
 }
+
+/// A copy of the shipped tiny models without the attention monitor: what a pooled log can
+/// replay.
+fn heads_only(env: &Env) -> String {
+    let dir = format!("{}/heads-only", env.root);
+    std::fs::create_dir_all(&dir).expect("dir");
+    for e in std::fs::read_dir(MODELS).expect("models") {
+        let p = e.expect("entry").path();
+        if p.file_name().is_some_and(|n| n != "attention.toml") && p.is_file() {
+            let to = Path::new(&dir).join(p.file_name().expect("name"));
+            std::fs::copy(&p, to).expect("copy");
+        }
+    }
+    dir
+}
+
+/// A log of pooled rows (`--tensors pooled`: kilobytes a step instead of the full hidden
+/// states) replays the probe and SAFE exactly as the log of every tensor does, result for
+/// result and bit for bit — for a VLA that pools on its side (one row) and for one that sends
+/// every token (the recorder's mean over every token is the sidecar's own pooling; the
+/// roles recombined would differ in the last bits). With the attention monitor configured, a
+/// pooled log is refused, saying why.
+#[test]
+fn a_pooled_log_replays_the_probe_and_safe_as_the_full_log_does() {
+    let env = Env::new("replaypooled");
+    std::fs::create_dir_all(&env.root).expect("root");
+    let models = heads_only(&env);
+    for hidden in ["full", "pooled"] {
+        let mut replayed = Vec::new();
+        for tensors in ["all", "pooled"] {
+            let log = format!("{}/{hidden}-{tensors}.mcap", env.root);
+            let o = env
+                .vigil(&[
+                    "sim",
+                    "--offline",
+                    "--profile",
+                    "tiny",
+                    "--episodes",
+                    "4",
+                    "--seed",
+                    "3",
+                    "--hidden",
+                    hidden,
+                    "--tensors",
+                    tensors,
+                    "--out",
+                    &log,
+                ])
+                .output()
+                .expect("sim");
+            assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+            let out = format!("{}/{hidden}-{tensors}-replay.mcap", env.root);
+            let (o, s) = replay(&env, &[&log, "--models", &models, "--out", &out]);
+            assert!(
+                o.status.success(),
+                "{s}\n{}",
+                String::from_utf8_lossy(&o.stderr)
+            );
+            assert_eq!(s["unusable_frames"], 0, "{hidden} {tensors}: {s}");
+            replayed.push(live_results(Path::new(&out)));
+            if tensors == "pooled" {
+                let (o, _) = replay(&env, &[&log, "--models", MODELS]);
+                let err = String::from_utf8_lossy(&o.stderr);
+                assert_eq!(o.status.code(), Some(2), "{err}");
+                assert!(err.contains("without attention.toml"), "{err}");
+            }
+        }
+        let (all, pooled) = (&replayed[0], &replayed[1]);
+        assert!(all.len() > 50, "{hidden}: {} results", all.len());
+        let scored = all
+            .values()
+            .flatten()
+            .filter(|m| m.safe_score.is_finite() && m.d_t.is_finite())
+            .count();
+        assert!(
+            scored > 50,
+            "{hidden}: {scored} results with a probe distance and a SAFE score"
+        );
+        // Bytes, not floats: the attention fields are NaN without the attention monitor.
+        let bits = |r: &BTreeMap<(u64, u64, u32), Vec<MonitorHeader>>| -> Vec<Vec<u8>> {
+            r.values()
+                .flatten()
+                .map(|m| bytemuck::bytes_of(&vigil::offline::replay::masked(m)).to_vec())
+                .collect()
+        };
+        assert_eq!(
+            (all.keys().collect::<Vec<_>>(), bits(all)),
+            (pooled.keys().collect::<Vec<_>>(), bits(pooled)),
+            "{hidden}: the pooled log's results differ from the full log's"
+        );
+    }
+}

@@ -76,5 +76,7 @@ def test_published_hidden_states_load_back_exactly(env, vigil, tmp_path):
     # Whole roles recombine into the mean over every token.
     counts = {r: pooled.role_counts(r)[keep][:, None] for r in ("other", *ROLES)}
     recombined = sum(counts[r] * pooled.role_means(r)[keep] for r in counts) / 10
-    np.testing.assert_allclose(recombined, np.stack([f.astype(np.float32).mean(0) for f in frames]),
-                               rtol=1e-5, atol=1e-6)
+    every = np.stack([f.astype(np.float32).mean(0) for f in frames])
+    np.testing.assert_allclose(recombined, every, rtol=1e-5, atol=1e-6)
+    # And the recorder's own mean over every token (what a head over every token reads).
+    np.testing.assert_allclose(pooled.all_means()[keep], every, rtol=1e-6, atol=1e-6)

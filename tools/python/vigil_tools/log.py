@@ -143,6 +143,12 @@ class Channel:
     def role_counts(self, role: str) -> np.ndarray:
         return np.array([r.count for m in self.messages for r in m.roles if r.role == role])
 
+    def all_means(self) -> np.ndarray:
+        """Per-step means over every token from a `hidden_pooled` channel, [steps, dim]: the
+        sidecar's own pooling for a head over every token. Frames of several rows only (a
+        pooled frame's row is `role_means("pooled")`)."""
+        return np.stack([tensor(m.all) for m in self.messages if m.HasField("all")])
+
 
 @dataclass
 class Log:
