@@ -2,13 +2,15 @@
 //! attention included) per profile, replayed through the profile's shipped monitors with one
 //! run per job — results per second and MB/s of log — beside a floor measured in the same run:
 //! reading the same file's bytes once. Peak RSS of the replay from `/proc` (VmHWM) says what
-//! "bounded memory" means in bytes. Each log is deleted once measured unless `--keep`.
+//! "bounded memory" means in bytes. Then the pooled-feature monitors alone (probe and SAFE)
+//! from a `--tensors pooled` log, on one core. Each log is deleted once measured unless
+//! `--keep`.
 //!
 //! `cargo build --release && cargo run --release -p vigil-perf --bin replay_throughput --
 //! [--episodes 20] [--profiles tiny,openvla,pi0] [--vigil target/release/vigil] [--dir DIR]
 //! [--keep]`
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Instant;
 
@@ -103,6 +105,69 @@ fn main() {
             "| {profile} | {episodes} | {results} | {mb:.0} | {secs:.2} | {:.0} | {:.0} | {:.0} | {:.0} |",
             results as f64 / secs,
             mb / secs,
+            mb / floor_s,
+            peak_kb as f64 / 1e3,
+        );
+    }
+    pooled(&vigil, &dir, profiles, keep);
+}
+
+/// The pooled-feature monitors (probe and SAFE, the profile's shipped heads without
+/// `attention.toml`) replayed from a `--tensors pooled` log of ten times the episodes: one run
+/// is one thread, so results/s is per core. Model loading is inside the wall time.
+fn pooled(vigil: &Path, dir: &Path, profiles: &str, keep: bool) {
+    println!();
+    println!("Pooled-feature replay (probe + SAFE from `--tensors pooled`, one core):");
+    println!();
+    println!(
+        "| profile | episodes | results | MB | replay s | results/s | floor MB/s | peak RSS MB |"
+    );
+    println!("|---|---|---|---|---|---|---|---|");
+    for profile in profiles.split(',') {
+        let episodes = "200";
+        let log = dir.join(format!("{profile}-pooled.mcap"));
+        run(Command::new(vigil)
+            .args([
+                "sim",
+                "--offline",
+                "--profile",
+                profile,
+                "--tensors",
+                "pooled",
+            ])
+            .args(["--episodes", episodes, "--out"])
+            .arg(&log));
+        let models = dir.join(format!("{profile}-heads"));
+        std::fs::create_dir_all(&models).unwrap_or_else(|e| fail(format!("{models:?}: {e}")));
+        let shipped = PathBuf::from(format!("monitor-models/{profile}"));
+        for e in std::fs::read_dir(&shipped).unwrap_or_else(|e| fail(format!("{shipped:?}: {e}"))) {
+            let p = e.unwrap_or_else(|e| fail(format!("{e}"))).path();
+            if p.is_file() && p.file_name().is_some_and(|n| n != "attention.toml") {
+                let to = models.join(p.file_name().unwrap_or_default());
+                std::fs::copy(&p, &to).unwrap_or_else(|e| fail(format!("{to:?}: {e}")));
+            }
+        }
+        let (s, peak_kb, secs) = peak_rss_kb(
+            Command::new(vigil)
+                .arg("replay")
+                .arg(&log)
+                .arg("--models")
+                .arg(&models)
+                .args(["--json", "--jobs", "1"]),
+        );
+        let unusable = s["unusable_frames"].as_u64().unwrap_or(0);
+        if unusable > 0 {
+            fail(format!("{profile}: {unusable} unusable frames: {s}"));
+        }
+        let mb = std::fs::metadata(&log).map_or(0, |m| m.len()) as f64 / 1e6;
+        let (floor_s, _) = read_once(&log);
+        let results = s["replayed_results"].as_u64().unwrap_or(0);
+        if !keep {
+            std::fs::remove_file(&log).unwrap_or_else(|e| fail(format!("{log:?}: {e}")));
+        }
+        println!(
+            "| {profile} | {episodes} | {results} | {mb:.0} | {secs:.2} | {:.0} | {:.0} | {:.0} |",
+            results as f64 / secs,
             mb / floor_s,
             peak_kb as f64 / 1e3,
         );
