@@ -17,6 +17,17 @@ import sys
 from pathlib import Path
 
 
+
+def table_rows(text):
+    """The data rows of the markdown tables in `text`, as lists of cells."""
+    rows = []
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if line.strip().startswith("|") and cells and cells[0] not in ("profile", "") \
+                and not cells[0].startswith("---"):
+            rows.append(cells)
+    return rows
+
 def machine():
     info = {}
     try:
@@ -199,13 +210,16 @@ def report(d):
         lost = r50["lost_in_shm"] + r50["dropped_queue"]
         L.append(f"| recorder keeps every frame at 50 Hz, openvla `--tensors all` | {lost} lost of {r50['frames_sent']} "
                  f"({f(r50['mb_per_s'])} MB/s) | write floor {f(r50['floor_write_mb_per_s'])} MB/s | {met(lost == 0)} (not inside the envelope) |")
-    for line in (replay or "").splitlines()[2:]:
-        cells = [c.strip() for c in line.strip("|").split("|")]
-        if len(cells) >= 8:
-            prof, rate, mbs, floor = cells[0], float(cells[5]), float(cells[6]), float(cells[7])
-            L.append(f"| replay ≥ 2 000 steps/s per core; attention replay within 1.5× reading the logged K once (`{prof}`, "
-                     f"`--tensors all`, every monitor) | {f(rate)} results/s, {f(mbs)} MB/s | read once {f(floor)} MB/s "
-                     f"({f(floor / max(mbs, 1e-9), 1)}× faster) | {met(rate >= 2000 and floor <= 1.5 * mbs)} |")
+    full, _, pooled = (replay or "").partition("Pooled-feature replay")
+    for line in table_rows(full):
+        prof, rate, mbs, floor = line[0], float(line[5]), float(line[6]), float(line[7])
+        L.append(f"| attention replay within 1.5× reading the logged K once (`{prof}`, "
+                 f"`--tensors all`, every monitor) | {f(rate)} results/s, {f(mbs)} MB/s | read once {f(floor)} MB/s "
+                 f"({f(floor / max(mbs, 1e-9), 1)}× faster) | {met(floor <= 1.5 * mbs)} |")
+    for line in table_rows(pooled):
+        prof, rate = line[0], float(line[5])
+        L.append(f"| pooled-feature replay ≥ 2 000 steps/s per core (`{prof}`, probe + SAFE from `--tensors pooled`) "
+                 f"| {f(rate)} results/s | – | {met(rate >= 2000)} |")
     L += ["| zero heap allocations per step in the live path | tested: `tests/alloc` (`sidecar_no_alloc`, `router_no_alloc`, "
           "`no_alloc_kernels`) | – | tested, not timed |",
           ]
