@@ -426,30 +426,36 @@ mod tests {
     use crate::ipc::{create_node, IpcEnv, SignalPublisher};
     use ipc_schemas::{service_name, ActionHeader, EpisodeHeader, Source};
 
-    /// Records the order frames are handed over in; on the first chunk it publishes an
-    /// episode frame and then a chunk on the other stream input, as a publisher would while
-    /// the loop is between inputs.
-    struct Order3 {
-        seen: Vec<(usize, u64)>,
-        episode: SignalPublisher<EpisodeHeader>,
-        second: SignalPublisher<ActionHeader>,
+    /// Records what it is told, in order: frames as (input, episode), goings. With
+    /// `on_first`, the first frame makes it publish an episode frame and then a chunk on the
+    /// other stream input, as a publisher would while the loop is between inputs.
+    #[derive(Default)]
+    struct Told {
+        seen: Vec<(&'static str, usize, u64)>,
+        on_first: Option<(
+            SignalPublisher<EpisodeHeader>,
+            SignalPublisher<ActionHeader>,
+        )>,
     }
 
-    impl Handler for Order3 {
+    impl Handler for Told {
         fn frame(&mut self, k: usize, _: Signal, header: &[u8], _: &[u8]) {
             let c: ipc_schemas::Common =
                 bytemuck::pod_read_unaligned(&header[..size_of::<ipc_schemas::Common>()]);
-            self.seen.push((k, c.episode));
-            if self.seen.len() == 1 {
+            self.seen.push(("frame", k, c.episode));
+            if let (1, Some((episode, second))) = (self.seen.len(), &self.on_first) {
                 let mut e = EpisodeHeader::default();
                 e.common.episode = 2;
-                self.episode.send(&e, &[]).expect("episode sent");
+                episode.send(&e, &[]).expect("episode sent");
                 let mut a = ActionHeader::default();
                 a.common.episode = 3;
-                self.second.send(&a, &[]).expect("chunk sent");
+                second.send(&a, &[]).expect("chunk sent");
             }
         }
         fn refused(&mut self, _: usize) {}
+        fn publisher_gone(&mut self, k: usize, _: bool) {
+            self.seen.push(("gone", k, 0));
+        }
         fn next_deadline_ns(&self) -> Option<u64> {
             None
         }
@@ -496,10 +502,12 @@ mod tests {
             Station::open(&node, &specs, "station-order", ("test", Vec::new())).expect("station");
         let first = SignalPublisher::<ActionHeader>::open(&node, &name("r0", Signal::Action), 0)
             .expect("publisher");
-        let mut h = Order3 {
+        let mut h = Told {
             seen: Vec::new(),
-            episode: SignalPublisher::open(&node, &name("r0", Signal::Episode), 0).expect("pub"),
-            second: SignalPublisher::open(&node, &name("r1", Signal::Action), 0).expect("pub"),
+            on_first: Some((
+                SignalPublisher::open(&node, &name("r0", Signal::Episode), 0).expect("pub"),
+                SignalPublisher::open(&node, &name("r1", Signal::Action), 0).expect("pub"),
+            )),
         };
         let mut a = ActionHeader::default();
         a.common.episode = 1;
@@ -507,31 +515,8 @@ mod tests {
         let Station { inputs, reader } = &mut station;
         reader.read_round(inputs, &mut h);
         // The chunk of input 1, then the episode frame published before the chunk of input 2.
-        assert_eq!(h.seen, vec![(1, 1), (0, 2), (2, 3)]);
+        assert_eq!(h.seen, [("frame", 1, 1), ("frame", 0, 2), ("frame", 2, 3)]);
         let _ = std::fs::remove_dir_all(root);
-    }
-
-    /// Logs frames and goings in the order the handler is told of them.
-    #[derive(Default)]
-    struct Goings(Vec<(&'static str, usize, u64)>);
-
-    impl Handler for Goings {
-        fn frame(&mut self, k: usize, _: Signal, header: &[u8], _: &[u8]) {
-            let c: ipc_schemas::Common =
-                bytemuck::pod_read_unaligned(&header[..size_of::<ipc_schemas::Common>()]);
-            self.0.push(("frame", k, c.episode));
-        }
-        fn refused(&mut self, _: usize) {}
-        fn publisher_gone(&mut self, k: usize, _: bool) {
-            self.0.push(("gone", k, 0));
-        }
-        fn next_deadline_ns(&self) -> Option<u64> {
-            None
-        }
-        fn after_round(&mut self) {}
-        fn interval(&mut self, _: u64, _: u64, _: u64) {}
-        fn finish(&mut self) {}
-        fn event(&mut self, _: serde_json::Value) {}
     }
 
     /// A publisher that went is told after the state that waited while the loop slept: the
@@ -577,14 +562,14 @@ mod tests {
         e.common.episode = 2;
         side.send(&e, &[]).expect("sent");
         drop(chunks);
-        let mut h = Goings::default();
+        let mut h = Told::default();
         let opts = LoopOptions {
             spin: false,
             stats_every: None,
             duration: Some(Duration::from_millis(200)),
         };
         station.run(&mut h, &opts).expect("run");
-        assert_eq!(h.0, [("frame", 0, 2), ("gone", 1, 0)]);
+        assert_eq!(h.seen, [("frame", 0, 2), ("gone", 1, 0)]);
         let _ = std::fs::remove_dir_all(root);
     }
 }

@@ -203,29 +203,10 @@ fn logs_that_cannot_be_replayed_are_usage_errors_that_say_why() {
     std::fs::create_dir_all(&env.root).expect("root");
     let empty = format!("{}/empty.mcap", env.root);
     std::fs::write(&empty, b"").expect("write");
-    let offline = |tensors: &str| {
-        let out = format!("{}/{tensors}.mcap", env.root);
-        let o = env
-            .vigil(&[
-                "sim",
-                "--offline",
-                "--profile",
-                "tiny",
-                "--episodes",
-                "1",
-                "--seed",
-                "3",
-                "--tensors",
-                tensors,
-                "--out",
-                &out,
-            ])
-            .output()
-            .expect("sim");
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        out
-    };
-    let (none, all) = (offline("none"), offline("all"));
+    let (none, all) = (
+        offline(&env, "none", &["--episodes", "1"]),
+        offline(&env, "all", &["--episodes", "1"]),
+    );
     for (args, says) in [
         (vec![empty.as_str(), "--models", MODELS], "not an MCAP"),
         (vec![none.as_str(), "--models", MODELS], "--tensors all"),
@@ -244,6 +225,19 @@ fn logs_that_cannot_be_replayed_are_usage_errors_that_say_why() {
         assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
         assert!(err.contains(says), "{args:?}: {err}");
     }
+}
+
+/// A `vigil sim --offline` log of the tiny profile (seed 3) with `--tensors tensors` and
+/// `args`; its path.
+fn offline(env: &Env, tensors: &str, args: &[&str]) -> String {
+    let out = format!("{}/{tensors}{}.mcap", env.root, args.concat());
+    let sim = ["sim", "--offline", "--profile", "tiny", "--seed", "3"];
+    let o = env
+        .vigil(&[&sim[..], args, &["--tensors", tensors, "--out", &out]].concat())
+        .output()
+        .expect("sim");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    out
 }
 
 /// A copy of the shipped tiny models without the attention monitor: what a pooled log can
@@ -275,27 +269,7 @@ fn a_pooled_log_replays_the_probe_and_safe_as_the_full_log_does() {
     for hidden in ["full", "pooled"] {
         let mut replayed = Vec::new();
         for tensors in ["all", "pooled"] {
-            let log = format!("{}/{hidden}-{tensors}.mcap", env.root);
-            let o = env
-                .vigil(&[
-                    "sim",
-                    "--offline",
-                    "--profile",
-                    "tiny",
-                    "--episodes",
-                    "4",
-                    "--seed",
-                    "3",
-                    "--hidden",
-                    hidden,
-                    "--tensors",
-                    tensors,
-                    "--out",
-                    &log,
-                ])
-                .output()
-                .expect("sim");
-            assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+            let log = offline(&env, tensors, &["--episodes", "4", "--hidden", hidden]);
             let out = format!("{}/{hidden}-{tensors}-replay.mcap", env.root);
             let (o, s) = replay(&env, &[&log, "--models", &models, "--out", &out]);
             assert!(

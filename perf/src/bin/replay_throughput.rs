@@ -70,6 +70,57 @@ fn peak_rss_kb(cmd: &mut Command) -> (serde_json::Value, u64, f64) {
     (summary, peak, secs)
 }
 
+/// One replay measured: a `--tensors` log of `episodes` simulated, replayed through `models`
+/// (`--jobs 1`: a run is one thread anyway), read once for the floor, deleted unless `keep`
+/// (an openvla log of 20 episodes is 14 GB: kept, a few runs fill a disk — one did, and the
+/// next CI build on it died).
+struct Measured {
+    results: u64,
+    mb: f64,
+    secs: f64,
+    floor_mb_s: f64,
+    peak_mb: f64,
+}
+
+fn measure(vigil: &Path, log: &Path, sim: [&str; 3], models: &Path, keep: bool) -> Measured {
+    let [profile, tensors, episodes] = sim;
+    run(Command::new(vigil)
+        .args([
+            "sim",
+            "--offline",
+            "--profile",
+            profile,
+            "--tensors",
+            tensors,
+        ])
+        .args(["--episodes", episodes, "--out"])
+        .arg(log));
+    let (s, peak_kb, secs) = peak_rss_kb(
+        Command::new(vigil)
+            .arg("replay")
+            .arg(log)
+            .arg("--models")
+            .arg(models)
+            .args(["--json", "--jobs", "1"]),
+    );
+    let unusable = s["unusable_frames"].as_u64().unwrap_or(0);
+    if unusable > 0 {
+        fail(format!("{profile}: {unusable} unusable frames: {s}"));
+    }
+    let mb = std::fs::metadata(log).map_or(0, |m| m.len()) as f64 / 1e6;
+    let (floor_s, _) = read_once(log);
+    if !keep {
+        std::fs::remove_file(log).unwrap_or_else(|e| fail(format!("{log:?}: {e}")));
+    }
+    Measured {
+        results: s["replayed_results"].as_u64().unwrap_or(0),
+        mb,
+        secs,
+        floor_mb_s: mb / floor_s,
+        peak_mb: peak_kb as f64 / 1e3,
+    }
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let episodes = arg(&args, "--episodes").unwrap_or("20");
@@ -82,39 +133,25 @@ fn main() {
     println!("|---|---|---|---|---|---|---|---|---|");
     for profile in profiles.split(',') {
         let log = dir.join(format!("{profile}-all.mcap"));
-        run(Command::new(&vigil)
-            .args(["sim", "--offline", "--profile", profile, "--tensors", "all"])
-            .args(["--episodes", episodes, "--out"])
-            .arg(&log));
-        let models = format!("monitor-models/{profile}");
-        let (s, peak_kb, secs) = peak_rss_kb(
-            Command::new(&vigil)
-                .arg("replay")
-                .arg(&log)
-                .args(["--models", &models, "--json"]),
-        );
-        let mb = std::fs::metadata(&log).map_or(0, |m| m.len()) as f64 / 1e6;
-        let (floor_s, _) = read_once(&log);
-        let results = s["replayed_results"].as_u64().unwrap_or(0);
-        // An openvla log of 20 episodes is 14 GB: kept, a few runs fill a disk (one did, and
-        // the next CI build on it died).
-        if !keep {
-            std::fs::remove_file(&log).unwrap_or_else(|e| fail(format!("{log:?}: {e}")));
-        }
+        let models = PathBuf::from(format!("monitor-models/{profile}"));
+        let m = measure(&vigil, &log, [profile, "all", episodes], &models, keep);
         println!(
-            "| {profile} | {episodes} | {results} | {mb:.0} | {secs:.2} | {:.0} | {:.0} | {:.0} | {:.0} |",
-            results as f64 / secs,
-            mb / secs,
-            mb / floor_s,
-            peak_kb as f64 / 1e3,
+            "| {profile} | {episodes} | {} | {:.0} | {:.2} | {:.0} | {:.0} | {:.0} | {:.0} |",
+            m.results,
+            m.mb,
+            m.secs,
+            m.results as f64 / m.secs,
+            m.mb / m.secs,
+            m.floor_mb_s,
+            m.peak_mb,
         );
     }
     pooled(&vigil, &dir, profiles, keep);
 }
 
 /// The pooled-feature monitors (probe and SAFE, the profile's shipped heads without
-/// `attention.toml`) replayed from a `--tensors pooled` log of ten times the episodes: one run
-/// is one thread, so results/s is per core. Model loading is inside the wall time.
+/// `attention.toml`) replayed from a `--tensors pooled` log of 200 episodes: one run is one
+/// thread, so results/s is per core. Model loading is inside the wall time.
 fn pooled(vigil: &Path, dir: &Path, profiles: &str, keep: bool) {
     println!();
     println!("Pooled-feature replay (probe + SAFE from `--tensors pooled`, one core):");
@@ -125,18 +162,6 @@ fn pooled(vigil: &Path, dir: &Path, profiles: &str, keep: bool) {
     println!("|---|---|---|---|---|---|---|---|");
     for profile in profiles.split(',') {
         let episodes = "200";
-        let log = dir.join(format!("{profile}-pooled.mcap"));
-        run(Command::new(vigil)
-            .args([
-                "sim",
-                "--offline",
-                "--profile",
-                profile,
-                "--tensors",
-                "pooled",
-            ])
-            .args(["--episodes", episodes, "--out"])
-            .arg(&log));
         let models = dir.join(format!("{profile}-heads"));
         std::fs::create_dir_all(&models).unwrap_or_else(|e| fail(format!("{models:?}: {e}")));
         let shipped = PathBuf::from(format!("monitor-models/{profile}"));
@@ -147,29 +172,16 @@ fn pooled(vigil: &Path, dir: &Path, profiles: &str, keep: bool) {
                 std::fs::copy(&p, &to).unwrap_or_else(|e| fail(format!("{to:?}: {e}")));
             }
         }
-        let (s, peak_kb, secs) = peak_rss_kb(
-            Command::new(vigil)
-                .arg("replay")
-                .arg(&log)
-                .arg("--models")
-                .arg(&models)
-                .args(["--json", "--jobs", "1"]),
-        );
-        let unusable = s["unusable_frames"].as_u64().unwrap_or(0);
-        if unusable > 0 {
-            fail(format!("{profile}: {unusable} unusable frames: {s}"));
-        }
-        let mb = std::fs::metadata(&log).map_or(0, |m| m.len()) as f64 / 1e6;
-        let (floor_s, _) = read_once(&log);
-        let results = s["replayed_results"].as_u64().unwrap_or(0);
-        if !keep {
-            std::fs::remove_file(&log).unwrap_or_else(|e| fail(format!("{log:?}: {e}")));
-        }
+        let log = dir.join(format!("{profile}-pooled.mcap"));
+        let m = measure(vigil, &log, [profile, "pooled", episodes], &models, keep);
         println!(
-            "| {profile} | {episodes} | {results} | {mb:.0} | {secs:.2} | {:.0} | {:.0} | {:.0} |",
-            results as f64 / secs,
-            mb / floor_s,
-            peak_kb as f64 / 1e3,
+            "| {profile} | {episodes} | {} | {:.0} | {:.2} | {:.0} | {:.0} | {:.0} |",
+            m.results,
+            m.mb,
+            m.secs,
+            m.results as f64 / m.secs,
+            m.floor_mb_s,
+            m.peak_mb,
         );
     }
 }
