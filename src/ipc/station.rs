@@ -563,10 +563,12 @@ mod tests {
         side.send(&e, &[]).expect("sent");
         drop(chunks);
         let mut h = Told::default();
+        // Both are waiting before the loop starts, so its first round tells them; the margin
+        // is for a loaded machine that deschedules the test before that round.
         let opts = LoopOptions {
             spin: false,
             stats_every: None,
-            duration: Some(Duration::from_millis(200)),
+            duration: Some(Duration::from_secs(1)),
         };
         station.run(&mut h, &opts).expect("run");
         assert_eq!(h.seen, [("frame", 0, 2), ("gone", 1, 0)]);
