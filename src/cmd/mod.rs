@@ -219,6 +219,16 @@ pub fn lines_dropped() -> serde_json::Value {
     serde_json::json!({"stdout": dropped(Stream::Stdout), "stderr": dropped(Stream::Stderr)})
 }
 
+/// How many times each input woke a station's loop, by service, for a process's summary.
+pub fn wakes_json(station: &vigil::ipc::station::Station) -> serde_json::Value {
+    station
+        .wakes()
+        .into_iter()
+        .map(|(service, n)| (service, serde_json::json!(n)))
+        .collect::<serde_json::Map<_, _>>()
+        .into()
+}
+
 /// Writes to stdout; when the reader has gone (a closed pipe, as in `vigil schema | head`) the
 /// command has nothing left to do and exits quietly with code 0, as Unix tools do, instead of
 /// panicking like `print!`.

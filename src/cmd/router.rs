@@ -379,6 +379,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         "latency": live.latency().summary(),
         "receive_errors": station.receive_errors(),
         "dead_publishers": station.dead_publishers(),
+        "wakes": super::wakes_json(&station),
         "untrusted_publishers": station.refused(),
         "lines_dropped": lines_dropped(),
         "cost": report,

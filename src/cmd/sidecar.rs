@@ -138,10 +138,13 @@ pub fn run(a: &Args) -> Result<(), Failure> {
             signal: *signal,
             service: name.clone(),
             // What the VLA's frames are judged with is drained before them. An attempt waits
-            // for its robot state and context (they must wake the loop); decisions settle the
-            // SAFE history only when the next step begins, so they need not.
+            // for its context (one per episode: it wakes the loop) and for the robot state
+            // that passes its capture time, which wakes the loop only while one waits (a
+            // controller reports at 100–1000 Hz); decisions settle the SAFE history only when
+            // the next step begins, so they need not.
             order: match signal {
-                Signal::Context | Signal::RobotState => Order::Side,
+                Signal::Context => Order::Side,
+                Signal::RobotState => Order::Awaited,
                 Signal::Decision => Order::Quiet,
                 _ => Order::Stream,
             },
@@ -249,6 +252,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
     summary["seconds"] = json!(started.elapsed().as_secs_f64());
     summary["receive_errors"] = json!(station.receive_errors());
     summary["dead_publishers"] = json!(station.dead_publishers());
+    summary["wakes"] = super::wakes_json(&station);
     summary["untrusted_publishers"] = json!(station.refused());
     summary["lines_dropped"] = lines_dropped();
     summary["lanes"] = json!(dispatch.lanes.iter().map(lane_summary).collect::<Vec<_>>());
@@ -289,6 +293,10 @@ impl Handler for Run<'_, '_> {
 
     fn next_deadline_ns(&self) -> Option<u64> {
         self.dispatch.next_deadline()
+    }
+
+    fn awaiting(&self) -> bool {
+        self.dispatch.awaiting()
     }
 
     fn after_round(&mut self) {

@@ -1,5 +1,5 @@
 //! The event loop every vigil process that judges frames runs (`vigil sidecar`, `vigil
-//! router`): its input services, the trust gate on each, one WaitSet over their listeners,
+//! router`): its input services, the trust gate on each, a WaitSet over their listeners,
 //! deadlines, dead publishers, housekeeping and the stats interval. The process itself is a
 //! [`Handler`]: it is handed each admitted frame in place and asked when it next needs to be
 //! woken; everything else here is the same for both.
@@ -8,9 +8,9 @@
 //! deadline, the next stats interval or [`ROUND`] passes; drain the woken listeners' events
 //! (quiet inputs' once per [`HOUSEKEEPING`]); then read the inputs. *Side* inputs (what frames
 //! are judged with: robot state, context, episode, decisions; *quiet* ones are side inputs
-//! that do not wake the loop) are drained before every turn, and *stream* inputs one frame
-//! each in turn, so the parts of one step are filed together and what was published before a
-//! frame is there when it is judged. Reading is bounded ([`DRAIN_MAX`] turns) so a publisher
+//! that do not wake the loop, *awaited* ones wake it only while the handler waits for one) are
+//! drained before every turn, and *stream* inputs one frame each in turn, so the parts of one
+//! step are filed together and what was published before a frame is there when it is judged. Reading is bounded ([`DRAIN_MAX`] turns) so a publisher
 //! faster than the process cannot keep it reading. Then [`Handler::publisher_gone`] for each
 //! publisher that died or left (after the state read meanwhile), [`Handler::after_round`]
 //! (deadlines, logging), dead-node reaping once per [`HOUSEKEEPING`], and
@@ -53,6 +53,11 @@ pub enum Order {
     /// until then the publisher's notify sends nothing. A robot state at 500 Hz no longer
     /// wakes a process whose steps come at 10 Hz.
     Quiet,
+    /// Read as [`Order::Quiet`], and it wakes the loop only while [`Handler::awaiting`] says
+    /// a frame waits for it: the sidecar's robot state, which an attempt may wait for (the
+    /// sample that passes its capture time) but which a controller sends at 100–1000 Hz, far
+    /// more often than anything waits for it.
+    Awaited,
     /// One frame per turn, in turn with the other streams.
     Stream,
 }
@@ -76,6 +81,10 @@ pub trait Handler {
     fn publisher_gone(&mut self, _k: usize, _died: bool) {}
     /// When the handler next needs a round, CLOCK_MONOTONIC ns.
     fn next_deadline_ns(&self) -> Option<u64>;
+    /// Whether something waits for an [`Order::Awaited`] input: asked before every sleep.
+    fn awaiting(&self) -> bool {
+        false
+    }
     /// After every round's reading: expire deadlines, log.
     fn after_round(&mut self);
     /// Once per stats period, and at the end: the interval from `start_ns` to `end_ns` ended;
@@ -128,6 +137,8 @@ struct Seen {
     gate: Gate,
     /// Notifier-dead events seen.
     dead: u64,
+    /// Times its listener woke the loop.
+    wakes: u64,
 }
 
 /// A process's inputs and what they saw.
@@ -200,6 +211,16 @@ impl Station {
         self.reader.receive_errors
     }
 
+    /// How many times each input's listener woke the loop, by service (a quiet input's
+    /// never; an awaited one's only while something waited for it).
+    pub fn wakes(&self) -> Vec<(String, u64)> {
+        self.inputs
+            .iter()
+            .zip(&self.reader.seen)
+            .map(|(i, s)| (i.sub.service().to_string(), s.wakes))
+            .collect()
+    }
+
     /// Runs rounds until a termination request or `opts.duration`.
     pub fn run(
         &mut self,
@@ -208,25 +229,18 @@ impl Station {
     ) -> Result<LoopEnd, StationError> {
         let Station { inputs, reader } = self;
         let inputs = &inputs[..];
-        let waitset = WaitSetBuilder::new()
-            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
-            .create::<ipc::Service>()
-            .map_err(|e| StationError::WaitSet(format!("{e:?}")))?;
-        // `guards[g]` wakes the loop for input `woken[g]`; quiet inputs have no guard.
-        let (mut guards, mut woken) = (Vec::new(), Vec::new());
-        for (k, i) in inputs.iter().enumerate() {
-            if i.order == Order::Quiet {
-                continue;
-            }
-            guards.push(
-                waitset
-                    .attach_notification(i.sub.listener())
-                    .map_err(|e| StationError::WaitSet(format!("{e:?}")))?,
-            );
-            woken.push(k);
-        }
-        let _wake =
-            shutdown::attach(&waitset).map_err(|e| StationError::WaitSet(format!("{e:?}")))?;
+        // Two WaitSets over the same listeners when an input is awaited: `awaiting` watches
+        // it too and is slept on while the handler waits for it; `idle` leaves it out, so its
+        // frames do not wake the loop (its one pending datagram wakes `awaiting` at once when
+        // the loop changes over, which only reads what it would read anyway).
+        let idle = Watch::new(false)?;
+        let awaiting = inputs
+            .iter()
+            .any(|i| i.order == Order::Awaited)
+            .then(|| Watch::new(true))
+            .transpose()?;
+        let idle = idle.attach(inputs)?;
+        let awaiting = awaiting.as_ref().map(|w| w.attach(inputs)).transpose()?;
         let started = Instant::now();
         let every = opts.stats_every.unwrap_or(HOUSEKEEPING);
         let (mut next_interval, mut interval_start) = (Instant::now() + every, monotonic_ns());
@@ -248,26 +262,17 @@ impl Station {
                 timeout = timeout.min(u.saturating_sub(started.elapsed()));
             }
             for (t, i) in triggered.iter_mut().zip(inputs) {
-                *t = opts.spin || (i.order == Order::Quiet && look_at_quiet);
+                let quiet = matches!(i.order, Order::Quiet | Order::Awaited);
+                *t = opts.spin || (quiet && look_at_quiet);
             }
             look_at_quiet = false;
             let mut terminated = false;
             if !opts.spin {
-                let result = waitset.wait_and_process_once_with_timeout(
-                    |id| {
-                        for (g, &k) in guards.iter().zip(&woken) {
-                            triggered[k] |= id.has_event_from(g);
-                        }
-                        CallbackProgression::Continue
-                    },
-                    timeout,
-                );
-                match result {
-                    Ok(WaitSetRunResult::TerminationRequest) => terminated = true,
-                    // Any signal interrupts the wait (SIGCONT too): only the latch ends the run.
-                    Ok(_) => {}
-                    Err(e) => return Err(StationError::WaitSet(format!("{e:?}"))),
-                }
+                let watch = match &awaiting {
+                    Some(a) if h.awaiting() => a,
+                    _ => &idle,
+                };
+                terminated = watch.wait(timeout, &mut triggered, &mut reader.seen)?;
             }
             reader.wakeups(inputs, &triggered);
             reader.read_round(inputs, h);
@@ -299,6 +304,88 @@ impl Station {
         let end_ns = monotonic_ns();
         h.interval(interval_start, end_ns, reader.receive_errors);
         Ok(end)
+    }
+}
+
+/// One WaitSet; `awaited`: whether it also watches the awaited inputs.
+struct Watch {
+    waitset: WaitSet<ipc::Service>,
+    awaited: bool,
+}
+
+/// A [`Watch`]'s attachments: `guards[g]` wakes the loop for input `woken[g]`.
+struct Attached<'w, 'a> {
+    waitset: &'w WaitSet<ipc::Service>,
+    guards: Vec<WaitSetGuard<'w, 'a, ipc::Service>>,
+    woken: Vec<usize>,
+    _wake: Option<WaitSetGuard<'w, 'static, ipc::Service>>,
+}
+
+impl Watch {
+    fn new(awaited: bool) -> Result<Watch, StationError> {
+        let waitset = WaitSetBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<ipc::Service>()
+            .map_err(|e| StationError::WaitSet(format!("{e:?}")))?;
+        Ok(Watch { waitset, awaited })
+    }
+
+    fn attach<'w, 'a>(&'w self, inputs: &'a [Input]) -> Result<Attached<'w, 'a>, StationError> {
+        let (mut guards, mut woken) = (Vec::new(), Vec::new());
+        for (k, i) in inputs.iter().enumerate() {
+            let watched = match i.order {
+                Order::Quiet => false,
+                Order::Awaited => self.awaited,
+                Order::Side | Order::Stream => true,
+            };
+            if watched {
+                guards.push(
+                    self.waitset
+                        .attach_notification(i.sub.listener())
+                        .map_err(|e| StationError::WaitSet(format!("{e:?}")))?,
+                );
+                woken.push(k);
+            }
+        }
+        let wake =
+            shutdown::attach(&self.waitset).map_err(|e| StationError::WaitSet(format!("{e:?}")))?;
+        Ok(Attached {
+            waitset: &self.waitset,
+            guards,
+            woken,
+            _wake: wake,
+        })
+    }
+}
+
+impl Attached<'_, '_> {
+    /// Sleeps until a watched listener fires or `timeout` passes; marks the inputs whose
+    /// listener fired in `triggered` and counts their wake-ups. Whether termination was
+    /// requested.
+    fn wait(
+        &self,
+        timeout: Duration,
+        triggered: &mut [bool],
+        seen: &mut [Seen],
+    ) -> Result<bool, StationError> {
+        let result = self.waitset.wait_and_process_once_with_timeout(
+            |id| {
+                for (g, &k) in self.guards.iter().zip(&self.woken) {
+                    if id.has_event_from(g) {
+                        triggered[k] = true;
+                        seen[k].wakes += 1;
+                    }
+                }
+                CallbackProgression::Continue
+            },
+            timeout,
+        );
+        match result {
+            Ok(WaitSetRunResult::TerminationRequest) => Ok(true),
+            // Any signal interrupts the wait (SIGCONT too): only the latch ends the run.
+            Ok(_) => Ok(false),
+            Err(e) => Err(StationError::WaitSet(format!("{e:?}"))),
+        }
     }
 }
 
@@ -421,157 +508,4 @@ impl Reader {
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::ipc::{create_node, IpcEnv, SignalPublisher};
-    use ipc_schemas::{service_name, ActionHeader, EpisodeHeader, Source};
-
-    /// Records what it is told, in order: frames as (input, episode), goings. With
-    /// `on_first`, the first frame makes it publish an episode frame and then a chunk on the
-    /// other stream input, as a publisher would while the loop is between inputs.
-    #[derive(Default)]
-    struct Told {
-        seen: Vec<(&'static str, usize, u64)>,
-        on_first: Option<(
-            SignalPublisher<EpisodeHeader>,
-            SignalPublisher<ActionHeader>,
-        )>,
-    }
-
-    impl Handler for Told {
-        fn frame(&mut self, k: usize, _: Signal, header: &[u8], _: &[u8]) {
-            let c: ipc_schemas::Common =
-                bytemuck::pod_read_unaligned(&header[..size_of::<ipc_schemas::Common>()]);
-            self.seen.push(("frame", k, c.episode));
-            if let (1, Some((episode, second))) = (self.seen.len(), &self.on_first) {
-                let mut e = EpisodeHeader::default();
-                e.common.episode = 2;
-                episode.send(&e, &[]).expect("episode sent");
-                let mut a = ActionHeader::default();
-                a.common.episode = 3;
-                second.send(&a, &[]).expect("chunk sent");
-            }
-        }
-        fn refused(&mut self, _: usize) {}
-        fn publisher_gone(&mut self, k: usize, _: bool) {
-            self.seen.push(("gone", k, 0));
-        }
-        fn next_deadline_ns(&self) -> Option<u64> {
-            None
-        }
-        fn after_round(&mut self) {}
-        fn interval(&mut self, _: u64, _: u64, _: u64) {}
-        fn finish(&mut self) {}
-        fn event(&mut self, _: serde_json::Value) {}
-    }
-
-    #[test]
-    fn a_side_frame_published_before_a_stream_frame_is_handled_before_it() {
-        side_before_stream(Order::Side, "side");
-    }
-
-    /// A quiet input does not wake the loop, but it is read as a side input.
-    #[test]
-    fn a_quiet_frame_published_before_a_stream_frame_is_handled_before_it() {
-        side_before_stream(Order::Quiet, "quiet");
-    }
-
-    fn side_before_stream(order: Order, tag: &str) {
-        let root = std::env::temp_dir().join(format!("vigil-station-{tag}-{}", std::process::id()));
-        let env = IpcEnv {
-            config_file: None,
-            prefix: Some(format!("st{tag}{}_", std::process::id())),
-            root: Some(root.to_string_lossy().into_owned()),
-        };
-        let node = create_node("station-order", &env).expect("node").node;
-        let name = |robot: &str, s: Signal| {
-            let source = (s == Signal::Action).then_some(Source::Base);
-            service_name("order", robot, source, s, None).expect("name")
-        };
-        let spec = |robot, signal, order| InputSpec {
-            signal,
-            service: name(robot, signal),
-            order,
-        };
-        let specs = [
-            spec("r0", Signal::Episode, order),
-            spec("r0", Signal::Action, Order::Stream),
-            spec("r1", Signal::Action, Order::Stream),
-        ];
-        let mut station =
-            Station::open(&node, &specs, "station-order", ("test", Vec::new())).expect("station");
-        let first = SignalPublisher::<ActionHeader>::open(&node, &name("r0", Signal::Action), 0)
-            .expect("publisher");
-        let mut h = Told {
-            seen: Vec::new(),
-            on_first: Some((
-                SignalPublisher::open(&node, &name("r0", Signal::Episode), 0).expect("pub"),
-                SignalPublisher::open(&node, &name("r1", Signal::Action), 0).expect("pub"),
-            )),
-        };
-        let mut a = ActionHeader::default();
-        a.common.episode = 1;
-        first.send(&a, &[]).expect("sent");
-        let Station { inputs, reader } = &mut station;
-        reader.read_round(inputs, &mut h);
-        // The chunk of input 1, then the episode frame published before the chunk of input 2.
-        assert_eq!(h.seen, [("frame", 1, 1), ("frame", 0, 2), ("frame", 2, 3)]);
-        let _ = std::fs::remove_dir_all(root);
-    }
-
-    /// A publisher that went is told after the state that waited while the loop slept: the
-    /// router's hold on a dead sidecar starts from the robot state read in the same round
-    /// (told first, it was planned from the state before the sleep). A dropped publisher's
-    /// own samples go with it.
-    #[test]
-    fn a_publisher_that_went_is_told_after_the_rounds_frames() {
-        let tag = format!("gone{}", std::process::id());
-        let root = std::env::temp_dir().join(format!("vigil-station-{tag}"));
-        let env = IpcEnv {
-            config_file: None,
-            prefix: Some(format!("st{tag}_")),
-            root: Some(root.to_string_lossy().into_owned()),
-        };
-        let node = create_node("station-gone", &env).expect("node").node;
-        let name = |s: Signal| {
-            let source = (s == Signal::Action).then_some(Source::Base);
-            service_name("gone", "r0", source, s, None).expect("name")
-        };
-        let specs = [
-            InputSpec {
-                signal: Signal::Episode,
-                service: name(Signal::Episode),
-                order: Order::Quiet,
-            },
-            InputSpec {
-                signal: Signal::Action,
-                service: name(Signal::Action),
-                order: Order::Stream,
-            },
-        ];
-        let mut station =
-            Station::open(&node, &specs, "station-gone", ("test", Vec::new())).expect("station");
-        let side = SignalPublisher::<EpisodeHeader>::open(&node, &name(Signal::Episode), 0)
-            .expect("publisher");
-        let chunks = SignalPublisher::<ActionHeader>::open(&node, &name(Signal::Action), 0)
-            .expect("publisher");
-        let mut a = ActionHeader::default();
-        a.common.episode = 1;
-        chunks.send(&a, &[]).expect("sent");
-        let mut e = EpisodeHeader::default();
-        e.common.episode = 2;
-        side.send(&e, &[]).expect("sent");
-        drop(chunks);
-        let mut h = Told::default();
-        // Both are waiting before the loop starts, so its first round tells them; the margin
-        // is for a loaded machine that deschedules the test before that round.
-        let opts = LoopOptions {
-            spin: false,
-            stats_every: None,
-            duration: Some(Duration::from_secs(1)),
-        };
-        station.run(&mut h, &opts).expect("run");
-        assert_eq!(h.seen, [("frame", 0, 2), ("gone", 1, 0)]);
-        let _ = std::fs::remove_dir_all(root);
-    }
-}
+mod tests;

@@ -132,6 +132,11 @@ impl Dispatch {
             .min()
     }
 
+    /// Whether an open attempt waits for its robot state (or context).
+    pub fn awaiting(&self) -> bool {
+        self.lanes.iter().any(|l| l.monitor.waiting() > 0)
+    }
+
     /// Publishes every attempt whose deadline passed.
     pub fn poll(&mut self) {
         for l in &mut self.lanes {
