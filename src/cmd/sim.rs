@@ -58,6 +58,12 @@ pub struct Args {
     /// Steps per second (0.001 to 1000).
     #[arg(long, default_value_t = 10.0, value_parser = super::hz)]
     pub hz: f64,
+    /// Robot states per second the simulated controller reports between a step's captures,
+    /// as a real arm's controller does (100–1000 Hz), besides the one at each capture; 0: only
+    /// those. The world moves once per step, so the states between report where it stands;
+    /// an --offline log holds only the states at captures (what every step is matched with).
+    #[arg(long, default_value_t = 100.0, value_parser = state_hz)]
+    pub state_hz: f64,
     /// Episodes to run (0: until SIGINT/SIGTERM).
     #[arg(long, default_value_t = 0)]
     pub episodes: u64,
@@ -129,6 +135,14 @@ pub struct Args {
     /// frozen draws. Written to an offline log's metadata when not 1.
     #[arg(long, default_value_t = 1.0, value_parser = noise_scale)]
     pub hidden_noise_scale: f32,
+}
+
+/// 0 (no states between captures) or a rate in Hz as `--hz` takes.
+fn state_hz(s: &str) -> Result<f64, String> {
+    if s.parse::<f64>() == Ok(0.0) {
+        return Ok(0.0);
+    }
+    super::hz(s)
 }
 
 /// A finite factor between 0 and 100.
@@ -429,6 +443,7 @@ fn run_vla(
         &json!({"event": "ready", "profile": gen.profile.name, "source": gen.source().as_str(), "controller": format!("{:?}", a.controller).to_lowercase()}),
     );
     let period = Duration::from_secs_f64(1.0 / a.hz);
+    let state_every = (a.state_hz > 0.0).then(|| Duration::from_secs_f64(1.0 / a.state_hz));
     let (mut steps, mut reruns, mut successes) = (0u64, 0u64, 0u64);
     let mut e = 0;
     // One step's frames, refilled in place every step.
@@ -454,6 +469,7 @@ fn run_vla(
             episodes.update_connections()?;
             let t = monotonic_ns();
             send(&robot, &gen.robot_state(&world, t), &[])?;
+            let mut next_state = state_every.map(|p| std::time::Instant::now() + p);
             gen.step_into(&ep, &world, Draw::FIRST, t, &mut frames);
             publish_step(ports, &frames)?;
             steps += 1;
@@ -475,12 +491,23 @@ fn run_vla(
                 }
                 // Bounded slices: a termination request is seen within one (the listener's
                 // wait does not wake on it).
+                let left = next_state.map_or(left, |n| {
+                    left.min(n.saturating_duration_since(std::time::Instant::now()))
+                });
                 if left < WAIT_SLACK {
                     std::thread::sleep(left);
                 } else {
                     ports.rerun.wait((left - WAIT_SLACK).min(shutdown::SLICE));
                 }
                 reruns += answer_reruns(ports, &robot, gen, (&ep, &world), t)?;
+                if let (Some(n), Some(every)) = (next_state.as_mut(), state_every) {
+                    let now = std::time::Instant::now();
+                    if now >= *n {
+                        send(&robot, &gen.robot_state(&world, monotonic_ns()), &[])?;
+                        // On a grid, without bursts after a stall.
+                        *n = (*n + every).max(now);
+                    }
+                }
             }
             match closed.as_mut() {
                 None => advance(&ep, &mut world, &frames.moves, &gen.difficulty),

@@ -98,6 +98,7 @@ struct Logged {
     decisions: Vec<DecisionHeader>,
     commands: Vec<(u64, CommandHeader)>,
     results: Vec<(u64, MonitorHeader)>,
+    robot_states: u64,
 }
 
 fn read_log(path: &std::path::Path) -> Logged {
@@ -110,6 +111,7 @@ fn read_log(path: &std::path::Path) -> Logged {
             let Some(signal) = c.signal else {
                 return Ok(());
             };
+            self.0.robot_states += u64::from(signal == Signal::RobotState);
             if !matches!(signal, Signal::Decision | Signal::Command | Signal::Monitor) {
                 return Ok(());
             }
@@ -157,7 +159,7 @@ fn the_closed_loop_approves_judged_chunks_and_reports_what_the_vla_alone_does() 
     assert!(vla.wait().success(), "{}", vla.stderr_text());
     stop(&mut strong);
     let r = stop(&mut rout);
-    stop(&mut side);
+    let sidecar = stop(&mut side);
     stop(&mut record);
     let eps = episodes(&vla);
     assert_eq!(eps.len(), 8);
@@ -220,6 +222,27 @@ fn the_closed_loop_approves_judged_chunks_and_reports_what_the_vla_alone_does() 
         checked += 1;
     }
     assert!(checked > 0, "no approved chunk was commanded");
+
+    // The controller reports at 100 Hz, twice per step; the sidecar reads every state but
+    // wakes for one only while an attempt waits for it (each step's state comes before its
+    // frames, so hardly ever). Woken by each, it counts about as many wake-ups as states.
+    let steps = r["counters"]["steps"].as_u64().expect("steps");
+    assert!(
+        logged.robot_states > steps * 3 / 2,
+        "{} states",
+        logged.robot_states
+    );
+    let wakes = sidecar["wakes"].as_object().expect("wakes");
+    let (_, woke) = wakes
+        .iter()
+        .find(|(service, _)| service.ends_with("/robot_state"))
+        .unwrap_or_else(|| panic!("no robot_state input: {sidecar}"));
+    let woke = woke.as_u64().expect("count");
+    assert!(
+        woke * 4 < logged.robot_states,
+        "{woke} wake-ups for {} robot states",
+        logged.robot_states
+    );
 }
 
 /// Waits for an `alert` event of the given kind (a string or a `{kind: cause}` object key).

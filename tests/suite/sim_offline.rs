@@ -129,6 +129,9 @@ fn offline_log_holds_the_frames_of_a_recorded_live_run() {
         "full",
         "--wait-for",
         "vigil-record",
+        // An offline log holds the robot states at captures only.
+        "--state-hz",
+        "0",
     ]);
     assert!(sim.wait().success(), "{}", sim.stderr_text());
     let summary = stop_record(&mut rec);

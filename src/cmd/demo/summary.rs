@@ -222,6 +222,9 @@ pub fn build(p: &Parts<'_>) -> Value {
         "resolved_by_stage": p.logged["decisions"]["resolved_by_stage"],
         "commands": p.logged["commands"],
         "latched_stops": p.router["counters"]["latches"],
+        // A stop whose hold the router could not command (no current robot state): the
+        // controller's watchdog held instead.
+        "holds_unavailable": p.router["counters"]["holds_unavailable"],
         "outcomes": modes,
         "effect": effect,
         "cost": {
@@ -276,9 +279,10 @@ pub fn print(s: &Value) {
     outln!("  monitors triggered (results): {}", s["triggers"]);
     outln!("  decisions: {}", s["decisions"]);
     outln!(
-        "  resolved by stage: {}; latched stops: {}",
+        "  resolved by stage: {}; latched stops: {} (holds the router could not command: {})",
         s["resolved_by_stage"],
-        s["latched_stops"]
+        s["latched_stops"],
+        s["holds_unavailable"]
     );
     outln!("  outcomes by failure mode (with vigil / without):");
     for (mode, m) in s["outcomes"].as_object().into_iter().flatten() {
