@@ -3,7 +3,8 @@
 # through the real `vigil sidecar` against the models' own attention (tools/python/tests/
 # test_hooks_torch.py), then the hooks' cost harness briefly (perf/hooks_cost.py). Sets up its
 # own venv (.venv-torch: torch and transformers from PyPI, ≈ 6 GB, ≈ 1 min here with pip's
-# cache, more without) and needs target/debug/vigil (scripts/test.sh builds it). Idempotent.
+# cache, more without) and needs target/debug/vigil (scripts/test.sh builds it). Idempotent:
+# run again after `scripts/test-torch.sh setup`, its setup finds everything installed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/lib/stage.sh
@@ -19,6 +20,10 @@ setup() {
   pip_install .venv-torch/bin/python --no-deps -e ipc-schemas/python -e tools/python
 }
 stage "torch setup" setup
+# `scripts/test-torch.sh setup`: the venv only (.ci/run sets it up beside the suite's build).
+if [ "${1:-}" = setup ]; then
+  exit 0
+fi
 if [ ! -x target/debug/vigil ]; then
   source scripts/lib/clippy-env.sh
   stage "vigil build" cargo build
