@@ -127,8 +127,8 @@ def system_rows(runs):
     out = ["| profile | hidden | Hz (achieved) | steps | critical path p50 / p99 / p99.9 µs (CO-corrected) "
            "| decision path | whole step | floor: raw round trip | p99 ÷ floor p99 | sidecar CPU µs/step "
            "| router CPU µs/step | floor CPU µs/round trip | recorder CPU µs/step | peak RSS MB sidecar / router / recorder "
-           "| late steps |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "| wake-ups per step sidecar / router | late steps |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in runs:
         s, p = r["steps"], r["processes"]
         cpu = lambda name: p.get(name, {}).get("cpu_us_per_step")
@@ -140,8 +140,20 @@ def system_rows(runs):
             f"| {q3(crit)} | {q3(s['decision_path']['corrected'])} | {q3(s['whole_step']['corrected'])} "
             f"| {q3(r['floor_event_round_trip'])} | {f(ratio, 1)}× | {f(cpu('vigil sidecar'))} "
             f"| {f(cpu('vigil router'))} | {f(r.get('floor_cpu_us_per_round_trip'))} | {f(cpu('vigil record'))} "
-            f"| {f(rss('vigil sidecar'))} / {f(rss('vigil router'))} / {f(rss('vigil record'))} | {s['late']} |")
+            f"| {f(rss('vigil sidecar'))} / {f(rss('vigil router'))} / {f(rss('vigil record'))} "
+            f"| {wakes_per_step(r, 'sidecar')} / {wakes_per_step(r, 'router')} | {s['late']} |")
     return out
+
+
+def wakes_per_step(run, process):
+    """How many times a process's loop was woken by frames per step of the demo, '–' for runs
+    recorded before the demo reported it."""
+    demo = run.get("demo", {})
+    woken = ((demo.get("wakes") or {}).get(process) or {}).get("loop")
+    steps = demo.get("steps")
+    if woken is None or not steps:
+        return "–"
+    return f(woken / steps, 2)
 
 
 def report(d):

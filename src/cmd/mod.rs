@@ -219,14 +219,15 @@ pub fn lines_dropped() -> serde_json::Value {
     serde_json::json!({"stdout": dropped(Stream::Stdout), "stderr": dropped(Stream::Stderr)})
 }
 
-/// How many times each input woke a station's loop, by service, for a process's summary.
+/// A station's wake-ups by frames, and how many of them each input took part in (by service),
+/// for a process's summary.
 pub fn wakes_json(station: &vigil::ipc::station::Station) -> serde_json::Value {
-    station
-        .wakes()
+    let by_input: serde_json::Map<_, _> = station
+        .input_wakes()
         .into_iter()
         .map(|(service, n)| (service, serde_json::json!(n)))
-        .collect::<serde_json::Map<_, _>>()
-        .into()
+        .collect();
+    serde_json::json!({"loop": station.wakes(), "by_input": by_input})
 }
 
 /// Writes to stdout; when the reader has gone (a closed pipe, as in `vigil schema | head`) the

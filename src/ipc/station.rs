@@ -159,6 +159,8 @@ struct Reader {
     /// Inputs whose publisher went this round, and whether it died: told after the round's
     /// reading (capacity for every input, so the loop does not allocate).
     gone: Vec<(usize, bool)>,
+    /// Sleeps a listener ended.
+    woken: u64,
 }
 
 impl Station {
@@ -186,6 +188,7 @@ impl Station {
                 refused: Vec::new(),
                 receive_errors: 0,
                 gone: Vec::with_capacity(specs.len()),
+                woken: 0,
             },
             inputs,
         })
@@ -211,9 +214,16 @@ impl Station {
         self.reader.receive_errors
     }
 
-    /// How many times each input's listener woke the loop, by service (a quiet input's
-    /// never; an awaited one's only while something waited for it).
-    pub fn wakes(&self) -> Vec<(String, u64)> {
+    /// Sleeps a listener ended: the loop's wake-ups by frames (not by a deadline or
+    /// `ROUND`), each a few tens of µs of CPU on these VMs.
+    pub fn wakes(&self) -> u64 {
+        self.reader.woken
+    }
+
+    /// How many of those wake-ups each input's listener took part in, by service (a quiet
+    /// input's never; an awaited one's only while something waited for it); one wake-up can
+    /// count for several.
+    pub fn input_wakes(&self) -> Vec<(String, u64)> {
         self.inputs
             .iter()
             .zip(&self.reader.seen)
@@ -272,7 +282,7 @@ impl Station {
                     Some(a) if h.awaiting() => a,
                     _ => &idle,
                 };
-                terminated = watch.wait(timeout, &mut triggered, &mut reader.seen)?;
+                terminated = watch.wait(timeout, &mut triggered, reader)?;
             }
             reader.wakeups(inputs, &triggered);
             reader.read_round(inputs, h);
@@ -366,20 +376,23 @@ impl Attached<'_, '_> {
         &self,
         timeout: Duration,
         triggered: &mut [bool],
-        seen: &mut [Seen],
+        reader: &mut Reader,
     ) -> Result<bool, StationError> {
+        let mut any = false;
         let result = self.waitset.wait_and_process_once_with_timeout(
             |id| {
                 for (g, &k) in self.guards.iter().zip(&self.woken) {
                     if id.has_event_from(g) {
                         triggered[k] = true;
-                        seen[k].wakes += 1;
+                        reader.seen[k].wakes += 1;
+                        any = true;
                     }
                 }
                 CallbackProgression::Continue
             },
             timeout,
         );
+        reader.woken += u64::from(any);
         match result {
             Ok(WaitSetRunResult::TerminationRequest) => Ok(true),
             // Any signal interrupts the wait (SIGCONT too): only the latch ends the run.

@@ -232,7 +232,7 @@ fn the_closed_loop_approves_judged_chunks_and_reports_what_the_vla_alone_does() 
         "{} states",
         logged.robot_states
     );
-    let wakes = sidecar["wakes"].as_object().expect("wakes");
+    let wakes = sidecar["wakes"]["by_input"].as_object().expect("wakes");
     let (_, woke) = wakes
         .iter()
         .find(|(service, _)| service.ends_with("/robot_state"))

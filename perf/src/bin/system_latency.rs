@@ -337,6 +337,7 @@ fn run_rate(s: &Settings, hz: f64, tag: &str) -> Value {
             "ok": summary["ok"], "steps": summary["steps"], "monitor_results": summary["monitor_results"],
             "decisions": summary["decisions"], "dropped": summary["log"]["dropped"],
             "rejected": summary["log"]["rejected"], "latency": summary["latency"],
+            "wakes": summary["wakes"],
         },
     });
     if let (Some(st), Some(e)) = (&standin, &s.envelope) {

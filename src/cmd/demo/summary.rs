@@ -225,6 +225,9 @@ pub fn build(p: &Parts<'_>) -> Value {
         // A stop whose hold the router could not command (no current robot state): the
         // controller's watchdog held instead.
         "holds_unavailable": p.router["counters"]["holds_unavailable"],
+        // Each input's wake-ups of the two judging processes' loops (their CPU per step is
+        // mostly wake-ups: docs/MONITORS.md, "Inputs").
+        "wakes": {"sidecar": p.sidecar["wakes"], "router": p.router["wakes"]},
         "outcomes": modes,
         "effect": effect,
         "cost": {

@@ -226,8 +226,9 @@ fn an_awaited_input_wakes_the_loop_only_while_it_is_awaited() {
         [1, 2, 3],
         "every frame is read while nothing awaits it"
     );
-    let wakes = |s: &Station| s.wakes().iter().map(|(_, n)| *n).collect::<Vec<_>>();
+    let wakes = |s: &Station| s.input_wakes().iter().map(|(_, n)| *n).collect::<Vec<_>>();
     assert_eq!(wakes(&station), [0, 0], "nothing woke the loop");
+    assert_eq!(station.wakes(), 0);
     h.awaiting = true;
     h.max = 6;
     station
@@ -242,5 +243,10 @@ fn an_awaited_input_wakes_the_loop_only_while_it_is_awaited() {
     assert!(
         w[0] >= 1 && w[1] == 0,
         "the awaited input woke the loop: {w:?}"
+    );
+    assert_eq!(
+        station.wakes(),
+        w[0],
+        "each wake-up was the awaited input's"
     );
 }
