@@ -10,8 +10,9 @@
 //! are judged with: robot state, context, episode, decisions; *quiet* ones are side inputs
 //! that do not wake the loop, *awaited* ones wake it only while the handler waits for one) are
 //! drained before every turn, and *stream* inputs one frame each in turn, so the parts of one
-//! step are filed together and what was published before a frame is there when it is judged. Reading is bounded ([`DRAIN_MAX`] turns) so a publisher
-//! faster than the process cannot keep it reading. Then [`Handler::publisher_gone`] for each
+//! step are filed together and what was published before a frame is there when it is judged.
+//! Reading is bounded ([`DRAIN_MAX`] turns) so a publisher faster than the process cannot keep
+//! it reading. Then [`Handler::publisher_gone`] for each
 //! publisher that died or left (after the state read meanwhile), [`Handler::after_round`]
 //! (deadlines, logging), dead-node reaping once per [`HOUSEKEEPING`], and
 //! [`Handler::interval`] once per stats period.
