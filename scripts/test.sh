@@ -17,15 +17,37 @@ stage "format" cargo fmt --all -- --check
 source scripts/lib/clippy-env.sh
 stage "build and lint" cargo test --workspace --all-targets --no-run
 
-# cargo-nextest when it is installed (a process per test, slow tests first, each test's time);
-# cargo's own runner otherwise. Both run the same tests.
+# cargo-nextest when it is installed (a process per test, slow tests first, each test's time):
+# the soak first and alone (it loads the machine itself, tests/suite/live.rs), then every other
+# Rust test, twice as many at once as there are cores, beside the Python tests (which talk to
+# target/debug/vigil, built above). Most Rust tests wait on vigil processes: one per core kept
+# 1.1 of 2 cores busy (153 s), two per core took 101 s alone and 135 s beside the Python tests,
+# which took 169 s there against 94 s alone. (pytest-xdist, a file per core, made no
+# difference beside them, the cores being busy by then.) cargo's own runner otherwise, one
+# stage after the other. Both run the same tests.
+python_tests() {
+  env VIGIL_BIN="$PWD/target/debug/vigil" \
+    .venv/bin/python -m pytest -q tools/python/tests monitor-models/tests
+}
 if cargo nextest --version >/dev/null 2>&1; then
-  stage "rust tests (nextest)" cargo nextest run --workspace --no-fail-fast
+  stage "rust tests: the soak (nextest, alone)" cargo nextest run --workspace -E 'test(/^live::/)'
+  python_log=$(mktemp)
+  stage "python tests (beside the rust tests)" python_tests >"$python_log" 2>&1 &
+  python_job=$!
+  trap 'kill "$python_job" 2>/dev/null || true; rm -f "$python_log"' EXIT
+  rust=0
+  stage "rust tests: the rest (nextest, beside the python tests)" cargo nextest run --workspace \
+    --no-fail-fast -j $(( 2 * $(nproc) )) -E 'not test(/^live::/)' || rust=$?
+  python=0
+  wait "$python_job" || python=$?
+  cat "$python_log"
+  if [ "$rust" -ne 0 ] || [ "$python" -ne 0 ]; then
+    echo "test.sh: rust tests status $rust, python tests status $python" >&2
+    exit 1
+  fi
+  stage "doc tests" cargo test --workspace --doc
 else
   stage "rust tests" cargo test --workspace --no-fail-fast
+  stage "doc tests" cargo test --workspace --doc
+  stage "python tests" python_tests
 fi
-stage "doc tests" cargo test --workspace --doc
-
-# `cargo test` built target/debug/vigil, which the Python tests use.
-stage "python tests" env VIGIL_BIN="$PWD/target/debug/vigil" \
-  .venv/bin/python -m pytest -q tools/python/tests monitor-models/tests
