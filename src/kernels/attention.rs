@@ -158,7 +158,7 @@ pub fn prepare_keys(
             return unsafe { prepare_keys_avx2(shape, heads, k, dtype, positions, rope, kt) };
         }
     }
-    prepare_keys_body(shape, heads, k, dtype, positions, rope, kt)
+    prepare_keys_body::<false>(shape, heads, k, dtype, positions, rope, kt)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -172,11 +172,12 @@ fn prepare_keys_avx2(
     rope: Option<(&RopeTable, RopeStyle)>,
     kt: &mut [f32],
 ) -> Result<(), PrepareError> {
-    prepare_keys_body(shape, heads, k, dtype, positions, rope, kt)
+    prepare_keys_body::<true>(shape, heads, k, dtype, positions, rope, kt)
 }
 
+/// `AVX2`: compiled into [`prepare_keys_avx2`] only, so the CPU has AVX2 when it is true.
 #[inline(always)]
-fn prepare_keys_body(
+fn prepare_keys_body<const AVX2: bool>(
     shape: Shape,
     heads: Heads,
     k: &[u8],
@@ -237,7 +238,19 @@ fn prepare_keys_body(
             }
             let at = if compact { 0 } else { kv * d * n_vis };
             let block = &mut kt[at..at + d * n_vis];
-            for l in 0..d {
+            // The tile's first dims whole 8 × 8 squares at a time (a strided gather per value
+            // was most of the kernel's time), the rest one value at a time.
+            #[cfg(target_arch = "x86_64")]
+            let l0 = if AVX2 && jn == J {
+                // SAFETY: `AVX2` is true only inside `prepare_keys_avx2`, which runs after the
+                // CPU was found to support AVX2.
+                unsafe { untile_avx2(&tile, d, block, n_vis, j0) }
+            } else {
+                0
+            };
+            #[cfg(not(target_arch = "x86_64"))]
+            let l0 = 0;
+            for l in l0..d {
                 let dst = &mut block[l * n_vis + j0..l * n_vis + j0 + jn];
                 for (jj, o) in dst.iter_mut().enumerate() {
                     *o = tile[jj * d + l];
@@ -246,6 +259,71 @@ fn prepare_keys_body(
         }
     }
     Ok(())
+}
+
+/// Writes a full tile's (sixteen keys') dims 0..8⌊d/8⌋ into their rows of `block` (row l holds
+/// dim l of every key; the tile's keys go to columns j0..j0 + 16) with 8 × 8 register
+/// transposes; returns the first dim it left. The same values land where the scalar loop puts
+/// them, so both paths give the same bits.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn untile_avx2(
+    tile: &[f32; 16 * MAX_HEAD_DIM],
+    d: usize,
+    block: &mut [f32],
+    n_vis: usize,
+    j0: usize,
+) -> usize {
+    use std::arch::x86_64::{
+        __m256, _mm256_permute2f128_ps as lanes, _mm256_shuffle_ps as shuffle,
+        _mm256_unpackhi_ps as hi, _mm256_unpacklo_ps as lo,
+    };
+    let load = |at: usize| -> __m256 {
+        let v: [f32; 8] = tile[at..at + 8].try_into().unwrap_or([0.0; 8]);
+        bytemuck::cast(v)
+    };
+    let whole = d - d % 8;
+    for l0 in (0..whole).step_by(8) {
+        for j8 in [0, 8] {
+            let r: [__m256; 8] = std::array::from_fn(|i| load((j8 + i) * d + l0));
+            let t = [
+                lo(r[0], r[1]),
+                hi(r[0], r[1]),
+                lo(r[2], r[3]),
+                hi(r[2], r[3]),
+                lo(r[4], r[5]),
+                hi(r[4], r[5]),
+                lo(r[6], r[7]),
+                hi(r[6], r[7]),
+            ];
+            let u = [
+                shuffle::<0x44>(t[0], t[2]),
+                shuffle::<0xEE>(t[0], t[2]),
+                shuffle::<0x44>(t[1], t[3]),
+                shuffle::<0xEE>(t[1], t[3]),
+                shuffle::<0x44>(t[4], t[6]),
+                shuffle::<0xEE>(t[4], t[6]),
+                shuffle::<0x44>(t[5], t[7]),
+                shuffle::<0xEE>(t[5], t[7]),
+            ];
+            // Column c of the 8 × 8 square: dim l0 + c of keys j8..j8 + 8.
+            let cols = [
+                lanes::<0x20>(u[0], u[4]),
+                lanes::<0x20>(u[1], u[5]),
+                lanes::<0x20>(u[2], u[6]),
+                lanes::<0x20>(u[3], u[7]),
+                lanes::<0x31>(u[0], u[4]),
+                lanes::<0x31>(u[1], u[5]),
+                lanes::<0x31>(u[2], u[6]),
+                lanes::<0x31>(u[3], u[7]),
+            ];
+            for (c, col) in cols.into_iter().enumerate() {
+                let at = (l0 + c) * n_vis + j0 + j8;
+                block[at..at + 8].copy_from_slice(&bytemuck::cast::<__m256, [f32; 8]>(col));
+            }
+        }
+    }
+    whole
 }
 
 /// One step's attention inputs: rotated Q [n_act, n_heads, head_dim], rotated keys transposed
@@ -394,7 +472,11 @@ mod tests {
                 prepare(shape, heads, &k, Dtype::Bf16, &positions, rope, &mut kt).expect("keys");
                 kt.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
             };
-            assert_eq!(run(prepare_keys_body), run(prepare_keys), "{heads:?}");
+            assert_eq!(
+                run(prepare_keys_body::<false>),
+                run(prepare_keys),
+                "{heads:?}"
+            );
         }
     }
 }
