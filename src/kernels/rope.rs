@@ -140,28 +140,63 @@ impl RopeTable {
             &self.cos[p * half..(p + 1) * half],
             &self.sin[p * half..(p + 1) * half],
         );
+        // Zipped rather than indexed: an indexed loop kept a bounds check that left its last
+        // eight pairs to scalar code (an eighth of each key's rotation at head_dim 128).
         match style {
             RopeStyle::HalfSplit => {
                 let (a, b) = head.split_at_mut(half);
-                for i in 0..half {
-                    let (x0, x1, s) = (a[i], b[i], sign * sin[i]);
-                    a[i] = x0 * cos[i] - x1 * s;
-                    b[i] = x1 * cos[i] + x0 * s;
+                for (((a, b), &c), &s) in a.iter_mut().zip(b.iter_mut()).zip(cos).zip(sin) {
+                    let (x0, x1, s) = (*a, *b, sign * s);
+                    *a = x0 * c - x1 * s;
+                    *b = x1 * c + x0 * s;
                 }
             }
             RopeStyle::Interleaved => {
-                for (i, pair) in head.chunks_exact_mut(2).enumerate() {
-                    let (x0, x1, s) = (pair[0], pair[1], sign * sin[i]);
-                    pair[0] = x0 * cos[i] - x1 * s;
-                    pair[1] = x1 * cos[i] + x0 * s;
+                for ((pair, &c), &s) in head.chunks_exact_mut(2).zip(cos).zip(sin) {
+                    let (x0, x1, s) = (pair[0], pair[1], sign * s);
+                    pair[0] = x0 * c - x1 * s;
+                    pair[1] = x1 * c + x0 * s;
                 }
             }
         }
         Ok(())
     }
 
-    /// Rotates `x` ([rows, heads, head_dim], row r at `positions[r]`) in place.
+    /// Rotates `x` ([rows, heads, head_dim], row r at `positions[r]`) in place. Compiled for
+    /// the baseline target and with AVX2, chosen at run time; both give the same bits (the same
+    /// multiplies and adds, none fused).
     pub fn rotate(
+        &self,
+        x: &mut [f32],
+        heads: usize,
+        positions: &[i32],
+        style: RopeStyle,
+    ) -> Result<(), RopeError> {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU supports AVX2 (checked just above), the only requirement of
+                // calling a function compiled with that target feature.
+                return unsafe { self.rotate_avx2(x, heads, positions, style) };
+            }
+        }
+        self.rotate_body(x, heads, positions, style)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn rotate_avx2(
+        &self,
+        x: &mut [f32],
+        heads: usize,
+        positions: &[i32],
+        style: RopeStyle,
+    ) -> Result<(), RopeError> {
+        self.rotate_body(x, heads, positions, style)
+    }
+
+    #[inline(always)]
+    fn rotate_body(
         &self,
         x: &mut [f32],
         heads: usize,
@@ -190,5 +225,34 @@ impl RopeTable {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A CPU without AVX2 runs the baseline body: it gives the bits the dispatched one gives
+    /// here, so a verdict does not depend on the machine's SIMD level.
+    #[test]
+    fn rotations_are_the_same_bits_on_every_path() {
+        let (d, heads, rows) = (136, 3, 9);
+        let table = RopeTable::new(d, 10_000.0, 64).expect("table");
+        let x: Vec<f32> = (0..rows * heads * d)
+            .map(|i| ((i * 7919) % 2003) as f32 / 501.0 - 2.0)
+            .collect();
+        let positions: Vec<i32> = (0..rows as i32).map(|r| 3 * r + 2).collect();
+        for style in [RopeStyle::HalfSplit, RopeStyle::Interleaved] {
+            let (mut a, mut b) = (x.clone(), x.clone());
+            table
+                .rotate(&mut a, heads, &positions, style)
+                .expect("rotate");
+            table
+                .rotate_body(&mut b, heads, &positions, style)
+                .expect("rotate");
+            assert_ne!(a, x, "{style:?} rotated nothing");
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&a), bits(&b), "{style:?}");
+        }
     }
 }
