@@ -2,7 +2,8 @@
 //! as processes, with all cores but one kept busy by other processes, give for every attempt the
 //! result the in-process [`Monitor`] gives for the same frames on a manual clock — bit for bit,
 //! every score, reason and trigger — and the log holds exactly one result per attempt, no
-//! frame rejected, none dropped, no step missed. The soak runs the same for ≥ 20 000 steps.
+//! frame rejected, none dropped, no step missed. The soak runs the same for ≥ 20 000 steps
+//! (≥ 10 000 unless `VIGIL_SLOW=1`).
 //!
 //! The frames are the simulator's for a seed (deterministic: the same episodes, chunks and
 //! hidden states whatever the timing); only timestamps and compute times may differ, and are
@@ -233,14 +234,20 @@ fn check(test: &str, seed: u64, episodes: u64, hz: u32) -> u64 {
     steps
 }
 
-/// ≥ 20 000 steps at 300 Hz beside busy loops on all cores but one: no hang (every process ends
-/// on SIGTERM), no rejected or dropped frame, one logged result per attempt, each equal to the
-/// in-process monitor's. The suite may run other tests beside it, so the machine is at least
+/// ≥ 20 000 steps at 300 Hz beside busy loops on all cores but one (under `VIGIL_SLOW=1`, which
+/// CI runs; ≥ 10 000 in the everyday suite, where it was a third of `scripts/test.sh`'s warm
+/// time): no hang (every process ends on SIGTERM), no rejected or dropped frame, one logged
+/// result per attempt, each equal to the in-process monitor's. The suite may run other tests beside it, so the machine is at least
 /// as busy as the test makes it. Not beside more busy loops (`scripts/loaded.sh` leaves it
 /// out): with four on two cores the debug-build recorder, starved, falls behind a producer at
 /// a fixed rate and misses steps (48 of 21 000 at 200 Hz), as any consumer would.
 #[test]
 fn soak_live_results_equal_the_in_process_monitor_on_a_busy_machine() {
-    let steps = check("live_soak", 7302, 640, 300);
-    assert!(steps >= 20_000, "the soak ran {steps} steps");
+    let (episodes, at_least) = if common::slow() {
+        (640, 20_000)
+    } else {
+        (320, 10_000)
+    };
+    let steps = check("live_soak", 7302, episodes, 300);
+    assert!(steps >= at_least, "the soak ran {steps} steps");
 }

@@ -253,9 +253,14 @@ pub fn generated_section(path: &str, name: &str, content: &str) {
 /// Cases of a property test: `full` in the everyday suite, ten times as many under
 /// `VIGIL_SLOW=1` (`scripts/slow.sh`, which CI runs), for a deeper search.
 pub fn proptest_cases(full: u32) -> u32 {
-    if std::env::var_os("VIGIL_SLOW").is_some_and(|v| v == "1") {
+    if slow() {
         full.saturating_mul(10)
     } else {
         full
     }
+}
+
+/// `VIGIL_SLOW=1`: the deeper run (`scripts/slow.sh`, which CI runs).
+pub fn slow() -> bool {
+    std::env::var_os("VIGIL_SLOW").is_some_and(|v| v == "1")
 }
