@@ -30,7 +30,10 @@ python_tests() {
     .venv/bin/python -m pytest -q tools/python/tests monitor-models/tests
 }
 if cargo nextest --version >/dev/null 2>&1; then
-  stage "rust tests: the soak (nextest, alone)" cargo nextest run --workspace -E 'test(/^live::/)'
+  # A failing stage is reported at the end, after every other test ran (as --no-fail-fast).
+  soak=0
+  stage "rust tests: the soak (nextest, alone)" cargo nextest run --workspace -E 'test(/^live::/)' ||
+    soak=$?
   python_log=$(mktemp)
   stage "python tests (beside the rust tests)" python_tests >"$python_log" 2>&1 &
   python_job=$!
@@ -41,11 +44,13 @@ if cargo nextest --version >/dev/null 2>&1; then
   python=0
   wait "$python_job" || python=$?
   cat "$python_log"
-  if [ "$rust" -ne 0 ] || [ "$python" -ne 0 ]; then
-    echo "test.sh: rust tests status $rust, python tests status $python" >&2
+  doc=0
+  stage "doc tests" cargo test --workspace --doc || doc=$?
+  if [ "$soak" -ne 0 ] || [ "$rust" -ne 0 ] || [ "$python" -ne 0 ] || [ "$doc" -ne 0 ]; then
+    echo "test.sh: FAILED (status of the soak $soak, the other rust tests $rust," \
+      "the python tests $python, the doc tests $doc)" >&2
     exit 1
   fi
-  stage "doc tests" cargo test --workspace --doc
 else
   stage "rust tests" cargo test --workspace --no-fail-fast
   stage "doc tests" cargo test --workspace --doc
