@@ -19,8 +19,9 @@ done
 failed=0
 for r in $(seq "$runs"); do
   start=$(date +%s)
-  if cargo nextest run --workspace --no-fail-fast -E "binary(suite) & test(/^($modules)::/)" \
-      >"target/loaded-$r.log" 2>&1; then
+  # Two tests per core, as scripts/test.sh runs them.
+  if cargo nextest run --workspace --no-fail-fast -j $(( 2 * cores )) \
+      -E "binary(suite) & test(/^($modules)::/)" >"target/loaded-$r.log" 2>&1; then
     status=passed
   else
     status=FAILED
