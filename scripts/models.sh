@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Regenerates the shipped default heads of one simulated profile, monitor-models/<profile>/:
-# training data from `vigil sim --offline`, the probe and both SAFE heads from `vigil_train`,
+# training data from `vigil sim --offline`, the probe and both SAFE heads from `vigil_train`
+# (their wide input projections then stored in float16 by `vigil_train half`),
 # the attention layer and head from `vigil attn-select`, then the model card.
 #
 #   scripts/models.sh tiny|openvla|pi0
@@ -45,6 +46,9 @@ fi
 "$py" -m vigil_train probe --log "$probe_log" --layer "$probe_layer" --out "$out" --seeds 1,2 "${probe_opts[@]}"
 "$py" -m vigil_train safe --log "$data/train.mcap" --layer "$safe_layer" --out "$out" --head mlp "${safe_opts[@]}"
 "$py" -m vigil_train safe --log "$data/train.mcap" --layer "$safe_layer" --out "$out" --head lstm "${safe_opts[@]}"
+# The wide input projections (openvla's and pi0's, D ≥ 1024) in float16: half the bytes a step
+# reads; the outputs' largest change on the validation episodes goes into each manifest.
+"$py" -m vigil_train half "$out" --log "$data/val.mcap"
 "$VIGIL_BIN" attn-select "$data/val.mcap" --out "$out/attention.toml"
 
 cpu=$(lscpu | sed -n 's/^Model name: *//p' | head -1)

@@ -9,6 +9,7 @@ import subprocess
 from pathlib import Path
 
 import numpy as np
+import onnx
 import onnxruntime as ort
 import pytest
 import simlog
@@ -159,3 +160,64 @@ def test_the_model_card_copies_the_manifests_and_the_attention_choice(models, tm
     (d / "probe.json").write_text("{}")
     r = simlog.train("card", d)
     assert r.returncode == 2 and "cannot write a card" in r.stderr, r.stderr
+
+
+def test_half_precision_projections_run_on_both_backends_within_their_recorded_difference(models, tmp_path):
+    out, features, episodes = models
+    d = tmp_path / "half"
+    shutil.copytree(out, d)
+    # An LSTM that reads whitened PCA components (the wide profiles' heads); the fixture's
+    # standardises, with no MatMul before its LSTM node.
+    r = simlog.train("safe", "--log", simlog.train_log(), "--layer", 2, "--out", d, "--head", "lstm", "--epochs", 1, "--hidden", 16, "--seeds", 0, "--components", 16)
+    assert r.returncode == 0, r.stderr
+    orig = tmp_path / "orig"
+    shutil.copytree(d, orig)
+    before = {h: python_outputs(d / f"{h}.onnx", episodes) for h in ("probe", "safe_mlp", "safe_lstm")}
+    # tiny's projections are 64 rows (the shipped rule, 1024, leaves them in float32).
+    r = simlog.train("half", d, "--log", simlog.train_log(), "--episodes", 20)
+    assert r.returncode == 0, r.stderr
+    assert set(json.loads(r.stdout)["half"].values()) == {"no MatMul with 1024 or more rows: left in float32"}
+    assert all((d / f"{h}.onnx").read_bytes() == (orig / f"{h}.onnx").read_bytes() for h in before)
+    r = simlog.train("half", d, "--log", simlog.train_log(), "--episodes", 20, "--min-rows", 64)
+    assert r.returncode == 0, r.stderr
+    again = tmp_path / "again"
+    shutil.copytree(orig, again)
+    assert simlog.train("half", again, "--log", simlog.train_log(), "--episodes", 20, "--min-rows", 64).returncode == 0
+    for head, want in before.items():
+        m = json.loads((d / f"{head}.json").read_text())
+        p = m["precision"]
+        # The one MatMul that reads the 64 features (the PCA projection, or the SAFE MLP's first
+        # layer when it standardises instead), and nothing else.
+        g = onnx.load(d / f"{head}.onnx").graph
+        halved = [i for i in g.initializer if i.data_type == onnx.TensorProto.FLOAT16]
+        assert [(i.name, i.dims[0]) for i in halved] == [(p["float16"][0], 64)] and len(p["float16"]) == 1, p
+        assert p["check"]["episodes"] == 20, p
+        # Converting the same files twice gives the same bytes.
+        assert (again / f"{head}.onnx").read_bytes() == (d / f"{head}.onnx").read_bytes()
+        worst = max(p["check"]["max_abs_diff"].values())
+        # The weights did change, and the outputs moved by about float16's rounding.
+        assert 0 < worst < 5e-3, (head, p)
+        got = python_outputs(d / f"{head}.onnx", episodes)
+        moved = max(np.abs(g - w).max() for g, w in zip(got, want))
+        assert 0 < moved < 5e-3, (head, moved)
+    for backend in sorted(BACKENDS):
+        r = vigil("check", d, "--backend", backend, *BACKENDS[backend])
+        assert r.returncode == 0, (backend, r.stderr)
+        r = vigil("eval", d, "--features", features, "--backend", backend, *BACKENDS[backend])
+        assert r.returncode == 0, (backend, r.stderr)
+        # Each runtime rounds the float16 product its own way: near Python ONNX Runtime's outputs
+        # of the same graph, and no further from the float32 graph's than the check recorded
+        # (its episodes include these), with room for that rounding.
+        for head, per_episode in json.loads(r.stdout)["heads"].items():
+            worst = max(json.loads((d / f"{head}.json").read_text())["precision"]["check"]["max_abs_diff"].values())
+            for g, w, f32 in zip(per_episode, python_outputs(d / f"{head}.onnx", episodes), before[head]):
+                assert np.abs(np.array(g) - w).max() <= 5e-4, (backend, head)
+                assert np.abs(np.array(g) - f32).max() <= 2 * worst, (backend, head)
+    # Converted heads are not converted again; a file its manifest does not describe is refused.
+    bytes_before = (d / "probe.onnx").read_bytes()
+    r = simlog.train("half", d, "--log", simlog.train_log(), "--min-rows", 64)
+    assert r.returncode == 0 and set(json.loads(r.stdout)["half"].values()) == {"already converted"}, r.stdout
+    assert (d / "probe.onnx").read_bytes() == bytes_before
+    (again / "safe_mlp.onnx").write_bytes((orig / "safe_mlp.onnx").read_bytes())
+    r = simlog.train("half", again, "--log", simlog.train_log(), "--min-rows", 64)
+    assert r.returncode == 2 and "its SHA-256 is not the manifest's" in r.stderr, r.stderr

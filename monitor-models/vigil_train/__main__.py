@@ -2,7 +2,9 @@
 
 `python -m vigil_train card DIR` writes DIR/MODEL_CARD.md from the files in DIR;
 `python -m vigil_train curve DIR SCALE=POINT_DIR...` gathers the metrics of heads trained at
-several simulator noise levels into DIR/noise_curve.json (scripts/noise_curve.sh).
+several simulator noise levels into DIR/noise_curve.json (scripts/noise_curve.sh);
+`python -m vigil_train half DIR --log LOG...` stores each head's wide input projection in
+float16 and records how far its outputs moved on the logs' features.
 
 Exit codes: 0 done, 2 the logs or options cannot give a model (the message says what is
 missing), 1 anything unexpected.
@@ -14,7 +16,7 @@ import sys
 
 from vigil_tools.dataset import DatasetError
 
-from . import TrainError, card, probe, safe
+from . import TrainError, card, half, probe, safe
 
 
 def _tokens(text):
@@ -83,6 +85,11 @@ def parser():
     cv.add_argument("points", nargs="+", type=_point, help="SCALE=DIR: a noise scale and the directory of the heads trained at it")
     cv.add_argument("--command", dest="command_line", required=True, help="what made the points (written to the curve)")
     cv.add_argument("--data", required=True, help="the data command of a point, S standing for the scale")
+    hf = sub.add_parser("half", help="store each head's wide input projection in float16 (half the bytes a step reads), checked against the float32 graph on logged features")
+    hf.add_argument("dir", help="a model directory (its manifests and ONNX files are rewritten)")
+    hf.add_argument("--log", nargs="+", required=True, help="vigil logs (files or directories) with the heads' layers' pooled features, for the check")
+    hf.add_argument("--min-rows", type=int, default=half.MIN_ROWS, help="convert a MatMul's constant operand when it has at least this many rows")
+    hf.add_argument("--episodes", type=int, default=50, help="episodes of the logs to check on")
     return p
 
 
@@ -100,6 +107,13 @@ def main(argv=None):
             print(json.dumps({"curve": str(card.curve(args.dir, args.command_line, args.data, args.points))}))
         except (OSError, KeyError, ValueError) as e:
             print(f"vigil_train: error: cannot gather the curve: {e!r}", file=sys.stderr)
+            return 2
+        return 0
+    if args.command == "half":
+        try:
+            print(json.dumps({"half": half.convert(args.dir, args.log, args.min_rows, args.episodes)}))
+        except (TrainError, DatasetError, OSError, KeyError, ValueError) as e:
+            print(f"vigil_train: error: {args.dir}: {e}", file=sys.stderr)
             return 2
         return 0
     try:

@@ -78,6 +78,21 @@ def _safe(m, head):
     ]
 
 
+def _precision(m):
+    """What `vigil_train half` changed, when it ran: the metrics above are the float32 graph's."""
+    p = m.get("precision")
+    if not p:
+        return []
+    c = p["check"]
+    moved = ", ".join(f"`{k}` {v:.2g}" for k, v in c["max_abs_diff"].items())
+    return [
+        "",
+        f"Stored with {', '.join(f'`{n}`' for n in p['float16'])} in float16 (`vigil_train half`); the "
+        f"metrics above are the float32 graph's. On {c['steps']} steps of {c['episodes']} logged "
+        f"episodes the outputs moved by at most {moved}.",
+    ]
+
+
 def _attention(a):
     r = a["selection"]["ranking"]
     rows = ["| rank | layer | head | mass ± se | lift |", "|---|---|---|---|---|"]
@@ -167,15 +182,17 @@ def write(directory):
         # BLAS moves the last digits) says so, so the card never claims one run made everything.
         for r in recipe.get("retrained", []):
             out += [f"Retrained since: `{r['head']}` by `{r['command']}` on {r['machine']} ({r['why']}).", ""]
+        for c in recipe.get("converted", []):
+            out += [f"Converted since: `{c['heads']}` by `{c['command']}` on the episodes of `{c['data']}` ({c['why']}).", ""]
     manifests = {k: json.loads((d / f"{k}.json").read_text()) for k in KINDS if (d / f"{k}.json").exists()}
     if manifests:
         first = next(iter(manifests.values()))
         out += [f"Frames' `model_id` (hidden states): `{first['model_id']}`.", ""]
     if "probe" in manifests:
-        out += ["## Probe (`probe.onnx`)", "", *_probe(manifests["probe"]), ""]
+        out += ["## Probe (`probe.onnx`)", "", *_probe(manifests["probe"]), *_precision(manifests["probe"]), ""]
     for kind, head in (("safe_mlp", "mlp"), ("safe_lstm", "lstm")):
         if kind in manifests:
-            out += [f"## SAFE {head.upper()} (`{kind}.onnx`)", "", *_safe(manifests[kind], head), ""]
+            out += [f"## SAFE {head.upper()} (`{kind}.onnx`)", "", *_safe(manifests[kind], head), *_precision(manifests[kind]), ""]
     if (d / "attention.toml").exists():
         a = tomllib.loads((d / "attention.toml").read_text())
         out += ["## Attention layer and head (`attention.toml`)", "", *_attention(a), ""]

@@ -72,6 +72,10 @@ pub struct Manifest {
     pub export_check_max_abs_m: Option<serde_json::Value>,
     #[serde(default)]
     pub versions: Option<serde_json::Value>,
+    /// Initialisers stored in float16 (`python -m vigil_train half`) and how far that moved the
+    /// outputs on logged features; absent: every weight is float32.
+    #[serde(default)]
+    pub precision: Option<serde_json::Value>,
 }
 
 /// Why a manifest was refused.
