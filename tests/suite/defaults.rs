@@ -1,12 +1,13 @@
 //! The shipped defaults under `monitor-models/<profile>/` (made by `scripts/models.sh`): every
 //! head loads on tract and passes its manifest's checks, carries the `model_id` of the
 //! simulator's frames of its layer, and scores a step with a finite output (a probability for
-//! the SAFE heads); `attention.toml` names the profile's informative layer and head for the right
-//! model; the model card is there, and the curve against the simulator's noise
-//! (`noise_curve.json`) holds the frozen level and reads worse at more noise; the sidecar loads
-//! the directory with its `thresholds.toml`, and `detection.json`'s held-out rates are consistent
-//! with the 5% targets (per step for all triggers together, per episode for the SAFE alarm).
-//! Every profile's directory must be there.
+//! the SAFE heads), its input projection in float16 on the wide profiles; `attention.toml`
+//! names the profile's informative layer and head for the right model; the model card is
+//! there, and the curve against the simulator's noise (`noise_curve.json`) holds the frozen
+//! level and reads worse at more noise; the sidecar loads the directory with its
+//! `thresholds.toml`, and `detection.json`'s held-out rates are consistent with the 5% targets
+//! (per step for all triggers together, per episode for the SAFE alarm). Every profile's
+//! directory must be there.
 
 #![cfg(feature = "heads")]
 
@@ -37,6 +38,28 @@ fn shipped_defaults_load_and_match_their_profiles() {
         let kinds: Vec<&str> = models.heads.iter().map(|h| h.kind()).collect();
         assert_eq!(kinds, ["probe", "safe_mlp", "safe_lstm"], "{name}");
         for head in &mut models.heads {
+            // The wide profiles' heads keep their input projection in float16
+            // (`vigil_train half`, a step of scripts/models.sh), checked on logged features.
+            let precision = head.manifest().precision.clone();
+            if profile.hidden_dim >= 1024 {
+                let p = precision.unwrap_or_else(|| panic!("{name} {}: float32", head.kind()));
+                assert_eq!(p["float16"][0], "pca.projection", "{name} {}", head.kind());
+                assert!(
+                    p["check"]["steps"].as_u64().unwrap_or(0) >= 500,
+                    "{name} {p}"
+                );
+                let moved = p["check"]["max_abs_diff"]
+                    .as_object()
+                    .expect("max_abs_diff");
+                assert!(
+                    moved
+                        .values()
+                        .all(|v| v.as_f64().is_some_and(|v| (0.0..0.01).contains(&v))),
+                    "{name} {p}"
+                );
+            } else {
+                assert!(precision.is_none(), "{name} {}", head.kind());
+            }
             let layer = head.manifest().layer;
             assert_eq!(
                 head.model_id(),
