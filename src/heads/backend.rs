@@ -1,11 +1,11 @@
-//! Which ONNX runtime executes the heads. One `ort` API, two implementations behind it, chosen
-//! once per process: tract (pure Rust, built into vigil, the default) or ONNX Runtime, loaded at
-//! run time from a shared library the user names (for example the PyPI wheel's
+//! Which ONNX runtime executes the heads, chosen once per process: tract (pure Rust, built into
+//! vigil and called directly, the default) or ONNX Runtime through `ort`, loaded at run time
+//! from a shared library the user names (for example the PyPI wheel's
 //! `onnxruntime/capi/libonnxruntime.so.1.31.1`).
 //!
-//! `ort` keeps its function table in a process-wide cell, so [`init`] is first-come: a second
-//! call with the same backend is a no-op and one with another is an error — a process cannot
-//! mix runtimes. Loading ONNX Runtime checks the library's symbol, version and API table and
+//! `ort` keeps its function table in a process-wide cell, and one process's heads should not
+//! differ in their runtime, so [`init`] is first-come: a second call with the same backend is a
+//! no-op and one with another is an error — a process cannot mix runtimes. Loading ONNX Runtime checks the library's symbol, version and API table and
 //! reports what failed instead of panicking.
 
 use std::path::{Path, PathBuf};
@@ -55,37 +55,48 @@ pub enum BackendError {
     },
 }
 
-static CHOSEN: OnceLock<(Backend, Environment)> = OnceLock::new();
+static CHOSEN: OnceLock<(Backend, Option<Environment>)> = OnceLock::new();
 
-/// Sets up `backend` for this process (see the module note) and returns its environment,
-/// which every session is built from.
-pub fn init(backend: &Backend) -> Result<&'static Environment, BackendError> {
-    if let Some((chosen, env)) = CHOSEN.get() {
-        return if chosen == backend {
-            Ok(env)
+/// Sets up `backend` for this process (see the module note). tract needs nothing from `ort`;
+/// ONNX Runtime's library is loaded and its environment made, which every session is built from
+/// ([`environment`]).
+pub fn init(backend: &Backend) -> Result<(), BackendError> {
+    let same = |chosen: &Backend| {
+        if chosen == backend {
+            Ok(())
         } else {
             Err(BackendError::Mixed(describe(chosen)))
-        };
-    }
-    let api = match backend {
-        Backend::Tract => ort_tract::api(),
-        Backend::OnnxRuntime(path) => load_ort(path)?,
+        }
     };
-    if !ort::set_api(api) {
-        // Another thread set up a runtime first; it may be this one.
-        return match CHOSEN.wait() {
-            (c, env) if c == backend => Ok(env),
-            (c, _) => Err(BackendError::Mixed(describe(c))),
-        };
+    if let Some((chosen, _)) = CHOSEN.get() {
+        return same(chosen);
     }
-    let env = ort::init()
-        .with_name("vigil")
-        .build()
-        .map_err(|e| BackendError::Environment {
-            backend: backend.name(),
-            detail: e.to_string(),
-        })?;
-    Ok(&CHOSEN.get_or_init(|| (backend.clone(), env)).1)
+    let env =
+        match backend {
+            Backend::Tract => None,
+            Backend::OnnxRuntime(path) => {
+                if !ort::set_api(load_ort(path)?) {
+                    // Another thread set up ONNX Runtime first; it may be this library.
+                    return same(&CHOSEN.wait().0);
+                }
+                let env = ort::init().with_name("vigil").build().map_err(|e| {
+                    BackendError::Environment {
+                        backend: backend.name(),
+                        detail: e.to_string(),
+                    }
+                })?;
+                Some(env)
+            }
+        };
+    match CHOSEN.set((backend.clone(), env)) {
+        Ok(()) => Ok(()),
+        Err(_) => same(&CHOSEN.wait().0),
+    }
+}
+
+/// ONNX Runtime's environment, once [`init`] set it up.
+pub(super) fn environment() -> Option<&'static Environment> {
+    CHOSEN.get().and_then(|(_, env)| env.as_ref())
 }
 
 /// The backend this process set up, if any.

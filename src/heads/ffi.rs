@@ -1,9 +1,10 @@
-//! One session run through the ONNX API table directly, for [`super::Head::run`]. `ort`
-//! 2.0.0-rc.14's `Session::run` fetches an `OrtTypeInfo` for every output tensor and never
-//! releases it (fixed in rc.15, which `ort-tract` 0.5 cannot use): ≈ 200 B per output per call
-//! on tract and on ONNX Runtime alike, 100 MB an hour at 50 Hz. Here a run passes the inputs'
-//! values, reads each output's data in place, copies it out and releases every object it was
-//! handed, on every path. Names are C strings made once at load.
+//! One ONNX Runtime session run through the ONNX API table directly, for
+//! [`super::Head::run`]. `ort` 2.0.0-rc.14's `Session::run` fetches an `OrtTypeInfo` for every
+//! output tensor and never releases it (fixed in rc.15; vigil pinned rc.14 for `ort-tract` 0.5,
+//! its tract backend until tract was called directly, `super::tract`): ≈ 200 B per output per
+//! call, 100 MB an hour at 50 Hz. Here a run passes the inputs' values, reads each output's data
+//! in place, copies it out and releases every object it was handed, on every path. Names are C
+//! strings made once at load.
 
 use std::ffi::{c_char, CStr, CString};
 use std::ptr;

@@ -1,4 +1,4 @@
-//! The learned monitors — the 3D-target probe and the SAFE heads — run through `ort`
+//! The learned monitors — the 3D-target probe and the SAFE heads — run on tract or ONNX Runtime
 //! (docs/MONITORS.md §1, §3). A model directory holds each head as `<kind>.onnx` beside its
 //! `vigil.model/1` manifest `<kind>.json` (written by `python -m vigil_train`, or by any framework
 //! that keeps the contract in `monitor-models/README.md`).
@@ -9,9 +9,11 @@
 //! its manifest; the caller then feeds each step's pooled features to [`Head::run`].
 
 pub mod backend;
+mod engine;
 mod ffi;
 pub mod manifest;
 mod run;
+mod tract;
 
 use std::path::{Path, PathBuf};
 

@@ -1,21 +1,18 @@
-//! One head loaded for inference: its validated manifest, an `ort` session on the process's
-//! backend, and the input tensors it reuses every call.
+//! One head loaded for inference: its validated manifest and its graph on the process's backend
+//! ([`super::engine`]), with the input tensors it reuses every call.
 //!
 //! [`Head::load`] reads `<kind>.json`, loads the ONNX file it names, and refuses the pair unless
 //! the file's SHA-256, input and output names and shapes match the manifest. A call copies one
 //! step's pooled features into the preallocated input tensor, runs the graph and copies the
 //! first output into a preallocated buffer; a streaming head (the SAFE LSTM) also copies its new
 //! state into the state inputs, so the next call continues the episode and [`Head::reset`] starts
-//! a new one. What the backend itself allocates per call is measured in `perf/` (heads bench).
+//! a new one. What the backend itself allocates per call is measured in `perf/` (`heads_latency`)
+//! and bounded by `tests/alloc`.
 
 use std::path::{Path, PathBuf};
 
-use ort::session::builder::GraphOptimizationLevel;
-use ort::session::Session;
-use ort::value::{Tensor, ValueType};
-
 use super::backend::{self, Backend, BackendError};
-use super::ffi;
+use super::engine::{Engine, LoadError};
 use super::manifest::{Manifest, ManifestError};
 
 /// Why a head could not be loaded or run.
@@ -64,11 +61,9 @@ pub struct Head {
     model_id: u64,
     path: PathBuf,
     backend: &'static str,
-    session: Session,
-    /// The manifest's input and output names, as the run passes them.
-    names: ffi::Names,
-    /// The features input, then (streaming heads) the state inputs, in the graph's order.
-    inputs: Vec<Tensor<f32>>,
+    /// The graph, with the features input, then (streaming heads) the state inputs, in the
+    /// graph's order.
+    engine: Engine,
     /// For each state input, the index of the output that feeds it.
     state_from: Vec<usize>,
     out: Vec<f32>,
@@ -77,7 +72,7 @@ pub struct Head {
 impl Head {
     /// Loads the head whose manifest is `manifest_path` on `backend`.
     pub fn load(manifest_path: &Path, backend: &Backend) -> Result<Head, HeadError> {
-        let env = backend::init(backend)?;
+        backend::init(backend)?;
         let (manifest, model_id) = Manifest::read(manifest_path)?;
         let onnx_path = manifest_path
             .parent()
@@ -87,90 +82,32 @@ impl Head {
             path: onnx_path.clone(),
             source,
         })?;
-        let session_error = |detail: String| HeadError::Session {
-            path: onnx_path.clone(),
-            backend: backend.name(),
-            detail,
-        };
-        // Optimised graphs: tract otherwise interprets the plain typed graph, ~80× slower and
-        // thousands of allocations per call on these heads (measured, perf/README.md).
-        let mut builder = Session::builder(env)
-            .and_then(|b| {
-                b.with_optimization_level(GraphOptimizationLevel::Level3)
-                    .map_err(Into::into)
-            })
-            .map_err(|e| session_error(e.to_string()))?;
-        if matches!(backend, Backend::OnnxRuntime(_)) {
-            // One thread inside each node: the heads are small, and the VLA owns the other cores.
-            builder = builder
-                .with_intra_threads(1)
-                .map_err(|e| session_error(e.to_string()))?;
-        }
-        let session = builder
-            .commit_from_memory(&bytes)
-            .map_err(|e| session_error(e.to_string()))?;
-        let ports = |outlets: &[ort::value::Outlet]| -> Vec<(String, Vec<i64>)> {
-            outlets
-                .iter()
-                .map(|o| {
-                    let shape = match o.dtype() {
-                        ValueType::Tensor { shape, .. } => shape.to_vec(),
-                        _ => Vec::new(),
-                    };
-                    (o.name().to_string(), shape)
-                })
-                .collect()
-        };
-        let (ins, outs) = (ports(session.inputs()), ports(session.outputs()));
+        let (engine, ins, outs) = Engine::load(backend, &bytes).map_err(|e| match e {
+            LoadError::Session(detail) => HeadError::Session {
+                path: onnx_path.clone(),
+                backend: backend.name(),
+                detail,
+            },
+            LoadError::Interface(detail) => HeadError::Interface {
+                path: manifest_path.to_path_buf(),
+                detail,
+            },
+        })?;
         manifest.check_onnx(manifest_path, &onnx_path, &bytes, &ins, &outs)?;
-        let interface = |detail: String| HeadError::Interface {
+        let state_from = state_outputs(&manifest).map_err(|detail| HeadError::Interface {
             path: manifest_path.to_path_buf(),
             detail,
-        };
-        let state_from = state_outputs(&manifest).map_err(interface)?;
-        let mut inputs = Vec::with_capacity(manifest.inputs.len());
-        for p in &manifest.inputs {
-            let dims: Vec<usize> = p
-                .shape
-                .iter()
-                .map(|&d| {
-                    usize::try_from(d).map_err(|_| {
-                        format!(
-                            "input {:?} has the dynamic shape {:?}: heads take fixed shapes",
-                            p.name, p.shape
-                        )
-                    })
-                })
-                .collect::<Result<_, _>>()
-                .map_err(interface)?;
-            let n = dims.iter().product();
-            let t = Tensor::from_array((dims, vec![0.0f32; n]))
-                .map_err(|e| session_error(e.to_string()))?;
-            inputs.push(t);
-        }
-        let width = manifest.outputs[0].shape.iter().product::<i64>().max(0) as usize;
-        let names = ffi::Names::new(
-            &port_names(&manifest.inputs),
-            &port_names(&manifest.outputs),
-        )
-        .ok_or_else(|| {
-            interface(format!(
-                "a head has at most {} inputs and outputs, with names free of NUL bytes",
-                ffi::MAX_PORTS
-            ))
         })?;
-        let head = Head {
-            names,
+        let width = manifest.outputs[0].shape.iter().product::<i64>().max(0) as usize;
+        Ok(Head {
             model_id,
             path: manifest_path.to_path_buf(),
             backend: backend.name(),
-            session,
-            inputs,
+            engine,
             state_from,
             out: vec![0.0; width],
             manifest,
-        };
-        Ok(head)
+        })
     }
 
     pub fn manifest(&self) -> &Manifest {
@@ -183,7 +120,7 @@ impl Head {
 
     /// Features per call (the pooled hidden state's width).
     pub fn dim(&self) -> usize {
-        self.inputs[0].shape().iter().product::<i64>() as usize
+        self.engine.input(0).len()
     }
 
     /// The `model_id` the head was trained on.
@@ -206,9 +143,8 @@ impl Head {
     /// Values of the state a streaming head carries from call to call (its state inputs in
     /// order, flattened); 0 for a stateless head.
     pub fn state_len(&self) -> usize {
-        self.inputs[1..]
-            .iter()
-            .map(|t| t.extract_tensor().1.len())
+        (1..self.engine.input_count())
+            .map(|i| self.engine.input(i).len())
             .sum()
     }
 
@@ -224,8 +160,8 @@ impl Head {
             });
         }
         let mut at = 0;
-        for t in &mut self.inputs[1..] {
-            let dst = t.extract_tensor_mut().1;
+        for i in 1..self.engine.input_count() {
+            let dst = self.engine.input_mut(i);
             dst.copy_from_slice(&from[at..at + dst.len()]);
             at += dst.len();
         }
@@ -236,8 +172,8 @@ impl Head {
     /// first `state_len` values of `to`.
     pub fn state_into(&self, to: &mut [f32]) {
         let mut at = 0;
-        for t in &self.inputs[1..] {
-            let src = t.extract_tensor().1;
+        for i in 1..self.engine.input_count() {
+            let src = self.engine.input(i);
             if let Some(dst) = to.get_mut(at..at + src.len()) {
                 dst.copy_from_slice(src);
             }
@@ -247,8 +183,8 @@ impl Head {
 
     /// Starts a new episode: the state goes back to zeros.
     pub fn reset(&mut self) {
-        for t in &mut self.inputs[1..] {
-            t.extract_tensor_mut().1.fill(0.0);
+        for i in 1..self.engine.input_count() {
+            self.engine.input_mut(i).fill(0.0);
         }
     }
 
@@ -271,54 +207,24 @@ impl Head {
                 value,
             });
         }
-        self.inputs[0]
-            .extract_tensor_mut()
-            .1
-            .copy_from_slice(features);
+        self.engine.input_mut(0).copy_from_slice(features);
         let Head {
-            session,
-            names,
-            inputs,
+            engine,
             state_from,
             out,
             backend,
             manifest,
             ..
         } = self;
-        let run_error = |detail: String| HeadError::Run {
-            kind: manifest.kind.clone(),
-            backend,
-            detail,
-        };
-        // Not `Session::run`, which leaks per output (`ffi`); no allocation of vigil's per call.
-        let outputs = ffi::run(session, names, inputs).map_err(run_error)?;
-        let read = |i: usize| outputs.f32s(i).map_err(run_error);
-        // A backend that returns another size than the graph declares is an error, not a panic.
-        let copy = |dst: &mut [f32], src: &[f32], what: &str| {
-            if dst.len() != src.len() {
-                return Err(run_error(format!(
-                    "{what} of {} values, expected {}",
-                    src.len(),
-                    dst.len()
-                )));
-            }
-            dst.copy_from_slice(src);
-            Ok(())
-        };
-        copy(out, read(0)?, "output")?;
-        for (k, &from) in state_from.iter().enumerate() {
-            copy(
-                inputs[1 + k].extract_tensor_mut().1,
-                read(from)?,
-                "state output",
-            )?;
-        }
+        engine
+            .run(out, state_from)
+            .map_err(|detail| HeadError::Run {
+                kind: manifest.kind.clone(),
+                backend,
+                detail,
+            })?;
         Ok(&self.out)
     }
-}
-
-fn port_names(ports: &[super::manifest::Port]) -> Vec<&str> {
-    ports.iter().map(|p| p.name.as_str()).collect()
 }
 
 /// For a streaming manifest, which output feeds each state input (inputs after the first);

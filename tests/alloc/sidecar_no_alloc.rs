@@ -129,7 +129,11 @@ fn per_call(safe: SafeHead, probe: bool) -> u64 {
     let x: Vec<f32> = (0..head.dim())
         .map(|i| (i % 7) as f32 * 0.1 - 0.3)
         .collect();
-    head.run(&x).expect("warm");
+    // Warm-up: tract's plan state, kept from call to call, settles over its first calls (tiny's
+    // heads, measured: 44 allocations on the second call, then 20 on every call).
+    for _ in 0..3 {
+        head.run(&x).expect("warm");
+    }
     let mut counts = Vec::with_capacity(16);
     for _ in 0..8 {
         let before = counting::allocs();

@@ -22,6 +22,7 @@ mod closed_loop;
 mod defaults;
 mod demo;
 mod footprint;
+mod heads_state;
 mod inspect;
 mod ipc;
 mod kernel_refs;
