@@ -15,6 +15,7 @@
 //! Every channel is protobuf with the descriptor set [`DESCRIPTOR_SET`] as its schema and
 //! carries [`meta`] keys naming the ipc-schemas type and schema version.
 
+mod chunks;
 pub mod codec;
 pub mod encoders;
 pub mod flight_recorder;

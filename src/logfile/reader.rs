@@ -20,7 +20,7 @@ use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOp
 use mcap::sans_io::summary_reader::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
 use mcap::{McapError, Summary};
 
-use super::{meta, LOG_FORMAT};
+use super::{chunks, meta, LOG_FORMAT};
 
 const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
 /// Largest record the reader accepts (a garbage length must not allocate gigabytes).
@@ -115,6 +115,9 @@ pub struct LogReader {
     summary: Option<Summary>,
     /// Why the summary was not usable, when it was not.
     pub summary_problem: Option<String>,
+    /// Whether a file whose chunks allow it is read without the `mcap` reader's chunk copy
+    /// (`chunks`); off only in the tests that compare both paths.
+    copy_free: bool,
 }
 
 fn check_contract(path: &Path, c: &ChannelInfo) -> Result<(), ReadError> {
@@ -204,7 +207,23 @@ impl LogReader {
             size,
             summary,
             summary_problem,
+            copy_free: true,
         })
+    }
+
+    /// This reader, reading through the `mcap` crate's indexed reader whatever the chunks.
+    #[cfg(test)]
+    pub(super) fn through_mcap_reader(mut self) -> LogReader {
+        self.copy_free = false;
+        self
+    }
+
+    /// Whether [`LogReader::read`] takes the copy-free path for this file.
+    #[cfg(test)]
+    pub(super) fn copy_free_path(&self) -> bool {
+        self.summary
+            .as_ref()
+            .is_some_and(|s| chunks::plain_order(&s.chunk_indexes).is_some())
     }
 
     /// Whether the file has a usable summary (it was finished).
@@ -303,6 +322,10 @@ impl LogReader {
             v.channel(&info).map_err(visit)?;
             channels.insert(id, info);
         }
+        if let Some(order) = chunks::plain_order(&summary.chunk_indexes).filter(|_| self.copy_free)
+        {
+            return self.read_plain(&order, &channels, v);
+        }
         let opts =
             IndexedReaderOptions::default().with_record_length_limit(length_limit(self.size));
         let mut reader =
@@ -331,6 +354,51 @@ impl LogReader {
                     self.deliver(&channels, &header, data, v)?;
                     report.messages += 1;
                 }
+            }
+        }
+        Ok(report)
+    }
+
+    /// The indexed read of a file whose chunks all take the copy-free path (`chunks`): each
+    /// chunk's records read once into `buf`, its messages delivered from there.
+    fn read_plain(
+        &mut self,
+        order: &[&mcap::records::ChunkIndex],
+        channels: &HashMap<u16, ChannelInfo>,
+        v: &mut dyn Visitor,
+    ) -> Result<ReadReport, ReadError> {
+        let limit = length_limit(self.size);
+        let mut report = ReadReport {
+            indexed: true,
+            ..Default::default()
+        };
+        let (mut buf, mut slots) = (Vec::new(), Vec::new());
+        for c in order {
+            let offset = c.compressed_data_offset().map_err(|e| self.mcap_err(e))?;
+            if c.compressed_size != c.uncompressed_size || c.compressed_size > self.size {
+                return Err(self.mcap_err(McapError::ChunkTooLarge(c.compressed_size)));
+            }
+            let length = c.compressed_size as usize;
+            // Grown, never shrunk: a resize would zero again what the read overwrites.
+            if buf.len() < length {
+                buf.resize(length, 0);
+            }
+            let records = &mut buf[..length];
+            self.file
+                .seek(SeekFrom::Start(offset))
+                .map_err(|e| self.io_err(e))?;
+            self.file.read_exact(records).map_err(|e| self.io_err(e))?;
+            chunks::index(records, limit, &mut slots).map_err(|e| self.mcap_err(e))?;
+            for s in &slots {
+                let body = &records[s.at..s.at + s.len];
+                let mcap::records::Record::Message { header, data } =
+                    mcap::parse_record(mcap::records::op::MESSAGE, body)
+                        .map_err(|e| self.mcap_err(e))?
+                else {
+                    return Err(self.mcap_err(McapError::UnexpectedEoc));
+                };
+                self.deliver(channels, &header, &data, v)?;
+                report.messages += 1;
             }
         }
         Ok(report)
