@@ -90,6 +90,11 @@ def parser():
     hf.add_argument("--log", nargs="+", required=True, help="vigil logs (files or directories) with the heads' layers' pooled features, for the check")
     hf.add_argument("--min-rows", type=int, default=half.MIN_ROWS, help="convert a MatMul's constant operand when it has at least this many rows")
     hf.add_argument("--episodes", type=int, default=50, help="episodes of the logs to check on")
+    hf.add_argument(
+        "--lstm",
+        action="store_true",
+        help="also write out a large streaming LSTM's step (W and R of at least 256 × --min-rows values) with its products in float16; off by default: no gain measured in the 50 Hz openvla system",
+    )
     return p
 
 
@@ -111,7 +116,7 @@ def main(argv=None):
         return 0
     if args.command == "half":
         try:
-            print(json.dumps({"half": half.convert(args.dir, args.log, args.min_rows, args.episodes)}))
+            print(json.dumps({"half": half.convert(args.dir, args.log, args.min_rows, args.episodes, args.lstm)}))
         except (TrainError, DatasetError, OSError, KeyError, ValueError) as e:
             print(f"vigil_train: error: {args.dir}: {e}", file=sys.stderr)
             return 2
