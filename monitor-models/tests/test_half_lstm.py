@@ -12,9 +12,9 @@ import onnx
 import onnxruntime as ort
 import pytest
 import simlog
-from test_heads_rust import BACKENDS, python_outputs, vigil
+from test_heads_rust import BACKENDS, episode_features, python_outputs, vigil
 
-from vigil_train import half, safe
+from vigil_train import half
 
 
 @pytest.fixture(scope="module")
@@ -26,10 +26,7 @@ def lstm(tmp_path_factory):
     out = root / "models"
     r = simlog.train("safe", "--log", log, "--layer", 2, "--out", out, "--head", "lstm", "--epochs", 1, "--hidden", 16, "--seeds", 0, "--components", 16)
     assert r.returncode == 0, r.stderr
-    feats = [f.tolist() for f in safe.collect([log], layer=2).features[:3]]
-    path = root / "features.json"
-    path.write_text(json.dumps({"episodes": feats}))
-    return out, path, [np.array(f, np.float32) for f in feats]
+    return (out, *episode_features(root, log))
 
 
 def streamed(model, episodes):

@@ -37,10 +37,16 @@ def models(tmp_path_factory):
     ):
         r = simlog.train(head, "--log", log, "--layer", 2, "--out", out, *args)
         assert r.returncode == 0, r.stderr
+    return (out, *episode_features(root, log))
+
+
+def episode_features(root, log):
+    """The first three episodes' layer-2 features of `log`, as `vigil heads eval` reads them
+    (`root/features.json`) and as arrays."""
     feats = [f.tolist() for f in safe.collect([log], layer=2).features[:3]]
     path = root / "features.json"
     path.write_text(json.dumps({"episodes": feats}))
-    return out, path, [np.array(f, np.float32) for f in feats]
+    return path, [np.array(f, np.float32) for f in feats]
 
 
 def python_outputs(onnx_path, episodes):
