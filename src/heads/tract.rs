@@ -118,3 +118,42 @@ pub(super) fn f32s(outputs: &TVec<TValue>, i: usize) -> Result<&[f32], String> {
         .and_then(|v| v.as_slice::<f32>())
         .map_err(|e| format!("output {i} is not float32 in memory: {e:#}"))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tract_onnx::prelude::tvec;
+
+    /// The plan keeps no reference to the head's inputs once a call is over, so the next call's
+    /// features and state are written in place (`input_mut` copies nothing), and they are what
+    /// the next call reads.
+    #[test]
+    fn a_call_leaves_the_inputs_to_the_head() {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/monitor-models/tiny/safe_lstm.onnx"
+        );
+        let bytes = std::fs::read(path).expect("tiny's LSTM");
+        let (mut g, ins, outs) = TractGraph::load(&bytes).expect("load");
+        assert_eq!((ins.len(), outs.len(), g.input_count()), (3, 3, 3));
+        let mut scores = Vec::new();
+        for step in 0..4 {
+            let before: Vec<*const f32> = (0..3).map(|i| g.input_mut(i).as_ptr()).collect();
+            g.input_mut(0).fill(0.1 * step as f32);
+            let outputs = g.run().expect("run");
+            scores.push(f32s(&outputs, 0).expect("score")[0]);
+            drop(outputs);
+            assert!(
+                g.inputs.iter().all(|t| Arc::strong_count(t) == 1),
+                "step {step}"
+            );
+            let after: Vec<*const f32> = (0..3).map(|i| g.input_mut(i).as_ptr()).collect();
+            assert_eq!(
+                before, after,
+                "step {step}: the inputs stay where they were"
+            );
+        }
+        assert!(scores.windows(2).all(|w| w[0] != w[1]), "{scores:?}");
+        assert!(f32s(&tvec![], 0).is_err());
+    }
+}
