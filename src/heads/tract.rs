@@ -3,8 +3,9 @@
 //!
 //! Why not `ort-tract`: its `Session::run` spawns a fresh plan state on every call (the ops'
 //! states, the value table, the packing scratch), clones every input tensor, and converts names
-//! and outputs through heap strings — ≈ 18 % of the sidecar's CPU in the 50 Hz openvla system
-//! (stop 43's profile). Here the inputs are tensors the head owns behind an `Arc`: a call hands
+//! and outputs through heap strings — 48–75 allocations per call of an openvla head, 17–25 here
+//! (perf/README.md; the sidecar's CPU in the 50 Hz system moved by less than its run-to-run
+//! spread). Here the inputs are tensors the head owns behind an `Arc`: a call hands
 //! the plan a second reference to each (no copy), the state drops it when the turn ends, and the
 //! head writes the next step's features and state in place. The outputs are the plan's own
 //! tensors, read where they lie and dropped.
