@@ -5,8 +5,9 @@
 //!
 //! `ort` keeps its function table in a process-wide cell, and one process's heads should not
 //! differ in their runtime, so [`init`] is first-come: a second call with the same backend is a
-//! no-op and one with another is an error — a process cannot mix runtimes. Loading ONNX Runtime checks the library's symbol, version and API table and
-//! reports what failed instead of panicking.
+//! no-op and one with another is an error — a process cannot mix runtimes. Loading ONNX Runtime
+//! checks the library's symbol, version and API table and reports what failed instead of
+//! panicking.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;

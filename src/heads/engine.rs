@@ -24,6 +24,7 @@ pub(super) enum Engine {
 }
 
 /// Why an engine could not be made: loading the graph, or a port the head cannot use.
+#[derive(Debug)]
 pub(super) enum LoadError {
     Session(String),
     Interface(String),
@@ -38,7 +39,7 @@ impl Engine {
     ) -> Result<(Engine, Vec<Port>, Vec<Port>), LoadError> {
         match backend {
             Backend::Tract => {
-                let (graph, ins, outs) = TractGraph::load(bytes).map_err(LoadError::Session)?;
+                let (graph, ins, outs) = TractGraph::load(bytes)?;
                 Ok((Engine::Tract(graph), ins, outs))
             }
             Backend::OnnxRuntime(_) => Self::load_ort(bytes),
@@ -69,16 +70,8 @@ impl Engine {
         };
         let (ins, outs) = (ports(session.inputs()), ports(session.outputs()));
         let mut inputs = Vec::with_capacity(ins.len());
-        for (name, shape) in &ins {
-            let dims: Vec<usize> = shape
-                .iter()
-                .map(|&d| usize::try_from(d))
-                .collect::<Result<_, _>>()
-                .map_err(|_| {
-                    LoadError::Interface(format!(
-                        "input {name:?} has the dynamic shape {shape:?}: heads take fixed shapes"
-                    ))
-                })?;
+        for port in &ins {
+            let dims = fixed_dims(port)?;
             let n = dims.iter().product();
             inputs.push(Tensor::from_array((dims, vec![0.0f32; n])).map_err(session_error)?);
         }
@@ -152,6 +145,19 @@ impl Engine {
         }
         Ok(())
     }
+}
+
+/// A graph input's dimensions, refused when one is not fixed.
+pub(super) fn fixed_dims((name, shape): &Port) -> Result<Vec<usize>, LoadError> {
+    shape
+        .iter()
+        .map(|&d| usize::try_from(d))
+        .collect::<Result<_, _>>()
+        .map_err(|_| {
+            LoadError::Interface(format!(
+                "input {name:?} has the dynamic shape {shape:?}: heads take fixed shapes"
+            ))
+        })
 }
 
 fn port_names(ports: &[Port]) -> Vec<&str> {

@@ -12,6 +12,8 @@
 
 use std::sync::Arc;
 
+use super::engine::{fixed_dims, LoadError};
+
 use tract_onnx::prelude::{
     DatumType, Framework, InferenceModelExt, IntoRunnable, OutletId, TValue, TVec, Tensor,
     TypedModel, TypedSimpleState,
@@ -28,13 +30,15 @@ pub(super) struct TractGraph {
 impl TractGraph {
     /// Parses and optimises the ONNX bytes and makes the head's one plan state; returns the graph
     /// with its inputs and outputs for the manifest to check. Inputs are zeros of their shapes.
-    pub(super) fn load(bytes: &[u8]) -> Result<(TractGraph, Vec<Port>, Vec<Port>), String> {
-        let err = |e: tract_onnx::prelude::TractError| format!("{e:#}");
+    pub(super) fn load(bytes: &[u8]) -> Result<(TractGraph, Vec<Port>, Vec<Port>), LoadError> {
+        let err = |e: tract_onnx::prelude::TractError| LoadError::Session(format!("{e:#}"));
+        // Optimised: tract otherwise interprets the plain typed graph, ~80× slower and thousands
+        // of allocations per call on these heads (measured, perf/README.md).
         let model: TypedModel = tract_onnx::onnx()
             .model_for_read(&mut &bytes[..])
             .and_then(|m| m.into_optimized())
             .map_err(err)?;
-        let port = |o: &OutletId, name: String| -> Result<Port, String> {
+        let port = |o: &OutletId, name: String| -> Result<Port, LoadError> {
             let fact = model.outlet_fact(*o).map_err(err)?;
             let shape = fact
                 .shape
@@ -59,25 +63,20 @@ impl TractGraph {
             })
             .collect::<Result<_, _>>()?;
         let mut inputs = Vec::with_capacity(ins.len());
-        for (i, (name, shape)) in ins.iter().enumerate() {
+        for (i, port) in ins.iter().enumerate() {
+            let dims = fixed_dims(port)?;
             let dt = model.input_fact(i).map_err(err)?.datum_type;
-            let dims: Vec<usize> = shape
-                .iter()
-                .map(|&d| usize::try_from(d))
-                .collect::<Result<_, _>>()
-                .map_err(|_| {
-                    format!(
-                        "input {name:?} has the dynamic shape {shape:?}: heads take fixed shapes"
-                    )
-                })?;
             if dt != DatumType::F32 {
-                return Err(format!("input {name:?} is {dt:?}: heads take float32"));
+                return Err(LoadError::Interface(format!(
+                    "input {:?} is {dt:?}: heads take float32",
+                    port.0
+                )));
             }
             let mut t = Tensor::zero::<f32>(&dims).map_err(err)?;
             // Checked once here, so that `input_mut` cannot fail later: tract aligns a tensor's
             // storage to its vector size, and a clone keeps its alignment.
             bytemuck::try_cast_slice_mut::<u8, f32>(t.as_bytes_mut())
-                .map_err(|e| format!("input {name:?}: {e}"))?;
+                .map_err(|e| LoadError::Session(format!("input {:?}: {e}", port.0)))?;
             inputs.push(Arc::new(t));
         }
         let plan = model.into_runnable().map_err(err)?;

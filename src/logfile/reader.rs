@@ -375,8 +375,14 @@ impl LogReader {
         let (mut buf, mut slots) = (Vec::new(), Vec::new());
         for c in order {
             let offset = c.compressed_data_offset().map_err(|e| self.mcap_err(e))?;
-            if c.compressed_size != c.uncompressed_size || c.compressed_size > self.size {
+            if c.compressed_size > self.size {
                 return Err(self.mcap_err(McapError::ChunkTooLarge(c.compressed_size)));
+            }
+            if c.compressed_size != c.uncompressed_size {
+                return Err(self.mcap_err(McapError::DecompressionError(format!(
+                    "uncompressed chunk size mismatch: expected {}, got {}",
+                    c.uncompressed_size, c.compressed_size
+                ))));
             }
             let length = c.compressed_size as usize;
             // Grown, never shrunk: a resize would zero again what the read overwrites.
