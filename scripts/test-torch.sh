@@ -15,9 +15,19 @@ setup() {
   if [ ! -x .venv-torch/bin/python ]; then
     "$PYTHON" -m venv .venv-torch
   fi
+  # As scripts/setup.sh: when a run installed exactly this, pip's checks are skipped (14 s in
+  # CI's second call, after `setup` beside the suite).
+  local want
+  want=$(cat tools/python/requirements-torch.txt ipc-schemas/python/pyproject.toml \
+    tools/python/pyproject.toml | sha256sum | cut -d' ' -f1)
+  if [ "$(cat .venv-torch/.vigil-setup 2>/dev/null)" = "$want" ]; then
+    echo "torch setup: .venv-torch already has tools/python/requirements-torch.txt and vigil's packages"
+    return 0
+  fi
   pip_install .venv-torch/bin/python --upgrade pip
   pip_install .venv-torch/bin/python -r tools/python/requirements-torch.txt
   pip_install .venv-torch/bin/python --no-deps -e ipc-schemas/python -e tools/python
+  echo "$want" >.venv-torch/.vigil-setup
 }
 stage "torch setup" setup
 # `scripts/test-torch.sh setup`: the venv only (.ci/run sets it up beside the suite's build).

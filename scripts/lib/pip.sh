@@ -11,7 +11,10 @@ pip_install() {
     resume=(--resume-retries 20)
   fi
   for attempt in 1 2 3 4; do
-    if "$python" -m pip install --quiet --retries 10 --timeout 60 "${resume[@]}" "$@"; then
+    # --no-compile: Python compiles a module's bytecode when it is first imported; pip compiles
+    # every file it installs (12 s of CPU for .venv's 4 500 here), and both venvs are set up
+    # while the suite's build needs the cores.
+    if "$python" -m pip install --quiet --no-compile --retries 10 --timeout 60 "${resume[@]}" "$@"; then
       return 0
     fi
     if [ "$attempt" -lt 4 ]; then
