@@ -5,8 +5,6 @@
 # Each target starts from its committed seeds (fuzz/seeds/<target>) and grows a working corpus
 # in fuzz/corpus/<target> (not committed). A crash input lands in fuzz/artifacts/<target>/.
 # Coverage-guided libFuzzer without sanitizers (`-s none`), so it builds on stable Rust.
-# `scripts/fuzz.sh build` builds the targets only (.ci/run builds them beside other work); a run
-# after it finds them built.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -17,22 +15,18 @@ if ! cargo fuzz --version >/dev/null 2>&1; then
 fi
 
 targets=(validate_frame record_frames read_log kernels)
-# cargo-fuzz's release defaults (one codegen unit a crate, fuzz/Cargo.toml's opt-level 1): with
-# sixteen units and the dependencies at opt-level 0 the cold build took 103 s instead of 184 s
-# on 2 cores, but the targets ran 6–22× fewer inputs a second; sixteen units with only what the
-# targets do not run at 0 (iceoryx2, clap, toml, …), 166 s and 2–3× fewer (2026-12-25).
-build=(-s none)
-cargo fuzz build "${build[@]}"
-if [ "$seconds" = build ]; then
-  exit 0
-fi
+# cargo-fuzz's release defaults (one codegen unit a crate; fuzz/Cargo.toml's opt-level 1). Tried
+# (2026-12-25, cold, 2 cores): `--codegen-units 16` with every dependency at opt-level 0 built in
+# 103 s instead of 184 s, but the targets ran 6–22× fewer inputs a second; sixteen units with only
+# what the targets do not run at 0 (iceoryx2, clap, toml, …), 166 s and 2–3× fewer.
+cargo fuzz build -s none
 mkdir -p fuzz/artifacts
 # One target per core at a time (each libFuzzer run is one process), so the stage takes
 # ceil(targets / cores) × SECONDS instead of targets × SECONDS.
 run_target() {
   local t="$1" log="fuzz/artifacts/$1.log"
   mkdir -p "fuzz/corpus/$t"
-  cargo fuzz run "${build[@]}" "$t" "fuzz/corpus/$t" "fuzz/seeds/$t" -- \
+  cargo fuzz run -s none "$t" "fuzz/corpus/$t" "fuzz/seeds/$t" -- \
     -max_total_time="$seconds" -timeout=10 -rss_limit_mb=1024 -print_final_stats=1 \
     >"$log" 2>&1
 }

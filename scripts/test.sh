@@ -8,13 +8,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/lib/stage.sh
 
-# The Python venv beside the build (pip's downloads and unpacking: the network and the disk
-# more than the CPU, 43 s of a clean clone's CI run before the build began); the Python tests
-# need it only after the build.
-setup_log=$(mktemp)
-stage "python setup (beside the build)" scripts/setup.sh >"$setup_log" 2>&1 &
-setup_job=$!
-trap 'kill "$setup_job" 2>/dev/null || true; rm -f "$setup_log"' EXIT
+# Before the build, not beside it: pip's installs are CPU-bound here (unpacking wheels), and in
+# one run beside the build the setup took 97 s against 43 s and the build 766 s against 666 s.
+stage "python setup" scripts/setup.sh
 stage "format" cargo fmt --all -- --check
 
 # One compile for lints and tests (scripts/lib/clippy-env.sh): the build that the tests need
@@ -22,14 +18,6 @@ stage "format" cargo fmt --all -- --check
 # clippy --all-targets` checked the whole workspace a second time (5.5 min of a 32 min CI run).
 source scripts/lib/clippy-env.sh
 stage "build and lint" cargo test --workspace --all-targets --no-run
-waited=$(date +%s)
-if ! wait "$setup_job"; then
-  cat "$setup_log"
-  echo "test.sh: the Python setup failed" >&2
-  exit 1
-fi
-cat "$setup_log"
-echo "stage: python setup (begun beside the build) waited for $(( $(date +%s) - waited ))s"
 
 # cargo-nextest when it is installed (a process per test, slow tests first, each test's time):
 # the soak first and alone (it loads the machine itself, tests/suite/live.rs), then every other
@@ -51,7 +39,7 @@ if cargo nextest --version >/dev/null 2>&1; then
   python_log=$(mktemp)
   stage "python tests (beside the rust tests)" python_tests >"$python_log" 2>&1 &
   python_job=$!
-  trap 'kill "$python_job" 2>/dev/null || true; rm -f "$python_log" "$setup_log"' EXIT
+  trap 'kill "$python_job" 2>/dev/null || true; rm -f "$python_log"' EXIT
   rust=0
   stage "rust tests: the rest (nextest, beside the python tests)" cargo nextest run --workspace \
     --no-fail-fast -j $(( 2 * $(nproc) )) -E 'not test(/^live::/)' || rust=$?

@@ -11,10 +11,11 @@ pip_install() {
     resume=(--resume-retries 20)
   fi
   for attempt in 1 2 3 4; do
-    # --no-compile: Python compiles a module's bytecode when it is first imported; pip compiles
-    # every file it installs (12 s of CPU for .venv's 4 500 here), and both venvs are set up
-    # while the suite's build needs the cores.
-    if "$python" -m pip install --quiet --no-compile --retries 10 --timeout 60 "${resume[@]}" "$@"; then
+    # Bytecode compiled at install time (pip's default), not left to the first import: this
+    # machine's environment sets PYTHONDONTWRITEBYTECODE=1, so Python never writes a .pyc
+    # itself, and every process recompiled each module it imported — with `--no-compile`
+    # CI's Python tests took 326 s instead of 189 s (2026-12-25).
+    if "$python" -m pip install --quiet --retries 10 --timeout 60 "${resume[@]}" "$@"; then
       return 0
     fi
     if [ "$attempt" -lt 4 ]; then
