@@ -5,6 +5,8 @@ reproduces the same bytes, and logs that cannot give a probe exit 2 saying why."
 import functools
 import hashlib
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -106,6 +108,22 @@ def test_logs_that_cannot_give_a_probe_exit_2_saying_why(log, tmp_path):
     assert not (tmp_path / "never" / "probe.onnx").exists()
     with pytest.raises(TrainError):
         probe.split(5, 0.9, 0)
+
+
+def test_what_fits_nothing_answers_without_importing_scikit_learn(tmp_path):
+    # scikit-learn's import is 1.4 s of every `python -m vigil_train` that loads it: the
+    # commands and errors that fit nothing must not (a module-level import anywhere fails this).
+    (tmp_path / "probe.json").write_text("{}")
+    code = (
+        "import sys\n"
+        "from vigil_train.__main__ import main\n"
+        f"assert main(['probe', '--log', {str(tmp_path / 'absent.mcap')!r}, '--layer', '2', '--out', 'x']) == 2\n"
+        f"assert main(['card', {str(tmp_path)!r}]) == 2\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'sklearn'))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]", r.stdout
 
 
 def test_the_mlp_learns_what_ridge_cannot_read():

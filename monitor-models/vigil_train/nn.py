@@ -9,7 +9,6 @@ scores (`components`), which keeps a 4096-wide layer cheap to train and to run.
 from dataclasses import dataclass
 
 import numpy as np
-from sklearn.decomposition import PCA
 
 
 @dataclass
@@ -44,6 +43,8 @@ def fit_input_map(feats, components=0, seed=0):
     mean, sd = x_all.mean(0, dtype=np.float64), x_all.std(0, dtype=np.float64) + 1e-6
     if not components:
         return InputMap(mean, sd)
+    from sklearn.decomposition import PCA  # slow to import: probe.fit
+
     pca = PCA(n_components=components, whiten=True, svd_solver="randomized", random_state=seed).fit(x_all)
     projection = (pca.components_ / np.sqrt(pca.explained_variance_)[:, None]).T.astype(np.float64)
     return InputMap(pca.mean_.astype(np.float64), sd, projection)

@@ -10,15 +10,17 @@ linear probe on the same rows; `export` writes the fitted pipeline as one ONNX g
 (`hidden_pooled` [1, D] → `target` [1, 3], metres) and its manifest.
 """
 
+from __future__ import annotations
+
 import os
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from sklearn.decomposition import PCA
-from sklearn.linear_model import RidgeCV
-from sklearn.metrics import r2_score
-from sklearn.neural_network import MLPRegressor
-from sklearn.preprocessing import StandardScaler
+
+if TYPE_CHECKING:
+    from sklearn.decomposition import PCA
+    from sklearn.neural_network import MLPRegressor
 
 from vigil_tools.dataset import episodes, grasp_target, log_files, run_metadata
 
@@ -116,6 +118,8 @@ def split(n_groups, holdout, seed):
 
 
 def scores(y, p):
+    from sklearn.metrics import r2_score  # slow to import: fit
+
     err = np.linalg.norm(p - y, axis=1)
     r2 = [float(r2_score(y[:, i], p[:, i])) for i in range(3)]
     return {
@@ -139,6 +143,13 @@ class Probe:
 
 
 def fit(rows: Rows, components=64, hidden=(256, 256), holdout=0.2, seed=0, max_iter=200, baseline=True):
+    # scikit-learn takes ≈ 1.4 s to import; imported where a fit needs it, so `card`, `half`, `curve`,
+    # `--help` and the options' errors answer without it.
+    from sklearn.decomposition import PCA
+    from sklearn.linear_model import RidgeCV
+    from sklearn.neural_network import MLPRegressor
+    from sklearn.preprocessing import StandardScaler
+
     dim = rows.x.shape[1]
     if components > dim:
         raise TrainError(f"--components {components} is more than the {dim} features")

@@ -25,8 +25,6 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
-from sklearn.decomposition import PCA
-from sklearn.metrics import average_precision_score, roc_auc_score
 
 from vigil_tools.dataset import episodes, log_files, run_metadata
 
@@ -153,6 +151,8 @@ def early_scores(scores, task):
 
 
 def metrics(scores, failed, task, alarm_rate=0.05):
+    from sklearn.metrics import average_precision_score, roc_auc_score  # slow to import: probe.fit
+
     early = early_scores(scores, task)
     if failed.all() or (~failed).all():
         return None
@@ -171,6 +171,8 @@ def metrics(scores, failed, task, alarm_rate=0.05):
 
 
 def mahalanobis(train_ok, feats, components=32, seed=0):
+    from sklearn.decomposition import PCA  # slow to import: probe.fit
+
     pca = PCA(n_components=min(components, train_ok.shape[1]), whiten=True, random_state=seed).fit(train_ok)
     return [np.maximum.accumulate(np.linalg.norm(pca.transform(x), axis=1)) for x in feats]
 
