@@ -8,8 +8,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/lib/stage.sh
 
-# Before the build, not beside it: pip's installs are CPU-bound here (unpacking wheels), and in
-# one run beside the build the setup took 97 s against 43 s and the build 766 s against 666 s.
+# Before the build, not beside it: pip's installs are CPU-bound here (unpacking wheels). In one
+# run beside the build the setup took 97 s against 43 s and the build 766 s, against 666–810 s
+# in runs without it the same day (2026-12-25): no gain shown, so not kept.
 stage "python setup" scripts/setup.sh
 stage "format" cargo fmt --all -- --check
 
