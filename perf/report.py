@@ -241,12 +241,17 @@ def report(d):
         bare = c.get("floor: iceoryx2 loan + send + notify (action's blocks)", {}).get("p50_us")
         L.append(f"| Python publisher ≤ 10 µs per small signal | {f(small, 1)} µs p50 (`action`) | bare iceoryx2 binding "
                  f"{f(bare, 1)} µs | {met(small is not None and small <= 10)} |")
-        for case, hot, raw in (("hidden full 284x4096 bf16", "floor: np.copyto 2.3 MB", "floor: loan + memmove 2.3 MB + send + notify"),
-                               ("k_vis 256x32x128 bf16", "floor: np.copyto 2.1 MB", "floor: loan + memmove 2.1 MB + send + notify")):
-            t, h, r = (c.get(k, {}).get("p50_us") for k in (case, hot, raw))
+        for case, size in (("hidden full 284x4096 bf16", "2.3 MB"), ("k_vis 256x32x128 bf16", "2.1 MB")):
+            t, h, r, n = (c.get(k, {}).get("p50_us") for k in (
+                case, f"floor: np.copyto {size}", f"floor: loan + memmove {size} + send + notify",
+                f"{case}, nothing reads"))
+            turn = py.get("samples_cycled", {}).get(size)
+            w = c.get(f"floor: np.copyto {size} into {turn} arrays in turn", {}).get("p50_us")
             if None not in (t, h, r):
+                cold = (f"; to a subscriber that never reads {f(n)} µs, np.copyto into {turn} arrays in turn "
+                        f"{f(w)} µs ({f(n / w, 2)}×)") if n and w else ""
                 L.append(f"| Python tensor write within 1.2× a numpy copy (`{case}`) | {f(t)} µs | numpy copy {f(h)} µs "
-                         f"({f(t / h, 2)}×); loan + memmove {f(r)} µs ({f(t / r, 2)}×) | {met(t <= 1.2 * h)} |")
+                         f"({f(t / h, 2)}×); loan + memmove {f(r)} µs ({f(t / r, 2)}×){cold} | {met(t <= 1.2 * h)} |")
     L.append("")
 
     if systems:
@@ -324,9 +329,12 @@ def report(d):
                   f(h['floor_p50_us'], 2), f(h['allocs_per_call'], 1)] for h in heads])
     if py:
         section(L, f"Python publisher (`perf/python_publisher.py`, {py['calls']} calls each)",
-                "`vigil_tools.Publisher` per frame (loan, header, payload, send, notify), one subscriber attached; the "
+                "`vigil_tools.Publisher` per frame (loan, header, payload, send, notify), one subscriber attached that takes "
+                "and releases each frame between calls (untimed; `nothing reads`: one that never does); the "
                 "floors are the bare iceoryx2 Python binding's loan + send + notify, the same with one memmove of the "
-                "tensor into the loaned sample, and `np.copyto` into one preallocated (cache-warm) array.",
+                "tensor into the loaned sample, `np.copyto` into one preallocated (cache-warm) array, and `np.copyto` into as "
+                "many arrays in turn as the publisher cycled through samples (the same footprint); the cases run "
+                "interleaved, ten calls each in turn.",
                 ["case", "p50 µs", "p99 µs", "p99.9 µs"],
                 [[name, f(q.get('p50_us'), 1), f(q.get('p99_us'), 1), f(q.get('p999_us'), 1)]
                  for name, q in py["cases"].items()])
