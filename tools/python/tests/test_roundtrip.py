@@ -9,6 +9,7 @@ import pytest
 
 import vigil_ipc as ipc
 from vigil_tools import Publisher, Subscriber
+from vigil_tools.ipc import create_node, open_pubsub, service_for
 
 N_SIGNALS = len(ipc.SIGNALS)
 EXAMPLE_MODEL = ipc.model_id("example-vla", 8, "mean")
@@ -240,4 +241,39 @@ def test_header_struct_is_copied_whole_so_no_field_is_left_uninitialised(env, vi
     assert (h.common.episode, h.task_id, h.instruction_hash) == (12, 2, ipc.text_hash("pick up the cube"))
     assert h.common.reserved0 == 0 and h.common.payload_len == 0 and h.common.model_id == 0
     assert ctypes.sizeof(h) == len(bytes.fromhex(f["header_hex"]))
+    pub.close()
+
+
+def test_padding_is_zeroed_in_recycled_samples_and_caller_headers_are_left_alone(env):
+    # Samples are recycled: fill every one with 0xff bytes first, then publish frames whose
+    # length is not a whole number of 64-byte blocks and read their last block raw.
+    pub = Publisher(prefix=env.prefix, node_name="py-pub")
+    pub.open("action", max_payload=256)
+    node = create_node("py-raw")
+    raw = open_pubsub(node, service_for(env.prefix, "robot0", "base", "action"), "action")
+    sub = raw.subscriber_builder().create()
+    pub.wait_for_subscribers(1)
+    garbage = ipc.ActionHeader(common=ipc.new_common(ipc.Source.BASE, 1, 0))
+    before = bytes(garbage)
+    for _ in range(64):
+        pub.send_raw("action", garbage, b"\xff" * 256)
+        while sub.receive() is not None:
+            pass
+    assert bytes(garbage) == before  # send_raw stamps a copy, not the caller's header
+    with pytest.raises(TypeError, match="ActionHeader"):
+        pub.send_raw("action", ipc.HiddenHeader(), b"")
+    # Lengths that are no whole number of blocks, changing from frame to frame: a sample's
+    # padding is zero whatever length it carried before (196 bytes: 4 blocks, 60 of padding).
+    for step in range(64):
+        chunk = np.full((7 - step % 3 * 2, 7), 0.5, np.float32)
+        pub.action(chunk, episode=1, step=step, exec_horizon=1, control_period_ns=20_000_000)
+        sample = sub.receive()
+        assert sample is not None
+        head = ipc.ActionHeader.from_address(sample.user_header_ptr)
+        assert (head.common.step, head.common.payload_len) == (step, chunk.nbytes)
+        padded = -(-chunk.nbytes // ipc.PAYLOAD_ALIGNMENT) * ipc.PAYLOAD_ALIGNMENT
+        block = ctypes.string_at(sample.payload_ptr, padded)
+        assert block[:chunk.nbytes] == chunk.tobytes()
+        assert block[chunk.nbytes:] == bytes(padded - chunk.nbytes), step
+        del head, sample
     pub.close()

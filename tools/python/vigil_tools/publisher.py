@@ -58,13 +58,42 @@ def _bf16_to_f32(bits: np.ndarray) -> np.ndarray:
     return (bits.astype(np.uint32) << 16).view(np.float32)
 
 
+def _set_roles(h, visual, text, action):
+    """Token-role ranges of a hidden header; the (0, 0) default is already there."""
+    if visual != (0, 0):
+        h.visual = ipc.TokenRange(*visual)
+    if text != (0, 0):
+        h.text = ipc.TokenRange(*text)
+    if action != (0, 0):
+        h.action = ipc.TokenRange(*action)
+
+
+_SLOTS = {}
+
+
+def _slot_for(header_type):
+    """A structure of one `header_type` field: assigning a header to the field of one made
+    `from_address(p)` copies the header's bytes to `p` in one C call."""
+    slot = _SLOTS.get(header_type)
+    if slot is None:
+        slot = type(f"{header_type.__name__}Slot", (ctypes.Structure,),
+                    {"_fields_": [("header", header_type)]})
+        _SLOTS[header_type] = slot
+    return slot
+
+
 class _Port:
     def __init__(self, node, name, signal, max_payload):
         self.name = name
         self.signal = signal
         self.header_type = ipc.SIGNALS[signal].header
-        self.header_size = ctypes.sizeof(self.header_type)
+        self.slot = _slot_for(self.header_type)
+        self.zero = self.header_type()
         self.max_payload = max(1, int(max_payload))
+        self.capacity = blocks_for(self.max_payload) * ipc.PAYLOAD_ALIGNMENT
+        self._views = {}
+        # Sample address -> the frame length its padding was last zeroed for.
+        self.zero_padding = {}
         self._pubsub = open_pubsub(node, name, signal)
         self._event = open_event(node, name, signal)
         self.publisher = (
@@ -79,6 +108,62 @@ class _Port:
             .default_event_id(iox2.EventId.new(ipc.EVENT_SENT))
             .create()
         )
+
+    def payload_view(self, ptr):
+        """A numpy u8 view of `capacity` bytes of the sample at `ptr`, made the first time the
+        pool hands out that sample (a few: the static segment's samples are reused in place and
+        never move, and a subscriber that takes frames promptly gets the same one back)."""
+        view = self._views.get(ptr)
+        if view is None:
+            view = np.frombuffer((ctypes.c_uint8 * self.capacity).from_address(ptr),
+                                 dtype=np.uint8)
+            self._views[ptr] = view
+        return view
+
+
+class _Loan:
+    """A loaned sample: its header seen in place (zeroed), to fill before `send`."""
+
+    __slots__ = ("port", "sample", "slot", "header", "nbytes")
+
+    def __init__(self, port, sample, slot, nbytes):
+        self.port, self.sample, self.slot, self.nbytes = port, sample, slot, nbytes
+        self.header = slot.header
+
+    def send(self, parts=(), fill=None):
+        """Writes `parts` (C-contiguous arrays) one after the other into the payload, or lets
+        `fill(view)` compute into its numpy u8 view; zeroes the last block's padding; stamps
+        `t_publish_ns`; sends and notifies.
+
+        Header fields set in place and numpy views of the sample rather than a header built
+        then copied with `ctypes.memmove`, `memset` and `ndarray.ctypes`: a ctypes foreign
+        call or an array's `.ctypes` costs 1-2 µs each here, more than the copy of a small
+        frame (perf/python_publisher.py)."""
+        nbytes = self.nbytes
+        if nbytes:
+            port, ptr = self.port, self.sample.payload_ptr
+            view = port.payload_view(ptr)
+            if fill is not None:
+                fill(view[:nbytes])
+            else:
+                offset = 0
+                for p in parts:
+                    end = offset + p.nbytes
+                    view[offset:end] = np.frombuffer(p, dtype=np.uint8)
+                    offset = end
+            # Only this publisher writes its samples (subscribers map them read-only), so a
+            # sample whose last frame had this length still has zero padding.
+            if port.zero_padding.get(ptr) != nbytes:
+                view[nbytes:blocks_for(nbytes) * ipc.PAYLOAD_ALIGNMENT] = 0
+                port.zero_padding[ptr] = nbytes
+        # Stamped last: the time the frame is sent, after its payload is written.
+        self.header.common.t_publish_ns = time.monotonic_ns()
+        reached = self.sample.assume_init().send()
+        self.port.notifier.notify()
+        return reached
+
+
+_ACTION_SPACES = {space.name.lower(): space for space in ipc.ActionSpace}
 
 
 class Publisher:
@@ -124,6 +209,8 @@ class Publisher:
     def close(self):
         """Drops every port (their shared memory goes with the last user)."""
         for port in self._ports.values():
+            port._views.clear()  # they look into the publisher's segment, about to go
+            port.zero_padding.clear()
             port.notifier.delete()
             port.publisher.delete()
         self._ports.clear()
@@ -145,41 +232,44 @@ class Publisher:
 
     # -- the one send path -----------------------------------------------------------------
 
-    def _send(self, signal, layer, header, nbytes, write=None, stamp_len=True):
-        """Loans the blocks of `nbytes` bytes, copies `header` in (stamping `payload_len` and
-        `t_publish_ns`), lets `write(loaned)` fill the payload (a `_Loaned`: memmove into it, or
-        its numpy view), zeroes the padding, sends."""
+    def _loan(self, signal, layer, nbytes):
+        """Loans the blocks of `nbytes` bytes and zeroes their header; the caller fills the
+        header in place (`_Loan.header`) and sends with `_Loan.send`. Validate before: a loan
+        dropped unsent goes back to the pool, but costs one."""
         port = self._ports.get((signal, layer)) or self.open(signal, layer, max(nbytes, 1))
         if nbytes > port.max_payload:
             raise ValueError(
                 f"{signal} frame of {nbytes} bytes exceeds the publisher's {port.max_payload}; "
                 "open() it with a larger max_payload"
             )
-        blocks = -(-nbytes // ipc.PAYLOAD_ALIGNMENT)
-        sample = port.publisher.loan_slice_uninit(blocks)
-        head = sample.user_header_ptr
-        ctypes.memmove(head, ctypes.addressof(header), port.header_size)
-        if stamp_len:
-            ctypes.c_uint64.from_address(head + _PAYLOAD_LEN).value = nbytes
-        padded = blocks * ipc.PAYLOAD_ALIGNMENT
-        if padded:
-            ptr = sample.payload_ptr
-            ctypes.memset(ptr + nbytes, 0, padded - nbytes)
-            if nbytes and write is not None:
-                write(_Loaned(ptr, nbytes))
-        # Stamped last: the time the frame is sent, after its payload is written.
-        ctypes.c_uint64.from_address(head + _T_PUBLISH).value = time.monotonic_ns()
-        reached = sample.assume_init().send()
-        port.notifier.notify()
-        return reached
+        sample = port.publisher.loan_slice_uninit(-(-nbytes // ipc.PAYLOAD_ALIGNMENT))
+        slot = port.slot.from_address(sample.user_header_ptr)
+        slot.header = port.zero
+        return _Loan(port, sample, slot, nbytes)
+
+    def _vla_common(self, c, episode, step, attempt, t_capture_ns, model_id, nbytes):
+        """Fills a loaned header's common block for a VLA frame of this publisher's source."""
+        c.schema_version, c.source = ipc.SCHEMA_VERSION, self.source_code
+        c.episode, c.step, c.attempt = episode, step, attempt
+        c.model_id = self.model_id if model_id is None else int(model_id)
+        c.t_capture_ns = time.monotonic_ns() if t_capture_ns is None else int(t_capture_ns)
+        c.payload_len = nbytes
 
     def send_raw(self, signal: str, header, payload=b"", layer=None, stamp_len=True):
         """Sends a prebuilt header (every field set by the caller; `payload_len` too when
         `stamp_len` is False, to send a frame whose length lies) and payload bytes as they are.
-        For custom frames and tests; the signal methods below build headers themselves."""
+        For custom frames and tests; the signal methods below build headers themselves. The
+        caller's header is not modified (the loaned copy is stamped)."""
+        header_type = ipc.SIGNALS[signal].header
+        if not isinstance(header, header_type):
+            raise TypeError(f"a {signal} frame takes a {header_type.__name__}, "
+                            f"got {type(header).__name__}")
         data = np.frombuffer(memoryview(payload).cast("B"), dtype=np.uint8)
-        return self._send(signal, layer, header, data.size, lambda v: _write_sections(v, (data,)),
-                          stamp_len=stamp_len)
+        loan = self._loan(signal, layer, data.size)
+        loan.slot.header = header
+        if stamp_len:
+            loan.header.common.payload_len = data.size
+        return loan.send((data,))
 
     # -- VLA signals -------------------------------------------------------------------------
 
@@ -196,14 +286,14 @@ class Publisher:
             raise ValueError(f"hidden states must be [N, D], got shape {arr.shape}")
         if pooled_range is not None and arr.shape[0] != 1:
             raise ValueError(f"a pooled frame is one row, got {arr.shape[0]}")
-        h = ipc.HiddenHeader(common=self.common(episode, step, attempt, t_capture_ns, vla=True,
-                                                model_id=model_id),
-                             layer=layer, dtype=code, n_tokens=arr.shape[0], dim=arr.shape[1])
+        loan = self._loan("hidden", layer, arr.nbytes)
+        h = loan.header
+        self._vla_common(h.common, episode, step, attempt, t_capture_ns, model_id, arr.nbytes)
+        h.layer, h.dtype, h.n_tokens, h.dim = layer, code, arr.shape[0], arr.shape[1]
         if pooled_range is not None:
             h.pooled, h.pooled_range = 1, ipc.TokenRange(*pooled_range)
-        h.visual, h.text, h.action = (ipc.TokenRange(*r) for r in (visual, text, action))
-        return self._send("hidden", layer, h, arr.nbytes,
-                          lambda v: _write_sections(v, (arr,)))
+        _set_roles(h, visual, text, action)
+        return loan.send((arr,))
 
     def hidden_pooled(self, layer, states, *, episode, step, token_range=None, attempt=0,
                       t_capture_ns=None, visual=(0, 0), text=(0, 0), action=(0, 0), dtype=None,
@@ -216,14 +306,15 @@ class Publisher:
         if not 0 <= start < end <= arr.shape[0]:
             raise ValueError(f"token range {token_range} outside [0, {arr.shape[0]}]")
         rows = _bf16_to_f32(arr[start:end]) if code == ipc.Dtype.BF16 else arr[start:end]
-        h = ipc.HiddenHeader(common=self.common(episode, step, attempt, t_capture_ns, vla=True,
-                                                model_id=model_id),
-                             layer=layer, dtype=ipc.Dtype.F32, n_tokens=1, dim=arr.shape[1],
-                             pooled=1, pooled_range=ipc.TokenRange(start, end))
-        h.visual, h.text, h.action = (ipc.TokenRange(*r) for r in (visual, text, action))
-        return self._send("hidden", layer, h, arr.shape[1] * 4,
-                          lambda v: np.mean(rows, axis=0, dtype=np.float32,
-                                            out=v.array().view(np.float32)))
+        nbytes = arr.shape[1] * 4
+        loan = self._loan("hidden", layer, nbytes)
+        h = loan.header
+        self._vla_common(h.common, episode, step, attempt, t_capture_ns, model_id, nbytes)
+        h.layer, h.dtype, h.n_tokens, h.dim = layer, ipc.Dtype.F32, 1, arr.shape[1]
+        h.pooled, h.pooled_range = 1, ipc.TokenRange(start, end)
+        _set_roles(h, visual, text, action)
+        return loan.send(fill=lambda v: np.mean(rows, axis=0, dtype=np.float32,
+                                                out=v.view(np.float32)))
 
     def k_vis(self, layer, k, positions, *, episode, step, cameras, attempt=0, t_capture_ns=None,
               rope_applied=False, rope_style="half_split", rope_base=10000.0, dtype=None,
@@ -237,20 +328,20 @@ class Publisher:
                              f"got {arr.shape} and {pos.shape}")
         if not 1 <= len(cameras) <= 4:
             raise ValueError("one to four cameras")
-        h = ipc.KVisHeader(common=self.common(episode, step, attempt, t_capture_ns, vla=True,
-                                              model_id=model_id),
-                           layer=layer, dtype=code, n_kv_heads=arr.shape[1], head_dim=arr.shape[2],
-                           n_vis=arr.shape[0], n_cameras=len(cameras),
-                           rope_applied=int(bool(rope_applied)),
-                           rope_style=ipc.RopeStyle[rope_style.upper()], rope_base=rope_base,
-                           k_offset=0, k_bytes=arr.nbytes, pos_offset=arr.nbytes,
-                           pos_bytes=pos.nbytes)
+        style = ipc.RopeStyle[rope_style.upper()]
+        nbytes = arr.nbytes + pos.nbytes
+        loan = self._loan("k_vis", layer, nbytes)
+        h = loan.header
+        self._vla_common(h.common, episode, step, attempt, t_capture_ns, model_id, nbytes)
+        h.layer, h.dtype, h.n_kv_heads, h.head_dim = layer, code, arr.shape[1], arr.shape[2]
+        h.n_vis, h.n_cameras = arr.shape[0], len(cameras)
+        h.rope_applied, h.rope_style, h.rope_base = int(bool(rope_applied)), style, rope_base
+        h.k_bytes, h.pos_offset, h.pos_bytes = arr.nbytes, arr.nbytes, pos.nbytes
         first = 0
         for i, (index, rows, cols) in enumerate(cameras):
             h.cameras[i] = ipc.CameraTokens(index, first, rows, cols)
             first += rows * cols
-        return self._send("k_vis", layer, h, arr.nbytes + pos.nbytes,
-                          lambda v: _write_sections(v, (arr, pos)))
+        return loan.send((arr, pos))
 
     def q_act(self, layer, q, positions, *, episode, step, attempt=0, t_capture_ns=None, lse=None,
               rope_applied=False, rope_style="half_split", rope_base=10000.0,
@@ -268,19 +359,19 @@ class Publisher:
             if lse.shape != arr.shape[:2]:
                 raise ValueError(f"lse must be [n_act, n_heads], got {lse.shape}")
             parts.append(lse)
+        style = ipc.RopeStyle[rope_style.upper()]
         scale = 1.0 / math.sqrt(arr.shape[2]) if softmax_scale is None else softmax_scale
-        h = ipc.QActHeader(common=self.common(episode, step, attempt, t_capture_ns, vla=True,
-                                              model_id=model_id),
-                           layer=layer, dtype=code, n_heads=arr.shape[1], head_dim=arr.shape[2],
-                           n_act=arr.shape[0], rope_applied=int(bool(rope_applied)),
-                           rope_style=ipc.RopeStyle[rope_style.upper()], rope_base=rope_base,
-                           softmax_scale=scale, lse_present=int(lse is not None),
-                           q_offset=0, q_bytes=arr.nbytes, pos_offset=arr.nbytes,
-                           pos_bytes=pos.nbytes,
-                           lse_offset=arr.nbytes + pos.nbytes if lse is not None else 0,
-                           lse_bytes=lse.nbytes if lse is not None else 0)
-        return self._send("q_act", layer, h, sum(p.nbytes for p in parts),
-                          lambda v: _write_sections(v, parts))
+        nbytes = sum(p.nbytes for p in parts)
+        loan = self._loan("q_act", layer, nbytes)
+        h = loan.header
+        self._vla_common(h.common, episode, step, attempt, t_capture_ns, model_id, nbytes)
+        h.layer, h.dtype, h.n_heads, h.head_dim = layer, code, arr.shape[1], arr.shape[2]
+        h.n_act, h.rope_applied, h.rope_style = arr.shape[0], int(bool(rope_applied)), style
+        h.rope_base, h.softmax_scale = rope_base, scale
+        h.q_bytes, h.pos_offset, h.pos_bytes = arr.nbytes, arr.nbytes, pos.nbytes
+        if lse is not None:
+            h.lse_present, h.lse_offset, h.lse_bytes = 1, arr.nbytes + pos.nbytes, lse.nbytes
+        return loan.send(parts)
 
     def action(self, chunk, *, episode, step, exec_horizon, control_period_ns, attempt=0,
                t_capture_ns=None, action_space="delta_ee", entropy=None, model_id=None):
@@ -289,24 +380,26 @@ class Publisher:
         arr = np.ascontiguousarray(as_array(chunk, np.float32)[0])
         if arr.ndim != 2:
             raise ValueError(f"chunk must be [H, d_a], got {arr.shape}")
-        parts = [arr]
+        parts = (arr,)
+        nbytes = arr.nbytes
         if entropy is not None:
             entropy = np.ascontiguousarray(entropy, dtype=np.float32)
             if entropy.shape != arr.shape:
                 raise ValueError(f"entropy must be {arr.shape}, got {entropy.shape}")
-            parts.append(entropy)
-        h = ipc.ActionHeader(common=self.common(episode, step, attempt, t_capture_ns, vla=True,
-                                                model_id=model_id),
-                             chunk_len=arr.shape[0], exec_horizon=exec_horizon,
-                             action_dim=arr.shape[1],
-                             action_space=ipc.ActionSpace[action_space.upper()],
-                             dtype=ipc.Dtype.F32, entropy_present=int(entropy is not None),
-                             control_period_ns=int(control_period_ns), actions_offset=0,
-                             actions_bytes=arr.nbytes,
-                             entropy_offset=arr.nbytes if entropy is not None else 0,
-                             entropy_bytes=entropy.nbytes if entropy is not None else 0)
-        return self._send("action", None, h, sum(p.nbytes for p in parts),
-                          lambda v: _write_sections(v, parts))
+            parts = (arr, entropy)
+            nbytes += entropy.nbytes
+        space = _ACTION_SPACES.get(action_space)
+        if space is None:
+            space = ipc.ActionSpace[action_space.upper()]
+        loan = self._loan("action", None, nbytes)
+        h = loan.header
+        self._vla_common(h.common, episode, step, attempt, t_capture_ns, model_id, nbytes)
+        h.chunk_len, h.exec_horizon, h.action_dim = arr.shape[0], exec_horizon, arr.shape[1]
+        h.action_space, h.dtype = space, ipc.Dtype.F32
+        h.control_period_ns, h.actions_bytes = int(control_period_ns), arr.nbytes
+        if entropy is not None:
+            h.entropy_present, h.entropy_offset, h.entropy_bytes = 1, arr.nbytes, entropy.nbytes
+        return loan.send(parts)
 
     def context(self, header, masks=None):
         """A `ContextHeader` (decoding block, cameras, objects: every field set by the caller)
@@ -334,30 +427,3 @@ class Publisher:
                               event=ipc.EpisodeEvent.END, outcome=ipc.Outcome[outcome.upper()],
                               judged_by=ipc.Judge[judged_by.upper()], task_id=task_id)
         return self.send_raw("episode", h)
-
-
-# Where the loaned header's stamps go (the contract is little-endian, as x86-64 and arm64 are).
-_T_PUBLISH = ipc.Common.t_publish_ns.offset
-_PAYLOAD_LEN = ipc.Common.payload_len.offset
-
-
-class _Loaned:
-    """A loaned payload of `nbytes` at `ptr`: copied into with `memmove` (the cheapest path for
-    small frames, and memcpy's speed for large ones), or seen as a numpy u8 view (`array()`)
-    by writers that compute into it."""
-
-    __slots__ = ("ptr", "nbytes")
-
-    def __init__(self, ptr, nbytes):
-        self.ptr, self.nbytes = ptr, nbytes
-
-    def array(self):
-        return np.frombuffer((ctypes.c_uint8 * self.nbytes).from_address(self.ptr), dtype=np.uint8)
-
-
-def _write_sections(loaned, parts):
-    """Copies each C-contiguous array into consecutive sections of the loaned payload."""
-    offset = 0
-    for p in parts:
-        ctypes.memmove(loaned.ptr + offset, p.ctypes.data, p.nbytes)
-        offset += p.nbytes
