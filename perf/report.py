@@ -209,7 +209,8 @@ def report(d):
         kind = "GEMM floor (matrixmultiply)" if name.startswith("attention") else "read once"
         # Kernels that write f32 are also shown against reading and writing the bytes once.
         floor_name = k.get("floor") or ""
-        widen = floor_name.startswith("read/") and by_case.get("widen/" + floor_name[len("read/"):])
+        widen = (floor_name.startswith("read/") and not name.startswith("validate/")
+                 and by_case.get("widen/" + floor_name[len("read/"):]))
         if widen:
             kind += f"; {f(k['p50_us'] / max(widen['p50_us'], 1e-9), 2)}× widen once (read + write f32)"
         L.append(f"| `{name}` ≤ {bound}× its floor | {f(k['p50_us'], 1)} µs p50 | {f(ratio, 2)}× {kind} | {met(ratio <= bound)} |")

@@ -11,6 +11,7 @@ pub mod harness;
 pub mod procs;
 pub mod steps;
 
+use ipc_schemas::validate::{finite_k_head, validate_hidden};
 use ipc_schemas::*;
 use vigil::kernels::attention::{
     prepare_keys, targeted_attention, transpose_keys, Heads, Inputs, Scratch, Shape,
@@ -123,6 +124,77 @@ fn pool_case(
         },
         floor_case,
     ]
+}
+
+/// Validation of a `hidden` frame of `n` × `dim` `dtype` as the sidecar runs it
+/// (`validate_hidden`: the header's checks, then every value's exponent), judged against
+/// reading the same bytes once (the floor `floor`, made by [`pool_case`] for the same shape).
+fn validate_hidden_case(
+    name: &'static str,
+    floor: &'static str,
+    n: usize,
+    dim: usize,
+    dtype: Dtype,
+) -> Case {
+    let data = tensor_bytes(n * dim, dtype, 1);
+    let mut h: HiddenHeader = bytemuck::Zeroable::zeroed();
+    h.common.schema_version = SCHEMA_VERSION;
+    h.common.source = Source::Base as u32;
+    h.common.payload_len = data.len() as u64;
+    (h.layer, h.dtype, h.n_tokens, h.dim) = (16, dtype as u32, n as u32, dim as u32);
+    let (limits, expect) = (
+        Limits::default(),
+        Expect {
+            source: Some(Source::Base),
+            model_id: None,
+        },
+    );
+    // A frame that failed early would time an error path, not the scan.
+    if let Err(e) = validate_hidden(&h, &data, &limits, &expect) {
+        panic!("{name}: the benchmark's frame is invalid: {e}");
+    }
+    Case {
+        name,
+        floor: Some(floor),
+        bytes: data.len(),
+        run: Box::new(move || {
+            black_box(validate_hidden(
+                black_box(&h),
+                black_box(&data),
+                &limits,
+                &expect,
+            ))
+            .ok();
+        }),
+    }
+}
+
+/// The finiteness check of one KV head's keys in a `k_vis` frame (`finite_k_head`: what the
+/// sidecar validates of K, the head it reads), judged against reading that head's bytes once.
+fn validate_k_head_case(name: &'static str, floor: &'static str, shape: Shape) -> Case {
+    let raw = tensor_bytes(
+        shape.n_vis * shape.n_kv_heads * shape.head_dim,
+        Dtype::Bf16,
+        9,
+    );
+    let mut h: KVisHeader = bytemuck::Zeroable::zeroed();
+    h.dtype = Dtype::Bf16 as u32;
+    (h.n_vis, h.n_kv_heads, h.head_dim) = (
+        shape.n_vis as u32,
+        shape.n_kv_heads as u32,
+        shape.head_dim as u32,
+    );
+    if let Err(e) = finite_k_head(&h, &raw, 5) {
+        panic!("{name}: the benchmark's keys are not finite: {e}");
+    }
+    Case {
+        name,
+        floor: Some(floor),
+        bytes: raw.len() / shape.n_kv_heads,
+        run: Box::new(move || {
+            black_box(finite_k_head(black_box(&h), black_box(&raw), 5)).ok();
+        }),
+    }
 }
 
 /// The attention floor: the same per-head QKᵀ GEMMs (for the heads attention computes), nothing
@@ -394,6 +466,32 @@ pub fn cases() -> Vec<Case> {
         PI0_TOKENS,
         2048,
         Dtype::F16,
+    ));
+    v.push(validate_hidden_case(
+        "validate/openvla_hidden_bf16",
+        "read/openvla_hidden_bf16",
+        OPENVLA_TOKENS,
+        4096,
+        Dtype::Bf16,
+    ));
+    v.push(validate_hidden_case(
+        "validate/openvla_hidden_f32",
+        "read/openvla_hidden_f32",
+        OPENVLA_TOKENS,
+        4096,
+        Dtype::F32,
+    ));
+    v.push(validate_hidden_case(
+        "validate/pi0_hidden_f16",
+        "read/pi0_hidden_f16",
+        PI0_TOKENS,
+        2048,
+        Dtype::F16,
+    ));
+    v.push(validate_k_head_case(
+        "validate/openvla_k_head_bf16",
+        "read/openvla_k_bf16_one_head",
+        openvla,
     ));
     v.extend(keys_case(
         [
