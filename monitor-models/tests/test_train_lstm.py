@@ -62,8 +62,10 @@ def test_streaming_one_step_at_a_time_equals_the_whole_episode(log, tmp_path):
 
 
 def test_one_seed_reproduces_the_lstm_and_its_manifest_names_the_state(log, tmp_path):
-    for name in ("a", "b"):
-        r = train("--log", log, "--layer", 2, "--out", tmp_path / name, *FAST)
+    # The second run in a process of its own: what differs between interpreters (the hash
+    # seed, import order) must not reach the files either.
+    for name, run in (("a", train), ("b", functools.partial(simlog.train_process, "safe"))):
+        r = run("--log", log, "--layer", 2, "--out", tmp_path / name, *FAST)
         assert r.returncode == 0, r.stderr
     for f in ("safe_lstm.json", "safe_lstm.onnx"):
         assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f

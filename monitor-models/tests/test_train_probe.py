@@ -66,8 +66,10 @@ def test_the_manifest_describes_the_model_beside_it(log, tmp_path):
 
 
 def test_one_seed_reproduces_the_same_files(log, tmp_path):
-    for name in ("a", "b"):
-        r = train("--log", log, "--layer", 2, "--out", tmp_path / name, "--seed", 5, *FAST)
+    # The second run in a process of its own: what differs between interpreters (the hash
+    # seed, import order) must not reach the files either.
+    for name, run in (("a", train), ("b", functools.partial(simlog.train_process, "probe"))):
+        r = run("--log", log, "--layer", 2, "--out", tmp_path / name, "--seed", 5, *FAST)
         assert r.returncode == 0, r.stderr
     for f in ("probe.json", "probe.onnx"):
         assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
@@ -103,7 +105,8 @@ def test_logs_that_cannot_give_a_probe_exit_2_saying_why(log, tmp_path):
         (["--log", log, "--layer", 2, "--tokens", "5:2"], "START < END"),
     ]
     for args, says in cases:
-        r = train(*args, "--out", tmp_path / "never")
+        # The real command: these are its exit codes, from the interpreter.
+        r = simlog.train_process("probe", *args, "--out", tmp_path / "never")
         assert r.returncode == 2 and says in r.stderr, (args, r.returncode, r.stderr)
     assert not (tmp_path / "never" / "probe.onnx").exists()
     with pytest.raises(TrainError):

@@ -66,8 +66,10 @@ def test_the_exported_graph_gives_the_heads_outputs(log, tmp_path):
 
 
 def test_one_seed_reproduces_the_same_files_and_the_manifest_holds_the_protocol(log, tmp_path):
-    for name in ("a", "b"):
-        r = train("--log", log, "--layer", 2, "--out", tmp_path / name, *FAST)
+    # The second run in a process of its own: what differs between interpreters (the hash
+    # seed, import order) must not reach the files either.
+    for name, run in (("a", train), ("b", functools.partial(simlog.train_process, "safe"))):
+        r = run("--log", log, "--layer", 2, "--out", tmp_path / name, *FAST)
         assert r.returncode == 0, r.stderr
     for f in ("safe_mlp.json", "safe_mlp.onnx"):
         assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
