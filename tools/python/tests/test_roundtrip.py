@@ -255,15 +255,18 @@ def test_padding_is_zeroed_in_recycled_samples_and_caller_headers_are_left_alone
     pub.wait_for_subscribers(1)
     garbage = ipc.ActionHeader(common=ipc.new_common(ipc.Source.BASE, 1, 0))
     before = bytes(garbage)
+    dirty = set()  # the samples that carried 0xff payloads
     for _ in range(64):
         pub.send_raw("action", garbage, b"\xff" * 256)
-        while sub.receive() is not None:
-            pass
+        while (sample := sub.receive()) is not None:
+            dirty.add(sample.payload_ptr)
+            del sample
     assert bytes(garbage) == before  # send_raw stamps a copy, not the caller's header
     with pytest.raises(TypeError, match="ActionHeader"):
         pub.send_raw("action", ipc.HiddenHeader(), b"")
     # Lengths that are no whole number of blocks, changing from frame to frame: a sample's
     # padding is zero whatever length it carried before (196 bytes: 4 blocks, 60 of padding).
+    reused = 0
     for step in range(64):
         chunk = np.full((7 - step % 3 * 2, 7), 0.5, np.float32)
         pub.action(chunk, episode=1, step=step, exec_horizon=1, control_period_ns=20_000_000)
@@ -275,5 +278,8 @@ def test_padding_is_zeroed_in_recycled_samples_and_caller_headers_are_left_alone
         block = ctypes.string_at(sample.payload_ptr, padded)
         assert block[:chunk.nbytes] == chunk.tobytes()
         assert block[chunk.nbytes:] == bytes(padded - chunk.nbytes), step
+        reused += sample.payload_ptr in dirty
         del head, sample
+    # Else the frames landed in fresh memory and the test proved nothing.
+    assert reused > 0, "no frame landed in a sample that had carried 0xff"
     pub.close()
