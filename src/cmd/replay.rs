@@ -59,7 +59,9 @@ pub struct Args {
     #[arg(long, default_value_t = 4096)]
     pub reorder_frames: usize,
     /// Exit 1 unless every live result in the logs is replayed bit for bit (results that one
-    /// side judged at a deadline without some input aside, counted as `timing`).
+    /// side judged at a deadline aside, counted as `timing`, and later results of their
+    /// episode that differ only in the SAFE score and lift window carried from there,
+    /// `after_timing`).
     #[arg(long)]
     pub require_equal: bool,
     /// Print the summary as JSON.

@@ -138,14 +138,13 @@ pub fn run(a: &Args) -> Result<(), Failure> {
             signal: *signal,
             service: name.clone(),
             // What the VLA's frames are judged with is drained before them. An attempt waits
-            // for its context (one per episode: it wakes the loop) and for the robot state
-            // that passes its capture time, which wakes the loop only while one waits (a
-            // controller reports at 100–1000 Hz); decisions settle the SAFE history only when
-            // the next step begins, so they need not.
+            // for its context (one per episode: it wakes the loop), for the robot state that
+            // passes its capture time (a controller reports at 100–1000 Hz) and for the
+            // router's decision on the step before (which SAFE state it is scored from);
+            // those two wake the loop only while something waits for them.
             order: match signal {
                 Signal::Context => Order::Side,
-                Signal::RobotState => Order::Awaited,
-                Signal::Decision => Order::Quiet,
+                Signal::RobotState | Signal::Decision => Order::Awaited,
                 _ => Order::Stream,
             },
         })
@@ -222,6 +221,7 @@ pub fn run(a: &Args) -> Result<(), Failure> {
         },
         routes: names.iter().map(|n| n.2).collect(),
         services: names.iter().map(|n| n.1.clone()).collect(),
+        signals: names.iter().map(|n| n.0).collect(),
         stats,
         stats_buf: Vec::with_capacity(64 << 10),
         hist_log,
@@ -274,6 +274,7 @@ struct Run<'a, 'b> {
     /// Per input: where its frames go, and its service name.
     routes: Vec<Route>,
     services: Vec<String>,
+    signals: Vec<Signal>,
     stats: Option<SignalPublisher<StatsHeader>>,
     stats_buf: Vec<u8>,
     hist_log: Option<IntervalLog<'a, 'b, std::io::BufWriter<std::fs::File>>>,
@@ -289,6 +290,12 @@ impl Handler for Run<'_, '_> {
 
     fn refused(&mut self, k: usize) {
         self.dispatch.refused(self.routes[k]);
+    }
+
+    fn publisher_gone(&mut self, k: usize, _died: bool) {
+        if self.signals[k] == Signal::Decision {
+            self.dispatch.router_gone();
+        }
     }
 
     fn next_deadline_ns(&self) -> Option<u64> {

@@ -44,11 +44,15 @@ pub enum Comparison {
     /// Differs, and neither side ran out of time: a verdict that is not a function of its
     /// frames, or other models or thresholds.
     Differ,
-    /// Differs, and one side was judged without some input at its deadline, or scored its
+    /// Differs, and one side was judged at its deadline: without some input, or scoring its
     /// SAFE features before the router's decision for the step before had arrived
-    /// (`features_fallback`): timing, not frames — the live sidecar reads a decision before
-    /// VLA frames already waiting, the replay in the order they were published.
+    /// (`features_fallback`): timing, not frames.
     Timing,
+    /// Differs only in what the SAFE history and the lift window carry from step to step (the
+    /// SAFE score, its latched alarm, the triggers and reasons those set), later in an
+    /// episode of the source where a `timing` row came first: that row's timing, carried on
+    /// (one side's history advanced on other features there).
+    AfterTiming,
     /// The log holds a live result and the replay made none (its frames are not in the log).
     LiveOnly,
     /// The replay made a result and the log holds no live one (no sidecar ran, or its result
@@ -63,6 +67,7 @@ impl Comparison {
             Comparison::Equal => "equal",
             Comparison::Differ => "differ",
             Comparison::Timing => "timing",
+            Comparison::AfterTiming => "after_timing",
             Comparison::LiveOnly => "live_only",
             Comparison::ReplayOnly => "replay_only",
         }
@@ -85,6 +90,8 @@ pub struct Row {
     /// The simulator's ground truth for the attempt, when the log has it.
     pub truth: Option<TruthHeader>,
     pub episode: EpisodeLabel,
+    /// A `timing` row of the same source came earlier in the episode.
+    pub after_timing: bool,
 }
 
 /// What differs between two runs of the same frames: when they ran.
@@ -92,6 +99,17 @@ pub fn masked(m: &MonitorHeader) -> MonitorHeader {
     let mut m = *m;
     m.common.t_publish_ns = 0;
     m.compute_ns = [0; 4];
+    m
+}
+
+/// [`masked`] without what the history carries from step to step: the SAFE score and alarm
+/// and the lift window's median (seen only through the triggers and reasons it sets).
+fn without_history(m: &MonitorHeader) -> MonitorHeader {
+    let mut m = masked(m);
+    m.safe_score = 0.0;
+    m.safe_alarm = 0;
+    m.triggers &= !(Trigger::SAFE | Trigger::ATTENTION);
+    m.reasons &= !(Reason::SAFE_ALARM | Reason::ATTENTION_LOW);
     m
 }
 
@@ -107,6 +125,11 @@ impl Row {
                     != 0
                 {
                     Comparison::Timing
+                } else if self.after_timing
+                    && bytemuck::bytes_of(&without_history(r))
+                        == bytemuck::bytes_of(&without_history(l))
+                {
+                    Comparison::AfterTiming
                 } else {
                     Comparison::Differ
                 }
@@ -260,6 +283,9 @@ pub struct Replayer {
     out: Rows,
     labels: BTreeMap<u64, EpisodeLabel>,
     newest_episode: u64,
+    /// The (episode, source) of the last `timing` row handed over: rows come in episode,
+    /// source, step order, so later rows of it carry that timing in their history.
+    timing_in: Option<(u64, u32)>,
     pub counters: ReplayCounters,
 }
 
@@ -331,6 +357,7 @@ impl Replayer {
             out: Rows::default(),
             labels: BTreeMap::new(),
             newest_episode: 0,
+            timing_in: None,
             counters: ReplayCounters::default(),
         })
     }
@@ -584,10 +611,14 @@ impl Replayer {
 
     fn emit(&mut self, key: RowKey, mut row: Row, sink: &mut dyn RowSink) -> Result<(), String> {
         row.episode = self.labels.get(&key.1).copied().unwrap_or_default();
+        row.after_timing = self.timing_in == Some((key.1, key.0));
         let Some(cmp) = row.comparison() else {
             // A truth frame without results: nothing to say about a monitor.
             return Ok(());
         };
+        if cmp == Comparison::Timing {
+            self.timing_in = Some((key.1, key.0));
+        }
         if let (Some(r), Some(l)) = (&row.replayed, &row.live) {
             if r.thresholds_version != l.thresholds_version {
                 self.counters.other_thresholds += 1;
@@ -667,5 +698,29 @@ mod tests {
         // -0.0 and 0.0 are equal numbers and different results.
         let z = row(Some(result(0.0, 0)), Some(result(-0.0, 0)));
         assert_eq!(z.comparison(), Some(Comparison::Differ));
+        // After a timing row of its episode, a row that differs only in what the history
+        // carries is that timing; one that differs in anything else still differs.
+        let after = |r: MonitorHeader, l: MonitorHeader| Row {
+            after_timing: true,
+            ..row(Some(r), Some(l))
+        };
+        let mut alarmed = result(0.9, Reason::SAFE_ALARM);
+        (alarmed.safe_alarm, alarmed.triggers) = (1, Trigger::SAFE);
+        let carried = after(result(0.5, 0), alarmed);
+        assert_eq!(carried.comparison(), Some(Comparison::AfterTiming));
+        assert_eq!(
+            Row {
+                after_timing: false,
+                ..carried
+            }
+            .comparison(),
+            Some(Comparison::Differ)
+        );
+        let mut moved = result(0.9, 0);
+        moved.d_t = 1.0;
+        let r = after(result(0.5, 0), moved);
+        assert_eq!(r.comparison(), Some(Comparison::Differ));
+        let r = after(result(0.5, 0), result(0.5, Reason::DISTANCE_HIGH));
+        assert_eq!(r.comparison(), Some(Comparison::Differ));
     }
 }

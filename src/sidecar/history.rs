@@ -9,7 +9,8 @@
 //! Data flow: [`History::begin`] gives the state to score an attempt from (settling the step
 //! before it if no decision came), [`History::record`] keeps the state that attempt would lead
 //! to, and [`History::decided`] — on the router's `decision` for the step — commits the chosen
-//! one. A new episode starts from the initial state. States are copied with `clone_from`, so a
+//! one; [`History::awaits_decision`] tells the monitor to hold the next step's scores until
+//! that decision comes (or their deadline). A new episode starts from the initial state. States are copied with `clone_from`, so a
 //! state type that owns buffers reuses them: nothing allocates per step after warm-up.
 
 /// Attempts per step whose next state is kept; later attempts are scored but cannot be
@@ -67,6 +68,8 @@ pub struct History<S> {
     other_at: Option<u64>,
     states: Vec<S>,
     router_seen: bool,
+    /// A router decides: attempts wait for the decision of the step before theirs.
+    router_live: bool,
     settled: Settled,
 }
 
@@ -84,6 +87,7 @@ impl<S: Clone> History<S> {
             kept_at: [0; MAX_ATTEMPTS],
             other_at: None,
             router_seen: false,
+            router_live: false,
             settled: Settled::Decided,
         }
     }
@@ -114,6 +118,27 @@ impl<S: Clone> History<S> {
             return (&self.before, self.settled);
         }
         (&self.committed, self.settled)
+    }
+
+    /// Whether scoring an attempt of (`episode`, `step`) now would settle the step before it
+    /// without the router's decision: a router has been seen and has not yet decided the
+    /// newest step, which `step` follows. The monitor then holds the attempt's score until the
+    /// decision comes or the attempt's deadline passes, so which attempt the history advanced
+    /// on depends on the frames, not on whether the decision was read before the next step's
+    /// features (the router sends it before the command the next step follows, but the VLA may
+    /// publish that step before the sidecar reads it, or without waiting for a command).
+    pub fn awaits_decision(&self, episode: u64, step: u64) -> bool {
+        self.router_live
+            && self.pending
+            && self.other_at.is_none()
+            && self.episode == Some(episode)
+            && step > self.newest
+    }
+
+    /// The router's decisions stopped (its publisher left or died): steps are settled without
+    /// waiting for them, on the step's last base attempt, flagged.
+    pub fn forget_router(&mut self) {
+        self.router_live = false;
     }
 
     fn is_pending(&self, episode: u64, step: u64) -> bool {
@@ -147,6 +172,7 @@ impl<S: Clone> History<S> {
     /// another step than the pending one changes nothing.
     pub fn decided(&mut self, episode: u64, step: u64, choice: Choice, decided_ns: u64) {
         self.router_seen = true;
+        self.router_live = true;
         if self.is_pending(episode, step) {
             match choice {
                 Choice::Base(_) => {

@@ -17,8 +17,10 @@
 //! the robot state and the context an attempt is judged with are chosen by rules over their
 //! own timestamps ([`crate::timeline`], [`super::contexts`]), and an attempt whose robot state
 //! or context has not arrived yet *waits* for it (`side`) instead of being judged without it;
-//! each arriving `robot_state` or `context` resumes the attempts it completes. Only a deadline
-//! ends the wait, and then the attempt is `missing_input`, never `safe`. Buffers are sized at
+//! so does its SAFE score (and lift window) while the router has not decided the step before
+//! ([`super::history`]). Each arriving `robot_state`, `context` or `decision` resumes the
+//! attempts it completes. Only a deadline ends the wait, and then the attempt is
+//! `missing_input` (or `features_fallback`), never `safe`. Buffers are sized at
 //! start-up from [`Settings`].
 
 use ipc_schemas::validate::*;
@@ -105,6 +107,11 @@ pub struct Slot {
     robot: RobotAt,
     /// Whether c_t was tried (it is not retried after a failure).
     scored: bool,
+    /// The SAFE head's features, pooled on arrival and scored once the history can say which
+    /// state they follow ([`History::awaits_decision`]); empty without a SAFE head.
+    safe_features: Vec<f32>,
+    /// While unscored: the features' length and when their frame was published.
+    safe_pending: Option<(usize, u64)>,
     /// Arrival of the attempt's latest part.
     last_arrival_ns: u64,
 }
@@ -233,6 +240,11 @@ impl<C: Clock> Monitor<C> {
             .attention
             .map(|a| ActionAttention::new(a.head, a.n_heads.map(|n| n as usize), &l));
         let blank_common = Common::default();
+        let safe_dim = if models.safe.is_some() {
+            l.max_dim as usize
+        } else {
+            0
+        };
         Monitor {
             join: Join::new(settings.slots, || Slot {
                 partial: Partial::default(),
@@ -244,6 +256,8 @@ impl<C: Clock> Monitor<C> {
                 moved: false,
                 robot: RobotAt::Waiting,
                 scored: false,
+                safe_features: vec![0.0; safe_dim],
+                safe_pending: None,
                 last_arrival_ns: 0,
             }),
             history: History::new(vec![0.0; state_len + 2]),
@@ -331,7 +345,7 @@ impl<C: Clock> Monitor<C> {
                     model_id: None,
                 };
                 match validate_decision(h, p, &expect) {
-                    Ok(()) => self.decided(h),
+                    Ok(()) => self.decided(h, sink),
                     Err(e) => self.counters.reject_frame(&e),
                 }
             }
@@ -343,7 +357,8 @@ impl<C: Clock> Monitor<C> {
     /// the check (`approve`, `approve_purified`), after a re-run (`repeat`, naming the re-run),
     /// or as the stronger model (`strong`, for a sidecar of that model) — and otherwise the
     /// step's last attempt of this source, if any (`fallback`, `refuse`, another source).
-    fn decided(&mut self, h: &DecisionHeader) {
+    /// The later attempts of the episode that waited for it are resumed.
+    fn decided(&mut self, h: &DecisionHeader, sink: &mut dyn ResultSink) {
         let own = h.common.source == self.source() as u32;
         let choice = match Decision::try_from(h.decision) {
             Ok(
@@ -354,6 +369,27 @@ impl<C: Clock> Monitor<C> {
         let (c, at) = (h.common, h.common.t_publish_ns);
         self.lifts.decided(c.episode, c.step, choice, at);
         self.history.decided(c.episode, c.step, choice, at);
+        for i in 0..self.join.capacity() {
+            if self
+                .join
+                .key(i)
+                .is_some_and(|k| k.episode == c.episode && k.step > c.step)
+            {
+                self.advance(i, sink);
+            }
+        }
+    }
+
+    /// The router's decisions stopped (its publisher left or died): attempts no longer wait
+    /// for them; the SAFE history falls back, flagged (`features_fallback`).
+    pub fn router_gone(&mut self, sink: &mut dyn ResultSink) {
+        self.history.forget_router();
+        self.lifts.forget_router();
+        for i in 0..self.join.capacity() {
+            if self.join.key(i).is_some() {
+                self.advance(i, sink);
+            }
+        }
     }
 
     /// Finishes every attempt whose deadline has passed (with what it has).
@@ -364,7 +400,8 @@ impl<C: Clock> Monitor<C> {
         }
     }
 
-    /// Open attempts waiting for a `robot_state` or `context` (not yet judged for it).
+    /// Open attempts waiting for a `robot_state`, a `context` or the decision on the step
+    /// before theirs (not yet judged for it).
     pub fn waiting(&self) -> usize {
         (0..self.join.capacity())
             .filter(|&i| self.join.key(i).is_some() && self.waits(i))
@@ -435,6 +472,7 @@ impl<C: Clock> Monitor<C> {
                     s.attention.clear();
                     (s.chunk_shape, s.motion, s.moved) = (None, None, false);
                     (s.scored, s.last_arrival_ns) = (false, now);
+                    s.safe_pending = None;
                     s.robot = RobotAt::Waiting;
                     self.match_robot(i);
                     return Some(i);
@@ -543,6 +581,7 @@ impl<C: Clock> Monitor<C> {
     /// Runs whatever the attempt has the inputs for; `last`: no more inputs will come (its
     /// deadline), so what it still waits for is judged missing.
     fn progress(&mut self, i: usize, last: bool) {
+        self.try_safe(i, last);
         self.try_motion(i, last);
         let s = self.join.state_mut(i);
         if s.partial.distance.is_none() {
@@ -574,7 +613,7 @@ impl<C: Clock> Monitor<C> {
             }
             self.attention_time(i, t0);
         }
-        if self.scorable(i) && (last || self.side_ready(i)) {
+        if self.scorable(i) && (last || (self.side_ready(i) && !self.lift_awaits(i))) {
             let t0 = self.clock.now_ns();
             self.score(i);
             self.attention_time(i, t0);
@@ -597,7 +636,14 @@ impl<C: Clock> Monitor<C> {
     /// judged: a chunk whose motion needs them, or an M_t whose region needs them.
     fn waits(&self, i: usize) -> bool {
         let s = self.join.state(i);
-        (s.chunk_shape.is_some() && !s.moved) || self.scorable(i)
+        (s.chunk_shape.is_some() && !s.moved) || s.safe_pending.is_some() || self.scorable(i)
+    }
+
+    /// Whether the attempt's lift median waits for the decision of the step before (a window
+    /// of one lift is the step's own and waits for nothing).
+    fn lift_awaits(&self, i: usize) -> bool {
+        let c = self.join.state(i).common;
+        self.th.lift_window > 1 && self.lifts.awaits_decision(c.episode, c.step)
     }
 
     fn publish(&mut self, i: usize, how: Closed, sink: &mut dyn ResultSink) {

@@ -112,20 +112,22 @@ fn a_recorded_closed_loop_replays_bit_for_bit_and_other_thresholds_do_not() {
         String::from_utf8_lossy(&o.stderr)
     );
     // Every live result is replayed, each equal to it, unless one side judged it at a
-    // deadline without some input, or scored SAFE before the decision it needed had come (a
-    // timing the log cannot hold; on a loaded machine a fifth of the steps).
+    // deadline (without some input, or scoring SAFE without the decision it waited for: a
+    // timing the log cannot hold), or it differs later in that episode only in the SAFE score
+    // and lift window carried from there.
     let (equal, timing) = (count(&s, "equal"), count(&s, "timing"));
+    let after = count(&s, "after_timing");
     assert_eq!(count(&s, "differ"), 0, "{s}");
     assert_eq!(count(&s, "live_only"), 0, "{s}");
     assert_eq!(count(&s, "replay_only"), 0, "{s}");
-    assert_eq!(equal + timing, live.len() as u64, "{s}");
+    assert_eq!(equal + timing + after, live.len() as u64, "{s}");
     assert!(equal > 0, "{s}");
     assert_eq!(s["unusable_frames"], 0, "{s}");
     let run = &s["runs"][0]["counters"];
     assert_eq!(run["duplicates"], 0, "{s}");
     assert!(run["fed"].as_u64() > Some(0), "{s}");
     eprintln!(
-        "{reruns} re-run attempts in the log ({elsewhere} steps advanced on one); {equal} equal, {timing} timing"
+        "{reruns} re-run attempts in the log ({elsewhere} steps advanced on one); {equal} equal, {timing} timing, {after} after timing"
     );
 
     // The CSV: a header and one row per attempt, with the episode's outcome.
@@ -133,12 +135,19 @@ fn a_recorded_closed_loop_replays_bit_for_bit_and_other_thresholds_do_not() {
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().expect("header").split(',').collect();
     let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
-    assert_eq!(rows.len() as u64, equal + timing, "one row per attempt");
+    assert_eq!(
+        rows.len() as u64,
+        equal + timing + after,
+        "one row per attempt"
+    );
     let col = |name: &str| header.iter().position(|h| *h == name).expect(name);
     let (cmp, outcome, safe) = (col("comparison"), col("outcome"), col("safe_score"));
     for r in &rows {
         assert_eq!(r.len(), header.len(), "{r:?}");
-        assert!(["equal", "timing"].contains(&r[cmp]), "{r:?}");
+        assert!(
+            ["equal", "timing", "after_timing"].contains(&r[cmp]),
+            "{r:?}"
+        );
         if r[cmp] == "timing" {
             // Only a result judged without its inputs or before the decision it needed.
             let bits = r[col("reasons")].parse::<u32>().unwrap_or(0)
@@ -153,7 +162,7 @@ fn a_recorded_closed_loop_replays_bit_for_bit_and_other_thresholds_do_not() {
 
     // The replay's log holds the replayed results.
     let replayed = live_results(Path::new(&out));
-    assert_eq!(replayed.len() as u64, equal + timing);
+    assert_eq!(replayed.len() as u64, equal + timing + after);
 
     // The same log again: the same rows, byte for byte.
     let csv2 = format!("{}/again.csv", env.root);

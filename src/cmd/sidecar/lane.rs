@@ -132,9 +132,16 @@ impl Dispatch {
             .min()
     }
 
-    /// Whether an open attempt waits for its robot state (or context).
+    /// Whether an open attempt waits for its robot state, context or the decision before it.
     pub fn awaiting(&self) -> bool {
         self.lanes.iter().any(|l| l.monitor.waiting() > 0)
+    }
+
+    /// The router's decisions stopped: no attempt waits for them any more.
+    pub fn router_gone(&mut self) {
+        for l in &mut self.lanes {
+            l.monitor.router_gone(&mut l.out);
+        }
     }
 
     /// Publishes every attempt whose deadline passed.

@@ -129,3 +129,38 @@ fn a_command_from_elsewhere_counts_the_last_base_attempt_published_before_the_de
         assert_eq!(settled, Settled::Decided);
     }
 }
+
+#[test]
+fn the_next_step_awaits_the_decision_only_while_a_router_decides() {
+    let mut h = History::new(Trail::new());
+    run(&mut h, 3, 0, 0);
+    // No router seen yet: nothing to wait for (attempt 0 counts, flagged).
+    assert!(!h.awaits_decision(3, 1));
+    decide(&mut h, 3, 0, Choice::Base(0));
+    run(&mut h, 3, 1, 0);
+    assert!(h.awaits_decision(3, 2), "step 1 is undecided");
+    assert!(
+        !h.awaits_decision(3, 1),
+        "a re-run of step 1 is scored from before it"
+    );
+    assert!(!h.awaits_decision(4, 0), "a new episode starts afresh");
+    // A command from elsewhere settles on what was published before it: no wait.
+    decide(&mut h, 3, 1, Choice::Other);
+    assert!(!h.awaits_decision(3, 2));
+    run(&mut h, 3, 2, 0);
+    assert!(h.awaits_decision(3, 3));
+    decide(&mut h, 3, 2, Choice::Base(0));
+    assert!(!h.awaits_decision(3, 3));
+    run(&mut h, 3, 3, 0);
+    // The router left: the next step is settled without its decision, on the last base
+    // attempt (a router was seen), flagged; a decision from a new router makes steps wait again.
+    h.forget_router();
+    assert!(!h.awaits_decision(3, 4));
+    run(&mut h, 3, 3, 1);
+    let (before, settled) = run(&mut h, 3, 4, 0);
+    assert_eq!(before, [(0, 0), (1, 0), (2, 0), (3, 1)]);
+    assert_eq!(settled, Settled::Fallback);
+    decide(&mut h, 3, 4, Choice::Base(0));
+    run(&mut h, 3, 5, 0);
+    assert!(h.awaits_decision(3, 6));
+}

@@ -1,7 +1,8 @@
 //! `hidden` arrival: pooled over the heads' token range (or taken as the VLA pooled it, when
-//! the range agrees), fed to the probe (p̂) and to the SAFE head — scored from the state the
-//! history gives for the step, its next state kept for the history to commit if the router
-//! approves this attempt.
+//! the range agrees), fed to the probe (p̂) and kept for the SAFE head — scored from the state
+//! the history gives for the step once it can give it (the router's decision for the step
+//! before has come), its next state kept for the history to commit if the router approves this
+//! attempt.
 
 use ipc_schemas::validate::validate_hidden;
 use ipc_schemas::{Dtype, HiddenHeader, Reason};
@@ -104,6 +105,8 @@ impl<C: Clock> Monitor<C> {
         self.join.state_mut(i).partial.p_hat = Some(p_hat);
     }
 
+    /// Pools the SAFE head's features into the attempt's slot; [`Monitor::try_safe`] scores
+    /// them.
     fn run_safe(&mut self, i: usize, h: &HiddenHeader, payload: &[u8], dtype: Dtype) {
         // One pooling serves both heads when they read the same layer and tokens.
         let shares = match (&self.models.probe, &self.models.safe) {
@@ -119,17 +122,41 @@ impl<C: Clock> Monitor<C> {
                 Err(kind) => return self.fault(i, kind, Reason::REJECTED_INPUT),
             }
         };
-        let c = self.join.state(i).common;
+        let s = self.join.state_mut(i);
+        let Some(kept) = s.safe_features.get_mut(..d) else {
+            return self.fault(i, "above_limit", Reason::REJECTED_INPUT);
+        };
+        kept.copy_from_slice(&self.pooled[..d]);
+        s.safe_pending = Some((d, h.common.t_publish_ns));
+    }
+
+    /// Scores attempt `i`'s kept SAFE features from the state the history gives for its step,
+    /// and keeps the state they lead to for the history to commit if the router approves this
+    /// attempt — once the history can say which state that is: while the router has not yet
+    /// decided the step before, the score waits for its decision, unless `last` (the
+    /// attempt's deadline: the step before is then settled without it, and the result says so).
+    pub(super) fn try_safe(&mut self, i: usize, last: bool) {
+        let s = self.join.state(i);
+        let Some((d, published)) = s.safe_pending else {
+            return;
+        };
+        let c = s.common;
+        if !last && self.history.awaits_decision(c.episode, c.step) {
+            return;
+        }
+        let t0 = self.clock.now_ns();
         let Some((m, acc)) = self.models.safe.as_mut() else {
             return;
         };
         let n = m.head.state_len();
         let (state, settled) = self.history.begin(c.episode, c.step);
         let (sum, latched) = (state[n], state[n + 1] != 0.0);
-        let scored = m
-            .head
-            .set_state(&state[..n])
-            .and_then(|()| m.head.run(&self.pooled[..d]).map(|o| o.first().copied()));
+        let scored = m.head.set_state(&state[..n]).and_then(|()| {
+            m.head
+                .run(&s.safe_features[..d])
+                .map(|o| o.first().copied())
+        });
+        self.join.state_mut(i).safe_pending = None;
         let p_fail = match scored {
             Ok(Some(p)) if p.is_finite() => p,
             _ => return self.fault(i, "safe", Reason::REJECTED_INPUT),
@@ -142,13 +169,15 @@ impl<C: Clock> Monitor<C> {
         self.next_state[n] = score;
         self.next_state[n + 1] = f32::from(u8::from(latched || score > self.th.safe_limit(c.step)));
         // The attempt is the monitored source's (the identity check said so).
-        let published = h.common.t_publish_ns;
         self.history
             .record(c.episode, c.step, c.attempt, published, &self.next_state);
+        let dt = self.clock.now_ns() - t0;
         let p = &mut self.join.state_mut(i).partial;
         p.safe = Some((score, latched));
         if settled != Settled::Decided {
             p.reasons |= Reason::FEATURES_FALLBACK;
         }
+        p.compute_ns[2] += dt;
+        p.compute_ns[3] += dt;
     }
 }

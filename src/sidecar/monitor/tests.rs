@@ -399,16 +399,65 @@ fn a_rerun_is_scored_from_the_state_before_its_step_and_only_the_approved_attemp
         told_apart >= 6,
         "only {told_apart} steps where the attempts' scores differ"
     );
-    // No decision for the next step with a router seen: its last base attempt is committed
-    // when the step after begins, and that result says the features fell back.
-    let (_, _, moves) = both(&mut b, &w);
+    // Step 12's two attempts, and no decision for it yet.
+    let mut after = [vec![0f32; head.state_len()], vec![0f32; head.state_len()]];
+    head.state_into(&mut before);
+    for (a, draw) in [(0, Draw::FIRST), (1, rerun(1))] {
+        head.set_state(&before).expect("state");
+        b.draw(&ep, &w, draw);
+        head.run(&safe_features(&b, layer)).expect("run");
+        head.state_into(&mut after[a]);
+        b.file(&|_| false);
+    }
+    let moves = b.frames.moves.clone();
+    let open_step = w.step;
     advance(&ep, &mut w, &moves, &b.gen.difficulty);
-    b.draw(&ep, &w, Draw::FIRST);
-    let q = head.run(&safe_features(&b, layer)).expect("q")[0];
-    b.file(&|_| false);
+    // Step 13 waits for the decision on step 12 (which state it continues from) instead of
+    // being scored on whichever of the two was read first ...
+    let next = |b: &mut Bench, w: &World| {
+        b.draw(&ep, w, Draw::FIRST);
+        let features = safe_features(b, layer);
+        let n = b.sink.results.len();
+        b.file(&|_| false);
+        assert_eq!(
+            b.sink.results.len(),
+            n,
+            "judged before the decision it needs"
+        );
+        assert_eq!(b.monitor.waiting(), 1);
+        (features, b.frames.moves.clone())
+    };
+    let (features, moves) = next(&mut b, &w);
+    // ... which approves attempt 0: the step continues from attempt 0's state, not the last.
+    let approve = DecisionHeader {
+        common: Common::new(Source::Base, 0, open_step, 0),
+        decision: Decision::Approve as u32,
+        would_have: Decision::Approve as u32,
+        verdict: Verdict::Safe as u32,
+        ..Default::default()
+    };
+    b.monitor.frame(Frame::Decision(&approve, &[]), &mut b.sink);
+    head.set_state(&after[0]).expect("state");
+    let q = head.run(&features).expect("q")[0];
     let (m, _, _) = *b.sink.results.last().expect("result");
-    assert_eq!(m.safe_score, q, "continued from attempt 1's state");
+    assert_eq!(m.common.step, open_step + 1);
+    assert_eq!(
+        m.safe_score, q,
+        "continued from the approved attempt 0's state"
+    );
+    assert_eq!(m.reasons & Reason::FEATURES_FALLBACK, 0);
+    advance(&ep, &mut w, &moves, &b.gen.difficulty);
+    // No decision at all on step 13: step 14 waits until its deadline, then continues from
+    // step 13's last base attempt and says the features fell back.
+    let (features, _) = next(&mut b, &w);
+    let q = head.run(&features).expect("q")[0];
+    b.clock.advance(10_000_000_000);
+    b.monitor.poll(&mut b.sink);
+    let (m, _, _) = *b.sink.results.last().expect("result");
+    assert_eq!(m.common.step, open_step + 2);
+    assert_eq!(m.safe_score, q, "continued from step 13's state");
     assert_ne!(m.reasons & Reason::FEATURES_FALLBACK, 0);
+    assert_eq!(b.monitor.waiting(), 0);
 }
 
 #[test]

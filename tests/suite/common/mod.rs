@@ -73,7 +73,12 @@ impl Env {
 
 impl Drop for Env {
     fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.root);
+        // A failed test's files (logs, summaries) stay for a look when asked.
+        if std::thread::panicking() && std::env::var_os("VIGIL_TEST_KEEP").is_some() {
+            eprintln!("VIGIL_TEST_KEEP: the test's files stay in {}", self.root);
+        } else {
+            let _ = std::fs::remove_dir_all(&self.root);
+        }
         for f in self.shm_files() {
             let _ = std::fs::remove_file(format!("/dev/shm/{f}"));
         }
