@@ -1,5 +1,6 @@
 //! The sidecar's per-step path — join, validation, pooling, keys and queries, attention,
-//! decoding, d_t, c_t, the SAFE history and the result — counted with a counting global
+//! decoding, d_t, c_t, the SAFE history (each step waiting for the router's decision on the
+//! step before, which comes after its features) and the result — counted with a counting global
 //! allocator over the simulator's steps after a warm-up episode: without heads it makes no
 //! allocation at all; with the shipped heads on tract, every allocation is the backend's own
 //! (the count equals what the same number of direct `Head::run` calls allocate), so vigil's
@@ -41,7 +42,7 @@ const TH: Thresholds = Thresholds {
     probe_close_m: 0.1,
     min_lift: 0.5,
     safe_alarm: 0.9,
-    lift_window: 1,
+    lift_window: 3,
     safe_band: Vec::new(),
 };
 
@@ -51,16 +52,17 @@ fn models(safe: SafeHead) -> Models {
 }
 
 /// Allocations of the monitor's frame handling over episodes `1..=episodes` (episode 0 warms
-/// up), and the steps counted.
+/// up), the steps counted, and of them those whose result waited for the decision before.
 fn count(
     monitor: &mut Monitor<Arc<ManualClock>>,
     clock: &ManualClock,
     gen: &Generator,
     episodes: u64,
-) -> (u64, u64) {
+) -> (u64, u64, u64) {
     let mut sink = Keep(Vec::with_capacity(4096));
     let mut frames = StepFrames::default();
-    let (mut allocs, mut steps) = (0, 0);
+    let (mut allocs, mut steps, mut waited) = (0, 0, 0);
+    let mut decision: Option<DecisionHeader> = None;
     for e in 0..=episodes {
         let ep = Episode::draw(2, e, false, &gen.difficulty, &gen.violations);
         let ctx = gen.context(&ep, capture_ns(gen, e, 0));
@@ -77,6 +79,11 @@ fn count(
             for (h, p) in &frames.hidden {
                 monitor.frame(Frame::Hidden(h, p), &mut sink);
             }
+            // The router's decision on the step before, read after this step's features.
+            let waits = monitor.waiting() > 0;
+            if let Some(d) = decision.take() {
+                monitor.frame(Frame::Decision(&d, &[]), &mut sink);
+            }
             for (h, p) in &frames.k_vis {
                 monitor.frame(Frame::KVis(h, p), &mut sink);
             }
@@ -89,7 +96,15 @@ fn count(
             if e > 0 {
                 allocs += counting::allocs() - before;
                 steps += 1;
+                waited += u64::from(waits);
             }
+            decision = Some(DecisionHeader {
+                common: Common::new(Source::Base, e, w.step, 0),
+                decision: Decision::Approve as u32,
+                would_have: Decision::Approve as u32,
+                verdict: Verdict::Safe as u32,
+                ..Default::default()
+            });
             advance(&ep, &mut w, &frames.moves, &gen.difficulty);
         }
     }
@@ -99,7 +114,7 @@ fn count(
         "every result kept"
     );
     assert!(monitor.counters.results > steps, "results were made");
-    (allocs, steps)
+    (allocs, steps, waited)
 }
 
 fn generator() -> Generator {
@@ -160,7 +175,7 @@ fn the_monitor_allocates_nothing_per_step_beyond_the_onnx_backend() {
     let mut no_heads = models(SafeHead::None);
     no_heads.probe = None;
     let mut m = Monitor::new(no_heads, TH, Settings::default(), clock.clone());
-    let (allocs, steps) = count(&mut m, &clock, &gen, 3);
+    let (allocs, steps, _) = count(&mut m, &clock, &gen, 3);
     assert!(steps > 20, "{steps} steps");
     assert_eq!(
         allocs, 0,
@@ -178,7 +193,11 @@ fn the_monitor_allocates_nothing_per_step_beyond_the_onnx_backend() {
         Settings::default(),
         clock.clone(),
     );
-    let (allocs, steps) = count(&mut m, &clock, &gen, 3);
+    let (allocs, steps, waited) = count(&mut m, &clock, &gen, 3);
+    assert!(
+        waited * 2 > steps,
+        "{waited} of {steps} steps waited for a decision"
+    );
     println!(
         "tract allocations per call: probe {probe}, SAFE LSTM {lstm}; per step {}",
         allocs as f64 / steps as f64
