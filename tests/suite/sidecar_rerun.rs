@@ -1,10 +1,13 @@
 //! Re-runs through processes: a small harness plays the router beside `vigil sim` and
 //! `vigil sidecar` over real iceoryx2 shared memory. It answers each `monitor` result the way
-//! the router will — `decision` approve, or `decision` repeat + `rerun` and later the approval
-//! of one attempt — and checks that every attempt is judged once on its own frames and that the
-//! SAFE LSTM advances once per step, on the approved attempt: the run's scores equal, bit for
-//! bit, those of the same seed run without re-runs (the simulator's frames depend only on
-//! seed, episode, step and draw, so the only thing that could differ is the sidecar's history).
+//! the router will — `decision` approve, or `rerun` and later one decision for the step
+//! (`repeat` naming the re-run, or `approve` naming attempt 0) — and checks that every attempt
+//! is judged once on its own frames and that the SAFE LSTM advances once per step, on the
+//! approved attempt: the run's scores equal, bit for bit, those of the same seed run without
+//! re-runs (the simulator's frames depend only on seed, episode, step and draw, so the only
+//! thing that could differ is the sidecar's history). Decisions sent only once the next step's
+//! chunk is out give the same results bit for bit: the next step's SAFE score waits for the
+//! decision instead of falling back.
 //! The stronger model, asked by `rerun` on its own source, is judged in a lane of its own with
 //! `--strong-models`, and reported (never scored) without.
 
@@ -17,6 +20,7 @@ use common::{Env, HANG_GUARD};
 use ipc_schemas::*;
 use serde_json::Value;
 use vigil::ipc::{create_node, IpcEnv, NodeHandle, SignalPublisher, SignalSubscriber};
+use vigil::offline::replay::masked;
 
 const MODELS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/monitor-models/tiny");
 const HZ: &str = "8";
@@ -97,7 +101,19 @@ impl Router {
     }
 }
 
-fn run(tag: &str, plan: &BTreeMap<u64, Rerun>) -> Run {
+/// When the harness sends its decisions.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Decide {
+    /// On each result.
+    AtOnce,
+    /// Once the next step's chunk is out (the sim runs on without commands): the sidecar has
+    /// that step's features before the decision it must score them after. The first step's
+    /// at once: until a router has decided once, the sidecar cannot know one will (and
+    /// settles on attempt 0, flagged).
+    Late,
+}
+
+fn run(tag: &str, plan: &BTreeMap<u64, Rerun>, when: Decide) -> Run {
     let env = Env::new(tag);
     let router = Router::new(&env);
     let base = Some(Source::Base);
@@ -106,7 +122,15 @@ fn run(tag: &str, plan: &BTreeMap<u64, Rerun>) -> Run {
     let decisions = router.publisher::<DecisionHeader>(None, Signal::Decision);
     let reruns = router.publisher::<RerunHeader>(base, Signal::Rerun);
 
-    let mut side = env.spawn(&["sidecar", "--models", MODELS, "--json"]);
+    // A deadline far beyond the decisions' delay: the test is about their order, not timing.
+    let mut side = env.spawn(&[
+        "sidecar",
+        "--models",
+        MODELS,
+        "--json",
+        "--deadline-ms",
+        "5000",
+    ]);
     side.wait_event("sidecar");
     let mut sim = env.spawn(&[
         "sim",
@@ -121,21 +145,32 @@ fn run(tag: &str, plan: &BTreeMap<u64, Rerun>) -> Run {
     ]);
     let mut out = Run::default();
     let mut sim_done = false;
+    let mut held: Vec<DecisionHeader> = Vec::new();
+    let decide = |d: DecisionHeader, held: &mut Vec<DecisionHeader>| match when {
+        Decide::Late if d.common.step > 0 => held.push(d),
+        _ => {
+            decisions.send(&d, &[]).expect("send decision");
+        }
+    };
     let start = Instant::now();
     loop {
         while let Some(a) = actions.receive().expect("receive") {
             let c = a.header().common;
             let d = hash::chunk_digest(&c, a.payload());
             out.chunks.insert(key(&c), (d, a.payload().to_vec()));
+            for d in held.iter().filter(|d| d.common.step < c.step) {
+                decisions.send(d, &[]).expect("send decision");
+            }
+            held.retain(|d| d.common.step >= c.step);
         }
         while let Some(m) = results.receive().expect("receive") {
             let h = *m.header();
             let c = h.common;
             out.results.entry(key(&c)).or_default().push(h);
             match (plan.get(&c.step), c.attempt) {
+                // As the router does: the re-run asked for, and one decision for the step once
+                // it is resolved — `repeat` naming the re-run, or `approve` naming attempt 0.
                 (Some(r), 0) => {
-                    let d = decision(&c, h.chunk_digest, Decision::Repeat);
-                    decisions.send(&d, &[]).expect("send decision");
                     let rr = RerunHeader {
                         common: Common::new(Source::Base, c.episode, c.step, 1),
                         observation: r.observation as u32,
@@ -147,14 +182,15 @@ fn run(tag: &str, plan: &BTreeMap<u64, Rerun>) -> Run {
                 (Some(r), 1) => {
                     let approved = (c.episode, c.step, r.approve);
                     let digest = out.chunks.get(&approved).map_or(0, |(d, _)| *d);
-                    let mut d = decision(&c, digest, Decision::Approve);
+                    let how = match r.approve {
+                        0 => Decision::Approve,
+                        _ => Decision::Repeat,
+                    };
+                    let mut d = decision(&c, digest, how);
                     d.common.attempt = r.approve;
-                    decisions.send(&d, &[]).expect("send decision");
+                    decide(d, &mut held);
                 }
-                (None, _) => {
-                    let d = decision(&c, h.chunk_digest, Decision::Approve);
-                    decisions.send(&d, &[]).expect("send decision");
-                }
+                (None, _) => decide(decision(&c, h.chunk_digest, Decision::Approve), &mut held),
                 (Some(_), _) => panic!("an attempt nobody asked for: {h:?}"),
             }
         }
@@ -183,7 +219,7 @@ fn run(tag: &str, plan: &BTreeMap<u64, Rerun>) -> Run {
 
 #[test]
 fn a_rerun_is_judged_on_its_own_frames_and_advances_the_lstm_once() {
-    let plain = run("rerun_plain", &BTreeMap::new());
+    let plain = run("rerun_plain", &BTreeMap::new(), Decide::AtOnce);
     let plan = BTreeMap::from([
         // A greedy repeat of the same observation reproduces the chunk; the repeat is approved.
         (
@@ -202,10 +238,14 @@ fn a_rerun_is_judged_on_its_own_frames_and_advances_the_lstm_once() {
             },
         ),
     ]);
-    let rerun = run("rerun_plan", &plan);
+    let rerun = run("rerun_plan", &plan, Decide::AtOnce);
     assert_eq!(rerun.sim["reruns"], 2, "{}", rerun.sim);
+    // The same with every decision sent after the next step's chunk: each step's SAFE score
+    // waits for the decision on the one before instead of falling back to its last attempt.
+    let late = run("rerun_late", &plan, Decide::Late);
+    assert_eq!(late.sim["reruns"], 2, "{}", late.sim);
 
-    for r in [&plain, &rerun] {
+    for r in [&plain, &rerun, &late] {
         assert!(r.chunks.len() > 10, "{} chunks", r.chunks.len());
         for (k, (digest, _)) in &r.chunks {
             let got = &r.results[k];
@@ -263,6 +303,18 @@ fn a_rerun_is_judged_on_its_own_frames_and_advances_the_lstm_once() {
             m[0].safe_score,
             p.safe_score
         );
+    }
+    // Decided late or at once, every attempt's result is the same, bit for bit (the runs'
+    // clocks aside).
+    assert_eq!(late.results.len(), rerun.results.len());
+    for (k, m) in &rerun.results {
+        let bits = |m: &MonitorHeader| {
+            let mut m = masked(m);
+            m.common.t_capture_ns = 0;
+            bytemuck::bytes_of(&m).to_vec()
+        };
+        let l = late.results.get(k).map(|v| bits(&v[0]));
+        assert_eq!(l, Some(bits(&m[0])), "{k:?}: {:?}", late.results.get(k));
     }
 }
 
