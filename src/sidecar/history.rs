@@ -17,6 +17,9 @@
 /// committed (the router's hierarchy uses a handful).
 pub const MAX_ATTEMPTS: usize = 8;
 
+/// Decisions kept for steps not begun yet (a sidecar this many steps behind the router).
+const MAX_EARLY: usize = 16;
+
 /// How the state before a step was settled.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Settled {
@@ -63,9 +66,13 @@ pub struct History<S> {
     kept: [Option<u32>; MAX_ATTEMPTS],
     /// When each kept attempt's features were published (`t_publish_ns` of their frame).
     kept_at: [u64; MAX_ATTEMPTS],
-    /// The pending step's command came from elsewhere, decided at this time: settled when the
-    /// next step begins, on the last base attempt published before it.
-    other_at: Option<u64>,
+    /// The pending step's decision, when it cannot be applied yet: a command from elsewhere
+    /// (settled when the next step begins, on the last base attempt published before it), or
+    /// an approved attempt whose features have not been read yet (settled when they are).
+    decision: Option<Pick>,
+    /// Decisions for steps not begun yet (the router may decide a step at its deadline, before
+    /// the sidecar has read the step's features), applied when their step begins.
+    early: [Option<(u64, u64, Pick)>; MAX_EARLY],
     states: Vec<S>,
     router_seen: bool,
     /// A router decides: attempts wait for the decision of the step before theirs.
@@ -85,7 +92,8 @@ impl<S: Clone> History<S> {
             pending: false,
             kept: [None; MAX_ATTEMPTS],
             kept_at: [0; MAX_ATTEMPTS],
-            other_at: None,
+            decision: None,
+            early: [None; MAX_EARLY],
             router_seen: false,
             router_live: false,
             settled: Settled::Decided,
@@ -95,25 +103,26 @@ impl<S: Clone> History<S> {
     /// The state to score an attempt of (`episode`, `step`) from, and how the step before it
     /// was settled. An attempt of the newest step is scored from the state before that step,
     /// also after the step's decision (it then changes nothing); a step older than the newest
-    /// (a stray frame) is scored from the history as it stands and changes nothing.
+    /// (a stray frame) is scored from the history as it stands and changes nothing; one of an
+    /// older episode, from the initial state (that episode's history is gone), flagged.
     pub fn begin(&mut self, episode: u64, step: u64) -> (&S, Settled) {
+        if self.episode.is_some_and(|e| episode < e) {
+            return (&self.initial, Settled::Skipped);
+        }
         if self.episode != Some(episode) {
             self.committed.clone_from(&self.initial);
             self.before.clone_from(&self.initial);
             self.episode = Some(episode);
-            self.newest = step;
-            self.pending = true;
             self.kept = [None; MAX_ATTEMPTS];
-            self.other_at = None;
             self.settled = Settled::Decided;
+            self.open(episode, step);
         } else if step > self.newest {
             if self.pending {
-                let choice = self.other_at.take().map(Pick::PublishedBy);
+                let choice = self.decision.take();
                 self.settle(choice);
             }
             self.before.clone_from(&self.committed);
-            self.newest = step;
-            self.pending = true;
+            self.open(episode, step);
         } else if step == self.newest {
             return (&self.before, self.settled);
         }
@@ -130,7 +139,7 @@ impl<S: Clone> History<S> {
     pub fn awaits_decision(&self, episode: u64, step: u64) -> bool {
         self.router_live
             && self.pending
-            && self.other_at.is_none()
+            && self.decision.is_none()
             && self.episode == Some(episode)
             && step > self.newest
     }
@@ -143,6 +152,33 @@ impl<S: Clone> History<S> {
 
     fn is_pending(&self, episode: u64, step: u64) -> bool {
         self.pending && self.episode == Some(episode) && self.newest == step
+    }
+
+    /// (`episode`, `step`) becomes the newest step, waiting for its decision unless it came
+    /// early.
+    fn open(&mut self, episode: u64, step: u64) {
+        self.newest = step;
+        self.pending = true;
+        self.decision = None;
+        for e in &mut self.early {
+            match *e {
+                Some((ep, st, pick)) if (ep, st) == (episode, step) => {
+                    self.decision = Some(pick);
+                    *e = None;
+                }
+                // Decisions for steps the history has passed can no longer apply.
+                Some((ep, st, _)) if (ep, st) < (episode, step) => *e = None,
+                _ => {}
+            }
+        }
+    }
+
+    /// Whether (`episode`, `step`) is after every step the history has begun.
+    fn is_ahead(&self, episode: u64, step: u64) -> bool {
+        match self.episode {
+            Some(e) => (episode, step) > (e, self.newest),
+            None => true,
+        }
     }
 
     /// Keeps the state base attempt `attempt` of the pending step leads to; its features were
@@ -161,6 +197,11 @@ impl<S: Clone> History<S> {
             self.kept_at[i] = published_ns;
             self.states[i].clone_from(next);
         }
+        if self.decision == Some(Pick::Decided(Choice::Base(attempt))) {
+            let approved = self.decision.take();
+            self.settle(approved);
+            self.pending = false;
+        }
     }
 
     /// The router's decision for (`episode`, `step`), sent at `decided_ns`: commits the
@@ -168,18 +209,35 @@ impl<S: Clone> History<S> {
     /// from elsewhere commits the step's last base attempt *published* before the decision,
     /// when the next step begins — by then every such attempt's features have arrived (one
     /// service delivers in order), so which attempt counts depends on the frames, not on
-    /// whether a re-run's features were read before or after the decision. A decision for
-    /// another step than the pending one changes nothing.
+    /// whether a re-run's features were read before or after the decision. An approval of an
+    /// attempt whose features have not been read yet commits it when they are (or, if they
+    /// never come, as the next step begins); a decision for a step not begun yet waits for it;
+    /// one for a step already passed or decided changes nothing.
     pub fn decided(&mut self, episode: u64, step: u64, choice: Choice, decided_ns: u64) {
         self.router_seen = true;
         self.router_live = true;
+        let pick = match choice {
+            Choice::Base(_) => Pick::Decided(choice),
+            Choice::Other => Pick::PublishedBy(decided_ns),
+        };
         if self.is_pending(episode, step) {
             match choice {
-                Choice::Base(_) => {
-                    self.settle(Some(Pick::Decided(choice)));
+                Choice::Base(a) if self.kept.contains(&Some(a)) => {
+                    self.settle(Some(pick));
                     self.pending = false;
                 }
-                Choice::Other => self.other_at = Some(decided_ns),
+                _ => self.decision = Some(pick),
+            }
+        } else if self.is_ahead(episode, step) {
+            let key = |e: &Option<(u64, u64, Pick)>| e.map(|(ep, st, _)| (ep, st));
+            let at = self
+                .early
+                .iter()
+                .position(|e| key(e) == Some((episode, step)))
+                .or_else(|| self.early.iter().position(Option::is_none))
+                .or_else(|| (0..MAX_EARLY).min_by_key(|&i| key(&self.early[i])));
+            if let Some(i) = at {
+                self.early[i] = Some((episode, step, pick));
             }
         }
     }

@@ -369,14 +369,25 @@ impl<C: Clock> Monitor<C> {
         let (c, at) = (h.common, h.common.t_publish_ns);
         self.lifts.decided(c.episode, c.step, choice, at);
         self.history.decided(c.episode, c.step, choice, at);
-        for i in 0..self.join.capacity() {
-            if self
-                .join
-                .key(i)
-                .is_some_and(|k| k.episode == c.episode && k.step > c.step)
-            {
-                self.advance(i, sink);
-            }
+        self.resume(|k| (k.episode, k.step) > (c.episode, c.step), sink);
+    }
+
+    /// Advances the open attempts `which` selects in step order: the first step scored begins
+    /// in the history, so a later one waiting too then waits for that step's decision (in
+    /// slot order, a later step could be scored first, from the state before the earlier).
+    fn resume(&mut self, which: impl Fn(&Key) -> bool, sink: &mut dyn ResultSink) {
+        let order = |k: &Key| (k.episode, k.step, k.attempt);
+        let mut after = None;
+        loop {
+            let next = (0..self.join.capacity())
+                .filter_map(|i| Some((self.join.key(i)?, i)))
+                .filter(|(k, _)| which(k) && after.is_none_or(|a| order(k) > a))
+                .min_by_key(|(k, _)| order(k));
+            let Some((k, i)) = next else {
+                return;
+            };
+            after = Some(order(&k));
+            self.advance(i, sink);
         }
     }
 
@@ -385,18 +396,20 @@ impl<C: Clock> Monitor<C> {
     pub fn router_gone(&mut self, sink: &mut dyn ResultSink) {
         self.history.forget_router();
         self.lifts.forget_router();
-        for i in 0..self.join.capacity() {
-            if self.join.key(i).is_some() {
-                self.advance(i, sink);
-            }
-        }
+        self.resume(|_| true, sink);
     }
 
-    /// Finishes every attempt whose deadline has passed (with what it has).
+    /// Finishes every attempt whose deadline has passed (with what it has); later attempts
+    /// whose SAFE score waited behind one of them are resumed.
     pub fn poll(&mut self, sink: &mut dyn ResultSink) {
         let now = self.clock.now_ns();
+        let mut expired = false;
         while let Some(i) = self.join.expired(now) {
             self.publish(i, Closed::Expired, sink);
+            expired = true;
+        }
+        if expired {
+            self.resume(|_| true, sink);
         }
     }
 

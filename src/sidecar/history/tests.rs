@@ -164,3 +164,24 @@ fn the_next_step_awaits_the_decision_only_while_a_router_decides() {
     run(&mut h, 3, 5, 0);
     assert!(h.awaits_decision(3, 6));
 }
+
+#[test]
+fn a_decision_before_its_features_is_applied_when_they_come() {
+    let mut h = History::new(Trail::new());
+    // The router decided step 0 (at its deadline) before its features were read.
+    decide(&mut h, 2, 0, Choice::Base(0));
+    run(&mut h, 2, 0, 0);
+    assert!(!h.awaits_decision(2, 1), "step 0 was decided early");
+    // The approval of a re-run whose features have not been read: committed when they are.
+    run(&mut h, 2, 1, 0);
+    decide(&mut h, 2, 1, Choice::Base(1));
+    assert!(!h.awaits_decision(2, 2), "step 1 is decided");
+    run(&mut h, 2, 1, 1);
+    let (before, settled) = run(&mut h, 2, 2, 0);
+    assert_eq!(before, [(0, 0), (1, 1)]);
+    assert_eq!(settled, Settled::Decided);
+    // A stray attempt of an older episode is scored afresh and changes nothing.
+    let (before, settled) = run(&mut h, 1, 9, 0);
+    assert_eq!((before, settled), (vec![], Settled::Skipped));
+    assert_eq!(h.begin(2, 2).0, &[(0, 0), (1, 1)]);
+}

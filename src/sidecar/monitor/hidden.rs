@@ -130,6 +130,16 @@ impl<C: Clock> Monitor<C> {
         s.safe_pending = Some((d, h.common.t_publish_ns));
     }
 
+    /// Whether an open attempt of an earlier step still waits for its SAFE score: the history
+    /// advances in step order, so this one waits behind it.
+    fn safe_behind(&self, i: usize) -> bool {
+        let at = |j: usize| self.join.key(j).map(|k| (k.episode, k.step));
+        let mine = at(i);
+        (0..self.join.capacity()).any(|j| {
+            j != i && at(j) < mine && at(j).is_some() && self.join.state(j).safe_pending.is_some()
+        })
+    }
+
     /// Scores attempt `i`'s kept SAFE features from the state the history gives for its step,
     /// and keeps the state they lead to for the history to commit if the router approves this
     /// attempt — once the history can say which state that is: while the router has not yet
@@ -141,7 +151,7 @@ impl<C: Clock> Monitor<C> {
             return;
         };
         let c = s.common;
-        if !last && self.history.awaits_decision(c.episode, c.step) {
+        if !last && (self.history.awaits_decision(c.episode, c.step) || self.safe_behind(i)) {
             return;
         }
         let t0 = self.clock.now_ns();

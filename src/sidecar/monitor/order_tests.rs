@@ -3,7 +3,10 @@
 //! machine's verdicts once differed from an idle one's), delivered in the order they were
 //! published and then in many random interleavings of the streams — each stream in its own
 //! order, each frame late by a random delay, the clock moving with the arrivals — give every
-//! attempt the same result, bit for bit but for compute times.
+//! attempt the same result, bit for bit but for compute times. The router's decisions are one
+//! of the streams: every few steps a re-run on a fresh observation, attempt 0 approved, so a
+//! history that advanced without waiting for a decision (on the step's last attempt) or that
+//! scored a later step before an earlier one would give other SAFE scores and lift medians.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -30,7 +33,11 @@ enum Sent {
     KVis(KVisHeader, Vec<u8>),
     QAct(QActHeader, Vec<u8>),
     Action(ActionHeader, Vec<u8>),
+    Decision(DecisionHeader),
 }
+
+/// Every `RERUN_EVERY`th step is tried twice.
+const RERUN_EVERY: u64 = 3;
 
 /// The streams as published: `(stream, t_publish, frame)` in publish order.
 fn published(episodes: u64) -> Vec<(usize, u64, Sent)> {
@@ -59,21 +66,45 @@ fn published(episodes: u64) -> Vec<(usize, u64, Sent)> {
             t += PERIOD;
             out.push((1, t, Sent::Robot(gen.robot_state(&w, t))));
             gen.step_into(&ep, &w, Draw::FIRST, t, &mut f);
-            for (h, p) in &f.hidden {
-                out.push((2 + h.layer as usize, t, Sent::Hidden(*h, p.clone())));
+            let moves = f.moves.clone();
+            push_attempt(&mut out, &f, t);
+            if w.step % RERUN_EVERY == RERUN_EVERY - 1 {
+                let fresh = Draw {
+                    attempt: 1,
+                    fresh_observation: true,
+                    sampling: true,
+                    sampling_seed: 5,
+                };
+                gen.step_into(&ep, &w, fresh, t, &mut f);
+                push_attempt(&mut out, &f, t + PERIOD / 4);
             }
-            for (h, p) in &f.k_vis {
-                out.push((10 + h.layer as usize, t, Sent::KVis(*h, p.clone())));
-            }
-            for (h, p) in &f.q_act {
-                out.push((20 + h.layer as usize, t, Sent::QAct(*h, p.clone())));
-            }
-            out.push((30, t, Sent::Action(f.action.0, f.action.1.clone())));
-            advance(&ep, &mut w, &f.moves, &gen.difficulty);
+            let d = DecisionHeader {
+                common: Common::new(Source::Base, e, w.step, 0),
+                decision: Decision::Approve as u32,
+                would_have: Decision::Approve as u32,
+                verdict: Verdict::Safe as u32,
+                ..Default::default()
+            };
+            out.push((40, t + PERIOD / 2, Sent::Decision(d)));
+            advance(&ep, &mut w, &moves, &gen.difficulty);
         }
         t += PERIOD;
     }
     out
+}
+
+/// One attempt's VLA frames, published at `t`.
+fn push_attempt(out: &mut Vec<(usize, u64, Sent)>, f: &StepFrames, t: u64) {
+    for (h, p) in &f.hidden {
+        out.push((2 + h.layer as usize, t, Sent::Hidden(*h, p.clone())));
+    }
+    for (h, p) in &f.k_vis {
+        out.push((10 + h.layer as usize, t, Sent::KVis(*h, p.clone())));
+    }
+    for (h, p) in &f.q_act {
+        out.push((20 + h.layer as usize, t, Sent::QAct(*h, p.clone())));
+    }
+    out.push((30, t, Sent::Action(f.action.0, f.action.1.clone())));
 }
 
 #[derive(Default)]
@@ -93,11 +124,16 @@ impl ResultSink for Collect {
 fn deliver(frames: &[(u64, &Sent)]) -> Collect {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("monitor-models/tiny");
     let models = Models::load(&dir, &Backend::Tract, Source::Base, SafeHead::Lstm).expect("models");
-    let th = ThresholdsFile::load(&dir.join("thresholds.toml"), &models).expect("thresholds");
+    let mut th = ThresholdsFile::load(&dir.join("thresholds.toml"), &models).expect("thresholds");
+    // A window of lifts, so the attention trigger carries history too.
+    th.thresholds.lift_window = 3;
     let clock = Arc::new(ManualClock::new(0));
-    // Deadlines are not what this is about: a step is judged once its frames are in.
+    // Deadlines and capacity are not what this is about: a step is judged once its frames
+    // are in, and frames up to 40 ms late at 200 Hz (decisions too) keep a dozen attempts
+    // open at once.
     let settings = Settings {
         deadline_ns: Some(10_000_000_000),
+        slots: 32,
         ..Settings::default()
     };
     let mut m = Monitor::new(models, th.thresholds, settings, clock.clone());
@@ -111,6 +147,7 @@ fn deliver(frames: &[(u64, &Sent)]) -> Collect {
             Sent::KVis(h, p) => Frame::KVis(h, p),
             Sent::QAct(h, p) => Frame::QAct(h, p),
             Sent::Action(h, p) => Frame::Action(h, p),
+            Sent::Decision(h) => Frame::Decision(h, &[]),
         };
         m.frame(frame, &mut sink);
         m.poll(&mut sink);
@@ -122,14 +159,24 @@ fn deliver(frames: &[(u64, &Sent)]) -> Collect {
 }
 
 /// The frames as they arrive: each stream in its order, each frame `delay` late (at least as
-/// late as the one before it on its stream), all streams merged by arrival.
+/// late as the one before it on its stream), all streams merged by arrival — but the run's
+/// first decision: until a router has decided once the sidecar cannot know one will, and
+/// settles on attempt 0 (flagged) without waiting.
 fn arrivals<'a>(sent: &'a [(usize, u64, Sent)], delays: &[u64]) -> Vec<(u64, &'a Sent)> {
     let mut last: BTreeMap<usize, u64> = BTreeMap::new();
+    let first_decision = sent
+        .iter()
+        .position(|(_, _, f)| matches!(f, Sent::Decision(_)));
     let mut out: Vec<(u64, usize, &Sent)> = sent
         .iter()
         .enumerate()
         .map(|(i, (stream, t, f))| {
-            let at = (t + delays[i % delays.len()]).max(last.get(stream).copied().unwrap_or(0));
+            let delay = if Some(i) == first_decision {
+                0
+            } else {
+                delays[i % delays.len()]
+            };
+            let at = (t + delay).max(last.get(stream).copied().unwrap_or(0));
             last.insert(*stream, at);
             (at, i, f)
         })
@@ -149,6 +196,9 @@ proptest! {
         let in_order: Vec<(u64, &Sent)> = sent.iter().map(|(_, t, f)| (*t, f)).collect();
         let want = deliver(&in_order).0;
         prop_assert!(want.len() > 40, "{} attempts", want.len());
+        prop_assert!(want.keys().any(|k| k.2 == 1), "re-runs");
+        // In order, every decision is there before the next step: none falls back.
+        prop_assert!(want.values().all(|m| m.reasons & Reason::FEATURES_FALLBACK == 0));
         let got = deliver(&arrivals(&sent, &delays)).0;
         prop_assert_eq!(got.len(), want.len());
         for (k, w) in &want {
