@@ -7,7 +7,8 @@
 //! re-runs (the simulator's frames depend only on seed, episode, step and draw, so the only
 //! thing that could differ is the sidecar's history). Decisions sent only once the next step's
 //! chunk is out give the same results bit for bit: the next step's SAFE score waits for the
-//! decision instead of falling back.
+//! decision instead of falling back; so do decisions sent as soon as a step's chunk is out,
+//! before its result, which the sidecar may read before the step's features.
 //! The stronger model, asked by `rerun` on its own source, is judged in a lane of its own with
 //! `--strong-models`, and reported (never scored) without.
 
@@ -111,6 +112,9 @@ enum Decide {
     /// at once: until a router has decided once, the sidecar cannot know one will (and
     /// settles on attempt 0, flagged).
     Late,
+    /// A step without a re-run as soon as its chunk is out, before its result (a router
+    /// deciding at its deadline): the sidecar may read the decision before the step's features.
+    Early,
 }
 
 fn run(tag: &str, plan: &BTreeMap<u64, Rerun>, when: Decide) -> Run {
@@ -158,6 +162,9 @@ fn run(tag: &str, plan: &BTreeMap<u64, Rerun>, when: Decide) -> Run {
             let c = a.header().common;
             let d = hash::chunk_digest(&c, a.payload());
             out.chunks.insert(key(&c), (d, a.payload().to_vec()));
+            if when == Decide::Early && c.attempt == 0 && !plan.contains_key(&c.step) {
+                decide(decision(&c, d, Decision::Approve), &mut held);
+            }
             for d in held.iter().filter(|d| d.common.step < c.step) {
                 decisions.send(d, &[]).expect("send decision");
             }
@@ -190,6 +197,7 @@ fn run(tag: &str, plan: &BTreeMap<u64, Rerun>, when: Decide) -> Run {
                     d.common.attempt = r.approve;
                     decide(d, &mut held);
                 }
+                (None, _) if when == Decide::Early => {}
                 (None, _) => decide(decision(&c, h.chunk_digest, Decision::Approve), &mut held),
                 (Some(_), _) => panic!("an attempt nobody asked for: {h:?}"),
             }
@@ -244,8 +252,10 @@ fn a_rerun_is_judged_on_its_own_frames_and_advances_the_lstm_once() {
     // waits for the decision on the one before instead of falling back to its last attempt.
     let late = run("rerun_late", &plan, Decide::Late);
     assert_eq!(late.sim["reruns"], 2, "{}", late.sim);
+    let early = run("rerun_early", &plan, Decide::Early);
+    assert_eq!(early.sim["reruns"], 2, "{}", early.sim);
 
-    for r in [&plain, &rerun, &late] {
+    for r in [&plain, &rerun, &late, &early] {
         assert!(r.chunks.len() > 10, "{} chunks", r.chunks.len());
         for (k, (digest, _)) in &r.chunks {
             let got = &r.results[k];
@@ -304,17 +314,19 @@ fn a_rerun_is_judged_on_its_own_frames_and_advances_the_lstm_once() {
             p.safe_score
         );
     }
-    // Decided late or at once, every attempt's result is the same, bit for bit (the runs'
-    // clocks aside).
-    assert_eq!(late.results.len(), rerun.results.len());
-    for (k, m) in &rerun.results {
-        let bits = |m: &MonitorHeader| {
-            let mut m = masked(m);
-            m.common.t_capture_ns = 0;
-            bytemuck::bytes_of(&m).to_vec()
-        };
-        let l = late.results.get(k).map(|v| bits(&v[0]));
-        assert_eq!(l, Some(bits(&m[0])), "{k:?}: {:?}", late.results.get(k));
+    // Decided late, early or at once, every attempt's result is the same, bit for bit (the
+    // runs' clocks aside).
+    let bits = |m: &MonitorHeader| {
+        let mut m = masked(m);
+        m.common.t_capture_ns = 0;
+        bytemuck::bytes_of(&m).to_vec()
+    };
+    for other in [&late, &early] {
+        assert_eq!(other.results.len(), rerun.results.len());
+        for (k, m) in &rerun.results {
+            let o = other.results.get(k).map(|v| bits(&v[0]));
+            assert_eq!(o, Some(bits(&m[0])), "{k:?}: {:?}", other.results.get(k));
+        }
     }
 }
 
