@@ -646,7 +646,8 @@ impl<C: Clock> Monitor<C> {
     }
 
     /// Whether the attempt still waits for its robot state or context before it can be
-    /// judged: a chunk whose motion needs them, or an M_t whose region needs them.
+    /// judged: a chunk whose motion needs them, or an M_t whose region needs them; or for the
+    /// decision its SAFE score follows (`safe_pending`).
     fn waits(&self, i: usize) -> bool {
         let s = self.join.state(i);
         (s.chunk_shape.is_some() && !s.moved) || s.safe_pending.is_some() || self.scorable(i)

@@ -125,8 +125,10 @@ fn deliver(frames: &[(u64, &Sent)]) -> Collect {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("monitor-models/tiny");
     let models = Models::load(&dir, &Backend::Tract, Source::Base, SafeHead::Lstm).expect("models");
     let mut th = ThresholdsFile::load(&dir.join("thresholds.toml"), &models).expect("thresholds");
-    // A window of lifts, so the attention trigger carries history too.
+    // A window of lifts, so the attention trigger carries history too, and a bound near the
+    // lifts' middle (1–2.5 here), so which lifts the window holds shows in the triggers.
     th.thresholds.lift_window = 3;
+    th.thresholds.min_lift = 1.8;
     let clock = Arc::new(ManualClock::new(0));
     // Deadlines and capacity are not what this is about: a step is judged once its frames
     // are in, and frames up to 40 ms late at 200 Hz (decisions too) keep a dozen attempts
