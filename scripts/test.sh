@@ -35,10 +35,8 @@ python_tests() {
 if cargo nextest --version >/dev/null 2>&1; then
   # A failing stage is reported at the end, after every other test ran (as --no-fail-fast).
   soak=0
-  background STOP
   stage "rust tests: the soak (nextest, alone)" cargo nextest run --workspace -E 'test(/^live::/)' ||
     soak=$?
-  background CONT
   python_log=$(mktemp)
   stage "python tests (beside the rust tests)" python_tests >"$python_log" 2>&1 &
   python_job=$!
@@ -57,9 +55,7 @@ if cargo nextest --version >/dev/null 2>&1; then
     exit 1
   fi
 else
-  background STOP
-  stage "rust tests" cargo test --workspace --no-fail-fast || { background CONT; exit 1; }
-  background CONT
+  stage "rust tests" cargo test --workspace --no-fail-fast
   stage "doc tests" cargo test --workspace --doc
   stage "python tests" python_tests
 fi

@@ -19,12 +19,3 @@ stage() {
 disk_free() {
   df -Ph . 2>/dev/null | awk 'NR == 2 { print $4 }'
 }
-
-# `background STOP|CONT`: stops or resumes the process group VIGIL_CI_PAUSE_PGID names, if
-# any — `.ci/run`'s background work (the fuzz build under SCHED_IDLE), kept off the machine
-# while the soak runs beside nothing but its own load (tests/suite/live.rs).
-background() {
-  if [ -n "${VIGIL_CI_PAUSE_PGID:-}" ]; then
-    kill -"$1" -- -"$VIGIL_CI_PAUSE_PGID" 2>/dev/null || true
-  fi
-}
