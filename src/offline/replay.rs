@@ -94,6 +94,24 @@ pub struct Row {
     pub after_timing: bool,
 }
 
+/// The (episode, source) of the last `timing` row compared: rows are handed over in episode,
+/// source, step order, so the later rows of that pair carry its timing in their history.
+#[derive(Clone, Copy, Debug, Default)]
+struct TimingCarry(Option<(u64, u32)>);
+
+impl TimingCarry {
+    /// `row`'s comparison (of the attempt `key`), `after_timing` set from the rows before it.
+    fn compare(&mut self, key: RowKey, row: &mut Row) -> Option<Comparison> {
+        let (source, episode, ..) = key;
+        row.after_timing = self.0 == Some((episode, source));
+        let cmp = row.comparison()?;
+        if cmp == Comparison::Timing {
+            self.0 = Some((episode, source));
+        }
+        Some(cmp)
+    }
+}
+
 /// What differs between two runs of the same frames: when they ran.
 pub fn masked(m: &MonitorHeader) -> MonitorHeader {
     let mut m = *m;
@@ -283,9 +301,7 @@ pub struct Replayer {
     out: Rows,
     labels: BTreeMap<u64, EpisodeLabel>,
     newest_episode: u64,
-    /// The (episode, source) of the last `timing` row handed over: rows come in episode,
-    /// source, step order, so later rows of it carry that timing in their history.
-    timing_in: Option<(u64, u32)>,
+    timing: TimingCarry,
     pub counters: ReplayCounters,
 }
 
@@ -357,7 +373,7 @@ impl Replayer {
             out: Rows::default(),
             labels: BTreeMap::new(),
             newest_episode: 0,
-            timing_in: None,
+            timing: TimingCarry::default(),
             counters: ReplayCounters::default(),
         })
     }
@@ -611,14 +627,10 @@ impl Replayer {
 
     fn emit(&mut self, key: RowKey, mut row: Row, sink: &mut dyn RowSink) -> Result<(), String> {
         row.episode = self.labels.get(&key.1).copied().unwrap_or_default();
-        row.after_timing = self.timing_in == Some((key.1, key.0));
-        let Some(cmp) = row.comparison() else {
+        let Some(cmp) = self.timing.compare(key, &mut row) else {
             // A truth frame without results: nothing to say about a monitor.
             return Ok(());
         };
-        if cmp == Comparison::Timing {
-            self.timing_in = Some((key.1, key.0));
-        }
         if let (Some(r), Some(l)) = (&row.replayed, &row.live) {
             if r.thresholds_version != l.thresholds_version {
                 self.counters.other_thresholds += 1;
@@ -722,5 +734,38 @@ mod tests {
         assert_eq!(r.comparison(), Some(Comparison::Differ));
         let r = after(result(0.5, 0), result(0.5, Reason::DISTANCE_HIGH));
         assert_eq!(r.comparison(), Some(Comparison::Differ));
+    }
+
+    /// Rows in hand-over order (episode, source, step): a timing row makes the later rows of
+    /// its episode and source that differ only in the history `after_timing`, not those
+    /// before it, of the other source or of the next episode.
+    #[test]
+    fn a_timing_row_carries_to_the_later_rows_of_its_episode_and_source_only() {
+        let carried = || Row {
+            replayed: Some(result(0.5, 0)),
+            live: Some(result(0.6, 0)),
+            ..Row::default()
+        };
+        let timing = Row {
+            live: Some(result(0.6, Reason::FEATURES_FALLBACK)),
+            ..carried()
+        };
+        // (source, episode, step, attempt), the row, what it must compare as.
+        let rows = [
+            ((0, 1, 0, 0), carried(), Comparison::Differ),
+            ((0, 1, 1, 0), timing, Comparison::Timing),
+            ((0, 1, 2, 0), carried(), Comparison::AfterTiming),
+            ((0, 1, 3, 1), carried(), Comparison::AfterTiming),
+            ((1, 1, 4, 0), carried(), Comparison::Differ),
+            ((0, 2, 0, 0), carried(), Comparison::Differ),
+            ((0, 2, 1, 0), timing, Comparison::Timing),
+            ((0, 2, 2, 0), carried(), Comparison::AfterTiming),
+        ];
+        let mut t = TimingCarry::default();
+        for (key, mut row, want) in rows {
+            assert_eq!(t.compare(key, &mut row), Some(want), "{key:?}");
+        }
+        let mut empty = Row::default();
+        assert_eq!(t.compare((0, 2, 3, 0), &mut empty), None);
     }
 }
