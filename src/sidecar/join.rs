@@ -250,14 +250,19 @@ impl<S> Join<S> {
         self.slots.get(i).map_or(0, |s| s.opened_ns)
     }
 
-    /// An open slot whose deadline has passed at `now`, if any (the earliest first).
+    /// An open slot whose deadline has passed at `now`, if any: the earliest first, and of
+    /// equal deadlines the earliest step (an expired attempt is judged with what it has and
+    /// scores its step in the history, so ties go in step order, not in slot order).
     pub fn expired(&self, now: u64) -> Option<usize> {
         self.slots
             .iter()
             .enumerate()
-            .filter(|(_, s)| s.key.is_some() && s.deadline_ns <= now)
-            .min_by_key(|(_, s)| s.deadline_ns)
-            .map(|(i, _)| i)
+            .filter_map(|(i, s)| {
+                let k = s.key.filter(|_| s.deadline_ns <= now)?;
+                Some(((s.deadline_ns, k.episode, k.step, k.attempt), i))
+            })
+            .min()
+            .map(|(_, i)| i)
     }
 
     /// The earliest deadline of an open slot: when the caller must wake up at the latest.

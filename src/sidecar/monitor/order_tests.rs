@@ -212,3 +212,102 @@ proptest! {
         }
     }
 }
+
+/// `sent` in publish order, but for the frames `hold` gives another arrival time.
+fn held(sent: &[(usize, u64, Sent)], hold: impl Fn(&Sent) -> Option<u64>) -> Vec<(u64, &Sent)> {
+    let mut out: Vec<(u64, usize, &Sent)> = sent
+        .iter()
+        .enumerate()
+        .map(|(i, (_, t, f))| (hold(f).unwrap_or(*t), i, f))
+        .collect();
+    out.sort_by_key(|&(at, i, _)| (at, i));
+    out.into_iter().map(|(at, _, f)| (at, f)).collect()
+}
+
+/// The VLA's frames' (episode, step); None for robot states and decisions' other fields.
+fn step_of(f: &Sent) -> (u64, u64) {
+    let c = match f {
+        Sent::Context(h) => h.common,
+        Sent::Robot(h) => h.common,
+        Sent::Hidden(h, _) => h.common,
+        Sent::KVis(h, _) => h.common,
+        Sent::QAct(h, _) => h.common,
+        Sent::Action(h, _) => h.common,
+        Sent::Decision(h) => h.common,
+    };
+    (c.episode, c.step)
+}
+
+/// Every attempt's result from `arrival` is the in-order delivery's of `sent`, bit for bit.
+fn same_as_in_order(sent: &[(usize, u64, Sent)], arrival: &[(u64, &Sent)]) {
+    let in_order: Vec<(u64, &Sent)> = sent.iter().map(|(_, t, f)| (*t, f)).collect();
+    let want = deliver(&in_order).0;
+    let got = deliver(arrival).0;
+    assert_eq!(got.len(), want.len());
+    for (k, w) in &want {
+        let g = got.get(k);
+        assert!(
+            g.is_some_and(|g| bytemuck::bytes_of(g) == bytemuck::bytes_of(w)),
+            "{k:?}: {g:?}\nin order: {w:?}"
+        );
+    }
+}
+
+/// When the step after `(episode, step)`'s action was published.
+fn action_at(sent: &[(usize, u64, Sent)], key: (u64, u64)) -> u64 {
+    sent.iter()
+        .find(|(_, _, f)| matches!(f, Sent::Action(..)) && step_of(f) == key)
+        .map(|(_, t, _)| *t)
+        .expect("the step's action")
+}
+
+/// The first episode's last step.
+fn last_step(sent: &[(usize, u64, Sent)]) -> u64 {
+    sent.iter()
+        .filter(|(_, _, f)| matches!(f, Sent::Decision(_)) && step_of(f).0 == 0)
+        .map(|(_, _, f)| step_of(f).1)
+        .max()
+        .expect("episode 0's steps")
+}
+
+/// An arrival that completes two waiting steps at once scores them in step order even when
+/// the later step holds the lower slot: the second episode's first step opened while the
+/// first episode's last step still held slot 0 (waiting for a late decision on the step before
+/// it), its second step took slot 0 once that one finished. In slot order the second step
+/// began the episode's lift window and the first became a stray (its lift missing from every
+/// later window), a failure the random search above found once in CI. Here the arrival is the
+/// episode's context, late.
+#[test]
+fn a_late_context_scores_the_steps_it_completes_in_step_order_whatever_their_slots() {
+    let sent = published(2);
+    let (second, third) = (action_at(&sent, (1, 1)), action_at(&sent, (1, 2)));
+    let last = last_step(&sent);
+    let late = held(&sent, |f| match f {
+        Sent::Decision(_) if step_of(f) == (0, last - 1) => Some(second - 1),
+        Sent::Context(_) if step_of(f).0 == 1 => Some(third + 1),
+        _ => None,
+    });
+    same_as_in_order(&sent, &late);
+}
+
+/// The same with a robot state that settles two steps at once: the robot publishes more
+/// slowly than the VLA (none for the second episode's first two steps).
+#[test]
+fn a_robot_state_scores_the_steps_it_settles_in_step_order_whatever_their_slots() {
+    let mut sent = published(2);
+    let second = action_at(&sent, (1, 1));
+    let start = action_at(&sent, (1, 0));
+    for _ in 0..2 {
+        let i = sent
+            .iter()
+            .position(|(_, at, f)| matches!(f, Sent::Robot(_)) && *at >= start)
+            .expect("a robot state");
+        sent.remove(i);
+    }
+    let last = last_step(&sent);
+    let late = held(&sent, |f| match f {
+        Sent::Decision(_) if step_of(f) == (0, last - 1) => Some(second - 1),
+        _ => None,
+    });
+    same_as_in_order(&sent, &late);
+}

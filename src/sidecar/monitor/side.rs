@@ -23,11 +23,14 @@ impl<C: Clock> Monitor<C> {
         for i in 0..self.join.capacity() {
             if self.join.key(i).is_some() && matches!(self.join.state(i).robot, RobotAt::Waiting) {
                 self.match_robot(i);
-                if !matches!(self.join.state(i).robot, RobotAt::Waiting) {
-                    self.advance(i, sink);
-                }
             }
         }
+        // In step order (see `resume`); advancing one whose robot state came earlier changes
+        // nothing.
+        self.resume(
+            |m, i, _| !matches!(m.join.state(i).robot, RobotAt::Waiting),
+            sink,
+        );
     }
 
     /// Keeps a `context` and resumes the attempts of its episode.
@@ -35,16 +38,13 @@ impl<C: Clock> Monitor<C> {
         if self.contexts.put(h, masks).is_err() {
             return self.counters.reject("above_limit");
         }
-        for i in 0..self.join.capacity() {
-            let applies = self
-                .join
-                .key(i)
-                .is_some_and(|k| k.episode == h.common.episode)
-                && self.join.state(i).common.t_capture_ns >= h.common.t_capture_ns;
-            if applies {
-                self.advance(i, sink);
-            }
-        }
+        let c = h.common;
+        self.resume(
+            |m, i, k| {
+                k.episode == c.episode && m.join.state(i).common.t_capture_ns >= c.t_capture_ns
+            },
+            sink,
+        );
     }
 
     /// Settles attempt `i`'s robot state if the stream has passed its capture time.
