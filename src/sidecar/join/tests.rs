@@ -15,6 +15,28 @@ fn key(step: u64, attempt: u32) -> Key {
 
 const ALL: u32 = 0b111;
 
+/// Of attempts whose deadlines passed, the earliest deadline goes first, and of equal ones
+/// the earliest step, whichever slot it holds.
+#[test]
+fn expired_attempts_come_earliest_deadline_then_earliest_step_first() {
+    let mut j = Join::new(4, || 0u32);
+    let opened = |f: Filed| match f {
+        Filed::Opened(i) => i,
+        other => panic!("{other:?}"),
+    };
+    let early = opened(j.file(key(9, 0), 0, ALL, 50, 0));
+    let (s3, s2) = (key(3, 0), key(2, 0));
+    let slot3 = opened(j.file(s3, 0, ALL, 100, 0));
+    let slot2 = opened(j.file(s2, 0, ALL, 100, 0));
+    assert!(slot3 < slot2, "the later step holds the lower slot");
+    assert_eq!(j.expired(99), Some(early));
+    j.close(early, Closed::Expired);
+    assert_eq!(j.expired(99), None);
+    assert_eq!(j.expired(100), Some(slot2));
+    j.close(slot2, Closed::Expired);
+    assert_eq!(j.expired(100), Some(slot3));
+}
+
 #[test]
 fn an_attempt_completes_when_every_part_arrived_and_is_never_reopened() {
     let mut j = Join::new(4, || 0u32);

@@ -120,8 +120,21 @@ impl ResultSink for Collect {
 }
 
 /// Delivers `frames` (in the order given, each at its arrival time) to a fresh monitor with
-/// the shipped `tiny` heads and thresholds.
+/// the shipped `tiny` heads and thresholds; what is still open at the end expires.
 fn deliver(frames: &[(u64, &Sent)]) -> Collect {
+    deliver_then(frames, End::Expire)
+}
+
+/// How a delivery ends.
+#[derive(Clone, Copy)]
+enum End {
+    /// Every deadline passes.
+    Expire,
+    /// The process exits ([`Monitor::flush`]).
+    Flush,
+}
+
+fn deliver_then(frames: &[(u64, &Sent)], end: End) -> Collect {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("monitor-models/tiny");
     let models = Models::load(&dir, &Backend::Tract, Source::Base, SafeHead::Lstm).expect("models");
     let mut th = ThresholdsFile::load(&dir.join("thresholds.toml"), &models).expect("thresholds");
@@ -154,8 +167,13 @@ fn deliver(frames: &[(u64, &Sent)]) -> Collect {
         m.frame(frame, &mut sink);
         m.poll(&mut sink);
     }
-    clock.advance(20_000_000_000);
-    m.poll(&mut sink);
+    match end {
+        End::Expire => {
+            clock.advance(20_000_000_000);
+            m.poll(&mut sink);
+        }
+        End::Flush => m.flush(&mut sink),
+    }
     assert_eq!(m.waiting(), 0);
     sink
 }
@@ -240,9 +258,13 @@ fn step_of(f: &Sent) -> (u64, u64) {
 
 /// Every attempt's result from `arrival` is the in-order delivery's of `sent`, bit for bit.
 fn same_as_in_order(sent: &[(usize, u64, Sent)], arrival: &[(u64, &Sent)]) {
+    same_as_in_order_then(sent, arrival, End::Expire)
+}
+
+fn same_as_in_order_then(sent: &[(usize, u64, Sent)], arrival: &[(u64, &Sent)], end: End) {
     let in_order: Vec<(u64, &Sent)> = sent.iter().map(|(_, t, f)| (*t, f)).collect();
-    let want = deliver(&in_order).0;
-    let got = deliver(arrival).0;
+    let want = deliver_then(&in_order, end).0;
+    let got = deliver_then(arrival, end).0;
     assert_eq!(got.len(), want.len());
     for (k, w) in &want {
         let g = got.get(k);
@@ -310,4 +332,28 @@ fn a_robot_state_scores_the_steps_it_settles_in_step_order_whatever_their_slots(
         _ => None,
     });
     same_as_in_order(&sent, &late);
+}
+
+/// The exit judges what still waits in step order too: the second episode's first steps,
+/// waiting for robot states that never come, the later step in the lower slot (as above) —
+/// flushed in slot order, the later step began the lift window at the exit.
+#[test]
+fn the_exit_judges_the_steps_still_open_in_step_order_whatever_their_slots() {
+    let all = published(2);
+    let start = action_at(&all, (1, 0));
+    let sent: Vec<(usize, u64, Sent)> = all
+        .into_iter()
+        .filter(|(_, t, f)| match f {
+            Sent::Context(_) => true,
+            Sent::Robot(_) => *t < start,
+            _ => step_of(f).0 == 0 || step_of(f).1 <= 3,
+        })
+        .collect();
+    let second = action_at(&sent, (1, 1));
+    let last = last_step(&sent);
+    let late = held(&sent, |f| match f {
+        Sent::Decision(_) if step_of(f) == (0, last - 1) => Some(second - 1),
+        _ => None,
+    });
+    same_as_in_order_then(&sent, &late, End::Flush);
 }
