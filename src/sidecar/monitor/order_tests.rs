@@ -41,6 +41,12 @@ const RERUN_EVERY: u64 = 3;
 
 /// The streams as published: `(stream, t_publish, frame)` in publish order.
 fn published(episodes: u64) -> Vec<(usize, u64, Sent)> {
+    published_with(episodes, 1)
+}
+
+/// The same with a robot state only every `robot_every` steps: a controller slower than the
+/// VLA, whose each state settles several steps at once.
+fn published_with(episodes: u64, robot_every: u64) -> Vec<(usize, u64, Sent)> {
     let policy = Policy::load(std::path::Path::new(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/config/policy.example.toml"
@@ -64,7 +70,9 @@ fn published(episodes: u64) -> Vec<(usize, u64, Sent)> {
         let mut w = World::start(&ep);
         while !w.done(&ep) {
             t += PERIOD;
-            out.push((1, t, Sent::Robot(gen.robot_state(&w, t))));
+            if w.step.is_multiple_of(robot_every) {
+                out.push((1, t, Sent::Robot(gen.robot_state(&w, t))));
+            }
             gen.step_into(&ep, &w, Draw::FIRST, t, &mut f);
             let moves = f.moves.clone();
             push_attempt(&mut out, &f, t);
@@ -212,23 +220,41 @@ proptest! {
     fn any_arrival_order_gives_every_attempt_the_same_result(
         delays in prop::collection::vec(0u64..40_000_000, 1..64),
     ) {
-        let sent = published(3);
-        let in_order: Vec<(u64, &Sent)> = sent.iter().map(|(_, t, f)| (*t, f)).collect();
-        let want = deliver(&in_order).0;
-        prop_assert!(want.len() > 40, "{} attempts", want.len());
-        prop_assert!(want.keys().any(|k| k.2 == 1), "re-runs");
-        // In order, every decision is there before the next step: none falls back.
-        prop_assert!(want.values().all(|m| m.reasons & Reason::FEATURES_FALLBACK == 0));
-        let got = deliver(&arrivals(&sent, &delays)).0;
-        prop_assert_eq!(got.len(), want.len());
-        for (k, w) in &want {
-            let g = got.get(k);
-            prop_assert!(
-                g.is_some_and(|g| bytemuck::bytes_of(g) == bytemuck::bytes_of(w)),
-                "{:?}: {:?}\nin order: {:?}", k, g, w
-            );
-        }
+        same_in_any_order(&published(3), &delays)?;
     }
+
+    #[test]
+    fn any_arrival_order_with_a_slower_robot_gives_every_attempt_the_same_result(
+        delays in prop::collection::vec(0u64..40_000_000, 1..64),
+        robot_every in 2u64..4,
+    ) {
+        same_in_any_order(&published_with(3, robot_every), &delays)?;
+    }
+}
+
+/// Every attempt's result from `sent` delivered `delays` late is the in-order delivery's.
+fn same_in_any_order(sent: &[(usize, u64, Sent)], delays: &[u64]) -> Result<(), TestCaseError> {
+    let in_order: Vec<(u64, &Sent)> = sent.iter().map(|(_, t, f)| (*t, f)).collect();
+    let want = deliver(&in_order).0;
+    prop_assert!(want.len() > 40, "{} attempts", want.len());
+    prop_assert!(want.keys().any(|k| k.2 == 1), "re-runs");
+    // In order, every decision is there before the next step: none falls back.
+    prop_assert!(want
+        .values()
+        .all(|m| m.reasons & Reason::FEATURES_FALLBACK == 0));
+    let got = deliver(&arrivals(sent, delays)).0;
+    prop_assert_eq!(got.len(), want.len());
+    for (k, w) in &want {
+        let g = got.get(k);
+        prop_assert!(
+            g.is_some_and(|g| bytemuck::bytes_of(g) == bytemuck::bytes_of(w)),
+            "{:?}: {:?}\nin order: {:?}",
+            k,
+            g,
+            w
+        );
+    }
+    Ok(())
 }
 
 /// `sent` in publish order, but for the frames `hold` gives another arrival time.
