@@ -291,6 +291,15 @@ fn same_as_in_order_then(sent: &[(usize, u64, Sent)], arrival: &[(u64, &Sent)], 
     let in_order: Vec<(u64, &Sent)> = sent.iter().map(|(_, t, f)| (*t, f)).collect();
     let want = deliver_then(&in_order, end).0;
     let got = deliver_then(arrival, end).0;
+    // What these cases are about happened: the second episode's first steps were judged, each
+    // with a lift (the window they must fill in step order).
+    for step in 0..3 {
+        let w = want.get(&(1, step, 0)).expect("a result for the step");
+        assert!(
+            w.valid & Validity::ATTENTION != 0,
+            "step {step} has no lift"
+        );
+    }
     assert_eq!(got.len(), want.len());
     for (k, w) in &want {
         let g = got.get(k);
