@@ -178,7 +178,7 @@ def report(d):
          f"{f(m['fma_f16c']['f16c'])}), {m.get('cores')} cores, {m.get('memory_gib')} GiB, Linux {m.get('kernel')}; "
          f"load average {', '.join(f(x, 2) for x in m.get('load_average', []))} at the start, "
          f"{', '.join(f(x, 2) for x in after.get('load_average', []))} at the end (a shared VM: the tails show it).",
-         f"- **Code**: commit `{m.get('commit')}`, release profile (opt-level 3, one codegen unit per crate, no cross-crate LTO since 2026-12-24).",
+         f"- **Code**: commit `{m.get('commit')}`, release profile (opt-level 3, one codegen unit per crate — tract's graph crates at opt-level 1 in 16 units since 2026-12-25 — and no cross-crate LTO since 2026-12-24; Cargo.toml).",
          "- Latencies are p50 / p99 / p99.9 in µs from HdrHistogram; the system figures are also corrected "
          "for coordinated omission against the control period.", ""]
 
